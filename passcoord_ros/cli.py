@@ -1,0 +1,269 @@
+"""``passcoord``: check, optimum, simulate, spawn, plot, bench (see SCENARIO.md / README).
+
+Exit status: 0 done and converged; 1 done, not converged; 2 invalid input;
+3 the run failed. Bad input is one ``error: ...`` line on stderr, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from .core.errors import ModelError, PasscoordError, ScenarioError
+
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_INVALID, EXIT_FAILED = 0, 1, 2, 3
+
+
+class UsageError(PasscoordError):
+    """A bad command line; its text is the one line shown."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not argparse's usage block
+        raise UsageError(f"{self.prog}: {message} (see {self.prog.split()[0]} --help)")
+
+
+def _progress_printer(label: str):
+    """A progress callback that redraws one stderr line, only on a terminal."""
+    if not sys.stderr.isatty():
+        return None
+    start = time.monotonic()
+
+    def show(k: int, total: int) -> None:
+        frac = k / total if total else 1.0
+        sys.stderr.write(f"\r{label}: {100 * frac:5.1f}%  step {k}/{total}  {time.monotonic() - start:6.1f} s")
+        if k >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+    return show
+
+
+def _load(path: str, t_final: float | None = None):
+    from .core.scenario import load_scenario
+    scn = load_scenario(path)
+    try:
+        scn = scn.with_t_final(t_final)
+    except ModelError as exc:
+        raise UsageError(str(exc)) from None
+    return scn
+
+
+def _warn(scn) -> None:
+    for w in scn.warnings:
+        print(f"warning: {scn.path.name}: {w}", file=sys.stderr)
+
+
+def cmd_check(args) -> int:
+    from .core.scenario import describe_checks
+    scn = _load(args.scenario)
+    _warn(scn)
+    print(f"{scn.path.name}: {scn.name}: valid" + (f" ({scn.description})" if scn.description else ""))
+    print(describe_checks(scn))
+    return EXIT_OK
+
+
+def cmd_optimum(args) -> int:
+    scn = _load(args.scenario)
+    opt = scn.optimum
+    if args.json:
+        print(json.dumps({"ids": list(scn.ids), "y_star": [float(v) for v in opt.y_star],
+                          "multiplier": opt.multiplier, "total": opt.total}))
+        return EXIT_OK
+    _warn(scn)
+    print(f"optimum of {scn.name}: sum y_i = sum d_i^0 = {opt.total:.10g}, multiplier nu = {opt.multiplier:.10g}")
+    for agent_id, y in zip(scn.ids, opt.y_star):
+        print(f"  y*_{agent_id} = {y:.10g}")
+    return EXIT_OK
+
+
+def _report(summary: dict, scn, as_json: bool, extra: str = "") -> int:
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        print(f"{scn.name}: t = {summary['t']:g} s, {summary['steps']} steps{extra}")
+        for agent_id, y, ys in zip(summary["ids"], summary["y"], summary["y_star"]):
+            print(f"  y_{agent_id} = {y:.8g}   y*_{agent_id} = {ys:.8g}   error {abs(y - ys):.3g}")
+        verdict = "converged" if summary["converged"] else "NOT converged"
+        print(f"max |y_i - y_i*| = {summary['max_abs_error']:.3g} (tolerance {scn.tolerance:g}): {verdict}")
+    return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
+
+
+def _plot(record: Path, png: str, title: str) -> None:
+    from .core.plot import plot_record
+    plot_record(record, png, title)
+    print(f"plot: {png}", file=sys.stderr)
+
+
+def cmd_simulate(args) -> int:
+    from .core.simulate import simulate
+    scn = _load(args.scenario, args.t_final)
+    if not args.json:
+        _warn(scn)
+    record = Path(args.record) if args.record else None
+    tmp = None
+    if args.plot and record is None:
+        import tempfile
+        tmp = Path(tempfile.mkdtemp(prefix="passcoord-")) / "run.csv"
+        record = tmp
+    try:
+        result = simulate(scn, args.scheme, record, None if args.json else _progress_printer(args.scheme))
+    except KeyboardInterrupt:
+        print("interrupted" + (f"; record so far in {record}" if record else ""), file=sys.stderr)
+        return EXIT_FAILED
+    if args.plot:
+        _plot(record, args.plot, f"{scn.name} ({args.scheme} reference)")
+    if tmp:
+        tmp.unlink(missing_ok=True)
+    return _report(result.summary(), scn, args.json, f", scheme {args.scheme}")
+
+
+def cmd_spawn(args) -> int:
+    try:
+        from .spawn import run_spawn
+    except ImportError as exc:
+        raise UsageError(f"spawn needs rclpy (pip install -r requirements.txt): {exc}") from None
+    scn = _load(args.scenario, args.t_final)
+    if not args.json:
+        _warn(scn)
+    summary = run_spawn(scn, args)
+    if summary is None:
+        return EXIT_FAILED
+    if args.plot:
+        _plot(Path(summary.pop("_record")), args.plot, f"{scn.name} (ROS 2 network, {args.mode})")
+    summary.pop("_record", None)
+    extra = f", {summary['mode']} over ROS 2, {summary['wall_s']:.1f} s wall, {summary['steps_per_s']:.0f} steps/s"
+    return _report(summary, scn, args.json, extra)
+
+
+def cmd_plot(args) -> int:
+    from .core.plot import plot_record
+    if not Path(args.csv).is_file():
+        raise UsageError(f"{args.csv}: no such file")
+    try:
+        plot_record(args.csv, args.output)
+    except (ValueError, KeyError) as exc:
+        raise UsageError(f"{args.csv}: not a passcoord record ({exc})") from None
+    print(f"plot: {args.output}", file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+    return run_bench(args)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer (got {text})")
+    return v
+
+
+def _domain_id(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 0 <= v <= 232:
+        raise argparse.ArgumentTypeError(f"must be a ROS domain id in 0..232 (got {text})")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="passcoord", description="Distributed optimal coordination of passive agents "
+                "(Tang & Yi) on ROS 2.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    c = sub.add_parser("check", help="validate a scenario; print M_i, h_i, gain condition, observer eigenvalues")
+    c.add_argument("scenario")
+    c.set_defaults(func=cmd_check)
+
+    o = sub.add_parser("optimum", help="the centralized optimum y*")
+    o.add_argument("scenario")
+    o.add_argument("--json", action="store_true")
+    o.set_defaults(func=cmd_optimum)
+
+    s = sub.add_parser("simulate", help="centralized reference run")
+    s.add_argument("scenario")
+    s.add_argument("--scheme", choices=("sampled", "exact"), default="sampled")
+    s.add_argument("--t-final", type=_positive_float)
+    s.add_argument("--record", metavar="CSV")
+    s.add_argument("--plot", metavar="PNG")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")
+    n.add_argument("scenario")
+    n.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    n.add_argument("--t-final", type=_positive_float)
+    n.add_argument("--record", metavar="CSV")
+    n.add_argument("--plot", metavar="PNG")
+    n.add_argument("--json", action="store_true")
+    n.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
+                   help="nodes per process (default 1; raised automatically past the discovery limit)")
+    n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
+                   help="ROS domain (default: a free one chosen for this run)")
+    n.add_argument("--speed", type=_positive_float, default=1.0,
+                   help="realtime: simulated seconds per wall second (default 1)")
+    n.add_argument("--timeout", type=_positive_float, default=None, metavar="S",
+                   help="wall-clock limit of the run (default: generous, from the horizon)")
+    n.add_argument("--on-death", choices=("stop", "restart", "drop"), default="stop",
+                   help="realtime: what to do when an agent dies (default stop)")
+    n.add_argument("--auth-key", metavar="FILE", help="HMAC-SHA256 key file for coupling messages")
+    n.add_argument("--telemetry-every", type=_positive_int, default=None, metavar="N",
+                   help="publish telemetry every N steps (default: about 20 per simulated second)")
+    n.set_defaults(func=cmd_spawn)
+
+    pl = sub.add_parser("plot", help="draw a run record")
+    pl.add_argument("csv")
+    pl.add_argument("-o", "--output", required=True, metavar="PNG")
+    pl.set_defaults(func=cmd_plot)
+
+    b = sub.add_parser("bench", help="benchmark the network against raw rclpy")
+    b.add_argument("--sizes", default="4,16,64,128", help="agent counts (default 4,16,64,128)")
+    b.add_argument("--steps", type=_positive_int, default=2000, help="lockstep steps per size")
+    b.add_argument("--json-out", metavar="FILE", default="bench.json")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return args.func(args)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_INVALID
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_INVALID
+    except PasscoordError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as exc:
+        print(f"error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,291 @@
+"""Agent plants x' = g(x, u), y = h(x), with their steady-state maps.
+
+Every plant also knows its regulator map r -> (x(r), u(r)) of Assumption 3,
+the Lipschitz constant M of u(.), and an incremental storage function V of
+Assumption 4, which the tests use to check passivity on random samples.
+"""
+from __future__ import annotations
+
+import importlib
+import math
+import sys
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+
+from .errors import ModelError
+from .params import mapping, no_unknown, number, number_list
+
+
+class Plant(ABC):
+    """A scalar-input scalar-output passive plant."""
+
+    kind: ClassVar[str] = "plant"
+    n_states: int = 1
+    state_names: tuple[str, ...] = ("x",)
+
+    @abstractmethod
+    def dynamics(self, x: np.ndarray, u: float) -> np.ndarray:
+        """x' = g(x, u)."""
+
+    def output(self, x: np.ndarray) -> float:
+        """y = h(x); the first state unless a plant says otherwise."""
+        return float(x[0])
+
+    @abstractmethod
+    def steady_state(self, r: float) -> tuple[np.ndarray, float]:
+        """(x(r), u(r)) with g(x(r), u(r)) = 0 and h(x(r)) = r."""
+
+    def steady_input(self, r: float) -> float:
+        """u(r), the regulator term added to the control law."""
+        return self.steady_state(r)[1]
+
+    @property
+    @abstractmethod
+    def lipschitz(self) -> float:
+        """M: a Lipschitz constant of u(.) (Assumption 3)."""
+
+    def storage(self, x: np.ndarray, x_star: np.ndarray) -> float | None:
+        """An incremental storage function V(x, x*), or None if unknown."""
+        return None
+
+    def storage_gradient(self, x: np.ndarray, x_star: np.ndarray) -> np.ndarray | None:
+        return None
+
+    def describe(self) -> str:
+        return self.kind
+
+
+class Integrator(Plant):
+    """x' = u, y = x: u(r) = 0, M = 0, V = (x - x*)^2 / 2."""
+
+    kind = "integrator"
+
+    def dynamics(self, x, u):
+        return np.array([u])
+
+    def steady_state(self, r):
+        return np.array([r]), 0.0
+
+    def steady_input(self, r):
+        return 0.0
+
+    @property
+    def lipschitz(self):
+        return 0.0
+
+    def storage(self, x, x_star):
+        return 0.5 * float(x[0] - x_star[0]) ** 2
+
+    def storage_gradient(self, x, x_star):
+        return np.array([x[0] - x_star[0]])
+
+
+class Inventory(Plant):
+    """Perishable inventory I' = -theta I + P - D (Section 5.1); y = I, u = P."""
+
+    kind = "inventory"
+    state_names = ("I",)
+
+    def __init__(self, theta: float, demand: float) -> None:
+        self.theta, self.demand = theta, demand
+
+    def dynamics(self, x, u):
+        return np.array([-self.theta * x[0] + u - self.demand])
+
+    def steady_state(self, r):
+        return np.array([r]), self.theta * r + self.demand
+
+    def steady_input(self, r):
+        return self.theta * r + self.demand
+
+    @property
+    def lipschitz(self):
+        return self.theta
+
+    def storage(self, x, x_star):
+        return 0.5 * float(x[0] - x_star[0]) ** 2
+
+    def storage_gradient(self, x, x_star):
+        return np.array([x[0] - x_star[0]])
+
+    def describe(self):
+        return f"inventory(theta={self.theta:g}, demand={self.demand:g})"
+
+
+class Chua(Plant):
+    """Chua's circuit with the passivating feedback F = u + f(x1) (Section 5.2).
+
+    The circuit is integrated as the paper writes it, with F computed inside;
+    from u to y = x1 it is passive with u(r) = r, x(r) = (r, 0, -r), M = 1 and
+    V = e1^2 / (2 alpha) + e2^2 / 2 + e3^2 / (2 beta). (The paper's V lacks the
+    factor 1/2 and the square on e3; with them V' = -(e1 - e2)^2 + e1 (u - u*).)
+    """
+
+    kind = "chua"
+    n_states = 3
+    state_names = ("x1", "x2", "x3")
+
+    def __init__(self, alpha: float = 9.0, beta: float = 100.0 / 7.0, a: float = -8.0 / 7.0,
+                 b: float = -5.0 / 7.0, c: float = 1.0) -> None:
+        self.alpha, self.beta, self.a, self.b, self.c = alpha, beta, a, b, c
+
+    def nonlinearity(self, x1: float) -> float:
+        return self.b * x1 + 0.5 * (self.a - self.b) * (abs(x1 + self.c) - abs(x1 - self.c))
+
+    def dynamics(self, x, u):
+        x1, x2, x3 = x
+        force = u + self.nonlinearity(x1)
+        return np.array([
+            self.alpha * (x2 - x1 - self.nonlinearity(x1) + force),
+            x1 - x2 + x3,
+            -self.beta * x2,
+        ])
+
+    def steady_state(self, r):
+        return np.array([r, 0.0, -r]), r
+
+    def steady_input(self, r):
+        return r
+
+    @property
+    def lipschitz(self):
+        return 1.0
+
+    def storage(self, x, x_star):
+        e = np.asarray(x) - np.asarray(x_star)
+        return float(e[0] ** 2 / (2 * self.alpha) + e[1] ** 2 / 2 + e[2] ** 2 / (2 * self.beta))
+
+    def storage_gradient(self, x, x_star):
+        e = np.asarray(x) - np.asarray(x_star)
+        return np.array([e[0] / self.alpha, e[1], e[2] / self.beta])
+
+    def describe(self):
+        return f"chua(alpha={self.alpha:g}, beta={self.beta:g})"
+
+
+class NonMinimumPhase(Plant):
+    """z1' = e1 z2^3, z2' = -e2 z1 + e3 x, x' = -e4 z2^3 - e5 x + u, y = x (Section 5.3).
+
+    u(r) = e5 r, x(r) = (e3 r / e2, 0, r), M = e5. Storage (derived here; the
+    paper's version is not incremental and swaps e2 for e3 in the z2 term):
+    V = e2 e4 / (2 e1 e3) (z1 - z1*)^2 + e4 / (4 e3) z2^4 + (x - x*)^2 / 2,
+    for which V' = -e5 (x - x*)^2 + (x - x*)(u - u*).
+    """
+
+    kind = "nonminimum_phase"
+    n_states = 3
+    state_names = ("z1", "z2", "x")
+
+    def __init__(self, eps: list[float] | None = None) -> None:
+        self.eps = tuple(eps or (1.0, 1.0, 1.0, 1.0, 1.0))
+
+    def output(self, x):
+        return float(x[2])
+
+    def dynamics(self, x, u):
+        e1, e2, e3, e4, e5 = self.eps
+        z1, z2, xx = x
+        z2c = z2 * z2 * z2
+        return np.array([e1 * z2c, -e2 * z1 + e3 * xx, -e4 * z2c - e5 * xx + u])
+
+    def steady_state(self, r):
+        e1, e2, e3, e4, e5 = self.eps
+        return np.array([e3 * r / e2, 0.0, r]), e5 * r
+
+    def steady_input(self, r):
+        return self.eps[4] * r
+
+    @property
+    def lipschitz(self):
+        return self.eps[4]
+
+    def storage(self, x, x_star):
+        e1, e2, e3, e4, _ = self.eps
+        d = np.asarray(x) - np.asarray(x_star)
+        return float(e2 * e4 / (2 * e1 * e3) * d[0] ** 2 + e4 / (4 * e3) * x[1] ** 4 + d[2] ** 2 / 2)
+
+    def storage_gradient(self, x, x_star):
+        e1, e2, e3, e4, _ = self.eps
+        d = np.asarray(x) - np.asarray(x_star)
+        return np.array([e2 * e4 / (e1 * e3) * d[0], e4 / e3 * x[1] ** 3, d[2]])
+
+    def describe(self):
+        return "nonminimum_phase(eps=" + ", ".join(f"{e:g}" for e in self.eps) + ")"
+
+
+PLANT_TYPES = ("integrator", "inventory", "chua", "nonminimum_phase", "python")
+
+
+def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
+    no_unknown(spec, ("type", "class", "params"))
+    target = spec.get("class")
+    if not isinstance(target, str) or target.count(":") != 1:
+        raise ModelError("class", f"must be \"module:ClassName\" (got {target!r})")
+    module_name, class_name = target.split(":")
+    params = mapping(spec.get("params", {}), "params")
+    added = base_dir is not None and str(base_dir) not in sys.path
+    if added:
+        sys.path.insert(0, str(base_dir))
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:  # the user's module: any import failure is a model error
+        raise ModelError("class", f"cannot import module {module_name!r}: {exc}") from None
+    finally:
+        if added:
+            sys.path.remove(str(base_dir))
+    cls = getattr(module, class_name, None)
+    if not isinstance(cls, type):
+        raise ModelError("class", f"module {module_name!r} has no class {class_name!r}")
+    try:
+        plant = cls(**params)
+    except Exception as exc:
+        raise ModelError("params", f"{target}({', '.join(map(str, params))}) failed: {exc}") from None
+    for method in ("dynamics", "steady_state", "lipschitz"):
+        if not hasattr(plant, method):
+            raise ModelError("class", f"{target} has no {method!r} (subclass passcoord_ros.core.plants.Plant)")
+    return plant
+
+
+def make_plant(spec: Any, base_dir: Path | None = None) -> Plant:
+    """Build a plant from its scenario spec, e.g. ``{type: inventory, theta: 1, demand: 1}``."""
+    spec = mapping(spec, "")
+    kind = spec.get("type")
+    if kind not in PLANT_TYPES:
+        raise ModelError("type", f"unknown plant type {kind!r} (expected one of: {', '.join(PLANT_TYPES)})")
+    if kind == "integrator":
+        no_unknown(spec, ("type",))
+        return Integrator()
+    if kind == "inventory":
+        no_unknown(spec, ("type", "theta", "demand"))
+        return Inventory(number(spec, "theta", positive=True), number(spec, "demand"))
+    if kind == "chua":
+        no_unknown(spec, ("type", "alpha", "beta", "a", "b", "c"))
+        d = Chua()
+        return Chua(number(spec, "alpha", d.alpha, positive=True), number(spec, "beta", d.beta, positive=True),
+                    number(spec, "a", d.a), number(spec, "b", d.b), number(spec, "c", d.c, positive=True))
+    if kind == "nonminimum_phase":
+        no_unknown(spec, ("type", "eps"))
+        eps = spec.get("eps", [1.0] * 5)
+        values = number_list(eps, "eps", 5)
+        for n, v in enumerate(values):
+            if v <= 0:
+                raise ModelError(f"eps[{n}]", f"must be > 0 (got {v:g})")
+        return NonMinimumPhase(values)
+    return _user_plant(spec, base_dir)
+
+
+def check_steady_state(plant: Plant, r: float = 1.0) -> None:
+    """Refuse a plant whose stated steady state is no equilibrium at r."""
+    x, u = plant.steady_state(r)
+    x = np.asarray(x, dtype=float)
+    residual = float(np.max(np.abs(plant.dynamics(x, u)))) if x.size else 0.0
+    y = plant.output(x)
+    scale = 1.0 + abs(r) + abs(u)
+    if not math.isfinite(residual) or residual > 1e-8 * scale or abs(y - r) > 1e-8 * scale:
+        raise ModelError("", f"steady_state({r:g}) is not an equilibrium with output {r:g} "
+                             f"(|g(x, u)| = {residual:.3g}, h(x) = {y:.6g})")
+    if x.shape != (plant.n_states,):
+        raise ModelError("", f"steady_state returns {x.size} states, n_states is {plant.n_states}")

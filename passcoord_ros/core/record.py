@@ -1,0 +1,108 @@
+"""The run record: one CSV row per agent per step, written as the run goes.
+
+Rows are complete lines or nothing: a reader drops a torn last line, so a
+record cut short by Ctrl-C or a crash is still well-formed. Floats are written
+with ``repr`` so a value read back is bit-identical to the one computed.
+"""
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Iterable, Mapping, TextIO
+
+import numpy as np
+
+from .agent import AgentModel
+
+AGENT_COLUMNS = ("step", "t", "agent", "y", "lambda", "z", "u", "d", "d0_hat", "disturbed", "compensating")
+COLUMNS = AGENT_COLUMNS[:4] + ("y_star",) + AGENT_COLUMNS[4:]
+
+
+def agent_row(model: AgentModel, step: int, t: float, s: np.ndarray) -> str:
+    """The CSV line (without y_star) of agent ``model`` at step ``step``."""
+    tel = model.telemetry(t, s)
+    nx = model.plant.n_states
+    return (f"{step},{float(t)!r},{model.id},{float(tel.y)!r},{float(s[nx])!r},{float(s[nx + 1])!r},"
+            f"{float(tel.u)!r},{float(tel.d)!r},{float(tel.d0_hat)!r},{int(tel.disturbed)},{int(tel.compensating)}\n")
+
+
+def with_y_star(line: str, y_star: float) -> str:
+    """Insert the y_star column after y (the fourth field)."""
+    fields = line.split(",", 4)
+    return ",".join(fields[:4]) + f",{float(y_star)!r}," + fields[4]
+
+
+class RecordWriter:
+    """Buffered CSV writer; ``close()`` (also on interrupt) leaves only whole lines."""
+
+    def __init__(self, path: Path | str, columns: Iterable[str] = AGENT_COLUMNS, flush_every: int = 256) -> None:
+        self.path = Path(path)
+        self._file: TextIO = open(self.path, "w", encoding="utf-8", newline="")
+        self._file.write(",".join(columns) + "\n")
+        self._file.flush()
+        self._pending = 0
+        self._flush_every = flush_every
+
+    def write(self, line: str) -> None:
+        self._file.write(line)
+        self._pending += 1
+        if self._pending >= self._flush_every:
+            self._file.flush()
+            self._pending = 0
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self) -> "RecordWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def complete_lines(path: Path) -> list[str]:
+    """The lines of ``path`` that end in a newline (a torn last line is dropped)."""
+    text = Path(path).read_text(encoding="utf-8")
+    lines = text.split("\n")
+    return [line + "\n" for line in lines[:-1] if line]
+
+
+def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float]) -> int:
+    """Merge per-agent records into one, sorted by (step, agent), with y_star; returns rows."""
+    rows: list[tuple[int, int, str]] = []
+    for part in parts:
+        lines = complete_lines(part)
+        for line in lines[1:]:
+            fields = line.split(",", 3)
+            agent = int(fields[2])
+            rows.append((int(fields[0]), agent, with_y_star(line, y_star[agent])))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    # Keep only steps every agent reached, so the record is rectangular.
+    counts: dict[int, int] = {}
+    for step, _, _ in rows:
+        counts[step] = counts.get(step, 0) + 1
+    n = len(y_star)
+    with open(out, "w", encoding="utf-8", newline="") as f:
+        f.write(",".join(COLUMNS) + "\n")
+        kept = 0
+        for step, _, line in rows:
+            if counts[step] == n:
+                f.write(line)
+                kept += 1
+    return kept
+
+
+def read_record(path: Path | str) -> dict[str, np.ndarray]:
+    """Columns of a record as arrays (``agent`` and ``step`` as ints)."""
+    with open(path, encoding="utf-8", newline="") as f:
+        reader = csv.DictReader(io.StringIO("".join(complete_lines(Path(path)))))
+        data = {k: [] for k in reader.fieldnames or ()}
+        for row in reader:
+            for k, v in row.items():
+                data[k].append(v)
+    out = {}
+    for k, v in data.items():
+        out[k] = np.array(v, dtype=int if k in ("step", "agent", "disturbed", "compensating") else float)
+    return out

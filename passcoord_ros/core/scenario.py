@@ -1,0 +1,362 @@
+"""The scenario loader: one YAML file in, a validated :class:`Scenario` out.
+
+Everything is checked before anything runs. Any problem becomes one
+:class:`ScenarioError` whose text names the file, the field's path and what
+is wrong, e.g. ``inventory.yaml: agents[2].cost.a: must be > 0 (got -0.1)``.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from .agent import AgentModel
+from .costs import make_cost
+from .errors import ModelError, ScenarioError
+from .graph import Graph, graph_from_edges
+from .observer import Observer, check_gain, design_gain, format_eigenvalues
+from .optimum import Optimum, solve_optimum
+from .params import check_number, mapping, no_unknown, number_list
+from .plants import check_steady_state, make_plant
+from .sensor import Disturbance, Sensor, make_disturbance
+
+NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
+TOP_FIELDS = ("version", "name", "description", "graph", "time", "controller", "initial",
+              "convergence", "agents")
+AGENT_FIELDS = ("id", "plant", "cost", "resource", "initial", "sensor", "observer")
+MAX_STEPS = 50_000_000
+
+
+@dataclass(frozen=True)
+class AgentCheck:
+    """Per-agent facts that ``passcoord check`` reports."""
+
+    M: float
+    h: float
+    gain_bound: float           # (1 + M) / h
+    eigenvalues: np.ndarray
+
+
+@dataclass(frozen=True)
+class Scenario:
+    path: Path
+    name: str
+    description: str
+    graph: Graph
+    dt: float
+    t_final: float
+    gamma: float
+    regulator: bool
+    seed: int
+    initial_range: tuple[float, float]
+    tolerance: float
+    agents: tuple[AgentModel, ...]
+    initial: dict[int, np.ndarray]
+    checks: dict[int, AgentCheck]
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(a.id for a in self.agents)
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.t_final / self.dt))
+
+    def agent(self, agent_id: int) -> AgentModel:
+        for a in self.agents:
+            if a.id == agent_id:
+                return a
+        raise KeyError(agent_id)
+
+    @cached_property
+    def optimum(self) -> Optimum:
+        return solve_optimum([a.cost for a in self.agents], [a.sensor.d0 for a in self.agents])
+
+    def with_t_final(self, t_final: float | None) -> "Scenario":
+        if t_final is None:
+            return self
+        return replace(self, t_final=_check_horizon(t_final, self.dt, "--t-final"))
+
+
+def _check_horizon(t_final: float, dt: float, field_name: str) -> float:
+    t_final = check_number(t_final, field_name, positive=True)
+    steps = t_final / dt
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
+        raise ModelError(field_name, f"must be a positive multiple of dt = {dt:g} (got {t_final:g})")
+    if round(steps) > MAX_STEPS:
+        raise ModelError(field_name, f"needs {round(steps)} steps; at most {MAX_STEPS} are allowed")
+    return t_final
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a mapping with a repeated key (YAML keeps the last silently)."""
+
+
+def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def read_yaml(path: Path, display: str) -> Any:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(display, "", "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(display, "", f"cannot read: {exc}") from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ScenarioError(display, "", f"invalid YAML{where}: {problem}") from None
+
+
+def _positive_int(value: Any, field_name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ModelError(field_name, f"must be a positive integer (got {value!r})")
+    return value
+
+
+def _section(raw: dict, key: str, allowed: tuple[str, ...], required: bool = False) -> dict:
+    if key not in raw:
+        if required:
+            raise ModelError(key, "missing")
+        return {}
+    sec = mapping(raw[key], key)
+    try:
+        no_unknown(sec, allowed)
+    except ModelError as exc:
+        raise exc.under(key) from None
+    return sec
+
+
+def _required_number(sec: dict, key: str, where: str, **kw) -> float:
+    if key not in sec:
+        raise ModelError(f"{where}.{key}", "missing (a number)")
+    return check_number(sec[key], f"{where}.{key}", **kw)
+
+
+def _load_graph(raw: dict, base: Path, ids: list[int]) -> Graph:
+    if "graph" not in raw:
+        raise ModelError("graph", "missing (an edges: list, or the path of a graph file)")
+    spec = raw["graph"]
+    if isinstance(spec, str):
+        gpath = (base / spec).resolve()
+        data = read_yaml(gpath, spec)
+        if not isinstance(data, dict) or "edges" not in data:
+            raise ScenarioError(spec, "edges", "missing (a graph file holds an edges: list at its top level)")
+        try:
+            no_unknown(data, ("edges", "description"))
+            return graph_from_edges(data["edges"], ids)
+        except ModelError as exc:
+            raise ScenarioError(spec, exc.field, exc.message) from None
+    spec = mapping(spec, "graph")
+    try:
+        no_unknown(spec, ("edges",))
+        if "edges" not in spec:
+            raise ModelError("edges", "missing")
+        return graph_from_edges(spec["edges"], ids)
+    except ModelError as exc:
+        raise exc.under("graph") from None
+
+
+def _observer(spec: dict, dist: Disturbance, agent_id: int, warnings: list[str]) -> tuple[Observer, np.ndarray]:
+    no_unknown(spec, ("frequencies", "gain", "poles", "compensate_from"))
+    if "frequencies" in spec:
+        freqs = tuple(number_list(spec["frequencies"], "frequencies"))
+        origin = "frequencies"
+    else:
+        freqs = tuple(dict.fromkeys(dist.frequencies))
+        origin = None
+    try:
+        if "gain" in spec and "poles" in spec:
+            raise ModelError("gain", "give gain or poles, not both")
+        if "gain" in spec:
+            gain = np.array(number_list(spec["gain"], "gain"))
+            eig = check_gain(freqs, gain)
+        else:
+            poles = np.array(number_list(spec["poles"], "poles")) if "poles" in spec else None
+            gain = design_gain(freqs, poles)
+            eig = np.linalg.eigvals(Observer(freqs, gain).A)
+    except ModelError as exc:
+        msg = f"agent {agent_id}: {exc.message}"
+        if exc.field.startswith("frequencies") and origin is None:
+            n = int(exc.field[len("frequencies["):-1])
+            n = dist.frequencies.index(freqs[n])
+            raise ModelError(f"sensor.disturbance.terms[{n}].frequency", msg + " (the observer takes the "
+                             "disturbance's frequencies by default)") from None
+        raise ModelError(f"observer.{exc.field}", msg) from None
+    missing = [w for w in dist.frequencies if w not in freqs]
+    if missing:
+        warnings.append(f"agent {agent_id}: the observer does not know disturbance frequency "
+                        f"{', '.join(f'{w:g}' for w in missing)}: it will not be rejected")
+    comp = check_number(spec.get("compensate_from", 0.0), "compensate_from", nonnegative=True)
+    return Observer(freqs, gain, comp), eig
+
+
+def _agent(raw: Any, base: Path, warnings: list[str]) -> dict:
+    spec = mapping(raw, "")
+    no_unknown(spec, AGENT_FIELDS)
+    for key in ("id", "plant", "cost", "resource"):
+        if key not in spec:
+            raise ModelError(key, "missing")
+    agent_id = _positive_int(spec["id"], "id")
+    try:
+        plant = make_plant(spec["plant"], base)
+        check_steady_state(plant)
+    except ModelError as exc:
+        raise exc.under("plant") from None
+    try:
+        cost = make_cost(mapping(spec["cost"], ""))
+    except ModelError as exc:
+        raise exc.under("cost") from None
+    resource = spec["resource"]
+    if resource != "initial_output":
+        resource = check_number(resource, "resource")
+    sensor = _section(spec, "sensor", ("disturbance",))
+    try:
+        dist = make_disturbance(sensor["disturbance"]) if "disturbance" in sensor else Disturbance()
+    except ModelError as exc:
+        raise exc.under("sensor.disturbance") from None
+    try:
+        observer, eig = _observer(mapping(spec.get("observer", {}), ""), dist, agent_id, warnings)
+    except ModelError as exc:
+        known = exc.field.startswith(("sensor.", "observer."))
+        raise (exc if known else exc.under("observer")) from None
+    init = _section(spec, "initial", ("x", "lambda", "z", "eta"))
+    given: dict[str, Any] = {}
+    if "x" in init:
+        given["x"] = number_list(init["x"], "initial.x", plant.n_states)
+    for key in ("lambda", "z"):
+        if key in init:
+            given[key] = check_number(init[key], f"initial.{key}")
+    if "eta" in init:
+        given["eta"] = number_list(init["eta"], "initial.eta", observer.dim)
+    lo, hi = cost.curvature_bounds()
+    return dict(id=agent_id, plant=plant, cost=cost, resource=resource, dist=dist, observer=observer,
+                eig=eig, given=given, h=lo)
+
+
+def _build(raw: Any, path: Path) -> Scenario:
+    raw = mapping(raw, "")
+    no_unknown(raw, TOP_FIELDS)
+    if "version" not in raw:
+        raise ModelError("version", "missing (this reader knows version 1)")
+    if raw["version"] != 1 or isinstance(raw["version"], bool):
+        raise ModelError("version", f"unsupported version {raw['version']!r} (this reader knows version 1)")
+    name = raw.get("name")
+    if not isinstance(name, str) or not NAME_RE.match(name):
+        raise ModelError("name", f"must match [a-z][a-z0-9_]* (it is also the ROS namespace), got {name!r}")
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        raise ModelError("description", "must be text")
+    time = _section(raw, "time", ("dt", "t_final"), required=True)
+    dt = _required_number(time, "dt", "time", positive=True)
+    if "t_final" not in time:
+        raise ModelError("time.t_final", "missing (a number)")
+    t_final = _check_horizon(time["t_final"], dt, "time.t_final")
+    ctrl = _section(raw, "controller", ("gamma", "regulator"), required=True)
+    gamma = _required_number(ctrl, "gamma", "controller", positive=True)
+    regulator = ctrl.get("regulator", True)
+    if not isinstance(regulator, bool):
+        raise ModelError("controller.regulator", f"must be true or false (got {regulator!r})")
+    init = _section(raw, "initial", ("seed", "range"))
+    seed = init.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ModelError("initial.seed", f"must be a non-negative integer (got {seed!r})")
+    rng_range = tuple(number_list(init.get("range", [0.0, 1.0]), "initial.range", 2))
+    if not rng_range[0] < rng_range[1]:
+        raise ModelError("initial.range", f"must be [low, high] with low < high (got {list(rng_range)})")
+    conv = _section(raw, "convergence", ("tolerance",))
+    tolerance = check_number(conv.get("tolerance", 1e-3), "convergence.tolerance", positive=True)
+
+    agents_raw = raw.get("agents")
+    if not isinstance(agents_raw, list) or not agents_raw:
+        raise ModelError("agents", "must be a non-empty list of agents")
+    warnings: list[str] = []
+    parts = []
+    seen: dict[int, int] = {}
+    for n, item in enumerate(agents_raw):
+        try:
+            part = _agent(item, path.parent, warnings)
+        except ModelError as exc:
+            raise exc.under(f"agents[{n}]") from None
+        if part["id"] in seen:
+            raise ModelError(f"agents[{n}].id", f"duplicate id {part['id']} (also agents[{seen[part['id']]}])")
+        seen[part["id"]] = n
+        parts.append(part)
+    parts.sort(key=lambda p: p["id"])
+    graph = _load_graph(raw, path.parent, [p["id"] for p in parts])
+
+    rng = np.random.default_rng(seed)
+    lo, hi = rng_range
+    initial: dict[int, np.ndarray] = {}
+    agents, checks = [], {}
+    for p in parts:
+        plant, obs, g = p["plant"], p["observer"], p["given"]
+        x = rng.uniform(lo, hi, plant.n_states)
+        lam, z = rng.uniform(lo, hi, 2)
+        eta = rng.uniform(lo, hi, obs.dim)
+        x = np.array(g.get("x", x), dtype=float)
+        lam, z = g.get("lambda", float(lam)), g.get("z", float(z))
+        eta = np.array(g.get("eta", eta), dtype=float)
+        d0 = plant.output(x) if p["resource"] == "initial_output" else p["resource"]
+        model = AgentModel(p["id"], plant, p["cost"], Sensor(float(d0), p["dist"]), obs, gamma,
+                           regulator, graph.neighbours(p["id"]))
+        agents.append(model)
+        initial[p["id"]] = model.pack(x, lam, z, eta)
+        m = float(plant.lipschitz)
+        checks[p["id"]] = AgentCheck(m, p["h"], (1 + m) / p["h"], p["eig"])
+    bound = max(c.gain_bound for c in checks.values())
+    if not gamma > bound:
+        warnings.append(f"gamma = {gamma:g} does not satisfy Theorem 1's sufficient condition "
+                        f"gamma > max_i (1 + M_i) / h_i = {bound:.4g}; convergence is not guaranteed by it")
+    return Scenario(path, name, description, graph, dt, t_final, gamma, regulator, seed, rng_range,
+                    tolerance, tuple(agents), initial, checks, tuple(warnings))
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; raises :class:`ScenarioError` on any problem."""
+    path = Path(path)
+    display = path.name
+    raw = read_yaml(path, display)
+    try:
+        return _build(raw, path.resolve())
+    except ModelError as exc:
+        raise ScenarioError(display, exc.field, exc.message) from None
+
+
+def describe_checks(scn: Scenario) -> str:
+    """The per-agent table of ``passcoord check``."""
+    rows = [("agent", "plant", "cost", "M_i", "h_i", "(1+M_i)/h_i", "d_i^0", "observer eig(S - L D)")]
+    for a in scn.agents:
+        c = scn.checks[a.id]
+        rows.append((str(a.id), a.plant.describe(), a.cost.describe(), f"{c.M:.4g}", f"{c.h:.4g}",
+                     f"{c.gain_bound:.4g}", f"{a.sensor.d0:.6g}", format_eigenvalues(c.eigenvalues)))
+    widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
+    bound = max(c.gain_bound for c in scn.checks.values())
+    ok = "holds" if scn.gamma > bound else "FAILS (a sufficient condition only)"
+    lines.append("")
+    lines.append(f"gain condition gamma > max_i (1 + M_i) / h_i: {scn.gamma:g} > {bound:.4g}: {ok}")
+    lines.append(f"graph: {len(scn.ids)} agents, {len(scn.graph.edges)} edges, "
+                 f"algebraic connectivity {scn.graph.algebraic_connectivity():.4g}")
+    lines.append(f"time: dt = {scn.dt:g} s, t_final = {scn.t_final:g} s ({scn.steps} steps)")
+    return "\n".join(lines)
+

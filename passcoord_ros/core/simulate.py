@@ -1,0 +1,156 @@
+"""The centralized reference simulator.
+
+``sampled`` runs the network's own scheme: every agent holds its neighbours'
+lambda_j(t_k), z_j(t_k) over the step and integrates with RK4, through the very
+:meth:`AgentModel.step` the ROS agent node calls. ``exact`` integrates the
+continuous closed loop with scipy's solve_ivp, to measure the sampling error.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from .record import COLUMNS, RecordWriter, agent_row, with_y_star
+from .scenario import Scenario
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class RunResult:
+    ids: tuple[int, ...]
+    t: np.ndarray              # (K+1,)
+    y: np.ndarray              # (K+1, N)
+    lam: np.ndarray
+    z: np.ndarray
+    y_star: np.ndarray
+    tolerance: float
+
+    @property
+    def steps(self) -> int:
+        return len(self.t) - 1
+
+    @property
+    def errors(self) -> np.ndarray:
+        return np.abs(self.y - self.y_star)
+
+    @property
+    def max_abs_error(self) -> float:
+        return float(np.max(np.abs(self.y[-1] - self.y_star)))
+
+    @property
+    def converged(self) -> bool:
+        return bool(self.max_abs_error <= self.tolerance)
+
+    def summary(self) -> dict:
+        return {"ids": list(self.ids), "t": float(self.t[-1]), "steps": self.steps,
+                "y": [float(v) for v in self.y[-1]], "y_star": [float(v) for v in self.y_star],
+                "max_abs_error": self.max_abs_error, "converged": self.converged}
+
+
+def _result(scn: Scenario, t: np.ndarray, y, lam, z) -> RunResult:
+    return RunResult(scn.ids, t, np.asarray(y), np.asarray(lam), np.asarray(z),
+                     scn.optimum.y_star.copy(), scn.tolerance)
+
+
+def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progress | None = None) -> RunResult:
+    """The network's sampled-data scheme, step by step; rows go to ``record`` as they come."""
+    agents = scn.agents
+    n_steps, dt = scn.steps, scn.dt
+    states = {a.id: scn.initial[a.id].copy() for a in agents}
+    nx = {a.id: a.plant.n_states for a in agents}
+    y_star = dict(zip(scn.ids, scn.optimum.y_star))
+    ys = np.empty((n_steps + 1, len(agents)))
+    lams, zs = np.empty_like(ys), np.empty_like(ys)
+    writer = RecordWriter(record, COLUMNS) if record else None
+    every = max(1, n_steps // 100)
+    k = 0
+    try:
+        for k in range(n_steps + 1):
+            t = k * dt
+            for n, a in enumerate(agents):
+                s = states[a.id]
+                ys[k, n] = a.plant.output(s[:nx[a.id]])
+                lams[k, n], zs[k, n] = s[nx[a.id]], s[nx[a.id] + 1]
+                if writer:
+                    writer.write(with_y_star(agent_row(a, k, t, s), y_star[a.id]))
+            if k == n_steps:
+                break
+            values = {a.id: (lams[k, n], zs[k, n]) for n, a in enumerate(agents)}
+            states = {a.id: a.step(t, states[a.id], dt, a.coupling(values)) for a in agents}
+            if progress and k % every == 0:
+                progress(k, n_steps)
+    finally:
+        if writer:
+            writer.close()
+    if progress:
+        progress(n_steps, n_steps)
+    t = np.arange(k + 1) * dt
+    return _result(scn, t, ys[:k + 1], lams[:k + 1], zs[:k + 1])
+
+
+def _breakpoints(scn: Scenario) -> list[float]:
+    """Times where the closed loop switches: disturbances on, compensation on."""
+    times = {0.0, scn.t_final}
+    for a in scn.agents:
+        for t in (a.sensor.disturbance.start, a.observer.compensate_from):
+            if 0.0 < t < scn.t_final:
+                times.add(t)
+    return sorted(times)
+
+
+def simulate_exact(scn: Scenario, record: Path | None = None, progress: Progress | None = None,
+                   rtol: float = 1e-10, atol: float = 1e-12) -> RunResult:
+    """solve_ivp (DOP853) on the continuous closed loop, sampled on the same grid."""
+    agents = scn.agents
+    sizes = [a.n_state for a in agents]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    nx = [a.plant.n_states for a in agents]
+
+    def rhs(t: float, big: np.ndarray) -> np.ndarray:
+        parts = [big[offsets[n]:offsets[n + 1]] for n in range(len(agents))]
+        values = {a.id: (p[nx[n]], p[nx[n] + 1]) for n, (a, p) in enumerate(zip(agents, parts))}
+        return np.concatenate([a.derivative(t, p, a.coupling(values)) for a, p in zip(agents, parts)])
+
+    grid = np.arange(scn.steps + 1) * scn.dt
+    big = np.concatenate([scn.initial[a.id] for a in agents])
+    out = np.empty((len(grid), big.size))
+    out[0] = big
+    cuts = _breakpoints(scn)
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        mask = (grid > lo) & (grid <= hi)
+        t_eval = np.append(grid[mask], hi) if not mask.any() or grid[mask][-1] != hi else grid[mask]
+        sol = solve_ivp(rhs, (lo, hi), big, method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
+        if not sol.success:
+            raise RuntimeError(f"solve_ivp failed on [{lo:g}, {hi:g}]: {sol.message}")
+        out[mask] = sol.y.T[:int(mask.sum())]
+        big = sol.y[:, -1]
+        if progress:
+            progress(int(np.searchsorted(grid, hi)), scn.steps)
+    ys = np.empty((len(grid), len(agents)))
+    lams, zs = np.empty_like(ys), np.empty_like(ys)
+    for n, a in enumerate(agents):
+        block = out[:, offsets[n]:offsets[n + 1]]
+        ys[:, n] = [a.plant.output(row[:nx[n]]) for row in block]
+        lams[:, n], zs[:, n] = block[:, nx[n]], block[:, nx[n] + 1]
+    if record:
+        y_star = dict(zip(scn.ids, scn.optimum.y_star))
+        with RecordWriter(record, COLUMNS) as w:
+            for k, t in enumerate(grid):
+                for n, a in enumerate(agents):
+                    w.write(with_y_star(agent_row(a, k, float(t), out[k, offsets[n]:offsets[n + 1]]),
+                                        y_star[a.id]))
+    return _result(scn, grid, ys, lams, zs)
+
+
+def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
+             progress: Progress | None = None) -> RunResult:
+    if scheme == "sampled":
+        return simulate_sampled(scn, record, progress)
+    if scheme == "exact":
+        return simulate_exact(scn, record, progress)
+    raise ValueError(f"unknown scheme {scheme!r} (expected sampled or exact)")
