@@ -165,7 +165,8 @@ class ExpressionCost(Cost):
         f, d, h = self.expression.derivatives(ys)
         undefined = np.isnan(f)
         if undefined.any():
-            raise ModelError("expr", f"not defined for all real y, e.g. at y = {_y(_pick(ys[undefined]))}")
+            y = _pick(ys[undefined])
+            raise ModelError("expr", f"not defined for all real y, e.g. at y = {_y(y)}")
         if not np.isfinite(f).all():
             y = _pick(ys[~np.isfinite(f)])
             raise ModelError("expr", f"not finite for all real y: f({_y(y)}) = {self.value(y):g} "
@@ -173,7 +174,8 @@ class ExpressionCost(Cost):
         bad = ~(np.isfinite(d) & np.isfinite(h))
         if bad.any():
             y = _pick(ys[bad])
-            raise ModelError("expr", f"not twice differentiable for all real y, e.g. at y = {_y(y)}")
+            raise ModelError("expr", "not twice differentiable for all real y, "
+                                     f"e.g. at y = {_y(y)}")
         lo_y, lo = _refine(self.hess, ys, int(np.argmin(h)))
         negative = h < -STRONG_CONVEXITY_MIN
         if negative.any() or lo < -STRONG_CONVEXITY_MIN:

@@ -81,6 +81,7 @@ class _Bin(Node):
     left: Node
     right: Node
     sym = "?"
+    right_assoc = False  # only ** groups to the right
 
     def __str__(self) -> str:
         left, right = str(self.left), str(self.right)
@@ -89,8 +90,6 @@ class _Bin(Node):
         if self.right.prec < self.prec or (not self.right_assoc and self.right.prec == self.prec):
             right = f"({right})"
         return f"{left} {self.sym} {right}" if self.prec == 1 else f"{left}{self.sym}{right}"
-
-    right_assoc = False
 
 
 class Add(_Bin):
@@ -414,6 +413,22 @@ def _phi(name: str, o: SimpleNamespace) -> Callable:
     return phi
 
 
+def _affine(node: Node) -> bool:
+    """True if ``node`` is ``k*y + c`` in some form, i.e. its second derivative is 0."""
+    if isinstance(node, (Var, Const)):
+        return True
+    if isinstance(node, (Add, Sub)):
+        return _affine(node.left) and _affine(node.right)
+    if isinstance(node, Mul):
+        return ((isinstance(node.left, Const) and _affine(node.right))
+                or (isinstance(node.right, Const) and _affine(node.left)))
+    if isinstance(node, Div):
+        return isinstance(node.right, Const) and _affine(node.left)
+    if isinstance(node, Neg):
+        return _affine(node.operand)
+    return False
+
+
 def _compile(node: Node, o: SimpleNamespace) -> Callable:
     """Nested closures ``y -> (f, f', f'')`` for ``node`` in backend ``o``.
 
@@ -436,6 +451,12 @@ def _compile(node: Node, o: SimpleNamespace) -> Callable:
         if node.name == "logaddexp":
             return _compile_logaddexp(node, o)
         f, phi = _compile(node.args[0], o), _phi(node.name, o)
+        if _affine(node.args[0]):  # u'' == 0: skip the term (saves time, avoids inf*0)
+            def func_affine(y):
+                u, du, _ = f(y)
+                p0, p1, p2 = phi(u)
+                return p0, p1 * du, p2 * du * du
+            return func_affine
 
         def func(y):
             u, du, ddu = f(y)

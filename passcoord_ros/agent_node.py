@@ -1,0 +1,346 @@
+"""The agent node: plant, disturbed sensor, observer and lambda/z dynamics of one agent.
+
+Run one or several agents per process::
+
+    python -m passcoord_ros.agent_node --ros-args -p scenario:=config/inventory.yaml -p agent_id:=1
+    python -m passcoord_ros.agent_node --ros-args -p scenario:=... -p agent_ids:=[1,2]
+
+Every step goes through :meth:`AgentModel.step`, the function the centralized
+simulator calls, so a lockstep run equals the reference to the last bit.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from .core.errors import PasscoordError
+from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
+from .core.scenario import Scenario, load_scenario
+from .messages import (Coupling, Rejected, coupling_topic, decode_coupling, encode_coupling,
+                       encode_telemetry, load_key, status_topic, telemetry_topic)
+from .qos import coupling_qos, latched_qos, telemetry_qos
+
+#: A lost neighbour whose last data may still be in flight gets this long before it counts.
+LOST_GRACE_S = 0.5
+
+
+@dataclass
+class AgentOptions:
+    mode: str = "lockstep"                # or "realtime"
+    record_dir: Path | None = None
+    telemetry_every: int = 5
+    speed: float = 1.0                    # realtime: simulated seconds per wall second
+    start_timeout: float = 30.0           # neighbours must appear within this
+    stall_timeout: float = 30.0           # lockstep: no step for this long is a failure
+    drop_after: float = 0.0               # realtime: drop a lost neighbour after this (0: never)
+    join: bool = False                    # realtime: take the step from the neighbours (restart/join)
+    key: bytes | None = None
+    drop_probability: float = 0.0         # test-only: discard this share of incoming coupling
+    seed: int = 0
+
+
+class AgentNode(Node):
+    """One agent of the network; see the README for its topics."""
+
+    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions) -> None:
+        super().__init__(f"agent_{agent_id}", namespace="/" + scn.name)
+        self.model = scn.agent(agent_id)
+        self.opts = opts
+        self.state = scn.initial[agent_id].copy()
+        self.dt, self.n_steps = scn.dt, scn.steps
+        self.k = 0
+        self.nbrs = [j for j, _ in self.model.neighbours]
+        self.epoch = time.time_ns() // 1000
+        self.inbox: dict[int, dict[int, tuple[float, float]]] = {}
+        self.latest: dict[int, Coupling] = {}
+        self.epochs: dict[int, int] = {}
+        self.lost: dict[int, float] = {}
+        self.dropped: set[int] = set()
+        self.rejected: Counter[str] = Counter()
+        self.max_age = 0
+        self.started = self.done = False
+        self.failure: str | None = None
+        self.t_created = time.monotonic()
+        self.t_start = self.t_end = 0.0
+        self.last_progress = time.monotonic()
+        self._rng = np.random.default_rng(opts.seed + agent_id)
+        depth = 8 if opts.mode == "lockstep" else 1
+        self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth))
+        self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos())
+        self.status_pub = self.create_publisher(String, status_topic(agent_id), latched_qos())
+        self.subs = [
+            self.create_subscription(
+                Float64MultiArray, coupling_topic(j), partial(self._on_coupling, j), coupling_qos(depth),
+                event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, j)))
+            for j in self.nbrs]
+        self.record = None
+        if opts.record_dir is not None:
+            self.record = RecordWriter(opts.record_dir / f"agent_{agent_id}.csv", AGENT_COLUMNS)
+        self._status("waiting for neighbours")
+        self._barrier = self.create_timer(0.02, self._check_barrier)
+        self._ticker = None
+
+    # -- start --------------------------------------------------------------
+    def _check_barrier(self) -> None:
+        """Start once every neighbour's publisher and subscriber are matched."""
+        matched = all(s.get_publisher_count() > 0 for s in self.subs)
+        heard = self.pub.get_subscription_count() >= len(self.nbrs)
+        if self.opts.mode == "realtime" and self.opts.join:
+            heard = heard and all(j in self.latest for j in self.nbrs)
+        if not (matched and heard):
+            if time.monotonic() - self.t_created > self.opts.start_timeout:
+                missing = [j for j, s in zip(self.nbrs, self.subs) if s.get_publisher_count() == 0]
+                self._fail(f"neighbours {missing or self.nbrs} did not appear within "
+                           f"{self.opts.start_timeout:g} s")
+            return
+        self._barrier.cancel()
+        if self.opts.join and self.latest:
+            self.k = max(c.step for c in self.latest.values())
+        self.started = True
+        self.t_start = self.last_progress = time.monotonic()
+        self._status("running")
+        self._emit()
+        if self.opts.mode == "realtime":
+            self._ticker = self.create_timer(self.dt / self.opts.speed, self._tick)
+        else:
+            self._advance()
+
+    # -- incoming -------------------------------------------------------------
+    def _on_coupling(self, j: int, msg: Float64MultiArray) -> None:
+        if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
+            self.rejected["dropped_test"] += 1
+            return
+        try:
+            c = decode_coupling(msg, j, self.opts.key)
+            self._accept(j, c)
+        except Rejected as r:
+            self.rejected[r.reason] += 1
+            return
+        if self.opts.mode == "lockstep" and self.started:
+            self._advance()
+
+    def _accept(self, j: int, c: Coupling) -> None:
+        """Admit a decoded message or raise :class:`Rejected`; only then may state change."""
+        known = self.epochs.get(j)
+        if known is not None and c.epoch < known:
+            raise Rejected("stale_epoch")
+        if known is not None and c.epoch > known:
+            if self.opts.mode == "lockstep":
+                raise Rejected("restarted", f"agent {j} restarted; lockstep cannot absorb it")
+            self.get_logger().info(f"neighbour {j} restarted (new epoch)")
+            self.latest.pop(j, None)
+        self.epochs[j] = c.epoch
+        if j in self.lost:
+            del self.lost[j]
+        if j in self.dropped:
+            self.dropped.discard(j)
+            self.get_logger().info(f"neighbour {j} is back")
+        if self.opts.mode == "lockstep":
+            if c.step < self.k:
+                raise Rejected("stale")
+            if c.step > self.k + 1:
+                raise Rejected("future")
+            slot = self.inbox.setdefault(c.step, {})
+            if j in slot:
+                raise Rejected("duplicate")
+            slot[j] = (c.lam, c.z)
+        else:
+            prev = self.latest.get(j)
+            if prev is not None and c.step <= prev.step:
+                raise Rejected("stale" if c.step < prev.step else "duplicate")
+            self.latest[j] = c
+
+    def _on_liveliness(self, j: int, status) -> None:
+        if status.alive_count == 0 and status.alive_count_change < 0:
+            self.lost.setdefault(j, time.monotonic())
+            self.get_logger().warn(f"neighbour {j} lost (no liveliness within the lease)")
+
+    # -- stepping -------------------------------------------------------------
+    def _step_with(self, values: dict[int, tuple[float, float]]) -> None:
+        c = self.model.coupling(values)
+        self.state = self.model.step(self.k * self.dt, self.state, self.dt, c)
+        self.k += 1
+        self.last_progress = time.monotonic()
+        self._emit()
+
+    def _advance(self) -> None:
+        """Lockstep: take every step whose neighbour data is complete."""
+        need = len(self.nbrs)
+        while self.k < self.n_steps and not self.failure:
+            slot = self.inbox.get(self.k)
+            if slot is None and need:
+                return
+            if need and len(slot) < need:
+                return
+            self.inbox.pop(self.k, None)
+            self._step_with(slot or {})
+        if self.k >= self.n_steps and not self.done:
+            final = self.inbox.get(self.n_steps, {})
+            if len(final) == need:
+                self._finish()
+
+    def _tick(self) -> None:
+        """Realtime: one step with the latest neighbour values, whatever their age."""
+        if self.k >= self.n_steps:
+            self._finish()
+            return
+        values = {j: (c.lam, c.z) for j, c in self.latest.items() if j not in self.dropped}
+        if values:
+            self.max_age = max(self.max_age, max(self.k - c.step for j, c in self.latest.items()
+                                                 if j not in self.dropped))
+        self._step_with(values)
+
+    def _emit(self) -> None:
+        t = self.k * self.dt
+        nx = self.model.plant.n_states
+        self.pub.publish(encode_coupling(self.model.id, self.epoch, self.k, t, self.state[nx],
+                                         self.state[nx + 1], self.opts.key))
+        if self.record:
+            self.record.write(agent_row(self.model, self.k, t, self.state))
+        if self.k % self.opts.telemetry_every == 0 or self.k >= self.n_steps:
+            self._telemetry(t)
+
+    def _telemetry(self, t: float) -> None:
+        tel = self.model.telemetry(t, self.state)
+        nx = self.model.plant.n_states
+        live = len([j for j in self.nbrs if j not in self.dropped])
+        age = max((self.k - c.step for c in self.latest.values()), default=0) if self.latest else 0
+        self.tel_pub.publish(encode_telemetry((
+            float(self.model.id), float(self.k), t, tel.y, tel.u, tel.d, tel.d0_hat,
+            float(self.state[nx]), float(self.state[nx + 1]), float(age),
+            float(sum(self.rejected.values())), float(live))))
+
+    # -- housekeeping ---------------------------------------------------------
+    def housekeeping(self) -> None:
+        """Called between executor rounds: lost neighbours, stalls."""
+        if self.done or self.failure or not self.started:
+            return
+        now = time.monotonic()
+        for j, since in list(self.lost.items()):
+            if now - since < LOST_GRACE_S:
+                continue
+            if self.opts.mode == "lockstep":
+                if j not in self.inbox.get(self.n_steps, {}):  # its last step never came
+                    self._fail(f"neighbour {j} lost at step {self.k} (liveliness lease expired)")
+                    return
+            elif self.opts.drop_after and now - since >= self.opts.drop_after and j not in self.dropped:
+                self.dropped.add(j)
+                self.get_logger().warn(f"neighbour {j} dropped after {self.opts.drop_after:g} s without liveliness")
+        if self.opts.mode == "lockstep" and now - self.last_progress > self.opts.stall_timeout:
+            waiting = [j for j in self.nbrs if j not in self.inbox.get(self.k, {})]
+            self._fail(f"stalled at step {self.k} for {self.opts.stall_timeout:g} s waiting for {waiting}")
+
+    def _status(self, text: str) -> None:
+        self.status_pub.publish(String(data=text))
+
+    def _finish(self) -> None:
+        self.done = True
+        self.t_end = time.monotonic()
+        if self._ticker is not None:
+            self._ticker.cancel()
+        self._telemetry(self.k * self.dt)
+        self._status("done")
+
+    def _fail(self, reason: str) -> None:
+        if self.failure is None:
+            self.failure = reason
+            self.get_logger().error(reason)
+            self._status("failed: " + reason)
+
+    def close(self, linger: float = 2.0) -> None:
+        """Flush the record, let reliable messages be acknowledged, write the run facts."""
+        if self.record:
+            self.record.close()
+        try:
+            self.pub.wait_for_all_acked(rclpy.duration.Duration(seconds=linger))
+        except Exception:  # noqa: BLE001 - the context may already be shut down
+            pass
+        if self.opts.record_dir is not None:
+            facts = {"agent": self.model.id, "steps": self.k, "done": self.done, "failure": self.failure,
+                     "run_s": (self.t_end or time.monotonic()) - self.t_start if self.started else 0.0,
+                     "rejected": dict(self.rejected), "max_age_steps": self.max_age}
+            (self.opts.record_dir / f"agent_{self.model.id}.json").write_text(json.dumps(facts))
+
+
+def _read_parameters() -> tuple[Scenario, list[int], AgentOptions]:
+    """Parameters come from ``--ros-args -p``; a throwaway node reads them."""
+    reader = Node("passcoord_agent_params", automatically_declare_parameters_from_overrides=True)
+    try:
+        p = {name: param.value for name, param in reader.get_parameters_by_prefix("").items()}
+    finally:
+        reader.destroy_node()
+    if "scenario" not in p:
+        raise PasscoordError("parameter scenario is required (-p scenario:=FILE)")
+    scn = load_scenario(p["scenario"])
+    t_final = float(p.get("t_final", 0.0) or 0.0)
+    scn = scn.with_t_final(t_final if t_final > 0 else None)
+    ids = p.get("agent_ids") or ([p["agent_id"]] if "agent_id" in p else None)
+    if not ids:
+        raise PasscoordError("parameter agent_id (or agent_ids) is required")
+    ids = [int(v) for v in ids]
+    for agent_id in ids:
+        if agent_id not in scn.ids:
+            raise PasscoordError(f"agent_id {agent_id} is not in {scn.path.name} (agents: {list(scn.ids)})")
+    mode = str(p.get("mode", "lockstep"))
+    if mode not in ("lockstep", "realtime"):
+        raise PasscoordError(f"parameter mode must be lockstep or realtime (got {mode!r})")
+    record_dir = Path(p["record_dir"]) if p.get("record_dir") else None
+    key = load_key(p["auth_key_file"]) if p.get("auth_key_file") else None
+    opts = AgentOptions(
+        mode=mode, record_dir=record_dir,
+        telemetry_every=int(p.get("telemetry_every", 0) or max(1, round(0.05 / scn.dt))),
+        speed=float(p.get("speed", 1.0)), start_timeout=float(p.get("start_timeout", 30.0)),
+        stall_timeout=float(p.get("stall_timeout", 30.0)), drop_after=float(p.get("drop_after", 0.0)),
+        join=bool(p.get("join", False)), key=key, drop_probability=float(p.get("drop_probability", 0.0)),
+        seed=scn.seed)
+    return scn, ids, opts
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    nodes: list[AgentNode] = []
+    code = 0
+    try:
+        scn, ids, opts = _read_parameters()
+        nodes = [AgentNode(scn, agent_id, opts) for agent_id in ids]
+        executor = SingleThreadedExecutor()
+        for n in nodes:
+            executor.add_node(n)
+        while rclpy.ok() and not all(n.done or n.failure for n in nodes):
+            executor.spin_once(timeout_sec=0.05)
+            for n in nodes:
+                n.housekeeping()
+        failed = [n for n in nodes if n.failure]
+        for n in failed:
+            print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)
+        code = 3 if failed else 0
+    except PasscoordError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 3
+    finally:
+        for n in nodes:
+            n.close(linger=2.0 if n.done else 0.0)
+            n.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,171 @@
+"""The monitor node: outputs against the centrally computed optimum, live.
+
+Publishes ``/diagnostics`` (one status per agent: y, y*, error; OK / WARN /
+STALE), ``<ns>/max_error`` and ``<ns>/residual`` (sum y - sum d0) as
+``std_msgs/Float64``, and ``<ns>/y_star`` (latched ``Float64MultiArray``);
+prints a compact progress line on stderr.
+
+    python -m passcoord_ros.monitor_node --ros-args -p scenario:=config/inventory.yaml
+"""
+from __future__ import annotations
+
+import sys
+import time
+from functools import partial
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float64, Float64MultiArray, String
+
+from .core.errors import PasscoordError
+from .core.optimum import solve_optimum
+from .core.scenario import Scenario, load_scenario
+from .messages import decode_telemetry, status_topic, telemetry_topic
+from .qos import latched_qos, telemetry_qos
+
+STALE_AFTER_S = 2.0
+
+
+class MonitorNode(Node):
+    """Subscribes to every agent's telemetry and reports the distance to y*."""
+
+    def __init__(self, scn: Scenario, rate_hz: float = 4.0, progress: bool = True) -> None:
+        super().__init__("monitor", namespace="/" + scn.name)
+        self.scn = scn
+        self.latest: dict[int, dict[str, float]] = {}
+        self.heard: dict[int, float] = {}
+        self.status: dict[int, str] = {}
+        self.active = set(scn.ids)
+        self.progress = progress
+        self._last_print = 0.0
+        self.y_star = dict(zip(scn.ids, scn.optimum.y_star))
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.err_pub = self.create_publisher(Float64, "max_error", 10)
+        self.res_pub = self.create_publisher(Float64, "residual", 10)
+        self.star_pub = self.create_publisher(Float64MultiArray, "y_star", latched_qos())
+        self._publish_y_star()
+        for agent_id in scn.ids:
+            self.create_subscription(Float64MultiArray, telemetry_topic(agent_id),
+                                     partial(self._on_telemetry, agent_id), telemetry_qos())
+            self.create_subscription(String, status_topic(agent_id), partial(self._on_status, agent_id),
+                                     latched_qos())
+        self.create_timer(1.0 / rate_hz, self._report)
+
+    def _publish_y_star(self) -> None:
+        ids = sorted(self.active)
+        self.star_pub.publish(Float64MultiArray(data=[float(self.y_star[i]) for i in ids]))
+
+    def set_active(self, ids: set[int]) -> None:
+        """Recompute y* for the agents that remain (or joined)."""
+        self.active = set(ids)
+        agents = [self.scn.agent(i) for i in sorted(self.active)]
+        opt = solve_optimum([a.cost for a in agents], [a.sensor.d0 for a in agents])
+        self.y_star = dict(zip(sorted(self.active), opt.y_star))
+        self._publish_y_star()
+        self.get_logger().info(f"optimum recomputed for agents {sorted(self.active)}")
+
+    def _on_telemetry(self, agent_id: int, msg: Float64MultiArray) -> None:
+        tel = decode_telemetry(msg)
+        if tel is not None and int(tel["agent"]) == agent_id:
+            self.latest[agent_id] = tel
+            self.heard[agent_id] = time.monotonic()
+
+    def _on_status(self, agent_id: int, msg: String) -> None:
+        self.status[agent_id] = msg.data
+        if msg.data == "leaving" and agent_id in self.active and len(self.active) > 1:
+            self.set_active(self.active - {agent_id})
+
+    def errors(self) -> dict[int, float]:
+        return {i: abs(self.latest[i]["y"] - self.y_star[i]) for i in self.active if i in self.latest}
+
+    def _report(self) -> None:
+        now = time.monotonic()
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        tol = self.scn.tolerance
+        for i in self.scn.ids:
+            st = DiagnosticStatus(name=f"passcoord/{self.scn.name}/agent_{i}", hardware_id=f"agent_{i}")
+            tel = self.latest.get(i)
+            if i not in self.active:
+                st.level, st.message = DiagnosticStatus.STALE, "left the network"
+            elif tel is None:
+                st.level, st.message = DiagnosticStatus.STALE, "no telemetry yet"
+            else:
+                err = abs(tel["y"] - self.y_star[i])
+                done = self.status.get(i) == "done"
+                if not done and now - self.heard[i] > STALE_AFTER_S:
+                    st.level, st.message = DiagnosticStatus.STALE, f"silent for {now - self.heard[i]:.1f} s"
+                elif err <= tol:
+                    st.level, st.message = DiagnosticStatus.OK, "at the optimum"
+                else:
+                    st.level, st.message = DiagnosticStatus.WARN, f"error {err:.3g} above tolerance {tol:g}"
+                st.values = [KeyValue(key=k, value=f"{v:.10g}") for k, v in (
+                    ("y", tel["y"]), ("y_star", self.y_star[i]), ("error", err), ("step", tel["step"]),
+                    ("t", tel["t"]), ("d0_hat", tel["d0_hat"]), ("age_steps", tel["age_steps"]),
+                    ("rejected", tel["rejected"]), ("neighbours", tel["neighbours"]))]
+                st.values.append(KeyValue(key="status", value=self.status.get(i, "")))
+            arr.status.append(st)
+        self.diag_pub.publish(arr)
+        errs = self.errors()
+        if errs:
+            self.err_pub.publish(Float64(data=max(errs.values())))
+        if len(errs) == len(self.active):
+            total = sum(self.scn.agent(i).sensor.d0 for i in self.active)
+            self.res_pub.publish(Float64(data=sum(self.latest[i]["y"] for i in self.active) - total))
+        self._print(errs)
+
+    def _print(self, errs: dict[int, float]) -> None:
+        if not self.progress or not errs:
+            return
+        tty = sys.stderr.isatty()
+        now = time.monotonic()
+        if not tty and now - self._last_print < 5.0:
+            return
+        self._last_print = now
+        t = min(self.latest[i]["t"] for i in errs)
+        line = (f"[monitor] t = {t:8.2f} / {self.scn.t_final:g} s   max |y - y*| = {max(errs.values()):.3e}   "
+                f"agents {len(errs)}/{len(self.active)}")
+        sys.stderr.write(("\r" + line) if tty else (line + "\n"))
+        sys.stderr.flush()
+
+    def all_done(self) -> bool:
+        return all(self.status.get(i) == "done" for i in self.active)
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        reader = Node("passcoord_monitor_params", automatically_declare_parameters_from_overrides=True)
+        p = {k: v.value for k, v in reader.get_parameters_by_prefix("").items()}
+        reader.destroy_node()
+        if "scenario" not in p:
+            raise PasscoordError("parameter scenario is required (-p scenario:=FILE)")
+        scn = load_scenario(p["scenario"])
+        scn = scn.with_t_final(float(p["t_final"]) if p.get("t_final") else None)
+        node = MonitorNode(scn, float(p.get("rate_hz", 4.0)), bool(p.get("progress", True)))
+        exit_when_done = bool(p.get("exit_when_done", False))
+        while rclpy.ok():
+            rclpy.spin_once(node, timeout_sec=0.1)
+            if exit_when_done and node.all_done():
+                node._report()
+                break
+        if sys.stderr.isatty():
+            sys.stderr.write("\n")
+    except PasscoordError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""QoS profiles of the network's topics, in one place."""
+from __future__ import annotations
+
+from rclpy.duration import Duration
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
+                       ReliabilityPolicy)
+
+#: Liveliness lease of the coupling topics: a killed neighbour is noticed within this.
+LIVELINESS_LEASE_S = 1.0
+
+
+def coupling_qos(depth: int = 8) -> QoSProfile:
+    """Reliable, transient-local, with an automatic liveliness lease.
+
+    Reliable and keep-last with a few samples loses nothing in lockstep (a
+    neighbour is at most one step ahead); transient-local lets a late joiner
+    (or a restarted agent) read the latest values at once.
+    """
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        liveliness=LivelinessPolicy.AUTOMATIC,
+        liveliness_lease_duration=Duration(seconds=LIVELINESS_LEASE_S),
+    )
+
+
+def telemetry_qos() -> QoSProfile:
+    """Reliable volatile keep-last: the monitor wants recent samples, not all of them."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def latched_qos() -> QoSProfile:
+    """Transient-local depth 1: a late `ros2 topic echo` still sees the value."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)

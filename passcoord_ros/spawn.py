@@ -1,0 +1,268 @@
+"""Start the ROS 2 network without ``ros2 launch``: agent processes and the monitor.
+
+One process per agent by default (``--agents-per-process K`` groups them);
+its own ROS domain and localhost discovery unless the environment says
+otherwise. Stops everything on completion, on Ctrl-C and when an agent dies.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .core.record import complete_lines, merge_records
+from .core.scenario import Scenario
+
+#: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
+MAX_PROCESSES = 30
+
+
+def _die_with_parent() -> None:
+    """Children get SIGKILL if spawn itself dies, so nothing is ever left running."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Group:
+    ids: list[int]
+    cmd: list[str]
+    log: Path
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    gone: bool = False
+
+    @property
+    def label(self) -> str:
+        return "agent " + ", ".join(map(str, self.ids)) if len(self.ids) > 1 else f"agent {self.ids[0]}"
+
+    def start(self, env: dict[str, str], extra: list[str] | None = None) -> None:
+        out = open(self.log, "ab")
+        self.proc = subprocess.Popen(self.cmd + (extra or []), env=env, stdout=out, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=_die_with_parent)
+        out.close()
+
+    def tail(self, n: int = 6) -> list[str]:
+        try:
+            return self.log.read_text(errors="replace").strip().splitlines()[-n:]
+        except OSError:
+            return []
+
+
+def choose_groups(n_agents: int, per_process: int | None) -> int:
+    """Agents per process: as asked, raised so the process count fits discovery."""
+    k = per_process or 1
+    needed = math.ceil(n_agents / (MAX_PROCESSES - 1))
+    return max(k, needed)
+
+
+def _stop(procs: list[subprocess.Popen], grace: float = 5.0) -> None:
+    """SIGINT, then SIGKILL whatever is still there after ``grace`` seconds."""
+    live = [p for p in procs if p is not None and p.poll() is None]
+    for p in live:
+        try:
+            p.send_signal(signal.SIGINT)
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + grace
+    for p in live:
+        try:
+            p.wait(max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+@dataclass
+class SpawnPlan:
+    scn: Scenario
+    mode: str = "lockstep"
+    per_process: int | None = None
+    domain_id: int | None = None
+    record: Path | None = None
+    speed: float = 1.0
+    timeout: float | None = None
+    on_death: str = "stop"
+    auth_key: Path | None = None
+    telemetry_every: int | None = None
+    extra_params: dict[str, object] = field(default_factory=dict)
+    keep_dir: bool = False
+    quiet: bool = False
+
+
+def _param(name: str, value: object) -> list[str]:
+    if isinstance(value, bool):
+        value = "true" if value else "false"
+    elif isinstance(value, (list, tuple)):
+        value = "[" + ",".join(map(str, value)) + "]"
+    return ["-p", f"{name}:={value}"]
+
+
+def child_env(domain_id: int, run_dir: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["ROS_LOG_DIR"] = str(run_dir / "ros_log")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def default_timeout(plan: SpawnPlan) -> float:
+    scn = plan.scn
+    if plan.mode == "realtime":
+        return 60.0 + 2.0 * scn.t_final / plan.speed
+    return 120.0 + 0.02 * scn.steps * max(1.0, len(scn.ids) / 4)
+
+
+def spawn_network(plan: SpawnPlan) -> dict | None:
+    """Run the network to t_final; the summary dict, or None if the run failed."""
+    scn = plan.scn
+    log = (lambda *a: None) if plan.quiet else (lambda *a: print(*a, file=sys.stderr))
+    domain = plan.domain_id if plan.domain_id is not None else random.randint(1, 101)
+    run_dir = Path(tempfile.mkdtemp(prefix=f"passcoord-{scn.name}-"))
+    env = child_env(domain, run_dir)
+    k = choose_groups(len(scn.ids), plan.per_process)
+    if plan.per_process and k != plan.per_process:
+        log(f"spawn: {len(scn.ids)} agents need {k} agents per process to stay within "
+            f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
+    common = _param("scenario", scn.path) + _param("mode", plan.mode) + _param("t_final", float(scn.t_final))
+    common += _param("record_dir", run_dir) + _param("speed", float(plan.speed))
+    if plan.telemetry_every:
+        common += _param("telemetry_every", plan.telemetry_every)
+    if plan.auth_key:
+        common += _param("auth_key_file", Path(plan.auth_key).resolve())
+    if plan.mode == "realtime" and plan.on_death == "drop":
+        common += _param("drop_after", 2.0)
+    for name, value in plan.extra_params.items():
+        common += _param(name, value)
+    py = [sys.executable, "-m"]
+    groups = [Group(scn.ids[n:n + k], py + ["passcoord_ros.agent_node", "--ros-args"] +
+                    _param("agent_ids", list(scn.ids[n:n + k])) + common,
+                    run_dir / f"agents_{scn.ids[n]}.log") for n in range(0, len(scn.ids), k)]
+    monitor_cmd = py + ["passcoord_ros.monitor_node", "--ros-args"] + _param("scenario", scn.path) + \
+        _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + _param("progress", not plan.quiet)
+    timeout = plan.timeout or default_timeout(plan)
+    log(f"spawn: {scn.name}: {len(scn.ids)} agents in {len(groups)} processes, {plan.mode}, "
+        f"domain {domain}, {scn.steps} steps of {scn.dt:g} s")
+    t0 = time.monotonic()
+    monitor = subprocess.Popen(monitor_cmd, env=env, stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+                               start_new_session=True, preexec_fn=_die_with_parent)
+    failure: str | None = None
+    try:
+        for g in groups:
+            g.start(env)
+        while True:
+            running = False
+            for g in groups:
+                if g.gone:
+                    continue
+                rc = g.proc.poll()
+                if rc is None:
+                    running = True
+                elif rc != 0:
+                    how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+                    if plan.mode == "realtime" and plan.on_death == "restart" and g.restarts < 5:
+                        g.restarts += 1
+                        log(f"spawn: {g.label} died ({how}); restarting it (restart {g.restarts})")
+                        g.start(env, _param("join", True))
+                        running = True
+                    elif plan.mode == "realtime" and plan.on_death == "drop":
+                        g.gone = True
+                        log(f"spawn: {g.label} died ({how}); dropped, the others go on")
+                    else:
+                        failure = f"{g.label} died ({how})"
+                        tail = "\n".join("    " + line for line in g.tail())
+                        failure += f"; last log lines:\n{tail}" if tail else ""
+                        break
+            if failure or not running:
+                break
+            if time.monotonic() - t0 > timeout:
+                failure = f"timeout: the run took longer than {timeout:g} s"
+                break
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        failure = "interrupted (Ctrl-C)"
+    finally:
+        agents = [g.proc for g in groups if g.proc is not None]
+        if failure:
+            _stop(agents)
+        try:
+            monitor.wait(3.0 if not failure else 0.0)
+        except subprocess.TimeoutExpired:
+            pass
+        _stop([monitor] + agents)
+    wall = time.monotonic() - t0
+    parts = sorted(run_dir.glob("agent_*.csv"))
+    record = plan.record or (run_dir / "run.csv")
+    survivors = [i for g in groups if not g.gone for i in g.ids]
+    y_star_all = dict(zip(scn.ids, scn.optimum.y_star))
+    rows = merge_records(parts, record, y_star_all) if parts else 0
+    if failure:
+        log(f"spawn: run failed: {failure}")
+        if plan.record:
+            log(f"spawn: record of the steps every agent reached: {record} ({rows} rows)")
+        log(f"spawn: logs kept in {run_dir}")
+        return None
+    summary = _summary(scn, groups, parts, survivors, wall, plan.mode)
+    summary["_record"] = str(record)
+    summary["_run_dir"] = str(run_dir)
+    if not plan.keep_dir and plan.record and not plan.keep_dir:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        summary.pop("_run_dir")
+    return summary
+
+
+def _summary(scn: Scenario, groups: list[Group], parts: list[Path], survivors: list[int],
+             wall: float, mode: str) -> dict:
+    from .core.optimum import solve_optimum
+    final: dict[int, tuple[int, float, float]] = {}
+    for part in parts:
+        lines = complete_lines(part)
+        if len(lines) > 1:
+            f = lines[-1].split(",")
+            final[int(f[2])] = (int(f[0]), float(f[1]), float(f[3]))
+    ids = [i for i in scn.ids if i in survivors]
+    agents = [scn.agent(i) for i in ids]
+    opt = scn.optimum if len(ids) == len(scn.ids) else solve_optimum(
+        [a.cost for a in agents], [a.sensor.d0 for a in agents])
+    y = [final[i][2] for i in ids]
+    err = max(abs(a - b) for a, b in zip(y, opt.y_star))
+    facts = []
+    for i in ids:
+        path = parts[0].parent / f"agent_{i}.json"
+        if path.exists():
+            facts.append(json.loads(path.read_text()))
+    run_s = max((f["run_s"] for f in facts), default=wall) or wall
+    steps = min(final[i][0] for i in ids)
+    return {"ids": ids, "t": min(final[i][1] for i in ids), "steps": steps, "y": y,
+            "y_star": [float(v) for v in opt.y_star], "max_abs_error": err,
+            "converged": bool(err <= scn.tolerance), "mode": mode, "wall_s": wall,
+            "steps_per_s": steps / run_s if run_s > 0 else 0.0,
+            "rejected": sum(sum(f["rejected"].values()) for f in facts),
+            "max_age_steps": max((f["max_age_steps"] for f in facts), default=0)}
+
+
+def run_spawn(scn: Scenario, args) -> dict | None:
+    """``passcoord spawn``: build the plan from the command line and run it."""
+    plan = SpawnPlan(scn, mode=args.mode, per_process=args.agents_per_process, domain_id=args.domain_id,
+                     record=Path(args.record) if args.record else None, speed=args.speed,
+                     timeout=args.timeout, on_death=args.on_death,
+                     auth_key=Path(args.auth_key) if args.auth_key else None,
+                     telemetry_every=args.telemetry_every, quiet=args.json)
+    if plan.auth_key and not plan.auth_key.is_file():
+        from .cli import UsageError
+        raise UsageError(f"--auth-key: {plan.auth_key}: no such file")
+    return spawn_network(plan)
