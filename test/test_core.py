@@ -1,0 +1,232 @@
+"""The ROS-free core against independent numbers: closed forms, SLSQP, the paper."""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from passcoord_ros.core.costs import ExpressionCost, QuadraticCost
+from passcoord_ros.core.errors import ModelError
+from passcoord_ros.core.graph import Graph, graph_from_edges
+from passcoord_ros.core.observer import check_gain, design_gain, observer_matrices
+from passcoord_ros.core.optimum import solve_optimum
+from passcoord_ros.core.plants import Chua, Integrator, Inventory, NonMinimumPhase
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.core.simulate import simulate_exact, simulate_sampled
+
+from conftest import CONFIG
+
+
+def test_core_imports_without_rclpy():
+    import subprocess
+    code = ("import sys, passcoord_ros.core.simulate, passcoord_ros.core.plot, passcoord_ros.cli; "
+            "sys.exit(1 if any(m.startswith('rclpy') for m in sys.modules) else 0)")
+    assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0
+
+
+# -- graph ---------------------------------------------------------------------
+
+def test_laplacian_of_fig1_and_fiedler_of_a_path():
+    g = graph_from_edges([[1, 2], [2, 3], [2, 4], [3, 4]], [1, 2, 3, 4])
+    expected = np.array([[1, -1, 0, 0], [-1, 3, -1, -1], [0, -1, 2, -1], [0, -1, -1, 2]], float)
+    assert np.array_equal(g.laplacian(), expected)
+    assert g.neighbours(2) == ((1, 1.0), (3, 1.0), (4, 1.0))
+    n = 7
+    path = graph_from_edges([[i, i + 1] for i in range(1, n)], range(1, n + 1))
+    assert path.algebraic_connectivity() == pytest.approx(2 - 2 * np.cos(np.pi / n), rel=1e-12)
+
+
+def test_disconnected_graph_names_components():
+    with pytest.raises(ModelError, match=r"components: \{1, 2\}; \{3, 4\}"):
+        graph_from_edges([[1, 2], [3, 4]], [1, 2, 3, 4])
+
+
+def test_graph_without_an_agent():
+    g = graph_from_edges([[1, 2], [2, 3], [2, 4], [3, 4]], [1, 2, 3, 4])
+    assert g.without([1]).is_connected()
+    assert not g.without([2]).is_connected()
+
+
+# -- optimum -------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", range(8))
+def test_kkt_optimum_matches_slsqp_on_random_convex_problems(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 7))
+    costs = []
+    for _ in range(n):
+        if rng.random() < 0.5:
+            costs.append(QuadraticCost(rng.uniform(0.1, 2), rng.uniform(-2, 2), rng.uniform(-1, 1)))
+        else:
+            a, b, c = rng.uniform(0.5, 2), rng.uniform(-1, 1), rng.uniform(-2, 2)
+            costs.append(ExpressionCost(f"{a} * (y - {c})**2 + logaddexp({b} * y, 0) + 0.1 * sqrt(y**2 + 1)"))
+    d0 = rng.uniform(-3, 3, n)
+    opt = solve_optimum(costs, d0)
+    res = minimize(lambda y: sum(c.value(v) for c, v in zip(costs, y)), np.zeros(n),
+                   jac=lambda y: np.array([c.grad(v) for c, v in zip(costs, y)]), method="SLSQP",
+                   constraints=[{"type": "eq", "fun": lambda y: np.sum(y) - d0.sum(),
+                                 "jac": lambda y: np.ones(n)}], options={"ftol": 1e-14, "maxiter": 500})
+    assert res.success
+    assert np.allclose(opt.y_star, res.x, atol=1e-6)
+    assert opt.y_star.sum() == pytest.approx(d0.sum(), abs=1e-12)
+    grads = [c.grad(v) for c, v in zip(costs, opt.y_star)]
+    assert np.allclose(np.array(grads) + opt.multiplier, 0, atol=1e-10)
+
+
+def test_inventory_optimum_is_the_papers():
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    assert np.round(scn.optimum.y_star, 2).tolist() == [4.57, 2.41, 1.69, 1.33]
+
+
+# -- observer ------------------------------------------------------------------
+
+@pytest.mark.parametrize("freqs,poles", [((3.0,), (-1, -2, -3)), ((1.0, 2.5), (-1, -1.5, -2, -3, -4)),
+                                          ((), (-0.7,))])
+def test_designed_gain_places_the_poles(freqs, poles):
+    gain = design_gain(freqs, np.array(poles, float))
+    s, d, _ = observer_matrices(freqs)
+    eig = np.sort(np.linalg.eigvals(s - np.outer(gain, d)).real)
+    assert np.allclose(eig, np.sort(poles), atol=1e-8)
+
+
+def test_papers_gains_are_hurwitz_and_its_agent4_gain_is_not():
+    for w, gain in ((3.0, (5.00, 6.72, 2.19)), (2.0, (5.00, 6.51, 2.75)), (1.0, (5.00, 6.07, 3.69))):
+        assert np.max(check_gain((w,), np.array(gain)).real) < 0
+    s, d, _ = observer_matrices((0.0,))  # the paper's agent 4: w = 4 - 4 = 0
+    eig = np.sort(np.linalg.eigvals(s - np.outer([5.0, 5.0, 5.0], d)).real)
+    assert np.allclose(eig, [-10, 0, 0], atol=1e-6)
+    with pytest.raises(ModelError, match="frequency 0 is unobservable"):
+        check_gain((0.0,), np.array([5.0, 5.0, 5.0]))
+
+
+def test_repeated_frequency_is_refused():
+    with pytest.raises(ModelError, match=r"frequencies\[1\]: frequency 2 repeats"):
+        design_gain((2.0, 2.0))
+
+
+def test_observer_rejects_a_sinusoid():
+    """eta tracks d(t) = d0 + A sin(w t + phi): after the transient, d - De eta = d0."""
+    freqs, d0, amp, w, phi = (2.0,), 1.7, 0.8, 2.0, 0.3
+    gain = design_gain(freqs)
+    s, d, de = observer_matrices(freqs)
+    a = s - np.outer(gain, d)
+    eta, dt = np.zeros(3), 1e-3
+    f = lambda t, e: a @ e + gain * (d0 + amp * np.sin(w * t + phi))  # noqa: E731
+    for k in range(15000):
+        t = k * dt
+        k1 = f(t, eta); k2 = f(t + dt / 2, eta + dt / 2 * k1)
+        k3 = f(t + dt / 2, eta + dt / 2 * k2); k4 = f(t + dt, eta + dt * k3)
+        eta = eta + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    t = 15000 * dt
+    assert (d0 + amp * np.sin(w * t + phi)) - de @ eta == pytest.approx(d0, abs=1e-6)
+
+
+# -- plants --------------------------------------------------------------------
+
+PLANTS = [Integrator(), Inventory(2.0, 1.5), Chua(), NonMinimumPhase([1.0, 1.3, 0.7, 2.0, 0.5])]
+
+
+@pytest.mark.parametrize("plant", PLANTS, ids=lambda p: p.kind)
+def test_steady_state_is_an_equilibrium_with_that_output(plant):
+    for r in np.linspace(-4, 4, 9):
+        x, u = plant.steady_state(r)
+        assert np.allclose(plant.dynamics(x, u), 0, atol=1e-12)
+        assert plant.output(x) == pytest.approx(r)
+        assert plant.steady_input(r) == pytest.approx(u)
+
+
+@pytest.mark.parametrize("plant", PLANTS, ids=lambda p: p.kind)
+def test_storage_satisfies_the_passivity_inequality(plant):
+    """dV/dt = grad V . g(x, u) <= (y - y*)(u - u*) on random samples (Assumption 4)."""
+    rng = np.random.default_rng(5)
+    for _ in range(500):
+        r = rng.uniform(-3, 3)
+        x_star, u_star = plant.steady_state(r)
+        x = x_star + rng.uniform(-3, 3, plant.n_states)
+        u = rng.uniform(-10, 10)
+        vdot = plant.storage_gradient(x, x_star) @ plant.dynamics(x, u)
+        supply = (plant.output(x) - r) * (u - u_star)
+        assert vdot <= supply + 1e-9 * (1 + abs(supply))
+        assert plant.storage(x, x_star) >= 0
+
+
+def test_storage_gradient_is_the_gradient_of_storage():
+    rng = np.random.default_rng(2)
+    for plant in PLANTS:
+        x_star, _ = plant.steady_state(0.7)
+        x = x_star + rng.normal(size=plant.n_states)
+        num = np.array([(plant.storage(x + h, x_star) - plant.storage(x - h, x_star)) / 2e-6
+                        for h in np.eye(plant.n_states) * 1e-6])
+        assert np.allclose(num, plant.storage_gradient(x, x_star), atol=1e-6)
+
+
+def test_lipschitz_constants_bound_the_steady_input():
+    for plant in PLANTS:
+        r = np.linspace(-5, 5, 101)
+        u = np.array([plant.steady_input(v) for v in r])
+        assert np.max(np.abs(np.diff(u) / np.diff(r))) <= plant.lipschitz + 1e-12
+
+
+# -- simulators ----------------------------------------------------------------
+
+def test_inventory_converges_below_1e_6_by_its_horizon():
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    assert scn.t_final == 120
+    res = simulate_sampled(scn)
+    assert res.max_abs_error < 1e-6
+    assert res.y[-1].sum() == pytest.approx(10.0, abs=1e-6)
+
+
+def test_baseline_law_ends_at_the_papers_wrong_point():
+    from dataclasses import replace
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    agents = tuple(replace(a, regulator=False) for a in scn.agents)
+    res = simulate_sampled(replace(scn, agents=agents, regulator=False))
+    # The paper's two decimals; its 1.32 is the closed form's 1.315 exactly, rounded up.
+    assert np.allclose(res.y[-1], [5.53, 2.37, 1.32, 0.79], atol=0.005 + 1e-6)
+    # Independent closed form: theta_i y + D_i + f_i'(y) = lambda (common), sum y = 10.
+    i = np.arange(1, 5)
+    lam = (12 + 4 * 0.95) / np.sum(1 / i)
+    assert np.allclose(res.y[-1], (lam / i - 0.95) / 1.2, atol=1e-6)
+
+
+def test_chua_consensus_is_broken_by_the_disturbance_and_restored():
+    scn = load_scenario(CONFIG / "chua_consensus.yaml")
+    res = simulate_sampled(scn)
+    avg = np.mean([a.sensor.d0 for a in scn.agents])
+    assert np.allclose(res.y_star, avg)
+    assert np.allclose([a.sensor.d0 for a in scn.agents], res.y[0])  # d_i^0 = y_i(0)
+    err = np.max(res.errors, axis=1)
+    t = res.t
+    assert np.max(err[(t > 25) & (t <= 30)]) < 1e-3           # consensus before the disturbance
+    assert np.max(err[(t > 32) & (t < 45)]) > 0.05            # broken while not compensated
+    assert err[-1] < scn.tolerance                            # restored after compensation
+    assert res.y[-1].mean() == pytest.approx(avg, abs=1e-6)
+
+
+def test_nonminimum_phase_converges_within_its_tolerance():
+    scn = load_scenario(CONFIG / "nonminimum_phase.yaml")
+    res = simulate_sampled(scn)
+    assert scn.t_final >= 160
+    assert res.max_abs_error < scn.tolerance
+    err = np.max(res.errors, axis=1)
+    assert np.max(err[(res.t > 80) & (res.t < 95)]) > 5 * np.max(err[-1000:])
+
+
+def test_sampled_scheme_agrees_with_the_exact_one_to_order_dt():
+    from dataclasses import replace
+    base = load_scenario(CONFIG / "inventory.yaml").with_t_final(10.0)
+    gaps = []
+    for dt in (0.02, 0.01, 0.005):
+        scn = replace(base, dt=dt)
+        gaps.append(np.max(np.abs(simulate_sampled(scn).y - simulate_exact(scn).y)))
+    assert gaps[0] < 0.05
+    ratios = [gaps[0] / gaps[1], gaps[1] / gaps[2]]
+    assert all(1.7 < r < 2.3 for r in ratios), ratios   # first order: halving dt halves the gap
+
+
+def test_exact_scheme_also_reaches_the_optimum():
+    scn = load_scenario(CONFIG / "inventory.yaml").with_t_final(60.0)
+    assert simulate_exact(scn).max_abs_error < 1e-3
