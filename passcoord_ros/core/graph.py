@@ -5,7 +5,7 @@ order of those ids, the same order every other part of the package uses.
 """
 from __future__ import annotations
 
-import math
+import sys
 from dataclasses import dataclass
 from typing import Any, Iterable, Mapping
 
@@ -102,12 +102,13 @@ def _parse_edge(item: Any, field: str) -> tuple[int, int, float]:
         unknown = set(item) - {"between", "weight"}
         if unknown:
             key = sorted(map(str, unknown))[0]
+            key = key if key.isprintable() else repr(key)
             raise ModelError(f"{field}.{key}", "unknown field (expected between, weight)")
         if "between" not in item:
             raise ModelError(f"{field}.between", "missing (a pair of agent ids)")
         pair = item["between"]
         weight = item.get("weight", 1.0)
-        if not _is_number(weight) or not math.isfinite(weight):
+        if not _is_number(weight) or not abs(weight) <= sys.float_info.max:  # nan, inf, huge int
             raise ModelError(f"{field}.weight", f"must be a finite number (got {weight!r})")
         if weight <= 0:
             raise ModelError(f"{field}.weight", f"must be > 0 (got {weight})")

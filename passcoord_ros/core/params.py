@@ -6,9 +6,12 @@ at the exact entry of the file.
 from __future__ import annotations
 
 import math
+import re
 from typing import Any, Iterable, Mapping
 
 from .errors import ModelError
+
+_NUMERIC_TEXT = re.compile(r"^[-+]?(\d[\d_]*\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
 
 def number(spec: Mapping[str, Any], key: str, default: float | None = None, *,
@@ -24,8 +27,15 @@ def number(spec: Mapping[str, Any], key: str, default: float | None = None, *,
 def check_number(value: Any, field: str, *, positive: bool = False,
                  nonnegative: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ModelError(field, f"must be a number (got {value!r})")
-    value = float(value)
+        hint = ""
+        if isinstance(value, str) and _NUMERIC_TEXT.match(value.strip()):
+            hint = (" (YAML reads it as text: write a number, unquoted, with a decimal point and a signed"
+                    " exponent, e.g. 1.0e-3 or 1.0e+3)")
+        raise ModelError(field, f"must be a number (got {value!r}){hint}")
+    try:
+        value = float(value)
+    except OverflowError:
+        raise ModelError(field, "must be finite (got an integer too large for a float)") from None
     if not math.isfinite(value):
         raise ModelError(field, f"must be finite (got {value})")
     if positive and value <= 0:
@@ -47,7 +57,8 @@ def no_unknown(spec: Mapping[str, Any], allowed: Iterable[str]) -> None:
     allowed = list(allowed)
     for key in spec:
         if key not in allowed:
-            raise ModelError(str(key), f"unknown field (expected one of: {', '.join(allowed)})")
+            name = str(key)
+            raise ModelError(name if name.isprintable() else repr(name), f"unknown field (expected one of: {', '.join(allowed)})")
 
 
 def mapping(value: Any, field: str) -> Mapping[str, Any]:

@@ -217,6 +217,13 @@ class NonMinimumPhase(Plant):
 
 
 PLANT_TYPES = ("integrator", "inventory", "chua", "nonminimum_phase", "python")
+#: What the agent model uses of a plant; a user class needs all of it.
+PLANT_INTERFACE = ("dynamics", "steady_state", "steady_input", "output", "lipschitz", "n_states", "describe")
+
+
+def _one_line(exc: object) -> str:
+    """An exception of user code (or any text) as one line (error messages are one line)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
@@ -232,7 +239,7 @@ def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
     try:
         module = importlib.import_module(module_name)
     except Exception as exc:  # the user's module: any import failure is a model error
-        raise ModelError("class", f"cannot import module {module_name!r}: {exc}") from None
+        raise ModelError("class", f"cannot import module {module_name!r}: {_one_line(exc)}") from None
     finally:
         if added:
             sys.path.remove(str(base_dir))
@@ -242,9 +249,9 @@ def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
     try:
         plant = cls(**params)
     except Exception as exc:
-        raise ModelError("params", f"{target}({', '.join(map(str, params))}) failed: {exc}") from None
-    for method in ("dynamics", "steady_state", "lipschitz"):
-        if not hasattr(plant, method):
+        raise ModelError("params", f"{target}({', '.join(_one_line(k) for k in params)}) failed: {_one_line(exc)}") from None
+    for method in PLANT_INTERFACE:
+        if not hasattr(type(plant), method) and method not in getattr(plant, "__dict__", {}):
             raise ModelError("class", f"{target} has no {method!r} (subclass passcoord_ros.core.plants.Plant)")
     return plant
 
@@ -279,13 +286,20 @@ def make_plant(spec: Any, base_dir: Path | None = None) -> Plant:
 
 def check_steady_state(plant: Plant, r: float = 1.0) -> None:
     """Refuse a plant whose stated steady state is no equilibrium at r."""
-    x, u = plant.steady_state(r)
-    x = np.asarray(x, dtype=float)
-    residual = float(np.max(np.abs(plant.dynamics(x, u)))) if x.size else 0.0
-    y = plant.output(x)
+    try:  # a user's plant may raise anything, or return anything
+        x, u = plant.steady_state(r)
+        x, u = np.asarray(x, dtype=float), float(u)
+        residual = float(np.max(np.abs(plant.dynamics(x, u)))) if x.size else 0.0
+        y = float(plant.output(x))
+        n_states, lipschitz = int(plant.n_states), float(plant.lipschitz)
+    except Exception as exc:
+        raise ModelError("", f"checking the plant at r = {r:g} failed: {type(exc).__name__}: "
+                             f"{_one_line(exc)}") from None
     scale = 1.0 + abs(r) + abs(u)
     if not math.isfinite(residual) or residual > 1e-8 * scale or abs(y - r) > 1e-8 * scale:
         raise ModelError("", f"steady_state({r:g}) is not an equilibrium with output {r:g} "
                              f"(|g(x, u)| = {residual:.3g}, h(x) = {y:.6g})")
-    if x.shape != (plant.n_states,):
-        raise ModelError("", f"steady_state returns {x.size} states, n_states is {plant.n_states}")
+    if x.shape != (n_states,):
+        raise ModelError("", f"steady_state returns {x.size} states, n_states is {n_states}")
+    if not (math.isfinite(lipschitz) and lipschitz >= 0):
+        raise ModelError("", f"lipschitz must be a finite number >= 0 (got {lipschitz:g})")

@@ -6,6 +6,7 @@ is wrong, e.g. ``inventory.yaml: agents[2].cost.a: must be > 0 (got -0.1)``.
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -87,6 +88,8 @@ class Scenario:
 def _check_horizon(t_final: float, dt: float, field_name: str) -> float:
     t_final = check_number(t_final, field_name, positive=True)
     steps = t_final / dt
+    if not math.isfinite(steps):
+        raise ModelError(field_name, f"needs too many steps of dt = {dt:g}; at most {MAX_STEPS} are allowed")
     if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
         raise ModelError(field_name, f"must be a positive multiple of dt = {dt:g} (got {t_final:g})")
     if round(steps) > MAX_STEPS:
@@ -102,6 +105,11 @@ def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bo
     seen = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
+        try:
+            hash(key)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(None, None, f"a {type(key).__name__} cannot be a key",
+                                                    key_node.start_mark) from None
         if key in seen:
             raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
         seen.add(key)
@@ -125,6 +133,10 @@ def read_yaml(path: Path, display: str) -> Any:
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ScenarioError(display, "", f"invalid YAML{where}: {problem}") from None
+    except RecursionError:
+        raise ScenarioError(display, "", "invalid YAML: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer literal too long to convert
+        raise ScenarioError(display, "", f"invalid YAML: {exc}") from None
 
 
 def _positive_int(value: Any, field_name: str) -> int:
@@ -158,6 +170,8 @@ def _load_graph(raw: dict, base: Path, ids: list[int]) -> Graph:
     spec = raw["graph"]
     if isinstance(spec, str):
         gpath = (base / spec).resolve()
+        if not gpath.is_file():
+            raise ModelError("graph", f"graph file {spec!r} not found (looked for {str(gpath)!r})")
         data = read_yaml(gpath, spec)
         if not isinstance(data, dict) or "edges" not in data:
             raise ScenarioError(spec, "edges", "missing (a graph file holds an edges: list at its top level)")
@@ -228,12 +242,14 @@ def _agent(raw: Any, base: Path, warnings: list[str]) -> dict:
         raise exc.under("cost") from None
     resource = spec["resource"]
     if resource != "initial_output":
+        if isinstance(resource, str):
+            raise ModelError("resource", f"must be a number or the word initial_output (got {resource!r})")
         resource = check_number(resource, "resource")
     sensor = _section(spec, "sensor", ("disturbance",))
     try:
         dist = make_disturbance(sensor["disturbance"]) if "disturbance" in sensor else Disturbance()
     except ModelError as exc:
-        raise exc.under("sensor.disturbance") from None
+        raise ModelError(exc.field, f"agent {agent_id}: {exc.message}").under("sensor.disturbance") from None
     try:
         observer, eig = _observer(mapping(spec.get("observer", {}), ""), dist, agent_id, warnings)
     except ModelError as exc:
@@ -283,6 +299,8 @@ def _build(raw: Any, path: Path) -> Scenario:
     rng_range = tuple(number_list(init.get("range", [0.0, 1.0]), "initial.range", 2))
     if not rng_range[0] < rng_range[1]:
         raise ModelError("initial.range", f"must be [low, high] with low < high (got {list(rng_range)})")
+    if not math.isfinite(rng_range[1] - rng_range[0]):
+        raise ModelError("initial.range", f"is too wide: high - low overflows (got {list(rng_range)})")
     conv = _section(raw, "convergence", ("tolerance",))
     tolerance = check_number(conv.get("tolerance", 1e-3), "convergence.tolerance", positive=True)
 

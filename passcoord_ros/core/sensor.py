@@ -57,6 +57,9 @@ def make_disturbance(spec: Any) -> Disturbance:
             if "amplitude" not in term or "frequency" not in term:
                 raise ModelError("amplitude" if "amplitude" not in term else "frequency", "missing (a number)")
             amps.append(check_number(term["amplitude"], "amplitude"))
+            if term["frequency"] == 0 and not isinstance(term["frequency"], bool):
+                raise ModelError("frequency", "frequency 0 is unobservable: a sinusoid of frequency 0 is a "
+                                              "constant that duplicates d_i^0")
             freqs.append(check_number(term["frequency"], "frequency", positive=True))
             phases.append(check_number(term.get("phase", 0.0), "phase"))
         except ModelError as exc:

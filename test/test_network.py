@@ -1,0 +1,129 @@
+"""Launch-free integration tests: real agent and monitor processes on localhost, isolated domains.
+
+Every process a test starts carries the test's own scenario path in its
+command line; the ``network`` fixture kills whatever still carries it at the
+end and fails the test if anything was left.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from passcoord_ros.core.record import COLUMNS, read_record
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.core.simulate import simulate_sampled
+
+from conftest import CONFIG
+from rosutil import fresh_domain, kill_group, passcoord, pids_matching, reap, start_passcoord, wait_for
+
+
+@pytest.fixture
+def network(tmp_path):
+    """A private copy of the config directory; asserts no process outlives the test."""
+    work = tmp_path / "cfg"
+    shutil.copytree(CONFIG, work)
+    yield work
+    left = reap(str(work))
+    assert not left, f"processes left running: {left}"
+
+
+def spawn_json(scenario: Path, *flags: str, timeout: float = 400) -> tuple[dict, str]:
+    res = passcoord("spawn", str(scenario), "--json", "--domain-id", str(fresh_domain()), *flags,
+                    timeout=timeout)
+    assert res.returncode in (0, 1), f"spawn failed ({res.returncode}):\n{res.stderr[-4000:]}"
+    return json.loads(res.stdout), res.stderr
+
+
+def assert_equals_reference(record: Path, scenario: Path, t_final: float | None, tol: float = 1e-9):
+    """Every agent's y at every step against the centralized sampled reference."""
+    scn = load_scenario(scenario).with_t_final(t_final)
+    ref = simulate_sampled(scn)
+    data = read_record(record)
+    assert list(data) == list(COLUMNS)
+    for n, agent in enumerate(scn.ids):
+        sel = data["agent"] == agent
+        assert np.array_equal(data["step"][sel], np.arange(scn.steps + 1))
+        assert np.max(np.abs(data["y"][sel] - ref.y[:, n])) <= tol
+
+
+def test_lockstep_inventory_equals_the_reference_at_every_step(network, tmp_path):
+    record = tmp_path / "a.csv"
+    summary, _ = spawn_json(network / "inventory.yaml", "--mode", "lockstep", "--record", str(record))
+    assert summary["mode"] == "lockstep" and summary["steps"] == 12000
+    assert summary["converged"] and summary["max_abs_error"] < 1e-6
+    assert np.round(summary["y"], 2).tolist() == [4.57, 2.41, 1.69, 1.33]
+    assert_equals_reference(record, network / "inventory.yaml", None)
+
+
+@pytest.mark.parametrize("name,t_final", [("chua_consensus", 35.0), ("nonminimum_phase", 20.0)])
+def test_lockstep_paper_scenarios_equal_the_reference(network, tmp_path, name, t_final):
+    record = tmp_path / "a.csv"
+    spawn_json(network / f"{name}.yaml", "--t-final", str(t_final), "--record", str(record))
+    assert_equals_reference(record, network / f"{name}.yaml", t_final)
+
+
+def test_grouped_processes_equal_one_process_per_agent(network, tmp_path):
+    a, b = tmp_path / "k1.csv", tmp_path / "k2.csv"
+    spawn_json(network / "chua_consensus.yaml", "--t-final", "5", "--record", str(a))
+    spawn_json(network / "chua_consensus.yaml", "--t-final", "5", "--record", str(b), "--agents-per-process", "2")
+    assert a.read_text() == b.read_text()
+    assert_equals_reference(b, network / "chua_consensus.yaml", 5.0)
+
+
+@pytest.mark.parametrize("name", ["inventory", "chua_consensus", "nonminimum_phase"])
+def test_realtime_converges_to_the_same_tolerance(network, name):
+    scn = load_scenario(network / f"{name}.yaml")
+    summary, _ = spawn_json(network / f"{name}.yaml", "--mode", "realtime", "--speed", "4",
+                            timeout=60 + 2 * scn.t_final / 4 + 120)
+    assert summary["mode"] == "realtime"
+    assert summary["converged"], summary
+    assert summary["max_abs_error"] <= scn.tolerance
+    assert np.allclose(summary["y_star"], scn.optimum.y_star)
+
+
+def test_killed_agent_makes_spawn_exit_3_naming_it(network):
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()))
+    try:
+        victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3 to start")
+        time.sleep(3.0)
+        import os
+        os.kill(victim[0], signal.SIGKILL)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 3, err
+    assert "agent 3 died (killed by signal 9)" in err
+    wait_for(lambda: not pids_matching(str(scenario)), 10, "every process to stop")
+
+
+def test_ctrl_c_leaves_a_complete_well_formed_record(network, tmp_path):
+    record = tmp_path / "partial.csv"
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
+    try:
+        wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[4]"), 60, "agent 4 to start")
+        time.sleep(5.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        kill_group(proc)
+    assert proc.returncode == 3, err
+    assert "interrupted" in err
+    lines = record.read_text().splitlines()
+    assert lines[0] == ",".join(COLUMNS)
+    assert len(lines) > 1 + 4 * 10
+    assert all(len(line.split(",")) == len(COLUMNS) for line in lines)
+    data = read_record(record)
+    steps = data["step"]
+    assert len(steps) % 4 == 0 and set(np.bincount(steps)) == {4}   # every step has all four agents
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(steps.max() * 0.01))
+    for n, agent in enumerate((1, 2, 3, 4)):
+        assert np.max(np.abs(data["y"][data["agent"] == agent] - ref.y[:, n])) <= 1e-9
+    wait_for(lambda: not pids_matching(str(scenario)), 10, "every process to stop")
