@@ -23,6 +23,7 @@ import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, String
 
 from .core.errors import PasscoordError
@@ -30,7 +31,7 @@ from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
 from .messages import (Coupling, Rejected, coupling_topic, decode_coupling, encode_coupling,
                        encode_telemetry, load_key, status_topic, telemetry_topic)
-from .qos import coupling_qos, latched_qos, telemetry_qos
+from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
 #: A lost neighbour whose last data may still be in flight gets this long before it counts.
 LOST_GRACE_S = 0.5
@@ -48,6 +49,9 @@ class AgentOptions:
     join: bool = False                    # realtime: take the step from the neighbours (restart/join)
     key: bytes | None = None
     drop_probability: float = 0.0         # test-only: discard this share of incoming coupling
+    delay_s: float = 0.0                  # test-only: extra delay of incoming coupling (realtime)
+    leave_at: float = 0.0                 # announce "leaving" and stop at this simulated time (0: never)
+    watch_scenario: bool = False          # realtime: reload the scenario file when it changes
     seed: int = 0
 
 
@@ -69,8 +73,9 @@ class AgentNode(Node):
         self.lost: dict[int, float] = {}
         self.dropped: set[int] = set()
         self.rejected: Counter[str] = Counter()
+        self.lost_injected = 0
         self.max_age = 0
-        self.started = self.done = False
+        self.started = self.done = self.left = False
         self.failure: str | None = None
         self.t_created = time.monotonic()
         self.t_start = self.t_end = 0.0
@@ -80,14 +85,25 @@ class AgentNode(Node):
         self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth))
         self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos())
         self.status_pub = self.create_publisher(String, status_topic(agent_id), latched_qos())
-        self.subs = [
-            self.create_subscription(
-                Float64MultiArray, coupling_topic(j), partial(self._on_coupling, j), coupling_qos(depth),
-                event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, j)))
-            for j in self.nbrs]
+        self._depth = depth
+        self.subs: dict[int, object] = {}
+        self.status_subs: dict[int, object] = {}
+        for j in self.nbrs:
+            self._subscribe(j)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(1.0, self._diagnostics)
+        self._delayed: list[tuple[float, int, Float64MultiArray]] = []
+        self._scenario_path = scn.path
+        self._scenario_mtime = scn.path.stat().st_mtime if opts.watch_scenario else 0.0
+        self.foreign: set[str] = set()
         self.record = None
         if opts.record_dir is not None:
-            self.record = RecordWriter(opts.record_dir / f"agent_{agent_id}.csv", AGENT_COLUMNS)
+            path = opts.record_dir / f"agent_{agent_id}.csv"
+            n = 1
+            while path.exists():  # a restarted agent keeps what its predecessor wrote
+                path = opts.record_dir / f"agent_{agent_id}_r{n}.csv"
+                n += 1
+            self.record = RecordWriter(path, AGENT_COLUMNS)
         self._status("waiting for neighbours")
         self._barrier = self.create_timer(0.02, self._check_barrier)
         self._ticker = None
@@ -95,13 +111,13 @@ class AgentNode(Node):
     # -- start --------------------------------------------------------------
     def _check_barrier(self) -> None:
         """Start once every neighbour's publisher and subscriber are matched."""
-        matched = all(s.get_publisher_count() > 0 for s in self.subs)
+        matched = all(sub.get_publisher_count() > 0 for sub in self.subs.values())
         heard = self.pub.get_subscription_count() >= len(self.nbrs)
         if self.opts.mode == "realtime" and self.opts.join:
             heard = heard and all(j in self.latest for j in self.nbrs)
         if not (matched and heard):
             if time.monotonic() - self.t_created > self.opts.start_timeout:
-                missing = [j for j, s in zip(self.nbrs, self.subs) if s.get_publisher_count() == 0]
+                missing = [j for j, sub in self.subs.items() if sub.get_publisher_count() == 0]
                 self._fail(f"neighbours {missing or self.nbrs} did not appear within "
                            f"{self.opts.start_timeout:g} s")
             return
@@ -118,10 +134,36 @@ class AgentNode(Node):
             self._advance()
 
     # -- incoming -------------------------------------------------------------
-    def _on_coupling(self, j: int, msg: Float64MultiArray) -> None:
-        if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
-            self.rejected["dropped_test"] += 1
-            return
+    def _subscribe(self, j: int) -> None:
+        self.subs[j] = self.create_subscription(
+            Float64MultiArray, coupling_topic(j), partial(self._on_coupling, j),
+            coupling_reader_qos(self.opts.mode == "lockstep"),
+            event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, j)))
+        self.status_subs[j] = self.create_subscription(String, status_topic(j), partial(self._on_status, j),
+                                                       latched_qos())
+
+    def _unsubscribe(self, j: int) -> None:
+        for table in (self.subs, self.status_subs):
+            sub = table.pop(j, None)
+            if sub is not None:
+                self.destroy_subscription(sub)
+        self.latest.pop(j, None)
+        self.lost.pop(j, None)
+        self.dropped.discard(j)
+
+    def _on_status(self, j: int, msg: String) -> None:
+        if msg.data == "leaving" and j not in self.dropped:
+            self.dropped.add(j)
+            self.get_logger().info(f"neighbour {j} left the network; dropped")
+
+    def _on_coupling(self, j: int, msg: Float64MultiArray, delayed: bool = False) -> None:
+        if not delayed:
+            if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
+                self.lost_injected += 1
+                return
+            if self.opts.delay_s > 0:
+                self._delayed.append((time.monotonic() + self.opts.delay_s, j, msg))
+                return
         try:
             c = decode_coupling(msg, j, self.opts.key)
             self._accept(j, c)
@@ -193,6 +235,17 @@ class AgentNode(Node):
 
     def _tick(self) -> None:
         """Realtime: one step with the latest neighbour values, whatever their age."""
+        if self._delayed:
+            now = time.monotonic()
+            due = [m for m in self._delayed if m[0] <= now]
+            self._delayed = [m for m in self._delayed if m[0] > now]
+            for _, j, msg in due:
+                self._on_coupling(j, msg, delayed=True)
+        if self.opts.leave_at and self.k * self.dt >= self.opts.leave_at:
+            self._status("leaving")
+            self.left = True
+            self._finish(status="leaving")
+            return
         if self.k >= self.n_steps:
             self._finish()
             return
@@ -215,7 +268,7 @@ class AgentNode(Node):
     def _telemetry(self, t: float) -> None:
         tel = self.model.telemetry(t, self.state)
         nx = self.model.plant.n_states
-        live = len([j for j in self.nbrs if j not in self.dropped])
+        live = len([j for j in self.nbrs if j not in self.dropped and j not in self.lost])
         age = max((self.k - c.step for c in self.latest.values()), default=0) if self.latest else 0
         self.tel_pub.publish(encode_telemetry((
             float(self.model.id), float(self.k), t, tel.y, tel.u, tel.d, tel.d0_hat,
@@ -245,13 +298,70 @@ class AgentNode(Node):
     def _status(self, text: str) -> None:
         self.status_pub.publish(String(data=text))
 
-    def _finish(self) -> None:
+    def _finish(self, status: str = "done") -> None:
         self.done = True
         self.t_end = time.monotonic()
         if self._ticker is not None:
             self._ticker.cancel()
         self._telemetry(self.k * self.dt)
-        self._status("done")
+        self._status(status)
+        self._diagnostics()
+
+    def _diagnostics(self) -> None:
+        """Per-agent input health on /diagnostics: what was refused, and why."""
+        self._check_publishers()
+        if self.opts.watch_scenario:
+            self._reload_if_changed()
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        bad = sum(self.rejected.values())
+        level = DiagnosticStatus.WARN if bad or self.lost or self.foreign else DiagnosticStatus.OK
+        text = (f"{bad} coupling messages rejected" if bad else "inputs clean") + \
+            (f"; lost {sorted(self.lost)}" if self.lost else "") + \
+            (f"; dropped {sorted(self.dropped)}" if self.dropped else "") + \
+            (f"; foreign publishers {sorted(self.foreign)}" if self.foreign else "")
+        st = DiagnosticStatus(level=level, name=f"{self.get_namespace().strip('/')}/agent_{self.model.id}/inputs",
+                              message=text, hardware_id=f"agent_{self.model.id}")
+        st.values = [KeyValue(key=f"rejected.{k}", value=str(v)) for k, v in sorted(self.rejected.items())]
+        st.values += [KeyValue(key="rejected", value=str(bad)), KeyValue(key="step", value=str(self.k)),
+                      KeyValue(key="max_age_steps", value=str(self.max_age)),
+                      KeyValue(key="lost", value=",".join(map(str, sorted(self.lost)))),
+                      KeyValue(key="dropped", value=",".join(map(str, sorted(self.dropped)))),
+                      KeyValue(key="foreign_publishers", value=",".join(sorted(self.foreign)))]
+        arr.status.append(st)
+        self.diag_pub.publish(arr)
+
+    def _check_publishers(self) -> None:
+        """Note publishers on a neighbour's coupling topic that are not that neighbour's node."""
+        ns = self.get_namespace().rstrip("/")
+        for j in self.nbrs:
+            for info in self.get_publishers_info_by_topic(f"{ns}/{coupling_topic(j)}"):
+                if info.node_name != f"agent_{j}":
+                    self.foreign.add(f"{info.node_namespace.rstrip('/')}/{info.node_name}")
+
+    def _reload_if_changed(self) -> None:
+        """Realtime joins and leaves: pick up neighbours added to or removed from the scenario."""
+        try:
+            mtime = self._scenario_path.stat().st_mtime
+            if mtime == self._scenario_mtime:
+                return
+            self._scenario_mtime = mtime
+            scn = load_scenario(self._scenario_path)
+        except (OSError, PasscoordError) as exc:
+            self.get_logger().error(f"scenario update ignored: {exc}")
+            return
+        if self.model.id not in scn.ids:
+            return
+        new = scn.agent(self.model.id)
+        new_nbrs = [j for j, _ in new.neighbours]
+        for j in set(self.nbrs) - set(new_nbrs):
+            self._unsubscribe(j)
+        for j in set(new_nbrs) - set(self.nbrs):
+            self._subscribe(j)
+        if new_nbrs != self.nbrs:
+            self.get_logger().info(f"scenario updated: neighbours {self.nbrs} -> {new_nbrs}")
+        self.model.neighbours = new.neighbours
+        self.nbrs = new_nbrs
 
     def _fail(self, reason: str) -> None:
         if self.failure is None:
@@ -270,7 +380,8 @@ class AgentNode(Node):
         if self.opts.record_dir is not None:
             facts = {"agent": self.model.id, "steps": self.k, "done": self.done, "failure": self.failure,
                      "run_s": (self.t_end or time.monotonic()) - self.t_start if self.started else 0.0,
-                     "rejected": dict(self.rejected), "max_age_steps": self.max_age}
+                     "rejected": dict(self.rejected), "max_age_steps": self.max_age,
+                     "left": self.left, "lost_injected": self.lost_injected, "foreign": sorted(self.foreign)}
             (self.opts.record_dir / f"agent_{self.model.id}.json").write_text(json.dumps(facts))
 
 
@@ -304,7 +415,8 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions]:
         speed=float(p.get("speed", 1.0)), start_timeout=float(p.get("start_timeout", 30.0)),
         stall_timeout=float(p.get("stall_timeout", 30.0)), drop_after=float(p.get("drop_after", 0.0)),
         join=bool(p.get("join", False)), key=key, drop_probability=float(p.get("drop_probability", 0.0)),
-        seed=scn.seed)
+        delay_s=float(p.get("delay_s", 0.0)), leave_at=float(p.get("leave_at", 0.0)),
+        watch_scenario=bool(p.get("watch_scenario", False)), seed=scn.seed)
     return scn, ids, opts
 
 

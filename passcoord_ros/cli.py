@@ -165,6 +165,26 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _probability(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1) (got {text})")
+    return v
+
+
+def _nonnegative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text})")
+    return v
+
+
 def _positive_int(text: str) -> int:
     try:
         v = int(text)
@@ -228,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--auth-key", metavar="FILE", help="HMAC-SHA256 key file for coupling messages")
     n.add_argument("--telemetry-every", type=_positive_int, default=None, metavar="N",
                    help="publish telemetry every N steps (default: about 20 per simulated second)")
+    n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
+                   help="testing: each agent discards this share of incoming coupling messages")
+    n.add_argument("--inject-delay", type=_nonnegative_float, default=0.0, metavar="S",
+                   help="testing (realtime): extra delay of incoming coupling messages, seconds")
     n.set_defaults(func=cmd_spawn)
 
     pl = sub.add_parser("plot", help="draw a run record")

@@ -20,7 +20,6 @@ from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from .core.errors import PasscoordError
-from .core.optimum import solve_optimum
 from .core.scenario import Scenario, load_scenario
 from .messages import decode_telemetry, status_topic, telemetry_topic
 from .qos import latched_qos, telemetry_qos
@@ -31,7 +30,8 @@ STALE_AFTER_S = 2.0
 class MonitorNode(Node):
     """Subscribes to every agent's telemetry and reports the distance to y*."""
 
-    def __init__(self, scn: Scenario, rate_hz: float = 4.0, progress: bool = True) -> None:
+    def __init__(self, scn: Scenario, rate_hz: float = 4.0, progress: bool = True,
+                 drop_after: float = 0.0, watch: bool = False) -> None:
         super().__init__("monitor", namespace="/" + scn.name)
         self.scn = scn
         self.latest: dict[int, dict[str, float]] = {}
@@ -46,35 +46,72 @@ class MonitorNode(Node):
         self.res_pub = self.create_publisher(Float64, "residual", 10)
         self.star_pub = self.create_publisher(Float64MultiArray, "y_star", latched_qos())
         self._publish_y_star()
+        self.components = [list(scn.ids)]
+        self.drop_after = drop_after
+        self.watch = watch
+        self._mtime = scn.path.stat().st_mtime
         for agent_id in scn.ids:
-            self.create_subscription(Float64MultiArray, telemetry_topic(agent_id),
-                                     partial(self._on_telemetry, agent_id), telemetry_qos())
-            self.create_subscription(String, status_topic(agent_id), partial(self._on_status, agent_id),
-                                     latched_qos())
+            self._subscribe(agent_id)
         self.create_timer(1.0 / rate_hz, self._report)
+        self.create_timer(0.5, self._housekeeping)
+
+    def _subscribe(self, agent_id: int) -> None:
+        self.create_subscription(Float64MultiArray, telemetry_topic(agent_id),
+                                 partial(self._on_telemetry, agent_id), telemetry_qos())
+        self.create_subscription(String, status_topic(agent_id), partial(self._on_status, agent_id),
+                                 latched_qos())
 
     def _publish_y_star(self) -> None:
         ids = sorted(self.active)
         self.star_pub.publish(Float64MultiArray(data=[float(self.y_star[i]) for i in ids]))
 
     def set_active(self, ids: set[int]) -> None:
-        """Recompute y* for the agents that remain (or joined)."""
+        """Recompute y* for the agents that remain (or joined), per connected component."""
         self.active = set(ids)
-        agents = [self.scn.agent(i) for i in sorted(self.active)]
-        opt = solve_optimum([a.cost for a in agents], [a.sensor.d0 for a in agents])
-        self.y_star = dict(zip(sorted(self.active), opt.y_star))
+        self.y_star, self.components = self.scn.optimum_of(self.active)
         self._publish_y_star()
+        if len(self.components) > 1:
+            parts = "; ".join("{" + ", ".join(map(str, c)) + "}" for c in self.components)
+            self.get_logger().warn(f"the network is partitioned into {parts}: each part converges to its "
+                                   "own optimum")
         self.get_logger().info(f"optimum recomputed for agents {sorted(self.active)}")
+
+    def _housekeeping(self) -> None:
+        """Agents silent past drop_after leave; a changed scenario file may add agents."""
+        now = time.monotonic()
+        if self.drop_after > 0:
+            gone = {i for i in self.active if i in self.heard and now - self.heard[i] > self.drop_after
+                    and self.status.get(i) not in ("done",)}
+            if gone and len(gone) < len(self.active):
+                self.get_logger().warn(f"agents {sorted(gone)} silent for {self.drop_after:g} s: dropped")
+                self.set_active(self.active - gone)
+        if self.watch:
+            try:
+                mtime = self.scn.path.stat().st_mtime
+                if mtime != self._mtime:
+                    self._mtime = mtime
+                    scn = load_scenario(self.scn.path).with_t_final(self.scn.t_final)
+                    added = set(scn.ids) - set(self.scn.ids)
+                    self.scn = scn
+                    for i in sorted(added):
+                        self._subscribe(i)
+                    self.set_active((self.active | added) & set(scn.ids))
+            except (OSError, PasscoordError) as exc:
+                self.get_logger().error(f"scenario update ignored: {exc}")
 
     def _on_telemetry(self, agent_id: int, msg: Float64MultiArray) -> None:
         tel = decode_telemetry(msg)
         if tel is not None and int(tel["agent"]) == agent_id:
             self.latest[agent_id] = tel
             self.heard[agent_id] = time.monotonic()
+            if agent_id not in self.active and self.status.get(agent_id) != "leaving":
+                self.get_logger().info(f"agent {agent_id} is back")
+                self.set_active(self.active | {agent_id})
 
     def _on_status(self, agent_id: int, msg: String) -> None:
         self.status[agent_id] = msg.data
         if msg.data == "leaving" and agent_id in self.active and len(self.active) > 1:
+            self.get_logger().info(f"agent {agent_id} announced it leaves")
             self.set_active(self.active - {agent_id})
 
     def errors(self) -> dict[int, float]:
@@ -146,7 +183,8 @@ def main(args: list[str] | None = None) -> int:
             raise PasscoordError("parameter scenario is required (-p scenario:=FILE)")
         scn = load_scenario(p["scenario"])
         scn = scn.with_t_final(float(p["t_final"]) if p.get("t_final") else None)
-        node = MonitorNode(scn, float(p.get("rate_hz", 4.0)), bool(p.get("progress", True)))
+        node = MonitorNode(scn, float(p.get("rate_hz", 4.0)), bool(p.get("progress", True)),
+                           float(p.get("drop_after", 0.0)), bool(p.get("watch_scenario", False)))
         exit_when_done = bool(p.get("exit_when_done", False))
         while rclpy.ok():
             rclpy.spin_once(node, timeout_sec=0.1)

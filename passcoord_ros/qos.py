@@ -25,6 +25,20 @@ def coupling_qos(depth: int = 8) -> QoSProfile:
     )
 
 
+def coupling_reader_qos(lockstep: bool) -> QoSProfile:
+    """The subscriber's side: keep-all in lockstep.
+
+    A keep-last reader queue is shared by every writer on the topic, so a
+    flooding publisher could push a neighbour's genuine sample out before it is
+    taken, and lockstep would wait for it forever. Keep-all never evicts; the
+    writer side stays keep-last, so transient-local history stays bounded.
+    """
+    qos = coupling_qos(1)
+    if lockstep:
+        qos.history = HistoryPolicy.KEEP_ALL
+    return qos
+
+
 def telemetry_qos() -> QoSProfile:
     """Reliable volatile keep-last: the monitor wants recent samples, not all of them."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20,

@@ -7,6 +7,7 @@ otherwise. Stops everything on completion, on Ctrl-C and when an agent dies.
 from __future__ import annotations
 
 import ctypes
+from collections import Counter
 import json
 import math
 import os
@@ -131,6 +132,7 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     """Run the network to t_final; the summary dict, or None if the run failed."""
     scn = plan.scn
     log = (lambda *a: None) if plan.quiet else (lambda *a: print(*a, file=sys.stderr))
+    shout = lambda *a: print(*a, file=sys.stderr)  # noqa: E731 - failures are shown even when quiet
     domain = plan.domain_id if plan.domain_id is not None else random.randint(1, 101)
     run_dir = Path(tempfile.mkdtemp(prefix=f"passcoord-{scn.name}-"))
     env = child_env(domain, run_dir)
@@ -153,7 +155,8 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
                     _param("agent_ids", list(scn.ids[n:n + k])) + common,
                     run_dir / f"agents_{scn.ids[n]}.log") for n in range(0, len(scn.ids), k)]
     monitor_cmd = py + ["passcoord_ros.monitor_node", "--ros-args"] + _param("scenario", scn.path) + \
-        _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + _param("progress", not plan.quiet)
+        _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + \
+        (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + _param("progress", not plan.quiet)
     timeout = plan.timeout or default_timeout(plan)
     log(f"spawn: {scn.name}: {len(scn.ids)} agents in {len(groups)} processes, {plan.mode}, "
         f"domain {domain}, {scn.steps} steps of {scn.dt:g} s")
@@ -211,10 +214,10 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     y_star_all = dict(zip(scn.ids, scn.optimum.y_star))
     rows = merge_records(parts, record, y_star_all) if parts else 0
     if failure:
-        log(f"spawn: run failed: {failure}")
+        shout(f"spawn: run failed: {failure}")
         if plan.record:
-            log(f"spawn: record of the steps every agent reached: {record} ({rows} rows)")
-        log(f"spawn: logs kept in {run_dir}")
+            shout(f"spawn: record of the steps every agent reached: {record} ({rows} rows)")
+        shout(f"spawn: logs kept in {run_dir}")
         return None
     summary = _summary(scn, groups, parts, survivors, wall, plan.mode)
     summary["_record"] = str(record)
@@ -227,19 +230,19 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
 
 def _summary(scn: Scenario, groups: list[Group], parts: list[Path], survivors: list[int],
              wall: float, mode: str) -> dict:
-    from .core.optimum import solve_optimum
     final: dict[int, tuple[int, float, float]] = {}
     for part in parts:
         lines = complete_lines(part)
         if len(lines) > 1:
             f = lines[-1].split(",")
-            final[int(f[2])] = (int(f[0]), float(f[1]), float(f[3]))
+            agent = int(f[2])
+            if agent not in final or int(f[0]) > final[agent][0]:
+                final[agent] = (int(f[0]), float(f[1]), float(f[3]))
     ids = [i for i in scn.ids if i in survivors]
-    agents = [scn.agent(i) for i in ids]
-    opt = scn.optimum if len(ids) == len(scn.ids) else solve_optimum(
-        [a.cost for a in agents], [a.sensor.d0 for a in agents])
+    y_star_of, comps = scn.optimum_of(set(ids))
+    y_star = [y_star_of[i] for i in ids]
     y = [final[i][2] for i in ids]
-    err = max(abs(a - b) for a, b in zip(y, opt.y_star))
+    err = max(abs(a - b) for a, b in zip(y, y_star))
     facts = []
     for i in ids:
         path = parts[0].parent / f"agent_{i}.json"
@@ -247,12 +250,16 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], survivors: l
             facts.append(json.loads(path.read_text()))
     run_s = max((f["run_s"] for f in facts), default=wall) or wall
     steps = min(final[i][0] for i in ids)
-    return {"ids": ids, "t": min(final[i][1] for i in ids), "steps": steps, "y": y,
-            "y_star": [float(v) for v in opt.y_star], "max_abs_error": err,
+    summary = {"ids": ids, "t": min(final[i][1] for i in ids), "steps": steps, "y": y,
+            "y_star": [float(v) for v in y_star], "max_abs_error": err,
             "converged": bool(err <= scn.tolerance), "mode": mode, "wall_s": wall,
             "steps_per_s": steps / run_s if run_s > 0 else 0.0,
             "rejected": sum(sum(f["rejected"].values()) for f in facts),
+            "rejected_by_reason": dict(sum((Counter(f["rejected"]) for f in facts), Counter())),
             "max_age_steps": max((f["max_age_steps"] for f in facts), default=0)}
+    if len(comps) > 1:
+        summary["components"] = comps
+    return summary
 
 
 def run_spawn(scn: Scenario, args) -> dict | None:
@@ -261,7 +268,9 @@ def run_spawn(scn: Scenario, args) -> dict | None:
                      record=Path(args.record) if args.record else None, speed=args.speed,
                      timeout=args.timeout, on_death=args.on_death,
                      auth_key=Path(args.auth_key) if args.auth_key else None,
-                     telemetry_every=args.telemetry_every, quiet=args.json)
+                     telemetry_every=args.telemetry_every, quiet=args.json,
+                     extra_params={k: v for k, v in (("drop_probability", args.inject_loss),
+                                                     ("delay_s", args.inject_delay)) if v})
     if plan.auth_key and not plan.auth_key.is_file():
         from .cli import UsageError
         raise UsageError(f"--auth-key: {plan.auth_key}: no such file")

@@ -58,7 +58,8 @@ def no_unknown(spec: Mapping[str, Any], allowed: Iterable[str]) -> None:
     for key in spec:
         if key not in allowed:
             name = str(key)
-            raise ModelError(name if name.isprintable() else repr(name), f"unknown field (expected one of: {', '.join(allowed)})")
+            raise ModelError(name if name.isprintable() else repr(name),
+                             f"unknown field (expected one of: {', '.join(allowed)})")
 
 
 def mapping(value: Any, field: str) -> Mapping[str, Any]:

@@ -249,7 +249,8 @@ def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
     try:
         plant = cls(**params)
     except Exception as exc:
-        raise ModelError("params", f"{target}({', '.join(_one_line(k) for k in params)}) failed: {_one_line(exc)}") from None
+        args = ", ".join(_one_line(k) for k in params)
+        raise ModelError("params", f"{target}({args}) failed: {_one_line(exc)}") from None
     for method in PLANT_INTERFACE:
         if not hasattr(type(plant), method) and method not in getattr(plant, "__dict__", {}):
             raise ModelError("class", f"{target} has no {method!r} (subclass passcoord_ros.core.plants.Plant)")

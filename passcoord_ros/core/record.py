@@ -79,16 +79,16 @@ def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float])
             agent = int(fields[2])
             rows.append((int(fields[0]), agent, with_y_star(line, y_star[agent])))
     rows.sort(key=lambda r: (r[0], r[1]))
-    # Keep only steps every agent reached, so the record is rectangular.
-    counts: dict[int, int] = {}
-    for step, _, _ in rows:
-        counts[step] = counts.get(step, 0) + 1
-    n = len(y_star)
+    # Cut the tail at the last step every agent reached: an interrupted run stays rectangular.
+    last: dict[int, int] = {}
+    for step, agent, _ in rows:
+        last[agent] = max(last.get(agent, -1), step)
+    cut = min(last.values()) if last else -1
+    kept = 0
     with open(out, "w", encoding="utf-8", newline="") as f:
         f.write(",".join(COLUMNS) + "\n")
-        kept = 0
         for step, _, line in rows:
-            if counts[step] == n:
+            if step <= cut:
                 f.write(line)
                 kept += 1
     return kept

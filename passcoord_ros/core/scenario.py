@@ -79,6 +79,23 @@ class Scenario:
     def optimum(self) -> Optimum:
         return solve_optimum([a.cost for a in self.agents], [a.sensor.d0 for a in self.agents])
 
+    def optimum_of(self, active: set[int] | None = None) -> tuple[dict[int, float], list[list[int]]]:
+        """y* of the agents in ``active`` (all by default), per connected component.
+
+        When agents leave, the rest may split: each component then conserves its
+        own sum of d_i^0 and converges to its own optimum, which is what this gives.
+        """
+        if active is None or set(active) == set(self.ids):
+            return dict(zip(self.ids, self.optimum.y_star)), [list(self.ids)]
+        graph = self.graph.without(set(self.ids) - set(active))
+        y_star: dict[int, float] = {}
+        comps = graph.components()
+        for comp in comps:
+            agents = [self.agent(i) for i in comp]
+            opt = solve_optimum([a.cost for a in agents], [a.sensor.d0 for a in agents])
+            y_star.update(zip(comp, (float(v) for v in opt.y_star)))
+        return y_star, comps
+
     def with_t_final(self, t_final: float | None) -> "Scenario":
         if t_final is None:
             return self

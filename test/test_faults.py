@@ -1,0 +1,354 @@
+"""Faults and hostile input on real processes: every assertion against an independent optimum.
+
+- malformed / replayed / forged coupling messages: rejected, counted, no state change
+  (the lockstep record still equals the centralized reference to the bit);
+- lockstep: a killed agent is detected by its neighbours within the liveliness lease;
+- realtime: kill -9 and restart, announced leave, partition, join at runtime, 10 % loss.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from passcoord_ros.core.record import read_record
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.core.simulate import simulate_sampled
+
+from conftest import CONFIG
+from rosutil import (ROOT, fresh_domain, kill_group, pids_matching, reap, ros_env, start_passcoord,
+                     wait_for)
+
+
+@pytest.fixture
+def network(tmp_path):
+    work = tmp_path / "cfg"
+    shutil.copytree(CONFIG, work)
+    yield work
+    left = reap(str(work))
+    assert not left, f"processes left running: {left}"
+
+
+@pytest.fixture
+def ros_node():
+    """An rclpy node of the test itself, in a domain of its own; cleaned up always."""
+    import rclpy
+    from rclpy.node import Node
+    domain = fresh_domain()
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = Node("test_injector", context=ctx)
+    yield node, domain, ctx
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
+def spin_until(node, ctx, predicate, timeout: float, what: str) -> None:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+            if predicate():
+                return
+    finally:
+        ex.remove_node(node)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        kill_group(proc)
+        out, err = proc.communicate(timeout=10)
+        raise AssertionError(f"timed out after {timeout} s:\n{err[-3000:]}")
+    finally:
+        kill_group(proc)
+    return proc.returncode, out, err
+
+
+def malformed(rng: np.random.Generator, history: list[list[float]]):
+    """One hostile or broken coupling message on agent 1's topic, built from its real ones."""
+    from std_msgs.msg import Float64MultiArray
+    agent, epoch, step, t, lam, z = history[-1]
+    kind = rng.integers(0, 9)
+    data = [agent, epoch, step + 1, t, lam, z]
+    if kind == 0:
+        n = int(rng.choice([0, 1, 2, 5, 7, 12]))
+        data = list(rng.normal(size=n))
+    elif kind == 1:
+        data[int(rng.integers(0, 6))] = float("nan")
+    elif kind == 2:
+        data[int(rng.integers(0, 6))] = float(rng.choice([np.inf, -np.inf]))
+    elif kind == 3:
+        data[0] = float(rng.choice([2, 3, 4, 99, -1]))          # not the expected sender
+    elif kind == 4:
+        data[2] = float(rng.choice([-1.0, 2.5, -1e6]))         # impossible step
+    elif kind == 5:
+        data[4] = float(rng.choice([1e12, -1e15]))              # absurd magnitude
+    elif kind == 6:
+        data[2] = step + 1000 + float(rng.integers(0, 10**6))   # far-future step
+    elif kind == 7:
+        data[1] = epoch - 1 - float(rng.integers(0, 10**6))     # an older incarnation (replay)
+    else:                                                         # a faithful replay of a used step
+        data = list(history[-2 - int(rng.integers(0, min(50, len(history) - 1)))])
+    return Float64MultiArray(data=[float(v) for v in data])
+
+
+def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network, tmp_path, ros_node):
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_qos
+    node, domain, ctx = ros_node
+    scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
+    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--record", str(record),
+                           "--domain-id", str(domain))
+    seen = real_coupling_log(node)
+    progress = agent2_progress(node)
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(8))
+    try:
+        spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
+        rng = np.random.default_rng(11)
+        sent = 0
+        while sent < 1200:
+            if sent % 20 == 0:
+                spin_until(node, ctx, lambda: True, 1, "a spin")
+            pub.publish(malformed(rng, seen))
+            sent += 1
+        assert pub.wait_for_all_acked(rclpy_duration(20))
+        spin_until(node, ctx, lambda: True, 1, "a spin")
+        assert progress[-1] < 5500, "the run must outlast the fuzzing"
+    finally:
+        code, out, err = finish(proc, 300)
+    assert code in (0, 1), err
+    summary = json.loads(out)
+    assert summary["steps"] == 6000
+    assert summary["rejected"] == sent, summary["rejected_by_reason"]
+    assert set(summary["rejected_by_reason"]) >= {"length", "nonfinite", "sender", "step", "magnitude",
+                                                 "future", "stale_epoch", "stale"}
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(60.0))
+    data = read_record(record)
+    for n, agent in enumerate(ref.ids):
+        assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])   # not one bit changed
+
+
+def real_coupling_log(node) -> list[list[float]]:
+    """Agent 1's genuine messages (the test's own injections on the topic are filtered out)."""
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_qos
+    seen: list[list[float]] = []
+
+    def keep(msg) -> None:
+        d = [float(v) for v in msg.data]
+        if len(d) != 6 or not all(np.isfinite(d)) or d[0] != 1 or max(abs(v) for v in d[3:]) > 1e9:
+            return
+        if not seen or (d[1] == seen[0][1] and d[2] > seen[-1][2]):
+            seen.append(d)
+    node.create_subscription(Float64MultiArray, "/inventory/agent_1/coupling", keep, coupling_qos(8))
+    return seen
+
+
+def agent2_progress(node) -> list[int]:
+    """Steps agent 2 reports on its telemetry: proof it was still running while we injected."""
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import telemetry_qos
+    steps = [0]
+    node.create_subscription(Float64MultiArray, "/inventory/agent_2/telemetry",
+                             lambda m: steps.append(int(m.data[1])), telemetry_qos())
+    return steps
+
+
+def rclpy_duration(seconds: float):
+    from rclpy.duration import Duration
+    return Duration(seconds=seconds)
+
+
+def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros_node):
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.messages import encode_coupling
+    from passcoord_ros.qos import coupling_qos
+    node, domain, ctx = ros_node
+    key = tmp_path / "key"
+    key.write_bytes(os.urandom(32).hex().encode())
+    key.chmod(0o600)
+    scenario, record = network / "inventory.yaml", tmp_path / "auth.csv"
+    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--record", str(record),
+                           "--auth-key", str(key), "--domain-id", str(domain))
+    seen = real_coupling_log(node)
+    progress = agent2_progress(node)
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(8))
+    try:
+        spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
+        wrong_key = b"not-the-key-but-long-enough-0123456789"
+        sent = 0
+        for _ in range(300):
+            if sent % 10 == 0:
+                spin_until(node, ctx, lambda: True, 1, "a spin")
+            agent, epoch, step, t, lam, z = seen[-1]
+            # A well-formed next-step message: without authentication it would be taken.
+            forged = encode_coupling(int(agent), int(epoch), int(step) + 1, t + 0.01, lam + 5.0, z - 5.0,
+                                     key=wrong_key if sent % 2 else None)
+            pub.publish(forged)
+            sent += 1
+        assert pub.wait_for_all_acked(rclpy_duration(20))
+        spin_until(node, ctx, lambda: True, 1, "a spin")
+        assert progress[-1] < 5500, "the run must outlast the forging"
+    finally:
+        code, out, err = finish(proc, 300)
+    assert code in (0, 1), err
+    assert str(key.read_text()) not in out + err          # the key is never printed
+    summary = json.loads(out)
+    assert summary["rejected_by_reason"] == {"auth": sent}
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(60.0))
+    data = read_record(record)
+    for n, agent in enumerate(ref.ids):
+        assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])
+
+
+def start_agent(scenario: Path, agent_id: int, domain: int, log: Path, **params) -> subprocess.Popen:
+    args = [sys.executable, "-m", "passcoord_ros.agent_node", "--ros-args", "-p", f"scenario:={scenario}",
+            "-p", f"agent_ids:=[{agent_id}]"]
+    for k, v in params.items():
+        v = ("true" if v else "false") if isinstance(v, bool) else v
+        args += ["-p", f"{k}:={v}"]
+    env = ros_env()
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["ROS_LOG_DIR"] = str(log.parent / "ros_log")
+    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def stop_all(procs) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            kill_group(p)
+            p.wait(5)
+
+
+def final_outputs(record_dir: Path) -> dict[int, float]:
+    out: dict[int, tuple[int, float]] = {}
+    for part in record_dir.glob("agent_*.csv"):
+        data = read_record(part)
+        if data["step"].size:
+            agent, step = int(data["agent"][-1]), int(data["step"][-1])
+            if agent not in out or step > out[agent][0]:
+                out[agent] = (step, float(data["y"][-1]))
+    return {k: v[1] for k, v in out.items()}
+
+
+def test_lockstep_neighbours_detect_a_killed_agent_within_the_lease(network, tmp_path):
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", record_dir=str(rec))
+             for i in (1, 2, 3, 4)]
+    try:
+        wait_for(lambda: all((rec / f"agent_{i}.csv").exists() and (rec / f"agent_{i}.csv").stat().st_size
+                             > 50_000 for i in (2, 3, 4)), 60, "the run to be under way")
+        procs[2].send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        for i in (2, 4):   # agent 3's neighbours
+            procs[i - 1].wait(15)
+        detection = time.monotonic() - killed
+    finally:
+        stop_all(procs)
+    for i in (2, 4):
+        assert procs[i - 1].returncode == 3
+        assert "neighbour 3 lost" in (tmp_path / f"a{i}.log").read_text()
+    assert detection < 5.0      # lease 1 s + grace 0.5 s; never the 20 s participant lease
+
+
+def realtime_scenario(network: Path, t_final: float = 120.0) -> Path:
+    return network / "inventory.yaml"
+
+
+def test_realtime_kill9_and_restart_reconverges(network):
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
+                           "--on-death", "restart", "--domain-id", str(fresh_domain()))
+    victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")
+    time.sleep(8.0)
+    os.kill(victim[0], signal.SIGKILL)
+    code, out, err = finish(proc, 200)
+    assert "agent 3 died (killed by signal 9); restarting it" in err
+    summary = json.loads(out)
+    assert summary["converged"], summary
+    assert np.allclose(summary["y"], load_scenario(scenario).optimum.y_star, atol=1e-6)
+
+
+@pytest.mark.parametrize("leaver,remaining", [(1, {2, 3, 4}), (2, {1, 3, 4})], ids=["leave", "partition"])
+def test_realtime_leave_reconverges_to_the_optimum_of_the_rest(network, tmp_path, leaver, remaining):
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    common = dict(mode="realtime", speed=4.0, record_dir=str(rec), drop_after=2.0)
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log",
+                         **(dict(common, leave_at=30.0) if i == leaver else common)) for i in (1, 2, 3, 4)]
+    try:
+        for p in procs:
+            p.wait(200)
+    finally:
+        stop_all(procs)
+    assert [p.returncode for p in procs] == [0, 0, 0, 0]
+    y = final_outputs(rec)
+    y_star, comps = load_scenario(scenario).optimum_of(remaining)
+    if leaver == 2:
+        assert sorted(map(sorted, comps)) == [[1], [3, 4]]   # partitioned: each part its own optimum
+    for i in remaining:
+        assert abs(y[i] - y_star[i]) < 1e-6, (i, y[i], y_star[i])
+    assert f"neighbour {leaver} left the network" in (tmp_path / f"a{min(remaining - {leaver})}.log").read_text() \
+        or leaver == 2
+
+
+def test_realtime_join_at_runtime_converges_to_the_enlarged_optimum(network, tmp_path):
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    raw = yaml.safe_load(scenario.read_text())
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    common = dict(mode="realtime", speed=4.0, record_dir=str(rec), watch_scenario=True)
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", **common) for i in (1, 2, 3, 4)]
+    try:
+        time.sleep(8.0)
+        raw["graph"] = {"edges": [[1, 2], [2, 3], [2, 4], [3, 4], [4, 5]]}
+        raw["agents"].append({"id": 5, "plant": {"type": "inventory", "theta": 2.0, "demand": 1.0},
+                              "cost": {"type": "quadratic", "a": 0.25, "b": 0.1, "c": 0.0}, "resource": 3.0})
+        scenario.write_text(yaml.safe_dump(raw))
+        time.sleep(2.0)
+        procs.append(start_agent(scenario, 5, domain, tmp_path / "a5.log", join=True, **common))
+        for p in procs:
+            p.wait(220)
+    finally:
+        stop_all(procs)
+    assert [p.returncode for p in procs] == [0] * 5
+    enlarged = load_scenario(scenario)
+    y = final_outputs(rec)
+    for i, ys in zip(enlarged.ids, enlarged.optimum.y_star):
+        assert abs(y[i] - ys) < 1e-4, (i, y[i], ys)
+    assert abs(sum(y.values()) - 13.0) < 1e-4
+
+
+def test_realtime_converges_under_10_percent_message_loss(network):
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
+                           "--inject-loss", "0.1", "--domain-id", str(fresh_domain()))
+    code, out, err = finish(proc, 200)
+    summary = json.loads(out)
+    assert summary["converged"], summary
+    assert np.allclose(summary["y"], load_scenario(scenario).optimum.y_star, atol=1e-6)
