@@ -71,6 +71,7 @@ class AgentNode(Node):
         self.latest: dict[int, Coupling] = {}
         self.epochs: dict[int, int] = {}
         self.lost: dict[int, float] = {}
+        self.heard: dict[int, float] = {}
         self.dropped: set[int] = set()
         self.rejected: Counter[str] = Counter()
         self.lost_injected = 0
@@ -149,6 +150,7 @@ class AgentNode(Node):
                 self.destroy_subscription(sub)
         self.latest.pop(j, None)
         self.lost.pop(j, None)
+        self.heard.pop(j, None)
         self.dropped.discard(j)
 
     def _on_status(self, j: int, msg: String) -> None:
@@ -184,6 +186,7 @@ class AgentNode(Node):
             self.get_logger().info(f"neighbour {j} restarted (new epoch)")
             self.latest.pop(j, None)
         self.epochs[j] = c.epoch
+        self.heard[j] = time.monotonic()
         if j in self.lost:
             del self.lost[j]
         if j in self.dropped:
@@ -291,6 +294,11 @@ class AgentNode(Node):
             elif self.opts.drop_after and now - since >= self.opts.drop_after and j not in self.dropped:
                 self.dropped.add(j)
                 self.get_logger().warn(f"neighbour {j} dropped after {self.opts.drop_after:g} s without liveliness")
+        if self.opts.mode == "realtime" and self.opts.drop_after:
+            for j, when in self.heard.items():
+                if j not in self.dropped and now - when > self.opts.drop_after:
+                    self.dropped.add(j)
+                    self.get_logger().warn(f"neighbour {j} dropped: silent for {now - when:.1f} s")
         if self.opts.mode == "lockstep" and now - self.last_progress > self.opts.stall_timeout:
             waiting = [j for j in self.nbrs if j not in self.inbox.get(self.k, {})]
             self._fail(f"stalled at step {self.k} for {self.opts.stall_timeout:g} s waiting for {waiting}")
@@ -374,7 +382,8 @@ class AgentNode(Node):
         if self.record:
             self.record.close()
         try:
-            self.pub.wait_for_all_acked(rclpy.duration.Duration(seconds=linger))
+            for pub in (self.pub, self.status_pub):
+                pub.wait_for_all_acked(rclpy.duration.Duration(seconds=linger))
         except Exception:  # noqa: BLE001 - the context may already be shut down
             pass
         if self.opts.record_dir is not None:

@@ -663,8 +663,28 @@ NOSCIPY_AGENT = ("import sys, types\n"
                  "    sys.modules[name] = m\n"
                  "import passcoord_ros.agent_node as a\n"
                  "sys.exit(a.main())")
-AGENT_VARIANTS = {"single": None, "events": EVENTS_AGENT, "noscipy": NOSCIPY_AGENT}
-VARIANT_NAMES = {"single": "SingleThreaded", "events": "EventsExecutor", "noscipy": "Single, scipy stubbed"}
+#: Runs the agent node with a longer liveliness lease (a what-if for networks spawn cannot start).
+LEASE_AGENT = ("import sys, passcoord_ros.qos as q\n"
+               "q.LIVELINESS_LEASE_S = {lease}\n"
+               "import passcoord_ros.agent_node as a\n"
+               "sys.exit(a.main())")
+WHATIF_LEASE_S = 5.0
+#: Runs the agent node with nodes that have no parameter services and no rosout publisher (and,
+#: by a --ros-args parameter, no type-description service): fewer DDS endpoints to discover.
+LEAN_AGENT = ("import sys, rclpy.node\n"
+              "_init = rclpy.node.Node.__init__\n"
+              "def _lean(self, *a, **k):\n"
+              "    k.setdefault('start_parameter_services', False)\n"
+              "    k.setdefault('enable_rosout', False)\n"
+              "    _init(self, *a, **k)\n"
+              "rclpy.node.Node.__init__ = _lean\n"
+              "import passcoord_ros.agent_node as a\n"
+              "sys.exit(a.main())")
+LEAN_ARGS = ["-p", "start_type_description_service:=false"]
+AGENT_VARIANTS = {"single": None, "events": EVENTS_AGENT, "noscipy": NOSCIPY_AGENT,
+                  "lease": LEASE_AGENT.format(lease=WHATIF_LEASE_S), "lean": LEAN_AGENT}
+VARIANT_NAMES = {"single": "SingleThreaded", "events": "EventsExecutor", "noscipy": "Single, scipy stubbed",
+                 "lease": f"Single, lease {WHATIF_LEASE_S:g} s", "lean": "Single, lean nodes"}
 
 
 def launch_agents(scn, k: int, env: dict[str, str], record_dir: Path, executor: str = "single",
@@ -673,6 +693,8 @@ def launch_agents(scn, k: int, env: dict[str, str], record_dir: Path, executor: 
               "-p", f"record_dir:={record_dir}"] + (extra or [])
     code = AGENT_VARIANTS[executor]
     head = [sys.executable, "-m", "passcoord_ros.agent_node"] if code is None else [sys.executable, "-c", code]
+    if executor == "lean":
+        common = common + LEAN_ARGS
     procs = []
     try:
         for n in range(0, len(scn.ids), k):

@@ -179,12 +179,12 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
                     how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
                     if plan.mode == "realtime" and plan.on_death == "restart" and g.restarts < 5:
                         g.restarts += 1
-                        log(f"spawn: {g.label} died ({how}); restarting it (restart {g.restarts})")
+                        shout(f"spawn: {g.label} died ({how}); restarting it (restart {g.restarts})")
                         g.start(env, _param("join", True))
                         running = True
                     elif plan.mode == "realtime" and plan.on_death == "drop":
                         g.gone = True
-                        log(f"spawn: {g.label} died ({how}); dropped, the others go on")
+                        shout(f"spawn: {g.label} died ({how}); dropped, the others go on")
                     else:
                         failure = f"{g.label} died ({how})"
                         tail = "\n".join("    " + line for line in g.tail())

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .errors import ModelError
+from .params import check_number, no_unknown
 from .expression import Expression
 
 __all__ = ["Cost", "QuadraticCost", "ExpressionCost", "make_cost", "STRONG_CONVEXITY_MIN"]
@@ -28,12 +29,11 @@ STRONG_CONVEXITY_MIN = 1e-9
 
 def _real(field: str, x: object) -> float:
     """``x`` as a finite float, or ModelError(field) for bools, strings, nan, inf, ..."""
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real):
-        raise ModelError(field, f"must be a number (got {type(x).__name__} {x!r})")
-    value = float(x)
-    if not math.isfinite(value):
-        raise ModelError(field, f"must be finite (got {value})")
-    return value
+    if isinstance(x, np.bool_):
+        raise ModelError(field, f"must be a number (got {x!r})")
+    if isinstance(x, numbers.Real) and not isinstance(x, (int, float)):
+        x = float(x)
+    return check_number(x, field)
 
 
 def _num(x: float) -> str:
@@ -227,10 +227,7 @@ def make_cost(spec: Mapping[str, Any]) -> Cost:
     kind = spec["type"]
     if not isinstance(kind, str) or kind not in _FIELDS:
         raise ModelError("type", f"unknown cost type {kind!r} (expected one of: {kinds})")
-    allowed = _FIELDS[kind]
-    for key in spec:
-        if key not in allowed:
-            raise ModelError(str(key), f"unknown field (expected one of: {', '.join(allowed)})")
+    no_unknown(spec, _FIELDS[kind])
     if kind == "quadratic":
         if "a" not in spec:
             raise ModelError("a", "missing (required for a quadratic cost a y^2 + b y + c)")
