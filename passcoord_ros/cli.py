@@ -155,54 +155,34 @@ def cmd_bench(args) -> int:
     return run_bench(args)
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
-    return v
+def _checked(convert, ok, rule: str):
+    """An argparse type: ``convert`` the text, then require ``ok(value)``; the message says ``rule``."""
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {'an integer' if convert is int else 'a number'}: "
+                                             f"{text!r}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"must be {rule} (got {text})")
+        return value
+    return parse
 
 
-def _probability(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1) (got {text})")
-    return v
+_positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive finite number")
+_nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
+_probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
+_positive_int = _checked(int, lambda v: v > 0, "a positive integer")
+_domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in 0..232")
 
 
-def _nonnegative_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= v < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text})")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer (got {text})")
-    return v
-
-
-def _domain_id(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 0 <= v <= 232:
-        raise argparse.ArgumentTypeError(f"must be a ROS domain id in 0..232 (got {text})")
-    return v
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags simulate and spawn share."""
+    parser.add_argument("scenario")
+    parser.add_argument("--t-final", type=_positive_float, metavar="T", help="horizon instead of the scenario's")
+    parser.add_argument("--record", metavar="CSV", help="one row per agent per step")
+    parser.add_argument("--plot", metavar="PNG", help="draw the run")
+    parser.add_argument("--json", action="store_true", help="one JSON summary on stdout")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -220,21 +200,13 @@ def build_parser() -> argparse.ArgumentParser:
     o.set_defaults(func=cmd_optimum)
 
     s = sub.add_parser("simulate", help="centralized reference run")
-    s.add_argument("scenario")
+    _run_arguments(s)
     s.add_argument("--scheme", choices=("sampled", "exact"), default="sampled")
-    s.add_argument("--t-final", type=_positive_float)
-    s.add_argument("--record", metavar="CSV")
-    s.add_argument("--plot", metavar="PNG")
-    s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_simulate)
 
     n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")
-    n.add_argument("scenario")
+    _run_arguments(n)
     n.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    n.add_argument("--t-final", type=_positive_float)
-    n.add_argument("--record", metavar="CSV")
-    n.add_argument("--plot", metavar="PNG")
-    n.add_argument("--json", action="store_true")
     n.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
                    help="nodes per process (default 1; raised automatically past the discovery limit)")
     n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",

@@ -9,7 +9,7 @@ from scipy.optimize import minimize
 
 from passcoord_ros.core.costs import ExpressionCost, QuadraticCost
 from passcoord_ros.core.errors import ModelError
-from passcoord_ros.core.graph import Graph, graph_from_edges
+from passcoord_ros.core.graph import graph_from_edges
 from passcoord_ros.core.observer import check_gain, design_gain, observer_matrices
 from passcoord_ros.core.optimum import solve_optimum
 from passcoord_ros.core.plants import Chua, Integrator, Inventory, NonMinimumPhase

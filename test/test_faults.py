@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -25,17 +24,8 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 
 from conftest import CONFIG
-from rosutil import (ROOT, fresh_domain, kill_group, pids_matching, reap, ros_env, start_passcoord,
+from rosutil import (ROOT, fresh_domain, kill_group, pids_matching, ros_env, start_passcoord,
                      wait_for)
-
-
-@pytest.fixture
-def network(tmp_path):
-    work = tmp_path / "cfg"
-    shutil.copytree(CONFIG, work)
-    yield work
-    left = reap(str(work))
-    assert not left, f"processes left running: {left}"
 
 
 @pytest.fixture
@@ -53,7 +43,6 @@ def ros_node():
 
 
 def spin_until(node, ctx, predicate, timeout: float, what: str) -> None:
-    import rclpy
     from rclpy.executors import SingleThreadedExecutor
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)

@@ -7,7 +7,6 @@ end and fails the test if anything was left.
 from __future__ import annotations
 
 import json
-import shutil
 import signal
 import time
 from pathlib import Path
@@ -19,18 +18,7 @@ from passcoord_ros.core.record import COLUMNS, read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 
-from conftest import CONFIG
-from rosutil import fresh_domain, kill_group, passcoord, pids_matching, reap, start_passcoord, wait_for
-
-
-@pytest.fixture
-def network(tmp_path):
-    """A private copy of the config directory; asserts no process outlives the test."""
-    work = tmp_path / "cfg"
-    shutil.copytree(CONFIG, work)
-    yield work
-    left = reap(str(work))
-    assert not left, f"processes left running: {left}"
+from rosutil import fresh_domain, kill_group, passcoord, pids_matching, start_passcoord, wait_for
 
 
 def spawn_json(scenario: Path, *flags: str, timeout: float = 400) -> tuple[dict, str]:

@@ -12,7 +12,6 @@ list index with the agent id shows up.
 """
 from __future__ import annotations
 
-import copy
 import math
 import re
 import subprocess

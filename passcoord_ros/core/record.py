@@ -96,12 +96,11 @@ def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float])
 
 def read_record(path: Path | str) -> dict[str, np.ndarray]:
     """Columns of a record as arrays (``agent`` and ``step`` as ints)."""
-    with open(path, encoding="utf-8", newline="") as f:
-        reader = csv.DictReader(io.StringIO("".join(complete_lines(Path(path)))))
-        data = {k: [] for k in reader.fieldnames or ()}
-        for row in reader:
-            for k, v in row.items():
-                data[k].append(v)
+    reader = csv.DictReader(io.StringIO("".join(complete_lines(Path(path)))))
+    data: dict[str, list[str]] = {k: [] for k in reader.fieldnames or ()}
+    for row in reader:
+        for k, v in row.items():
+            data[k].append(v)
     out = {}
     for k, v in data.items():
         out[k] = np.array(v, dtype=int if k in ("step", "agent", "disturbed", "compensating") else float)
