@@ -12,13 +12,9 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .core.errors import ModelError, PasscoordError, ScenarioError
+from .core.errors import ModelError, PasscoordError, ScenarioError, UsageError
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_INVALID, EXIT_FAILED = 0, 1, 2, 3
-
-
-class UsageError(PasscoordError):
-    """A bad command line; its text is the one line shown."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -176,6 +172,16 @@ _positive_int = _checked(int, lambda v: v > 0, "a positive integer")
 _domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in 0..232")
 
 
+def _id_list(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be agent ids separated by commas (got {text!r})") from None
+    if not ids or min(ids) <= 0 or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"must be distinct positive agent ids (got {text!r})")
+    return ids
+
+
 def _run_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags simulate and spawn share."""
     parser.add_argument("scenario")
@@ -220,6 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--auth-key", metavar="FILE", help="HMAC-SHA256 key file for coupling messages")
     n.add_argument("--telemetry-every", type=_positive_int, default=None, metavar="N",
                    help="publish telemetry every N steps (default: about 20 per simulated second)")
+    n.add_argument("--agents", type=_id_list, default=None, metavar="I,J,...",
+                   help="start only these agents here; the others run on other hosts (same domain)")
+    n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
     n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
                    help="testing: each agent discards this share of incoming coupling messages")
     n.add_argument("--inject-delay", type=_nonnegative_float, default=0.0, metavar="S",

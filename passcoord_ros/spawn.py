@@ -102,6 +102,8 @@ class SpawnPlan:
     extra_params: dict[str, object] = field(default_factory=dict)
     keep_dir: bool = False
     quiet: bool = False
+    only: tuple[int, ...] | None = None   # run just these agents here (the rest on other hosts)
+    monitor: bool = True
 
 
 def _param(name: str, value: object) -> list[str]:
@@ -136,9 +138,10 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     domain = plan.domain_id if plan.domain_id is not None else random.randint(1, 101)
     run_dir = Path(tempfile.mkdtemp(prefix=f"passcoord-{scn.name}-"))
     env = child_env(domain, run_dir)
-    k = choose_groups(len(scn.ids), plan.per_process)
+    ids = tuple(plan.only or scn.ids)
+    k = choose_groups(len(ids), plan.per_process)
     if plan.per_process and k != plan.per_process:
-        log(f"spawn: {len(scn.ids)} agents need {k} agents per process to stay within "
+        log(f"spawn: {len(ids)} agents need {k} agents per process to stay within "
             f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
     common = _param("scenario", scn.path) + _param("mode", plan.mode) + _param("t_final", float(scn.t_final))
     common += _param("record_dir", run_dir) + _param("speed", float(plan.speed))
@@ -151,18 +154,18 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     for name, value in plan.extra_params.items():
         common += _param(name, value)
     py = [sys.executable, "-m"]
-    groups = [Group(scn.ids[n:n + k], py + ["passcoord_ros.agent_node", "--ros-args"] +
-                    _param("agent_ids", list(scn.ids[n:n + k])) + common,
-                    run_dir / f"agents_{scn.ids[n]}.log") for n in range(0, len(scn.ids), k)]
+    groups = [Group(list(ids[n:n + k]), py + ["passcoord_ros.agent_node", "--ros-args"] +
+                    _param("agent_ids", list(ids[n:n + k])) + common,
+                    run_dir / f"agents_{ids[n]}.log") for n in range(0, len(ids), k)]
     monitor_cmd = py + ["passcoord_ros.monitor_node", "--ros-args"] + _param("scenario", scn.path) + \
         _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + \
         (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + _param("progress", not plan.quiet)
     timeout = plan.timeout or default_timeout(plan)
-    log(f"spawn: {scn.name}: {len(scn.ids)} agents in {len(groups)} processes, {plan.mode}, "
+    log(f"spawn: {scn.name}: {len(ids)} agents in {len(groups)} processes, {plan.mode}, "
         f"domain {domain}, {scn.steps} steps of {scn.dt:g} s")
     t0 = time.monotonic()
-    monitor = subprocess.Popen(monitor_cmd, env=env, stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-                               start_new_session=True, preexec_fn=_die_with_parent)
+    monitor = subprocess.Popen(monitor_cmd if plan.monitor else ["true"], env=env, stdout=subprocess.DEVNULL,
+                               stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
     failure: str | None = None
     try:
         for g in groups:
@@ -211,7 +214,7 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     parts = sorted(run_dir.glob("agent_*.csv"))
     record = plan.record or (run_dir / "run.csv")
     survivors = [i for g in groups if not g.gone for i in g.ids]
-    y_star_all = dict(zip(scn.ids, scn.optimum.y_star))
+    y_star_all = {i: y for i, y in zip(scn.ids, scn.optimum.y_star) if i in ids}
     rows = merge_records(parts, record, y_star_all) if parts else 0
     if failure:
         shout(f"spawn: run failed: {failure}")
@@ -239,7 +242,8 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], survivors: l
             if agent not in final or int(f[0]) > final[agent][0]:
                 final[agent] = (int(f[0]), float(f[1]), float(f[3]))
     ids = [i for i in scn.ids if i in survivors]
-    y_star_of, comps = scn.optimum_of(set(ids))
+    gone = {i for g in groups if g.gone for i in g.ids}
+    y_star_of, comps = scn.optimum_of(set(scn.ids) - gone)
     y_star = [y_star_of[i] for i in ids]
     y = [final[i][2] for i in ids]
     err = max(abs(a - b) for a, b in zip(y, y_star))
@@ -271,7 +275,13 @@ def run_spawn(scn: Scenario, args) -> dict | None:
                      telemetry_every=args.telemetry_every, quiet=args.json,
                      extra_params={k: v for k, v in (("drop_probability", args.inject_loss),
                                                      ("delay_s", args.inject_delay)) if v})
+    from .core.errors import UsageError
     if plan.auth_key and not plan.auth_key.is_file():
-        from .cli import UsageError
         raise UsageError(f"--auth-key: {plan.auth_key}: no such file")
+    if args.agents:
+        unknown = sorted(set(args.agents) - set(scn.ids))
+        if unknown:
+            raise UsageError(f"--agents: {unknown} not in {scn.path.name} (agents: {list(scn.ids)})")
+        plan.only = tuple(sorted(args.agents))
+    plan.monitor = not args.no_monitor
     return spawn_network(plan)

@@ -108,3 +108,39 @@ def test_agents_on_two_hosts_equal_the_reference(two_hosts, network, tmp_path, d
     for n, agent in enumerate(ref.ids):
         data = read_record(rec / f"agent_{agent}.csv")
         assert np.array_equal(data["y"], ref.y[:, n])
+
+
+def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
+    """`passcoord spawn --agents 1,2` on one host, `--agents 3,4 --no-monitor` on the other."""
+    import json
+    hosts, _ = two_hosts
+    scenario = network / "inventory.yaml"
+    domain = str(fresh_domain())
+    env = dict(os.environ, FASTDDS_BUILTIN_TRANSPORTS="UDPv4", ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
+               PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, "-m", "passcoord_ros.cli", "spawn", str(scenario), "--t-final", "10", "--json",
+           "--domain-id", domain]
+    runs = [subprocess.Popen([IP, "netns", "exec", hosts[0], *cmd, "--agents", "1,2",
+                              "--record", str(tmp_path / "a.csv")], cwd=ROOT, env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True),
+            subprocess.Popen([IP, "netns", "exec", hosts[1], *cmd, "--agents", "3,4", "--no-monitor",
+                              "--record", str(tmp_path / "b.csv")], cwd=ROOT, env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
+    outs = []
+    try:
+        for r in runs:
+            out, err = r.communicate(timeout=180)
+            assert r.returncode in (0, 1), err[-3000:]
+            outs.append(json.loads(out))
+    finally:
+        for r in runs:
+            if r.poll() is None:
+                r.kill()
+                r.wait(10)
+    assert outs[0]["ids"] == [1, 2] and outs[1]["ids"] == [3, 4]
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(10.0))
+    for path, agents in ((tmp_path / "a.csv", (1, 2)), (tmp_path / "b.csv", (3, 4))):
+        data = read_record(path)
+        for agent in agents:
+            assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, agent - 1])
+        assert np.allclose(data["y_star"][data["agent"] == agents[0]], ref.y_star[agents[0] - 1])

@@ -30,6 +30,10 @@ class ModelError(PasscoordError, ValueError):
         return ModelError(f"{prefix}{sep}{self.field}", self.message)
 
 
+class UsageError(PasscoordError):
+    """A bad command line or parameter; its text is the one line shown."""
+
+
 class ScenarioError(PasscoordError):
     """A scenario file is invalid. ``str()`` is the one-line user message."""
 
