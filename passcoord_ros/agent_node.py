@@ -72,6 +72,7 @@ class AgentNode(Node):
         self.epochs: dict[int, int] = {}
         self.lost: dict[int, float] = {}
         self.heard: dict[int, float] = {}
+        self.nbr_status: dict[int, str] = {}
         self.dropped: set[int] = set()
         self.rejected: Counter[str] = Counter()
         self.lost_injected = 0
@@ -154,6 +155,7 @@ class AgentNode(Node):
         self.dropped.discard(j)
 
     def _on_status(self, j: int, msg: String) -> None:
+        self.nbr_status[j] = msg.data
         if msg.data == "leaving" and j not in self.dropped:
             self.dropped.add(j)
             self.get_logger().info(f"neighbour {j} left the network; dropped")
@@ -291,12 +293,14 @@ class AgentNode(Node):
                 if j not in self.inbox.get(self.n_steps, {}):  # its last step never came
                     self._fail(f"neighbour {j} lost at step {self.k} (liveliness lease expired)")
                     return
-            elif self.opts.drop_after and now - since >= self.opts.drop_after and j not in self.dropped:
+            elif (self.opts.drop_after and now - since >= self.opts.drop_after and j not in self.dropped
+                  and self.nbr_status.get(j) != "done"):  # a finished neighbour's last values stand
                 self.dropped.add(j)
                 self.get_logger().warn(f"neighbour {j} dropped after {self.opts.drop_after:g} s without liveliness")
         if self.opts.mode == "realtime" and self.opts.drop_after:
             for j, when in self.heard.items():
-                if j not in self.dropped and now - when > self.opts.drop_after:
+                if (j not in self.dropped and now - when > self.opts.drop_after
+                        and self.nbr_status.get(j) != "done"):
                     self.dropped.add(j)
                     self.get_logger().warn(f"neighbour {j} dropped: silent for {now - when:.1f} s")
         if self.opts.mode == "lockstep" and now - self.last_progress > self.opts.stall_timeout:

@@ -746,10 +746,33 @@ def run_executor_ab(scn, k: int, executor: str, domains: Domains, work: Path, ti
         return res
     run_s = max(f["run_s"] for f in facts)
     steps = min(f["steps"] for f in facts)
-    res.update(steps=steps, run_s=run_s, steps_per_s=steps / run_s, agent_steps_per_s=steps * len(scn.ids) / run_s)
+    res.update(steps=steps, run_s=run_s, steps_per_s=steps / run_s, agent_steps_per_s=steps * len(scn.ids) / run_s,
+               startup_and_teardown_s=res["wall_s"] - run_s, processes=len(procs))
+    y_star = dict(zip(scn.ids, scn.optimum.y_star))
+    errs = []
+    for i in scn.ids:
+        last = _last_line(rec / f"agent_{i}.csv")
+        if last:
+            errs.append(abs(float(last.split(",")[3]) - y_star[i]))
+    if len(errs) == len(scn.ids):
+        res.update(max_abs_error=max(errs), converged=max(errs) <= scn.tolerance, tolerance=scn.tolerance)
     res["procs"] = sampler.report(run_s, len(scn.ids), res["steps_per_s"])
     shutil.rmtree(rec, ignore_errors=True)
     return res
+
+
+def _last_line(path: Path) -> str | None:
+    """The last complete line of a record (read from the end)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 4096))
+            lines = f.read().decode(errors="replace").split("\n")
+    except OSError:
+        return None
+    complete = [ln for ln in lines[:-1] if ln and ln[0].isdigit()]
+    return complete[-1] if complete else None
 
 
 class ConvergenceWatch:
@@ -806,7 +829,8 @@ class ConvergenceWatch:
         return None
 
 
-def run_converge(scn, domains: Domains, work: Path, cap_s: float) -> dict:
+def run_converge(scn, domains: Domains, work: Path, cap_s: float, variant: str = "single",
+                 k: int | None = None) -> dict:
     """The largest network from start to convergence, stopped as soon as the records show it.
 
     Started by the bench with spawn's command line and grouping (spawn runs to the horizon and
@@ -817,20 +841,20 @@ def run_converge(scn, domains: Domains, work: Path, cap_s: float) -> dict:
     rec = work / f"converge_n{len(scn.ids)}"
     rec.mkdir(parents=True, exist_ok=True)
     env = _ros_env(domain, rec / "ros_log")
-    k = choose_groups(len(scn.ids), None)
+    k = k or choose_groups(len(scn.ids), None)
     watch = ConvergenceWatch(rec, dict(zip(scn.ids, scn.optimum.y_star)), scn.tolerance)
     sampler = ProcSampler(str(scn.path))
     res = {"agents": len(scn.ids), "agents_per_process": k, "processes": math.ceil(len(scn.ids) / k),
-           "horizon_steps": scn.steps, "tolerance": scn.tolerance, "cap_s": cap_s, "domain": domain,
+           "variant": variant, "horizon_steps": scn.steps, "tolerance": scn.tolerance, "cap_s": cap_s, "domain": domain,
            "loadavg_before": os.getloadavg()[0]}
-    _log(f"converge: {len(scn.ids)} agents in {res['processes']} processes, up to {scn.steps} steps; stops "
+    _log(f"converge: {len(scn.ids)} agents in {res['processes']} processes ({VARIANT_NAMES[variant]}), up to {scn.steps} steps; stops "
          f"when within {scn.tolerance:g} for {CONVERGE_HOLD_STEPS} steps, or after {cap_s:g} s")
     t0 = time.monotonic()
     sampler.start()
     procs: list[subprocess.Popen] = []
     outcome = "running"
     try:
-        procs = launch_agents(scn, k, env, rec)
+        procs = launch_agents(scn, k, env, rec, variant)
         last_print = t0
         while True:
             time.sleep(1.0)
@@ -992,6 +1016,12 @@ def machine_info() -> dict:
 # ---------------------------------------------------------------------------
 # the run
 
+def _project(r: dict, ref: dict) -> None:
+    """Wall time the run's configuration would need to converge: start+stop + reference steps / rate."""
+    if r.get("ok") and ref.get("converged") and ref.get("steps") and r.get("steps_per_s"):
+        r["projected_wall_to_converge_s"] = r.get("startup_and_teardown_s", 0.0) + ref["steps"] / r["steps_per_s"]
+
+
 def _scale_steps(n: int, steps: int, prev: dict | None) -> int:
     """``steps``, or fewer when the previous size's throughput says it would not fit the budget."""
     if not prev or not prev.get("ok") or not prev.get("agent_steps_per_s"):
@@ -1019,6 +1049,7 @@ def run_bench(args) -> int:
     json_out = getattr(args, "json_out", None) or "bench.json"
     import rclpy  # noqa: F401 - fail early and clearly without ROS
     from .core.scenario import load_scenario
+    from .spawn import choose_groups
 
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     work = Path(tempfile.mkdtemp(prefix="passcoord-bench-"))
@@ -1113,18 +1144,21 @@ def run_bench(args) -> int:
         # 3. scale
         scale = []
         prev = None
+        cores = out["machine"]["nproc"] or 1
         for n in sizes:
             path = scale_scenario(n, seed=n, path=work / f"scale_n{n}" / f"bench_n{n}.yaml")
             scn0 = load_scenario(path)
             ref = reference_convergence(scn0, scn0.tolerance, scn0.t_final)
             st = _scale_steps(n, steps, prev)
             scn = scn0.with_t_final(round(st * scn0.dt, 9))
-            _log(f"scale: N={n}, {len(scn.graph.edges)} edges, {st} steps ...")
-            r = run_network(scn, domains, f"N={n}", None, timeout=_timeout_for(st, n, prev))
-            r.update(edges=len(scn.graph.edges), algebraic_connectivity=scn.graph.algebraic_connectivity(),
-                     steps_used=st, steps_reduced=st < steps, reference=ref, seed=n)
-            if r["ok"] and ref.get("converged") and ref.get("steps"):
-                r["projected_wall_to_converge_s"] = r["startup_and_teardown_s"] + ref["steps"] / r["steps_per_s"]
+            common = dict(edges=len(scn.graph.edges), algebraic_connectivity=scn.graph.algebraic_connectivity(),
+                          steps_used=st, steps_reduced=st < steps, reference=ref, seed=n)
+            _log(f"scale: N={n}, {len(scn.graph.edges)} edges, {st} steps, spawn's grouping ...")
+            procs = math.ceil(n / choose_groups(n, None))
+            r = run_network(scn, domains, f"N={n}", None, timeout=_timeout_for(st, n, prev),
+                            attempts=2 if procs <= 16 else 1)
+            r.update(common, config="spawn")
+            _project(r, ref)
             failed |= not r["ok"]
             scale.append(r)
             if r["ok"]:
@@ -1132,25 +1166,34 @@ def run_bench(args) -> int:
             _log(f"scale N={n}: " + (f"{r['steps_per_s']:.1f} steps/s ({r['agent_steps_per_s']:.0f} agent-steps/s), "
                                      f"{r['processes']} processes x {r['agents_per_process']}, wall {r['wall_s']:.1f} s"
                                      if r["ok"] else "FAILED: " + r["error"]))
-            cores = out["machine"]["nproc"] or 1
-            if r["ok"] and r["agents_per_process"] == 1 and n >= 4 * cores:
-                # info: the same network in 2 processes per core instead of one per agent
+            if n >= 4 * cores:
+                # info: the same network in 2 processes per core, EventsExecutor (and, when spawn's
+                # grouping did not start, SingleThreadedExecutor through spawn with that grouping)
                 kk = math.ceil(n / (2 * cores))
-                _log(f"scale: N={n} again with {kk} agents per process (info) ...")
-                x = run_network(scn, domains, f"N={n}", kk, timeout=_timeout_for(st, n, r))
-                x.update(edges=r["edges"], algebraic_connectivity=r["algebraic_connectivity"], steps_used=st,
-                         steps_reduced=r["steps_reduced"], reference=ref, seed=n, extra=True)
-                if x["ok"] and ref.get("converged") and ref.get("steps"):
-                    x["projected_wall_to_converge_s"] = x["startup_and_teardown_s"] + ref["steps"] / x["steps_per_s"]
-                scale.append(x)
-                _log(f"scale N={n}, K={kk}: " + (f"{x['steps_per_s']:.1f} steps/s" if x["ok"] else
-                                                  "FAILED: " + x["error"]))
+                extra = [("events", kk)] + ([("spawn", kk)] if not r["ok"] and kk != r["agents_per_process"] else [])
+                for how, kk in extra:
+                    _log(f"scale: N={n} with {kk} agents per process, "
+                         f"{'EventsExecutor' if how == 'events' else 'spawn'} (info) ...")
+                    if how == "events":
+                        x = run_executor_ab(scn, kk, "events", domains, work, timeout=_timeout_for(st, n, prev))
+                        x.update(label=f"N={n}", processes=math.ceil(n / kk))
+                    else:
+                        x = run_network(scn, domains, f"N={n}", kk, timeout=_timeout_for(st, n, prev), attempts=1)
+                    x.update(common, config=how, extra=True)
+                    _project(x, ref)
+                    scale.append(x)
+                    _log(f"scale N={n}, K={kk}, {how}: " + (f"{x['steps_per_s']:.1f} steps/s" if x["ok"] else
+                                                             "FAILED: " + x["error"]))
         out["scale"] = scale
 
         if converge:
             n = max(sizes)
             scn = load_scenario(work / f"scale_n{n}" / f"bench_n{n}.yaml")
-            r = run_converge(scn, domains, work, cap)
+            how = getattr(args, "converge_with", None) or "spawn"
+            if how == "events":
+                r = run_converge(scn, domains, work, cap, "events", math.ceil(n / (2 * cores)))
+            else:
+                r = run_converge(scn, domains, work, cap)
             ref = next((s["reference"] for s in scale if s["agents"] == n), None)
             r["reference"] = ref
             out["converge"] = r
@@ -1217,13 +1260,20 @@ def _verdict(out: dict) -> list[dict]:
         v.append({"figure": f"N={c['agents']} wall to converge ({c['tolerance']:g}) (s)",
                   "value": w if w is not None else c["wall_s"], "target": f"< {TARGET_CONVERGE_WALL_S:g}",
                   "ok": bool(c.get("converged") and w is not None and w < TARGET_CONVERGE_WALL_S)})
-    else:
-        big = [r for r in out.get("scale", []) if r.get("ok") and r.get("projected_wall_to_converge_s")]
-        if big:
-            r = max(big, key=lambda r: r["agents"])
-            v.append({"figure": f"N={r['agents']} projected wall to converge (s, not run: --converge)",
+    scale = out.get("scale", [])
+    if scale:
+        n = max(r["agents"] for r in scale)
+        main = next((r for r in scale if r["agents"] == n and not r.get("extra")), None)
+        if main is not None:
+            v.append({"figure": f"N={n} run with spawn's grouping ({main['processes']} processes) completed",
+                      "value": float(bool(main["ok"])), "target": "1", "ok": bool(main["ok"])})
+        proj = [r for r in scale if r["agents"] == n and r.get("projected_wall_to_converge_s")]
+        if proj and not c:
+            r = min(proj, key=lambda r: r["projected_wall_to_converge_s"])
+            how = "spawn" if not r.get("extra") else f"K={r['agents_per_process']} {r.get('config')}"
+            v.append({"figure": f"N={n} projected wall to converge, best run ({how}) (s)",
                       "value": r["projected_wall_to_converge_s"], "target": f"< {TARGET_CONVERGE_WALL_S:g}",
-                      "ok": None})
+                      "ok": r["projected_wall_to_converge_s"] < TARGET_CONVERGE_WALL_S})
     return v
 
 
@@ -1316,36 +1366,45 @@ def format_table(out: dict) -> str:
         lines.append("")
     scale = out.get("scale")
     if scale:
-        lines.append("3. scale: random connected graph (tree + N/2 chords), grouping chosen by spawn, lockstep")
-        lines.append(f"   {'N':>4s} {'edges':>5s} {'K':>2s} {'procs':>5s} {'steps':>6s} {'steps/s':>8s} "
-                     f"{'agent-steps/s':>13s} {'wall s':>7s} {'start+stop s':>12s} {'err at end':>10s} "
-                     f"{'RSS MB/proc':>11s} {'MB/agent':>8s} {'CPU us/agent-step':>17s} {'ref t_conv s':>12s} "
+        lines.append("3. scale: random connected graph (tree + N/2 chords), lockstep; first row per N: spawn's grouping "
+                     "and the shipped agent node")
+        lines.append(f"   {'N':>4s} {'edges':>5s} {'run':22s} {'K':>3s} {'procs':>5s} {'steps':>6s} {'steps/s':>8s} "
+                     f"{'agent-steps/s':>13s} {'wall s':>7s} {'start+stop':>10s} {'err at end':>10s} "
+                     f"{'RSS MB/proc':>11s} {'MB/agent':>8s} {'CPU us/ag-step':>14s} {'ref t_conv s':>12s} "
                      f"{'proj. wall s':>12s}")
         for r in scale:
+            cfg = {"spawn": "spawn, Single", "events": "bench, EventsExecutor"}.get(r.get("config"), "?")
+            cfg = ("+" if r.get("extra") else " ") + cfg
+            k = r.get("agents_per_process", 0)
+            procs = r.get("processes") or (math.ceil(r["agents"] / k) if k else 0)
             if not r["ok"]:
-                lines.append(f"   {r['agents']:4d} FAILED: {r.get('error')}")
+                err = (r.get("error") or "").replace("\n", " ")
+                lines.append(f"   {r['agents']:4d} {r.get('edges', 0):5d} {cfg:22s} {k:3d} {procs:5d} FAILED "
+                             f"after {r['wall_s']:.0f} s: {err[:150]}")
                 continue
             a = r["procs"].get("agent", {})
             ref = r.get("reference") or {}
             tconv = ref.get("t_converge_s") if ref.get("converged") else None
             mb_agent = a["pss_peak_mb_total"] / r["agents"] if a.get("pss_peak_mb_total") else None
-            lines.append(f"  {'+' if r.get('extra') else ' '}{r['agents']:4d} {r['edges']:5d} {r['agents_per_process']:2d} {r['processes']:5d} "
-                         f"{r['steps']:6d}{'*' if r['steps_reduced'] else ' '}{r['steps_per_s']:8.1f} "
-                         f"{r['agent_steps_per_s']:13.0f} {r['wall_s']:7.1f} {r['startup_and_teardown_s']:12.1f} "
-                         f"{r['max_abs_error']:10.2e} {_f(a.get('rss_peak_mb_mean')):>11s} {_f(mb_agent):>8s} "
-                         f"{_f(a.get('cpu_us_per_agent_step'), '.0f'):>17s} {_f(tconv, '.1f'):>12s} "
-                         f"{_f(r.get('projected_wall_to_converge_s'), '.0f'):>12s}")
+            lines.append(f"   {r['agents']:4d} {r['edges']:5d} {cfg:22s} {k:3d} {procs:5d} "
+                         f"{r['steps']:6d}{'*' if r.get('steps_reduced') else ' '}{r['steps_per_s']:7.1f} "
+                         f"{r['agent_steps_per_s']:13.0f} {r['wall_s']:7.1f} {r['startup_and_teardown_s']:10.1f} "
+                         f"{_f(r.get('max_abs_error'), '10.2e'):>10s} {_f(a.get('rss_peak_mb_mean')):>11s} "
+                         f"{_f(mb_agent):>8s} {_f(a.get('cpu_us_per_agent_step'), '.0f'):>14s} "
+                         f"{_f(tconv, '.1f'):>12s} {_f(r.get('projected_wall_to_converge_s'), '.0f'):>12s}")
         if any(r.get("extra") for r in scale):
-            lines.append("   + not spawn's grouping: the same network in 2 processes per core (info)")
+            lines.append("   + info, not spawn's grouping: 2 processes per core; 'bench, EventsExecutor' = the agent "
+                         "node with EventsExecutor, started by the bench (no monitor)")
         if any(r.get("steps_reduced") for r in scale if r.get("ok")):
             lines.append(f"   * fewer steps than --steps so the run fits about {SCALE_BUDGET_S:g} s of stepping")
         lines.append("   MB/agent: total PSS (shared pages split) / N.  ref t_conv: simulated time the continuous "
                      f"closed loop needs to stay within {SCALE_TOLERANCE:g} (matrix exponential);")
-        lines.append("   proj. wall: start+stop + ref steps / measured steps/s.")
+        lines.append("   proj. wall: start+stop + ref steps / measured steps/s (what a run to convergence would take).")
         lines.append("")
     c = out.get("converge")
     if c:
-        lines.append(f"   --converge N={c['agents']}: {c['outcome']} after {c['wall_s']:.0f} s wall, "
+        lines.append(f"   --converge N={c['agents']} ({c['processes']} processes x {c['agents_per_process']}, "
+                     f"{VARIANT_NAMES[c['variant']]}): {c['outcome']} after {c['wall_s']:.0f} s wall, "
                      f"step {c['steps_reached']}, max |y - y*| {c['max_abs_error']:.2e}, "
                      f"{_f(c.get('steps_per_s'), '.1f')} steps/s" +
                      (f"; converged at step {c['converge_step']} (t = {c['converge_t_s']:g} s) after "
@@ -1406,6 +1465,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json-out", metavar="FILE", default="bench.json")
     p.add_argument("--converge", action="store_true",
                    help="also run the largest N until it converges (tolerance 1e-3)")
+    p.add_argument("--converge-with", choices=("spawn", "events"), default="spawn",
+                   help="--converge run: spawn's grouping and the shipped agent node (default), or 2 processes "
+                        "per core with the agent node on EventsExecutor")
     p.add_argument("--converge-cap", type=float, default=None, metavar="S",
                    help=f"wall-clock cap of the --converge run (default {TARGET_CONVERGE_WALL_S * 1.1:g} s)")
     return p

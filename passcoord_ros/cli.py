@@ -112,7 +112,8 @@ def cmd_simulate(args) -> int:
     if args.plot:
         _plot(record, args.plot, f"{scn.name} ({args.scheme} reference)")
     if tmp:
-        tmp.unlink(missing_ok=True)
+        import shutil
+        shutil.rmtree(tmp.parent, ignore_errors=True)
     return _report(result.summary(), scn, args.json, f", scheme {args.scheme}")
 
 
@@ -124,12 +125,21 @@ def cmd_spawn(args) -> int:
     scn = _load(args.scenario, args.t_final)
     if not args.json:
         _warn(scn)
-    summary = run_spawn(scn, args)
-    if summary is None:
-        return EXIT_FAILED
-    if args.plot:
-        _plot(Path(summary.pop("_record")), args.plot, f"{scn.name} (ROS 2 network, {args.mode})")
-    summary.pop("_record", None)
+    tmp = None
+    if args.plot and not args.record:
+        import tempfile
+        tmp = Path(tempfile.mkdtemp(prefix="passcoord-"))
+        args.record = str(tmp / "run.csv")
+    try:
+        summary = run_spawn(scn, args)
+        if summary is None:
+            return EXIT_FAILED
+        if args.plot:
+            _plot(Path(args.record), args.plot, f"{scn.name} (ROS 2 network, {args.mode})")
+    finally:
+        if tmp:
+            import shutil
+            shutil.rmtree(tmp, ignore_errors=True)
     extra = f", {summary['mode']} over ROS 2, {summary['wall_s']:.1f} s wall, {summary['steps_per_s']:.0f} steps/s"
     return _report(summary, scn, args.json, extra)
 

@@ -212,7 +212,7 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
         _stop([monitor] + agents)
     wall = time.monotonic() - t0
     parts = sorted(run_dir.glob("agent_*.csv"))
-    record = plan.record or (run_dir / "run.csv")
+    record = plan.record or (run_dir / "run.csv")   # the summary reads the agents' parts; this is for failures
     survivors = [i for g in groups if not g.gone for i in g.ids]
     y_star_all = {i: y for i, y in zip(scn.ids, scn.optimum.y_star) if i in ids}
     rows = merge_records(parts, record, y_star_all) if parts else 0
@@ -223,11 +223,8 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
         shout(f"spawn: logs kept in {run_dir}")
         return None
     summary = _summary(scn, groups, parts, survivors, wall, plan.mode)
-    summary["_record"] = str(record)
-    summary["_run_dir"] = str(run_dir)
-    if not plan.keep_dir and plan.record and not plan.keep_dir:
+    if not plan.keep_dir:
         shutil.rmtree(run_dir, ignore_errors=True)
-        summary.pop("_run_dir")
     return summary
 
 

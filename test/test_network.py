@@ -18,7 +18,7 @@ from passcoord_ros.core.record import COLUMNS, read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 
-from rosutil import fresh_domain, kill_group, passcoord, pids_matching, start_passcoord, wait_for
+from rosutil import fresh_domain, kill_group, passcoord, pids_matching, ros_env, start_passcoord, wait_for
 
 
 def spawn_json(scenario: Path, *flags: str, timeout: float = 400) -> tuple[dict, str]:
@@ -75,12 +75,15 @@ def test_realtime_converges_to_the_same_tolerance(network, name):
     assert np.allclose(summary["y_star"], scn.optimum.y_star)
 
 
-def test_killed_agent_makes_spawn_exit_3_naming_it(network):
+def test_killed_agent_makes_spawn_exit_3_naming_it(network, tmp_path):
     scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()))
+    env = ros_env()
+    env["TMPDIR"] = str(tmp_path)
+    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()), env=env)
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3 to start")
-        time.sleep(3.0)
+        wait_for(lambda: any(p.stat().st_size > 50_000 for p in tmp_path.glob("passcoord-*/agent_3.csv")),
+                 90, "agent 3 to be under way")
         import os
         os.kill(victim[0], signal.SIGKILL)
         out, err = proc.communicate(timeout=60)
@@ -94,10 +97,13 @@ def test_killed_agent_makes_spawn_exit_3_naming_it(network):
 def test_ctrl_c_leaves_a_complete_well_formed_record(network, tmp_path):
     record = tmp_path / "partial.csv"
     scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
+    env = ros_env()
+    env["TMPDIR"] = str(tmp_path)        # spawn's run directory lands here, so progress can be seen
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()),
+                           env=env)
     try:
-        wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[4]"), 60, "agent 4 to start")
-        time.sleep(5.0)
+        wait_for(lambda: any(p.stat().st_size > 100_000 for p in tmp_path.glob("passcoord-*/agent_*.csv")),
+                 90, "the agents to be well under way")
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     finally:
