@@ -275,6 +275,8 @@ def run_spawn(scn: Scenario, args) -> dict | None:
     from .core.errors import UsageError
     if plan.auth_key and not plan.auth_key.is_file():
         raise UsageError(f"--auth-key: {plan.auth_key}: no such file")
+    if args.mode == "lockstep" and (args.inject_loss or args.inject_delay):
+        raise UsageError("--inject-loss/--inject-delay: realtime mode only (lockstep needs every message)")
     if args.agents:
         unknown = sorted(set(args.agents) - set(scn.ids))
         if unknown:
