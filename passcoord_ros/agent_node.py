@@ -22,6 +22,7 @@ import numpy as np
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, String
@@ -34,7 +35,9 @@ from .messages import (Coupling, Rejected, coupling_topic, decode_coupling, enco
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
 #: A lost neighbour whose last data may still be in flight gets this long before it counts.
-LOST_GRACE_S = 0.5
+LOST_GRACE_S = 1.0
+#: Telemetry is for people and the monitor: at most this often, so it never throttles the coupling.
+TELEMETRY_MIN_PERIOD_S = 0.02
 
 
 @dataclass
@@ -82,6 +85,7 @@ class AgentNode(Node):
         self.t_created = time.monotonic()
         self.t_start = self.t_end = 0.0
         self.last_progress = time.monotonic()
+        self._last_tel = 0.0
         self._rng = np.random.default_rng(opts.seed + agent_id)
         depth = 8 if opts.mode == "lockstep" else 1
         self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth))
@@ -213,6 +217,9 @@ class AgentNode(Node):
         if status.alive_count == 0 and status.alive_count_change < 0:
             self.lost.setdefault(j, time.monotonic())
             self.get_logger().warn(f"neighbour {j} lost (no liveliness within the lease)")
+        elif status.alive_count > 0 and j in self.lost:
+            del self.lost[j]   # a starved process missed its lease and is back
+            self.get_logger().info(f"neighbour {j} alive again")
 
     # -- stepping -------------------------------------------------------------
     def _step_with(self, values: dict[int, tuple[float, float]]) -> None:
@@ -267,10 +274,12 @@ class AgentNode(Node):
                                          self.state[nx + 1], self.opts.key))
         if self.record:
             self.record.write(agent_row(self.model, self.k, t, self.state))
-        if self.k % self.opts.telemetry_every == 0 or self.k >= self.n_steps:
+        if self.k >= self.n_steps or (self.k % self.opts.telemetry_every == 0
+                                      and time.monotonic() - self._last_tel >= TELEMETRY_MIN_PERIOD_S):
             self._telemetry(t)
 
     def _telemetry(self, t: float) -> None:
+        self._last_tel = time.monotonic()
         tel = self.model.telemetry(t, self.state)
         nx = self.model.plant.n_states
         live = len([j for j in self.nbrs if j not in self.dropped and j not in self.lost])
@@ -287,8 +296,8 @@ class AgentNode(Node):
             return
         now = time.monotonic()
         for j, since in list(self.lost.items()):
-            if now - since < LOST_GRACE_S:
-                continue
+            if now - since < LOST_GRACE_S or j not in self.heard:
+                continue   # one that never spoke is the start and stall timeouts' business
             if self.opts.mode == "lockstep":
                 if j not in self.inbox.get(self.n_steps, {}):  # its last step never came
                     self._fail(f"neighbour {j} lost at step {self.k} (liveliness lease expired)")
@@ -398,7 +407,7 @@ class AgentNode(Node):
             (self.opts.record_dir / f"agent_{self.model.id}.json").write_text(json.dumps(facts))
 
 
-def _read_parameters() -> tuple[Scenario, list[int], AgentOptions]:
+def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     """Parameters come from ``--ros-args -p``; a throwaway node reads them."""
     reader = Node("passcoord_agent_params", automatically_declare_parameters_from_overrides=True)
     try:
@@ -430,7 +439,10 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions]:
         join=bool(p.get("join", False)), key=key, drop_probability=float(p.get("drop_probability", 0.0)),
         delay_s=float(p.get("delay_s", 0.0)), leave_at=float(p.get("leave_at", 0.0)),
         watch_scenario=bool(p.get("watch_scenario", False)), seed=scn.seed)
-    return scn, ids, opts
+    executor = str(p.get("executor", "events"))
+    if executor not in ("events", "single"):
+        raise PasscoordError(f"parameter executor must be events or single (got {executor!r})")
+    return scn, ids, opts, executor
 
 
 def main(args: list[str] | None = None) -> int:
@@ -438,9 +450,9 @@ def main(args: list[str] | None = None) -> int:
     nodes: list[AgentNode] = []
     code = 0
     try:
-        scn, ids, opts = _read_parameters()
+        scn, ids, opts, executor_kind = _read_parameters()
         nodes = [AgentNode(scn, agent_id, opts) for agent_id in ids]
-        executor = SingleThreadedExecutor()
+        executor = EventsExecutor() if executor_kind == "events" else SingleThreadedExecutor()
         for n in nodes:
             executor.add_node(n)
         while rclpy.ok() and not all(n.done or n.failure for n in nodes):

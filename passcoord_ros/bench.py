@@ -623,7 +623,7 @@ def _run_network_once(scn, domains: Domains, label: str, per_process: int | None
     return res
 
 
-def _failure_reason(record_dir: str | None) -> str:
+def _failure_reason(record_dir: str | None, with_logs: bool = True) -> str:
     """The first agent's failure from the facts spawn leaves behind (spawn is quiet)."""
     if not record_dir or not Path(record_dir).is_dir():
         return "spawn reported a failed run"
@@ -636,7 +636,7 @@ def _failure_reason(record_dir: str | None) -> str:
         if f.get("failure"):
             reasons.append(f"agent {f.get('agent')}: {f['failure']}")
     text = "; ".join(reasons[:2]) + (f" (+{len(reasons) - 2} more)" if len(reasons) > 2 else "")
-    return (text or "spawn reported a failed run") + f" [logs: {record_dir}]"
+    return (text or "spawn reported a failed run") + (f" [logs: {record_dir}]" if with_logs else "")
 
 
 # ---------------------------------------------------------------------------
@@ -740,8 +740,14 @@ def run_executor_ab(scn, k: int, executor: str, domains: Domains, work: Path, ti
     ok = all(rc == 0 for rc in rcs) and len(facts) == len(scn.ids) and all(f.get("done") for f in facts)
     res["ok"] = ok
     if not ok:
-        res["error"] = (f"exit codes {rcs}; " + "; ".join(
-            f"agent {f.get('agent')}: {f.get('failure')}" for f in facts if f.get("failure"))[:300])
+        reasons = "; ".join(f"agent {f.get('agent')}: {f.get('failure')}" for f in facts if f.get("failure"))
+        if not reasons:  # no facts: the process did not get that far; its log says why
+            for log in sorted(rec.glob("agents_*.log")):
+                tail = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()][-2:]
+                if tail:
+                    reasons = f"{log.name}: " + " | ".join(tail)
+                    break
+        res["error"] = f"exit codes {rcs}; {reasons}"[:400]
         res["procs"] = sampler.report(None, len(scn.ids), None)
         return res
     run_s = max(f["run_s"] for f in facts)
@@ -755,7 +761,8 @@ def run_executor_ab(scn, k: int, executor: str, domains: Domains, work: Path, ti
         if last:
             errs.append(abs(float(last.split(",")[3]) - y_star[i]))
     if len(errs) == len(scn.ids):
-        res.update(max_abs_error=max(errs), converged=max(errs) <= scn.tolerance, tolerance=scn.tolerance)
+        res.update(max_abs_error=float(max(errs)), converged=bool(max(errs) <= scn.tolerance),
+                   tolerance=scn.tolerance)
     res["procs"] = sampler.report(run_s, len(scn.ids), res["steps_per_s"])
     shutil.rmtree(rec, ignore_errors=True)
     return res
@@ -864,7 +871,7 @@ def run_converge(scn, domains: Domains, work: Path, cap_s: float, variant: str =
             if watch.converged(CONVERGE_HOLD_STEPS):
                 outcome = "converged"
             elif any(rc not in (None, 0) for rc in rcs):
-                outcome = "failed: " + _failure_reason(str(rec))
+                outcome = "failed: " + _failure_reason(str(rec), with_logs=False)
             elif all(rc == 0 for rc in rcs):
                 watch.poll()
                 outcome = "converged" if watch.converged(0) else "horizon reached, not converged"
@@ -881,8 +888,9 @@ def run_converge(scn, domains: Domains, work: Path, cap_s: float, variant: str =
         sampler.stop()
         _kill_leftovers(str(scn.path))
     wall = time.monotonic() - t0
-    res.update(outcome=outcome, wall_s=wall, steps_reached=watch.min_step(),
-               max_abs_error=max(watch.last_err.values()), converged=outcome == "converged")
+    err = max(watch.last_err.values())
+    res.update(outcome=outcome, wall_s=wall, steps_reached=max(0, watch.min_step()),
+               max_abs_error=err if math.isfinite(err) else None, converged=outcome == "converged")
     started = next((t for t, s in watch.history if s >= 1), None)
     if started is not None and watch.history[-1][0] > started:
         res["startup_s"] = started - t0
@@ -957,12 +965,17 @@ def hot_path_costs(scn, repeats: int = 3000) -> dict:
     values = {j: (0.5, 0.25) for j, _ in a.neighbours}
     msg = encode_coupling(2, 123, 7, 0.07, 0.5, 0.25)
 
-    def timeit(fn) -> float:
+    def timeit(fn, batches: int = 5) -> float:
+        """Best of ``batches`` (a preempted batch on a busy machine says nothing about the code)."""
         fn()
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            fn()
-        return 1e6 * (time.perf_counter() - t0) / repeats
+        n = max(1, repeats // batches)
+        best = math.inf
+        for _ in range(batches):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            best = min(best, (time.perf_counter() - t0) / n)
+        return 1e6 * best
 
     c = a.coupling(values)
     return {
@@ -1405,7 +1418,7 @@ def format_table(out: dict) -> str:
     if c:
         lines.append(f"   --converge N={c['agents']} ({c['processes']} processes x {c['agents_per_process']}, "
                      f"{VARIANT_NAMES[c['variant']]}): {c['outcome']} after {c['wall_s']:.0f} s wall, "
-                     f"step {c['steps_reached']}, max |y - y*| {c['max_abs_error']:.2e}, "
+                     f"step {max(0, c['steps_reached'])}, max |y - y*| {_f(c['max_abs_error'], '.2e')}, "
                      f"{_f(c.get('steps_per_s'), '.1f')} steps/s" +
                      (f"; converged at step {c['converge_step']} (t = {c['converge_t_s']:g} s) after "
                       f"{c['wall_to_converge_s']:.0f} s wall" if c.get("converged") else ""))
@@ -1444,7 +1457,7 @@ def format_table(out: dict) -> str:
         lines.append("")
     hp = out.get("hot_path_us")
     if hp:
-        lines.append("5. hot path of one agent step, in-process, no ROS traffic (us per call): ")
+        lines.append("5. hot path of one agent step, in-process, no ROS traffic (us per call, best of 5 batches):")
         lines.append("   " + ", ".join(f"{k} {v:.1f}" for k, v in hp.items()))
         lines.append("")
     lines.append("verdict")

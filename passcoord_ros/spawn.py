@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .core.record import complete_lines, merge_records
+from .core.record import last_complete_line, merge_records
 from .core.scenario import Scenario
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
@@ -232,9 +232,9 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], survivors: l
              wall: float, mode: str) -> dict:
     final: dict[int, tuple[int, float, float]] = {}
     for part in parts:
-        lines = complete_lines(part)
-        if len(lines) > 1:
-            f = lines[-1].split(",")
+        line = last_complete_line(part)
+        if line and not line.startswith("step,"):
+            f = line.split(",")
             agent = int(f[2])
             if agent not in final or int(f[0]) > final[agent][0]:
                 final[agent] = (int(f[0]), float(f[1]), float(f[3]))

@@ -22,6 +22,7 @@ import yaml
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
+from passcoord_ros.messages import Rejected, decode_coupling
 
 from conftest import CONFIG
 from rosutil import (ROOT, fresh_domain, kill_group, pids_matching, ros_env, start_passcoord,
@@ -102,10 +103,9 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     from passcoord_ros.qos import coupling_qos
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--record", str(record),
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
                            "--domain-id", str(domain))
     seen = real_coupling_log(node)
-    progress = agent2_progress(node)
     pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(8))
     try:
         spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
@@ -117,23 +117,28 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
             pub.publish(malformed(rng, seen))
             sent += 1
         assert pub.wait_for_all_acked(rclpy_duration(20))
+        # Everything sent is in agent 2's queue now; agent 1's later steps queue behind it, and
+        # agent 2 cannot finish without taking them: so every injection is taken, if the run goes on.
         spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert progress[-1] < 5500, "the run must outlast the fuzzing"
+        assert seen[-1][2] < N_STEPS - 100, "the run must outlast the fuzzing"
     finally:
         code, out, err = finish(proc, 300)
     assert code in (0, 1), err
     summary = json.loads(out)
-    assert summary["steps"] == 6000
+    assert summary["steps"] == N_STEPS
     assert summary["rejected"] == sent, summary["rejected_by_reason"]
     assert set(summary["rejected_by_reason"]) >= {"length", "nonfinite", "sender", "step", "magnitude",
                                                  "future", "stale_epoch", "stale"}
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(60.0))
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
     data = read_record(record)
     for n, agent in enumerate(ref.ids):
         assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])   # not one bit changed
 
 
-def real_coupling_log(node) -> list[list[float]]:
+N_STEPS = 12000   # config/inventory.yaml: 120 s of 0.01 s
+
+
+def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
     """Agent 1's genuine messages (the test's own injections on the topic are filtered out)."""
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_qos
@@ -141,22 +146,17 @@ def real_coupling_log(node) -> list[list[float]]:
 
     def keep(msg) -> None:
         d = [float(v) for v in msg.data]
+        if key is not None:
+            try:
+                decode_coupling(msg, 1, key)
+            except Rejected:
+                return
         if len(d) != 6 or not all(np.isfinite(d)) or d[0] != 1 or max(abs(v) for v in d[3:]) > 1e9:
             return
-        if not seen or (d[1] == seen[0][1] and d[2] > seen[-1][2]):
+        if not seen or (d[1] == seen[0][1] and 0 < d[2] - seen[-1][2] < 500):
             seen.append(d)
     node.create_subscription(Float64MultiArray, "/inventory/agent_1/coupling", keep, coupling_qos(8))
     return seen
-
-
-def agent2_progress(node) -> list[int]:
-    """Steps agent 2 reports on its telemetry: proof it was still running while we injected."""
-    from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import telemetry_qos
-    steps = [0]
-    node.create_subscription(Float64MultiArray, "/inventory/agent_2/telemetry",
-                             lambda m: steps.append(int(m.data[1])), telemetry_qos())
-    return steps
 
 
 def rclpy_duration(seconds: float):
@@ -173,10 +173,9 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
     key.write_bytes(os.urandom(32).hex().encode())
     key.chmod(0o600)
     scenario, record = network / "inventory.yaml", tmp_path / "auth.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--record", str(record),
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
                            "--auth-key", str(key), "--domain-id", str(domain))
-    seen = real_coupling_log(node)
-    progress = agent2_progress(node)
+    seen = real_coupling_log(node, key.read_bytes().strip())
     pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(8))
     try:
         spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
@@ -193,14 +192,14 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
             sent += 1
         assert pub.wait_for_all_acked(rclpy_duration(20))
         spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert progress[-1] < 5500, "the run must outlast the forging"
+        assert seen[-1][2] < N_STEPS - 100, "the run must outlast the forging"
     finally:
         code, out, err = finish(proc, 300)
     assert code in (0, 1), err
     assert str(key.read_text()) not in out + err          # the key is never printed
     summary = json.loads(out)
     assert summary["rejected_by_reason"] == {"auth": sent}
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(60.0))
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
     data = read_record(record)
     for n, agent in enumerate(ref.ids):
         assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])

@@ -15,7 +15,6 @@ from abc import ABC, abstractmethod
 from typing import Any, Callable, ClassVar, Mapping
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from .errors import ModelError
 from .params import check_number, no_unknown
@@ -124,6 +123,7 @@ def _pick(ys: np.ndarray) -> float:
 
 def _refine(fun: Callable[[float], float], ys: np.ndarray, i: int) -> tuple[float, float]:
     """Minimise ``fun`` between the grid neighbours of index ``i``; (argmin, min)."""
+    from scipy.optimize import minimize_scalar  # lazy: an agent process should not pay for scipy
     best = (float(ys[i]), fun(float(ys[i])))
     if 0 < i < ys.size - 1:
         res = minimize_scalar(fun, bounds=(float(ys[i - 1]), float(ys[i + 1])),

@@ -30,7 +30,6 @@ from types import SimpleNamespace
 from typing import Callable, Union
 
 import numpy as np
-from scipy.special import expit as _np_expit
 
 from .errors import ModelError
 
@@ -345,6 +344,11 @@ def _parse(text: object) -> Node:
 
 def _s_sign(u: float) -> float:
     return 1.0 if u > 0 else (-1.0 if u < 0 else 0.0)
+
+
+def _np_expit(x):
+    """Logistic function for arrays, stable for any magnitude (tanh form, no scipy needed)."""
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(x, dtype=float)))
 
 
 def _s_expit(x: float) -> float:

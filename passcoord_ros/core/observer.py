@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import place_poles
 
 from .errors import ModelError
 
@@ -65,6 +64,7 @@ def design_gain(frequencies: tuple[float, ...], poles: np.ndarray | None = None)
         raise ModelError("poles", "must be distinct (a single-output observer cannot place a repeated pole)")
     if dim == 1:
         return np.array([-poles[0]])
+    from scipy.signal import place_poles  # lazy: scipy.signal alone costs an agent ~70 MB
     result = place_poles(s.T, d.reshape(-1, 1), poles)
     return np.asarray(result.gain_matrix).ravel()
 

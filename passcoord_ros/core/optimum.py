@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import brentq
 
 from .costs import Cost
 
@@ -38,6 +37,7 @@ def _bracket(fun, lo: float, hi: float) -> tuple[float, float]:
 
 def inverse_gradient(cost: Cost, mu: float, guess: float = 0.0) -> float:
     """The y with f'(y) = mu."""
+    from scipy.optimize import brentq  # lazy: agent processes never solve the optimum
     g = lambda y: cost.grad(y) - mu  # noqa: E731
     lo, hi = _bracket(g, guess - 1.0, guess + 1.0)
     return brentq(g, lo, hi, xtol=1e-15, rtol=4 * np.finfo(float).eps, maxiter=500)
@@ -53,6 +53,7 @@ def solve_optimum(costs: Sequence[Cost], resources: Sequence[float]) -> Optimum:
         guesses[:] = ys
         return sum(ys) - total
 
+    from scipy.optimize import brentq
     mus = [c.grad(total / len(costs)) for c in costs]
     lo, hi = _bracket(excess, min(mus) - 1.0, max(mus) + 1.0)
     mu = brentq(excess, lo, hi, xtol=1e-15, rtol=4 * np.finfo(float).eps, maxiter=500)

@@ -7,9 +7,10 @@ with ``repr`` so a value read back is bit-identical to the one computed.
 from __future__ import annotations
 
 import csv
+import heapq
 import io
 from pathlib import Path
-from typing import Iterable, Mapping, TextIO
+from typing import Iterable, Iterator, Mapping, TextIO
 
 import numpy as np
 
@@ -64,32 +65,64 @@ class RecordWriter:
 
 def complete_lines(path: Path) -> list[str]:
     """The lines of ``path`` that end in a newline (a torn last line is dropped)."""
-    text = Path(path).read_text(encoding="utf-8")
-    lines = text.split("\n")
-    return [line + "\n" for line in lines[:-1] if line]
+    return list(_iter_complete(Path(path)))
+
+
+def _iter_complete(path: Path) -> Iterator[str]:
+    """Stream the newline-terminated lines of ``path``; a torn last line is skipped."""
+    with open(path, encoding="utf-8", newline="") as f:
+        for line in f:
+            if line.endswith("\n") and line.strip():
+                yield line
+
+
+def last_complete_line(path: Path, chunk: int = 4096) -> str | None:
+    """The last newline-terminated line, read from the end (records can be large)."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        size = f.tell()
+        tail = b""
+        pos = size
+        while pos > 0:
+            step = min(chunk, pos)
+            pos -= step
+            f.seek(pos)
+            tail = f.read(step) + tail
+            body = tail[:tail.rfind(b"\n")] if b"\n" in tail else b""
+            if b"\n" in body or (pos == 0 and body):
+                return body.rsplit(b"\n", 1)[-1].decode("utf-8") + "\n"
+    return None
+
+
+def _rows(part: Path) -> Iterator[tuple[int, int, str]]:
+    lines = _iter_complete(part)
+    next(lines, None)  # header
+    for line in lines:
+        fields = line.split(",", 3)
+        yield int(fields[0]), int(fields[2]), line
 
 
 def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float]) -> int:
-    """Merge per-agent records into one, sorted by (step, agent), with y_star; returns rows."""
-    rows: list[tuple[int, int, str]] = []
+    """Merge per-agent records (each in step order) into one sorted by (step, agent), adding
+    y_star; streams, so memory does not grow with the run. Returns the rows written."""
+    parts = list(parts)
+    last: dict[int, int] = {}
     for part in parts:
-        lines = complete_lines(part)
-        for line in lines[1:]:
+        line = last_complete_line(part)
+        if line and not line.startswith("step,"):
             fields = line.split(",", 3)
             agent = int(fields[2])
-            rows.append((int(fields[0]), agent, with_y_star(line, y_star[agent])))
-    rows.sort(key=lambda r: (r[0], r[1]))
-    # Cut the tail at the last step every agent reached: an interrupted run stays rectangular.
-    last: dict[int, int] = {}
-    for step, agent, _ in rows:
-        last[agent] = max(last.get(agent, -1), step)
-    cut = min(last.values()) if last else -1
+            last[agent] = max(last.get(agent, -1), int(fields[0]))
+    # Cut at the last step every agent reached: an interrupted run stays rectangular.
+    cut = min(last.get(a, -1) for a in y_star) if y_star else -1
     kept = 0
     with open(out, "w", encoding="utf-8", newline="") as f:
         f.write(",".join(COLUMNS) + "\n")
-        for step, _, line in rows:
-            if step <= cut:
-                f.write(line)
+        for step, agent, line in heapq.merge(*(_rows(p) for p in parts), key=lambda r: (r[0], r[1])):
+            if step > cut:
+                break
+            if agent in y_star:
+                f.write(with_y_star(line, y_star[agent]))
                 kept += 1
     return kept
 
