@@ -250,10 +250,16 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("-o", "--output", required=True, metavar="PNG")
     pl.set_defaults(func=cmd_plot)
 
-    b = sub.add_parser("bench", help="benchmark the network against raw rclpy")
-    b.add_argument("--sizes", default="4,16,64,128", help="agent counts (default 4,16,64,128)")
-    b.add_argument("--steps", type=_positive_int, default=2000, help="lockstep steps per size")
-    b.add_argument("--json-out", metavar="FILE", default="bench.json")
+    b = sub.add_parser("bench", help="benchmark the network against raw rclpy (see docs/BENCHMARK.md)")
+    b.add_argument("--sizes", default="4,16,64,128", metavar="N,N,...",
+                   help="agent counts of the scale runs (default 4,16,64,128)")
+    b.add_argument("--steps", type=_positive_int, default=2000, metavar="N",
+                   help="lockstep steps per run (default 2000; large N get fewer to fit about 70 s)")
+    b.add_argument("--json-out", metavar="FILE", default="bench.json", help="all figures (default bench.json)")
+    b.add_argument("--converge", action="store_true",
+                   help="also run the largest N through spawn until it converges (the 10-minute target)")
+    b.add_argument("--converge-cap", type=_positive_float, default=None, metavar="S",
+                   help="wall-clock limit of the --converge run (default 660 s)")
     b.set_defaults(func=cmd_bench)
     return p
 

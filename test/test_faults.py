@@ -100,13 +100,14 @@ def malformed(rng: np.random.Generator, history: list[list[float]]):
 
 def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
     proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
                            "--domain-id", str(domain))
     seen = real_coupling_log(node)
-    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(8))
+    # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_reader_qos(True))
     try:
         spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
         rng = np.random.default_rng(11)
@@ -141,7 +142,7 @@ N_STEPS = 12000   # config/inventory.yaml: 120 s of 0.01 s
 def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
     """Agent 1's genuine messages (the test's own injections on the topic are filtered out)."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.qos import coupling_reader_qos
     seen: list[list[float]] = []
 
     def keep(msg) -> None:
@@ -155,7 +156,7 @@ def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
             return
         if not seen or (d[1] == seen[0][1] and 0 < d[2] - seen[-1][2] < 500):
             seen.append(d)
-    node.create_subscription(Float64MultiArray, "/inventory/agent_1/coupling", keep, coupling_qos(8))
+    node.create_subscription(Float64MultiArray, "/inventory/agent_1/coupling", keep, coupling_reader_qos(False))
     return seen
 
 
@@ -167,7 +168,7 @@ def rclpy_duration(seconds: float):
 def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.messages import encode_coupling
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     key = tmp_path / "key"
     key.write_bytes(os.urandom(32).hex().encode())
@@ -176,7 +177,8 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
     proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
                            "--auth-key", str(key), "--domain-id", str(domain))
     seen = real_coupling_log(node, key.read_bytes().strip())
-    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(8))
+    # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_reader_qos(True))
     try:
         spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
         wrong_key = b"not-the-key-but-long-enough-0123456789"

@@ -1,0 +1,208 @@
+"""Lockstep runs of the network through :func:`spawn_network`, as ``passcoord spawn`` runs it.
+
+* the paper's 4-agent network with 1, 2 and 4 agents per process, each with
+  the agent node's EventsExecutor (the shipped default) and, for comparison,
+  ``-p executor:=single`` (``SpawnPlan.extra_params``);
+* N agents on random graphs with spawn's own grouping and defaults;
+* ``--converge``: the largest N through spawn up to a little past the time the
+  reference needs to converge, against the 10-minute target.
+
+Every run gets its own domain and its own copy of the scenario (the path marks
+its processes for the sampler); spawn's run directory, kept when a run fails,
+is read for the reason and removed.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from ..core.record import last_complete_line
+from ..spawn import SpawnPlan, choose_groups, spawn_network
+from .procs import Domains, ProcSampler, kill_leftovers, log
+from .scenarios import copy_scenario, reference_convergence, scale_scenario
+
+LOCKSTEP_K = (1, 2, 4)
+LOCKSTEP_EXECUTORS = ("events", "single")
+LOCKSTEP_REPEATS = 3
+#: Seconds of stepping allowed to one scale run; larger N get fewer steps to fit.
+SCALE_BUDGET_S = 70.0
+MIN_STEPS = 200
+#: The --converge run goes this far past the reference's convergence time (and 5 s more).
+CONVERGE_MARGIN = 1.2
+
+
+def run_network(scn, domains: Domains, label: str, per_process: int | None = None,
+                executor: str | None = None, timeout: float | None = None, attempts: int = 1) -> dict:
+    """One lockstep run (retried ``attempts - 1`` times if it fails, e.g. under load)."""
+    errors = []
+    for attempt in range(attempts):
+        res = _run_once(scn, domains, label, per_process, executor, timeout)
+        if res["ok"]:
+            break
+        errors.append(res["error"])
+        if attempt + 1 < attempts:
+            log(f"{label}: run failed ({res['error'].splitlines()[0]}); retrying once")
+            time.sleep(2.0)
+    res["attempts"] = attempt + 1
+    if errors:
+        res["failed_attempts"] = errors
+    return res
+
+
+def _run_once(scn, domains: Domains, label: str, per_process: int | None, executor: str | None,
+              timeout: float | None) -> dict:
+    domain = domains.take()
+    marker = str(scn.path.parent)
+    plan = SpawnPlan(scn, mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
+                     timeout=timeout, extra_params={"executor": executor} if executor else {})
+    k = choose_groups(len(scn.ids), per_process)
+    res = {"label": label, "agents": len(scn.ids), "agents_per_process": k, "executor": executor or "default",
+           "processes": math.ceil(len(scn.ids) / k), "steps_asked": scn.steps, "domain": domain,
+           "loadavg_before": os.getloadavg()[0]}
+    t0 = time.monotonic()
+    summary = err = None
+    with ProcSampler(marker) as sampler:
+        try:
+            summary = spawn_network(plan)
+        except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
+            err = f"{type(exc).__name__}: {exc}"
+    res["leftovers_killed"] = kill_leftovers(marker)
+    res.update(ok=summary is not None, wall_s=time.monotonic() - t0)
+    if summary is None:
+        if err is None and timeout and res["wall_s"] >= timeout:
+            err = f"timeout: the run took longer than {timeout:g} s"
+        res.update(_failure(sampler.record_dir(), err))
+        res["procs"] = sampler.report(None, len(scn.ids))
+        return res
+    steps_per_s = summary["steps_per_s"]
+    run_s = summary["steps"] / steps_per_s if steps_per_s else None
+    res.update(steps=summary["steps"], steps_per_s=steps_per_s, run_s=run_s,
+               startup_and_teardown_s=summary["wall_s"] - (run_s or 0.0),
+               agent_steps_per_s=steps_per_s * len(scn.ids), converged=summary["converged"],
+               max_abs_error=summary["max_abs_error"], tolerance=scn.tolerance, rejected=summary["rejected"])
+    res["procs"] = sampler.report(run_s, len(scn.ids), steps_per_s)
+    return res
+
+
+def _failure(record_dir: str | None, err: str | None) -> dict:
+    """Why the run failed and how far it got, from what spawn kept (then removed)."""
+    path = Path(record_dir) if record_dir else None
+    if path is None or not path.is_dir():
+        return {"error": err or "spawn reported a failed run"}
+    reasons, steps = [], []
+    for facts in sorted(path.glob("agent_*.json")):
+        try:
+            f = json.loads(facts.read_text())
+        except (OSError, ValueError):
+            continue
+        if f.get("failure"):
+            reasons.append(f"agent {f.get('agent')}: {f['failure']}")
+    for part in path.glob("agent_*.csv"):
+        line = last_complete_line(part)
+        steps.append(int(line.split(",")[0]) if line and line[0].isdigit() else 0)
+    if not reasons:
+        for agents_log in sorted(path.glob("agents_*.log")):
+            tail = [ln for ln in agents_log.read_text(errors="replace").splitlines() if "error" in ln.lower()]
+            if tail:
+                reasons.append(f"{agents_log.name}: {tail[-1].strip()}")
+                break
+    text = "; ".join(reasons[:2]) + (f" (+{len(reasons) - 2} more)" if len(reasons) > 2 else "")
+    if path.name.startswith("passcoord-") and path.parent == Path(tempfile.gettempdir()):
+        shutil.rmtree(path, ignore_errors=True)
+    return {"error": err or text or "spawn reported a failed run",
+            "steps_reached": min(steps) if steps else 0}
+
+
+def run_lockstep(inventory: Path, steps: int, domains: Domains, work: Path) -> dict:
+    """The 4-agent network, K = 1, 2, 4 agents per process, both executors, interleaved, best of the repeats."""
+    from ..core.scenario import load_scenario
+    runs = []
+    for rep in range(LOCKSTEP_REPEATS):
+        for kk in LOCKSTEP_K:
+            for ex in LOCKSTEP_EXECUTORS:
+                scn = load_scenario(copy_scenario(inventory, work / f"lockstep_{ex}_k{kk}_{rep}"))
+                scn = scn.with_t_final(round(steps * scn.dt, 9))
+                r = run_network(scn, domains, f"K={kk} {ex}", kk, ex, timeout=120.0 + 0.05 * steps, attempts=2)
+                runs.append(r)
+                a = r["procs"].get("agent", {})
+                log(f"lockstep K={kk} {ex:6s} #{rep + 1}: " + (
+                    f"{r['steps_per_s']:.0f} steps/s, {a.get('rss_peak_mb_mean', 0):.1f} MB/process, "
+                    f"load {r['loadavg_before']:.1f}" if r["ok"] else "FAILED: " + r["error"]))
+    best = {}
+    for kk in LOCKSTEP_K:
+        for ex in LOCKSTEP_EXECUTORS:
+            ok = [r for r in runs if r["ok"] and r["agents_per_process"] == kk and r["executor"] == ex]
+            if ok:
+                best[f"{ex}/k{kk}"] = max(ok, key=lambda r: r["steps_per_s"])
+    return {"runs": runs, "best": best}
+
+
+def _scale_steps(n: int, steps: int, prev: dict | None) -> int:
+    """``steps``, or fewer when the previous size's throughput says it would not fit the budget."""
+    if not prev or not prev.get("agent_steps_per_s"):
+        return steps
+    fit = int(SCALE_BUDGET_S * 0.8 * prev["agent_steps_per_s"] / n) // 100 * 100
+    return max(MIN_STEPS, min(steps, fit))
+
+
+def _timeout_for(steps: int, n: int, prev: dict | None) -> float:
+    if prev and prev.get("agent_steps_per_s"):
+        return 90.0 + 4.0 * steps * n / prev["agent_steps_per_s"]
+    return 120.0 + 0.05 * steps * max(1.0, n / 4)
+
+
+def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> list[dict]:
+    """N agents on a random connected graph, spawn's grouping and defaults; projected wall to converge."""
+    from ..core.scenario import load_scenario
+    out, prev = [], None
+    for n in sizes:
+        scn0 = load_scenario(scale_scenario(n, seed=n, path=work / f"scale_n{n}" / f"bench_n{n}.yaml"))
+        ref = reference_convergence(scn0, scn0.tolerance, scn0.t_final)
+        st = _scale_steps(n, steps, prev)
+        scn = scn0.with_t_final(round(st * scn0.dt, 9))
+        k = choose_groups(n, None)
+        log(f"scale: N={n}, {len(scn.graph.edges)} edges, {st} steps, {math.ceil(n / k)} processes x {k} ...")
+        r = run_network(scn, domains, f"N={n}", timeout=_timeout_for(st, n, prev),
+                        attempts=2 if math.ceil(n / k) <= 16 else 1)
+        r.update(edges=len(scn.graph.edges), algebraic_connectivity=scn.graph.algebraic_connectivity(),
+                 steps_reduced=st < steps, reference=ref, seed=n, scenario=str(scn0.path))
+        if r["ok"]:
+            prev = r
+            if ref.get("converged") and r["steps_per_s"]:
+                r["projected_wall_to_converge_s"] = r["startup_and_teardown_s"] + ref["steps"] / r["steps_per_s"]
+        out.append(r)
+        log(f"scale N={n}: " + (f"{r['steps_per_s']:.1f} steps/s ({r['agent_steps_per_s']:.0f} agent-steps/s), "
+                                f"wall {r['wall_s']:.1f} s" if r["ok"] else "FAILED: " + r["error"]))
+    return out
+
+
+def run_converge(scale_row: dict, domains: Domains, cap_s: float) -> dict:
+    """The scale run's network through spawn to ``CONVERGE_MARGIN`` x the reference's convergence time.
+
+    Its whole wall time (start, stepping, teardown) bounds the time to converge from above;
+    converged means every agent ends within the tolerance of y*.
+    """
+    from ..core.scenario import load_scenario
+    scn0 = load_scenario(scale_row["scenario"])
+    ref = scale_row.get("reference") or {}
+    t = scn0.t_final
+    if ref.get("converged"):
+        t = min(t, math.ceil((CONVERGE_MARGIN * ref["t_converge_s"] + 5.0) / scn0.dt) * scn0.dt)
+    scn = scn0.with_t_final(round(t, 9))
+    n = len(scn.ids)
+    log(f"converge: N={n}, {scn.steps} steps (t = {scn.t_final:g} s; reference converges at "
+        f"{ref.get('t_converge_s', '?')} s), wall cap {cap_s:g} s ...")
+    r = run_network(scn, domains, f"converge N={n}", timeout=cap_s)
+    r.update(reference=ref, cap_s=cap_s, t_final=scn.t_final, horizon_steps=scn.steps)
+    if r["ok"]:
+        r["outcome"] = "converged" if r["converged"] else "not converged at the end"
+    else:
+        r["outcome"] = ("cap reached" if "timeout" in r["error"] else "failed") + \
+            f" at step {r.get('steps_reached', 0)} of {scn.steps}"
+    log(f"converge N={n}: {r['outcome']}, wall {r['wall_s']:.0f} s")
+    return r

@@ -1,0 +1,242 @@
+"""Targets, derived figures, verdict and the printed table of ``passcoord bench``.
+
+:func:`summarize` adds to the result dict what is computed from the runs
+(steps per round trip, memory per process and per grouped agent, the verdict,
+failed runs); :func:`format_table` renders it.
+"""
+from __future__ import annotations
+
+#: Targets (see the README): a step needs one hop, a round trip two.
+TARGET_RATIO = 1.0
+TARGET_RSS_PER_PROCESS_MB = 80.0
+TARGET_EXTRA_PER_AGENT_MB = 15.0
+TARGET_CONVERGE_WALL_S = 600.0
+TARGETS = {"lockstep_steps_per_round_trip": TARGET_RATIO, "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
+           "extra_mb_per_grouped_agent": TARGET_EXTRA_PER_AGENT_MB, "converge_wall_s": TARGET_CONVERGE_WALL_S}
+
+EXECUTOR_NAMES = {"single": "SingleThreadedExecutor", "events": "EventsExecutor"}
+SHIPPED = "events"
+
+
+def _lockstep_rss(out: dict, executor: str, k: int) -> float | None:
+    """Highest peak RSS per agent process over the runs of one configuration (MB)."""
+    values = [r["procs"]["agent"]["rss_peak_mb_mean"] for r in (out.get("lockstep") or {}).get("runs", [])
+              if r["ok"] and r["executor"] == executor and r["agents_per_process"] == k and r["procs"].get("agent")]
+    return max(values) if values else None
+
+
+def _memory(out: dict) -> dict:
+    mem = {}
+    for ex in EXECUTOR_NAMES:
+        k1, k2, k4 = (_lockstep_rss(out, ex, k) for k in (1, 2, 4))
+        mem[ex] = {"rss_mb_k1": k1, "rss_mb_k2": k2, "rss_mb_k4": k4,
+                   "extra_mb_per_agent_k2": k2 - k1 if k1 and k2 else None,
+                   "extra_mb_per_agent_k4": (k4 - k1) / 3 if k1 and k4 else None}
+    return mem
+
+
+def _converge_verdict(out: dict) -> dict | None:
+    c = out.get("converge")
+    if c:
+        wall = c["wall_s"] if c.get("ok") else None
+        return {"figure": f"N={c['agents']} run to t = {c['t_final']:g} s, converged, wall (s)",
+                "value": wall, "target": f"< {TARGET_CONVERGE_WALL_S:g}",
+                "ok": bool(c.get("ok") and c.get("converged") and wall < TARGET_CONVERGE_WALL_S)}
+    scale = out.get("scale") or []
+    if not scale:
+        return None
+    r = max(scale, key=lambda r: r["agents"])
+    proj = r.get("projected_wall_to_converge_s")
+    return {"figure": f"N={r['agents']} projected wall to converge (s) (measure: --converge)",
+            "value": proj, "target": f"< {TARGET_CONVERGE_WALL_S:g}",
+            "ok": proj is not None and proj < TARGET_CONVERGE_WALL_S}
+
+
+def summarize(out: dict) -> None:
+    """Add ``steps_per_round_trip`` to the lockstep runs, and ``memory``, ``verdict``, ``failed_runs``."""
+    rt = (out.get("pingpong") or {}).get("best_round_trips_per_s")
+    lock = out.get("lockstep") or {}
+    for r in lock.get("runs", []):
+        if r["ok"] and rt:
+            r["steps_per_round_trip"] = r["steps_per_s"] / rt
+    out["memory"] = mem = _memory(out)
+    v = []
+    b = lock.get("best", {}).get(f"{SHIPPED}/k1")
+    v.append({"figure": f"4 agents, 1/process, {EXECUTOR_NAMES[SHIPPED]}: steps/s / best ping-pong RT/s",
+              "value": b.get("steps_per_round_trip") if b else None, "target": f">= {TARGET_RATIO:g}",
+              "ok": bool(b and b.get("steps_per_round_trip", 0) >= TARGET_RATIO)})
+    conv = _converge_verdict(out)
+    if conv:
+        v.append(conv)
+    x = mem[SHIPPED]["rss_mb_k1"]
+    v.append({"figure": "peak RSS per agent process, 1 agent/process (MB)", "value": x,
+              "target": f"< {TARGET_RSS_PER_PROCESS_MB:g}", "ok": x is not None and x < TARGET_RSS_PER_PROCESS_MB})
+    x = mem[SHIPPED]["extra_mb_per_agent_k4"]
+    v.append({"figure": "extra peak RSS per grouped agent, (K=4 - K=1) / 3 (MB)", "value": x,
+              "target": f"< {TARGET_EXTRA_PER_AGENT_MB:g}", "ok": x is not None and x < TARGET_EXTRA_PER_AGENT_MB})
+    out["verdict"] = v
+    failed = [f"ping-pong {k}" for k, b in (out.get("pingpong") or {}).get("best", {}).items() if b is None]
+    failed += [r["label"] for r in lock.get("runs", []) if not r["ok"]]
+    failed += [r["label"] for r in out.get("scale") or [] if not r["ok"]]
+    if out.get("converge") and not out["converge"]["ok"]:
+        failed.append(out["converge"]["label"])
+    out["failed_runs"] = failed
+
+
+def _f(v, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def _ok(flag) -> str:
+    return {True: "ok", False: "MISSED", None: "(info)"}[flag]
+
+
+def _machine(out: dict) -> list[str]:
+    m = out["machine"]
+    start, end = m["loadavg_at_start"], m.get("loadavg_at_end") or [0, 0, 0]
+    return ["", "passcoord bench", "=" * 15,
+            f"machine: {m['nproc']} cores ({m['cpu_model']}), {m['mem_total_mb']} MB RAM, Python {m['python']}, "
+            f"rclpy {m['rclpy']}, {m['rmw']}",
+            f"load average (1/5/15 min): {start[0]:.2f} {start[1]:.2f} {start[2]:.2f} at start, "
+            f"{end[0]:.2f} {end[1]:.2f} {end[2]:.2f} at end", ""]
+
+
+def _pingpong(pp: dict) -> list[str]:
+    from .pingpong import REPEATS, ROUND_TRIPS, WARMUP
+    lines = [f"1. raw rclpy ping-pong, 2 processes, Float64MultiArray x6, coupling_qos(8), spin_once loop; "
+             f"{ROUND_TRIPS} round trips after {WARMUP} warm-up, best of {REPEATS}",
+             f"   {'executor':24s} {'round trips/s':>14s} {'median RTT us':>14s} {'p99 RTT us':>11s} "
+             f"{'ping CPU us/RT':>15s} {'publish() us':>13s} {'RSS MB':>7s}"]
+    for kind, name in EXECUTOR_NAMES.items():
+        b = pp["best"].get(kind)
+        if not b:
+            err = next((r.get("error") for r in pp["runs"][kind]), "not run")
+            lines.append(f"   {name:24s} FAILED: {err}")
+            continue
+        runs = ", ".join(f"{r['round_trips_per_s']:.0f}" for r in pp["runs"][kind] if r["ok"])
+        lines.append(f"   {name:24s} {b['round_trips_per_s']:14.0f} {b['rtt_us_median']:14.0f} {b['rtt_us_p99']:11.0f} "
+                     f"{b['ping_cpu_us_per_round_trip']:15.0f} {b['publish_us_mean']:13.0f} "
+                     f"{_f(b.get('rss_peak_mb_mean')):>7s}   (runs: {runs})")
+    if pp.get("events_over_single"):
+        lines.append(f"   EventsExecutor / SingleThreadedExecutor = {pp['events_over_single']:.2f}x round trips/s")
+    return lines + [""]
+
+
+def _lockstep(out: dict) -> list[str]:
+    lock = out["lockstep"]
+    lines = [f"2. the paper's inventory network (4 agents, Fig. 1 graph) through spawn, lockstep, "
+             f"{out['args']['steps']} steps, monitor on; best of the runs",
+             f"   {'agents/process, executor':34s} {'procs':>5s} {'steps/s':>8s} {'/RT/s':>6s} {'':7s}"
+             f"{'wall s':>7s} {'RSS MB/proc':>12s} {'CPU cores':>10s} {'CPU us/agent-step':>18s}"]
+    for key, r in lock["best"].items():
+        ex, k = key.split("/k")
+        name = f"K={k} {EXECUTOR_NAMES[ex]}" + (" (default)" if ex == SHIPPED else "")
+        a = r["procs"].get("agent", {})
+        ratio = r.get("steps_per_round_trip")
+        runs = ", ".join(f"{x['steps_per_s']:.0f}" for x in lock["runs"]
+                         if x["ok"] and x["executor"] == ex and x["agents_per_process"] == int(k))
+        lines.append(f"   {name:34s} {r['processes']:5d} {r['steps_per_s']:8.0f} {_f(ratio, '.2f'):>6s} "
+                     f"{_ok(ratio >= TARGET_RATIO if ratio else None) if k == '1' else '':7s}{r['wall_s']:7.1f} "
+                     f"{_f(a.get('rss_peak_mb_mean')):>12s} {_f(a.get('cpu_cores_steady'), '.2f'):>10s} "
+                     f"{_f(a.get('cpu_us_per_agent_step'), '.0f'):>18s}   (runs: {runs})")
+    for r in lock["runs"]:
+        if not r["ok"]:
+            lines.append(f"   {r['label']} FAILED: {r['error'][:160]}")
+    for k in (1, 2, 4):
+        e, s = lock["best"].get(f"events/k{k}"), lock["best"].get(f"single/k{k}")
+        if e and s:
+            x = e["steps_per_s"] / s["steps_per_s"]
+            lines.append(f"   K={k}: EventsExecutor / SingleThreadedExecutor = {x:.2f}x steps/s")
+    lines.append("   /RT/s: steps/s / round trips/s of the faster ping-pong (target >= 1 for K=1)")
+    mon = next((r["procs"]["monitor"] for r in lock["best"].values() if r["procs"].get("monitor")), None)
+    if mon:
+        lines.append(f"   monitor process: {mon['rss_peak_mb_mean']:.1f} MB peak RSS, "
+                     f"{_f(mon.get('cpu_cores_steady'), '.2f')} cores while stepping")
+    return lines + [""]
+
+
+def _scale(out: dict) -> list[str]:
+    from .network import SCALE_BUDGET_S
+    from .scenarios import TOLERANCE
+    lines = ["3. scale: random connected graph (tree + N/2 chords) through spawn, its grouping and defaults, lockstep",
+             f"   {'N':>4s} {'edges':>5s} {'K':>3s} {'procs':>5s} {'steps':>6s} {'steps/s':>8s} {'agent-steps/s':>13s} "
+             f"{'wall s':>7s} {'start+stop':>10s} {'err at end':>10s} {'RSS MB/proc':>11s} {'MB/agent':>8s} "
+             f"{'CPU us/ag-step':>14s} {'ref t_conv s':>12s} {'proj. wall s':>12s}"]
+    for r in out["scale"]:
+        k = r["agents_per_process"]
+        if not r["ok"]:
+            err = r["error"].replace("\n", " ")[:150]
+            lines.append(f"   {r['agents']:4d} {r['edges']:5d} {k:3d} {r['processes']:5d} FAILED after "
+                         f"{r['wall_s']:.0f} s at step {r.get('steps_reached', 0)}: {err}")
+            continue
+        a = r["procs"].get("agent", {})
+        ref = r.get("reference") or {}
+        mb_agent = a["pss_peak_mb_total"] / r["agents"] if a.get("pss_peak_mb_total") else None
+        lines.append(f"   {r['agents']:4d} {r['edges']:5d} {k:3d} {r['processes']:5d} "
+                     f"{r['steps']:6d}{'*' if r['steps_reduced'] else ' '}{r['steps_per_s']:7.1f} "
+                     f"{r['agent_steps_per_s']:13.0f} {r['wall_s']:7.1f} {r['startup_and_teardown_s']:10.1f} "
+                     f"{_f(r.get('max_abs_error'), '10.2e'):>10s} {_f(a.get('rss_peak_mb_mean')):>11s} "
+                     f"{_f(mb_agent):>8s} {_f(a.get('cpu_us_per_agent_step'), '.0f'):>14s} "
+                     f"{_f(ref.get('t_converge_s') if ref.get('converged') else None):>12s} "
+                     f"{_f(r.get('projected_wall_to_converge_s'), '.0f'):>12s}")
+    if any(r.get("steps_reduced") for r in out["scale"] if r["ok"]):
+        lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
+    lines += ["   MB/agent: total PSS of the agent processes (shared pages split) / N.  ref t_conv: simulated time the",
+              f"   continuous closed loop needs to stay within {TOLERANCE:g} of y* (matrix exponential).  proj. wall: "
+              "start+stop + ref steps / steps/s."]
+    c = out.get("converge")
+    if c:
+        lines.append(f"   --converge N={c['agents']} ({c['processes']} processes x {c['agents_per_process']}), "
+                     f"{c['horizon_steps']} steps to t = {c['t_final']:g} s: {c['outcome']}, wall {c['wall_s']:.0f} s"
+                     + (f", {c['steps_per_s']:.1f} steps/s, max |y - y*| {c['max_abs_error']:.2e}" if c["ok"] else ""))
+    return lines + [""]
+
+
+def _memory_lines(out: dict) -> list[str]:
+    lines = ["4. memory: peak RSS (VmHWM) per agent process, max over the lockstep runs"]
+    for ex, m in out["memory"].items():
+        x = m["extra_mb_per_agent_k4"]
+        lines.append(f"   {EXECUTOR_NAMES[ex]:24s} K=1 {_f(m['rss_mb_k1'])} MB, K=2 {_f(m['rss_mb_k2'])} MB, "
+                     f"K=4 {_f(m['rss_mb_k4'])} MB; extra per grouped agent {_f(x, '.2f')} MB (K=4), "
+                     f"{_f(m['extra_mb_per_agent_k2'], '.2f')} MB (K=2)")
+    pp = [b["rss_peak_mb_mean"] for b in (out.get("pingpong") or {}).get("best", {}).values()
+          if b and b.get("rss_peak_mb_mean")]
+    if pp:
+        lines.append(f"   raw rclpy ping-pong process (same message and QoS): {min(pp):.1f} MB peak RSS")
+    fp = out.get("import_footprint_mb")
+    if fp:
+        lines.append("   where an agent process's RSS goes (a fresh process, VmRSS after each layer, MB):")
+        prev = None
+        for name, value in fp:
+            if "modules" in name:
+                lines.append(f"     {name:46s} {value:7d}")
+            else:
+                step = f"   (+{value - prev:.1f})" if prev is not None else ""
+                lines.append(f"     {name:46s} {value:7.1f}{step}")
+                prev = value
+    return lines + [""]
+
+
+def format_table(out: dict) -> str:
+    """The human-readable report."""
+    lines = _machine(out)
+    if out.get("pingpong"):
+        lines += _pingpong(out["pingpong"])
+    if out.get("lockstep"):
+        lines += _lockstep(out)
+    if out.get("scale"):
+        lines += _scale(out)
+    if out.get("memory"):
+        lines += _memory_lines(out)
+    hp = out.get("hot_path_us")
+    if hp:
+        lines += ["5. hot path of one agent step, in-process, no ROS traffic (us per call, best of 5 batches):",
+                  "   " + ", ".join(f"{k} {v:.1f}" for k, v in hp.items()), ""]
+    lines.append("verdict")
+    for v in out.get("verdict", []):
+        lines.append(f"   {v['figure']:66s} {_f(v['value'], '10.2f'):>10s}  target {v['target']:6s} {_ok(v['ok'])}")
+    if out.get("failed_runs"):
+        lines.append(f"failed runs: {', '.join(out['failed_runs'])}")
+    lines.append(f"bench wall time {out.get('bench_wall_s', 0):.0f} s; leftover processes killed: "
+                 f"{len(out.get('leftover_processes_killed', []))}")
+    return "\n".join(lines)

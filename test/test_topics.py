@@ -1,0 +1,75 @@
+"""What a stock ROS 2 client sees: every topic in common_interfaces types, with the README's fields.
+
+A plain rclpy subscriber (no passcoord code on the receiving side) reads the
+monitor's /diagnostics, max_error, residual, y_star and an agent's telemetry,
+coupling and status during a realtime run, and checks the values against the
+centrally computed optimum.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64, Float64MultiArray, String
+
+from passcoord_ros.core.scenario import load_scenario
+
+from rosutil import fresh_domain, kill_group, start_passcoord
+
+
+def test_a_stock_client_reads_every_topic_and_sees_the_optimum(network):
+    scenario = network / "inventory.yaml"
+    scn = load_scenario(scenario)
+    domain = fresh_domain()
+    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--t-final", "120",
+                           "--domain-id", str(domain))
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = Node("stock_client", context=ctx)
+    got: dict[str, list] = {k: [] for k in ("diag", "err", "res", "star", "tel", "coupling", "status")}
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    node.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 50)
+    node.create_subscription(Float64, "/inventory/max_error", got["err"].append, 10)
+    node.create_subscription(Float64, "/inventory/residual", got["res"].append, 10)
+    node.create_subscription(Float64MultiArray, "/inventory/y_star", got["star"].append, latched)
+    node.create_subscription(Float64MultiArray, "/inventory/agent_1/telemetry", got["tel"].append, 10)
+    node.create_subscription(Float64MultiArray, "/inventory/agent_1/coupling", got["coupling"].append, 10)
+    node.create_subscription(String, "/inventory/agent_1/status", got["status"].append, latched)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        deadline = time.monotonic() + 150
+        while proc.poll() is None and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        kill_group(proc)
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    assert proc.returncode == 0, err[-2000:]
+
+    assert np.allclose(got["star"][-1].data, scn.optimum.y_star)
+    assert got["err"][0].data > 0.1 and got["err"][-1].data < 1e-5           # live, and shrinking to y*
+    assert abs(got["res"][-1].data) < 1e-5                                   # sum y = sum d0
+    monitor = [s for arr in got["diag"] for s in arr.status if s.name.startswith("passcoord/inventory/")]
+    last = {s.name: s for s in monitor}
+    assert sorted(last) == [f"passcoord/inventory/agent_{i}" for i in scn.ids]
+    for i, y_star in zip(scn.ids, scn.optimum.y_star):
+        st = last[f"passcoord/inventory/agent_{i}"]
+        values = {kv.key: kv.value for kv in st.values}
+        assert float(values["y_star"]) == np.float64(f"{y_star:.10g}")
+        assert abs(float(values["y"]) - y_star) < 1e-5
+        assert (st.level == DiagnosticStatus.OK) == (float(values["error"]) <= scn.tolerance)
+    inputs = [s for arr in got["diag"] for s in arr.status if s.name == "inventory/agent_1/inputs"]
+    assert inputs and {kv.key for kv in inputs[-1].values} >= {"rejected", "max_age_steps", "lost"}
+    tel = got["tel"][-1]
+    assert tel.layout.dim[0].label.split(",")[:4] == ["agent", "step", "t", "y"]
+    assert tel.data[0] == 1 and abs(tel.data[3] - scn.optimum.y_star[0]) < 1e-5
+    assert len(got["coupling"][-1].data) == 6 and got["coupling"][-1].data[0] == 1
+    assert got["status"][-1].data == "done"
