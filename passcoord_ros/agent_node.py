@@ -11,6 +11,7 @@ simulator calls, so a lockstep run equals the reference to the last bit.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 from collections import Counter
@@ -34,8 +35,9 @@ from .messages import (Coupling, Rejected, coupling_topic, decode_coupling, enco
                        encode_telemetry, load_key, status_topic, telemetry_topic)
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
-#: A lost neighbour whose last data may still be in flight gets this long before it counts.
-LOST_GRACE_S = 1.0
+#: A lost neighbour gets this long to come back before it counts: its last data may be in
+#: flight, and a CPU-starved (not dead) process can miss its lease for a moment.
+LOST_GRACE_S = 2.0
 #: Telemetry is for people and the monitor: at most this often, so it never throttles the coupling.
 TELEMETRY_MIN_PERIOD_S = 0.02
 
@@ -472,6 +474,7 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 3
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not abort the teardown
         for n in nodes:
             n.close(linger=2.0 if n.done else 0.0)
             n.destroy_node()

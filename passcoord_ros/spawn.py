@@ -26,6 +26,9 @@ from .core.scenario import Scenario
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
 MAX_PROCESSES = 30
+#: More agent processes than this per core only add DDS and scheduling cost (bench: two
+#: processes per core beat one per agent at every N >= 16, and alone ran N = 64 and 128).
+PROCESSES_PER_CORE = 4
 
 
 def _die_with_parent() -> None:
@@ -66,7 +69,8 @@ class Group:
 def choose_groups(n_agents: int, per_process: int | None) -> int:
     """Agents per process: as asked, raised so the process count fits discovery."""
     k = per_process or 1
-    needed = math.ceil(n_agents / (MAX_PROCESSES - 1))
+    limit = min(MAX_PROCESSES - 1, max(4, PROCESSES_PER_CORE * (os.cpu_count() or 1)))
+    needed = math.ceil(n_agents / limit)
     return max(k, needed)
 
 
@@ -120,6 +124,8 @@ def child_env(domain_id: int, run_dir: Path) -> dict[str, str]:
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env["ROS_LOG_DIR"] = str(run_dir / "ros_log")
     env["PYTHONUNBUFFERED"] = "1"
+    here = str(Path(__file__).resolve().parent.parent)   # children import this very package
+    env["PYTHONPATH"] = here + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
 
 

@@ -56,7 +56,7 @@ def run_bench(args) -> int:
         raise UsageError(f"bench needs rclpy (pip install -r requirements.txt): {exc}") from None
     from ..core.scenario import load_scenario
     from . import footprint, network, pingpong
-    from .procs import Domains, kill_leftovers, log, machine_info, use_this_checkout
+    from .procs import INTERRUPTS, Domains, kill_leftovers, log, machine_info, use_this_checkout
     from .scenarios import copy_scenario, find_inventory
 
     use_this_checkout()
@@ -69,23 +69,23 @@ def run_bench(args) -> int:
     m = out["machine"]
     log(f"{m['nproc']} cores, {m['cpu_model']}, Python {m['python']}, rclpy {m['rclpy']}, "
         f"load {m['loadavg_at_start'][0]:.2f}; work dir {work}")
-    try:
-        out["pingpong"] = pingpong.run_all(domains, work, str(work))
-        inventory = find_inventory()
-        out["lockstep"] = network.run_lockstep(inventory, steps, domains, work)
-        own = copy_scenario(inventory, work / "footprint")
-        out["import_footprint_mb"] = footprint.import_footprint(own, domains, work)
-        out["hot_path_us"] = footprint.hot_path_costs(load_scenario(own))
-        out["scale"] = network.run_scale(sizes, steps, domains, work)
-        if converge:
-            largest = max(out["scale"], key=lambda r: r["agents"])
-            out["converge"] = network.run_converge(largest, domains, cap)
-    except KeyboardInterrupt:
-        log("interrupted")
-        out["interrupted"] = True
-    finally:
-        out["leftover_processes_killed"] = kill_leftovers(str(work))
-        shutil.rmtree(work, ignore_errors=True)
+    with INTERRUPTS:
+        try:
+            out["pingpong"] = pingpong.run_all(domains, work, str(work))
+            inventory = find_inventory()
+            out["lockstep"] = network.run_lockstep(inventory, steps, domains, work)
+            own = copy_scenario(inventory, work / "footprint")
+            out["import_footprint_mb"] = footprint.import_footprint(own, domains, work)
+            out["hot_path_us"] = footprint.hot_path_costs(load_scenario(own))
+            out["scale"] = network.run_scale(sizes, steps, domains, work)
+            if converge:
+                out["converge"] = network.run_converge(out["scale"], domains, cap)
+        except KeyboardInterrupt:
+            log("interrupted; the table shows what finished")
+            out["interrupted"] = True
+        finally:
+            out["leftover_processes_killed"] = kill_leftovers(str(work))
+            shutil.rmtree(work, ignore_errors=True)
     out["bench_wall_s"] = time.monotonic() - t_start
     out["machine"]["loadavg_at_end"] = list(os.getloadavg())
     report.summarize(out)

@@ -3,7 +3,8 @@
 * the paper's 4-agent network with 1, 2 and 4 agents per process, each with
   the agent node's EventsExecutor (the shipped default) and, for comparison,
   ``-p executor:=single`` (``SpawnPlan.extra_params``);
-* N agents on random graphs with spawn's own grouping and defaults;
+* N agents on random graphs with spawn's own grouping and defaults, and with
+  2 processes per core where spawn would start more (``--agents-per-process``);
 * ``--converge``: the largest N through spawn up to a little past the time the
   reference needs to converge, against the 10-minute target.
 
@@ -23,7 +24,7 @@ from pathlib import Path
 
 from ..core.record import last_complete_line
 from ..spawn import SpawnPlan, choose_groups, spawn_network
-from .procs import Domains, ProcSampler, kill_leftovers, log
+from .procs import INTERRUPTS, Domains, ProcSampler, kill_leftovers, log
 from .scenarios import copy_scenario, reference_convergence, scale_scenario
 
 LOCKSTEP_K = (1, 2, 4)
@@ -44,7 +45,7 @@ def run_network(scn, domains: Domains, label: str, per_process: int | None = Non
         res = _run_once(scn, domains, label, per_process, executor, timeout)
         if res["ok"]:
             break
-        errors.append(res["error"])
+        errors.append({k: res.get(k) for k in ("error", "steps_reached", "wall_s")})
         if attempt + 1 < attempts:
             log(f"{label}: run failed ({res['error'].splitlines()[0]}); retrying once")
             time.sleep(2.0)
@@ -69,6 +70,8 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
     with ProcSampler(marker) as sampler:
         try:
             summary = spawn_network(plan)
+        except KeyboardInterrupt:  # outside spawn's own handler (its start, its summary)
+            err = "interrupted"
         except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
             err = f"{type(exc).__name__}: {exc}"
     res["leftovers_killed"] = kill_leftovers(marker)
@@ -76,8 +79,9 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
     if summary is None:
         if err is None and timeout and res["wall_s"] >= timeout:
             err = f"timeout: the run took longer than {timeout:g} s"
-        res.update(_failure(sampler.record_dir(), err))
+        res.update(_failure(sampler.record_dir(), err, scn.ids))
         res["procs"] = sampler.report(None, len(scn.ids))
+        INTERRUPTS.check()  # after _failure, which removes what spawn kept
         return res
     steps_per_s = summary["steps_per_s"]
     run_s = summary["steps"] / steps_per_s if steps_per_s else None
@@ -89,33 +93,40 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
     return res
 
 
-def _failure(record_dir: str | None, err: str | None) -> dict:
+def _failure(record_dir: str | None, err: str | None, ids: tuple[int, ...]) -> dict:
     """Why the run failed and how far it got, from what spawn kept (then removed)."""
     path = Path(record_dir) if record_dir else None
     if path is None or not path.is_dir():
         return {"error": err or "spawn reported a failed run"}
-    reasons, steps = [], []
-    for facts in sorted(path.glob("agent_*.json")):
+    facts, last = {}, {}
+    for part in path.glob("agent_*.json"):
         try:
-            f = json.loads(facts.read_text())
-        except (OSError, ValueError):
+            f = json.loads(part.read_text())
+            facts[f["agent"]] = f
+        except (OSError, ValueError, KeyError):
             continue
-        if f.get("failure"):
-            reasons.append(f"agent {f.get('agent')}: {f['failure']}")
     for part in path.glob("agent_*.csv"):
         line = last_complete_line(part)
-        steps.append(int(line.split(",")[0]) if line and line[0].isdigit() else 0)
+        last[int(part.stem.split("_")[1])] = int(line.split(",")[0]) if line and line[0].isdigit() else 0
+    failed = sorted((i for i, f in facts.items() if f.get("failure")),
+                    key=lambda i: (facts[i]["failure"].startswith("stalled"), i))  # stalls follow a cause
+    reasons = [f"agent {i}: {facts[i]['failure']}" for i in failed]
     if not reasons:
         for agents_log in sorted(path.glob("agents_*.log")):
             tail = [ln for ln in agents_log.read_text(errors="replace").splitlines() if "error" in ln.lower()]
             if tail:
                 reasons.append(f"{agents_log.name}: {tail[-1].strip()}")
                 break
+    unfinished = [i for i in ids if not facts.get(i, {}).get("done")]
+    if not reasons and unfinished:
+        at = ", ".join(f"{i} at step {last.get(i, 0)}" for i in unfinished[:6])
+        reasons.append(f"not finished: agent {at}" + (f" (+{len(unfinished) - 6} more)" if len(unfinished) > 6 else ""))
     text = "; ".join(reasons[:2]) + (f" (+{len(reasons) - 2} more)" if len(reasons) > 2 else "")
     if path.name.startswith("passcoord-") and path.parent == Path(tempfile.gettempdir()):
         shutil.rmtree(path, ignore_errors=True)
-    return {"error": err or text or "spawn reported a failed run",
-            "steps_reached": min(steps) if steps else 0}
+        log(f"removed {path} again; the failure is in the table and the JSON")
+    return {"error": "; ".join(x for x in (err, text) if x) or "spawn reported a failed run",
+            "steps_reached": min(last.values()) if last else 0}
 
 
 def run_lockstep(inventory: Path, steps: int, domains: Domains, work: Path) -> dict:
@@ -156,38 +167,59 @@ def _timeout_for(steps: int, n: int, prev: dict | None) -> float:
     return 120.0 + 0.05 * steps * max(1.0, n / 4)
 
 
+def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
+    """spawn's grouping; and 2 processes per core too when spawn's gives more than that."""
+    out: list[tuple[str, int | None]] = [("spawn", None)]
+    k = math.ceil(n / (2 * cores))
+    if math.ceil(n / choose_groups(n, None)) > 2 * cores and k > choose_groups(n, None):
+        out.append(("2/core", k))
+    return out
+
+
 def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> list[dict]:
-    """N agents on a random connected graph, spawn's grouping and defaults; projected wall to converge."""
+    """N agents on a random connected graph through spawn, its grouping (and 2 processes per core
+    where spawn starts more); the projected wall time to converge of each run."""
     from ..core.scenario import load_scenario
+    cores = len(os.sched_getaffinity(0))
     out, prev = [], None
     for n in sizes:
         scn0 = load_scenario(scale_scenario(n, seed=n, path=work / f"scale_n{n}" / f"bench_n{n}.yaml"))
         ref = reference_convergence(scn0, scn0.tolerance, scn0.t_final)
         st = _scale_steps(n, steps, prev)
         scn = scn0.with_t_final(round(st * scn0.dt, 9))
-        k = choose_groups(n, None)
-        log(f"scale: N={n}, {len(scn.graph.edges)} edges, {st} steps, {math.ceil(n / k)} processes x {k} ...")
-        r = run_network(scn, domains, f"N={n}", timeout=_timeout_for(st, n, prev),
-                        attempts=2 if math.ceil(n / k) <= 16 else 1)
-        r.update(edges=len(scn.graph.edges), algebraic_connectivity=scn.graph.algebraic_connectivity(),
-                 steps_reduced=st < steps, reference=ref, seed=n, scenario=str(scn0.path))
-        if r["ok"]:
-            prev = r
-            if ref.get("converged") and r["steps_per_s"]:
+        done = []
+        for grouping, per_process in _groupings(n, cores):
+            k = choose_groups(n, per_process)
+            log(f"scale: N={n}, {len(scn.graph.edges)} edges, {st} steps, {math.ceil(n / k)} processes x {k} "
+                f"({grouping}) ...")
+            r = run_network(scn, domains, f"N={n} ({grouping})", per_process, timeout=_timeout_for(st, n, prev),
+                            attempts=2 if math.ceil(n / k) <= 16 else 1)
+            r.update(grouping=grouping, edges=len(scn.graph.edges), steps_reduced=st < steps, reference=ref,
+                     algebraic_connectivity=scn.graph.algebraic_connectivity(), seed=n, scenario=str(scn0.path))
+            if r["ok"] and ref.get("converged") and r["steps_per_s"]:
                 r["projected_wall_to_converge_s"] = r["startup_and_teardown_s"] + ref["steps"] / r["steps_per_s"]
-        out.append(r)
-        log(f"scale N={n}: " + (f"{r['steps_per_s']:.1f} steps/s ({r['agent_steps_per_s']:.0f} agent-steps/s), "
-                                f"wall {r['wall_s']:.1f} s" if r["ok"] else "FAILED: " + r["error"]))
+            done.append(r)
+            log(f"scale N={n} ({grouping}): " + (
+                f"{r['steps_per_s']:.1f} steps/s ({r['agent_steps_per_s']:.0f} agent-steps/s), wall {r['wall_s']:.1f} s"
+                if r["ok"] else "FAILED: " + r["error"]))
+        ok = [r for r in done if r["ok"]]
+        prev = max(ok, key=lambda r: r["agent_steps_per_s"]) if ok else prev
+        out += done
     return out
 
 
-def run_converge(scale_row: dict, domains: Domains, cap_s: float) -> dict:
-    """The scale run's network through spawn to ``CONVERGE_MARGIN`` x the reference's convergence time.
+def run_converge(scale: list[dict], domains: Domains, cap_s: float) -> dict:
+    """The largest scale network through spawn to ``CONVERGE_MARGIN`` x the reference's convergence time.
 
+    Grouped as spawn groups it, or as the fastest scale run of that N when spawn's grouping failed.
     Its whole wall time (start, stepping, teardown) bounds the time to converge from above;
     converged means every agent ends within the tolerance of y*.
     """
     from ..core.scenario import load_scenario
+    rows = [r for r in scale if r["agents"] == max(r["agents"] for r in scale)]
+    ok = [r for r in rows if r["ok"]]
+    scale_row = rows[0] if rows[0]["ok"] or not ok else max(ok, key=lambda r: r["steps_per_s"])
+    per_process = None if scale_row["grouping"] == "spawn" else scale_row["agents_per_process"]
     scn0 = load_scenario(scale_row["scenario"])
     ref = scale_row.get("reference") or {}
     t = scn0.t_final
@@ -197,8 +229,9 @@ def run_converge(scale_row: dict, domains: Domains, cap_s: float) -> dict:
     n = len(scn.ids)
     log(f"converge: N={n}, {scn.steps} steps (t = {scn.t_final:g} s; reference converges at "
         f"{ref.get('t_converge_s', '?')} s), wall cap {cap_s:g} s ...")
-    r = run_network(scn, domains, f"converge N={n}", timeout=cap_s)
-    r.update(reference=ref, cap_s=cap_s, t_final=scn.t_final, horizon_steps=scn.steps)
+    r = run_network(scn, domains, f"converge N={n}", per_process, timeout=cap_s)
+    r.update(reference=ref, cap_s=cap_s, t_final=scn.t_final, horizon_steps=scn.steps,
+             grouping=scale_row["grouping"])
     if r["ok"]:
         r["outcome"] = "converged" if r["converged"] else "not converged at the end"
     else:

@@ -175,6 +175,7 @@ def run_all(domains: Domains, work: Path, marker: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """One side of a ping-pong, as the bench starts it."""
     p = argparse.ArgumentParser(prog="python -m passcoord_ros.bench.pingpong")
     p.add_argument("--role", choices=("ping", "echo"), required=True)
     p.add_argument("--executor", choices=EXECUTORS, default="single")

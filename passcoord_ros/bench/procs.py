@@ -31,6 +31,38 @@ KINDS = (("passcoord_ros.agent_node", "agent"), ("passcoord_ros.monitor_node", "
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
+class Interrupts:
+    """Ctrl-C stops the bench, not just the current run: spawn turns it into a failed run.
+
+    While active, SIGINT is remembered and raised as usual; :meth:`check` raises it again
+    after spawn has swallowed it.
+    """
+
+    def __init__(self) -> None:
+        self.seen = False
+        self._old = None
+
+    def _handler(self, signum, frame) -> None:
+        self.seen = True
+        raise KeyboardInterrupt
+
+    def __enter__(self) -> "Interrupts":
+        self.seen = False
+        self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        signal.signal(signal.SIGINT, self._old)
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C came while active."""
+        if self.seen:
+            raise KeyboardInterrupt
+
+
+INTERRUPTS = Interrupts()
+
+
 def log(text: str) -> None:
     """One progress line on stderr."""
     print(f"bench: {text}", file=sys.stderr, flush=True)
@@ -44,6 +76,7 @@ class Domains:
         self._next = lo + (os.getpid() * 7) % (hi - lo + 1)
 
     def take(self) -> int:
+        """The next domain of the bench's range."""
         d = self._next
         lo, hi = DOMAIN_RANGE
         self._next = lo if d >= hi else d + 1

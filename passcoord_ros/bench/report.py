@@ -39,17 +39,29 @@ def _converge_verdict(out: dict) -> dict | None:
     c = out.get("converge")
     if c:
         wall = c["wall_s"] if c.get("ok") else None
-        return {"figure": f"N={c['agents']} run to t = {c['t_final']:g} s, converged, wall (s)",
+        return {"figure": f"N={c['agents']} converged by t = {c['t_final']:g} s, wall (s)",
                 "value": wall, "target": f"< {TARGET_CONVERGE_WALL_S:g}",
                 "ok": bool(c.get("ok") and c.get("converged") and wall < TARGET_CONVERGE_WALL_S)}
     scale = out.get("scale") or []
     if not scale:
         return None
-    r = max(scale, key=lambda r: r["agents"])
-    proj = r.get("projected_wall_to_converge_s")
-    return {"figure": f"N={r['agents']} projected wall to converge (s) (measure: --converge)",
-            "value": proj, "target": f"< {TARGET_CONVERGE_WALL_S:g}",
-            "ok": proj is not None and proj < TARGET_CONVERGE_WALL_S}
+    n = max(r["agents"] for r in scale)
+    rows = [r for r in scale if r["agents"] == n and r.get("projected_wall_to_converge_s")]
+    r = min(rows, key=lambda r: r["projected_wall_to_converge_s"]) if rows else None
+    how = f", {r['processes']} procs x {r['agents_per_process']}" if r else ""
+    return {"figure": f"N={n} projected wall to converge{how} (s)",
+            "value": r["projected_wall_to_converge_s"] if r else None, "target": f"< {TARGET_CONVERGE_WALL_S:g}",
+            "ok": bool(r and r["projected_wall_to_converge_s"] < TARGET_CONVERGE_WALL_S)}
+
+
+def _spawn_grouping_verdict(out: dict) -> dict | None:
+    scale = out.get("scale") or []
+    if not scale:
+        return None
+    r = next(r for r in scale if r["agents"] == max(x["agents"] for x in scale) and r["grouping"] == "spawn")
+    return {"figure": f"N={r['agents']} with spawn's grouping ({r['processes']} procs x "
+                      f"{r['agents_per_process']}) completed (1 = yes)", "value": float(r["ok"]), "target": "1",
+            "ok": bool(r["ok"])}
 
 
 def summarize(out: dict) -> None:
@@ -62,18 +74,19 @@ def summarize(out: dict) -> None:
     out["memory"] = mem = _memory(out)
     v = []
     b = lock.get("best", {}).get(f"{SHIPPED}/k1")
-    v.append({"figure": f"4 agents, 1/process, {EXECUTOR_NAMES[SHIPPED]}: steps/s / best ping-pong RT/s",
+    v.append({"figure": f"4 agents, 1/process, {EXECUTOR_NAMES[SHIPPED]}: steps/s / ping-pong RT/s",
               "value": b.get("steps_per_round_trip") if b else None, "target": f">= {TARGET_RATIO:g}",
               "ok": bool(b and b.get("steps_per_round_trip", 0) >= TARGET_RATIO)})
-    conv = _converge_verdict(out)
-    if conv:
-        v.append(conv)
+    v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out)) if x]
     x = mem[SHIPPED]["rss_mb_k1"]
     v.append({"figure": "peak RSS per agent process, 1 agent/process (MB)", "value": x,
               "target": f"< {TARGET_RSS_PER_PROCESS_MB:g}", "ok": x is not None and x < TARGET_RSS_PER_PROCESS_MB})
     x = mem[SHIPPED]["extra_mb_per_agent_k4"]
     v.append({"figure": "extra peak RSS per grouped agent, (K=4 - K=1) / 3 (MB)", "value": x,
               "target": f"< {TARGET_EXTRA_PER_AGENT_MB:g}", "ok": x is not None and x < TARGET_EXTRA_PER_AGENT_MB})
+    if out.get("interrupted"):
+        for x in v:
+            x["ok"] = x["ok"] if x["value"] is not None else None
     out["verdict"] = v
     failed = [f"ping-pong {k}" for k, b in (out.get("pingpong") or {}).get("best", {}).items() if b is None]
     failed += [r["label"] for r in lock.get("runs", []) if not r["ok"]]
@@ -88,7 +101,14 @@ def _f(v, fmt: str = ".1f") -> str:
 
 
 def _ok(flag) -> str:
-    return {True: "ok", False: "MISSED", None: "(info)"}[flag]
+    return {True: "ok", False: "MISSED", None: "not measured"}[flag]
+
+
+def _retries(rows: list[dict]) -> list[str]:
+    """One line per failed attempt of a run that was retried."""
+    return [f"   retried {r['label']}: attempt failed after {a['wall_s']:.0f} s at step "
+            f"{a.get('steps_reached') or 0}: {a['error'].replace(chr(10), ' ')[:110]}"
+            for r in rows if r["ok"] for a in r.get("failed_attempts", [])]
 
 
 def _machine(out: dict) -> list[str]:
@@ -136,18 +156,25 @@ def _lockstep(out: dict) -> list[str]:
         runs = ", ".join(f"{x['steps_per_s']:.0f}" for x in lock["runs"]
                          if x["ok"] and x["executor"] == ex and x["agents_per_process"] == int(k))
         lines.append(f"   {name:34s} {r['processes']:5d} {r['steps_per_s']:8.0f} {_f(ratio, '.2f'):>6s} "
-                     f"{_ok(ratio >= TARGET_RATIO if ratio else None) if k == '1' else '':7s}{r['wall_s']:7.1f} "
+                     f"{_ok(ratio >= TARGET_RATIO) if k == '1' and ratio else '':7s}{r['wall_s']:7.1f} "
                      f"{_f(a.get('rss_peak_mb_mean')):>12s} {_f(a.get('cpu_cores_steady'), '.2f'):>10s} "
                      f"{_f(a.get('cpu_us_per_agent_step'), '.0f'):>18s}   (runs: {runs})")
     for r in lock["runs"]:
         if not r["ok"]:
             lines.append(f"   {r['label']} FAILED: {r['error'][:160]}")
+    lines += _retries(lock["runs"])
     for k in (1, 2, 4):
         e, s = lock["best"].get(f"events/k{k}"), lock["best"].get(f"single/k{k}")
         if e and s:
             x = e["steps_per_s"] / s["steps_per_s"]
             lines.append(f"   K={k}: EventsExecutor / SingleThreadedExecutor = {x:.2f}x steps/s")
     lines.append("   /RT/s: steps/s / round trips/s of the faster ping-pong (target >= 1 for K=1)")
+    b = lock["best"].get(f"{SHIPPED}/k1")
+    cpu = b["procs"].get("agent", {}).get("cpu_us_per_agent_step") if b else None
+    if cpu:
+        cores = out["machine"]["nproc"]
+        lines.append(f"   CPU ceiling, K=1 {EXECUTOR_NAMES[SHIPPED]}: {cores} cores / ({b['agents']} agents x "
+                     f"{cpu:.0f} us per agent-step) = {cores * 1e6 / (b['agents'] * cpu):.0f} steps/s")
     mon = next((r["procs"]["monitor"] for r in lock["best"].values() if r["procs"].get("monitor")), None)
     if mon:
         lines.append(f"   monitor process: {mon['rss_peak_mb_mean']:.1f} MB peak RSS, "
@@ -156,37 +183,41 @@ def _lockstep(out: dict) -> list[str]:
 
 
 def _scale(out: dict) -> list[str]:
+    from ..spawn import MAX_PROCESSES
     from .network import SCALE_BUDGET_S
     from .scenarios import TOLERANCE
-    lines = ["3. scale: random connected graph (tree + N/2 chords) through spawn, its grouping and defaults, lockstep",
-             f"   {'N':>4s} {'edges':>5s} {'K':>3s} {'procs':>5s} {'steps':>6s} {'steps/s':>8s} {'agent-steps/s':>13s} "
-             f"{'wall s':>7s} {'start+stop':>10s} {'err at end':>10s} {'RSS MB/proc':>11s} {'MB/agent':>8s} "
-             f"{'CPU us/ag-step':>14s} {'ref t_conv s':>12s} {'proj. wall s':>12s}"]
+    lines = ["3. scale: random connected graph (tree + N/2 chords) through spawn (default executor), lockstep",
+             f"   {'N':>4s} {'edges':>5s} {'grouping':8s} {'K':>3s} {'procs':>5s} {'steps':>6s} {'steps/s':>8s} "
+             f"{'agent-steps/s':>13s} {'wall s':>7s} {'start+stop':>10s} {'err at end':>10s} {'RSS MB/proc':>11s} "
+             f"{'MB/agent':>8s} {'CPU us/ag-step':>14s} {'ref t_conv s':>12s} {'proj. wall s':>12s}"]
     for r in out["scale"]:
-        k = r["agents_per_process"]
+        head = (f"   {r['agents']:4d} {r['edges']:5d} {r['grouping']:8s} {r['agents_per_process']:3d} "
+                f"{r['processes']:5d}")
         if not r["ok"]:
             err = r["error"].replace("\n", " ")[:150]
-            lines.append(f"   {r['agents']:4d} {r['edges']:5d} {k:3d} {r['processes']:5d} FAILED after "
-                         f"{r['wall_s']:.0f} s at step {r.get('steps_reached', 0)}: {err}")
+            lines.append(f"{head} FAILED after {r['wall_s']:.0f} s at step {r.get('steps_reached', 0)}: {err}")
             continue
         a = r["procs"].get("agent", {})
         ref = r.get("reference") or {}
         mb_agent = a["pss_peak_mb_total"] / r["agents"] if a.get("pss_peak_mb_total") else None
-        lines.append(f"   {r['agents']:4d} {r['edges']:5d} {k:3d} {r['processes']:5d} "
-                     f"{r['steps']:6d}{'*' if r['steps_reduced'] else ' '}{r['steps_per_s']:7.1f} "
+        lines.append(f"{head} {r['steps']:6d}{'*' if r['steps_reduced'] else ' '}{r['steps_per_s']:7.1f} "
                      f"{r['agent_steps_per_s']:13.0f} {r['wall_s']:7.1f} {r['startup_and_teardown_s']:10.1f} "
                      f"{_f(r.get('max_abs_error'), '10.2e'):>10s} {_f(a.get('rss_peak_mb_mean')):>11s} "
                      f"{_f(mb_agent):>8s} {_f(a.get('cpu_us_per_agent_step'), '.0f'):>14s} "
                      f"{_f(ref.get('t_converge_s') if ref.get('converged') else None):>12s} "
                      f"{_f(r.get('projected_wall_to_converge_s'), '.0f'):>12s}")
+    lines += _retries(out["scale"])
     if any(r.get("steps_reduced") for r in out["scale"] if r["ok"]):
         lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
-    lines += ["   MB/agent: total PSS of the agent processes (shared pages split) / N.  ref t_conv: simulated time the",
+    lines += [f"   grouping: spawn = spawn's default (1 agent per process, grouped to stay within "
+              f"{MAX_PROCESSES - 1} agent processes);", "   2/core = --agents-per-process K, 2 processes per core",
+              "   MB/agent: total PSS of the agent processes (shared pages split) / N.  ref t_conv: simulated time the",
               f"   continuous closed loop needs to stay within {TOLERANCE:g} of y* (matrix exponential).  proj. wall: "
               "start+stop + ref steps / steps/s."]
     c = out.get("converge")
     if c:
-        lines.append(f"   --converge N={c['agents']} ({c['processes']} processes x {c['agents_per_process']}), "
+        lines.append(f"   --converge N={c['agents']} ({c['grouping']}: {c['processes']} processes x "
+                     f"{c['agents_per_process']}), "
                      f"{c['horizon_steps']} steps to t = {c['t_final']:g} s: {c['outcome']}, wall {c['wall_s']:.0f} s"
                      + (f", {c['steps_per_s']:.1f} steps/s, max |y - y*| {c['max_abs_error']:.2e}" if c["ok"] else ""))
     return lines + [""]
@@ -226,7 +257,7 @@ def format_table(out: dict) -> str:
         lines += _lockstep(out)
     if out.get("scale"):
         lines += _scale(out)
-    if out.get("memory"):
+    if out.get("lockstep"):
         lines += _memory_lines(out)
     hp = out.get("hot_path_us")
     if hp:
@@ -234,7 +265,9 @@ def format_table(out: dict) -> str:
                   "   " + ", ".join(f"{k} {v:.1f}" for k, v in hp.items()), ""]
     lines.append("verdict")
     for v in out.get("verdict", []):
-        lines.append(f"   {v['figure']:66s} {_f(v['value'], '10.2f'):>10s}  target {v['target']:6s} {_ok(v['ok'])}")
+        lines.append(f"   {v['figure']:62s} {_f(v['value'], '9.2f'):>9s}  target {v['target']:6s} {_ok(v['ok'])}")
+    if any("projected" in v["figure"] for v in out.get("verdict", [])):
+        lines.append("   (projected: start+stop + reference steps / measured steps/s; --converge measures it)")
     if out.get("failed_runs"):
         lines.append(f"failed runs: {', '.join(out['failed_runs'])}")
     lines.append(f"bench wall time {out.get('bench_wall_s', 0):.0f} s; leftover processes killed: "
