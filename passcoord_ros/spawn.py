@@ -219,7 +219,6 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     wall = time.monotonic() - t0
     parts = sorted(run_dir.glob("agent_*.csv"))
     record = plan.record or (run_dir / "run.csv")   # the summary reads the agents' parts; this is for failures
-    survivors = [i for g in groups if not g.gone for i in g.ids]
     y_star_all = {i: y for i, y in zip(scn.ids, scn.optimum.y_star) if i in ids}
     rows = merge_records(parts, record, y_star_all) if parts else 0
     if failure:
@@ -228,14 +227,13 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
             shout(f"spawn: record of the steps every agent reached: {record} ({rows} rows)")
         shout(f"spawn: logs kept in {run_dir}")
         return None
-    summary = _summary(scn, groups, parts, survivors, wall, plan.mode)
+    summary = _summary(scn, groups, parts, wall, plan.mode)
     if not plan.keep_dir:
         shutil.rmtree(run_dir, ignore_errors=True)
     return summary
 
 
-def _summary(scn: Scenario, groups: list[Group], parts: list[Path], survivors: list[int],
-             wall: float, mode: str) -> dict:
+def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float, mode: str) -> dict:
     final: dict[int, tuple[int, float, float]] = {}
     for part in parts:
         line = last_complete_line(part)
@@ -244,8 +242,8 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], survivors: l
             agent = int(f[2])
             if agent not in final or int(f[0]) > final[agent][0]:
                 final[agent] = (int(f[0]), float(f[1]), float(f[3]))
-    ids = [i for i in scn.ids if i in survivors]
     gone = {i for g in groups if g.gone for i in g.ids}
+    ids = [i for g in groups if not g.gone for i in g.ids]
     y_star_of, comps = scn.optimum_of(set(scn.ids) - gone)
     y_star = [y_star_of[i] for i in ids]
     y = [final[i][2] for i in ids]

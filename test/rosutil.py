@@ -27,16 +27,21 @@ def ros_env() -> dict[str, str]:
 
 def passcoord(*args: str, timeout: float = 300, env: dict | None = None) -> subprocess.CompletedProcess:
     """Run ``passcoord ...`` as a real process; killed (with its group) on timeout."""
-    proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.cli", *args], cwd=ROOT,
-                            env=env or ros_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    code, out, err = finish(start_passcoord(*args, env=env), timeout)
+    return subprocess.CompletedProcess(args, code, out, err)
+
+
+def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
+    """Wait for ``proc``; on timeout fail the test. Its process group is killed either way."""
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         kill_group(proc)
         out, err = proc.communicate(timeout=10)
-        raise AssertionError(f"passcoord {' '.join(args)} timed out after {timeout} s\n{err[-3000:]}")
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+        raise AssertionError(f"{' '.join(map(str, proc.args))} timed out after {timeout} s\n{err[-3000:]}")
+    finally:
+        kill_group(proc)
+    return proc.returncode, out, err
 
 
 def start_passcoord(*args: str, env: dict | None = None) -> subprocess.Popen:

@@ -25,7 +25,7 @@ from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import Rejected, decode_coupling
 
 from conftest import CONFIG
-from rosutil import (ROOT, fresh_domain, kill_group, pids_matching, ros_env, start_passcoord,
+from rosutil import (ROOT, finish, fresh_domain, kill_group, pids_matching, ros_env, start_passcoord,
                      wait_for)
 
 
@@ -56,18 +56,6 @@ def spin_until(node, ctx, predicate, timeout: float, what: str) -> None:
     finally:
         ex.remove_node(node)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str, str]:
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        kill_group(proc)
-        out, err = proc.communicate(timeout=10)
-        raise AssertionError(f"timed out after {timeout} s:\n{err[-3000:]}")
-    finally:
-        kill_group(proc)
-    return proc.returncode, out, err
 
 
 def malformed(rng: np.random.Generator, history: list[list[float]]):
