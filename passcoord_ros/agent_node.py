@@ -7,6 +7,15 @@ Run one or several agents per process::
 
 Every step goes through :meth:`AgentModel.step`, the function the centralized
 simulator calls, so a lockstep run equals the reference to the last bit.
+
+Lockstep's hot path does not go through an executor (:mod:`.hotpath`): the
+process waits on its coupling subscriptions itself, takes the serialized
+messages and steps (``-p executor:=waitset``, the default, chosen by
+``passcoord bench``); a ``SingleThreadedExecutor`` serves the rest (timers,
+status, liveliness events) between waits. ``-p executor:=events|single``
+hands everything to that executor instead. Neighbours in the same process
+get each other's samples directly (``-p intra_process:=false`` sends them
+through the middleware too).
 """
 from __future__ import annotations
 
@@ -25,21 +34,31 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, String
 
 from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
-from .messages import (Coupling, Rejected, coupling_topic, decode_coupling, encode_coupling,
-                       encode_telemetry, load_key, status_topic, telemetry_topic)
+from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
+from .messages import (Coupling, Rejected, coupling_topic, decode_coupling_raw, encode_coupling,
+                       encode_coupling_raw, encode_telemetry, load_key, status_topic, telemetry_topic)
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
 #: A lost neighbour gets this long to come back before it counts: its last data may be in
 #: flight, and a CPU-starved (not dead) process can miss its lease for a moment.
 LOST_GRACE_S = 2.0
-#: Telemetry is for people and the monitor: at most this often, so it never throttles the coupling.
+#: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
+#: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
 TELEMETRY_MIN_PERIOD_S = 0.02
+TELEMETRY_BUDGET_HZ = 200.0
+EXECUTORS = ("waitset", "events", "single")
+#: An agent whose coupling topic has no reader (its neighbours share its process) still
+#: publishes every this many steps, so a late reader finds a recent sample.
+IDLE_PUBLISH_EVERY = 16
+#: Foreign publishers are looked for on every this many diagnostics rounds (1 s each).
+FOREIGN_CHECK_EVERY = 5
 
 
 @dataclass
@@ -47,6 +66,7 @@ class AgentOptions:
     mode: str = "lockstep"                # or "realtime"
     record_dir: Path | None = None
     telemetry_every: int = 5
+    record_every: int = 1                 # write every this many steps to the record (and the last)
     speed: float = 1.0                    # realtime: simulated seconds per wall second
     start_timeout: float = 30.0           # neighbours must appear within this
     stall_timeout: float = 30.0           # lockstep: no step for this long is a failure
@@ -58,13 +78,16 @@ class AgentOptions:
     leave_at: float = 0.0                 # announce "leaving" and stop at this simulated time (0: never)
     watch_scenario: bool = False          # realtime: reload the scenario file when it changes
     seed: int = 0
+    self_served: bool = False             # lockstep: coupling taken by CouplingLoop
+    intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
 
 
 class AgentNode(Node):
     """One agent of the network; see the README for its topics."""
 
-    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions) -> None:
-        super().__init__(f"agent_{agent_id}", namespace="/" + scn.name)
+    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None) -> None:
+        # no parameter services: an agent reads its parameters once, at start (12 fewer endpoints)
+        super().__init__(f"agent_{agent_id}", namespace="/" + scn.name, start_parameter_services=False)
         self.model = scn.agent(agent_id)
         self.opts = opts
         self.state = scn.initial[agent_id].copy()
@@ -88,7 +111,11 @@ class AgentNode(Node):
         self.t_start = self.t_end = 0.0
         self.last_progress = time.monotonic()
         self._last_tel = 0.0
+        self._tel_period = max(TELEMETRY_MIN_PERIOD_S, len(scn.ids) / TELEMETRY_BUDGET_HZ)
         self._rng = np.random.default_rng(opts.seed + agent_id)
+        self._group = SelfServed() if opts.self_served else None
+        self.bus = bus
+        self.entities_version = 0
         depth = 8 if opts.mode == "lockstep" else 1
         self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth))
         self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos())
@@ -100,10 +127,11 @@ class AgentNode(Node):
             self._subscribe(j)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._diagnostics)
-        self._delayed: list[tuple[float, int, Float64MultiArray]] = []
+        self._delayed: list[tuple[float, int, bytes]] = []
         self._scenario_path = scn.path
         self._scenario_mtime = scn.path.stat().st_mtime if opts.watch_scenario else 0.0
         self.foreign: set[str] = set()
+        self._diag_count = 0
         self.record = None
         if opts.record_dir is not None:
             path = opts.record_dir / f"agent_{agent_id}.csv"
@@ -120,7 +148,7 @@ class AgentNode(Node):
     def _check_barrier(self) -> None:
         """Start once every neighbour's publisher and subscriber are matched."""
         matched = all(sub.get_publisher_count() > 0 for sub in self.subs.values())
-        heard = self.pub.get_subscription_count() >= len(self.nbrs)
+        heard = self.pub.get_subscription_count() >= len(self.subs)
         if self.opts.mode == "realtime" and self.opts.join:
             heard = heard and all(j in self.latest for j in self.nbrs)
         if not (matched and heard):
@@ -143,14 +171,19 @@ class AgentNode(Node):
 
     # -- incoming -------------------------------------------------------------
     def _subscribe(self, j: int) -> None:
-        self.subs[j] = self.create_subscription(
-            Float64MultiArray, coupling_topic(j), partial(self._on_coupling, j),
-            coupling_reader_qos(self.opts.mode == "lockstep"),
-            event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, j)))
+        self.entities_version += 1
         self.status_subs[j] = self.create_subscription(String, status_topic(j), partial(self._on_status, j),
                                                        latched_qos())
+        if self.bus is not None and j in self.bus.local:
+            self.bus.subscribe(j, self)   # same process: no middleware in between
+            return
+        self.subs[j] = self.create_subscription(
+            Float64MultiArray, coupling_topic(j), partial(self._on_coupling, j),
+            coupling_reader_qos(self.opts.mode == "lockstep"), raw=True, callback_group=self._group,
+            event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, j)))
 
     def _unsubscribe(self, j: int) -> None:
+        self.entities_version += 1
         for table in (self.subs, self.status_subs):
             sub = table.pop(j, None)
             if sub is not None:
@@ -166,7 +199,7 @@ class AgentNode(Node):
             self.dropped.add(j)
             self.get_logger().info(f"neighbour {j} left the network; dropped")
 
-    def _on_coupling(self, j: int, msg: Float64MultiArray, delayed: bool = False) -> None:
+    def _on_coupling(self, j: int, msg: bytes, delayed: bool = False) -> None:
         if not delayed:
             if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
                 self.lost_injected += 1
@@ -175,7 +208,7 @@ class AgentNode(Node):
                 self._delayed.append((time.monotonic() + self.opts.delay_s, j, msg))
                 return
         try:
-            c = decode_coupling(msg, j, self.opts.key)
+            c = decode_coupling_raw(msg, j, self.opts.key)
             self._accept(j, c)
         except Rejected as r:
             self.rejected[r.reason] += 1
@@ -272,12 +305,23 @@ class AgentNode(Node):
     def _emit(self) -> None:
         t = self.k * self.dt
         nx = self.model.plant.n_states
-        self.pub.publish(encode_coupling(self.model.id, self.epoch, self.k, t, self.state[nx],
-                                         self.state[nx + 1], self.opts.key))
-        if self.record:
+        lam, z = self.state[nx], self.state[nx + 1]
+        if self.opts.key is None:
+            data = encode_coupling_raw(self.model.id, self.epoch, self.k, t, lam, z)
+            # nobody reading (all neighbours in this process): keep the history fresh, not every step
+            if (self.bus is None or self.k % IDLE_PUBLISH_EVERY == 0 or self.k >= self.n_steps
+                    or self.pub.get_subscription_count() > 0):
+                self.pub.publish(data)
+        else:
+            msg = encode_coupling(self.model.id, self.epoch, self.k, t, lam, z, self.opts.key)
+            self.pub.publish(msg)
+            data = serialize_message(msg) if self.bus is not None else b""
+        if self.bus is not None:
+            self.bus.publish(self.model.id, data)
+        if self.record and (self.k % self.opts.record_every == 0 or self.k >= self.n_steps):
             self.record.write(agent_row(self.model, self.k, t, self.state))
         if self.k >= self.n_steps or (self.k % self.opts.telemetry_every == 0
-                                      and time.monotonic() - self._last_tel >= TELEMETRY_MIN_PERIOD_S):
+                                      and time.monotonic() - self._last_tel >= self._tel_period):
             self._telemetry(t)
 
     def _telemetry(self, t: float) -> None:
@@ -332,7 +376,9 @@ class AgentNode(Node):
 
     def _diagnostics(self) -> None:
         """Per-agent input health on /diagnostics: what was refused, and why."""
-        self._check_publishers()
+        self._diag_count += 1
+        if self._diag_count % FOREIGN_CHECK_EVERY == 1 or self.done:  # a graph query per neighbour
+            self._check_publishers()
         if self.opts.watch_scenario:
             self._reload_if_changed()
         arr = DiagnosticArray()
@@ -436,31 +482,36 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     opts = AgentOptions(
         mode=mode, record_dir=record_dir,
         telemetry_every=int(p.get("telemetry_every", 0) or max(1, round(0.05 / scn.dt))),
+        record_every=max(1, int(p.get("record_every", 1))),
         speed=float(p.get("speed", 1.0)), start_timeout=float(p.get("start_timeout", 30.0)),
         stall_timeout=float(p.get("stall_timeout", 30.0)), drop_after=float(p.get("drop_after", 0.0)),
         join=bool(p.get("join", False)), key=key, drop_probability=float(p.get("drop_probability", 0.0)),
         delay_s=float(p.get("delay_s", 0.0)), leave_at=float(p.get("leave_at", 0.0)),
         watch_scenario=bool(p.get("watch_scenario", False)), seed=scn.seed)
-    executor = str(p.get("executor", "events"))
-    if executor not in ("events", "single"):
-        raise PasscoordError(f"parameter executor must be events or single (got {executor!r})")
+    executor = str(p.get("executor", "waitset"))
+    if executor not in EXECUTORS:
+        raise PasscoordError(f"parameter executor must be one of {', '.join(EXECUTORS)} (got {executor!r})")
+    opts.self_served = executor == "waitset" and mode == "lockstep"
+    opts.intra_process = bool(p.get("intra_process", True))
     return scn, ids, opts, executor
 
 
 def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     nodes: list[AgentNode] = []
+    loop = None
     code = 0
     try:
         scn, ids, opts, executor_kind = _read_parameters()
-        nodes = [AgentNode(scn, agent_id, opts) for agent_id in ids]
-        executor = EventsExecutor() if executor_kind == "events" else SingleThreadedExecutor()
+        bus = LocalBus(ids) if opts.self_served and opts.intra_process and len(ids) > 1 else None
+        nodes = [AgentNode(scn, agent_id, opts, bus) for agent_id in ids]
+        # realtime is paced by the clock, not the middleware: the default there stays the events executor
+        use_events = executor_kind == "events" or (executor_kind == "waitset" and not opts.self_served)
+        executor = EventsExecutor() if use_events else SingleThreadedExecutor()
         for n in nodes:
             executor.add_node(n)
-        while rclpy.ok() and not all(n.done or n.failure for n in nodes):
-            executor.spin_once(timeout_sec=0.05)
-            for n in nodes:
-                n.housekeeping()
+        loop = CouplingLoop(nodes, executor.context, bus) if opts.self_served else None
+        spin(nodes, executor, loop)
         failed = [n for n in nodes if n.failure]
         for n in failed:
             print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)
@@ -475,6 +526,8 @@ def main(args: list[str] | None = None) -> int:
         code = 3
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not abort the teardown
+        if loop is not None:
+            loop.close()
         for n in nodes:
             n.close(linger=2.0 if n.done else 0.0)
             n.destroy_node()

@@ -6,6 +6,13 @@ Coupling (``std_msgs/Float64MultiArray``), ``data`` =
 ``epoch`` is the sender's start time in microseconds: a restarted agent
 has a larger one, so an old incarnation's messages (or replays) are refused.
 
+On the wire a coupling message is the CDR serialization of that
+``Float64MultiArray``; the agents write and read those bytes directly
+(:func:`encode_coupling_raw`, :func:`decode_coupling_raw`), which skips
+building a Python message object for every sample. Any other valid
+serialization (a stock publisher's, one with an HMAC label) takes the
+general path through :func:`decode_coupling`.
+
 Telemetry (``std_msgs/Float64MultiArray``), ``data`` in the order of
 :data:`TELEMETRY_FIELDS`, which ``layout.dim[0].label`` also spells out.
 """
@@ -19,6 +26,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 COUPLING_FIELDS = ("agent", "epoch", "step", "t", "lambda", "z")
@@ -27,6 +35,11 @@ TELEMETRY_FIELDS = ("agent", "step", "t", "y", "u", "d", "d0_hat", "lambda", "z"
 #: Coupling values beyond this are refused as absurd (the paper's examples stay below 1e2).
 MAX_MAGNITUDE = 1e9
 HMAC_PREFIX = "hmac-sha256:"
+#: CDR (little endian) of a Float64MultiArray with no dimensions and 6 doubles: encapsulation
+#: header, dim count 0, data_offset 0, data length 6, 4 bytes of padding to 8-byte alignment.
+_RAW_HEAD = b"\x00\x01\x00\x00" + struct.pack("<III", 0, 0, 6) + b"\x00" * 4
+_RAW_DATA = struct.Struct("<6d")
+_RAW_SIZE = len(_RAW_HEAD) + _RAW_DATA.size
 
 
 class Rejected(Exception):
@@ -69,19 +82,46 @@ def encode_coupling(agent: int, epoch: int, step: int, t: float, lam: float, z: 
     return msg
 
 
+def encode_coupling_raw(agent: int, epoch: int, step: int, t: float, lam: float, z: float) -> bytes:
+    """The serialized form of :func:`encode_coupling` (no key), for ``Publisher.publish(bytes)``."""
+    return _RAW_HEAD + _RAW_DATA.pack(float(agent), float(epoch), float(step), float(t), float(lam), float(z))
+
+
+def decode_coupling_raw(buf: bytes, expected_agent: int, key: bytes | None = None) -> Coupling:
+    """Validate a neighbour's serialized coupling message; raises :class:`Rejected`.
+
+    The common case (6 doubles, no layout, little endian) is read in place;
+    everything else is deserialized and goes through :func:`decode_coupling`.
+    """
+    if (key is None and len(buf) == _RAW_SIZE and buf[:2] == b"\x00\x01"
+            and buf[4:8] == b"\x00\x00\x00\x00" and buf[12:16] == b"\x06\x00\x00\x00"):
+        return _checked(_RAW_DATA.unpack_from(buf, len(_RAW_HEAD)), expected_agent)
+    try:
+        msg = deserialize_message(buf, Float64MultiArray)
+    except Exception:  # noqa: BLE001 - whatever the middleware says, the bytes are unusable
+        raise Rejected("malformed") from None
+    return decode_coupling(msg, expected_agent, key)
+
+
 def decode_coupling(msg: Float64MultiArray, expected_agent: int, key: bytes | None = None) -> Coupling:
     """Validate a neighbour's coupling message; raises :class:`Rejected`."""
     data = msg.data
     if len(data) != len(COUPLING_FIELDS):
         raise Rejected("length", f"{len(data)} values, expected {len(COUPLING_FIELDS)}")
     values = tuple(float(v) for v in data)
-    if not all(math.isfinite(v) for v in values):
-        raise Rejected("nonfinite")
     if key is not None:
+        if not all(math.isfinite(v) for v in values):
+            raise Rejected("nonfinite")
         label = msg.layout.dim[0].label if msg.layout.dim else ""
         if not label.startswith(HMAC_PREFIX) or not hmac.compare_digest(
                 label[len(HMAC_PREFIX):], _digest(key, values)):
             raise Rejected("auth")
+    return _checked(values, expected_agent)
+
+
+def _checked(values: tuple[float, ...], expected_agent: int) -> Coupling:
+    if not math.isfinite(sum(values)) and not all(math.isfinite(v) for v in values):  # a finite sum: all finite
+        raise Rejected("nonfinite")
     agent, epoch, step, t, lam, z = values
     if agent != expected_agent:
         raise Rejected("sender", f"agent {agent:g} on agent {expected_agent}'s topic")

@@ -1,0 +1,145 @@
+"""The lockstep hot path: raw coupling bytes, the in-process bus, grouping by graph cuts.
+
+The byte layout is checked against rclpy's own serializer, the groups against
+graphs whose best cut is known by construction, and every hot-path variant of a
+real network run against the centralized reference.
+"""
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+
+from passcoord_ros.core.graph import Graph, random_connected_graph
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.hotpath import LocalBus
+from passcoord_ros.messages import (Rejected, decode_coupling, decode_coupling_raw, encode_coupling,
+                                    encode_coupling_raw)
+from passcoord_ros.spawn import SpawnPlan, agent_groups, choose_groups, spawn_network
+
+from rosutil import fresh_domain
+from test_network import assert_equals_reference
+
+
+def test_raw_encoding_is_rclpys_serialization_up_to_padding():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        agent, epoch, step = int(rng.integers(1, 500)), int(rng.integers(0, 2**50)), int(rng.integers(0, 10**7))
+        t, lam, z = (float(v) for v in rng.normal(size=3) * 100)
+        ours = encode_coupling_raw(agent, epoch, step, t, lam, z)
+        theirs = serialize_message(encode_coupling(agent, epoch, step, t, lam, z))
+        assert len(ours) == len(theirs) == 68
+        assert ours[:16] == theirs[:16] and ours[20:] == theirs[20:]   # bytes 16..20: CDR padding
+        fast, general = decode_coupling_raw(ours, agent), decode_coupling(encode_coupling(agent, epoch, step, t,
+                                                                                          lam, z), agent)
+        assert fast == general and (fast.lam, fast.z, fast.step) == (lam, z, step)
+
+
+def test_raw_decoding_refuses_what_the_general_path_refuses():
+    good = encode_coupling_raw(2, 7, 5, 0.05, 0.5, 0.25)
+    head = good[:20]
+    cases = {
+        "nonfinite": head + struct.pack("<6d", 2, 7, 5, 0.05, math.nan, 0.25),
+        "sender": head + struct.pack("<6d", 3, 7, 5, 0.05, 0.5, 0.25),
+        "step": head + struct.pack("<6d", 2, 7, 5.5, 0.05, 0.5, 0.25),
+        "magnitude": head + struct.pack("<6d", 2, 7, 5, 0.05, 1e300, 1e300),
+        "malformed": good[:30],
+        "length": serialize_message(encode_coupling(2, 7, 5, 0.05, 0.5, 0.25))[:12] + b"\x02\x00\x00\x00"
+                  + b"\x00" * 4 + struct.pack("<2d", 1, 2),
+    }
+    for reason, data in cases.items():
+        with pytest.raises(Rejected) as err:
+            decode_coupling_raw(data, 2)
+        assert err.value.reason == reason, reason
+
+
+def test_raw_decoding_checks_the_hmac_label():
+    key = b"k" * 32
+    signed = serialize_message(encode_coupling(2, 7, 5, 0.05, 0.5, 0.25, key))
+    assert decode_coupling_raw(signed, 2, key).lam == 0.5
+    with pytest.raises(Rejected) as err:
+        decode_coupling_raw(encode_coupling_raw(2, 7, 5, 0.05, 0.5, 0.25), 2, key)   # unsigned
+    assert err.value.reason == "auth"
+
+
+class _Agent:
+    def __init__(self, bus: LocalBus, me: int, nbrs: list[int], steps: int) -> None:
+        self.me, self.nbrs, self.steps, self.bus = me, nbrs, steps, bus
+        self.k, self.got, self.done, self.failure = 0, {}, False, None
+        for j in nbrs:
+            bus.subscribe(j, self)
+
+    def _on_coupling(self, j: int, data: bytes) -> None:
+        step = decode_coupling_raw(data, j).step
+        self.got.setdefault(step, set()).add(j)
+        while len(self.got.get(self.k, ())) == len(self.nbrs) and self.k < self.steps:
+            self.k += 1
+            self.bus.publish(self.me, encode_coupling_raw(self.me, 1, self.k, 0.0, 0.0, 0.0))
+        self.done = self.k >= self.steps
+
+
+def test_local_bus_runs_a_long_chain_without_recursion():
+    """A path of 300 agents stepping 50 times through one queue: no recursion, nobody left behind."""
+    bus = LocalBus(range(1, 301))
+    agents = [_Agent(bus, i, [j for j in (i - 1, i + 1) if 1 <= j <= 300], 50) for i in range(1, 301)]
+    for a in agents:
+        bus.publish(a.me, encode_coupling_raw(a.me, 1, 0, 0.0, 0.0, 0.0))
+    delivered = bus.drain()
+    assert all(a.k == 50 for a in agents)
+    assert delivered == 2 * 299 * 51   # every edge, both ways, steps 0..50
+
+
+def test_groups_cut_between_cliques():
+    """Four 8-cliques in a ring of single edges: groups of 8 are the cliques (cut 4 edges)."""
+    edges = {}
+    for c in range(4):
+        ids = range(8 * c + 1, 8 * c + 9)
+        edges.update({(i, j): 1.0 for i in ids for j in ids if i < j})
+        edges[(8 * c + 8, (8 * c + 9) if c < 3 else 1)] = 1.0
+    edges = {(min(a, b), max(a, b)): w for (a, b), w in edges.items()}
+    g = Graph(tuple(range(1, 33)), edges)
+    got = sorted(sorted(x) for x in g.groups(8))
+    assert got == [list(range(8 * c + 1, 8 * c + 9)) for c in range(4)]
+    assert sorted(sorted(x) for x in g.groups(16)) in (
+        [list(range(1, 17)), list(range(17, 33))], [list(range(1, 9)) + list(range(25, 33)), list(range(9, 25))])
+
+
+@pytest.mark.parametrize("n,k", [(128, 64), (128, 16), (50, 7), (9, 4)])
+def test_groups_partition_and_beat_consecutive_ids(n, k):
+    g = random_connected_graph(range(1, n + 1), extra_edges=n // 2, seed=n + k)
+    groups = g.groups(k)
+    assert sorted(i for grp in groups for i in grp) == list(range(1, n + 1))
+    assert max(len(grp) for grp in groups) <= k and len(groups) == math.ceil(n / k)
+    where = {i: n_ for n_, grp in enumerate(groups) for i in grp}
+    inside = sum(where[a] == where[b] for a, b in g.edges)
+    consecutive = sum((a - 1) // k == (b - 1) // k for a, b in g.edges)
+    assert inside > consecutive
+
+
+def test_spawn_groups_default_to_one_process_per_core_for_large_networks(monkeypatch):
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert choose_groups(4, None) == 1 and choose_groups(8, None) == 1
+    assert choose_groups(9, None) == 5 and choose_groups(128, None) == 64
+    assert choose_groups(128, 2) == 16      # at most 4 agent processes per core
+    scn = load_scenario_for_groups()
+    groups = agent_groups(scn, scn.ids, 2)
+    assert sorted(i for grp in groups for i in grp) == list(scn.ids)
+
+
+def load_scenario_for_groups():
+    from pathlib import Path
+    return load_scenario(Path(__file__).resolve().parents[1] / "config" / "inventory.yaml")
+
+
+@pytest.mark.parametrize("params", [{"executor": "events"}, {"executor": "single"}, {"intra_process": False}])
+def test_every_hot_path_variant_equals_the_reference(network, tmp_path, params):
+    """The default (own wait set, in-process bus) is tested everywhere else; here the others."""
+    scn = load_scenario(network / "chua_consensus.yaml").with_t_final(3.0)
+    record = tmp_path / "v.csv"
+    summary = spawn_network(SpawnPlan(scn, per_process=2, domain_id=fresh_domain(), record=record, quiet=True,
+                                      extra_params=params, timeout=240.0))
+    assert summary is not None and summary["steps"] == scn.steps
+    assert_equals_reference(record, network / "chua_consensus.yaml", 3.0)
