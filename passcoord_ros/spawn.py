@@ -26,8 +26,10 @@ from .core.scenario import Scenario
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
 MAX_PROCESSES = 30
-#: More agent processes than this per core only add DDS and scheduling cost (bench: two
-#: processes per core beat one per agent at every N >= 16, and alone ran N = 64 and 128).
+#: Without --record, the agents' own parts (read for the summary) hold about this many rows.
+SUMMARY_ROWS = 500_000
+#: Up to this many agents per core, one process each (the default); more only add DDS and
+#: scheduling cost, and larger networks get one process per core.
 PROCESSES_PER_CORE = 4
 
 
@@ -67,11 +69,27 @@ class Group:
 
 
 def choose_groups(n_agents: int, per_process: int | None) -> int:
-    """Agents per process: as asked, raised so the process count fits discovery."""
-    k = per_process or 1
-    limit = min(MAX_PROCESSES - 1, max(4, PROCESSES_PER_CORE * (os.cpu_count() or 1)))
+    """Agents per process: as asked (raised so the process count fits discovery); by default
+    one per process for a few agents, and one process per core beyond that.
+
+    Agents of one process exchange their samples directly (:mod:`.hotpath`) and the
+    process count is what costs (DDS hops, scheduling): with one process per core and
+    groups that keep most edges inside, 128 agents step about 2x faster than with 4 per core.
+    """
+    cores = os.cpu_count() or 1
+    limit = min(MAX_PROCESSES - 1, max(4, PROCESSES_PER_CORE * cores))
     needed = math.ceil(n_agents / limit)
-    return max(k, needed)
+    if per_process:
+        return max(per_process, needed)
+    return 1 if n_agents <= limit else math.ceil(n_agents / cores)
+
+
+def agent_groups(scn: Scenario, ids: tuple[int, ...], k: int) -> list[list[int]]:
+    """Who shares a process: groups of ``k`` that keep most edges inside (see :meth:`Graph.groups`)."""
+    if k <= 1:
+        return [[i] for i in ids]
+    graph = scn.graph.without(set(scn.ids) - set(ids))
+    return [sorted(g) for g in graph.groups(k)]
 
 
 def _stop(procs: list[subprocess.Popen], grace: float = 5.0) -> None:
@@ -151,6 +169,8 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
             f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
     common = _param("scenario", scn.path) + _param("mode", plan.mode) + _param("t_final", float(scn.t_final))
     common += _param("record_dir", run_dir) + _param("speed", float(plan.speed))
+    if not plan.record:  # the parts are only for the summary and failures: keep them small
+        common += _param("record_every", max(1, math.ceil(scn.steps * len(ids) / SUMMARY_ROWS)))
     if plan.telemetry_every:
         common += _param("telemetry_every", plan.telemetry_every)
     if plan.auth_key:
@@ -160,9 +180,9 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     for name, value in plan.extra_params.items():
         common += _param(name, value)
     py = [sys.executable, "-m"]
-    groups = [Group(list(ids[n:n + k]), py + ["passcoord_ros.agent_node", "--ros-args"] +
-                    _param("agent_ids", list(ids[n:n + k])) + common,
-                    run_dir / f"agents_{ids[n]}.log") for n in range(0, len(ids), k)]
+    groups = [Group(members, py + ["passcoord_ros.agent_node", "--ros-args"] +
+                    _param("agent_ids", members) + common, run_dir / f"agents_{members[0]}.log")
+              for members in agent_groups(scn, ids, k)]
     monitor_cmd = py + ["passcoord_ros.monitor_node", "--ros-args"] + _param("scenario", scn.path) + \
         _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + \
         (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + _param("progress", not plan.quiet)

@@ -74,6 +74,29 @@ class Graph:
             return 0.0
         return float(np.linalg.eigvalsh(self.laplacian())[1])
 
+    def groups(self, size: int) -> list[list[int]]:
+        """The ids in groups of at most ``size`` with few edges between groups.
+
+        Recursive spectral bisection: split along the Fiedler vector (or between
+        components), into parts whose sizes are multiples of ``size``. Agents that
+        share a process exchange their samples without the middleware, so every
+        edge kept inside a group is a message the network does not send.
+        """
+        if size < 1:
+            raise ValueError(f"size: must be >= 1 (got {size})")
+        if len(self.ids) <= size:
+            return [list(self.ids)] if self.ids else []
+        comps = self.components()
+        if len(comps) > 1:
+            order = [k for comp in comps for k in comp]
+        else:
+            fiedler = np.linalg.eigh(self.laplacian())[1][:, 1]
+            order = [self.ids[n] for n in np.argsort(fiedler, kind="stable")]
+        n_groups = -(-len(order) // size)
+        cut = (n_groups // 2) * size
+        left, right = set(order[:cut]), set(order[cut:])
+        return self.without(right).groups(size) + self.without(left).groups(size)
+
     def without(self, removed: Iterable[int]) -> "Graph":
         """The graph induced on the agents that remain after ``removed`` leave."""
         gone = set(removed)
