@@ -230,3 +230,21 @@ def test_sampled_scheme_agrees_with_the_exact_one_to_order_dt():
 def test_exact_scheme_also_reaches_the_optimum():
     scn = load_scenario(CONFIG / "inventory.yaml").with_t_final(60.0)
     assert simulate_exact(scn).max_abs_error < 1e-3
+
+
+def test_list_based_step_equals_the_array_step():
+    """The float-list RK4 (built-in plants, 1-state observers) is the array RK4 to round-off."""
+    from passcoord_ros.core.agent import Coupling
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    rng = np.random.default_rng(5)
+    for m in scn.agents:
+        assert m._fast
+        for _ in range(50):
+            s = rng.normal(size=m.n_state) * 3
+            c = Coupling(float(rng.integers(1, 4)), *rng.normal(size=2))
+            t = float(rng.uniform(0, 100))
+            fast = m.step(t, s, scn.dt, c)
+            m._fast = False
+            slow = m.step(t, s, scn.dt, c)
+            m._fast = True
+            assert np.max(np.abs(fast - slow)) <= 1e-12 * (1 + np.max(np.abs(slow)))

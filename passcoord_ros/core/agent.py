@@ -59,6 +59,12 @@ class AgentModel:
         self._l = np.asarray(self.observer.gain, dtype=float)
         self._de = self.observer.De
         self._t_comp = self.observer.compensate_from
+        # the list-based step's copies: with a 1-state observer (no sinusoids) floats beat small
+        # arrays by ~1.5x; with harmonic pairs the array matmul wins (measured)
+        self._fast = bool(self.plant.takes_sequences) and self.observer.dim <= 1
+        self._a_rows = [[float(v) for v in row] for row in np.atleast_2d(self._a)] if self._a.size else []
+        self._l_list = [float(v) for v in np.ravel(self._l)]
+        self._de_list = [float(v) for v in np.ravel(self._de)]
 
     @property
     def n_state(self) -> int:
@@ -107,14 +113,46 @@ class AgentModel:
         out[nx + 2:] = self._a @ eta + self._l * d
         return out
 
+    def _derivative_list(self, t: float, s: list[float], c: Coupling) -> list[float]:
+        """:meth:`derivative` on a list of floats (built-in plants; see ``Plant.takes_sequences``)."""
+        nx = self._nx
+        x = s[:nx]
+        lam = s[nx]
+        eta = s[nx + 2:]
+        y = self.plant.output(x)
+        d = self.sensor.measure(t)
+        lam_v = c.degree * lam - c.lam_sum
+        z_v = c.degree * s[nx + 1] - c.z_sum
+        dx = self.plant.dynamics(x, self.control(y, lam))
+        comp = sum([w * e for w, e in zip(self._de_list, eta)]) if t >= self._t_comp else 0.0
+        deta = [sum([a * e for a, e in zip(row, eta)]) + g * d for row, g in zip(self._a_rows, self._l_list)]
+        return [*dx, -lam_v - z_v + d - y - comp, lam_v, *deta]
+
     def step(self, t: float, s: np.ndarray, dt: float, c: Coupling) -> np.ndarray:
-        """One classical RK4 step over [t, t + dt] with the neighbours held at ``c``."""
+        """One classical RK4 step over [t, t + dt] with the neighbours held at ``c``.
+
+        The agent node and the centralized simulator both call this, so they agree
+        to the bit; built-in plants take the list-based path (about 1.5x faster).
+        """
+        if self._fast:
+            return self._step_list(t, s, dt, c)
         f = self.derivative
         k1 = f(t, s, c)
         k2 = f(t + 0.5 * dt, s + (0.5 * dt) * k1, c)
         k3 = f(t + 0.5 * dt, s + (0.5 * dt) * k2, c)
         k4 = f(t + dt, s + dt * k3, c)
         return s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def _step_list(self, t: float, s: np.ndarray, dt: float, c: Coupling) -> np.ndarray:
+        f = self._derivative_list
+        s0 = s.tolist()
+        h = 0.5 * dt
+        k1 = f(t, s0, c)
+        k2 = f(t + h, [a + h * b for a, b in zip(s0, k1)], c)
+        k3 = f(t + h, [a + h * b for a, b in zip(s0, k2)], c)
+        k4 = f(t + dt, [a + dt * b for a, b in zip(s0, k3)], c)
+        w = dt / 6.0
+        return np.array([a + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)])
 
     def telemetry(self, t: float, s: np.ndarray) -> Telemetry:
         x, lam, _, eta = self.split(s)

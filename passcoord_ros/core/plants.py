@@ -25,6 +25,9 @@ class Plant(ABC):
     kind: ClassVar[str] = "plant"
     n_states: int = 1
     state_names: tuple[str, ...] = ("x",)
+    #: True when dynamics() and output() only index x (x[0], unpacking), so the step may pass
+    #: a list of floats instead of an array; a user plant gets arrays.
+    takes_sequences: ClassVar[bool] = False
 
     @abstractmethod
     def dynamics(self, x: np.ndarray, u: float) -> np.ndarray:
@@ -62,6 +65,7 @@ class Integrator(Plant):
     """x' = u, y = x: u(r) = 0, M = 0, V = (x - x*)^2 / 2."""
 
     kind = "integrator"
+    takes_sequences = True
 
     def dynamics(self, x, u):
         return np.array([u])
@@ -87,6 +91,7 @@ class Inventory(Plant):
     """Perishable inventory I' = -theta I + P - D (Section 5.1); y = I, u = P."""
 
     kind = "inventory"
+    takes_sequences = True
     state_names = ("I",)
 
     def __init__(self, theta: float, demand: float) -> None:
@@ -125,6 +130,7 @@ class Chua(Plant):
     """
 
     kind = "chua"
+    takes_sequences = True
     n_states = 3
     state_names = ("x1", "x2", "x3")
 
@@ -176,6 +182,7 @@ class NonMinimumPhase(Plant):
     """
 
     kind = "nonminimum_phase"
+    takes_sequences = True
     n_states = 3
     state_names = ("z1", "z2", "x")
 
