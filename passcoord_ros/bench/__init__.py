@@ -1,11 +1,11 @@
 """``passcoord bench``: the ROS 2 network against raw rclpy, on this machine, in one run.
 
-1. raw rclpy ping-pong between two processes, SingleThreadedExecutor and
-   EventsExecutor (:mod:`.pingpong`);
+1. raw rclpy ping-pong between two processes: SingleThreadedExecutor,
+   EventsExecutor and the agents' own wait-set loop (:mod:`.pingpong`);
 2. the paper's 4-agent inventory network in lockstep, 1, 2 and 4 agents per
-   process, with the agent node's default executor (events) and with
-   ``-p executor:=single``: steps/s against the ping-pong's round trips/s
-   (a step needs one hop, a round trip two: target >= 1) (:mod:`.network`);
+   process, with the agent node's default (``-p executor:=waitset``) and with
+   ``events`` and ``single``: steps/s against the fastest ping-pong's round
+   trips/s (a step needs one hop, a round trip two: target >= 1) (:mod:`.network`);
 3. N agents (default 4, 16, 64, 128) on random connected graphs with spawn's
    grouping; ``--converge`` also runs the largest N to convergence;
 4. peak memory and CPU of every agent process, sampled from ``/proc``

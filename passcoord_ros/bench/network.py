@@ -28,13 +28,16 @@ from .procs import INTERRUPTS, Domains, ProcSampler, kill_leftovers, log
 from .scenarios import copy_scenario, reference_convergence, scale_scenario
 
 LOCKSTEP_K = (1, 2, 4)
-LOCKSTEP_EXECUTORS = ("events", "single")
+LOCKSTEP_EXECUTORS = ("waitset", "events", "single")
 LOCKSTEP_REPEATS = 3
 #: Seconds of stepping allowed to one scale run; larger N get fewer steps to fit.
 SCALE_BUDGET_S = 70.0
 MIN_STEPS = 200
-#: The --converge run goes this far past the reference's convergence time (and 5 s more).
-CONVERGE_MARGIN = 1.2
+#: The --converge run goes this far past the reference's convergence time (and 1 s more):
+#: just enough for the sampled network to be inside the tolerance at its last step, so the
+#: run's wall time is the time to converge (the sampled and the continuous loop differ by O(dt)).
+CONVERGE_MARGIN = 1.02
+CONVERGE_EXTRA_S = 1.0
 
 
 def run_network(scn, domains: Domains, label: str, per_process: int | None = None,
@@ -224,7 +227,7 @@ def run_converge(scale: list[dict], domains: Domains, cap_s: float) -> dict:
     ref = scale_row.get("reference") or {}
     t = scn0.t_final
     if ref.get("converged"):
-        t = min(t, math.ceil((CONVERGE_MARGIN * ref["t_converge_s"] + 5.0) / scn0.dt) * scn0.dt)
+        t = min(t, math.ceil((CONVERGE_MARGIN * ref["t_converge_s"] + CONVERGE_EXTRA_S) / scn0.dt) * scn0.dt)
     scn = scn0.with_t_final(round(t, 9))
     n = len(scn.ids)
     log(f"converge: N={n}, {scn.steps} steps (t = {scn.t_final:g} s; reference converges at "

@@ -1,8 +1,11 @@
 """Raw rclpy ping-pong between two processes: the one-hop baseline of a lockstep step.
 
 Same message type as the coupling (``Float64MultiArray``, 6 doubles), same QoS
-(:func:`coupling_qos`), same loop as the agent node (``spin_once`` with a
-timeout), with ``SingleThreadedExecutor`` or ``rclpy.experimental.EventsExecutor``.
+(:func:`coupling_qos`), with ``SingleThreadedExecutor`` or
+``rclpy.experimental.EventsExecutor`` (``spin_once`` with a timeout), and
+``waitset``: the agents' own hot path (a wait set on the subscription, the
+serialized bytes taken and written directly), so the lockstep network is
+compared with the fastest one hop this machine's rclpy gives.
 A child side runs as ``python -m passcoord_ros.bench.pingpong --role ping|echo``;
 ``ping`` prints its result as one JSON line.
 """
@@ -14,7 +17,10 @@ import json
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
+
+from std_msgs.msg import Float64MultiArray
 
 from ..spawn import _stop, child_env
 from .procs import Domains, ProcSampler, log, popen
@@ -22,7 +28,7 @@ from .procs import Domains, ProcSampler, log, popen
 ROUND_TRIPS = 3000
 WARMUP = 300
 REPEATS = 2
-EXECUTORS = ("single", "events")
+EXECUTORS = ("single", "events", "waitset")
 
 
 def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: float) -> int:
@@ -30,8 +36,9 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
     from rclpy.node import Node
-    from std_msgs.msg import Float64MultiArray
 
+    from ..hotpath import SelfServed
+    from ..messages import decode_coupling_raw, encode_coupling_raw
     from ..qos import coupling_qos
 
     rclpy.init()
@@ -46,22 +53,33 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
         st = {"seq": 0, "done": False, "sent": 0.0, "t0": 0.0, "t1": 0.0, "cpu0": 0.0, "cpu1": 0.0,
               "lat": [], "resent": 0, "pub_s": 0.0}
 
+        raw = executor_kind == "waitset"
+
         def send(seq: int) -> None:
-            msg = Float64MultiArray()
-            msg.data = array.array("d", (1.0, 1.0, float(seq), 0.01 * seq, 0.5, 0.25))
+            if raw:
+                msg = encode_coupling_raw(1, 1, seq, 0.01 * seq, 0.5, 0.25)
+            else:
+                msg = Float64MultiArray()
+                msg.data = array.array("d", (1.0, 1.0, float(seq), 0.01 * seq, 0.5, 0.25))
             st["sent"] = t = time.perf_counter()
             pub.publish(msg)
             if st["seq"] >= warmup:
                 st["pub_s"] += time.perf_counter() - t
 
         def on_echo(msg) -> None:
+            if raw:
+                c = decode_coupling_raw(msg, 1)
+                pub.publish(encode_coupling_raw(1, 1, c.step, c.t, c.lam, c.z))
+                st["done"] = c.t < 0
+                return
             out = Float64MultiArray()
             out.data = msg.data
             pub.publish(out)
             st["done"] = msg.data[2] < 0
 
         def on_pong(msg) -> None:
-            if int(msg.data[2]) != st["seq"]:
+            seq = decode_coupling_raw(msg, 1).step if raw else int(msg.data[2])
+            if seq != st["seq"]:
                 return
             now = time.perf_counter()
             if st["seq"] >= warmup:
@@ -75,8 +93,13 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
                 return
             send(st["seq"])
 
-        sub = node.create_subscription(Float64MultiArray, in_topic, on_pong if role == "ping" else on_echo, qos)
+        callback = on_pong if role == "ping" else on_echo
+        sub = node.create_subscription(Float64MultiArray, in_topic, callback, qos, raw=raw,
+                                       callback_group=SelfServed() if raw else None)
         executor.add_node(node)
+        spin_once = executor.spin_once
+        if raw:
+            spin_once = partial(_take_raw, sub, callback, executor.context)
         if role == "ping":
             while not (pub.get_subscription_count() and sub.get_publisher_count()):
                 executor.spin_once(timeout_sec=0.05)
@@ -84,16 +107,19 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
                     raise TimeoutError("echo side not discovered")
             send(0)
         while not st["done"]:
-            executor.spin_once(timeout_sec=0.05)
+            spin_once(timeout_sec=0.05)
             if time.monotonic() > deadline:
                 raise TimeoutError(f"{role}: stuck at round trip {st['seq']}")
             if role == "ping" and st["seq"] < warmup and time.perf_counter() - st["sent"] > 1.0:
                 st["resent"] += 1   # discovery finished on one side only: say it again
                 send(st["seq"])
         if role == "ping":
-            stop = Float64MultiArray()
-            stop.data = array.array("d", (1.0, 1.0, -1.0, 0.0, 0.0, 0.0))
-            pub.publish(stop)
+            if raw:
+                pub.publish(encode_coupling_raw(1, 1, 0, -1.0, 0.0, 0.0))
+            else:
+                stop = Float64MultiArray()
+                stop.data = array.array("d", (1.0, 1.0, -1.0, 0.0, 0.0, 0.0))
+                pub.publish(stop)
             lat = sorted(st["lat"])
             secs = st["t1"] - st["t0"]
             print(json.dumps({
@@ -114,6 +140,23 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _take_raw(sub, callback, context, timeout_sec: float) -> None:
+    """The agents' hot path for one subscription: wait, take the bytes, hand them over."""
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    ws = _WAIT_SETS.get(id(sub))
+    if ws is None:
+        ws = _WAIT_SETS[id(sub)] = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
+    ws.clear_entities()
+    ws.add_subscription(sub.handle)
+    ws.wait(int(timeout_sec * 1e9))
+    if ws.get_ready_entities("subscription"):
+        while (got := sub.handle.take_message(Float64MultiArray, True)) is not None:
+            callback(got[0])
+
+
+_WAIT_SETS: dict[int, object] = {}
 
 
 def run_pingpong(executor_kind: str, domains: Domains, work: Path, marker: str,
@@ -151,7 +194,7 @@ def run_pingpong(executor_kind: str, domains: Domains, work: Path, marker: str,
 
 
 def run_all(domains: Domains, work: Path, marker: str) -> dict:
-    """Both executors, interleaved, :data:`REPEATS` times; the best run of each and the faster one."""
+    """Every variant, interleaved, :data:`REPEATS` times; the best run of each and the faster one."""
     runs: dict[str, list[dict]] = {kind: [] for kind in EXECUTORS}
     for rep in range(REPEATS):
         for kind in EXECUTORS:
@@ -169,7 +212,7 @@ def run_all(domains: Domains, work: Path, marker: str) -> dict:
     if ok:
         out["faster"] = max(ok, key=lambda k: best[k]["round_trips_per_s"])
         out["best_round_trips_per_s"] = best[out["faster"]]["round_trips_per_s"]
-    if len(ok) == 2:
+    if best.get("events") and best.get("single"):
         out["events_over_single"] = best["events"]["round_trips_per_s"] / best["single"]["round_trips_per_s"]
     return out
 

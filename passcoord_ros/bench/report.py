@@ -14,8 +14,9 @@ TARGET_CONVERGE_WALL_S = 600.0
 TARGETS = {"lockstep_steps_per_round_trip": TARGET_RATIO, "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
            "extra_mb_per_grouped_agent": TARGET_EXTRA_PER_AGENT_MB, "converge_wall_s": TARGET_CONVERGE_WALL_S}
 
-EXECUTOR_NAMES = {"single": "SingleThreadedExecutor", "events": "EventsExecutor"}
-SHIPPED = "events"
+EXECUTOR_NAMES = {"waitset": "own wait set (raw take)", "events": "EventsExecutor",
+                  "single": "SingleThreadedExecutor"}
+SHIPPED = "waitset"
 
 
 def _lockstep_rss(out: dict, executor: str, k: int) -> float | None:
@@ -123,7 +124,7 @@ def _machine(out: dict) -> list[str]:
 
 def _pingpong(pp: dict) -> list[str]:
     from .pingpong import REPEATS, ROUND_TRIPS, WARMUP
-    lines = [f"1. raw rclpy ping-pong, 2 processes, Float64MultiArray x6, coupling_qos(8), spin_once loop; "
+    lines = [f"1. raw rclpy ping-pong, 2 processes, Float64MultiArray x6, coupling_qos(8); "
              f"{ROUND_TRIPS} round trips after {WARMUP} warm-up, best of {REPEATS}",
              f"   {'executor':24s} {'round trips/s':>14s} {'median RTT us':>14s} {'p99 RTT us':>11s} "
              f"{'ping CPU us/RT':>15s} {'publish() us':>13s} {'RSS MB':>7s}"]
@@ -168,7 +169,7 @@ def _lockstep(out: dict) -> list[str]:
         if e and s:
             x = e["steps_per_s"] / s["steps_per_s"]
             lines.append(f"   K={k}: EventsExecutor / SingleThreadedExecutor = {x:.2f}x steps/s")
-    lines.append("   /RT/s: steps/s / round trips/s of the faster ping-pong (target >= 1 for K=1)")
+    lines.append("   /RT/s: steps/s / round trips/s of the fastest ping-pong variant (target >= 1 for K=1)")
     b = lock["best"].get(f"{SHIPPED}/k1")
     cpu = b["procs"].get("agent", {}).get("cpu_us_per_agent_step") if b else None
     if cpu:
