@@ -19,6 +19,7 @@ through the middleware too).
 """
 from __future__ import annotations
 
+import faulthandler
 import json
 import signal
 import sys
@@ -42,18 +43,16 @@ from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
-from .messages import (Coupling, Rejected, coupling_topic, decode_coupling_raw, encode_coupling,
+from .messages import (TELEMETRY_BUDGET_HZ, TELEMETRY_MIN_PERIOD_S, Coupling, Rejected, coupling_topic, decode_coupling_raw, encode_coupling,
                        encode_coupling_raw, encode_telemetry, load_key, status_topic, telemetry_topic)
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
 #: A lost neighbour gets this long to come back before it counts: its last data may be in
 #: flight, and a CPU-starved (not dead) process can miss its lease for a moment.
 LOST_GRACE_S = 2.0
-#: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
-#: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
-TELEMETRY_MIN_PERIOD_S = 0.02
-TELEMETRY_BUDGET_HZ = 200.0
 EXECUTORS = ("waitset", "events", "single")
+#: A teardown (participant destruction) longer than this is a middleware hang: exit 1 with stacks.
+TEARDOWN_LIMIT_S = 30.0
 #: An agent whose coupling topic has no reader (its neighbours share its process) still
 #: publishes every this many steps, so a late reader finds a recent sample.
 IDLE_PUBLISH_EVERY = 16
@@ -528,10 +527,13 @@ def main(args: list[str] | None = None) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not abort the teardown
         if loop is not None:
             loop.close()
+        # Fast DDS can livelock in destroy_participant (holding the GIL); results are on disk by now
+        faulthandler.dump_traceback_later(TEARDOWN_LIMIT_S, exit=True)
         for n in nodes:
             n.close(linger=2.0 if n.done else 0.0)
             n.destroy_node()
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
     return code
 
 

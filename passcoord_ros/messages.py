@@ -35,6 +35,10 @@ TELEMETRY_FIELDS = ("agent", "step", "t", "y", "u", "d", "d0_hat", "lambda", "z"
 #: Coupling values beyond this are refused as absurd (the paper's examples stay below 1e2).
 MAX_MAGNITUDE = 1e9
 HMAC_PREFIX = "hmac-sha256:"
+#: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
+#: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
+TELEMETRY_MIN_PERIOD_S = 0.02
+TELEMETRY_BUDGET_HZ = 200.0
 #: CDR (little endian) of a Float64MultiArray with no dimensions and 6 doubles: encapsulation
 #: header, dim count 0, data_offset 0, data length 6, 4 bytes of padding to 8-byte alignment.
 _RAW_HEAD = b"\x00\x01\x00\x00" + struct.pack("<III", 0, 0, 6) + b"\x00" * 4

@@ -15,13 +15,15 @@ from functools import partial
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from .core.errors import PasscoordError
 from .core.scenario import Scenario, load_scenario
-from .messages import decode_telemetry, status_topic, telemetry_topic
+from .hotpath import serve_ready
+from .messages import (TELEMETRY_BUDGET_HZ, TELEMETRY_MIN_PERIOD_S, decode_telemetry, status_topic,
+                       telemetry_topic)
 from .qos import latched_qos, telemetry_qos
 
 STALE_AFTER_S = 2.0
@@ -186,8 +188,15 @@ def main(args: list[str] | None = None) -> int:
         node = MonitorNode(scn, float(p.get("rate_hz", 4.0)), bool(p.get("progress", True)),
                            float(p.get("drop_after", 0.0)), bool(p.get("watch_scenario", False)))
         exit_when_done = bool(p.get("exit_when_done", False))
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        # one wait set per poll, all that is ready served from it: a wait set per message (two
+        # subscriptions per agent) cost a third of a core at 128 agents. Polled as often as an
+        # agent may send telemetry, so nothing queues up.
+        poll_s = min(0.1, max(TELEMETRY_MIN_PERIOD_S, len(scn.ids) / TELEMETRY_BUDGET_HZ) / 2)
         while rclpy.ok():
-            rclpy.spin_once(node, timeout_sec=0.1)
+            serve_ready(executor)
+            time.sleep(poll_s)
             if exit_when_done and node.all_done():
                 node._report()
                 break

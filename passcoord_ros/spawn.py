@@ -26,6 +26,8 @@ from .core.scenario import Scenario
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
 MAX_PROCESSES = 30
+#: An agent process still alive this long after writing its results is stuck in teardown.
+TEARDOWN_GRACE_S = 10.0
 #: Without --record, the agents' own parts (read for the summary) hold about this many rows.
 SUMMARY_ROWS = 500_000
 #: Up to this many agents per core, one process each (the default); more only add DDS and
@@ -48,7 +50,8 @@ class Group:
     log: Path
     proc: subprocess.Popen | None = None
     restarts: int = 0
-    gone: bool = False
+    gone: bool = False       # realtime drop: left the network
+    reaped: bool = False     # finished, killed when its teardown hung
 
     @property
     def label(self) -> str:
@@ -60,6 +63,23 @@ class Group:
                                      stdin=subprocess.DEVNULL, start_new_session=True,
                                      preexec_fn=_die_with_parent)
         out.close()
+
+    def finished_but_stuck(self, run_dir: Path) -> bool:
+        """Every agent wrote its facts as done more than TEARDOWN_GRACE_S ago, yet the process lives.
+
+        Fast DDS 2.14 can livelock in ``destroy_participant`` when a remote endpoint goes
+        away at the same moment (seen in ``set_listener`` spinning); the results are safe
+        on disk by then, so the process is killed instead of waited for.
+        """
+        now = time.time()
+        for i in self.ids:
+            path = run_dir / f"agent_{i}.json"
+            try:
+                if now - path.stat().st_mtime < TEARDOWN_GRACE_S or not json.loads(path.read_text()).get("done"):
+                    return False
+            except (OSError, ValueError):
+                return False
+        return True
 
     def tail(self, n: int = 6) -> list[str]:
         try:
@@ -199,9 +219,15 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
         while True:
             running = False
             for g in groups:
-                if g.gone:
+                if g.gone or g.reaped:
                     continue
                 rc = g.proc.poll()
+                if rc is None and g.finished_but_stuck(run_dir):
+                    shout(f"spawn: {g.label} finished but its middleware teardown hangs; killed it")
+                    g.proc.kill()
+                    g.proc.wait(5)
+                    g.reaped = True   # its results are written: not a failure
+                    continue
                 if rc is None:
                     running = True
                 elif rc != 0:

@@ -143,3 +143,23 @@ def test_every_hot_path_variant_equals_the_reference(network, tmp_path, params):
                                       extra_params=params, timeout=240.0))
     assert summary is not None and summary["steps"] == scn.steps
     assert_equals_reference(record, network / "chua_consensus.yaml", 3.0)
+
+
+def test_spawn_reaps_a_finished_agent_whose_teardown_hangs(tmp_path):
+    """Fast DDS can livelock in destroy_participant: an agent whose results are written is killed."""
+    import json
+    import os
+    import time
+
+    from passcoord_ros.spawn import TEARDOWN_GRACE_S, Group
+    g = Group([3, 4], ["true"], tmp_path / "log")
+    assert not g.finished_but_stuck(tmp_path)                       # nothing written yet
+    old = time.time() - TEARDOWN_GRACE_S - 1
+    for i, done in ((3, True), (4, False)):
+        (tmp_path / f"agent_{i}.json").write_text(json.dumps({"agent": i, "done": done}))
+        os.utime(tmp_path / f"agent_{i}.json", (old, old))
+    assert not g.finished_but_stuck(tmp_path)                       # agent 4 did not finish
+    (tmp_path / "agent_4.json").write_text(json.dumps({"agent": 4, "done": True}))
+    assert not g.finished_but_stuck(tmp_path)                       # just written: give it time
+    os.utime(tmp_path / "agent_4.json", (old, old))
+    assert g.finished_but_stuck(tmp_path)

@@ -171,11 +171,15 @@ def _timeout_for(steps: int, n: int, prev: dict | None) -> float:
 
 
 def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
-    """spawn's grouping; and 2 processes per core too when spawn's gives more than that."""
+    """spawn's grouping; 2 processes per core too when spawn's gives more than that; for N >= 64
+    also 4 per core and a single process, to show what the process count costs."""
     out: list[tuple[str, int | None]] = [("spawn", None)]
     k = math.ceil(n / (2 * cores))
     if math.ceil(n / choose_groups(n, None)) > 2 * cores and k > choose_groups(n, None):
         out.append(("2/core", k))
+    if n >= 64:
+        out.append(("4/core", math.ceil(n / (4 * cores))))   # the old default, for the trade-off
+        out.append(("1 proc", n))                             # no DDS between agents at all
     return out
 
 

@@ -184,7 +184,6 @@ def _lockstep(out: dict) -> list[str]:
 
 
 def _scale(out: dict) -> list[str]:
-    from ..spawn import MAX_PROCESSES
     from .network import SCALE_BUDGET_S
     from .scenarios import TOLERANCE
     lines = ["3. scale: random connected graph (tree + N/2 chords) through spawn (default executor), lockstep",
@@ -210,8 +209,9 @@ def _scale(out: dict) -> list[str]:
     lines += _retries(out["scale"])
     if any(r.get("steps_reduced") for r in out["scale"] if r["ok"]):
         lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
-    lines += [f"   grouping: spawn = spawn's default (1 agent per process, grouped to stay within "
-              f"{MAX_PROCESSES - 1} agent processes);", "   2/core = --agents-per-process K, 2 processes per core",
+    lines += ["   grouping: spawn = spawn's default (1 agent per process up to 4 per core, else 1 process per core,",
+              "   groups by spectral bisection; co-located neighbours skip DDS); 2/core, 4/core, 1 proc = "
+              "--agents-per-process K for that many processes",
               "   MB/agent: total PSS of the agent processes (shared pages split) / N.  ref t_conv: simulated time the",
               f"   continuous closed loop needs to stay within {TOLERANCE:g} of y* (matrix exponential).  proj. wall: "
               "start+stop + ref steps / steps/s."]

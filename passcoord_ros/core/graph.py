@@ -78,7 +78,8 @@ class Graph:
         """The ids in groups of at most ``size`` with few edges between groups.
 
         Recursive spectral bisection: split along the Fiedler vector (or between
-        components), into parts whose sizes are multiples of ``size``. Agents that
+        components), into parts whose sizes are multiples of ``size``, each split
+        improved by Kernighan-Lin swaps. Agents that
         share a process exchange their samples without the middleware, so every
         edge kept inside a group is a message the network does not send.
         """
@@ -94,8 +95,29 @@ class Graph:
             order = [self.ids[n] for n in np.argsort(fiedler, kind="stable")]
         n_groups = -(-len(order) // size)
         cut = (n_groups // 2) * size
-        left, right = set(order[:cut]), set(order[cut:])
+        left, right = self._refine(order[:cut], order[cut:])
         return self.without(right).groups(size) + self.without(left).groups(size)
+
+    def _refine(self, left: list[int], right: list[int], max_swaps: int = 1000) -> tuple[set[int], set[int]]:
+        """Kernighan-Lin swaps: exchange the pair that cuts the most edge weight, while any does."""
+        index = {k: n for n, k in enumerate(self.ids)}
+        w = np.zeros((len(self.ids), len(self.ids)))
+        for (i, j), a in self.edges.items():
+            w[index[i], index[j]] = w[index[j], index[i]] = a
+        side = np.zeros(len(self.ids), dtype=bool)
+        side[[index[k] for k in right]] = True
+        for _ in range(max_swaps):
+            a_idx, b_idx = np.flatnonzero(~side), np.flatnonzero(side)
+            if not len(a_idx) or not len(b_idx):
+                break
+            ext = np.where(side[None, :] != side[:, None], w, 0.0).sum(axis=1)
+            gain_node = ext - (w.sum(axis=1) - ext)       # external - internal weight
+            gain = gain_node[a_idx][:, None] + gain_node[b_idx][None, :] - 2.0 * w[np.ix_(a_idx, b_idx)]
+            best = np.unravel_index(int(np.argmax(gain)), gain.shape)
+            if gain[best] <= 1e-12:
+                break
+            side[a_idx[best[0]]], side[b_idx[best[1]]] = True, False
+        return ({self.ids[n] for n in np.flatnonzero(~side)}, {self.ids[n] for n in np.flatnonzero(side)})
 
     def without(self, removed: Iterable[int]) -> "Graph":
         """The graph induced on the agents that remain after ``removed`` leave."""
