@@ -43,8 +43,9 @@ from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
-from .messages import (TELEMETRY_BUDGET_HZ, TELEMETRY_MIN_PERIOD_S, Coupling, Rejected, coupling_topic, decode_coupling_raw, encode_coupling,
-                       encode_coupling_raw, encode_telemetry, load_key, status_topic, telemetry_topic)
+from .messages import (Coupling, Rejected, coupling_topic, decode_coupling_raw, encode_coupling,
+                       encode_coupling_raw, encode_telemetry, load_key, status_topic, telemetry_period,
+                       telemetry_topic)
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
 #: A lost neighbour gets this long to come back before it counts: its last data may be in
@@ -110,7 +111,7 @@ class AgentNode(Node):
         self.t_start = self.t_end = 0.0
         self.last_progress = time.monotonic()
         self._last_tel = 0.0
-        self._tel_period = max(TELEMETRY_MIN_PERIOD_S, len(scn.ids) / TELEMETRY_BUDGET_HZ)
+        self._tel_period = telemetry_period(len(scn.ids))
         self._rng = np.random.default_rng(opts.seed + agent_id)
         self._group = SelfServed() if opts.self_served else None
         self.bus = bus

@@ -154,11 +154,12 @@ def serve_ready(executor) -> None:
 def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None) -> None:
     """Run until every agent is done or failed; housekeeping between rounds."""
     next_service = 0.0
+    running = False
     while rclpy.ok() and not all(n.done or n.failure for n in nodes):
         if loop is None:
             executor.spin_once(timeout_sec=0.05)
         else:
-            running = all(n.started for n in nodes)
+            running = running or all(n.started for n in nodes)   # once started, always
             period = SERVICE_PERIOD_S if running else START_SERVICE_PERIOD_S
             loop.run_once(period)
             now = time.monotonic()

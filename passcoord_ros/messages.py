@@ -39,6 +39,11 @@ HMAC_PREFIX = "hmac-sha256:"
 #: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
 TELEMETRY_MIN_PERIOD_S = 0.02
 TELEMETRY_BUDGET_HZ = 200.0
+
+
+def telemetry_period(n_agents: int) -> float:
+    """Shortest wall-clock time between two telemetry messages of one agent in a network of n."""
+    return max(TELEMETRY_MIN_PERIOD_S, n_agents / TELEMETRY_BUDGET_HZ)
 #: CDR (little endian) of a Float64MultiArray with no dimensions and 6 doubles: encapsulation
 #: header, dim count 0, data_offset 0, data length 6, 4 bytes of padding to 8-byte alignment.
 _RAW_HEAD = b"\x00\x01\x00\x00" + struct.pack("<III", 0, 0, 6) + b"\x00" * 4

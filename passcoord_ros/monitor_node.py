@@ -22,8 +22,7 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 from .core.errors import PasscoordError
 from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
-from .messages import (TELEMETRY_BUDGET_HZ, TELEMETRY_MIN_PERIOD_S, decode_telemetry, status_topic,
-                       telemetry_topic)
+from .messages import decode_telemetry, status_topic, telemetry_period, telemetry_topic
 from .qos import latched_qos, telemetry_qos
 
 STALE_AFTER_S = 2.0
@@ -193,7 +192,7 @@ def main(args: list[str] | None = None) -> int:
         # one wait set per poll, all that is ready served from it: a wait set per message (two
         # subscriptions per agent) cost a third of a core at 128 agents. Polled as often as an
         # agent may send telemetry, so nothing queues up.
-        poll_s = min(0.1, max(TELEMETRY_MIN_PERIOD_S, len(scn.ids) / TELEMETRY_BUDGET_HZ) / 2)
+        poll_s = min(0.1, telemetry_period(len(scn.ids)) / 2)
         while rclpy.ok():
             serve_ready(executor)
             time.sleep(poll_s)

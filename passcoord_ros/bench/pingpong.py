@@ -17,10 +17,7 @@ import json
 import subprocess
 import sys
 import time
-from functools import partial
 from pathlib import Path
-
-from std_msgs.msg import Float64MultiArray
 
 from ..spawn import _stop, child_env
 from .procs import Domains, ProcSampler, log, popen
@@ -36,8 +33,9 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
     from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
 
-    from ..hotpath import SelfServed
+    from ..hotpath import CouplingLoop, SelfServed
     from ..messages import decode_coupling_raw, encode_coupling_raw
     from ..qos import coupling_qos
 
@@ -99,7 +97,8 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
         executor.add_node(node)
         spin_once = executor.spin_once
         if raw:
-            spin_once = partial(_take_raw, sub, callback, executor.context)
+            loop = CouplingLoop([_OneSubscription(sub, callback)], executor.context)
+            spin_once = lambda timeout_sec: loop.run_once(timeout_sec)  # noqa: E731
         if role == "ping":
             while not (pub.get_subscription_count() and sub.get_publisher_count()):
                 executor.spin_once(timeout_sec=0.05)
@@ -142,21 +141,20 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
         rclpy.try_shutdown()
 
 
-def _take_raw(sub, callback, context, timeout_sec: float) -> None:
-    """The agents' hot path for one subscription: wait, take the bytes, hand them over."""
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-    ws = _WAIT_SETS.get(id(sub))
-    if ws is None:
-        ws = _WAIT_SETS[id(sub)] = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
-    ws.clear_entities()
-    ws.add_subscription(sub.handle)
-    ws.wait(int(timeout_sec * 1e9))
-    if ws.get_ready_entities("subscription"):
-        while (got := sub.handle.take_message(Float64MultiArray, True)) is not None:
-            callback(got[0])
+class _OneSubscription:
+    """One subscription as the agents' :class:`~passcoord_ros.hotpath.CouplingLoop` sees a node."""
 
+    started, done, failure, entities_version = True, False, None, 0
 
-_WAIT_SETS: dict[int, object] = {}
+    def __init__(self, sub, callback) -> None:
+        self.subs = {1: sub}
+        self._callback = callback
+
+    def _on_coupling(self, j: int, msg: bytes) -> None:
+        self._callback(msg)
+
+    def housekeeping(self) -> None:
+        pass
 
 
 def run_pingpong(executor_kind: str, domains: Domains, work: Path, marker: str,
