@@ -20,11 +20,11 @@ through the middleware too).
 from __future__ import annotations
 
 import faulthandler
+import hashlib
 import json
 import signal
 import sys
 import time
-from collections import Counter
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -43,14 +43,15 @@ from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
-from .messages import (Coupling, Rejected, coupling_topic, decode_coupling_raw, encode_coupling,
-                       encode_coupling_raw, encode_telemetry, load_key, status_topic, telemetry_period,
-                       telemetry_topic)
+from .messages import (Rejected, coupling_topic, decode_coupling_raw, encode_coupling, encode_coupling_raw,
+                       encode_telemetry, load_key, status_topic, telemetry_period, telemetry_topic)
+from .protocol import MAX_MAGNITUDE, RUN_ID_LIMIT, Failure, LockstepInbox, RealtimeInbox
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
-#: A lost neighbour gets this long to come back before it counts: its last data may be in
-#: flight, and a CPU-starved (not dead) process can miss its lease for a moment.
-LOST_GRACE_S = 2.0
+#: A neighbour silent (or without liveliness) this long shows STALE on /diagnostics.
+STALE_AFTER_S = 2.0
+#: The whole state is checked for divergence every this many steps (lambda and z every step).
+FULL_CHECK_EVERY = 64
 EXECUTORS = ("waitset", "events", "single")
 #: A teardown (participant destruction) longer than this is a middleware hang: exit 1 with stacks.
 TEARDOWN_LIMIT_S = 30.0
@@ -78,6 +79,7 @@ class AgentOptions:
     leave_at: float = 0.0                 # announce "leaving" and stop at this simulated time (0: never)
     watch_scenario: bool = False          # realtime: reload the scenario file when it changes
     seed: int = 0
+    run_id: int = 0                       # the run's identity, shared by all its agents
     self_served: bool = False             # lockstep: coupling taken by CouplingLoop
     intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
 
@@ -95,21 +97,19 @@ class AgentNode(Node):
         self.k = 0
         self.nbrs = [j for j, _ in self.model.neighbours]
         self.epoch = time.time_ns() // 1000
-        self.inbox: dict[int, dict[int, tuple[float, float]]] = {}
-        self.latest: dict[int, Coupling] = {}
-        self.epochs: dict[int, int] = {}
-        self.lost: dict[int, float] = {}
-        self.heard: dict[int, float] = {}
-        self.nbr_status: dict[int, str] = {}
-        self.dropped: set[int] = set()
-        self.rejected: Counter[str] = Counter()
+        self.run_id = opts.run_id
+        self.lockstep = opts.mode == "lockstep"
+        self.t_created = time.monotonic()
+        self.inbox = (LockstepInbox(self.nbrs, self.n_steps, opts.stall_timeout, self.t_created) if self.lockstep
+                      else RealtimeInbox(self.nbrs, opts.drop_after))
+        self.nb = self.inbox.nb
         self.lost_injected = 0
         self.max_age = 0
         self.started = self.done = self.left = False
         self.failure: str | None = None
-        self.t_created = time.monotonic()
+        self.fault: Failure | None = None
+        self._warned_runs: set[int] = set()
         self.t_start = self.t_end = 0.0
-        self.last_progress = time.monotonic()
         self._last_tel = 0.0
         self._tel_period = telemetry_period(len(scn.ids))
         self._rng = np.random.default_rng(opts.seed + agent_id)
@@ -149,22 +149,25 @@ class AgentNode(Node):
         """Start once every neighbour's publisher and subscriber are matched."""
         matched = all(sub.get_publisher_count() > 0 for sub in self.subs.values())
         heard = self.pub.get_subscription_count() >= len(self.subs)
-        if self.opts.mode == "realtime" and self.opts.join:
-            heard = heard and all(j in self.latest for j in self.nbrs)
+        if not self.lockstep and self.opts.join:
+            heard = heard and all(j in self.inbox.latest for j in self.nbrs)
         if not (matched and heard):
             if time.monotonic() - self.t_created > self.opts.start_timeout:
                 missing = [j for j, sub in self.subs.items() if sub.get_publisher_count() == 0]
-                self._fail(f"neighbours {missing or self.nbrs} did not appear within "
-                           f"{self.opts.start_timeout:g} s")
+                culprit = missing[0] if len(missing) == 1 else None
+                self._fail(Failure("missing", culprit, f"neighbours {missing or self.nbrs} did not appear "
+                                                       f"within {self.opts.start_timeout:g} s"))
             return
         self._barrier.cancel()
-        if self.opts.join and self.latest:
-            self.k = max(c.step for c in self.latest.values())
+        if self.opts.join and not self.lockstep and self.inbox.latest:
+            self.k = max(c.step for c in self.inbox.latest.values())
         self.started = True
-        self.t_start = self.last_progress = time.monotonic()
+        self.t_start = time.monotonic()
+        if self.lockstep:
+            self.inbox.last_progress = self.t_start
         self._status("running")
         self._emit()
-        if self.opts.mode == "realtime":
+        if not self.lockstep:
             self._ticker = self.create_timer(self.dt / self.opts.speed, self._tick)
         else:
             self._advance()
@@ -179,7 +182,7 @@ class AgentNode(Node):
             return
         self.subs[j] = self.create_subscription(
             Float64MultiArray, coupling_topic(j), partial(self._on_coupling, j),
-            coupling_reader_qos(self.opts.mode == "lockstep"), raw=True, callback_group=self._group,
+            coupling_reader_qos(self.lockstep), raw=True, callback_group=self._group,
             event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, j)))
 
     def _unsubscribe(self, j: int) -> None:
@@ -188,15 +191,14 @@ class AgentNode(Node):
             sub = table.pop(j, None)
             if sub is not None:
                 self.destroy_subscription(sub)
-        self.latest.pop(j, None)
-        self.lost.pop(j, None)
-        self.heard.pop(j, None)
-        self.dropped.discard(j)
+        self.inbox.forget(j)
 
     def _on_status(self, j: int, msg: String) -> None:
-        self.nbr_status[j] = msg.data
-        if msg.data == "leaving" and j not in self.dropped:
-            self.dropped.add(j)
+        link = self.nb.links.get(j)
+        if link is None:
+            return
+        link.status = msg.data[:200]
+        if msg.data == "leaving" and not self.lockstep and self.inbox.leaving(j):
             self.get_logger().info(f"neighbour {j} left the network; dropped")
 
     def _on_coupling(self, j: int, msg: bytes, delayed: bool = False) -> None:
@@ -205,80 +207,72 @@ class AgentNode(Node):
                 self.lost_injected += 1
                 return
             if self.opts.delay_s > 0:
-                self._delayed.append((time.monotonic() + self.opts.delay_s, j, msg))
+                if len(self._delayed) < 10_000:   # bounded, whatever arrives
+                    self._delayed.append((time.monotonic() + self.opts.delay_s, j, msg))
                 return
         try:
-            c = decode_coupling_raw(msg, j, self.opts.key)
-            self._accept(j, c)
+            sample = decode_coupling_raw(msg, j, self.run_id, self.opts.key)
+            if self.inbox.offer(j, sample, time.monotonic(), time.time(), self.opts.key is not None):
+                self.get_logger().info(f"neighbour {j} restarted (new epoch)")
         except Rejected as r:
-            self.rejected[r.reason] += 1
+            self.nb.reject(r.reason, r.run)
+            if r.run is not None and r.run not in self._warned_runs:
+                self._warned_runs.add(r.run)
+                self.get_logger().warn(
+                    f"another run (run id {r.run}) of {self.get_namespace().strip('/')} is active in ROS "
+                    f"domain {self.context.get_domain_id()}; its samples are refused (counted as run)")
+            if self.lockstep and self.inbox.failure and not self.failure:
+                self._fail(self.inbox.failure)
             return
-        if self.opts.mode == "lockstep" and self.started:
+        if self.lockstep and self.started:
             self._advance()
 
-    def _accept(self, j: int, c: Coupling) -> None:
-        """Admit a decoded message or raise :class:`Rejected`; only then may state change."""
-        known = self.epochs.get(j)
-        if known is not None and c.epoch < known:
-            raise Rejected("stale_epoch")
-        if known is not None and c.epoch > known:
-            if self.opts.mode == "lockstep":
-                raise Rejected("restarted", f"agent {j} restarted; lockstep cannot absorb it")
-            self.get_logger().info(f"neighbour {j} restarted (new epoch)")
-            self.latest.pop(j, None)
-        self.epochs[j] = c.epoch
-        self.heard[j] = time.monotonic()
-        if j in self.lost:
-            del self.lost[j]
-        if j in self.dropped:
-            self.dropped.discard(j)
-            self.get_logger().info(f"neighbour {j} is back")
-        if self.opts.mode == "lockstep":
-            if c.step < self.k:
-                raise Rejected("stale")
-            if c.step > self.k + 1:
-                raise Rejected("future")
-            slot = self.inbox.setdefault(c.step, {})
-            if j in slot:
-                raise Rejected("duplicate")
-            slot[j] = (c.lam, c.z)
-        else:
-            prev = self.latest.get(j)
-            if prev is not None and c.step <= prev.step:
-                raise Rejected("stale" if c.step < prev.step else "duplicate")
-            self.latest[j] = c
-
     def _on_liveliness(self, j: int, status) -> None:
-        if status.alive_count == 0 and status.alive_count_change < 0:
-            self.lost.setdefault(j, time.monotonic())
+        link = self.nb.links.get(j)
+        was_lost = link is not None and link.lost_since is not None
+        self.nb.liveliness(j, status.alive_count, status.alive_count_change, time.monotonic())
+        if link is None:
+            return
+        if link.lost_since is not None and not was_lost:
             self.get_logger().warn(f"neighbour {j} lost (no liveliness within the lease)")
-        elif status.alive_count > 0 and j in self.lost:
-            del self.lost[j]   # a starved process missed its lease and is back
+        elif was_lost and link.lost_since is None:
             self.get_logger().info(f"neighbour {j} alive again")
 
     # -- stepping -------------------------------------------------------------
-    def _step_with(self, values: dict[int, tuple[float, float]]) -> None:
+    def _step_with(self, values: dict[int, tuple[float, float]]) -> bool:
+        """One step of the model; False (and failed) when the state diverged."""
         c = self.model.coupling(values)
         self.state = self.model.step(self.k * self.dt, self.state, self.dt, c)
         self.k += 1
-        self.last_progress = time.monotonic()
+        if self._diverged():
+            return False
         self._emit()
+        return True
+
+    def _diverged(self) -> bool:
+        """lambda and z every step (neighbours would refuse them), the whole state now and then."""
+        nx = self.model.plant.n_states
+        lam, z = self.state[nx], self.state[nx + 1]
+        if abs(lam) <= MAX_MAGNITUDE and abs(z) <= MAX_MAGNITUDE and (
+                self.k % FULL_CHECK_EVERY or bool(np.all(np.abs(self.state) <= MAX_MAGNITUDE))):
+            return False
+        bad = next(n for n, v in enumerate(self.state) if not abs(v) <= MAX_MAGNITUDE)
+        what = (f"x[{bad}]" if bad < nx else ("lambda", "z")[bad - nx] if bad < nx + 2 else f"eta[{bad - nx - 2}]")
+        self._fail(Failure("diverged", self.model.id,
+                           f"at t = {self.k * self.dt:g} ({what} = {self.state[bad]:g})"))
+        return True
 
     def _advance(self) -> None:
         """Lockstep: take every step whose neighbour data is complete."""
-        need = len(self.nbrs)
-        while self.k < self.n_steps and not self.failure:
-            slot = self.inbox.get(self.k)
-            if slot is None and need:
+        inbox = self.inbox
+        while (values := inbox.ready()) is not None:
+            if not self._step_with(values):
                 return
-            if need and len(slot) < need:
-                return
-            self.inbox.pop(self.k, None)
-            self._step_with(slot or {})
-        if self.k >= self.n_steps and not self.done:
-            final = self.inbox.get(self.n_steps, {})
-            if len(final) == need:
-                self._finish()
+            inbox.stepped(time.monotonic())
+        if inbox.failure and not self.failure:
+            self._fail(inbox.failure)
+        if not self.done and not self.failure and inbox.finished():
+            self._finish()
 
     def _tick(self) -> None:
         """Realtime: one step with the latest neighbour values, whatever their age."""
@@ -296,10 +290,8 @@ class AgentNode(Node):
         if self.k >= self.n_steps:
             self._finish()
             return
-        values = {j: (c.lam, c.z) for j, c in self.latest.items() if j not in self.dropped}
-        if values:
-            self.max_age = max(self.max_age, max(self.k - c.step for j, c in self.latest.items()
-                                                 if j not in self.dropped))
+        values, age = self.inbox.values(self.k)
+        self.max_age = max(self.max_age, age)
         self._step_with(values)
 
     def _emit(self) -> None:
@@ -307,13 +299,13 @@ class AgentNode(Node):
         nx = self.model.plant.n_states
         lam, z = self.state[nx], self.state[nx + 1]
         if self.opts.key is None:
-            data = encode_coupling_raw(self.model.id, self.epoch, self.k, t, lam, z)
+            data = encode_coupling_raw(self.model.id, self.run_id, self.epoch, self.k, t, lam, z)
             # nobody reading (all neighbours in this process): keep the history fresh, not every step
             if (self.bus is None or self.k % IDLE_PUBLISH_EVERY == 0 or self.k >= self.n_steps
                     or self.pub.get_subscription_count() > 0):
                 self.pub.publish(data)
         else:
-            msg = encode_coupling(self.model.id, self.epoch, self.k, t, lam, z, self.opts.key)
+            msg = encode_coupling(self.model.id, self.run_id, self.epoch, self.k, t, lam, z, self.opts.key)
             self.pub.publish(msg)
             data = serialize_message(msg) if self.bus is not None else b""
         if self.bus is not None:
@@ -328,39 +320,37 @@ class AgentNode(Node):
         self._last_tel = time.monotonic()
         tel = self.model.telemetry(t, self.state)
         nx = self.model.plant.n_states
-        live = len([j for j in self.nbrs if j not in self.dropped and j not in self.lost])
-        age = max((self.k - c.step for c in self.latest.values()), default=0) if self.latest else 0
+        dropped, lost = self.nb.dropped(), self.nb.lost()
+        live = len([j for j in self.nbrs if j not in dropped and j not in lost])
+        age = 0 if self.lockstep else self.inbox.values(self.k)[1]
         self.tel_pub.publish(encode_telemetry((
             float(self.model.id), float(self.k), t, tel.y, tel.u, tel.d, tel.d0_hat,
             float(self.state[nx]), float(self.state[nx + 1]), float(age),
-            float(sum(self.rejected.values())), float(live))))
+            float(sum(self.nb.rejected.values())), float(live))))
 
     # -- housekeeping ---------------------------------------------------------
     def housekeeping(self) -> None:
-        """Called between executor rounds: lost neighbours, stalls."""
+        """Called between executor rounds: lost neighbours, stalls, drops."""
         if self.done or self.failure or not self.started:
             return
         now = time.monotonic()
-        for j, since in list(self.lost.items()):
-            if now - since < LOST_GRACE_S or j not in self.heard:
-                continue   # one that never spoke is the start and stall timeouts' business
-            if self.opts.mode == "lockstep":
-                if j not in self.inbox.get(self.n_steps, {}):  # its last step never came
-                    self._fail(f"neighbour {j} lost at step {self.k} (liveliness lease expired)")
-                    return
-            elif (self.opts.drop_after and now - since >= self.opts.drop_after and j not in self.dropped
-                  and self.nbr_status.get(j) != "done"):  # a finished neighbour's last values stand
-                self.dropped.add(j)
-                self.get_logger().warn(f"neighbour {j} dropped after {self.opts.drop_after:g} s without liveliness")
-        if self.opts.mode == "realtime" and self.opts.drop_after:
-            for j, when in self.heard.items():
-                if (j not in self.dropped and now - when > self.opts.drop_after
-                        and self.nbr_status.get(j) != "done"):
-                    self.dropped.add(j)
-                    self.get_logger().warn(f"neighbour {j} dropped: silent for {now - when:.1f} s")
-        if self.opts.mode == "lockstep" and now - self.last_progress > self.opts.stall_timeout:
-            waiting = [j for j in self.nbrs if j not in self.inbox.get(self.k, {})]
-            self._fail(f"stalled at step {self.k} for {self.opts.stall_timeout:g} s waiting for {waiting}")
+        if self.lockstep:
+            failure = self.inbox.tick(now)
+            if failure:
+                self._fail(failure)
+            return
+        for j in self.inbox.tick(now):
+            self.get_logger().warn(f"neighbour {j} dropped after {self.opts.drop_after:g} s without "
+                                   f"liveliness or samples")
+
+    def stale(self) -> list[int]:
+        """Neighbours this agent has not heard from (or seen alive) for STALE_AFTER_S."""
+        now = time.monotonic()
+        if not self.lockstep:
+            return self.inbox.stale(now, STALE_AFTER_S)
+        lost = [j for j in self.nb.lost() if now - self.nb.links[j].lost_since > STALE_AFTER_S]
+        waiting = self.inbox.waiting() if self.started and now - self.inbox.last_progress > STALE_AFTER_S else []
+        return sorted(set(lost) | set(waiting))
 
     def _status(self, text: str) -> None:
         self.status_pub.publish(String(data=text))
@@ -383,19 +373,28 @@ class AgentNode(Node):
             self._reload_if_changed()
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
-        bad = sum(self.rejected.values())
-        level = DiagnosticStatus.WARN if bad or self.lost or self.foreign else DiagnosticStatus.OK
+        nb = self.nb
+        bad = sum(nb.rejected.values())
+        lost, dropped = nb.lost(), nb.dropped()
+        stale = [] if self.done or self.failure else self.stale()
+        level = (DiagnosticStatus.STALE if stale else
+                 DiagnosticStatus.WARN if bad or lost or self.foreign or nb.impostors else DiagnosticStatus.OK)
         text = (f"{bad} coupling messages rejected" if bad else "inputs clean") + \
-            (f"; lost {sorted(self.lost)}" if self.lost else "") + \
-            (f"; dropped {sorted(self.dropped)}" if self.dropped else "") + \
+            (f"; stale {stale}" if stale else "") + \
+            (f"; lost {lost}" if lost else "") + \
+            (f"; dropped {dropped}" if dropped else "") + \
+            (f"; new epochs refused on {sorted(nb.impostors)}" if nb.impostors else "") + \
+            (f"; another run active ({len(nb.other_runs)})" if nb.other_runs else "") + \
             (f"; foreign publishers {sorted(self.foreign)}" if self.foreign else "")
         st = DiagnosticStatus(level=level, name=f"{self.get_namespace().strip('/')}/agent_{self.model.id}/inputs",
                               message=text, hardware_id=f"agent_{self.model.id}")
-        st.values = [KeyValue(key=f"rejected.{k}", value=str(v)) for k, v in sorted(self.rejected.items())]
+        st.values = [KeyValue(key=f"rejected.{k}", value=str(v)) for k, v in sorted(nb.rejected.items())]
         st.values += [KeyValue(key="rejected", value=str(bad)), KeyValue(key="step", value=str(self.k)),
                       KeyValue(key="max_age_steps", value=str(self.max_age)),
-                      KeyValue(key="lost", value=",".join(map(str, sorted(self.lost)))),
-                      KeyValue(key="dropped", value=",".join(map(str, sorted(self.dropped)))),
+                      KeyValue(key="stale", value=",".join(map(str, stale))),
+                      KeyValue(key="lost", value=",".join(map(str, lost))),
+                      KeyValue(key="dropped", value=",".join(map(str, dropped))),
+                      KeyValue(key="impostors", value=",".join(map(str, sorted(nb.impostors)))),
                       KeyValue(key="foreign_publishers", value=",".join(sorted(self.foreign)))]
         arr.status.append(st)
         self.diag_pub.publish(arr)
@@ -426,17 +425,19 @@ class AgentNode(Node):
         for j in set(self.nbrs) - set(new_nbrs):
             self._unsubscribe(j)
         for j in set(new_nbrs) - set(self.nbrs):
+            self.nb.add(j)
             self._subscribe(j)
         if new_nbrs != self.nbrs:
             self.get_logger().info(f"scenario updated: neighbours {self.nbrs} -> {new_nbrs}")
         self.model.neighbours = new.neighbours
         self.nbrs = new_nbrs
 
-    def _fail(self, reason: str) -> None:
+    def _fail(self, failure: Failure) -> None:
         if self.failure is None:
-            self.failure = reason
-            self.get_logger().error(reason)
-            self._status("failed: " + reason)
+            self.fault = failure
+            self.failure = failure.headline()
+            self.get_logger().error(self.failure)
+            self._status("failed: " + self.failure)
 
     def close(self, linger: float = 2.0) -> None:
         """Flush the record, let reliable messages be acknowledged, write the run facts."""
@@ -448,10 +449,13 @@ class AgentNode(Node):
         except Exception:  # noqa: BLE001 - the context may already be shut down
             pass
         if self.opts.record_dir is not None:
+            fault = self.fault
             facts = {"agent": self.model.id, "steps": self.k, "done": self.done, "failure": self.failure,
+                     "cause": fault.cause if fault else None, "culprit": fault.culprit if fault else None,
                      "run_s": (self.t_end or time.monotonic()) - self.t_start if self.started else 0.0,
-                     "rejected": dict(self.rejected), "max_age_steps": self.max_age,
-                     "left": self.left, "lost_injected": self.lost_injected, "foreign": sorted(self.foreign)}
+                     "rejected": dict(self.nb.rejected), "max_age_steps": self.max_age,
+                     "left": self.left, "lost_injected": self.lost_injected, "foreign": sorted(self.foreign),
+                     "impostors": sorted(self.nb.impostors), "other_runs": sorted(self.nb.other_runs)}
             (self.opts.record_dir / f"agent_{self.model.id}.json").write_text(json.dumps(facts))
 
 
@@ -487,13 +491,28 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
         stall_timeout=float(p.get("stall_timeout", 30.0)), drop_after=float(p.get("drop_after", 0.0)),
         join=bool(p.get("join", False)), key=key, drop_probability=float(p.get("drop_probability", 0.0)),
         delay_s=float(p.get("delay_s", 0.0)), leave_at=float(p.get("leave_at", 0.0)),
-        watch_scenario=bool(p.get("watch_scenario", False)), seed=scn.seed)
+        watch_scenario=bool(p.get("watch_scenario", False)), seed=scn.seed,
+        run_id=_run_id(p.get("run_id"), scn))
     executor = str(p.get("executor", "waitset"))
     if executor not in EXECUTORS:
         raise PasscoordError(f"parameter executor must be one of {', '.join(EXECUTORS)} (got {executor!r})")
     opts.self_served = executor == "waitset" and mode == "lockstep"
     opts.intra_process = bool(p.get("intra_process", True))
     return scn, ids, opts, executor
+
+
+def scenario_run_id(scn: Scenario) -> int:
+    """The run identity of hand-started nodes that are given none: the same for one scenario file."""
+    digest = hashlib.sha256(scn.name.encode() + b"\0" + scn.path.read_bytes()).digest()
+    return int.from_bytes(digest[:6], "big") % RUN_ID_LIMIT
+
+
+def _run_id(value, scn: Scenario) -> int:
+    if value is None or value == "":
+        return scenario_run_id(scn)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < RUN_ID_LIMIT:
+        raise PasscoordError(f"parameter run_id must be an integer in [0, 2**48) (got {value!r})")
+    return value
 
 
 def main(args: list[str] | None = None) -> int:

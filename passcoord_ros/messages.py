@@ -1,10 +1,10 @@
 """Encoding of the network's messages in standard std_msgs types, and their checks.
 
 Coupling (``std_msgs/Float64MultiArray``), ``data`` =
-``[agent, epoch, step, t, lambda, z]``; with authentication on,
-``layout.dim[0].label`` = ``hmac-sha256:<hex>`` over the packed data.
-``epoch`` is the sender's start time in microseconds: a restarted agent
-has a larger one, so an old incarnation's messages (or replays) are refused.
+``[agent, run, epoch, step, t, lambda, z]``, named in ``layout.dim[0].label``;
+with authentication on, ``layout.dim[1].label`` = ``hmac-sha256:<hex>`` over
+the packed data (run and epoch included). What ``run`` and ``epoch`` mean and
+which samples an agent takes is :mod:`.protocol`'s business.
 
 On the wire a coupling message is the CDR serialization of that
 ``Float64MultiArray``; the agents write and read those bytes directly
@@ -23,50 +23,46 @@ import hashlib
 import hmac
 import math
 import struct
-from dataclasses import dataclass
 from pathlib import Path
 
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-COUPLING_FIELDS = ("agent", "epoch", "step", "t", "lambda", "z")
+from .protocol import MAX_MAGNITUDE, Rejected, Sample, check_values  # noqa: F401 - re-exported
+
+COUPLING_FIELDS = ("agent", "run", "epoch", "step", "t", "lambda", "z")
 TELEMETRY_FIELDS = ("agent", "step", "t", "y", "u", "d", "d0_hat", "lambda", "z",
                     "age_steps", "rejected", "neighbours")
-#: Coupling values beyond this are refused as absurd (the paper's examples stay below 1e2).
-MAX_MAGNITUDE = 1e9
 HMAC_PREFIX = "hmac-sha256:"
 #: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
 #: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
 TELEMETRY_MIN_PERIOD_S = 0.02
 TELEMETRY_BUDGET_HZ = 200.0
+#: A coupling message is a few hundred bytes; anything much larger is refused unread.
+MAX_COUPLING_BYTES = 1024
 
 
 def telemetry_period(n_agents: int) -> float:
     """Shortest wall-clock time between two telemetry messages of one agent in a network of n."""
     return max(TELEMETRY_MIN_PERIOD_S, n_agents / TELEMETRY_BUDGET_HZ)
-#: CDR (little endian) of a Float64MultiArray with no dimensions and 6 doubles: encapsulation
-#: header, dim count 0, data_offset 0, data length 6, 4 bytes of padding to 8-byte alignment.
-_RAW_HEAD = b"\x00\x01\x00\x00" + struct.pack("<III", 0, 0, 6) + b"\x00" * 4
-_RAW_DATA = struct.Struct("<6d")
+
+
+def _layout(fields: tuple[str, ...]) -> MultiArrayDimension:
+    return MultiArrayDimension(label=",".join(fields), size=len(fields), stride=len(fields))
+
+
+_RAW_DATA = struct.Struct(f"<{len(COUPLING_FIELDS)}d")
+
+
+def _raw_head() -> bytes:
+    """The CDR bytes of an unsigned coupling message before its doubles (layout, offset, length)."""
+    msg = Float64MultiArray(data=array.array("d", [0.0] * len(COUPLING_FIELDS)))
+    msg.layout.dim = [_layout(COUPLING_FIELDS)]
+    return bytes(serialize_message(msg))[:-_RAW_DATA.size]
+
+
+_RAW_HEAD = _raw_head()
 _RAW_SIZE = len(_RAW_HEAD) + _RAW_DATA.size
-
-
-class Rejected(Exception):
-    """A coupling message that must not touch the state; ``reason`` is a counter key."""
-
-    def __init__(self, reason: str, detail: str = "") -> None:
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-        self.reason = reason
-
-
-@dataclass(frozen=True)
-class Coupling:
-    agent: int
-    epoch: int
-    step: int
-    t: float
-    lam: float
-    z: float
 
 
 def load_key(path: str | Path) -> bytes:
@@ -81,38 +77,47 @@ def _digest(key: bytes, values) -> str:
     return hmac.new(key, struct.pack(f"<{len(values)}d", *values), hashlib.sha256).hexdigest()
 
 
-def encode_coupling(agent: int, epoch: int, step: int, t: float, lam: float, z: float,
+def _values(agent: int, run: int, epoch: int, step: int, t: float, lam: float, z: float) -> tuple[float, ...]:
+    return (float(agent), float(run), float(epoch), float(step), float(t), float(lam), float(z))
+
+
+def encode_coupling(agent: int, run: int, epoch: int, step: int, t: float, lam: float, z: float,
                     key: bytes | None = None) -> Float64MultiArray:
+    """One coupling sample; ``layout.dim[0].label`` names the fields, ``dim[1]`` carries the HMAC."""
     msg = Float64MultiArray()
-    values = (float(agent), float(epoch), float(step), float(t), float(lam), float(z))
+    values = _values(agent, run, epoch, step, t, lam, z)
     msg.data = array.array("d", values)
+    msg.layout.dim = [_layout(COUPLING_FIELDS)]
     if key is not None:
-        msg.layout.dim = [MultiArrayDimension(label=HMAC_PREFIX + _digest(key, values), size=6, stride=6)]
+        msg.layout.dim.append(MultiArrayDimension(label=HMAC_PREFIX + _digest(key, values), size=0, stride=0))
     return msg
 
 
-def encode_coupling_raw(agent: int, epoch: int, step: int, t: float, lam: float, z: float) -> bytes:
+def encode_coupling_raw(agent: int, run: int, epoch: int, step: int, t: float, lam: float, z: float) -> bytes:
     """The serialized form of :func:`encode_coupling` (no key), for ``Publisher.publish(bytes)``."""
-    return _RAW_HEAD + _RAW_DATA.pack(float(agent), float(epoch), float(step), float(t), float(lam), float(z))
+    return _RAW_HEAD + _RAW_DATA.pack(float(agent), float(run), float(epoch), float(step), float(t),
+                                      float(lam), float(z))
 
 
-def decode_coupling_raw(buf: bytes, expected_agent: int, key: bytes | None = None) -> Coupling:
+def decode_coupling_raw(buf: bytes, expected_agent: int, run: int, key: bytes | None = None) -> Sample:
     """Validate a neighbour's serialized coupling message; raises :class:`Rejected`.
 
-    The common case (6 doubles, no layout, little endian) is read in place;
-    everything else is deserialized and goes through :func:`decode_coupling`.
+    Oversized buffers are refused unread. The common case (our own layout, little
+    endian, no key) is read in place; everything else is deserialized and goes
+    through :func:`decode_coupling`.
     """
-    if (key is None and len(buf) == _RAW_SIZE and buf[:2] == b"\x00\x01"
-            and buf[4:8] == b"\x00\x00\x00\x00" and buf[12:16] == b"\x06\x00\x00\x00"):
-        return _checked(_RAW_DATA.unpack_from(buf, len(_RAW_HEAD)), expected_agent)
+    if len(buf) > MAX_COUPLING_BYTES:
+        raise Rejected("oversized", f"{len(buf)} bytes")
+    if key is None and len(buf) == _RAW_SIZE and buf.startswith(_RAW_HEAD):
+        return check_values(_RAW_DATA.unpack_from(buf, len(_RAW_HEAD)), expected_agent, run)
     try:
         msg = deserialize_message(buf, Float64MultiArray)
     except Exception:  # noqa: BLE001 - whatever the middleware says, the bytes are unusable
         raise Rejected("malformed") from None
-    return decode_coupling(msg, expected_agent, key)
+    return decode_coupling(msg, expected_agent, run, key)
 
 
-def decode_coupling(msg: Float64MultiArray, expected_agent: int, key: bytes | None = None) -> Coupling:
+def decode_coupling(msg: Float64MultiArray, expected_agent: int, run: int, key: bytes | None = None) -> Sample:
     """Validate a neighbour's coupling message; raises :class:`Rejected`."""
     data = msg.data
     if len(data) != len(COUPLING_FIELDS):
@@ -121,30 +126,17 @@ def decode_coupling(msg: Float64MultiArray, expected_agent: int, key: bytes | No
     if key is not None:
         if not all(math.isfinite(v) for v in values):
             raise Rejected("nonfinite")
-        label = msg.layout.dim[0].label if msg.layout.dim else ""
+        label = msg.layout.dim[-1].label if msg.layout.dim else ""
         if not label.startswith(HMAC_PREFIX) or not hmac.compare_digest(
                 label[len(HMAC_PREFIX):], _digest(key, values)):
             raise Rejected("auth")
-    return _checked(values, expected_agent)
-
-
-def _checked(values: tuple[float, ...], expected_agent: int) -> Coupling:
-    if not math.isfinite(sum(values)) and not all(math.isfinite(v) for v in values):  # a finite sum: all finite
-        raise Rejected("nonfinite")
-    agent, epoch, step, t, lam, z = values
-    if agent != expected_agent:
-        raise Rejected("sender", f"agent {agent:g} on agent {expected_agent}'s topic")
-    if step < 0 or step != int(step) or epoch != int(epoch) or epoch < 0:
-        raise Rejected("step", f"step {step:g}, epoch {epoch:g}")
-    if abs(lam) > MAX_MAGNITUDE or abs(z) > MAX_MAGNITUDE or abs(t) > MAX_MAGNITUDE:
-        raise Rejected("magnitude")
-    return Coupling(int(agent), int(epoch), int(step), t, lam, z)
+    return check_values(values, expected_agent, run)
 
 
 def encode_telemetry(values: tuple[float, ...]) -> Float64MultiArray:
     msg = Float64MultiArray()
     msg.data = array.array("d", values)
-    msg.layout.dim = [MultiArrayDimension(label=",".join(TELEMETRY_FIELDS), size=len(values), stride=len(values))]
+    msg.layout.dim = [_layout(TELEMETRY_FIELDS)]
     return msg
 
 

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import random
+import secrets
 import shutil
 import signal
 import subprocess
@@ -23,6 +24,7 @@ from pathlib import Path
 
 from .core.record import last_complete_line, merge_records
 from .core.scenario import Scenario
+from .protocol import RUN_ID_LIMIT
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
 MAX_PROCESSES = 30
@@ -33,6 +35,8 @@ SUMMARY_ROWS = 500_000
 #: Up to this many agents per core, one process each (the default); more only add DDS and
 #: scheduling cost, and larger networks get one process per core.
 PROCESSES_PER_CORE = 4
+#: A monitor that dies is restarted this many times; after that the run goes on without it.
+MONITOR_RESTARTS = 3
 
 
 def _die_with_parent() -> None:
@@ -146,6 +150,7 @@ class SpawnPlan:
     quiet: bool = False
     only: tuple[int, ...] | None = None   # run just these agents here (the rest on other hosts)
     monitor: bool = True
+    run_id: int | None = None   # shared by every agent of the run (split runs: give the same one)
 
 
 def _param(name: str, value: object) -> list[str]:
@@ -187,7 +192,9 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     if plan.per_process and k != plan.per_process:
         log(f"spawn: {len(ids)} agents need {k} agents per process to stay within "
             f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
+    run_id = plan.run_id if plan.run_id is not None else secrets.randbelow(RUN_ID_LIMIT)
     common = _param("scenario", scn.path) + _param("mode", plan.mode) + _param("t_final", float(scn.t_final))
+    common += _param("run_id", run_id)
     common += _param("record_dir", run_dir) + _param("speed", float(plan.speed))
     if not plan.record:  # the parts are only for the summary and failures: keep them small
         common += _param("record_every", max(1, math.ceil(scn.steps * len(ids) / SUMMARY_ROWS)))
@@ -208,16 +215,33 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
         (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + _param("progress", not plan.quiet)
     timeout = plan.timeout or default_timeout(plan)
     log(f"spawn: {scn.name}: {len(ids)} agents in {len(groups)} processes, {plan.mode}, "
-        f"domain {domain}, {scn.steps} steps of {scn.dt:g} s")
+        f"domain {domain}, run {run_id}, {scn.steps} steps of {scn.dt:g} s")
     t0 = time.monotonic()
-    monitor = subprocess.Popen(monitor_cmd if plan.monitor else ["true"], env=env, stdout=subprocess.DEVNULL,
-                               stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
+    monitor_log = run_dir / "monitor.log"
+
+    def start_monitor() -> subprocess.Popen:
+        with open(monitor_log, "ab") as out:
+            return subprocess.Popen(monitor_cmd if plan.monitor else ["true"], env=env, stdout=out,
+                                    stderr=subprocess.STDOUT if plan.quiet else None, stdin=subprocess.DEVNULL,
+                                    start_new_session=True, preexec_fn=_die_with_parent)
+    monitor = start_monitor()
+    monitor_restarts = 0
     failure: str | None = None
     try:
         for g in groups:
             g.start(env)
         while True:
             running = False
+            rc = monitor.poll()
+            if plan.monitor and rc not in (None, 0):
+                how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+                if monitor_restarts < MONITOR_RESTARTS:
+                    monitor_restarts += 1
+                    shout(f"spawn: the monitor died ({how}); restarting it (restart {monitor_restarts})")
+                    monitor = start_monitor()
+                else:
+                    shout(f"spawn: the monitor died ({how}) again; the run goes on without it")
+                    plan.monitor = False
             for g in groups:
                 if g.gone or g.reaped:
                     continue
@@ -241,9 +265,7 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
                         g.gone = True
                         shout(f"spawn: {g.label} died ({how}); dropped, the others go on")
                     else:
-                        failure = f"{g.label} died ({how})"
-                        tail = "\n".join("    " + line for line in g.tail())
-                        failure += f"; last log lines:\n{tail}" if tail else ""
+                        failure = _culprit(groups, g, how, run_dir)
                         break
             if failure or not running:
                 break
@@ -274,9 +296,60 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
         shout(f"spawn: logs kept in {run_dir}")
         return None
     summary = _summary(scn, groups, parts, wall, plan.mode)
+    if summary.get("other_runs"):
+        log(f"spawn: another run of {scn.name} was active in domain {domain} (run ids "
+            f"{', '.join(map(str, summary['other_runs']))}); its samples were refused, the runs kept apart")
+    if summary.get("impostors"):
+        shout(f"spawn: new epochs from someone other than agents {summary['impostors']} were refused "
+              f"while they lived (see rejected_by_reason: future_epoch)")
     if not plan.keep_dir:
         shutil.rmtree(run_dir, ignore_errors=True)
     return summary
+
+
+def _culprit(groups: list[Group], first: Group, how: str, run_dir: Path) -> str:
+    """The failure headline: the agent at fault and why, not the one that noticed first.
+
+    An agent that failed names its culprit in its facts file; a process killed by a
+    signal is its own culprit. Waits a moment for the others' facts to be written.
+    """
+    killed = [g for g in groups if g.proc is not None and (g.proc.poll() or 0) < 0 and not g.gone]
+    if killed:
+        g = killed[0]
+        rc = g.proc.poll()
+        return f"{g.label} killed (signal {-rc})" + _tail(g)
+    deadline = time.monotonic() + 2.0
+    reports: list[dict] = []
+    while time.monotonic() < deadline:
+        reports = []
+        for g in groups:
+            for i in g.ids:
+                try:
+                    facts = json.loads((run_dir / f"agent_{i}.json").read_text())
+                except (OSError, ValueError):
+                    continue
+                if facts.get("failure"):
+                    reports.append(facts)
+        if any(f.get("culprit") is not None for f in reports):
+            break
+        time.sleep(0.1)
+    blamed = [f for f in reports if f.get("culprit") is not None]
+    if blamed:
+        votes = Counter(f["culprit"] for f in blamed)
+        culprit, _ = votes.most_common(1)[0]
+        f = next(f for f in blamed if f["culprit"] == culprit)
+        by = sorted(r["agent"] for r in blamed if r["culprit"] == culprit)
+        by_text = "" if by == [culprit] else f" (reported by agent {', '.join(map(str, by))})"
+        owner = next((g for g in groups if culprit in g.ids), first)
+        return f"{f['failure']}{by_text}" + _tail(owner)
+    if reports:
+        return f"agent {reports[0]['agent']}: {reports[0]['failure']}" + _tail(first)
+    return f"{first.label} died ({how})" + _tail(first)
+
+
+def _tail(g: Group) -> str:
+    tail = "\n".join("    " + line for line in g.tail())
+    return f"; last log lines of {g.label}:\n{tail}" if tail else ""
 
 
 def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float, mode: str) -> dict:
@@ -308,6 +381,12 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float,
             "rejected": sum(sum(f["rejected"].values()) for f in facts),
             "rejected_by_reason": dict(sum((Counter(f["rejected"]) for f in facts), Counter())),
             "max_age_steps": max((f["max_age_steps"] for f in facts), default=0)}
+    other_runs = sorted({r for f in facts for r in f.get("other_runs", ())})
+    if other_runs:
+        summary["other_runs"] = other_runs
+    impostors = sorted({j for f in facts for j in f.get("impostors", ())})
+    if impostors:
+        summary["impostors"] = impostors
     if len(comps) > 1:
         summary["components"] = comps
     return summary

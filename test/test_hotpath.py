@@ -11,7 +11,8 @@ import struct
 
 import numpy as np
 import pytest
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import Float64MultiArray
 
 from passcoord_ros.core.graph import Graph, random_connected_graph
 from passcoord_ros.core.scenario import load_scenario
@@ -24,44 +25,54 @@ from rosutil import fresh_domain
 from test_network import assert_equals_reference
 
 
-def test_raw_encoding_is_rclpys_serialization_up_to_padding():
+def test_raw_encoding_is_rclpys_serialization():
     rng = np.random.default_rng(3)
     for _ in range(200):
         agent, epoch, step = int(rng.integers(1, 500)), int(rng.integers(0, 2**50)), int(rng.integers(0, 10**7))
+        run = int(rng.integers(0, 2**48))
         t, lam, z = (float(v) for v in rng.normal(size=3) * 100)
-        ours = encode_coupling_raw(agent, epoch, step, t, lam, z)
-        theirs = serialize_message(encode_coupling(agent, epoch, step, t, lam, z))
-        assert len(ours) == len(theirs) == 68
-        assert ours[:16] == theirs[:16] and ours[20:] == theirs[20:]   # bytes 16..20: CDR padding
-        fast, general = decode_coupling_raw(ours, agent), decode_coupling(encode_coupling(agent, epoch, step, t,
-                                                                                          lam, z), agent)
-        assert fast == general and (fast.lam, fast.z, fast.step) == (lam, z, step)
+        ours = encode_coupling_raw(agent, run, epoch, step, t, lam, z)
+        msg = encode_coupling(agent, run, epoch, step, t, lam, z)
+        theirs = serialize_message(msg)
+        assert len(ours) == len(theirs)
+        assert deserialize_message(ours, Float64MultiArray) == msg        # rclpy reads our bytes as the message
+        assert ours[-56:] == theirs[-56:]                                 # the doubles, in place
+        fast, general = decode_coupling_raw(ours, agent, run), decode_coupling(msg, agent, run)
+        assert fast == general and (fast.lam, fast.z, fast.step, fast.run) == (lam, z, step, run)
+    assert msg.layout.dim[0].label == "agent,run,epoch,step,t,lambda,z"
 
 
 def test_raw_decoding_refuses_what_the_general_path_refuses():
-    good = encode_coupling_raw(2, 7, 5, 0.05, 0.5, 0.25)
-    head = good[:20]
+    good = encode_coupling_raw(2, 9, 7, 5, 0.05, 0.5, 0.25)
+    head = good[:-56]
     cases = {
-        "nonfinite": head + struct.pack("<6d", 2, 7, 5, 0.05, math.nan, 0.25),
-        "sender": head + struct.pack("<6d", 3, 7, 5, 0.05, 0.5, 0.25),
-        "step": head + struct.pack("<6d", 2, 7, 5.5, 0.05, 0.5, 0.25),
-        "magnitude": head + struct.pack("<6d", 2, 7, 5, 0.05, 1e300, 1e300),
+        "nonfinite": head + struct.pack("<7d", 2, 9, 7, 5, 0.05, math.nan, 0.25),
+        "sender": head + struct.pack("<7d", 3, 9, 7, 5, 0.05, 0.5, 0.25),
+        "run": head + struct.pack("<7d", 2, 8, 7, 5, 0.05, 0.5, 0.25),
+        "step": head + struct.pack("<7d", 2, 9, 7, 5.5, 0.05, 0.5, 0.25),
+        "magnitude": head + struct.pack("<7d", 2, 9, 7, 5, 0.05, 1e300, 1e300),
         "malformed": good[:30],
-        "length": serialize_message(encode_coupling(2, 7, 5, 0.05, 0.5, 0.25))[:12] + b"\x02\x00\x00\x00"
-                  + b"\x00" * 4 + struct.pack("<2d", 1, 2),
+        "oversized": good + b"\x00" * 2000,
+        "length": serialize_message(Float64MultiArray(data=[2.0, 9.0, 7.0, 5.0, 0.05, 0.5])),
     }
     for reason, data in cases.items():
         with pytest.raises(Rejected) as err:
-            decode_coupling_raw(data, 2)
+            decode_coupling_raw(data, 2, 9)
         assert err.value.reason == reason, reason
 
 
 def test_raw_decoding_checks_the_hmac_label():
     key = b"k" * 32
-    signed = serialize_message(encode_coupling(2, 7, 5, 0.05, 0.5, 0.25, key))
-    assert decode_coupling_raw(signed, 2, key).lam == 0.5
+    signed = serialize_message(encode_coupling(2, 9, 7, 5, 0.05, 0.5, 0.25, key))
+    assert decode_coupling_raw(signed, 2, 9, key).lam == 0.5
     with pytest.raises(Rejected) as err:
-        decode_coupling_raw(encode_coupling_raw(2, 7, 5, 0.05, 0.5, 0.25), 2, key)   # unsigned
+        decode_coupling_raw(encode_coupling_raw(2, 9, 7, 5, 0.05, 0.5, 0.25), 2, 9, key)   # unsigned
+    assert err.value.reason == "auth"
+    forged_run = serialize_message(encode_coupling(2, 8, 7, 5, 0.05, 0.5, 0.25, key))
+    relabelled = deserialize_message(forged_run, Float64MultiArray)
+    relabelled.data[1] = 9.0                      # the run is covered by the HMAC
+    with pytest.raises(Rejected) as err:
+        decode_coupling_raw(serialize_message(relabelled), 2, 9, key)
     assert err.value.reason == "auth"
 
 
@@ -73,11 +84,11 @@ class _Agent:
             bus.subscribe(j, self)
 
     def _on_coupling(self, j: int, data: bytes) -> None:
-        step = decode_coupling_raw(data, j).step
+        step = decode_coupling_raw(data, j, 0).step
         self.got.setdefault(step, set()).add(j)
         while len(self.got.get(self.k, ())) == len(self.nbrs) and self.k < self.steps:
             self.k += 1
-            self.bus.publish(self.me, encode_coupling_raw(self.me, 1, self.k, 0.0, 0.0, 0.0))
+            self.bus.publish(self.me, encode_coupling_raw(self.me, 0, 1, self.k, 0.0, 0.0, 0.0))
         self.done = self.k >= self.steps
 
 
@@ -86,7 +97,7 @@ def test_local_bus_runs_a_long_chain_without_recursion():
     bus = LocalBus(range(1, 301))
     agents = [_Agent(bus, i, [j for j in (i - 1, i + 1) if 1 <= j <= 300], 50) for i in range(1, 301)]
     for a in agents:
-        bus.publish(a.me, encode_coupling_raw(a.me, 1, 0, 0.0, 0.0, 0.0))
+        bus.publish(a.me, encode_coupling_raw(a.me, 0, 1, 0, 0.0, 0.0, 0.0))
     delivered = bus.drain()
     assert all(a.k == 50 for a in agents)
     assert delivered == 2 * 299 * 51   # every edge, both ways, steps 0..50

@@ -75,7 +75,7 @@ def hot_path_costs(scn, repeats: int = 3000) -> dict:
     a = scn.agents[1] if len(scn.agents) > 1 else scn.agents[0]
     s = scn.initial[a.id].copy()
     values = {j: (0.5, 0.25) for j, _ in a.neighbours}
-    msg = encode_coupling(2, 123, 7, 0.07, 0.5, 0.25)
+    msg = encode_coupling(2, 9, 123, 7, 0.07, 0.5, 0.25)
 
     def timeit(fn, batches: int = 5) -> float:
         """Best of ``batches``: a preempted batch on a busy machine says nothing about the code."""
@@ -93,8 +93,8 @@ def hot_path_costs(scn, repeats: int = 3000) -> dict:
     return {
         "model.step (RK4)": timeit(lambda: a.step(0.07, s, scn.dt, c)),
         "model.coupling": timeit(lambda: a.coupling(values)),
-        "encode_coupling": timeit(lambda: encode_coupling(2, 123, 7, 0.07, 0.5, 0.25)),
-        "decode_coupling": timeit(lambda: decode_coupling(msg, 2)),
+        "encode_coupling": timeit(lambda: encode_coupling(2, 9, 123, 7, 0.07, 0.5, 0.25)),
+        "decode_coupling": timeit(lambda: decode_coupling(msg, 2, 9)),
         "agent_row (CSV record)": timeit(lambda: agent_row(a, 7, 0.07, s)),
         "telemetry (model + encode)": timeit(lambda: (a.telemetry(0.07, s), encode_telemetry(tuple(
             float(v) for v in range(12))))),

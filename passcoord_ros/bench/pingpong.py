@@ -55,10 +55,10 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
 
         def send(seq: int) -> None:
             if raw:
-                msg = encode_coupling_raw(1, 1, seq, 0.01 * seq, 0.5, 0.25)
+                msg = encode_coupling_raw(1, 0, 1, seq, 0.01 * seq, 0.5, 0.25)
             else:
                 msg = Float64MultiArray()
-                msg.data = array.array("d", (1.0, 1.0, float(seq), 0.01 * seq, 0.5, 0.25))
+                msg.data = array.array("d", (1.0, 0.0, 1.0, float(seq), 0.01 * seq, 0.5, 0.25))
             st["sent"] = t = time.perf_counter()
             pub.publish(msg)
             if st["seq"] >= warmup:
@@ -66,17 +66,17 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
 
         def on_echo(msg) -> None:
             if raw:
-                c = decode_coupling_raw(msg, 1)
-                pub.publish(encode_coupling_raw(1, 1, c.step, c.t, c.lam, c.z))
+                c = decode_coupling_raw(msg, 1, 0)
+                pub.publish(encode_coupling_raw(1, 0, 1, c.step, c.t, c.lam, c.z))
                 st["done"] = c.t < 0
                 return
             out = Float64MultiArray()
             out.data = msg.data
             pub.publish(out)
-            st["done"] = msg.data[2] < 0
+            st["done"] = msg.data[3] < 0
 
         def on_pong(msg) -> None:
-            seq = decode_coupling_raw(msg, 1).step if raw else int(msg.data[2])
+            seq = decode_coupling_raw(msg, 1, 0).step if raw else int(msg.data[3])
             if seq != st["seq"]:
                 return
             now = time.perf_counter()
@@ -114,10 +114,10 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
                 send(st["seq"])
         if role == "ping":
             if raw:
-                pub.publish(encode_coupling_raw(1, 1, 0, -1.0, 0.0, 0.0))
+                pub.publish(encode_coupling_raw(1, 0, 1, 0, -1.0, 0.0, 0.0))
             else:
                 stop = Float64MultiArray()
-                stop.data = array.array("d", (1.0, 1.0, -1.0, 0.0, 0.0, 0.0))
+                stop.data = array.array("d", (1.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0))
                 pub.publish(stop)
             lat = sorted(st["lat"])
             secs = st["t1"] - st["t0"]
