@@ -101,7 +101,7 @@ class AgentNode(Node):
         self.lockstep = opts.mode == "lockstep"
         self.t_created = time.monotonic()
         self.inbox = (LockstepInbox(self.nbrs, self.n_steps, opts.stall_timeout, self.t_created) if self.lockstep
-                      else RealtimeInbox(self.nbrs, opts.drop_after))
+                      else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / scn.dt))
         self.nb = self.inbox.nb
         self.lost_injected = 0
         self.max_age = 0

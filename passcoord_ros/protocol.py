@@ -35,6 +35,8 @@ CLOCK_SKEW_S = 60.0
 #: A lost neighbour gets this long to come back before it counts: its last data may be in
 #: flight, and a CPU-starved (not dead) process can miss its lease for a moment.
 LOST_GRACE_S = 2.0
+#: Realtime: how far (in seconds of steps) a sample may lead the previous one of its sender.
+MAX_LEAD_S = 5.0
 #: Run identities are integers below this (exact in a double).
 RUN_ID_LIMIT = 2 ** 48
 
@@ -253,11 +255,18 @@ class LockstepInbox:
 
 
 class RealtimeInbox:
-    """Realtime: every step uses each neighbour's newest sample, whatever its age."""
+    """Realtime: every step uses each neighbour's newest sample, whatever its age.
 
-    def __init__(self, neighbours: list[int], drop_after: float = 0.0) -> None:
+    A neighbour steps at the same rate (``steps_per_s``), so a sample may lead its
+    predecessor by at most ``MAX_LEAD_S`` seconds of steps plus twice the time since
+    that predecessor was heard; anything further ahead (``future``) would hold the
+    agent on one value while the genuine samples are refused as stale.
+    """
+
+    def __init__(self, neighbours: list[int], drop_after: float = 0.0, steps_per_s: float = 0.0) -> None:
         self.nb = Neighbours(list(neighbours))
         self.drop_after = drop_after
+        self.steps_per_s = steps_per_s
         self.latest: dict[int, Sample] = {}
         self.failure: Failure | None = None
 
@@ -269,8 +278,13 @@ class RealtimeInbox:
         if restarted:
             self.latest.pop(j, None)
         prev = self.latest.get(j)
-        if prev is not None and s.step <= prev.step:
-            raise Rejected("stale" if s.step < prev.step else "duplicate")
+        if prev is not None:
+            if s.step <= prev.step:
+                raise Rejected("stale" if s.step < prev.step else "duplicate")
+            heard = self.nb.links[j].heard
+            silent = now - heard if heard is not None else 0.0
+            if self.steps_per_s and s.step - prev.step > self.steps_per_s * (MAX_LEAD_S + 2.0 * silent):
+                raise Rejected("future", f"step {s.step} leads step {prev.step} by more than it can")
         self.latest[j] = s
         self.nb.heard_from(j, now)
         return restarted

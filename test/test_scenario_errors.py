@@ -267,10 +267,19 @@ CASES = [
          both(put("agents[0].plant", {"type": "python", "class": "passcoord_test_boom_plant:Boom"}),
               drop("agents[0].initial")),
          files={"passcoord_test_boom_plant.py": BOOM_PLANT}),
-    Case("python-plant-not-a-plant", "agents[0].plant.class", ("has no 'steady_input'",),
+    Case("python-plant-not-a-plant", "agents[0].plant.class", ("not a subclass of passcoord_ros.core.plants.Plant",
+                                                               "nothing of it was called"),
          both(put("agents[0].plant", {"type": "python", "class": "passcoord_test_duck_plant:Duck"}),
               drop("agents[0].initial")),
          files={"passcoord_test_duck_plant.py": DUCK_PLANT}),
+    Case("python-plant-stdlib-class", "agents[0].plant.class", ("no file subprocess.py in the scenario's directory",),
+         both(put("agents[0].plant", {"type": "python", "class": "subprocess:Popen",
+                                      "params": {"args": ["touch", "PWNED"]}}), drop("agents[0].initial"))),
+    Case("python-plant-escapes-the-directory", "agents[0].plant.class", ("outside the scenario's directory",),
+         both(put("agents[0].plant", {"type": "python", "class": "escape:Plant"}), drop("agents[0].initial")),
+         files={"escape.py": "@/etc/hostname"}),
+    Case("python-plant-path-module", "agents[0].plant.class", ("not a dotted name",),
+         both(put("agents[0].plant", {"type": "python", "class": "../x:Plant"}), drop("agents[0].initial"))),
     Case("nonminimum-phase-eps-zero", "agents[0].plant.eps[2]", ("must be > 0",),
          put("agents[0].plant", {"type": "nonminimum_phase", "eps": [1.0, 1.0, 0.0, 1.0, 1.0]})),
 ]
@@ -287,7 +296,10 @@ def write_case(case: Case, tmp_path: Path) -> Path:
     path.write_text(text, encoding="utf-8")
     for name, content in case.files.items():
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / name).write_text(content, encoding="utf-8")
+        if content.startswith("@"):          # a symlink to the named path
+            (tmp_path / name).symlink_to(content[1:])
+        else:
+            (tmp_path / name).write_text(content, encoding="utf-8")
     return path
 
 
@@ -393,3 +405,66 @@ def test_bad_command_line_is_one_line_exit_2(argv, fragment, scenario_file, caps
     assert lines[0].startswith("error: ")
     assert fragment in lines[0]
     assert not (scenario_file.parent / "x.png").exists()
+
+
+def test_a_python_plant_naming_a_standard_library_class_runs_nothing(tmp_path):
+    """``subprocess:Popen`` with ``params: {args: [...]}`` would run a command if it were ever called."""
+    import subprocess
+    import sys
+    data = base_scenario()
+    data["agents"][0]["plant"] = {"type": "python", "class": "subprocess:Popen",
+                                  "params": {"args": ["touch", str(tmp_path / "PWNED")]}}
+    data["agents"][0].pop("initial", None)
+    path = tmp_path / FILE
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    for cmd in ("check", "optimum", "simulate"):
+        proc = subprocess.run([sys.executable, "-m", "passcoord_ros.cli", cmd, str(path)], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and "no file subprocess.py" in proc.stderr, proc.stderr
+        assert len(proc.stderr.splitlines()) == 1
+    assert not (tmp_path / "PWNED").exists()
+
+
+def test_a_python_plant_from_the_scenarios_own_tree_is_loaded(tmp_path):
+    """Dotted names are files below the scenario: ``plants.tank:Tank`` is ``plants/tank.py``."""
+    from passcoord_ros.core.scenario import load_scenario
+    (tmp_path / "plants").mkdir()
+    (tmp_path / "plants" / "tank.py").write_text(TANK_PLANT)
+    data = base_scenario()
+    data["agents"][0]["plant"] = {"type": "python", "class": "plants.tank:Tank", "params": {"theta": 2.0}}
+    data["agents"][0].pop("initial", None)
+    path = tmp_path / FILE
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    scn = load_scenario(path)
+    plant = scn.agent(scn.ids[0]).plant
+    assert type(plant).__name__ == "Tank" and plant.theta == 2.0
+    assert plant.dynamics([1.0], 0.5)[0] == -2.0 * 1.0 + 0.5     # the file's own law
+
+
+TANK_PLANT = """
+import numpy as np
+from passcoord_ros.core.plants import Plant
+
+
+class Tank(Plant):
+    n_states = 1
+    lipschitz = 1.0
+
+    def __init__(self, theta=1.0):
+        self.theta = theta
+
+    def dynamics(self, x, u):
+        return np.array([-self.theta * x[0] + u])
+
+    def output(self, x):
+        return float(x[0])
+
+    def steady_state(self, r):
+        return np.array([r]), self.theta * r
+
+    def steady_input(self, r):
+        return self.theta * r
+
+    def describe(self):
+        return f"tank(theta={self.theta:g})"
+"""

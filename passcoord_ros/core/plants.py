@@ -6,7 +6,8 @@ Assumption 4, which the tests use to check passivity on random samples.
 """
 from __future__ import annotations
 
-import importlib
+import hashlib
+import importlib.util
 import math
 import sys
 from abc import ABC, abstractmethod
@@ -233,26 +234,59 @@ def _one_line(exc: object) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
+def _plugin_file(module_name: str, base_dir: Path | None) -> Path:
+    """The file of a user's plant module: ``a.b`` is ``a/b.py`` (or ``a/b/__init__.py``) under the
+    scenario's own directory, never a module found on ``sys.path`` (the standard library included)."""
+    if base_dir is None:
+        raise ModelError("class", "a python plant needs a scenario file: its module is looked up beside it")
+    parts = module_name.split(".")
+    if not all(p.isidentifier() for p in parts):
+        raise ModelError("class", f"module {module_name!r} is not a dotted name of Python identifiers")
+    root = base_dir.resolve()
+    for candidate in (root.joinpath(*parts).with_suffix(".py"), root.joinpath(*parts, "__init__.py")):
+        try:
+            real = candidate.resolve(strict=True)
+        except (OSError, RuntimeError):
+            continue
+        if not real.is_relative_to(root):
+            raise ModelError("class", f"module {module_name!r} resolves to {real}, outside the scenario's "
+                                      f"directory {root}")
+        if real.is_file():
+            return real
+    raise ModelError("class", f"cannot import module {module_name!r}: no file {'/'.join(parts)}.py in the "
+                              f"scenario's directory {root} (a python plant's module must live there)")
+
+
 def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
+    """A plant class from a module file in the scenario's directory tree.
+
+    Such a scenario is code: loading it runs the module. Nothing of the class is
+    called before it is known to subclass :class:`Plant`.
+    """
     no_unknown(spec, ("type", "class", "params"))
     target = spec.get("class")
     if not isinstance(target, str) or target.count(":") != 1:
         raise ModelError("class", f"must be \"module:ClassName\" (got {target!r})")
     module_name, class_name = target.split(":")
     params = mapping(spec.get("params", {}), "params")
-    added = base_dir is not None and str(base_dir) not in sys.path
-    if added:
-        sys.path.insert(0, str(base_dir))
-    try:
-        module = importlib.import_module(module_name)
-    except Exception as exc:  # the user's module: any import failure is a model error
-        raise ModelError("class", f"cannot import module {module_name!r}: {_one_line(exc)}") from None
-    finally:
-        if added:
-            sys.path.remove(str(base_dir))
-    cls = getattr(module, class_name, None)
+    path = _plugin_file(module_name, base_dir)
+    unique = "passcoord_plugin_" + hashlib.sha256(str(path).encode()).hexdigest()[:16]
+    module = sys.modules.get(unique)
+    if module is None:
+        try:
+            loader_spec = importlib.util.spec_from_file_location(unique, path)
+            module = importlib.util.module_from_spec(loader_spec)
+            sys.modules[unique] = module
+            loader_spec.loader.exec_module(module)
+        except Exception as exc:  # the user's module: any import failure is a model error
+            sys.modules.pop(unique, None)
+            raise ModelError("class", f"cannot import module {module_name!r}: {_one_line(exc)}") from None
+    cls = getattr(module, class_name, None) if class_name.isidentifier() else None
     if not isinstance(cls, type):
         raise ModelError("class", f"module {module_name!r} has no class {class_name!r}")
+    if not issubclass(cls, Plant):
+        raise ModelError("class", f"{target} is not a subclass of passcoord_ros.core.plants.Plant "
+                                  f"(nothing of it was called)")
     try:
         plant = cls(**params)
     except Exception as exc:
