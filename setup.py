@@ -8,6 +8,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
+    package_data={package_name: ["fastdds_profile.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
@@ -15,7 +16,7 @@ setup(
         ("share/" + package_name + "/config/graphs", glob("config/graphs/*.yaml")),
     ],
     install_requires=["setuptools"],
-    zip_safe=True,
+    zip_safe=False,
     maintainer="passcoord_ros maintainers",
     maintainer_email="maintainers@passcoord.invalid",
     description="Passivity-based distributed optimal coordination (Tang & Yi) on ROS 2",

@@ -42,6 +42,7 @@ from std_msgs.msg import Float64MultiArray, String
 from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
+from .middleware import bound_reader_memory
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (Rejected, coupling_topic, decode_coupling_raw, encode_coupling, encode_coupling_raw,
                        encode_telemetry, load_key, status_topic, telemetry_period, telemetry_topic)
@@ -516,6 +517,7 @@ def _run_id(value, scn: Scenario) -> int:
 
 
 def main(args: list[str] | None = None) -> int:
+    bound_reader_memory()
     rclpy.init(args=args)
     nodes: list[AgentNode] = []
     loop = None

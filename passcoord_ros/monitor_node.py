@@ -22,6 +22,7 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 from .core.errors import PasscoordError
 from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
+from .middleware import bound_reader_memory
 from .messages import decode_telemetry, status_topic, telemetry_period, telemetry_topic
 from .qos import latched_qos, telemetry_qos
 
@@ -41,6 +42,7 @@ class MonitorNode(Node):
         self.active = set(scn.ids)
         self.progress = progress
         self._last_print = 0.0
+        self._stale: list[int] = []
         self.y_star = dict(zip(scn.ids, scn.optimum.y_star))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.err_pub = self.create_publisher(Float64, "max_error", 10)
@@ -152,7 +154,18 @@ class MonitorNode(Node):
         if len(errs) == len(self.active):
             total = sum(self.scn.agent(i).sensor.d0 for i in self.active)
             self.res_pub.publish(Float64(data=sum(self.latest[i]["y"] for i in self.active) - total))
+        stale = self.stale(now)
+        if stale != self._stale:
+            if stale:
+                self.get_logger().warn(f"agents {stale} silent for more than {STALE_AFTER_S:g} s (STALE)")
+            self._stale = stale
+            self._last_print = 0.0     # say it now
         self._print(errs)
+
+    def stale(self, now: float) -> list[int]:
+        """Active agents that have sent telemetry, have not finished, and are silent past STALE_AFTER_S."""
+        return sorted(i for i in self.active if i in self.heard and self.status.get(i) != "done"
+                      and now - self.heard[i] > STALE_AFTER_S)
 
     def _print(self, errs: dict[int, float]) -> None:
         if not self.progress or not errs:
@@ -164,7 +177,7 @@ class MonitorNode(Node):
         self._last_print = now
         t = min(self.latest[i]["t"] for i in errs)
         line = (f"[monitor] t = {t:8.2f} / {self.scn.t_final:g} s   max |y - y*| = {max(errs.values()):.3e}   "
-                f"agents {len(errs)}/{len(self.active)}")
+                f"agents {len(errs)}/{len(self.active)}" + (f"   STALE {self._stale}" if self._stale else ""))
         sys.stderr.write(("\r" + line) if tty else (line + "\n"))
         sys.stderr.flush()
 
@@ -173,6 +186,7 @@ class MonitorNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
+    bound_reader_memory()
     rclpy.init(args=args)
     node = None
     code = 0

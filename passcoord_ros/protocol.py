@@ -134,24 +134,29 @@ class Neighbours:
         if reason == "run" and run is not None and len(self.other_runs) < 16:
             self.other_runs.add(run)
 
-    def admit_epoch(self, j: int, s: Sample, wall_s: float, authenticated: bool) -> bool:
-        """Check the sample's epoch; True when it starts a new incarnation of j."""
+    def epoch_verdict(self, j: int, s: Sample, wall_s: float, authenticated: bool) -> str:
+        """``first``, ``same`` or ``new`` (a new incarnation of j), or raise :class:`Rejected`.
+
+        Changes nothing but the impostor record: :meth:`adopt` takes the epoch.
+        """
         link = self.links[j]
         if s.epoch > (wall_s + CLOCK_SKEW_S) * 1e6:
             self.impostors.add(j)
             raise Rejected("future_epoch", f"epoch {s.epoch} is ahead of this host's clock")
         if link.epoch is None:
-            link.epoch, link.lapsed = s.epoch, False
-            return False
+            return "first"
+        if s.epoch == link.epoch:
+            return "same"
         if s.epoch < link.epoch:
             raise Rejected("stale_epoch")
-        if s.epoch == link.epoch:
-            return False
         if not (link.lapsed or authenticated):
             self.impostors.add(j)
             raise Rejected("future_epoch", f"agent {j}'s known incarnation is alive")
-        link.epoch, link.lapsed = s.epoch, False
-        return True
+        return "new"
+
+    def adopt(self, j: int, epoch: int) -> None:
+        link = self.links[j]
+        link.epoch, link.lapsed = epoch, False
 
     def heard_from(self, j: int, now: float) -> None:
         link = self.links[j]
@@ -198,16 +203,19 @@ class LockstepInbox:
         """Admit one decoded sample of neighbour j or raise :class:`Rejected`."""
         if j not in self.nb.links:
             raise Rejected("sender", f"agent {j} is no neighbour")
+        verdict = self.nb.epoch_verdict(j, s, wall_s, authenticated)
+        if verdict == "new":
+            self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
+            raise Rejected("restarted")
         if s.step < self.k:
             raise Rejected("stale")
         if s.step > self.k + 1:
             raise Rejected("future")
-        if self.nb.admit_epoch(j, s, wall_s, authenticated):
-            self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
-            raise Rejected("restarted")
         slot = self.slots.setdefault(s.step, {})
         if j in slot:
             raise Rejected("conflict" if slot[j] != (s.lam, s.z) else "duplicate")
+        if verdict == "first":
+            self.nb.adopt(j, s.epoch)
         slot[j] = (s.lam, s.z)
         self.nb.heard_from(j, now)
 
@@ -274,10 +282,9 @@ class RealtimeInbox:
         """Admit one decoded sample or raise :class:`Rejected`; True when j restarted."""
         if j not in self.nb.links:
             raise Rejected("sender", f"agent {j} is no neighbour")
-        restarted = self.nb.admit_epoch(j, s, wall_s, authenticated)
-        if restarted:
-            self.latest.pop(j, None)
-        prev = self.latest.get(j)
+        verdict = self.nb.epoch_verdict(j, s, wall_s, authenticated)
+        restarted = verdict == "new"
+        prev = None if restarted else self.latest.get(j)
         if prev is not None:
             if s.step <= prev.step:
                 raise Rejected("stale" if s.step < prev.step else "duplicate")
@@ -285,6 +292,8 @@ class RealtimeInbox:
             silent = now - heard if heard is not None else 0.0
             if self.steps_per_s and s.step - prev.step > self.steps_per_s * (MAX_LEAD_S + 2.0 * silent):
                 raise Rejected("future", f"step {s.step} leads step {prev.step} by more than it can")
+        if verdict != "same":
+            self.nb.adopt(j, s.epoch)
         self.latest[j] = s
         self.nb.heard_from(j, now)
         return restarted

@@ -33,7 +33,7 @@ def coupling_reader_qos(lockstep: bool) -> QoSProfile:
     taken, and lockstep would wait for it forever. Keep-all never evicts; the
     writer side stays keep-last, so transient-local history stays bounded.
     """
-    qos = coupling_qos(1)
+    qos = coupling_qos(8)   # realtime: the newest is used, but every sample is seen (and counted if refused)
     if lockstep:
         qos.history = HistoryPolicy.KEEP_ALL
     return qos

@@ -297,7 +297,7 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
         return None
     summary = _summary(scn, groups, parts, wall, plan.mode)
     if summary.get("other_runs"):
-        log(f"spawn: another run of {scn.name} was active in domain {domain} (run ids "
+        shout(f"spawn: another run of {scn.name} was active in domain {domain} (run ids "
             f"{', '.join(map(str, summary['other_runs']))}); its samples were refused, the runs kept apart")
     if summary.get("impostors"):
         shout(f"spawn: new epochs from someone other than agents {summary['impostors']} were refused "

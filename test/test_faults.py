@@ -61,26 +61,30 @@ def spin_until(node, ctx, predicate, timeout: float, what: str) -> None:
 def malformed(rng: np.random.Generator, history: list[list[float]]):
     """One hostile or broken coupling message on agent 1's topic, built from its real ones."""
     from std_msgs.msg import Float64MultiArray
-    agent, epoch, step, t, lam, z = history[-1]
-    kind = rng.integers(0, 9)
-    data = [agent, epoch, step + 1, t, lam, z]
+    agent, run, epoch, step, t, lam, z = history[-1]
+    kind = rng.integers(0, 11)
+    data = [agent, run, epoch, step + 1, t, lam, z]
     if kind == 0:
-        n = int(rng.choice([0, 1, 2, 5, 7, 12]))
+        n = int(rng.choice([0, 1, 2, 5, 6, 12]))
         data = list(rng.normal(size=n))
     elif kind == 1:
-        data[int(rng.integers(0, 6))] = float("nan")
+        data[int(rng.integers(0, 7))] = float("nan")
     elif kind == 2:
-        data[int(rng.integers(0, 6))] = float(rng.choice([np.inf, -np.inf]))
+        data[int(rng.integers(0, 7))] = float(rng.choice([np.inf, -np.inf]))
     elif kind == 3:
         data[0] = float(rng.choice([2, 3, 4, 99, -1]))          # not the expected sender
     elif kind == 4:
-        data[2] = float(rng.choice([-1.0, 2.5, -1e6]))         # impossible step
+        data[3] = float(rng.choice([-1.0, 2.5, -1e6]))         # impossible step
     elif kind == 5:
-        data[4] = float(rng.choice([1e12, -1e15]))              # absurd magnitude
+        data[5] = float(rng.choice([1e12, -1e15]))              # absurd magnitude
     elif kind == 6:
-        data[2] = step + 1000 + float(rng.integers(0, 10**6))   # far-future step
+        data[3] = step + 1000 + float(rng.integers(0, 10**6))   # far-future step
     elif kind == 7:
-        data[1] = epoch - 1 - float(rng.integers(0, 10**6))     # an older incarnation (replay)
+        data[2] = epoch - 1 - float(rng.integers(0, 10**6))     # an older incarnation (replay)
+    elif kind == 8:
+        data[1] = run + 1 + float(rng.integers(0, 10**6))       # another run
+    elif kind == 9:
+        data[2] = epoch + 1 + float(rng.integers(0, 10**6))     # a "restart" while agent 1 lives
     else:                                                         # a faithful replay of a used step
         data = list(history[-2 - int(rng.integers(0, min(50, len(history) - 1)))])
     return Float64MultiArray(data=[float(v) for v in data])
@@ -109,7 +113,7 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
         # Everything sent is in agent 2's queue now; agent 1's later steps queue behind it, and
         # agent 2 cannot finish without taking them: so every injection is taken, if the run goes on.
         spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert seen[-1][2] < N_STEPS - 100, "the run must outlast the fuzzing"
+        assert seen[-1][3] < N_STEPS - 100, "the run must outlast the fuzzing"
     finally:
         code, out, err = finish(proc, 300)
     assert code in (0, 1), err
@@ -117,7 +121,7 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     assert summary["steps"] == N_STEPS
     assert summary["rejected"] == sent, summary["rejected_by_reason"]
     assert set(summary["rejected_by_reason"]) >= {"length", "nonfinite", "sender", "step", "magnitude",
-                                                 "future", "stale_epoch", "stale"}
+                                                 "future", "stale_epoch", "stale", "run", "future_epoch"}
     ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
     data = read_record(record)
     for n, agent in enumerate(ref.ids):
@@ -137,12 +141,12 @@ def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
         d = [float(v) for v in msg.data]
         if key is not None:
             try:
-                decode_coupling(msg, 1, key)
+                decode_coupling(msg, 1, msg.data[1], key)
             except Rejected:
                 return
-        if len(d) != 6 or not all(np.isfinite(d)) or d[0] != 1 or max(abs(v) for v in d[3:]) > 1e9:
+        if len(d) != 7 or not all(np.isfinite(d)) or d[0] != 1 or max(abs(v) for v in d[4:]) > 1e9:
             return
-        if not seen or (d[1] == seen[0][1] and 0 < d[2] - seen[-1][2] < 500):
+        if not seen or (d[1:3] == seen[0][1:3] and 0 < d[3] - seen[-1][3] < 500):
             seen.append(d)
     node.create_subscription(Float64MultiArray, "/inventory/agent_1/coupling", keep, coupling_reader_qos(False))
     return seen
@@ -174,15 +178,15 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
         for _ in range(300):
             if sent % 10 == 0:
                 spin_until(node, ctx, lambda: True, 1, "a spin")
-            agent, epoch, step, t, lam, z = seen[-1]
+            agent, run, epoch, step, t, lam, z = seen[-1]
             # A well-formed next-step message: without authentication it would be taken.
-            forged = encode_coupling(int(agent), int(epoch), int(step) + 1, t + 0.01, lam + 5.0, z - 5.0,
+            forged = encode_coupling(int(agent), int(run), int(epoch), int(step) + 1, t + 0.01, lam + 5.0, z - 5.0,
                                      key=wrong_key if sent % 2 else None)
             pub.publish(forged)
             sent += 1
         assert pub.wait_for_all_acked(rclpy_duration(20))
         spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert seen[-1][2] < N_STEPS - 100, "the run must outlast the forging"
+        assert seen[-1][3] < N_STEPS - 100, "the run must outlast the forging"
     finally:
         code, out, err = finish(proc, 300)
     assert code in (0, 1), err

@@ -1,0 +1,231 @@
+"""The attacks of the protocol issue, on real processes in a domain of their own.
+
+- forged future-epoch samples in a realtime run: refused, counted, the run converges;
+- signed samples of an earlier run replayed before the new run's first message: refused
+  (``run``), the new run equals the centralized reference to the bit;
+- two spawns of one scenario in one domain at once: kept apart, both equal the reference;
+- a flood of 10 MB messages on a neighbour's topic: the neighbour's peak RSS stays bounded;
+- a frozen agent (SIGSTOP): STALE on /diagnostics in realtime, named as the culprit in lockstep.
+"""
+from __future__ import annotations
+
+import array
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from passcoord_ros.core.record import read_record
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.core.simulate import simulate_sampled
+from passcoord_ros.messages import encode_coupling
+
+from rosutil import finish, pids_matching, start_passcoord, wait_for
+from test_faults import ros_node, rclpy_duration, spin_until  # noqa: F401 - the fixture
+
+#: The bound the README promises for an agent process under a flood of 10 MB samples.
+FLOOD_RSS_BOUND_MB = 200.0
+
+
+def coupling_log(node, agent: int, keep_raw: list | None = None) -> list[list[float]]:
+    """Agent ``agent``'s samples as the test sees them on its topic (its first run and epoch only)."""
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_reader_qos
+    seen: list[list[float]] = []
+
+    def keep(msg) -> None:
+        d = [float(v) for v in msg.data]
+        if len(d) != 7 or d[0] != agent:
+            return
+        if not seen or d[1:3] == seen[0][1:3]:
+            seen.append(d)
+            if keep_raw is not None:
+                keep_raw.append(msg)
+    node.create_subscription(Float64MultiArray, f"/inventory/agent_{agent}/coupling", keep,
+                             coupling_reader_qos(True))
+    return seen
+
+
+def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float | None) -> None:
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(t_final))
+    data = read_record(record)
+    for n, agent in enumerate(ref.ids):
+        assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n]), agent
+
+
+def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(network, ros_node):
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_reader_qos
+    node, domain, ctx = ros_node
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
+                           "--domain-id", str(domain))
+    seen = coupling_log(node, 2)
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_reader_qos(True))
+    sent = 0
+    try:   # agent 2's neighbours 1, 3, 4 and this test's own reader
+        spin_until(node, ctx, lambda: len(seen) > 20 and pub.get_subscription_count() >= 4, 60, "the start")
+        for n in range(40):
+            agent, run, epoch, step, t, lam, z = seen[-1]
+            ahead = 10**6 * (1 + n) if n % 2 else 10**12     # 1..20 s ahead (a "restart"), or years
+            pub.publish(encode_coupling(2, int(run), int(epoch) + ahead, int(step) + 1, t, lam + 100, z - 100))
+            sent += 1
+            spin_until(node, ctx, lambda: True, 1, "a spin")
+            time.sleep(0.02)
+        assert pub.wait_for_all_acked(rclpy_duration(10))
+    finally:
+        code, out, err = finish(proc, 200)
+    summary = json.loads(out)
+    assert summary["converged"], summary
+    assert summary["impostors"] == [2]
+    refused = summary["rejected_by_reason"].get("future_epoch", 0)
+    # realtime readers keep the newest sample only, so a forgery can be overwritten before it is read
+    assert 0.8 * 3 * sent <= refused <= 3 * sent, summary["rejected_by_reason"]
+    assert "new epochs from someone other than agents [2]" in err
+
+
+def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network, tmp_path, ros_node):
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_qos
+    node, domain, ctx = ros_node
+    key = tmp_path / "key"
+    key.write_bytes(os.urandom(32).hex().encode())
+    key.chmod(0o600)
+    scenario = network / "inventory.yaml"
+    captured: list = []
+    coupling_log(node, 2, captured)
+    first = start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--auth-key", str(key),
+                            "--domain-id", str(domain))
+    try:
+        spin_until(node, ctx, lambda: first.poll() is not None and len(captured) >= 8, 120, "the first run")
+    finally:
+        finish(first, 30)
+    # The attacker's writer holds eight signed samples of the first run and hands them to every
+    # reader that matches it: the new run's agents get them before agent 2's first genuine sample.
+    replay = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_qos(8))
+    for msg in captured[:8]:
+        replay.publish(msg)
+    record = tmp_path / "second.csv"
+    second = start_passcoord("spawn", str(scenario), "--json", "--t-final", "20", "--auth-key", str(key),
+                             "--record", str(record), "--domain-id", str(domain))
+    try:
+        spin_until(node, ctx, lambda: second.poll() is not None, 120, "the second run")
+    finally:
+        code, out, err = finish(second, 30)
+    assert code in (0, 1), err
+    summary = json.loads(out)
+    assert summary["steps"] == 2000
+    assert summary["rejected_by_reason"].get("run", 0) >= 3, summary["rejected_by_reason"]
+    assert set(summary["rejected_by_reason"]) == {"run"}
+    assert_record_is_the_reference(record, scenario, 20.0)
+
+
+def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path):
+    from rosutil import fresh_domain
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    records = [tmp_path / "a.csv", tmp_path / "b.csv"]
+    procs = []
+    try:
+        for rec in records:
+            procs.append(start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--record", str(rec),
+                                         "--domain-id", str(domain)))
+            time.sleep(1.0)
+        results = [finish(p, 300) for p in procs]
+    finally:
+        for p in procs:
+            finish(p, 1) if p.poll() is None else None
+    summaries = []
+    for code, out, err in results:
+        assert code in (0, 1), err
+        summaries.append(json.loads(out))
+    assert all(s["steps"] == 6000 for s in summaries)
+    assert any(s.get("other_runs") for s in summaries), summaries     # each saw the other, and refused it
+    assert any("another run of inventory was active in domain" in err for _, _, err in results)
+    for rec in records:
+        assert_record_is_the_reference(rec, scenario, 60.0)
+
+
+def peak_rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, tmp_path, ros_node):
+    from rclpy.qos import HistoryPolicy
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_reader_qos
+    node, domain, ctx = ros_node
+    scenario, record = network / "inventory.yaml", tmp_path / "flood.csv"
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--domain-id", str(domain))
+    qos = coupling_reader_qos(True)
+    qos.history = HistoryPolicy.KEEP_ALL      # the writer keeps every sample until it is acknowledged
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", qos)
+    big = Float64MultiArray(data=array.array("d", bytes(10_000_000)))
+    peak, sent = 0.0, 0
+    try:
+        victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[2]"), 60, "agent 2")[0]
+        spin_until(node, ctx, lambda: pub.get_subscription_count() >= 1, 60, "agent 2's reader")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 6.0 and proc.poll() is None:
+            pub.publish(big)
+            sent += 1
+            peak = max(peak, peak_rss_mb(victim))
+        while proc.poll() is None:
+            peak = max(peak, peak_rss_mb(victim))
+            time.sleep(0.05)
+    finally:
+        code, out, err = finish(proc, 300)
+    assert code in (0, 1), err
+    summary = json.loads(out)
+    assert sent >= 10 and summary["rejected_by_reason"].get("oversized", 0) >= 5, (sent, summary)
+    print(f"flood: {sent} samples of 10 MB, agent 2 peaked at {peak:.0f} MB")
+    assert 0 < peak < FLOOD_RSS_BOUND_MB, f"agent 2 peaked at {peak:.0f} MB under {sent} samples of 10 MB"
+    assert_record_is_the_reference(record, scenario, None)    # and not one bit of its trajectory changed
+
+
+def test_a_frozen_agent_is_stale_in_realtime_and_the_culprit_in_lockstep(network, ros_node):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    node, domain, ctx = ros_node
+    scenario = network / "inventory.yaml"
+    stale: dict[str, float] = {}
+
+    def on_diag(msg) -> None:
+        for st in msg.status:
+            if st.level == DiagnosticStatus.STALE and st.hardware_id == "agent_3":
+                stale.setdefault(st.name, time.monotonic())
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
+    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
+                           "--t-final", "60", "--domain-id", str(domain))
+    try:
+        victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
+        time.sleep(6.0)
+        os.kill(victim, signal.SIGSTOP)
+        frozen = time.monotonic()
+        spin_until(node, ctx, lambda: any(k.startswith("passcoord/") for k in stale), 10, "STALE from the monitor")
+        seen_after = stale[next(k for k in stale if k.startswith("passcoord/"))] - frozen
+        os.kill(victim, signal.SIGCONT)
+    finally:
+        code, out, err = finish(proc, 200)
+    print(f"frozen agent 3: STALE from the monitor after {seen_after:.1f} s")
+    assert seen_after < 5.0
+
+    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
+    try:
+        victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
+        time.sleep(3.0)
+        os.kill(victim, signal.SIGSTOP)
+        code, out, err = finish(proc, 60)
+    finally:
+        for pid in pids_matching(str(scenario)):
+            os.kill(pid, signal.SIGCONT)
+    assert code == 3
+    headline = next(line for line in err.splitlines() if "run failed" in line)
+    assert "agent 3 lost" in headline, err
