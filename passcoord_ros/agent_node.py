@@ -20,7 +20,6 @@ through the middleware too).
 from __future__ import annotations
 
 import faulthandler
-import hashlib
 import json
 import signal
 import sys
@@ -46,7 +45,7 @@ from .middleware import bound_reader_memory
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (Rejected, coupling_topic, decode_coupling_raw, encode_coupling, encode_coupling_raw,
                        encode_telemetry, load_key, status_topic, telemetry_period, telemetry_topic)
-from .protocol import MAX_MAGNITUDE, RUN_ID_LIMIT, Failure, LockstepInbox, RealtimeInbox
+from .protocol import MAX_MAGNITUDE, RUN_ID_LIMIT, Failure, LockstepInbox, RealtimeInbox, scenario_run_id
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
 #: A neighbour silent (or without liveliness) this long shows STALE on /diagnostics.
@@ -502,15 +501,9 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     return scn, ids, opts, executor
 
 
-def scenario_run_id(scn: Scenario) -> int:
-    """The run identity of hand-started nodes that are given none: the same for one scenario file."""
-    digest = hashlib.sha256(scn.name.encode() + b"\0" + scn.path.read_bytes()).digest()
-    return int.from_bytes(digest[:6], "big") % RUN_ID_LIMIT
-
-
 def _run_id(value, scn: Scenario) -> int:
     if value is None or value == "":
-        return scenario_run_id(scn)
+        return scenario_run_id(scn.name)
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < RUN_ID_LIMIT:
         raise PasscoordError(f"parameter run_id must be an integer in [0, 2**48) (got {value!r})")
     return value

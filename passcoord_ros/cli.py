@@ -238,6 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="publish telemetry every N steps (default: about 20 per simulated second)")
     n.add_argument("--agents", type=_id_list, default=None, metavar="I,J,...",
                    help="start only these agents here; the others run on other hosts (same domain)")
+    n.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
+                   default=None, metavar="N",
+                   help="the run's identity (default: a random one; with --agents, one derived from the "
+                        "scenario's name, so every host agrees)")
     n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
     n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
                    help="testing: each agent discards this share of incoming coupling messages")

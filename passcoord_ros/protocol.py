@@ -24,6 +24,7 @@ lockstep); with a key every sample is authenticated and nothing else is taken.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -39,6 +40,12 @@ LOST_GRACE_S = 2.0
 MAX_LEAD_S = 5.0
 #: Run identities are integers below this (exact in a double).
 RUN_ID_LIMIT = 2 ** 48
+
+
+def scenario_run_id(name: str) -> int:
+    """The run of nodes given no ``run_id`` (hand-started ones, or a run split across hosts):
+    derived from the scenario's name, so every part agrees without being told."""
+    return int.from_bytes(hashlib.sha256(b"passcoord-run\0" + name.encode()).digest()[:6], "big") % RUN_ID_LIMIT
 
 
 class Rejected(Exception):

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from .core.record import last_complete_line, merge_records
 from .core.scenario import Scenario
-from .protocol import RUN_ID_LIMIT
+from .protocol import RUN_ID_LIMIT, scenario_run_id
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
 MAX_PROCESSES = 30
@@ -192,7 +192,12 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
     if plan.per_process and k != plan.per_process:
         log(f"spawn: {len(ids)} agents need {k} agents per process to stay within "
             f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
-    run_id = plan.run_id if plan.run_id is not None else secrets.randbelow(RUN_ID_LIMIT)
+    if plan.run_id is not None:
+        run_id = plan.run_id
+    elif plan.only:   # a run split across hosts: every part must agree without being told
+        run_id = scenario_run_id(scn.name)
+    else:
+        run_id = secrets.randbelow(RUN_ID_LIMIT)
     common = _param("scenario", scn.path) + _param("mode", plan.mode) + _param("t_final", float(scn.t_final))
     common += _param("run_id", run_id)
     common += _param("record_dir", run_dir) + _param("speed", float(plan.speed))
@@ -317,7 +322,7 @@ def _culprit(groups: list[Group], first: Group, how: str, run_dir: Path) -> str:
     if killed:
         g = killed[0]
         rc = g.proc.poll()
-        return f"{g.label} killed (signal {-rc})" + _tail(g)
+        return f"{g.label} died (killed by signal {-rc})" + _tail(g)
     deadline = time.monotonic() + 2.0
     reports: list[dict] = []
     while time.monotonic() < deadline:
@@ -411,5 +416,6 @@ def run_spawn(scn: Scenario, args) -> dict | None:
         if unknown:
             raise UsageError(f"--agents: {unknown} not in {scn.path.name} (agents: {list(scn.ids)})")
         plan.only = tuple(sorted(args.agents))
+    plan.run_id = args.run_id
     plan.monitor = not args.no_monitor
     return spawn_network(plan)

@@ -235,7 +235,7 @@ CASES = [
          text=lambda t: t + "name: again\n"),
     Case("yaml-unhashable-key", None, ("invalid YAML at line", "cannot be a key"),
          text=lambda t: t + "? [1, 2]\n: x\n"),
-    Case("yaml-nested-too-deeply", None, ("invalid YAML", "nested too deeply"),
+    Case("yaml-nested-too-deeply", None, ("invalid YAML", "nest"),
          text=lambda t: t + "deep: " + "[" * 5000 + "]" * 5000 + "\n"),
     Case("yaml-empty-file", None, ("must be a mapping",), text=lambda t: ""),
     # -- graph files

@@ -71,5 +71,7 @@ def test_a_stock_client_reads_every_topic_and_sees_the_optimum(network):
     tel = got["tel"][-1]
     assert tel.layout.dim[0].label.split(",")[:4] == ["agent", "step", "t", "y"]
     assert tel.data[0] == 1 and abs(tel.data[3] - scn.optimum.y_star[0]) < 1e-5
-    assert len(got["coupling"][-1].data) == 6 and got["coupling"][-1].data[0] == 1
+    coupling = got["coupling"][-1]
+    assert len(coupling.data) == 7 and coupling.data[0] == 1
+    assert coupling.layout.dim[0].label == "agent,run,epoch,step,t,lambda,z"
     assert got["status"][-1].data == "done"

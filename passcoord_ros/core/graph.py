@@ -169,6 +169,10 @@ def _parse_edge(item: Any, field: str) -> tuple[int, int, float]:
     return i, j, float(weight)
 
 
+#: The most edges a graph may have (16 per agent of the largest network).
+MAX_EDGES = 16 * 1024
+
+
 def graph_from_edges(edges: Any, ids: Iterable[int]) -> Graph:
     """Validate an ``edges:`` list against the agent ids and build the graph.
 
@@ -179,6 +183,8 @@ def graph_from_edges(edges: Any, ids: Iterable[int]) -> Graph:
     known = set(ids)
     if not isinstance(edges, list):
         raise ModelError("edges", f"must be a list of edges (got {type(edges).__name__})")
+    if len(edges) > MAX_EDGES:
+        raise ModelError("edges", f"{len(edges)} edges; at most {MAX_EDGES} are supported")
     out: dict[tuple[int, int], float] = {}
     for n, item in enumerate(edges):
         i, j, w = _parse_edge(item, f"edges[{n}]")

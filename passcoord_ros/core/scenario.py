@@ -6,8 +6,10 @@ is wrong, e.g. ``inventory.yaml: agents[2].cost.a: must be > 0 (got -0.1)``.
 """
 from __future__ import annotations
 
+import errno
 import math
 import re
+import stat
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -31,6 +33,11 @@ TOP_FIELDS = ("version", "name", "description", "graph", "time", "controller", "
               "convergence", "agents")
 AGENT_FIELDS = ("id", "plant", "cost", "resource", "initial", "sensor", "observer")
 MAX_STEPS = 50_000_000
+#: Scenario and graph files are read whole, so they are refused beyond this (1024 agents take ~0.4 MB).
+MAX_FILE_BYTES = 1 << 20
+#: The largest network a scenario may describe: simulate runs it in minutes, spawn on a few cores
+#: (30 processes of up to 64 agents on a 2-core machine; see the README's performance section).
+MAX_AGENTS = 1024
 
 
 @dataclass(frozen=True)
@@ -114,7 +121,10 @@ def _check_horizon(t_final: float, dt: float, field_name: str) -> float:
     return t_final
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
+_SAFE = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml's parser when the wheel has it
+
+
+class _UniqueKeyLoader(_SAFE):
     """SafeLoader that refuses a mapping with a repeated key (YAML keeps the last silently)."""
 
 
@@ -130,17 +140,44 @@ def _construct_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bo
         if key in seen:
             raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
         seen.add(key)
-    return yaml.SafeLoader.construct_mapping(loader, node, deep)
+    return _SAFE.construct_mapping(loader, node, deep)
 
 
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 
 
-def read_yaml(path: Path, display: str) -> Any:
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+          (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def regular_file_problem(path: Path) -> str | None:
+    """What keeps ``path`` from being read as a scenario or graph file, or None."""
     try:
-        text = path.read_text(encoding="utf-8")
+        st = path.stat()
     except FileNotFoundError:
-        raise ScenarioError(display, "", "no such file") from None
+        return "no such file" if not path.is_symlink() else "a dangling symlink"
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "a symlink loop"
+        return f"cannot read: {exc.strerror or exc}"
+    for test, what in _KINDS:
+        if test(st.st_mode):
+            return f"is {what}, not a regular file"
+    if st.st_size > MAX_FILE_BYTES:
+        return f"is {st.st_size} bytes; scenario and graph files are at most {MAX_FILE_BYTES} bytes"
+    return None
+
+
+def read_yaml(path: Path, display: str) -> Any:
+    problem = regular_file_problem(path)
+    if problem:
+        raise ScenarioError(display, "", problem)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+        if len(data) > MAX_FILE_BYTES:
+            raise ScenarioError(display, "", f"is larger than {MAX_FILE_BYTES} bytes")
+        text = data.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(display, "", f"cannot read: {exc}") from None
     try:
@@ -186,9 +223,12 @@ def _load_graph(raw: dict, base: Path, ids: list[int]) -> Graph:
         raise ModelError("graph", "missing (an edges: list, or the path of a graph file)")
     spec = raw["graph"]
     if isinstance(spec, str):
-        gpath = (base / spec).resolve()
-        if not gpath.is_file():
-            raise ModelError("graph", f"graph file {spec!r} not found (looked for {str(gpath)!r})")
+        gpath = base / spec
+        problem = regular_file_problem(gpath)
+        if problem == "no such file":
+            raise ModelError("graph", f"graph file {spec!r} not found (looked for {str(gpath.absolute())!r})")
+        if problem:
+            raise ModelError("graph", f"graph file {spec!r}: {problem}")
         data = read_yaml(gpath, spec)
         if not isinstance(data, dict) or "edges" not in data:
             raise ScenarioError(spec, "edges", "missing (a graph file holds an edges: list at its top level)")
@@ -324,6 +364,8 @@ def _build(raw: Any, path: Path) -> Scenario:
     agents_raw = raw.get("agents")
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ModelError("agents", "must be a non-empty list of agents")
+    if len(agents_raw) > MAX_AGENTS:
+        raise ModelError("agents", f"{len(agents_raw)} agents; at most {MAX_AGENTS} are supported")
     warnings: list[str] = []
     parts = []
     seen: dict[int, int] = {}
