@@ -38,6 +38,7 @@ from rclpy.serialization import serialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, String
 
+from .core.divergence import first_divergence
 from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
@@ -253,13 +254,12 @@ class AgentNode(Node):
         """lambda and z every step (neighbours would refuse them), the whole state now and then."""
         nx = self.model.plant.n_states
         lam, z = self.state[nx], self.state[nx + 1]
-        if abs(lam) <= MAX_MAGNITUDE and abs(z) <= MAX_MAGNITUDE and (
-                self.k % FULL_CHECK_EVERY or bool(np.all(np.abs(self.state) <= MAX_MAGNITUDE))):
+        if abs(lam) <= MAX_MAGNITUDE and abs(z) <= MAX_MAGNITUDE and self.k % FULL_CHECK_EVERY:
             return False
-        bad = next(n for n, v in enumerate(self.state) if not abs(v) <= MAX_MAGNITUDE)
-        what = (f"x[{bad}]" if bad < nx else ("lambda", "z")[bad - nx] if bad < nx + 2 else f"eta[{bad - nx - 2}]")
-        self._fail(Failure("diverged", self.model.id,
-                           f"at t = {self.k * self.dt:g} ({what} = {self.state[bad]:g})"))
+        found = first_divergence(self.model, self.k, self.k * self.dt, self.state)
+        if found is None:
+            return False
+        self._fail(Failure("diverged", self.model.id, f"at t = {found.t:g} ({found.quantity} = {found.value:g})"))
         return True
 
     def _advance(self) -> None:

@@ -76,8 +76,16 @@ def cmd_optimum(args) -> int:
 
 
 def _report(summary: dict, scn, as_json: bool, extra: str = "") -> int:
+    from .core.simulate import strict
+    div = summary.get("divergence")
+    if div:
+        value = "non-finite" if div["value"] is None else f"{div['value']:g}"
+        print(f"error: {scn.path.name}: diverged at t = {div['t']:g}, agent {div['agent']} "
+              f"({div['quantity']} = {value})", file=sys.stderr)
     if as_json:
-        print(json.dumps(summary))
+        print(json.dumps(strict(summary), allow_nan=False))
+    elif div:
+        return EXIT_NOT_CONVERGED
     else:
         print(f"{scn.name}: t = {summary['t']:g} s, {summary['steps']} steps{extra}")
         for agent_id, y, ys in zip(summary["ids"], summary["y"], summary["y_star"]):
@@ -93,9 +101,23 @@ def _plot(record: Path, png: str, title: str) -> None:
     print(f"plot: {png}", file=sys.stderr)
 
 
+#: A record row is about this many bytes (12 columns of round-trip floats).
+RECORD_ROW_BYTES = 170
+
+
+def _check_outputs(args, scn) -> None:
+    """--record and --plot are writable (and the record fits) before anything starts."""
+    from .core.files import check_output
+    if args.record:
+        check_output(args.record, "--record", RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
+    if args.plot:
+        check_output(args.plot, "--plot")
+
+
 def cmd_simulate(args) -> int:
     from .core.simulate import simulate
     scn = _load(args.scenario, args.t_final)
+    _check_outputs(args, scn)
     if not args.json:
         _warn(scn)
     record = Path(args.record) if args.record else None
@@ -123,6 +145,7 @@ def cmd_spawn(args) -> int:
     except ImportError as exc:
         raise UsageError(f"spawn needs rclpy (pip install -r requirements.txt): {exc}") from None
     scn = _load(args.scenario, args.t_final)
+    _check_outputs(args, scn)
     if not args.json:
         _warn(scn)
     tmp = None

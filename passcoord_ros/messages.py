@@ -28,6 +28,7 @@ from pathlib import Path
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from .core.files import read_key
 from .protocol import MAX_MAGNITUDE, Rejected, Sample, check_values  # noqa: F401 - re-exported
 
 COUPLING_FIELDS = ("agent", "run", "epoch", "step", "t", "lambda", "z")
@@ -66,11 +67,8 @@ _RAW_SIZE = len(_RAW_HEAD) + _RAW_DATA.size
 
 
 def load_key(path: str | Path) -> bytes:
-    """The shared HMAC key, from a file (never from the command line)."""
-    key = Path(path).read_bytes().strip()
-    if len(key) < 16:
-        raise ValueError(f"{path}: key too short ({len(key)} bytes; use at least 16)")
-    return key
+    """The shared HMAC key, from a file (never from the command line); see :func:`read_key`."""
+    return read_key(path)
 
 
 def _digest(key: bytes, values) -> str:

@@ -407,8 +407,12 @@ def run_spawn(scn: Scenario, args) -> dict | None:
                      extra_params={k: v for k, v in (("drop_probability", args.inject_loss),
                                                      ("delay_s", args.inject_delay)) if v})
     from .core.errors import UsageError
-    if plan.auth_key and not plan.auth_key.is_file():
-        raise UsageError(f"--auth-key: {plan.auth_key}: no such file")
+    from .core.files import read_key
+    if plan.auth_key:
+        try:
+            read_key(plan.auth_key)
+        except UsageError as exc:
+            raise UsageError(f"--auth-key: {exc}") from None
     if args.mode == "lockstep" and (args.inject_loss or args.inject_delay):
         raise UsageError("--inject-loss/--inject-delay: realtime mode only (lockstep needs every message)")
     if args.agents:

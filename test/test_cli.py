@@ -142,7 +142,7 @@ def test_simulate_text_output_agrees_with_exit_status(capfd):
     assert rc == 1  # 1 s is far from converged
     assert "NOT converged" in out
     assert "100 steps" in out
-    assert "Theorem 1" in err  # the text mode repeats the warning of `check`
+    assert "Theorem 1" not in err  # Corollary 1 covers the inventories: no warning
 
 
 def test_baseline_without_regulator_ends_at_the_papers_dashed_lines(tmp_path, capfd):
@@ -239,13 +239,23 @@ def test_check_inventory_table_and_gain_warning(capfd):
         assert float(row["d_i^0"]) == pytest.approx(ag["resource"])
         bounds.append((1 + m_i) / h_i)
     assert max(bounds) == pytest.approx(10.0)
-    assert "FAILS" in out and "1 > 10" in out
-    # stderr: the one warning that gamma = 1 does not meet Theorem 1's gamma > 10.
+    # gamma = 1 misses Theorem 1's gamma > 10, but the inventories are exponentially passive
+    assert "Corollary 1 applies" in out and "1 > 10: not needed" in out
+    assert "Theorem 1" not in err and "error" not in err
+
+
+def test_check_warns_once_when_no_result_covers_gamma(tmp_path, capfd):
+    """Chua plants are passive, not exponentially: gamma = 1 < 2 is covered by nothing."""
+    shutil.copytree(CONFIG / "graphs", tmp_path / "graphs")
+    scn = raw(CONFIG / "chua_consensus.yaml")
+    scn["controller"]["gamma"] = 1.0
+    path = tmp_path / "chua.yaml"
+    path.write_text(yaml.safe_dump(scn))
+    assert main(["check", str(path)]) == 0
+    out, err = capfd.readouterr()
+    assert "FAILS" in out and "1 > 2" in out
     warnings = [line for line in err.splitlines() if "Theorem 1" in line]
-    assert len(warnings) == 1, err
-    assert warnings[0].startswith("warning: inventory.yaml: ")
-    assert "gamma = 1" in warnings[0] and "= 10" in warnings[0]
-    assert "error" not in err
+    assert len(warnings) == 1 and warnings[0].startswith("warning: chua.yaml: "), err
 
 
 def test_check_chua_gain_condition_holds(capfd):

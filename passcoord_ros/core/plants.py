@@ -29,6 +29,9 @@ class Plant(ABC):
     #: True when dynamics() and output() only index x (x[0], unpacking), so the step may pass
     #: a list of floats instead of an array; a user plant gets arrays.
     takes_sequences: ClassVar[bool] = False
+    #: Exponentially passive (V' <= -c V + (y - y*)(u - u*), c > 0): Corollary 1 then gives
+    #: convergence for any gamma > 0, whatever Theorem 1's gain condition says.
+    exponentially_passive: ClassVar[bool] = False
 
     @abstractmethod
     def dynamics(self, x: np.ndarray, u: float) -> np.ndarray:
@@ -93,6 +96,7 @@ class Inventory(Plant):
 
     kind = "inventory"
     takes_sequences = True
+    exponentially_passive = True    # V = (I - I*)^2 / 2: V' = -theta (I - I*)^2 + (I - I*)(u - u*)
     state_names = ("I",)
 
     def __init__(self, theta: float, demand: float) -> None:

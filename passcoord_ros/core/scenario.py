@@ -27,6 +27,7 @@ from .optimum import Optimum, solve_optimum
 from .params import check_number, mapping, no_unknown, number_list
 from .plants import check_steady_state, make_plant
 from .sensor import Disturbance, Sensor, make_disturbance
+from .stability import unstable_modes
 
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 TOP_FIELDS = ("version", "name", "description", "graph", "time", "controller", "initial",
@@ -377,6 +378,7 @@ def _build(raw: Any, path: Path) -> Scenario:
         if part["id"] in seen:
             raise ModelError(f"agents[{n}].id", f"duplicate id {part['id']} (also agents[{seen[part['id']]}])")
         seen[part["id"]] = n
+        part["index"] = n
         parts.append(part)
     parts.sort(key=lambda p: p["id"])
     graph = _load_graph(raw, path.parent, [p["id"] for p in parts])
@@ -396,16 +398,19 @@ def _build(raw: Any, path: Path) -> Scenario:
         d0 = plant.output(x) if p["resource"] == "initial_output" else p["resource"]
         model = AgentModel(p["id"], plant, p["cost"], Sensor(float(d0), p["dist"]), obs, gamma,
                            regulator, graph.neighbours(p["id"]))
+        unstable = unstable_modes(model, dt, t_final)
+        if unstable:
+            raise ModelError(f"agents[{p['index']}]", unstable[0].describe(dt))
         agents.append(model)
         initial[p["id"]] = model.pack(x, lam, z, eta)
         m = float(plant.lipschitz)
         checks[p["id"]] = AgentCheck(m, p["h"], (1 + m) / p["h"], p["eig"])
     bound = max(c.gain_bound for c in checks.values())
-    if not gamma > bound:
+    if not gamma > bound and not all(a.plant.exponentially_passive for a in agents):
         warnings.append(f"gamma = {gamma:g} does not satisfy Theorem 1's sufficient condition "
                         f"gamma > max_i (1 + M_i) / h_i = {bound:.4g}; convergence is not guaranteed by it")
     return Scenario(path, name, description, graph, dt, t_final, gamma, regulator, seed, rng_range,
-                    tolerance, tuple(agents), initial, checks, tuple(warnings))
+                    tolerance, tuple(agents), initial, checks, tuple(dict.fromkeys(warnings)))
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -419,6 +424,18 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError(display, exc.field, exc.message) from None
 
 
+def convergence_result(scn: Scenario) -> str:
+    """Which of the paper's results gives convergence here, in one line."""
+    bound = max(c.gain_bound for c in scn.checks.values())
+    theorem = f"Theorem 1's gain condition gamma > max_i (1 + M_i) / h_i: {scn.gamma:g} > {bound:.4g}"
+    if all(a.plant.exponentially_passive for a in scn.agents):
+        return (f"convergence: Corollary 1 applies (every plant is exponentially passive): any gamma > 0 "
+                f"({theorem}: {'holds' if scn.gamma > bound else 'not needed'})")
+    if scn.gamma > bound:
+        return f"convergence: {theorem}: holds"
+    return f"convergence: {theorem}: FAILS (a sufficient condition only: convergence is not guaranteed)"
+
+
 def describe_checks(scn: Scenario) -> str:
     """The per-agent table of ``passcoord check``."""
     rows = [("agent", "plant", "cost", "M_i", "h_i", "(1+M_i)/h_i", "d_i^0", "observer eig(S - L D)")]
@@ -428,10 +445,8 @@ def describe_checks(scn: Scenario) -> str:
                      f"{c.gain_bound:.4g}", f"{a.sensor.d0:.6g}", format_eigenvalues(c.eigenvalues)))
     widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
     lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows]
-    bound = max(c.gain_bound for c in scn.checks.values())
-    ok = "holds" if scn.gamma > bound else "FAILS (a sufficient condition only)"
     lines.append("")
-    lines.append(f"gain condition gamma > max_i (1 + M_i) / h_i: {scn.gamma:g} > {bound:.4g}: {ok}")
+    lines.append(convergence_result(scn))
     lines.append(f"graph: {len(scn.ids)} agents, {len(scn.graph.edges)} edges, "
                  f"algebraic connectivity {scn.graph.algebraic_connectivity():.4g}")
     lines.append(f"time: dt = {scn.dt:g} s, t_final = {scn.t_final:g} s ({scn.steps} steps)")

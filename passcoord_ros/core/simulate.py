@@ -14,10 +14,19 @@ from typing import Callable
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from .divergence import DIVERGENCE_BOUND, Divergence, first_divergence, strict  # noqa: F401 - re-exported
 from .record import COLUMNS, RecordWriter, agent_row, with_y_star
 from .scenario import Scenario
 
 Progress = Callable[[int, int], None]
+def _divergence(agents, k: int, t: float, states: dict, y_row: np.ndarray) -> Divergence | None:
+    for n, a in enumerate(agents):
+        found = first_divergence(a, k, t, states[a.id])
+        if found:
+            return found
+        if not abs(y_row[n]) <= DIVERGENCE_BOUND:
+            return Divergence(t, k, a.id, "y", float(y_row[n]))
+    return None
 
 
 @dataclass
@@ -29,6 +38,7 @@ class RunResult:
     z: np.ndarray
     y_star: np.ndarray
     tolerance: float
+    diverged: Divergence | None = None
 
     @property
     def steps(self) -> int:
@@ -44,17 +54,22 @@ class RunResult:
 
     @property
     def converged(self) -> bool:
-        return bool(self.max_abs_error <= self.tolerance)
+        return self.diverged is None and bool(self.max_abs_error <= self.tolerance)
 
     def summary(self) -> dict:
-        return {"ids": list(self.ids), "t": float(self.t[-1]), "steps": self.steps,
-                "y": [float(v) for v in self.y[-1]], "y_star": [float(v) for v in self.y_star],
-                "max_abs_error": self.max_abs_error, "converged": self.converged}
+        """The run in the ``--json`` form: strict JSON (non-finite numbers are null)."""
+        out = {"ids": list(self.ids), "t": float(self.t[-1]), "steps": self.steps,
+               "y": [float(v) for v in self.y[-1]], "y_star": [float(v) for v in self.y_star],
+               "max_abs_error": self.max_abs_error, "converged": self.converged,
+               "diverged": self.diverged is not None}
+        if self.diverged is not None:
+            out["divergence"] = self.diverged.as_dict()
+        return strict(out)
 
 
-def _result(scn: Scenario, t: np.ndarray, y, lam, z) -> RunResult:
+def _result(scn: Scenario, t: np.ndarray, y, lam, z, diverged: Divergence | None = None) -> RunResult:
     return RunResult(scn.ids, t, np.asarray(y), np.asarray(lam), np.asarray(z),
-                     scn.optimum.y_star.copy(), scn.tolerance)
+                     scn.optimum.y_star.copy(), scn.tolerance, diverged)
 
 
 def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progress | None = None) -> RunResult:
@@ -69,19 +84,27 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
     writer = RecordWriter(record, COLUMNS) if record else None
     every = max(1, n_steps // 100)
     k = 0
+    diverged = None
     try:
         for k in range(n_steps + 1):
             t = k * dt
             for n, a in enumerate(agents):
                 s = states[a.id]
-                ys[k, n] = a.plant.output(s[:nx[a.id]])
+                with np.errstate(all="ignore"):
+                    ys[k, n] = a.plant.output(s[:nx[a.id]])
                 lams[k, n], zs[k, n] = s[nx[a.id]], s[nx[a.id] + 1]
                 if writer:
                     writer.write(with_y_star(agent_row(a, k, t, s), y_star[a.id]))
+            if k % 64 == 0 or not (np.all(np.abs(lams[k]) <= DIVERGENCE_BOUND)
+                                   and np.all(np.abs(ys[k]) <= DIVERGENCE_BOUND)):
+                diverged = _divergence(agents, k, t, states, ys[k])
+                if diverged:
+                    break
             if k == n_steps:
                 break
             values = {a.id: (lams[k, n], zs[k, n]) for n, a in enumerate(agents)}
-            states = {a.id: a.step(t, states[a.id], dt, a.coupling(values)) for a in agents}
+            with np.errstate(all="ignore"):
+                states = {a.id: a.step(t, states[a.id], dt, a.coupling(values)) for a in agents}
             if progress and k % every == 0:
                 progress(k, n_steps)
     finally:
@@ -90,7 +113,7 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
     if progress:
         progress(n_steps, n_steps)
     t = np.arange(k + 1) * dt
-    return _result(scn, t, ys[:k + 1], lams[:k + 1], zs[:k + 1])
+    return _result(scn, t, ys[:k + 1], lams[:k + 1], zs[:k + 1], diverged)
 
 
 def _breakpoints(scn: Scenario) -> list[float]:
