@@ -20,7 +20,6 @@ through the middleware too).
 from __future__ import annotations
 
 import faulthandler
-import json
 import signal
 import sys
 import time
@@ -39,6 +38,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, String
 
 from .core.divergence import first_divergence
+from .facts import AgentFacts
 from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
@@ -450,13 +450,14 @@ class AgentNode(Node):
             pass
         if self.opts.record_dir is not None:
             fault = self.fault
-            facts = {"agent": self.model.id, "steps": self.k, "done": self.done, "failure": self.failure,
-                     "cause": fault.cause if fault else None, "culprit": fault.culprit if fault else None,
-                     "run_s": (self.t_end or time.monotonic()) - self.t_start if self.started else 0.0,
-                     "rejected": dict(self.nb.rejected), "max_age_steps": self.max_age,
-                     "left": self.left, "lost_injected": self.lost_injected, "foreign": sorted(self.foreign),
-                     "impostors": sorted(self.nb.impostors), "other_runs": sorted(self.nb.other_runs)}
-            (self.opts.record_dir / f"agent_{self.model.id}.json").write_text(json.dumps(facts))
+            AgentFacts(
+                agent=self.model.id, steps=self.k, done=self.done, failure=self.failure,
+                cause=fault.cause if fault else None, culprit=fault.culprit if fault else None,
+                run_s=(self.t_end or time.monotonic()) - self.t_start if self.started else 0.0,
+                rejected=dict(self.nb.rejected), max_age_steps=self.max_age, left=self.left,
+                lost_injected=self.lost_injected, foreign=sorted(self.foreign),
+                impostors=sorted(self.nb.impostors), other_runs=sorted(self.nb.other_runs),
+            ).write(self.opts.record_dir)
 
 
 def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:

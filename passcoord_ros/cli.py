@@ -141,7 +141,7 @@ def cmd_simulate(args) -> int:
 
 def cmd_spawn(args) -> int:
     try:
-        from .spawn import run_spawn
+        from .spawn import RunFailed, run_spawn
     except ImportError as exc:
         raise UsageError(f"spawn needs rclpy (pip install -r requirements.txt): {exc}") from None
     scn = _load(args.scenario, args.t_final)
@@ -154,8 +154,14 @@ def cmd_spawn(args) -> int:
         tmp = Path(tempfile.mkdtemp(prefix="passcoord-"))
         args.record = str(tmp / "run.csv")
     try:
-        summary = run_spawn(scn, args)
-        if summary is None:
+        try:
+            summary = run_spawn(scn, args)
+        except RunFailed as exc:
+            print(f"spawn: run failed: {exc.reason}", file=sys.stderr)
+            if exc.record is not None:
+                print(f"spawn: record of the steps every agent reached: {exc.record} ({exc.rows} rows)",
+                      file=sys.stderr)
+            print(f"spawn: logs kept in {exc.logs}", file=sys.stderr)
             return EXIT_FAILED
         if args.plot:
             _plot(Path(args.record), args.plot, f"{scn.name} (ROS 2 network, {args.mode})")

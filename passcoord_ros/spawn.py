@@ -7,23 +7,26 @@ otherwise. Stops everything on completion, on Ctrl-C and when an agent dies.
 from __future__ import annotations
 
 import ctypes
-from collections import Counter
-import json
 import math
 import os
 import random
 import secrets
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .core.errors import PasscoordError, UsageError
 from .core.record import last_complete_line, merge_records
 from .core.scenario import Scenario
+from .facts import AgentFacts
 from .protocol import RUN_ID_LIMIT, scenario_run_id
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
@@ -77,11 +80,12 @@ class Group:
         """
         now = time.time()
         for i in self.ids:
-            path = run_dir / f"agent_{i}.json"
+            facts = AgentFacts.read(run_dir, i)
             try:
-                if now - path.stat().st_mtime < TEARDOWN_GRACE_S or not json.loads(path.read_text()).get("done"):
-                    return False
-            except (OSError, ValueError):
+                age = now - (run_dir / f"agent_{i}.json").stat().st_mtime
+            except OSError:
+                return False
+            if facts is None or not facts.done or age < TEARDOWN_GRACE_S:
                 return False
         return True
 
@@ -179,12 +183,151 @@ def default_timeout(plan: SpawnPlan) -> float:
     return 120.0 + 0.02 * scn.steps * max(1.0, len(scn.ids) / 4)
 
 
-def spawn_network(plan: SpawnPlan) -> dict | None:
-    """Run the network to t_final; the summary dict, or None if the run failed."""
+class RunFailed(PasscoordError):
+    """A spawned run that could not finish: why, where its logs are, and what was kept of it."""
+
+    def __init__(self, reason: str, logs: Path, record: Path | None, rows: int,
+                 interrupted: bool = False) -> None:
+        super().__init__(reason)
+        self.reason, self.logs, self.record, self.rows = reason, logs, record, rows
+        self.interrupted = interrupted    # a signal stopped it
+
+
+class Interrupted(Exception):
+    """A signal (SIGINT, SIGTERM, SIGHUP) asked the run to stop."""
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class _SignalGuard:
+    """The first stop signal interrupts the run; later ones (during teardown) are only noted,
+    so nothing computed is lost to an impatient second Ctrl-C."""
+
+    def __init__(self) -> None:
+        self.first: str | None = None
+        self.armed = False
+        self._old: dict = {}
+
+    def __enter__(self) -> "_SignalGuard":
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
+            self.armed = True
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.first is None and self.armed:
+            self.first = signal.Signals(signum).name
+            raise Interrupted(self.first)
+
+    def disarm(self) -> None:
+        self.armed = False
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
+
+
+def domain_in_use(domain: int) -> bool:
+    """True when some participant on this host holds domain ``domain``'s first unicast ports
+    (7400 + 250 d + 10 and + 11, the RTPS well-known ports of participant 0)."""
+    for port in (7410 + 250 * domain, 7411 + 250 * domain):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return True
+    return False
+
+
+def choose_domain(requested: int | None, environ=os.environ) -> tuple[int, str]:
+    """The run's ROS domain and where it came from: the flag, ROS_DOMAIN_ID, or a free one."""
+    if requested is not None:
+        return requested, "--domain-id"
+    text = environ.get("ROS_DOMAIN_ID", "").strip()
+    if text:
+        if not text.isdigit() or not 0 <= int(text) <= 232:
+            raise UsageError(f"ROS_DOMAIN_ID: must be an integer in [0, 232] (got {text!r})")
+        return int(text), "ROS_DOMAIN_ID"
+    candidates = list(range(1, 102))
+    random.shuffle(candidates)
+    for d in candidates:
+        if not domain_in_use(d):
+            return d, "free on this host"
+    raise UsageError("no free ROS domain in 1..101 on this host: give --domain-id or ROS_DOMAIN_ID")
+
+
+SHM_DIR = Path("/dev/shm")
+
+
+def shm_files() -> set[str]:
+    """Fast DDS's shared-memory files (segments, ports, their locks and semaphores)."""
+    try:
+        return {p.name for p in SHM_DIR.iterdir() if "fastrtps_" in p.name}
+    except OSError:
+        return set()
+
+
+def _mapped_shm() -> set[str]:
+    """Names under /dev/shm that some live process has mapped or open."""
+    used: set[str] = set()
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            for line in (proc / "maps").read_text(errors="replace").splitlines():
+                if "/dev/shm/" in line:
+                    used.add(line.rsplit("/dev/shm/", 1)[1].split()[0])
+            for fd in (proc / "fd").iterdir():
+                target = os.readlink(fd)
+                if target.startswith("/dev/shm/"):
+                    used.add(target[len("/dev/shm/"):])
+        except OSError:
+            continue
+    return used
+
+
+def clean_shared_memory(before: set[str] | None = None) -> int:
+    """Remove the Fast DDS shared-memory files that dead processes left in /dev/shm.
+
+    ``fastdds shm clean`` (it ships in the wheels) removes the zombies it can prove dead by
+    their lock files; a killed process also leaves port files without locks, and of those
+    this removes the ones made since ``before`` that no live process maps or holds open.
+    """
+    tool = shutil.which("fastdds") or str(Path(sys.executable).with_name("fastdds"))
+    if Path(tool).exists():
+        try:
+            subprocess.run([tool, "shm", "clean"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           stdin=subprocess.DEVNULL, timeout=20, check=False)
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+    if before is None:
+        return 0
+    left = shm_files() - before
+    if not left:
+        return 0
+    used = _mapped_shm()
+    removed = 0
+    for name in left - used:
+        try:
+            (SHM_DIR / name).unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
+
+
+def spawn_network(plan: SpawnPlan) -> dict:
+    """Run the network to t_final and return the summary; raises :class:`RunFailed` if it cannot."""
+    with _SignalGuard() as guard:
+        return _spawn_network(plan, guard)
+
+
+def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
     scn = plan.scn
     log = (lambda *a: None) if plan.quiet else (lambda *a: print(*a, file=sys.stderr))
     shout = lambda *a: print(*a, file=sys.stderr)  # noqa: E731 - failures are shown even when quiet
-    domain = plan.domain_id if plan.domain_id is not None else random.randint(1, 101)
+    domain, domain_source = choose_domain(plan.domain_id)
     run_dir = Path(tempfile.mkdtemp(prefix=f"passcoord-{scn.name}-"))
     env = child_env(domain, run_dir)
     ids = tuple(plan.only or scn.ids)
@@ -219,9 +362,12 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
         _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + \
         (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + _param("progress", not plan.quiet)
     timeout = plan.timeout or default_timeout(plan)
-    log(f"spawn: {scn.name}: {len(ids)} agents in {len(groups)} processes, {plan.mode}, "
-        f"domain {domain}, run {run_id}, {scn.steps} steps of {scn.dt:g} s")
+    log(f"spawn: {scn.name}: ROS domain {domain} ({domain_source}); watch it with "
+        f"ROS_DOMAIN_ID={domain} ros2 topic echo /{scn.name}/max_error")
+    log(f"spawn: {len(ids)} agents in {len(groups)} processes, {plan.mode}, run {run_id}, "
+        f"{scn.steps} steps of {scn.dt:g} s; the run's parts and logs: {run_dir}")
     t0 = time.monotonic()
+    shm_before = shm_files()
     monitor_log = run_dir / "monitor.log"
 
     def start_monitor() -> subprocess.Popen:
@@ -278,9 +424,10 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
                 failure = f"timeout: the run took longer than {timeout:g} s"
                 break
             time.sleep(0.05)
-    except KeyboardInterrupt:
-        failure = "interrupted (Ctrl-C)"
+    except Interrupted as exc:
+        failure = "interrupted (Ctrl-C)" if str(exc) == "SIGINT" else f"stopped by {exc}"
     finally:
+        guard.disarm()   # from here on, signals are noted, never raised: the teardown keeps the data
         agents = [g.proc for g in groups if g.proc is not None]
         if failure:
             _stop(agents)
@@ -290,20 +437,24 @@ def spawn_network(plan: SpawnPlan) -> dict | None:
             pass
         _stop([monitor] + agents)
     wall = time.monotonic() - t0
+    clean_shared_memory(shm_before)
     parts = sorted(run_dir.glob("agent_*.csv"))
-    record = plan.record or (run_dir / "run.csv")   # the summary reads the agents' parts; this is for failures
     y_star_all = {i: y for i, y in zip(scn.ids, scn.optimum.y_star) if i in ids}
-    rows = merge_records(parts, record, y_star_all) if parts else 0
+    record = plan.record or (run_dir / "run.csv")   # the summary reads the agents' parts; this is for failures
+    try:
+        rows = merge_records(parts, record, y_star_all) if parts else 0
+    except OSError as exc:
+        kept = f"the agents' parts are kept in {run_dir}"
+        raise RunFailed(f"{record}: {exc.strerror or exc}; {kept}" + (f" (and {failure})" if failure else ""),
+                        run_dir, None, 0) from None
+    if guard.first and not failure:
+        failure = f"stopped by {guard.first}"
     if failure:
-        shout(f"spawn: run failed: {failure}")
-        if plan.record:
-            shout(f"spawn: record of the steps every agent reached: {record} ({rows} rows)")
-        shout(f"spawn: logs kept in {run_dir}")
-        return None
-    summary = _summary(scn, groups, parts, wall, plan.mode)
+        raise RunFailed(failure, run_dir, record if plan.record else None, rows, interrupted=guard.first is not None)
+    summary = _summary(scn, groups, parts, wall, plan.mode, run_dir)
     if summary.get("other_runs"):
         shout(f"spawn: another run of {scn.name} was active in domain {domain} (run ids "
-            f"{', '.join(map(str, summary['other_runs']))}); its samples were refused, the runs kept apart")
+              f"{', '.join(map(str, summary['other_runs']))}); its samples were refused, the runs kept apart")
     if summary.get("impostors"):
         shout(f"spawn: new epochs from someone other than agents {summary['impostors']} were refused "
               f"while they lived (see rejected_by_reason: future_epoch)")
@@ -324,31 +475,22 @@ def _culprit(groups: list[Group], first: Group, how: str, run_dir: Path) -> str:
         rc = g.proc.poll()
         return f"{g.label} died (killed by signal {-rc})" + _tail(g)
     deadline = time.monotonic() + 2.0
-    reports: list[dict] = []
+    reports: list[AgentFacts] = []
     while time.monotonic() < deadline:
-        reports = []
-        for g in groups:
-            for i in g.ids:
-                try:
-                    facts = json.loads((run_dir / f"agent_{i}.json").read_text())
-                except (OSError, ValueError):
-                    continue
-                if facts.get("failure"):
-                    reports.append(facts)
-        if any(f.get("culprit") is not None for f in reports):
+        reports = [f for g in groups for i in g.ids if (f := AgentFacts.read(run_dir, i)) and f.failure]
+        if any(f.culprit is not None for f in reports):
             break
         time.sleep(0.1)
-    blamed = [f for f in reports if f.get("culprit") is not None]
+    blamed = [f for f in reports if f.culprit is not None]
     if blamed:
-        votes = Counter(f["culprit"] for f in blamed)
-        culprit, _ = votes.most_common(1)[0]
-        f = next(f for f in blamed if f["culprit"] == culprit)
-        by = sorted(r["agent"] for r in blamed if r["culprit"] == culprit)
+        culprit, _ = Counter(f.culprit for f in blamed).most_common(1)[0]
+        headline = next(f.failure for f in blamed if f.culprit == culprit)
+        by = sorted(f.agent for f in blamed if f.culprit == culprit)
         by_text = "" if by == [culprit] else f" (reported by agent {', '.join(map(str, by))})"
         owner = next((g for g in groups if culprit in g.ids), first)
-        return f"{f['failure']}{by_text}" + _tail(owner)
+        return f"{headline}{by_text}" + _tail(owner)
     if reports:
-        return f"agent {reports[0]['agent']}: {reports[0]['failure']}" + _tail(first)
+        return f"agent {reports[0].agent}: {reports[0].failure}" + _tail(first)
     return f"{first.label} died ({how})" + _tail(first)
 
 
@@ -357,7 +499,9 @@ def _tail(g: Group) -> str:
     return f"; last log lines of {g.label}:\n{tail}" if tail else ""
 
 
-def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float, mode: str) -> dict:
+def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float, mode: str,
+             run_dir: Path) -> dict:
+    """The run's summary, agents in scenario order (as ``simulate`` and ``optimum`` list them)."""
     final: dict[int, tuple[int, float, float]] = {}
     for part in parts:
         line = last_complete_line(part)
@@ -367,29 +511,26 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float,
             if agent not in final or int(f[0]) > final[agent][0]:
                 final[agent] = (int(f[0]), float(f[1]), float(f[3]))
     gone = {i for g in groups if g.gone for i in g.ids}
-    ids = [i for g in groups if not g.gone for i in g.ids]
+    here = {i for g in groups if not g.gone for i in g.ids}
+    ids = [i for i in scn.ids if i in here]
     y_star_of, comps = scn.optimum_of(set(scn.ids) - gone)
     y_star = [y_star_of[i] for i in ids]
     y = [final[i][2] for i in ids]
     err = max(abs(a - b) for a, b in zip(y, y_star))
-    facts = []
-    for i in ids:
-        path = parts[0].parent / f"agent_{i}.json"
-        if path.exists():
-            facts.append(json.loads(path.read_text()))
-    run_s = max((f["run_s"] for f in facts), default=wall) or wall
+    facts = [f for i in ids if (f := AgentFacts.read(run_dir, i)) is not None]
+    run_s = max((f.run_s for f in facts), default=wall) or wall
     steps = min(final[i][0] for i in ids)
     summary = {"ids": ids, "t": min(final[i][1] for i in ids), "steps": steps, "y": y,
-            "y_star": [float(v) for v in y_star], "max_abs_error": err,
-            "converged": bool(err <= scn.tolerance), "mode": mode, "wall_s": wall,
-            "steps_per_s": steps / run_s if run_s > 0 else 0.0,
-            "rejected": sum(sum(f["rejected"].values()) for f in facts),
-            "rejected_by_reason": dict(sum((Counter(f["rejected"]) for f in facts), Counter())),
-            "max_age_steps": max((f["max_age_steps"] for f in facts), default=0)}
-    other_runs = sorted({r for f in facts for r in f.get("other_runs", ())})
+               "y_star": [float(v) for v in y_star], "max_abs_error": err,
+               "converged": bool(err <= scn.tolerance), "mode": mode, "wall_s": wall,
+               "steps_per_s": steps / run_s if run_s > 0 else 0.0,
+               "rejected": sum(sum(f.rejected.values()) for f in facts),
+               "rejected_by_reason": dict(sum((Counter(f.rejected) for f in facts), Counter())),
+               "max_age_steps": max((f.max_age_steps for f in facts), default=0)}
+    other_runs = sorted({r for f in facts for r in f.other_runs})
     if other_runs:
         summary["other_runs"] = other_runs
-    impostors = sorted({j for f in facts for j in f.get("impostors", ())})
+    impostors = sorted({j for f in facts for j in f.impostors})
     if impostors:
         summary["impostors"] = impostors
     if len(comps) > 1:
@@ -397,7 +538,7 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float,
     return summary
 
 
-def run_spawn(scn: Scenario, args) -> dict | None:
+def run_spawn(scn: Scenario, args) -> dict:
     """``passcoord spawn``: build the plan from the command line and run it."""
     plan = SpawnPlan(scn, mode=args.mode, per_process=args.agents_per_process, domain_id=args.domain_id,
                      record=Path(args.record) if args.record else None, speed=args.speed,
@@ -406,7 +547,6 @@ def run_spawn(scn: Scenario, args) -> dict | None:
                      telemetry_every=args.telemetry_every, quiet=args.json,
                      extra_params={k: v for k, v in (("drop_probability", args.inject_loss),
                                                      ("delay_s", args.inject_delay)) if v})
-    from .core.errors import UsageError
     from .core.files import read_key
     if plan.auth_key:
         try:

@@ -152,7 +152,7 @@ def test_every_hot_path_variant_equals_the_reference(network, tmp_path, params):
     record = tmp_path / "v.csv"
     summary = spawn_network(SpawnPlan(scn, per_process=2, domain_id=fresh_domain(), record=record, quiet=True,
                                       extra_params=params, timeout=240.0))
-    assert summary is not None and summary["steps"] == scn.steps
+    assert summary["steps"] == scn.steps
     assert_equals_reference(record, network / "chua_consensus.yaml", 3.0)
 
 

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from ..core.record import last_complete_line
-from ..spawn import SpawnPlan, choose_groups, spawn_network
+from ..spawn import RunFailed, SpawnPlan, choose_groups, spawn_network
 from .procs import INTERRUPTS, Domains, ProcSampler, kill_leftovers, log
 from .scenarios import copy_scenario, reference_convergence, scale_scenario
 
@@ -75,6 +75,9 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
             summary = spawn_network(plan)
         except KeyboardInterrupt:  # outside spawn's own handler (its start, its summary)
             err = "interrupted"
+        except RunFailed as exc:
+            err = exc.reason
+            INTERRUPTS.seen |= exc.interrupted
         except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
             err = f"{type(exc).__name__}: {exc}"
     res["leftovers_killed"] = kill_leftovers(marker)

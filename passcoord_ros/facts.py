@@ -1,0 +1,48 @@
+"""What an agent process tells spawn when it ends: one typed record, written and read by name."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+
+@dataclass
+class AgentFacts:
+    """``agent_<id>.json`` in the run directory: the agent node writes it, spawn reads it."""
+
+    agent: int
+    steps: int = 0
+    done: bool = False
+    failure: str | None = None       # the headline, e.g. "agent 3 lost: liveliness lease expired at step 812"
+    cause: str | None = None         # lost, stalled, restarted, diverged, missing
+    culprit: int | None = None       # the agent at fault
+    run_s: float = 0.0               # wall seconds from the start barrier to the last step
+    rejected: dict[str, int] = field(default_factory=dict)
+    max_age_steps: int = 0
+    left: bool = False
+    lost_injected: int = 0
+    foreign: list[str] = field(default_factory=list)
+    impostors: list[int] = field(default_factory=list)
+    other_runs: list[int] = field(default_factory=list)
+
+    def write(self, directory: Path) -> Path:
+        path = directory / f"agent_{self.agent}.json"
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(asdict(self)))
+        tmp.replace(path)     # never a half-written file for the reader
+        return path
+
+    @classmethod
+    def read(cls, directory: Path, agent: int) -> "AgentFacts | None":
+        """The facts of ``agent``, or None if it wrote none (yet) or they are unreadable."""
+        try:
+            raw = json.loads((directory / f"agent_{agent}.json").read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(raw, dict):
+            return None
+        known = {f.name for f in fields(cls)}
+        try:
+            return cls(**{k: v for k, v in raw.items() if k in known})
+        except TypeError:
+            return None

@@ -1,0 +1,373 @@
+"""Every run ends with its data and its reason; bad input is refused before anything starts.
+
+Real processes where spawn is concerned: signals, outputs that cannot be written (a
+small tmpfs made and removed here), divergence, the shared-memory files of killed
+agents, the domain a run takes. In process where the command line refuses input.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from passcoord_ros.cli import main
+from passcoord_ros.core.record import read_record
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.core.simulate import simulate_sampled
+
+from conftest import CONFIG
+from rosutil import ROOT, finish, fresh_domain, pids_matching, start_passcoord, wait_for
+
+
+def strict_json(text: str) -> dict:
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def assert_prefix_of_reference(record: Path, scenario: Path) -> int:
+    """Every agent's rows are the reference's first rows, bit for bit; returns the row count."""
+    ref = simulate_sampled(load_scenario(scenario))
+    data = read_record(record)
+    counts = set()
+    for n, agent in enumerate(ref.ids):
+        y = data["y"][data["agent"] == agent]
+        assert np.array_equal(y, ref.y[:len(y), n]), agent
+        counts.add(len(y))
+    assert len(counts) == 1, counts            # rectangular: the steps every agent reached
+    return counts.pop()
+
+
+def agents_started(marker: str) -> list[int]:
+    return pids_matching(marker, "passcoord_ros.agent_node")
+
+
+# -- signals -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("signals", [("SIGTERM",), ("SIGHUP",), ("SIGINT", "SIGINT")],
+                         ids=["sigterm", "sighup", "double-sigint"])
+def test_a_signal_ends_the_run_with_its_record_and_one_reason(network, tmp_path, signals):
+    scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
+    try:
+        wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
+        time.sleep(3.0)
+        for name in signals:
+            proc.send_signal(getattr(signal, name))
+            time.sleep(0.1)
+    finally:
+        code, out, err = finish(proc, 120)
+    assert code == 3, err
+    why = "interrupted (Ctrl-C)" if signals[0] == "SIGINT" else f"stopped by {signals[0]}"
+    assert f"spawn: run failed: {why}" in err
+    assert "Traceback" not in err
+    rows = assert_prefix_of_reference(record, scenario)
+    assert rows > 10 and f"({4 * rows} rows)" in err
+
+
+def test_spawn_says_at_start_where_the_runs_parts_live_and_which_domain(network, tmp_path):
+    scenario = network / "inventory.yaml"
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(fresh_domain()),
+               PYTHONPATH=str(ROOT))
+    proc = start_passcoord("spawn", str(scenario), "--t-final", "1", env=env)
+    code, out, err = finish(proc, 120)
+    assert code == 1, err
+    first = err.splitlines()[0]
+    assert f"ROS domain {env['ROS_DOMAIN_ID']} (ROS_DOMAIN_ID)" in first
+    assert f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} ros2 topic echo /inventory/max_error" in first
+    assert "the run's parts and logs: /" in err.splitlines()[1]
+
+
+def test_a_free_domain_is_one_no_participant_on_this_host_holds():
+    import rclpy
+    from rclpy.node import Node
+    from passcoord_ros.spawn import choose_domain, domain_in_use
+    domain = fresh_domain()
+    assert not domain_in_use(domain)
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    try:
+        node = Node("holder", context=ctx)
+        assert wait_for(lambda: domain_in_use(domain), 10, "the participant's ports")
+        for _ in range(50):
+            chosen, why = choose_domain(None, {})
+            assert why == "free on this host" and not domain_in_use(chosen) and chosen != domain
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    assert choose_domain(None, {"ROS_DOMAIN_ID": "42"}) == (42, "ROS_DOMAIN_ID")
+    assert choose_domain(7, {"ROS_DOMAIN_ID": "42"}) == (7, "--domain-id")
+
+
+# -- outputs -------------------------------------------------------------------------------------
+
+@contextmanager
+def tmpfs(path: Path, size: str, read_only: bool = False):
+    """A small tmpfs of the test's own, removed afterwards (skips where mounting is not allowed)."""
+    path.mkdir()
+    opts = f"size={size}" + (",ro" if read_only else "")
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(path)], capture_output=True)
+    if made.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {made.stderr.decode().strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+@pytest.mark.parametrize("case", ["missing-dir", "is-dir", "parent-is-file", "read-only", "too-small"])
+@pytest.mark.parametrize("flag", ["--record", "--plot"])
+def test_a_bad_output_path_is_refused_before_anything_starts(network, tmp_path, case, flag):
+    scenario = network / "inventory.yaml"
+    (tmp_path / "file").write_text("x")
+    with tmpfs(tmp_path / "fs", "64k", read_only=case == "read-only") as fs:
+        target = {"missing-dir": tmp_path / "nope" / "out", "is-dir": tmp_path, "parent-is-file":
+                  tmp_path / "file" / "out", "read-only": fs / "out", "too-small": fs / "out.csv"}[case]
+        if case == "too-small" and flag == "--plot":
+            pytest.skip("a plot's size is not known before the run")
+        for cmd in ("simulate", "spawn"):
+            t0 = time.monotonic()
+            proc = start_passcoord(cmd, str(scenario), flag, str(target), "--domain-id", str(fresh_domain())) \
+                if cmd == "spawn" else start_passcoord(cmd, str(scenario), flag, str(target))
+            code, out, err = finish(proc, 30)
+            assert code == 2 and time.monotonic() - t0 < 3.0, err
+            assert err.startswith(f"error: {flag}: {target}: ") and len(err.splitlines()) == 1, err
+            assert not agents_started(str(scenario))
+        assert not (fs / "out").exists()
+
+
+def test_a_full_disk_during_the_run_names_the_file_and_keeps_the_rows(network, tmp_path):
+    scenario = network / "inventory.yaml"
+    with tmpfs(tmp_path / "fs", "1m") as fs:
+        record = fs / "run.csv"
+        proc = start_passcoord("spawn", str(scenario), "--t-final", "10", "--record", str(record),
+                               "--domain-id", str(fresh_domain()))
+        try:   # it fits at the start (about 0.7 MB); then someone fills the disk
+            wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
+            subprocess.run(["dd", "if=/dev/zero", f"of={fs / 'filler'}", "bs=64k"], capture_output=True)
+        finally:
+            code, out, err = finish(proc, 120)
+        assert code == 3, err
+        line = next(x for x in err.splitlines() if "run failed" in x)
+        assert f"{record}: No space left on device; the agents' parts are kept in /" in line
+        kept = Path(line.split("kept in ")[1].split()[0].rstrip(")"))
+        try:
+            parts = sorted(kept.glob("agent_*.csv"))
+            assert len(parts) == 4
+            ref = simulate_sampled(load_scenario(scenario).with_t_final(10.0))
+            for n, agent in enumerate(ref.ids):
+                assert np.array_equal(read_record(kept / f"agent_{agent}.csv")["y"], ref.y[:, n])
+        finally:
+            import shutil
+            shutil.rmtree(kept, ignore_errors=True)
+
+
+# -- divergence and unstable steps ---------------------------------------------------------------
+
+def variant(tmp_path: Path, source: str, edit) -> Path:
+    raw = yaml.safe_load((CONFIG / source).read_text())
+    raw["graph"] = {"edges": yaml.safe_load((CONFIG / "graphs" / "fig1.yaml").read_text())["edges"]}
+    edit(raw)
+    path = tmp_path / source
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def test_gamma_1e6_and_a_1e12_frequency_are_refused_naming_agent_mode_and_largest_dt(tmp_path, capsys):
+    def big_gamma(raw):
+        raw["controller"]["gamma"] = 1e6
+
+    def fast_sinusoid(raw):
+        raw["agents"][1]["sensor"] = {"disturbance": {"terms": [{"amplitude": 1.0, "frequency": 1e12}]}}
+    for edit, agent, mode in ((big_gamma, 1, "-2e+05"), (fast_sinusoid, 2, "-5.5")):
+        path = variant(tmp_path, "inventory.yaml", edit)
+        for cmd in (["check"], ["simulate", "--json"], ["spawn", "--json"], ["optimum"]):
+            assert main([cmd[0], str(path), *cmd[1:]]) == 2
+            out, err = capsys.readouterr()
+            assert out == "" and len(err.splitlines()) == 1, err
+            assert f"agent {agent}: the sampled step is unstable at dt = 0.01: mode {mode}" in err
+            assert "needs dt <= " in err
+
+
+def diverging(tmp_path: Path) -> Path:
+    """Agent 3's cubic zero dynamics started far out: RK4 at dt = 0.01 leaves the finite world."""
+    def far(raw):
+        raw["agents"][2]["initial"] = {"x": [0.0, 1000.0, 0.0]}
+    return variant(tmp_path, "nonminimum_phase.yaml", far)
+
+
+def test_divergence_is_named_and_the_json_stays_strict(tmp_path):
+    path = diverging(tmp_path)
+    proc = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "passcoord_ros.cli",
+                           "simulate", str(path), "--json"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    summary = strict_json(proc.stdout)
+    assert summary["diverged"] is True and summary["converged"] is False
+    assert summary["divergence"]["agent"] == 3 and summary["divergence"]["t"] == 0.01
+    assert proc.stderr.strip().splitlines() == [
+        f"error: {path.name}: diverged at t = 0.01, agent 3 (z1 = {summary['divergence']['value']:g})"]
+
+
+def test_divergence_over_ros_is_named_by_the_diverging_agent(network, tmp_path):
+    path = diverging(network)
+    code, out, err = finish(start_passcoord("spawn", str(path), "--json", "--domain-id", str(fresh_domain())), 120)
+    assert code == 3 and out == ""
+    headline = next(x for x in err.splitlines() if "run failed" in x)
+    assert "agent 3 diverged: at t = 0.01 (z1 = " in headline, err
+
+
+# -- limits and file kinds -------------------------------------------------------------------------
+
+def child_peak_mb(cmd: list[str], timeout: float = 30) -> tuple[subprocess.CompletedProcess, float, float]:
+    """Run ``cmd``; its exit, its wall time and its peak RSS (the largest of this test's children)."""
+    measure = ("import resource, subprocess, sys; code = subprocess.call(sys.argv[1:]); "
+               "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); sys.exit(code)")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", measure, *cmd], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout)
+    wall = time.monotonic() - t0
+    *lines, peak_kb = proc.stderr.strip().splitlines()
+    proc.stderr = "\n".join(lines) + "\n"
+    return proc, wall, int(peak_kb) / 1024
+
+
+def test_huge_files_are_refused_at_once_in_little_memory(tmp_path):
+    raw = yaml.safe_load((CONFIG / "inventory.yaml").read_text())
+    raw["graph"] = "graphs/big.yaml"
+    agent = raw["agents"][0]
+    raw["agents"] = [dict(agent, id=i + 1) for i in range(100_000)]
+    big = tmp_path / "many.yaml"
+    big.write_text(yaml.safe_dump(raw, default_flow_style=True, width=10**9))
+    (tmp_path / "graphs").mkdir()
+    with open(tmp_path / "graphs" / "big.yaml", "wb") as f:   # 1 GB, sparse: no disk is used
+        f.truncate(1 << 30)
+    raw["agents"] = [dict(agent, id=i + 1) for i in range(4)]
+    small = tmp_path / "gbig.yaml"
+    small.write_text(yaml.safe_dump(raw))
+    for path, fragment in ((big, "bytes; scenario and graph files are at most 1048576 bytes"),
+                           (small, "graph file 'graphs/big.yaml': is 1073741824 bytes")):
+        proc, wall, peak = child_peak_mb([sys.executable, "-m", "passcoord_ros.cli", "check", str(path)])
+        assert proc.returncode == 2 and fragment in proc.stderr and len(proc.stderr.splitlines()) == 1
+        assert wall < 10 and peak < 150, (wall, peak)
+
+
+def test_more_agents_than_supported_are_refused_before_they_are_built(tmp_path):
+    raw = yaml.safe_load((CONFIG / "inventory.yaml").read_text())
+    agent = {"plant": {"type": "integrator"}, "cost": {"type": "quadratic", "a": 1.0}, "resource": 1.0}
+    raw["agents"] = [dict(agent, id=i + 1) for i in range(1025)]
+    raw["graph"] = {"edges": [[i, i + 1] for i in range(1, 1025)]}
+    path = tmp_path / "wide.yaml"
+    path.write_text(yaml.safe_dump(raw, default_flow_style=True, width=10**9))
+    proc, wall, _ = child_peak_mb([sys.executable, "-m", "passcoord_ros.cli", "check", str(path)])
+    assert proc.returncode == 2 and "agents: 1025 agents; at most 1024 are supported" in proc.stderr
+
+
+@pytest.mark.parametrize("kind", ["fifo", "directory", "char-device", "symlink-loop", "dangling-symlink"])
+@pytest.mark.parametrize("which", ["scenario", "graph"])
+def test_non_regular_files_are_named_as_what_they_are(tmp_path, capsys, kind, which):
+    target = tmp_path / "thing.yaml"
+    if kind == "fifo":
+        os.mkfifo(target)
+    elif kind == "directory":
+        target.mkdir()
+    elif kind == "char-device":
+        target.symlink_to("/dev/zero")
+    elif kind == "symlink-loop":
+        target.symlink_to(tmp_path / "loop.yaml")
+        (tmp_path / "loop.yaml").symlink_to(target)
+    else:
+        target.symlink_to(tmp_path / "nowhere.yaml")
+    what = {"fifo": "is a FIFO (named pipe), not a regular file", "directory": "is a directory, not a regular file",
+            "char-device": "is a character device, not a regular file", "symlink-loop": "a symlink loop",
+            "dangling-symlink": "a dangling symlink"}[kind]
+    if which == "scenario":
+        path = target
+        expected = f"error: thing.yaml: {what}"
+    else:
+        raw = yaml.safe_load((CONFIG / "inventory.yaml").read_text())
+        raw["graph"] = "thing.yaml"
+        path = tmp_path / "scn.yaml"
+        path.write_text(yaml.safe_dump(raw))
+        expected = f"error: scn.yaml: graph: graph file 'thing.yaml': {what}"
+    t0 = time.monotonic()
+    assert main(["check", str(path)]) == 2
+    assert time.monotonic() - t0 < 3
+    _, err = capsys.readouterr()
+    assert err.strip() == expected
+
+
+# -- key files -------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["missing", "directory", "empty", "short"])
+def test_a_bad_key_file_is_refused_before_anything_starts(network, tmp_path, capsys, case):
+    key = tmp_path / "key"
+    if case == "directory":
+        key.mkdir()
+    elif case == "empty":
+        key.write_text("\n")
+    elif case == "short":
+        key.write_text("0123456789")
+    what = {"missing": "no such key file", "directory": "is a directory, not a key file",
+            "empty": "the key file is empty", "short": "key too short (10 bytes; use at least 16"}[case]
+    scenario = network / "inventory.yaml"
+    assert main(["spawn", str(scenario), "--auth-key", str(key), "--domain-id", str(fresh_domain())]) == 2
+    _, err = capsys.readouterr()
+    assert err.strip().startswith(f"error: --auth-key: {key}: {what}") and len(err.splitlines()) == 1
+    assert not agents_started(str(scenario))
+
+
+def test_a_key_file_readable_by_others_gets_a_warning(tmp_path):
+    from passcoord_ros.core.files import read_key
+    key = tmp_path / "key"
+    key.write_text(os.urandom(16).hex())
+    said = []
+    key.chmod(0o600)
+    read_key(key, said.append)
+    assert said == []
+    key.chmod(0o644)
+    assert read_key(key, said.append) == key.read_bytes().strip()
+    assert said == [f"warning: {key}: the key file is readable by others (mode 644); chmod 600 {key}"]
+
+
+# -- shared memory, summary order ------------------------------------------------------------------
+
+def test_shared_memory_files_of_killed_agents_are_removed(network):
+    from passcoord_ros.spawn import clean_shared_memory, shm_files
+    clean_shared_memory()
+    before = shm_files()
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()))
+    try:
+        victims = wait_for(lambda: (p := agents_started(str(scenario))) and len(p) == 4 and p, 60, "the agents")
+        time.sleep(2.0)
+        during = shm_files()
+        for pid in victims[:2]:
+            os.kill(pid, signal.SIGKILL)
+    finally:
+        code, _, err = finish(proc, 120)
+    assert code == 3
+    assert len(during - before) >= 8          # the run had made its own
+    left = shm_files() - before
+    assert not left, f"{len(left)} shared-memory files left: {sorted(left)[:6]}"
+
+
+def test_spawn_lists_agents_in_scenario_order(tmp_path):
+    from passcoord_ros.bench.scenarios import scale_scenario
+    path = scale_scenario(9, 3, tmp_path / "nine.yaml")
+    scn = load_scenario(path)
+    code, out, err = finish(start_passcoord("spawn", str(path), "--json", "--t-final", "0.5",
+                                            "--agents-per-process", "4", "--domain-id", str(fresh_domain())), 180)
+    assert code in (0, 1), err
+    summary = json.loads(out)
+    assert summary["ids"] == list(scn.ids)
+    ref = simulate_sampled(scn.with_t_final(0.5))
+    assert summary["y"] == [float(v) for v in ref.y[-1]]
