@@ -243,7 +243,12 @@ class AgentNode(Node):
     def _step_with(self, values: dict[int, tuple[float, float]]) -> bool:
         """One step of the model; False (and failed) when the state diverged."""
         c = self.model.coupling(values)
-        self.state = self.model.step(self.k * self.dt, self.state, self.dt, c)
+        try:
+            self.state = self.model.step(self.k * self.dt, self.state, self.dt, c)
+        except Exception as exc:  # noqa: BLE001 - a user's plant may raise anything: name it, stop cleanly
+            self._fail(Failure("crashed", self.model.id, f"its model raised at t = {self.k * self.dt:g}: "
+                               f"{type(exc).__name__}: {' '.join(str(exc).split())}"))
+            return False
         self.k += 1
         if self._diverged():
             return False

@@ -115,7 +115,7 @@ def _check_outputs(args, scn) -> None:
 
 
 def cmd_simulate(args) -> int:
-    from .core.simulate import simulate
+    from .core.simulate import ModelFailure, simulate
     scn = _load(args.scenario, args.t_final)
     _check_outputs(args, scn)
     if not args.json:
@@ -128,6 +128,10 @@ def cmd_simulate(args) -> int:
         record = tmp
     try:
         result = simulate(scn, args.scheme, record, None if args.json else _progress_printer(args.scheme))
+    except ModelFailure as exc:
+        print(f"error: {scn.path.name}: {exc}" + (f"; record so far in {record}" if args.record else ""),
+              file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("interrupted" + (f"; record so far in {record}" if record else ""), file=sys.stderr)
         return EXIT_FAILED

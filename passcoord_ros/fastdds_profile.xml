@@ -1,5 +1,5 @@
 <?xml version="1.0" encoding="UTF-8" ?>
-<!-- passcoord_ros: every DataReader of an agent holds at most 8 samples, allocated per sample and
+<!-- passcoord_ros: every DataReader of an agent holds at most 4 samples, allocated per sample and
      freed when taken, so a flood of huge messages on a neighbour's topic cannot grow the process
      without bound (README, "Faults"). Loaded unless FASTRTPS_DEFAULT_PROFILES_FILE is already set. -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
@@ -8,9 +8,9 @@
       <historyMemoryPolicy>DYNAMIC</historyMemoryPolicy>
       <topic>
         <resourceLimitsQos>
-          <max_samples>8</max_samples>
+          <max_samples>4</max_samples>
           <max_instances>1</max_instances>
-          <max_samples_per_instance>8</max_samples_per_instance>
+          <max_samples_per_instance>4</max_samples_per_instance>
           <allocated_samples>2</allocated_samples>
         </resourceLimitsQos>
       </topic>

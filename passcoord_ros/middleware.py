@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 PROFILE = Path(__file__).with_name("fastdds_profile.xml")
-READER_MAX_SAMPLES = 8
+READER_MAX_SAMPLES = 4
 
 
 def bound_reader_memory(environ=os.environ) -> bool:

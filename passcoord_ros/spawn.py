@@ -171,6 +171,8 @@ def child_env(domain_id: int, run_dir: Path) -> dict[str, str]:
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env["ROS_LOG_DIR"] = str(run_dir / "ros_log")
     env["PYTHONUNBUFFERED"] = "1"
+    # large buffers (a flood's samples) always come from mmap and go back to the system when freed
+    env.setdefault("MALLOC_MMAP_THRESHOLD_", str(256 * 1024))
     here = str(Path(__file__).resolve().parent.parent)   # children import this very package
     env["PYTHONPATH"] = here + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env

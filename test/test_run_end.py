@@ -371,3 +371,47 @@ def test_spawn_lists_agents_in_scenario_order(tmp_path):
     assert summary["ids"] == list(scn.ids)
     ref = simulate_sampled(scn.with_t_final(0.5))
     assert summary["y"] == [float(v) for v in ref.y[-1]]
+
+
+FLAKY_PLANT = '''
+import numpy as np
+from passcoord_ros.core.plants import Plant
+
+
+class Flaky(Plant):
+    """An inventory that raises once its state passes 4 (a user's bug, at run time)."""
+    lipschitz = 1.0
+
+    def dynamics(self, x, u):
+        if x[0] > 4.0:
+            raise ZeroDivisionError("the user's model\\nbroke")
+        return np.array([-x[0] + u])
+
+    def output(self, x):
+        return float(x[0])
+
+    def steady_state(self, r):
+        return np.array([r]), r
+
+    def steady_input(self, r):
+        return r
+
+    def describe(self):
+        return "flaky"
+'''
+
+
+@pytest.mark.parametrize("scheme", ["sampled", "exact"])
+def test_a_user_plant_that_raises_during_the_run_is_named_without_a_traceback(tmp_path, scheme):
+    (tmp_path / "flaky.py").write_text(FLAKY_PLANT)
+
+    def flaky(raw):
+        raw["agents"][0]["plant"] = {"type": "python", "class": "flaky:Flaky"}
+        raw["agents"][0]["initial"] = {"x": [3.9]}
+    path = variant(tmp_path, "inventory.yaml", flaky)
+    proc = subprocess.run([sys.executable, "-m", "passcoord_ros.cli", "simulate", str(path), "--scheme", scheme,
+                           "--t-final", "5", "--json"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 3 and proc.stdout == ""
+    assert "Traceback" not in proc.stderr and len(proc.stderr.splitlines()) == 1, proc.stderr
+    assert proc.stderr.startswith("error: inventory.yaml: ")
+    assert "ZeroDivisionError: the user's model broke" in proc.stderr

@@ -15,10 +15,23 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from .divergence import DIVERGENCE_BOUND, Divergence, first_divergence, strict  # noqa: F401 - re-exported
+from .errors import PasscoordError
 from .record import COLUMNS, RecordWriter, agent_row, with_y_star
 from .scenario import Scenario
 
 Progress = Callable[[int, int], None]
+class ModelFailure(PasscoordError):
+    """An agent's model (a user's plant, typically) raised during the run."""
+
+
+def _guarded_step(a, t: float, s: np.ndarray, dt: float, c) -> np.ndarray:
+    try:
+        return a.step(t, s, dt, c)
+    except Exception as exc:  # noqa: BLE001 - user code may raise anything; name it, no traceback
+        raise ModelFailure(f"agent {a.id}'s model raised at t = {t:g}: {type(exc).__name__}: "
+                           f"{' '.join(str(exc).split())}") from None
+
+
 def _divergence(agents, k: int, t: float, states: dict, y_row: np.ndarray) -> Divergence | None:
     for n, a in enumerate(agents):
         found = first_divergence(a, k, t, states[a.id])
@@ -104,7 +117,7 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
                 break
             values = {a.id: (lams[k, n], zs[k, n]) for n, a in enumerate(agents)}
             with np.errstate(all="ignore"):
-                states = {a.id: a.step(t, states[a.id], dt, a.coupling(values)) for a in agents}
+                states = {a.id: _guarded_step(a, t, states[a.id], dt, a.coupling(values)) for a in agents}
             if progress and k % every == 0:
                 progress(k, n_steps)
     finally:
@@ -147,9 +160,13 @@ def simulate_exact(scn: Scenario, record: Path | None = None, progress: Progress
     for lo, hi in zip(cuts[:-1], cuts[1:]):
         mask = (grid > lo) & (grid <= hi)
         t_eval = np.append(grid[mask], hi) if not mask.any() or grid[mask][-1] != hi else grid[mask]
-        sol = solve_ivp(rhs, (lo, hi), big, method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
+        try:
+            sol = solve_ivp(rhs, (lo, hi), big, method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
+        except Exception as exc:  # noqa: BLE001 - a user's plant raised inside the integrator
+            raise ModelFailure(f"the model raised on [{lo:g}, {hi:g}]: {type(exc).__name__}: "
+                               f"{' '.join(str(exc).split())}") from None
         if not sol.success:
-            raise RuntimeError(f"solve_ivp failed on [{lo:g}, {hi:g}]: {sol.message}")
+            raise ModelFailure(f"solve_ivp failed on [{lo:g}, {hi:g}]: {sol.message}")
         out[mask] = sol.y.T[:int(mask.sum())]
         big = sol.y[:, -1]
         if progress:
