@@ -23,7 +23,7 @@ import faulthandler
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -39,21 +39,22 @@ from std_msgs.msg import Float64MultiArray, String
 
 from .core.divergence import first_divergence
 from .facts import AgentFacts
-from .core.errors import PasscoordError
+from .core.errors import PasscoordError, UsageError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
 from .middleware import bound_reader_memory
+from .node_params import AGENT
+from .ros_params import declare_all
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (Rejected, coupling_topic, decode_coupling_raw, encode_coupling, encode_coupling_raw,
                        encode_telemetry, load_key, status_topic, telemetry_period, telemetry_topic)
-from .protocol import MAX_MAGNITUDE, RUN_ID_LIMIT, Failure, LockstepInbox, RealtimeInbox, scenario_run_id
+from .protocol import MAX_MAGNITUDE, Failure, LockstepInbox, RealtimeInbox, scenario_run_id
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
 
 #: A neighbour silent (or without liveliness) this long shows STALE on /diagnostics.
 STALE_AFTER_S = 2.0
 #: The whole state is checked for divergence every this many steps (lambda and z every step).
 FULL_CHECK_EVERY = 64
-EXECUTORS = ("waitset", "events", "single")
 #: A teardown (participant destruction) longer than this is a middleware hang: exit 1 with stacks.
 TEARDOWN_LIMIT_S = 30.0
 #: An agent whose coupling topic has no reader (its neighbours share its process) still
@@ -88,9 +89,15 @@ class AgentOptions:
 class AgentNode(Node):
     """One agent of the network; see the README for its topics."""
 
-    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None) -> None:
-        # no parameter services: an agent reads its parameters once, at start (12 fewer endpoints)
-        super().__init__(f"agent_{agent_id}", namespace="/" + scn.name, start_parameter_services=False)
+    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None,
+                 declare: bool = True) -> None:
+        super().__init__(f"agent_{agent_id}", namespace="/" + scn.name)
+        if declare:   # its own parameters (ros2 param works); a params file may key them by this node's name
+            mine = options_from(declare_all(self, AGENT), scn)
+            if mine.mode != opts.mode:
+                raise UsageError(f"parameter mode: agent_{agent_id} asks for {mine.mode}, its process runs "
+                                 f"{opts.mode} (agents of one process share the mode)")
+            opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process)
         self.model = scn.agent(agent_id)
         self.opts = opts
         self.state = scn.initial[agent_id].copy()
@@ -160,6 +167,8 @@ class AgentNode(Node):
                                                        f"within {self.opts.start_timeout:g} s"))
             return
         self._barrier.cancel()
+        self.get_logger().debug(f"start barrier passed: neighbours {self.nbrs} matched; run {self.run_id}, "
+                                f"epoch {self.epoch}, {self.opts.mode}")
         if self.opts.join and not self.lockstep and self.inbox.latest:
             self.k = max(c.step for c in self.inbox.latest.values())
         self.started = True
@@ -217,6 +226,7 @@ class AgentNode(Node):
                 self.get_logger().info(f"neighbour {j} restarted (new epoch)")
         except Rejected as r:
             self.nb.reject(r.reason, r.run)
+            self.get_logger().debug(f"refused a sample on agent {j}'s topic: {r}", throttle_duration_sec=1.0)
             if r.run is not None and r.run not in self._warned_runs:
                 self._warned_runs.add(r.run)
                 self.get_logger().warn(
@@ -465,54 +475,41 @@ class AgentNode(Node):
             ).write(self.opts.record_dir)
 
 
+def options_from(p: dict, scn: Scenario) -> AgentOptions:
+    """An agent's options from its checked parameter values (:data:`node_params.AGENT`)."""
+    return AgentOptions(
+        mode=p["mode"], record_dir=Path(p["record_dir"]) if p["record_dir"] else None,
+        telemetry_every=p["telemetry_every"] or max(1, round(0.05 / scn.dt)), record_every=p["record_every"],
+        speed=p["speed"], start_timeout=p["start_timeout"], stall_timeout=p["stall_timeout"],
+        drop_after=p["drop_after"], join=p["join"], key=load_key(p["auth_key_file"]) if p["auth_key_file"] else None,
+        drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
+        watch_scenario=p["watch_scenario"], seed=scn.seed,
+        run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name))
+
+
 def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
-    """Parameters come from ``--ros-args -p``; a throwaway node reads them."""
-    reader = Node("passcoord_agent_params", automatically_declare_parameters_from_overrides=True)
+    """The process's parameters (``-p`` and ``/**`` sections): which agents, which scenario."""
+    reader = Node("passcoord_agent_process", start_parameter_services=False)
     try:
-        p = {name: param.value for name, param in reader.get_parameters_by_prefix("").items()}
+        p = declare_all(reader, AGENT)
     finally:
         reader.destroy_node()
-    if "scenario" not in p:
+    if not p["scenario"]:
         raise PasscoordError("parameter scenario is required (-p scenario:=FILE)")
     scn = load_scenario(p["scenario"])
-    t_final = float(p.get("t_final", 0.0) or 0.0)
-    scn = scn.with_t_final(t_final if t_final > 0 else None)
-    ids = p.get("agent_ids") or ([p["agent_id"]] if "agent_id" in p else None)
+    scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
+    ids = [v for v in p["agent_ids"] if v] or ([p["agent_id"]] if p["agent_id"] else [])
     if not ids:
         raise PasscoordError("parameter agent_id (or agent_ids) is required")
-    ids = [int(v) for v in ids]
     for agent_id in ids:
         if agent_id not in scn.ids:
-            raise PasscoordError(f"agent_id {agent_id} is not in {scn.path.name} (agents: {list(scn.ids)})")
-    mode = str(p.get("mode", "lockstep"))
-    if mode not in ("lockstep", "realtime"):
-        raise PasscoordError(f"parameter mode must be lockstep or realtime (got {mode!r})")
-    record_dir = Path(p["record_dir"]) if p.get("record_dir") else None
-    key = load_key(p["auth_key_file"]) if p.get("auth_key_file") else None
-    opts = AgentOptions(
-        mode=mode, record_dir=record_dir,
-        telemetry_every=int(p.get("telemetry_every", 0) or max(1, round(0.05 / scn.dt))),
-        record_every=max(1, int(p.get("record_every", 1))),
-        speed=float(p.get("speed", 1.0)), start_timeout=float(p.get("start_timeout", 30.0)),
-        stall_timeout=float(p.get("stall_timeout", 30.0)), drop_after=float(p.get("drop_after", 0.0)),
-        join=bool(p.get("join", False)), key=key, drop_probability=float(p.get("drop_probability", 0.0)),
-        delay_s=float(p.get("delay_s", 0.0)), leave_at=float(p.get("leave_at", 0.0)),
-        watch_scenario=bool(p.get("watch_scenario", False)), seed=scn.seed,
-        run_id=_run_id(p.get("run_id"), scn))
-    executor = str(p.get("executor", "waitset"))
-    if executor not in EXECUTORS:
-        raise PasscoordError(f"parameter executor must be one of {', '.join(EXECUTORS)} (got {executor!r})")
-    opts.self_served = executor == "waitset" and mode == "lockstep"
-    opts.intra_process = bool(p.get("intra_process", True))
+            raise PasscoordError(f"parameter agent_id: {agent_id} is not in {scn.path.name} "
+                                 f"(agents: {list(scn.ids)})")
+    opts = options_from(p, scn)
+    executor = p["executor"]
+    opts.self_served = executor == "waitset" and opts.mode == "lockstep"
+    opts.intra_process = p["intra_process"]
     return scn, ids, opts, executor
-
-
-def _run_id(value, scn: Scenario) -> int:
-    if value is None or value == "":
-        return scenario_run_id(scn.name)
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < RUN_ID_LIMIT:
-        raise PasscoordError(f"parameter run_id must be an integer in [0, 2**48) (got {value!r})")
-    return value
 
 
 def main(args: list[str] | None = None) -> int:
@@ -543,6 +540,11 @@ def main(args: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
+        code = 3
+    except Exception:  # noqa: BLE001 - a signal shut the context down under a wait: that is a stop, not a crash
+        if rclpy.ok():
+            raise
+        print("error: stopped by a signal", file=sys.stderr)
         code = 3
     finally:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not abort the teardown

@@ -23,6 +23,8 @@ from .core.errors import PasscoordError
 from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
 from .middleware import bound_reader_memory
+from .node_params import MONITOR
+from .ros_params import declare_all
 from .messages import decode_telemetry, status_topic, telemetry_period, telemetry_topic
 from .qos import latched_qos, telemetry_qos
 
@@ -43,6 +45,8 @@ class MonitorNode(Node):
         self.progress = progress
         self._last_print = 0.0
         self._stale: list[int] = []
+        self._last_logged = 0.0
+        self.verdict_said = False
         self.y_star = dict(zip(scn.ids, scn.optimum.y_star))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.err_pub = self.create_publisher(Float64, "max_error", 10)
@@ -168,7 +172,7 @@ class MonitorNode(Node):
                       and now - self.heard[i] > STALE_AFTER_S)
 
     def _print(self, errs: dict[int, float]) -> None:
-        if not self.progress or not errs:
+        if not errs:
             return
         tty = sys.stderr.isatty()
         now = time.monotonic()
@@ -176,13 +180,30 @@ class MonitorNode(Node):
             return
         self._last_print = now
         t = min(self.latest[i]["t"] for i in errs)
-        line = (f"[monitor] t = {t:8.2f} / {self.scn.t_final:g} s   max |y - y*| = {max(errs.values()):.3e}   "
+        line = (f"t = {t:8.2f} / {self.scn.t_final:g} s   max |y - y*| = {max(errs.values()):.3e}   "
                 f"agents {len(errs)}/{len(self.active)}" + (f"   STALE {self._stale}" if self._stale else ""))
-        sys.stderr.write(("\r" + line) if tty else (line + "\n"))
-        sys.stderr.flush()
+        if now - self._last_logged >= 5.0 or not tty:   # the node's logger: console and /rosout
+            self._last_logged = now
+            self.get_logger().info("progress: " + " ".join(line.split()))
+        if self.progress and tty:                        # and a live line for a person at a terminal
+            sys.stderr.write("\r[monitor] " + line)
+            sys.stderr.flush()
 
     def all_done(self) -> bool:
         return all(self.status.get(i) == "done" for i in self.active)
+
+    def say_verdict(self) -> None:
+        """The run's result, once, through the node's logger (so on /rosout)."""
+        self.verdict_said = True
+        errs = self.errors()
+        if not errs:
+            self.get_logger().warn("verdict: no telemetry received")
+            return
+        worst = max(errs.values())
+        ok = worst <= self.scn.tolerance
+        text = (f"verdict: {'converged' if ok else 'NOT converged'}: max |y - y*| = {worst:.3e} "
+                f"(tolerance {self.scn.tolerance:g}) over agents {sorted(errs)}")
+        (self.get_logger().info if ok else self.get_logger().warn)(text)
 
 
 def main(args: list[str] | None = None) -> int:
@@ -191,16 +212,18 @@ def main(args: list[str] | None = None) -> int:
     node = None
     code = 0
     try:
-        reader = Node("passcoord_monitor_params", automatically_declare_parameters_from_overrides=True)
-        p = {k: v.value for k, v in reader.get_parameters_by_prefix("").items()}
-        reader.destroy_node()
-        if "scenario" not in p:
+        reader = Node("passcoord_monitor_process", start_parameter_services=False)
+        try:
+            p = declare_all(reader, MONITOR)
+        finally:
+            reader.destroy_node()
+        if not p["scenario"]:
             raise PasscoordError("parameter scenario is required (-p scenario:=FILE)")
         scn = load_scenario(p["scenario"])
-        scn = scn.with_t_final(float(p["t_final"]) if p.get("t_final") else None)
-        node = MonitorNode(scn, float(p.get("rate_hz", 4.0)), bool(p.get("progress", True)),
-                           float(p.get("drop_after", 0.0)), bool(p.get("watch_scenario", False)))
-        exit_when_done = bool(p.get("exit_when_done", False))
+        scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
+        node = MonitorNode(scn, p["rate_hz"], p["progress"], p["drop_after"], p["watch_scenario"])
+        declare_all(node, MONITOR)          # ros2 param list/get/describe on the monitor itself
+        exit_when_done = p["exit_when_done"]
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         # one wait set per poll, all that is ready served from it: a wait set per message (two
@@ -210,9 +233,11 @@ def main(args: list[str] | None = None) -> int:
         while rclpy.ok():
             serve_ready(executor)
             time.sleep(poll_s)
-            if exit_when_done and node.all_done():
+            if node.all_done() and not node.verdict_said:
                 node._report()
-                break
+                node.say_verdict()
+                if exit_when_done:
+                    break
         if sys.stderr.isatty():
             sys.stderr.write("\n")
     except PasscoordError as exc:

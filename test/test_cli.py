@@ -119,7 +119,8 @@ def test_optimum_text_output(capfd):
 
 def test_simulate_json_summary(capfd):
     rc, data = run_json(capfd, ["simulate", str(INVENTORY), "--json", "--t-final", "20"])
-    assert set(data) == {"ids", "t", "steps", "y", "y_star", "max_abs_error", "converged"}
+    assert set(data) == {"ids", "t", "steps", "y", "y_star", "max_abs_error", "converged", "diverged"}
+    assert data["diverged"] is False
     assert data["ids"] == [1, 2, 3, 4]
     assert data["t"] == 20
     assert data["steps"] == 2000

@@ -1,0 +1,108 @@
+"""The launch file: its plan from the scenario, its code run against stand-ins of ``launch``,
+and, where ``launch_ros`` imports (a full ROS install), the real thing."""
+from __future__ import annotations
+
+import importlib.util
+import sys
+import types
+from pathlib import Path
+
+import pytest
+
+from passcoord_ros.launch_plan import LAUNCH_ARGUMENTS, network_nodes
+
+from conftest import CONFIG
+from rosutil import ROOT
+
+LAUNCH_FILE = ROOT / "launch" / "network.launch.py"
+
+
+def test_the_plan_starts_every_agent_of_the_scenario_and_the_monitor():
+    specs = network_nodes(str(CONFIG / "inventory.yaml"), mode="realtime", t_final=10.0)
+    agents = [s for s in specs if s.executable == "agent_node"]
+    assert [s.parameters["agent_ids"] for s in agents] == [[1], [2], [3], [4]]
+    assert {s.parameters["run_id"] for s in agents} == {agents[0].parameters["run_id"]}   # one run
+    assert all(s.parameters["mode"] == "realtime" and s.parameters["t_final"] == 10.0 for s in agents)
+    assert specs[-1].executable == "monitor_node"
+    assert Path(specs[-1].parameters["scenario"]).is_absolute()
+    grouped = network_nodes(str(CONFIG / "inventory.yaml"), agents_per_process=3, monitor=False)
+    assert [s.parameters["agent_ids"] for s in grouped] == [[1, 2, 3], [4]]
+    assert network_nodes(str(CONFIG / "inventory.yaml"), run_id=7)[0].parameters["run_id"] == 7
+
+
+def _stand_ins(made: list) -> dict[str, types.ModuleType]:
+    """Minimal ``launch`` / ``launch_ros`` modules that record what the launch file builds."""
+    def recorder(kind):
+        def make(*args, **kwargs):
+            obj = types.SimpleNamespace(kind=kind, args=args, kwargs=kwargs)
+            made.append(obj)
+            return obj
+        return make
+    launch = types.ModuleType("launch")
+    launch.LaunchDescription = recorder("LaunchDescription")
+    actions = types.ModuleType("launch.actions")
+    actions.DeclareLaunchArgument = recorder("DeclareLaunchArgument")
+    actions.OpaqueFunction = recorder("OpaqueFunction")
+    subs = types.ModuleType("launch.substitutions")
+
+    class LaunchConfiguration:
+        def __init__(self, name):
+            self.name = name
+
+        def perform(self, context):
+            return context[self.name]
+    subs.LaunchConfiguration = LaunchConfiguration
+    launch_ros = types.ModuleType("launch_ros")
+    ros_actions = types.ModuleType("launch_ros.actions")
+    ros_actions.Node = recorder("Node")
+    return {"launch": launch, "launch.actions": actions, "launch.substitutions": subs,
+            "launch_ros": launch_ros, "launch_ros.actions": ros_actions}
+
+
+def test_the_launch_file_declares_its_arguments_and_starts_the_plan(monkeypatch):
+    made: list = []
+    for name, module in _stand_ins(made).items():
+        monkeypatch.setitem(sys.modules, name, module)
+    spec = importlib.util.spec_from_file_location("network_launch", LAUNCH_FILE)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ld = mod.generate_launch_description()
+    declared = {a.args[0]: a.kwargs for a in ld.args[0] if a.kind == "DeclareLaunchArgument"}
+    assert set(declared) == set(LAUNCH_ARGUMENTS)
+    assert "default_value" not in declared["scenario"]                     # required
+    assert declared["mode"]["default_value"] == "lockstep"
+    opaque = next(a for a in ld.args[0] if a.kind == "OpaqueFunction")
+    context = {name: default for name, (default, _) in LAUNCH_ARGUMENTS.items()}
+    context.update(scenario=str(CONFIG / "inventory.yaml"), mode="realtime")
+    nodes = opaque.kwargs["function"](context)
+    assert [n.kwargs["executable"] for n in nodes] == ["agent_node"] * 4 + ["monitor_node"]
+    assert all(n.kwargs["package"] == "passcoord_ros" for n in nodes)
+    assert [n.kwargs["parameters"][0].get("agent_ids") for n in nodes[:4]] == [[1], [2], [3], [4]]
+
+
+def test_the_real_launch_file_where_launch_ros_imports():
+    pytest.importorskip("launch_ros", reason="launch_ros is not on PyPI: only a full ROS 2 install has it")
+    from launch import LaunchContext
+    from launch.actions import DeclareLaunchArgument, OpaqueFunction
+    spec = importlib.util.spec_from_file_location("network_launch", LAUNCH_FILE)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ld = mod.generate_launch_description()
+    names = {e.name for e in ld.entities if isinstance(e, DeclareLaunchArgument)}
+    assert names == set(LAUNCH_ARGUMENTS)
+    context = LaunchContext()
+    context.launch_configurations.update({k: v for k, (v, _) in LAUNCH_ARGUMENTS.items()})
+    context.launch_configurations["scenario"] = str(CONFIG / "inventory.yaml")
+    opaque = next(e for e in ld.entities if isinstance(e, OpaqueFunction))
+    nodes = opaque.execute(context)
+    assert len(nodes) == 5
+
+
+def test_the_package_does_not_import_launch_at_run_time():
+    import subprocess
+    code = ("import sys, passcoord_ros.agent_node, passcoord_ros.monitor_node, passcoord_ros.cli, "
+            "passcoord_ros.spawn, passcoord_ros.launch_plan; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('launch', 'launch_ros')))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
