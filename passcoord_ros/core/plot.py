@@ -15,15 +15,13 @@ def _first_switch(t: np.ndarray, flag: np.ndarray) -> float | None:
 
 
 def plot_record(csv_path: Path | str, png_path: Path | str, title: str | None = None) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure   # no pyplot: the caller's backend is left alone
 
     data = read_record(csv_path)
     if not data or "agent" not in data or data["agent"].size == 0:
         raise ValueError(f"{csv_path}: no rows to plot")
-    fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True,
-                                     gridspec_kw={"height_ratios": [3, 1.4]})
+    fig = Figure(figsize=(8, 6.5))
+    ax, ax_err = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1.4]})
     ids = sorted(set(data["agent"].tolist()))
     many = len(ids) > 12
     marks: dict[str, float] = {}
@@ -57,4 +55,3 @@ def plot_record(csv_path: Path | str, png_path: Path | str, title: str | None = 
     ax_err.grid(alpha=0.3, which="both")
     fig.tight_layout()
     fig.savefig(png_path, dpi=120)
-    plt.close(fig)

@@ -53,7 +53,15 @@ class AgentCheck:
 
 @dataclass(frozen=True)
 class Scenario:
-    path: Path
+    """A validated scenario: the network, its agents' models, their initial states.
+
+    Build one with :func:`load_scenario` (a YAML file) or :func:`scenario_from_dict`;
+    both validate everything. ``gamma`` and ``regulator`` live here only: the agents'
+    models follow them, so ``dataclasses.replace(scn, gamma=50.0)`` is a scenario with
+    gamma = 50 (:meth:`with_t_final` changes the horizon).
+    """
+
+    path: Path | None          # the file it came from (None: built in code)
     name: str
     description: str
     graph: Graph
@@ -68,6 +76,22 @@ class Scenario:
     initial: dict[int, np.ndarray]
     checks: dict[int, AgentCheck]
     warnings: tuple[str, ...] = field(default=())
+    raw: dict = field(default_factory=dict, repr=False, compare=False)   # the validated input, for save()
+
+    def __post_init__(self) -> None:
+        synced = tuple(a if (a.gamma, a.regulator) == (self.gamma, self.regulator)
+                       else replace(a, gamma=float(self.gamma), regulator=bool(self.regulator)) for a in self.agents)
+        object.__setattr__(self, "agents", synced)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the scenario as a YAML file (what ``passcoord`` and spawn read)."""
+        import copy
+        raw = copy.deepcopy(self.raw)
+        raw["controller"] = dict(raw.get("controller", {}), gamma=float(self.gamma), regulator=bool(self.regulator))
+        raw["time"] = dict(raw.get("time", {}), dt=float(self.dt), t_final=float(self.t_final))
+        path = Path(path)
+        path.write_text(yaml.safe_dump(raw, sort_keys=False), encoding="utf-8")
+        return path
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -327,7 +351,7 @@ def _agent(raw: Any, base: Path, warnings: list[str]) -> dict:
                 eig=eig, given=given, h=lo)
 
 
-def _build(raw: Any, path: Path) -> Scenario:
+def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
     raw = mapping(raw, "")
     no_unknown(raw, TOP_FIELDS)
     if "version" not in raw:
@@ -372,7 +396,7 @@ def _build(raw: Any, path: Path) -> Scenario:
     seen: dict[int, int] = {}
     for n, item in enumerate(agents_raw):
         try:
-            part = _agent(item, path.parent, warnings)
+            part = _agent(item, base, warnings)
         except ModelError as exc:
             raise exc.under(f"agents[{n}]") from None
         if part["id"] in seen:
@@ -381,7 +405,7 @@ def _build(raw: Any, path: Path) -> Scenario:
         part["index"] = n
         parts.append(part)
     parts.sort(key=lambda p: p["id"])
-    graph = _load_graph(raw, path.parent, [p["id"] for p in parts])
+    graph = _load_graph(raw, base, [p["id"] for p in parts])
 
     rng = np.random.default_rng(seed)
     lo, hi = rng_range
@@ -410,18 +434,80 @@ def _build(raw: Any, path: Path) -> Scenario:
         warnings.append(f"gamma = {gamma:g} does not satisfy Theorem 1's sufficient condition "
                         f"gamma > max_i (1 + M_i) / h_i = {bound:.4g}; convergence is not guaranteed by it")
     return Scenario(path, name, description, graph, dt, t_final, gamma, regulator, seed, rng_range,
-                    tolerance, tuple(agents), initial, checks, tuple(dict.fromkeys(warnings)))
+                    tolerance, tuple(agents), initial, checks, tuple(dict.fromkeys(warnings)), dict(raw))
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; raises :class:`ScenarioError` on any problem."""
+    """Read and validate a scenario file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The YAML file (format in ``docs/SCENARIO.md``); graph files and ``python``
+        plant modules are looked up relative to its directory.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        Anything invalid; ``str(exc)`` is the one line ``FILE: FIELD: what``.
+
+    Examples
+    --------
+    >>> from passcoord_ros import load_scenario
+    >>> scn = load_scenario("config/inventory.yaml")
+    >>> scn.ids, [round(float(v), 2) for v in scn.optimum.y_star]
+    ((1, 2, 3, 4), [4.57, 2.41, 1.69, 1.33])
+    """
     path = Path(path)
     display = path.name
     raw = read_yaml(path, display)
     try:
-        return _build(raw, path.resolve())
+        return _build(raw, path.resolve(), path.resolve().parent)
     except ModelError as exc:
         raise ScenarioError(display, exc.field, exc.message) from None
+
+
+def scenario_from_dict(raw: dict, base_dir: str | Path | None = None) -> Scenario:
+    """Validate a scenario given as a dict, exactly as :func:`load_scenario` validates a file.
+
+    Parameters
+    ----------
+    raw : dict
+        The same structure as the YAML file (``version``, ``name``, ``graph``, ``time``, ...).
+    base_dir : str or Path, optional
+        Where a graph file or a ``python`` plant module named in ``raw`` is looked up
+        (default: the current directory).
+
+    Returns
+    -------
+    Scenario
+        Its ``path`` is None; :meth:`Scenario.save` writes it to a file (spawn needs one).
+
+    Raises
+    ------
+    ScenarioError
+        Anything invalid, with the field's path (the file is shown as ``<dict>``).
+
+    Examples
+    --------
+    >>> from passcoord_ros import scenario_from_dict
+    >>> scn = scenario_from_dict({
+    ...     "version": 1, "name": "pair", "graph": {"edges": [[1, 2]]}, "controller": {"gamma": 1.0},
+    ...     "time": {"dt": 0.01, "t_final": 20.0},
+    ...     "agents": [{"id": i, "plant": {"type": "integrator"}, "resource": float(i),
+    ...                 "cost": {"type": "quadratic", "a": 1.0}} for i in (1, 2)]})
+    >>> [round(float(v), 3) for v in scn.optimum.y_star]
+    [1.5, 1.5]
+    """
+    base = Path(base_dir).resolve() if base_dir is not None else Path.cwd()
+    try:
+        return _build(raw, None, base)
+    except ModelError as exc:
+        raise ScenarioError("<dict>", exc.field, exc.message) from None
 
 
 def convergence_result(scn: Scenario) -> str:

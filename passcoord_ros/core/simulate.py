@@ -7,7 +7,8 @@ continuous closed loop with scipy's solve_ivp, to measure the sampling error.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable
 
@@ -44,6 +45,13 @@ def _divergence(agents, k: int, t: float, states: dict, y_row: np.ndarray) -> Di
 
 @dataclass
 class RunResult:
+    """Every signal of a run over its time grid, agents in scenario order.
+
+    Arrays of shape ``(K+1, N)``: ``y``, ``lam``, ``z`` and (computed on first use)
+    ``u``, ``d``, ``d0_hat``; per agent, ``x[i]`` and ``eta[i]`` of shape ``(K+1, n)``.
+    ``diverged`` says where the run left the finite world, if it did.
+    """
+
     ids: tuple[int, ...]
     t: np.ndarray              # (K+1,)
     y: np.ndarray              # (K+1, N)
@@ -52,6 +60,87 @@ class RunResult:
     y_star: np.ndarray
     tolerance: float
     diverged: Divergence | None = None
+    states: dict[int, np.ndarray] = field(default_factory=dict, repr=False)   # (K+1, n_state) per agent
+    models: tuple = field(default=(), repr=False)
+
+    @property
+    def x(self) -> dict[int, np.ndarray]:
+        """Plant states per agent, ``(K+1, n_x)``."""
+        return {m.id: self.states[m.id][:, :m.plant.n_states] for m in self.models}
+
+    @property
+    def eta(self) -> dict[int, np.ndarray]:
+        """Observer states per agent, ``(K+1, 2k+1)``."""
+        return {m.id: self.states[m.id][:, m.plant.n_states + 2:] for m in self.models}
+
+    @cached_property
+    def _telemetry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        u, d, d0 = (np.empty_like(self.y) for _ in range(3))
+        for n, m in enumerate(self.models):
+            for k, (t, s) in enumerate(zip(self.t, self.states[m.id])):
+                tel = m.telemetry(float(t), s)
+                u[k, n], d[k, n], d0[k, n] = tel.u, tel.d, tel.d0_hat
+        return u, d, d0
+
+    @property
+    def u(self) -> np.ndarray:
+        """The control inputs u_i(t_k)."""
+        return self._telemetry[0]
+
+    @property
+    def d(self) -> np.ndarray:
+        """The disturbed measurements d_i(t_k)."""
+        return self._telemetry[1]
+
+    @property
+    def d0_hat(self) -> np.ndarray:
+        """The observers' estimates of d_i^0."""
+        return self._telemetry[2]
+
+    def plot(self, ax=None):
+        """y_i(t) with y_i* dashed, into ``ax`` (a matplotlib Axes) or a new figure.
+
+        Returns the figure; never touches matplotlib's backend (a notebook shows it as is).
+
+        Examples
+        --------
+        >>> fig = simulate(load_scenario("config/inventory.yaml").with_t_final(10.0)).plot()
+        >>> fig.savefig("inventory.png")
+        """
+        if ax is None:
+            from matplotlib.figure import Figure
+            fig = Figure(figsize=(7, 4))
+            ax = fig.add_subplot()
+        else:
+            fig = ax.figure
+        for n, agent in enumerate(self.ids):
+            color = f"C{n % 10}"
+            ax.plot(self.t, self.y[:, n], color=color, label=f"$y_{{{agent}}}$")
+            ax.axhline(self.y_star[n], color=color, ls="--", lw=0.8)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("output $y_i$  (dashed: $y_i^*$)")
+        if len(self.ids) <= 12:
+            ax.legend(fontsize=8, ncol=2)
+        ax.grid(alpha=0.3)
+        return fig
+
+    def to_dataframe(self):
+        """One row per agent per step: t, agent, y, y_star, lambda, z, u, d, d0_hat (pandas).
+
+        Examples
+        --------
+        >>> df = simulate(load_scenario("config/inventory.yaml").with_t_final(1.0)).to_dataframe()
+        >>> df.shape
+        (404, 9)
+        """
+        import pandas as pd
+        n_t, n_a = self.y.shape
+        cols = {"t": np.repeat(self.t, n_a), "agent": np.tile(np.array(self.ids), n_t),
+                "y": self.y.ravel(), "y_star": np.tile(self.y_star, n_t), "lambda": self.lam.ravel(),
+                "z": self.z.ravel()}
+        if self.models:
+            cols.update(u=self.u.ravel(), d=self.d.ravel(), d0_hat=self.d0_hat.ravel())
+        return pd.DataFrame(cols)
 
     @property
     def steps(self) -> int:
@@ -80,9 +169,10 @@ class RunResult:
         return strict(out)
 
 
-def _result(scn: Scenario, t: np.ndarray, y, lam, z, diverged: Divergence | None = None) -> RunResult:
+def _result(scn: Scenario, t: np.ndarray, y, lam, z, diverged: Divergence | None = None,
+            states: dict[int, np.ndarray] | None = None) -> RunResult:
     return RunResult(scn.ids, t, np.asarray(y), np.asarray(lam), np.asarray(z),
-                     scn.optimum.y_star.copy(), scn.tolerance, diverged)
+                     scn.optimum.y_star.copy(), scn.tolerance, diverged, states or {}, tuple(scn.agents))
 
 
 def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progress | None = None) -> RunResult:
@@ -94,6 +184,7 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
     y_star = dict(zip(scn.ids, scn.optimum.y_star))
     ys = np.empty((n_steps + 1, len(agents)))
     lams, zs = np.empty_like(ys), np.empty_like(ys)
+    history = {a.id: np.empty((n_steps + 1, a.n_state)) for a in agents}
     writer = RecordWriter(record, COLUMNS) if record else None
     every = max(1, n_steps // 100)
     k = 0
@@ -103,6 +194,7 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
             t = k * dt
             for n, a in enumerate(agents):
                 s = states[a.id]
+                history[a.id][k] = s
                 with np.errstate(all="ignore"):
                     ys[k, n] = a.plant.output(s[:nx[a.id]])
                 lams[k, n], zs[k, n] = s[nx[a.id]], s[nx[a.id] + 1]
@@ -126,7 +218,8 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
     if progress:
         progress(n_steps, n_steps)
     t = np.arange(k + 1) * dt
-    return _result(scn, t, ys[:k + 1], lams[:k + 1], zs[:k + 1], diverged)
+    return _result(scn, t, ys[:k + 1], lams[:k + 1], zs[:k + 1], diverged,
+                   {i: h[:k + 1] for i, h in history.items()})
 
 
 def _breakpoints(scn: Scenario) -> list[float]:
@@ -184,11 +277,41 @@ def simulate_exact(scn: Scenario, record: Path | None = None, progress: Progress
                 for n, a in enumerate(agents):
                     w.write(with_y_star(agent_row(a, k, float(t), out[k, offsets[n]:offsets[n + 1]]),
                                         y_star[a.id]))
-    return _result(scn, grid, ys, lams, zs)
+    return _result(scn, grid, ys, lams, zs, None,
+                   {a.id: out[:, offsets[n]:offsets[n + 1]] for n, a in enumerate(agents)})
 
 
 def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
              progress: Progress | None = None) -> RunResult:
+    """The centralized reference run of a scenario.
+
+    Parameters
+    ----------
+    scn : Scenario
+        From :func:`load_scenario` or :func:`scenario_from_dict`.
+    scheme : {"sampled", "exact"}
+        ``sampled`` (default) is the network's own scheme: every agent holds its
+        neighbours' values over a step and takes one RK4 step, the very function the
+        agent nodes call (a lockstep ROS run equals it to the bit). ``exact`` integrates
+        the continuous closed loop (solve_ivp, DOP853) on the same grid.
+    record : Path, optional
+        Also write the run as CSV (the ``--record`` format).
+    progress : callable, optional
+        Called as ``progress(k, K)`` now and then.
+
+    Returns
+    -------
+    RunResult
+        Every signal over t; ``diverged`` is set (and the run cut there) if a state left
+        the finite world.
+
+    Examples
+    --------
+    >>> from passcoord_ros import load_scenario, simulate
+    >>> run = simulate(load_scenario("config/inventory.yaml"))
+    >>> run.converged, run.max_abs_error < 1e-6
+    (True, True)
+    """
     if scheme == "sampled":
         return simulate_sampled(scn, record, progress)
     if scheme == "exact":
