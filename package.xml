@@ -18,8 +18,16 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <!-- RunResult.to_dataframe; bags are written with rosbags, which only pip has (requirements.txt) -->
+  <exec_depend>python3-pandas</exec_depend>
+  <!-- launch/network.launch.py, for full installs (the package never imports it) -->
+  <exec_depend>launch_ros</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-pytest-timeout</test_depend>
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

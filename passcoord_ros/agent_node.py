@@ -49,8 +49,10 @@ from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (Rejected, coupling_topic, decode_coupling_raw, encode_coupling, encode_coupling_raw,
                        encode_telemetry, load_key, status_topic, telemetry_period, telemetry_topic)
 from .protocol import MAX_MAGNITUDE, Failure, LockstepInbox, RealtimeInbox, scenario_run_id
-from .qos import coupling_qos, coupling_reader_qos, latched_qos, telemetry_qos
+from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
 
+#: Coupling history when a recorder reads too: this many samples may wait for it.
+RECORDED_DEPTH = 4096
 #: A neighbour silent (or without liveliness) this long shows STALE on /diagnostics.
 STALE_AFTER_S = 2.0
 #: The whole state is checked for divergence every this many steps (lambda and z every step).
@@ -82,6 +84,7 @@ class AgentOptions:
     watch_scenario: bool = False          # realtime: reload the scenario file when it changes
     seed: int = 0
     run_id: int = 0                       # the run's identity, shared by all its agents
+    extra_readers: int = 0                # readers beyond the neighbours the start waits for (a recorder)
     self_served: bool = False             # lockstep: coupling taken by CouplingLoop
     intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
 
@@ -124,9 +127,12 @@ class AgentNode(Node):
         self._group = SelfServed() if opts.self_served else None
         self.bus = bus
         self.entities_version = 0
-        depth = 8 if opts.mode == "lockstep" else 1
-        self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth))
-        self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos())
+        # a recorder (spawn --bag) must not lose a sample to a full keep-last history while it catches up
+        depth = RECORDED_DEPTH if opts.extra_readers else 8 if opts.mode == "lockstep" else 1
+        self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth),
+                                         qos_overriding_options=overridable())
+        self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos(),
+                                             qos_overriding_options=overridable())
         self.status_pub = self.create_publisher(String, status_topic(agent_id), latched_qos())
         self._depth = depth
         self.subs: dict[int, object] = {}
@@ -156,7 +162,7 @@ class AgentNode(Node):
     def _check_barrier(self) -> None:
         """Start once every neighbour's publisher and subscriber are matched."""
         matched = all(sub.get_publisher_count() > 0 for sub in self.subs.values())
-        heard = self.pub.get_subscription_count() >= len(self.subs)
+        heard = self.pub.get_subscription_count() >= len(self.subs) + self.opts.extra_readers
         if not self.lockstep and self.opts.join:
             heard = heard and all(j in self.inbox.latest for j in self.nbrs)
         if not (matched and heard):
@@ -193,6 +199,7 @@ class AgentNode(Node):
         self.subs[j] = self.create_subscription(
             Float64MultiArray, coupling_topic(j), partial(self._on_coupling, j),
             coupling_reader_qos(self.lockstep), raw=True, callback_group=self._group,
+            qos_overriding_options=overridable(),
             event_callbacks=SubscriptionEventCallbacks(liveliness=partial(self._on_liveliness, j)))
 
     def _unsubscribe(self, j: int) -> None:
@@ -483,7 +490,7 @@ def options_from(p: dict, scn: Scenario) -> AgentOptions:
         speed=p["speed"], start_timeout=p["start_timeout"], stall_timeout=p["stall_timeout"],
         drop_after=p["drop_after"], join=p["join"], key=load_key(p["auth_key_file"]) if p["auth_key_file"] else None,
         drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
-        watch_scenario=p["watch_scenario"], seed=scn.seed,
+        watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],
         run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name))
 
 
@@ -532,6 +539,8 @@ def main(args: list[str] | None = None) -> int:
         failed = [n for n in nodes if n.failure]
         for n in failed:
             print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)
+        if failed:
+            time.sleep(0.5)   # the failure is on /rosout too: let it get there before the node goes
         code = 3 if failed else 0
     except PasscoordError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -112,6 +112,10 @@ def _check_outputs(args, scn) -> None:
         check_output(args.record, "--record", RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
     if args.plot:
         check_output(args.plot, "--plot")
+    if getattr(args, "bag", None):
+        check_output(args.bag, "--bag")
+        if Path(args.bag).exists():
+            raise UsageError(f"--bag: {args.bag}: exists (a bag is a new directory)")
 
 
 def cmd_simulate(args) -> int:
@@ -179,8 +183,8 @@ def cmd_spawn(args) -> int:
 
 def cmd_plot(args) -> int:
     from .core.plot import plot_record
-    if not Path(args.csv).is_file():
-        raise UsageError(f"{args.csv}: no such file")
+    if not Path(args.csv).is_file() and not (Path(args.csv) / "metadata.yaml").is_file():
+        raise UsageError(f"{args.csv}: no such record file or bag directory")
     try:
         plot_record(args.csv, args.output)
     except (ValueError, KeyError) as exc:
@@ -276,13 +280,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the run's identity (default: a random one; with --agents, one derived from the "
                         "scenario's name, so every host agrees)")
     n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
+    n.add_argument("--bag", metavar="DIR", default=None,
+                   help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
     n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
                    help="testing: each agent discards this share of incoming coupling messages")
     n.add_argument("--inject-delay", type=_nonnegative_float, default=0.0, metavar="S",
                    help="testing (realtime): extra delay of incoming coupling messages, seconds")
     n.set_defaults(func=cmd_spawn)
 
-    pl = sub.add_parser("plot", help="draw a run record")
+    pl = sub.add_parser("plot", help="draw a run record (CSV) or bag (spawn --bag)")
     pl.add_argument("csv")
     pl.add_argument("-o", "--output", required=True, metavar="PNG")
     pl.set_defaults(func=cmd_plot)

@@ -26,9 +26,11 @@ from .middleware import bound_reader_memory
 from .node_params import MONITOR
 from .ros_params import declare_all
 from .messages import decode_telemetry, status_topic, telemetry_period, telemetry_topic
-from .qos import latched_qos, telemetry_qos
+from .qos import latched_qos, overridable, telemetry_qos
 
 STALE_AFTER_S = 2.0
+#: A last log line needs a moment on /rosout before its writer is destroyed.
+ROSOUT_LINGER_S = 0.5
 
 
 class MonitorNode(Node):
@@ -64,7 +66,8 @@ class MonitorNode(Node):
 
     def _subscribe(self, agent_id: int) -> None:
         self.create_subscription(Float64MultiArray, telemetry_topic(agent_id),
-                                 partial(self._on_telemetry, agent_id), telemetry_qos())
+                                 partial(self._on_telemetry, agent_id), telemetry_qos(),
+                                 qos_overriding_options=overridable())
         self.create_subscription(String, status_topic(agent_id), partial(self._on_status, agent_id),
                                  latched_qos())
 
@@ -237,6 +240,7 @@ def main(args: list[str] | None = None) -> int:
                 node._report()
                 node.say_verdict()
                 if exit_when_done:
+                    time.sleep(ROSOUT_LINGER_S)   # let /rosout deliver the verdict before the node goes
                     break
         if sys.stderr.isatty():
             sys.stderr.write("\n")

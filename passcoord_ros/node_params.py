@@ -82,6 +82,8 @@ AGENT = SHARED + (
     Param("run_id", -1, "the run's identity, shared by its agents (-1: derived from the scenario's name)",
           -1, 2 ** 48 - 1),
     Param("join", False, "realtime: take the step from the neighbours (a restart or a join)"),
+    Param("extra_readers", 0, "start only once this many readers beyond the neighbours read the coupling "
+          "topic (spawn --bag: the recorder)", 0, 64),
     Param("leave_at", 0.0, "realtime: announce leaving and stop at this simulated time (0: never)", 0.0, BIG),
     Param("drop_probability", 0.0, "testing: discard this share of incoming coupling samples", 0.0, 1.0),
     Param("delay_s", 0.0, "testing (realtime): extra delay of incoming coupling samples, s", 0.0, 60.0),

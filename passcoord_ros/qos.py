@@ -4,6 +4,7 @@ from __future__ import annotations
 from rclpy.duration import Duration
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
                        ReliabilityPolicy)
+from rclpy.qos_overriding_options import QoSOverridingOptions
 
 #: Liveliness lease of the coupling topics: a killed neighbour is noticed within this.
 LIVELINESS_LEASE_S = 1.0
@@ -49,3 +50,9 @@ def latched_qos() -> QoSProfile:
     """Transient-local depth 1: a late `ros2 topic echo` still sees the value."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def overridable() -> QoSOverridingOptions:
+    """History, depth and reliability of the coupling and telemetry topics may be overridden with
+    ``-p qos_overrides./<ns>/<topic>.publisher.<policy>:=...`` (or ``.subscription.``), as rclcpp allows."""
+    return QoSOverridingOptions.with_default_policies()

@@ -154,6 +154,7 @@ class SpawnPlan:
     quiet: bool = False
     only: tuple[int, ...] | None = None   # run just these agents here (the rest on other hosts)
     monitor: bool = True
+    bag: Path | None = None     # record every topic of the run there (rosbag2, MCAP)
     run_id: int | None = None   # shared by every agent of the run (split runs: give the same one)
 
 
@@ -354,6 +355,8 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
         common += _param("auth_key_file", Path(plan.auth_key).resolve())
     if plan.mode == "realtime" and plan.on_death == "drop":
         common += _param("drop_after", 2.0)
+    if plan.bag:
+        common += _param("extra_readers", 1)   # every agent waits for the recorder: the bag misses no step
     for name, value in plan.extra_params.items():
         common += _param(name, value)
     py = [sys.executable, "-m"]
@@ -377,6 +380,13 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
             return subprocess.Popen(monitor_cmd if plan.monitor else ["true"], env=env, stdout=out,
                                     stderr=subprocess.STDOUT if plan.quiet else None, stdin=subprocess.DEVNULL,
                                     start_new_session=True, preexec_fn=_die_with_parent)
+    recorder = None
+    if plan.bag:
+        with open(run_dir / "bag.log", "ab") as out:
+            recorder = subprocess.Popen(py + ["passcoord_ros.bag_node", "--ros-args"] + _param("scenario", scn.path)
+                                        + _param("bag", Path(plan.bag).resolve()), env=env, stdout=out,
+                                        stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                        preexec_fn=_die_with_parent)
     monitor = start_monitor()
     monitor_restarts = 0
     failure: str | None = None
@@ -438,6 +448,9 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
         except subprocess.TimeoutExpired:
             pass
         _stop([monitor] + agents)
+        if recorder is not None:
+            _stop([recorder], grace=15.0)
+            log(f"spawn: bag: {plan.bag} ({(run_dir / 'bag.log').read_text(errors='replace').strip()[-80:]})")
     wall = time.monotonic() - t0
     clean_shared_memory(shm_before)
     parts = sorted(run_dir.glob("agent_*.csv"))
@@ -547,6 +560,7 @@ def run_spawn(scn: Scenario, args) -> dict:
                      timeout=args.timeout, on_death=args.on_death,
                      auth_key=Path(args.auth_key) if args.auth_key else None,
                      telemetry_every=args.telemetry_every, quiet=args.json,
+                     bag=Path(args.bag) if args.bag else None,
                      extra_params={k: v for k, v in (("drop_probability", args.inject_loss),
                                                      ("delay_s", args.inject_delay)) if v})
     from .core.files import read_key

@@ -12,12 +12,12 @@ INV = str(ROOT / "config" / "inventory.yaml")
 
 
 @pytest.mark.parametrize("node,params,fragment", [
-    ("agent_node", ["scenario:=" + INV, "agent_id:=99"], "agent_id 99 is not in inventory.yaml"),
+    ("agent_node", ["scenario:=" + INV, "agent_id:=99"], "parameter agent_id: 99 is not in inventory.yaml"),
     ("agent_node", ["scenario:=nope.yaml", "agent_id:=1"], "nope.yaml: no such file"),
     ("agent_node", ["agent_id:=1"], "parameter scenario is required"),
     ("agent_node", ["scenario:=" + INV], "parameter agent_id (or agent_ids) is required"),
-    ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=fast"], "mode must be lockstep or realtime"),
-    ("agent_node", ["scenario:=" + INV, "agent_id:=1", "executor:=multi"], "executor must be one of waitset, events, single"),
+    ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=fast"], "parameter mode: must be one of lockstep, realtime"),
+    ("agent_node", ["scenario:=" + INV, "agent_id:=1", "executor:=multi"], "parameter executor: must be one of waitset, events, single"),
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "t_final:=0.015"], "multiple of dt"),
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "auth_key_file:=/nonexistent/key"], "/nonexistent/key"),
     ("monitor_node", ["scenario:=nope.yaml"], "nope.yaml: no such file"),

@@ -15,7 +15,9 @@ def test_package_xml_is_format_3_with_the_runtime_dependencies():
     assert root.get("format") == "3"
     assert root.findtext("name") == "passcoord_ros"
     deps = {e.text for e in root.findall("exec_depend")}
-    assert {"rclpy", "std_msgs", "diagnostic_msgs"} <= deps
+    assert {"rclpy", "std_msgs", "diagnostic_msgs", "rcl_interfaces", "launch_ros"} <= deps
+    tests = {e.text for e in root.findall("test_depend")}
+    assert {"python3-pytest", "python3-pytest-timeout", "ament_flake8", "ament_pep257"} <= tests
     assert root.find("export/build_type").text == "ament_python"
     assert (ROOT / "resource" / "passcoord_ros").is_file()
 
@@ -39,3 +41,4 @@ def test_colcon_build_installs_nodes_config_and_the_index_marker(tmp_path):
     assert (share / "passcoord_ros" / "package.xml").is_file()
     assert (share / "passcoord_ros" / "config" / "inventory.yaml").is_file()
     assert (share / "passcoord_ros" / "config" / "graphs" / "fig1.yaml").is_file()
+    assert (share / "passcoord_ros" / "launch" / "network.launch.py").is_file()   # where ros2 launch looks

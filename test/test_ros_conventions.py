@@ -111,8 +111,78 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
         import signal
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
         time.sleep(3.0)
-        os.kill(victim, signal.SIGKILL)
-        spin_until(node, ctx, lambda: any("neighbour 3 lost" in m for _, m in seen), 30, "the failure on /rosout")
+        os.kill(victim, signal.SIGSTOP)     # frozen: its neighbours find out, and say so
+        spin_until(node, ctx, lambda: any("agent 3 lost" in m for _, m in seen), 30, "the failure on /rosout")
     finally:
+        for pid in pids_matching(str(scenario)):
+            os.kill(pid, signal.SIGCONT)
         finish(proc, 60)
     assert any(n in ("inventory.agent_2", "inventory.agent_4") and "agent 3 lost" in m for n, m in seen), seen[-5:]
+
+
+def test_a_bag_of_the_run_equals_its_record_to_the_bit(network, tmp_path):
+    import numpy as np
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    from passcoord_ros.core.record import read_record
+    from passcoord_ros.messages import COUPLING_FIELDS, TELEMETRY_FIELDS
+    from rosutil import fresh_domain
+    scenario, bag, record = network / "inventory.yaml", tmp_path / "run_bag", tmp_path / "run.csv"
+    code, out, err = finish(start_passcoord("spawn", str(scenario), "--t-final", "5", "--bag", str(bag), "--record",
+                                            str(record), "--agents-per-process", "2", "--domain-id",
+                                            str(fresh_domain())), 180)
+    assert code in (0, 1), err
+    assert (bag / "metadata.yaml").is_file() and list(bag.glob("*.mcap"))
+    coupling: dict[int, dict[int, tuple[float, float]]] = {}
+    telemetry: dict[int, dict[int, float]] = {}
+    topics = set()
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, _, raw in reader.messages():
+            topics.add(conn.topic)
+            if conn.topic.endswith(("/coupling", "/telemetry")):
+                msg = reader.deserialize(raw, conn.msgtype)
+                if conn.topic.endswith("/coupling"):
+                    v = dict(zip(COUPLING_FIELDS, msg.data))
+                    coupling.setdefault(int(v["agent"]), {})[int(v["step"])] = (v["lambda"], v["z"])
+                else:
+                    v = dict(zip(TELEMETRY_FIELDS, msg.data))
+                    telemetry.setdefault(int(v["agent"]), {})[int(v["step"])] = v["y"]
+    assert {"/diagnostics", "/inventory/max_error", "/inventory/y_star", "/inventory/agent_3/status"} <= topics
+    data = read_record(record)
+    for agent in (1, 2, 3, 4):
+        sel = data["agent"] == agent
+        steps = data["step"][sel].astype(int)
+        assert sorted(coupling[agent]) == list(range(501)) == steps.tolist()   # every step, grouped or not
+        assert np.array_equal(np.array([coupling[agent][k] for k in steps]),
+                              np.column_stack([data["lambda"][sel], data["z"][sel]]))
+        y_at = dict(zip(steps.tolist(), data["y"][sel]))
+        assert len(telemetry[agent]) > 10
+        assert all(y == y_at[k] for k, y in telemetry[agent].items())
+    png = tmp_path / "bag.png"
+    code, _, err = finish(start_passcoord("plot", str(bag), "-o", str(png)), 60)
+    assert code == 0 and png.stat().st_size > 10_000, err
+
+
+def test_qos_overrides_reach_the_coupling_and_telemetry_topics(network, tmp_path, ros_node):
+    from rclpy.qos import ReliabilityPolicy
+    node, domain, ctx = ros_node
+    scenario = network / "inventory.yaml"
+    override = "qos_overrides./inventory/agent_1/telemetry.publisher.reliability"
+    proc = start_agent(scenario, 1, domain, tmp_path / "a1.log", start_timeout=30.0, **{override: "best_effort"})
+    try:
+        def infos():
+            return node.get_publishers_info_by_topic("/inventory/agent_1/telemetry")
+        spin_until(node, ctx, lambda: bool(infos()), 30, "agent 1's telemetry publisher")
+        assert infos()[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+        coupling = node.get_publishers_info_by_topic("/inventory/agent_1/coupling")
+        assert coupling[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE   # the rest as documented
+    finally:
+        stop_all([proc])
+
+
+def test_the_readme_parameter_table_is_the_schemas():
+    from passcoord_ros.node_params import readme_table
+    text = (ROOT / "README.md").read_text()
+    table = text.split("<!-- parameters:begin -->\n", 1)[1].split("<!-- parameters:end -->", 1)[0]
+    assert table.strip().splitlines()[2:] == (readme_table("agent", AGENT) + "\n" +
+                                              readme_table("monitor", MONITOR)).splitlines()
