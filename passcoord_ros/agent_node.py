@@ -273,7 +273,7 @@ class AgentNode(Node):
         return True
 
     def _diverged(self) -> bool:
-        """lambda and z every step (neighbours would refuse them), the whole state now and then."""
+        """Check lambda and z every step (neighbours would refuse them), the whole state now and then."""
         nx = self.model.plant.n_states
         lam, z = self.state[nx], self.state[nx + 1]
         if abs(lam) <= MAX_MAGNITUDE and abs(z) <= MAX_MAGNITUDE and self.k % FULL_CHECK_EVERY:

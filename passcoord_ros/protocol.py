@@ -43,8 +43,10 @@ RUN_ID_LIMIT = 2 ** 48
 
 
 def scenario_run_id(name: str) -> int:
-    """The run of nodes given no ``run_id`` (hand-started ones, or a run split across hosts):
-    derived from the scenario's name, so every part agrees without being told."""
+    """Derive the run of nodes given no ``run_id`` from the scenario's name.
+
+    Hand-started nodes, or a run split across hosts: every part agrees without being told.
+    """
     return int.from_bytes(hashlib.sha256(b"passcoord-run\0" + name.encode()).digest()[:6], "big") % RUN_ID_LIMIT
 
 

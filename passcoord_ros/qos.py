@@ -53,6 +53,8 @@ def latched_qos() -> QoSProfile:
 
 
 def overridable() -> QoSOverridingOptions:
-    """History, depth and reliability of the coupling and telemetry topics may be overridden with
-    ``-p qos_overrides./<ns>/<topic>.publisher.<policy>:=...`` (or ``.subscription.``), as rclcpp allows."""
+    """Let history, depth and reliability of a topic be overridden, as rclcpp allows.
+
+    ``-p qos_overrides./<ns>/<topic>.publisher.<policy>:=...`` (or ``.subscription.``).
+    """
     return QoSOverridingOptions.with_default_policies()

@@ -97,8 +97,9 @@ class Group:
 
 
 def choose_groups(n_agents: int, per_process: int | None) -> int:
-    """Agents per process: as asked (raised so the process count fits discovery); by default
-    one per process for a few agents, and one process per core beyond that.
+    """Choose the agents per process: as asked, or one each for a few agents, one process per core beyond.
+
+    As asked is raised so the process count fits discovery.
 
     Agents of one process exchange their samples directly (:mod:`.hotpath`) and the
     process count is what costs (DDS hops, scheduling): with one process per core and
@@ -204,8 +205,10 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class _SignalGuard:
-    """The first stop signal interrupts the run; later ones (during teardown) are only noted,
-    so nothing computed is lost to an impatient second Ctrl-C."""
+    """Let the first stop signal interrupt the run; later ones (during teardown) are only noted.
+
+    So nothing computed is lost to an impatient second Ctrl-C.
+    """
 
     def __init__(self) -> None:
         self.first: str | None = None
@@ -232,8 +235,10 @@ class _SignalGuard:
 
 
 def domain_in_use(domain: int) -> bool:
-    """True when some participant on this host holds domain ``domain``'s first unicast ports
-    (7400 + 250 d + 10 and + 11, the RTPS well-known ports of participant 0)."""
+    """Tell whether some participant on this host holds domain ``domain``'s first unicast ports.
+
+    7400 + 250 d + 10 and + 11: the RTPS well-known ports of participant 0.
+    """
     for port in (7410 + 250 * domain, 7411 + 250 * domain):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             try:
@@ -365,7 +370,8 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
               for members in agent_groups(scn, ids, k)]
     monitor_cmd = py + ["passcoord_ros.monitor_node", "--ros-args"] + _param("scenario", scn.path) + \
         _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + \
-        (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + _param("progress", not plan.quiet)
+        (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + \
+        _param("progress", not plan.quiet)
     timeout = plan.timeout or default_timeout(plan)
     log(f"spawn: {scn.name}: ROS domain {domain} ({domain_source}); watch it with "
         f"ROS_DOMAIN_ID={domain} ros2 topic echo /{scn.name}/max_error")

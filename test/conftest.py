@@ -15,11 +15,28 @@ def config_dir() -> Path:
 
 @pytest.fixture
 def network(tmp_path):
-    """A private copy of config/ whose path marks every process a test starts;
-    whatever still carries it at the end is killed, and the test fails."""
+    """Give a private copy of config/ whose path marks every process a test starts.
+
+    Whatever still carries it at the end is killed, and the test fails.
+    """
     from rosutil import reap
     work = tmp_path / "cfg"
     shutil.copytree(CONFIG, work)
     yield work
     left = reap(str(work))
     assert not left, f"processes left running: {left}"
+
+
+@pytest.fixture
+def ros_node():
+    """An rclpy node of the test itself, in a domain of its own; cleaned up always."""
+    import rclpy
+    from rclpy.node import Node
+    from rosutil import fresh_domain
+    domain = fresh_domain()
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = Node("test_injector", context=ctx)
+    yield node, domain, ctx
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)

@@ -58,7 +58,7 @@ def kill_group(proc: subprocess.Popen) -> None:
 
 
 def pids_matching(*texts: str) -> list[int]:
-    """PIDs of live processes whose command line contains every one of ``texts``."""
+    """Return the PIDs of live processes whose command line contains every one of ``texts``."""
     found = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit() or int(entry.name) == os.getpid():
@@ -92,3 +92,23 @@ def reap(marker: str) -> list[int]:
         except ProcessLookupError:
             pass
     return left
+
+
+def spin_until(node, ctx, predicate, timeout: float, what: str) -> None:
+    from rclpy.executors import SingleThreadedExecutor
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    deadline = time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+            if predicate():
+                return
+    finally:
+        ex.remove_node(node)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def rclpy_duration(seconds: float):
+    from rclpy.duration import Duration
+    return Duration(seconds=seconds)

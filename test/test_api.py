@@ -61,7 +61,8 @@ def test_replace_changes_gamma_everywhere_it_acts():
 
 def test_a_dict_is_validated_like_a_file():
     from passcoord_ros import ScenarioError, scenario_from_dict
-    raw = {"version": 1, "name": "pair", "graph": {"edges": [[1, 2]]}, "controller": {"gamma": 1.0}, "time": {"dt": 0.01, "t_final": 1.0},
+    raw = {"version": 1, "name": "pair", "graph": {"edges": [[1, 2]]}, "controller": {"gamma": 1.0},
+           "time": {"dt": 0.01, "t_final": 1.0},
            "agents": [{"id": i, "plant": {"type": "integrator"}, "resource": 1.0,
                        "cost": {"type": "quadratic", "a": -1.0}} for i in (1, 2)]}
     with pytest.raises(ScenarioError) as err:

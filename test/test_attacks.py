@@ -23,8 +23,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import encode_coupling
 
-from rosutil import finish, pids_matching, start_passcoord, wait_for
-from test_faults import ros_node, rclpy_duration, spin_until  # noqa: F401 - the fixture
+from rosutil import finish, pids_matching, rclpy_duration, spin_until, start_passcoord, wait_for
 
 #: The bound the README promises for an agent process under a flood of 10 MB samples.
 FLOOD_RSS_BOUND_MB = 200.0

@@ -83,7 +83,7 @@ def test_inventory_optimum_is_the_papers():
 # -- observer ------------------------------------------------------------------
 
 @pytest.mark.parametrize("freqs,poles", [((3.0,), (-1, -2, -3)), ((1.0, 2.5), (-1, -1.5, -2, -3, -4)),
-                                          ((), (-0.7,))])
+                                         ((), (-0.7,))])
 def test_designed_gain_places_the_poles(freqs, poles):
     gain = design_gain(freqs, np.array(poles, float))
     s, d, _ = observer_matrices(freqs)
@@ -107,7 +107,7 @@ def test_repeated_frequency_is_refused():
 
 
 def test_observer_rejects_a_sinusoid():
-    """eta tracks d(t) = d0 + A sin(w t + phi): after the transient, d - De eta = d0."""
+    """Eta tracks d(t) = d0 + A sin(w t + phi): after the transient, d - De eta = d0."""
     freqs, d0, amp, w, phi = (2.0,), 1.7, 0.8, 2.0, 0.3
     gain = design_gain(freqs)
     s, d, de = observer_matrices(freqs)
@@ -116,8 +116,10 @@ def test_observer_rejects_a_sinusoid():
     f = lambda t, e: a @ e + gain * (d0 + amp * np.sin(w * t + phi))  # noqa: E731
     for k in range(15000):
         t = k * dt
-        k1 = f(t, eta); k2 = f(t + dt / 2, eta + dt / 2 * k1)
-        k3 = f(t + dt / 2, eta + dt / 2 * k2); k4 = f(t + dt, eta + dt * k3)
+        k1 = f(t, eta)
+        k2 = f(t + dt / 2, eta + dt / 2 * k1)
+        k3 = f(t + dt / 2, eta + dt / 2 * k2)
+        k4 = f(t + dt, eta + dt * k3)
         eta = eta + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     t = 15000 * dt
     assert (d0 + amp * np.sin(w * t + phi)) - de @ eta == pytest.approx(d0, abs=1e-6)

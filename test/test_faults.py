@@ -25,37 +25,8 @@ from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import Rejected, decode_coupling
 
 from conftest import CONFIG
-from rosutil import (ROOT, finish, fresh_domain, kill_group, pids_matching, ros_env, start_passcoord,
-                     wait_for)
-
-
-@pytest.fixture
-def ros_node():
-    """An rclpy node of the test itself, in a domain of its own; cleaned up always."""
-    import rclpy
-    from rclpy.node import Node
-    domain = fresh_domain()
-    ctx = rclpy.context.Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    node = Node("test_injector", context=ctx)
-    yield node, domain, ctx
-    node.destroy_node()
-    rclpy.try_shutdown(context=ctx)
-
-
-def spin_until(node, ctx, predicate, timeout: float, what: str) -> None:
-    from rclpy.executors import SingleThreadedExecutor
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    deadline = time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline:
-            ex.spin_once(timeout_sec=0.05)
-            if predicate():
-                return
-    finally:
-        ex.remove_node(node)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+from rosutil import (ROOT, finish, fresh_domain, kill_group, pids_matching, ros_env, rclpy_duration, spin_until,
+                     start_passcoord, wait_for)
 
 
 def malformed(rng: np.random.Generator, history: list[list[float]]):
@@ -121,7 +92,7 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     assert summary["steps"] == N_STEPS
     assert summary["rejected"] == sent, summary["rejected_by_reason"]
     assert set(summary["rejected_by_reason"]) >= {"length", "nonfinite", "sender", "step", "magnitude",
-                                                 "future", "stale_epoch", "stale", "run", "future_epoch"}
+                                                  "future", "stale_epoch", "stale", "run", "future_epoch"}
     ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
     data = read_record(record)
     for n, agent in enumerate(ref.ids):
@@ -150,11 +121,6 @@ def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
             seen.append(d)
     node.create_subscription(Float64MultiArray, "/inventory/agent_1/coupling", keep, coupling_reader_qos(False))
     return seen
-
-
-def rclpy_duration(seconds: float):
-    from rclpy.duration import Duration
-    return Duration(seconds=seconds)
 
 
 def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros_node):

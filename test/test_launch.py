@@ -1,5 +1,7 @@
-"""The launch file: its plan from the scenario, its code run against stand-ins of ``launch``,
-and, where ``launch_ros`` imports (a full ROS install), the real thing."""
+"""The launch file: its plan, its code against stand-ins of ``launch``, and the real thing.
+
+The real thing runs where ``launch_ros`` imports (a full ROS install).
+"""
 from __future__ import annotations
 
 import importlib.util

@@ -168,8 +168,11 @@ def test_realtime_values_age_and_drops():
 # -- randomized: 100,000 hostile events against a genuine run -----------------------------------
 
 def hostile(rng: np.random.Generator, j: int, k: int, sent: list[Sample], key: bytes | None, lead: int = 0):
-    """One hostile serialized sample on j's topic while the receiver is at step k, and the reason
-    the protocol must give. The attacker sees every genuine sample, but has no key."""
+    """Make one hostile serialized sample on j's topic while the receiver is at step k.
+
+    Returns it with the reason the protocol must give. The attacker sees every
+    genuine sample, but has no key.
+    """
     g = genuine(j, k)
     kinds = ["run", "sender", "nonfinite", "magnitude", "step", "future", "future_epoch", "clock_epoch",
              "stale_epoch", "oversized", "malformed", "replay"]

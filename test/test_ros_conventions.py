@@ -1,5 +1,8 @@
-"""What a ROS user expects: declared parameters (rclpy's parameter client), refusals by name,
-parameter files keyed by node name and by ``/**``, the verdict on /rosout."""
+"""What a ROS user expects of parameters, logging and bags.
+
+Declared parameters (rclpy's parameter client), refusals by name, parameter files
+keyed by node name and by ``/**``, the verdict on /rosout, QoS overrides, bags.
+"""
 from __future__ import annotations
 
 import subprocess
@@ -10,8 +13,8 @@ import pytest
 
 from passcoord_ros.node_params import AGENT, MONITOR
 
-from rosutil import ROOT, finish, ros_env, start_passcoord
-from test_faults import ros_node, spin_until, start_agent, stop_all  # noqa: F401 - the fixture
+from rosutil import ROOT, finish, ros_env, spin_until, start_passcoord
+from test_faults import start_agent, stop_all
 
 
 def call(node, ctx, future, what: str, timeout: float = 15.0):

@@ -174,8 +174,11 @@ def _timeout_for(steps: int, n: int, prev: dict | None) -> float:
 
 
 def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
-    """spawn's grouping; 2 processes per core too when spawn's gives more than that; for N >= 64
-    also 4 per core and a single process, to show what the process count costs."""
+    """Groupings to measure: spawn's, and what shows what the process count costs.
+
+    2 processes per core too when spawn's gives more than that; for N >= 64 also
+    4 per core and a single process.
+    """
     out: list[tuple[str, int | None]] = [("spawn", None)]
     k = math.ceil(n / (2 * cores))
     if math.ceil(n / choose_groups(n, None)) > 2 * cores and k > choose_groups(n, None):
@@ -187,8 +190,11 @@ def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
 
 
 def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> list[dict]:
-    """N agents on a random connected graph through spawn, its grouping (and 2 processes per core
-    where spawn starts more); the projected wall time to converge of each run."""
+    """Run N agents on a random connected graph through spawn, for each grouping.
+
+    Spawn's grouping (and 2 processes per core where spawn starts more); the
+    projected wall time to converge of each run.
+    """
     from ..core.scenario import load_scenario
     cores = len(os.sched_getaffinity(0))
     out, prev = [], None

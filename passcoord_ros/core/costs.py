@@ -217,8 +217,11 @@ _FIELDS = {"quadratic": ("type", "a", "b", "c"), "expression": ("type", "expr")}
 
 
 def make_cost(spec: Mapping[str, Any]) -> Cost:
-    """Build a cost from ``{"type": "quadratic", "a": .., "b": .., "c": ..}`` or
-    ``{"type": "expression", "expr": "..."}`` (``b`` and ``c`` default to 0)."""
+    """Build a cost from its scenario spec.
+
+    ``{"type": "quadratic", "a": .., "b": .., "c": ..}`` or
+    ``{"type": "expression", "expr": "..."}`` (``b`` and ``c`` default to 0).
+    """
     if not isinstance(spec, Mapping):
         raise ModelError("", f"must be a mapping with a 'type' (got {type(spec).__name__})")
     kinds = ", ".join(_FIELDS)

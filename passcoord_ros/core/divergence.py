@@ -50,5 +50,3 @@ def first_divergence(model, k: int, t: float, s: np.ndarray) -> Divergence | Non
     what = (names[n] if n < len(names) else f"x[{n}]") if n < nx else \
         ("lambda", "z")[n - nx] if n < nx + 2 else f"eta[{n - nx - 2}]"
     return Divergence(t, k, model.id, what, float(s[n]))
-
-

@@ -234,7 +234,7 @@ _BAD_NODES = {
 
 
 def _fail(node: ast.AST, reason: str, lead: int, col: int | None = None) -> ModelError:
-    """ModelError naming the 1-based column of ``node`` (or of 0-based ``col``) in the text."""
+    """Make a ModelError naming the 1-based column of ``node`` (or of 0-based ``col``) in the text."""
     col = getattr(node, "col_offset", None) if col is None else col
     where = f" at column {col + 1 + lead}" if col is not None else ""
     return ModelError(_FIELD, f"{reason}{where}")

@@ -21,8 +21,11 @@ MAX_KEY_BYTES = 4096
 
 
 def read_key(path: str | Path, warn=lambda text: print(text, file=sys.stderr)) -> bytes:
-    """The shared HMAC key from a file: refused if missing, not a regular file, unreadable,
-    empty or too short; a warning (as ssh gives) when group or others may read it."""
+    """Read the shared HMAC key from a file.
+
+    Refused if missing, not a regular file, unreadable, empty or too short; a
+    warning (as ssh gives) when group or others may read it.
+    """
     path = Path(path)
     try:
         st = path.stat()
@@ -52,8 +55,11 @@ def read_key(path: str | Path, warn=lambda text: print(text, file=sys.stderr)) -
 
 
 def check_output(path: str | Path, flag: str, needs_bytes: int = 0) -> Path:
-    """An output file the run will write: its directory exists and is writable, it is not a
-    directory itself, and (when ``needs_bytes`` is given) the filesystem has room for it."""
+    """Check an output file the run will write.
+
+    Its directory exists and is writable, it is not a directory itself, and (when
+    ``needs_bytes`` is given) the filesystem has room for it.
+    """
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
     if path.is_dir():

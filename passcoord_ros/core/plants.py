@@ -35,10 +35,10 @@ class Plant(ABC):
 
     @abstractmethod
     def dynamics(self, x: np.ndarray, u: float) -> np.ndarray:
-        """x' = g(x, u)."""
+        """Return x' = g(x, u)."""
 
     def output(self, x: np.ndarray) -> float:
-        """y = h(x); the first state unless a plant says otherwise."""
+        """Return y = h(x); the first state unless a plant says otherwise."""
         return float(x[0])
 
     @abstractmethod
@@ -239,8 +239,11 @@ def _one_line(exc: object) -> str:
 
 
 def _plugin_file(module_name: str, base_dir: Path | None) -> Path:
-    """The file of a user's plant module: ``a.b`` is ``a/b.py`` (or ``a/b/__init__.py``) under the
-    scenario's own directory, never a module found on ``sys.path`` (the standard library included)."""
+    """Find the file of a user's plant module.
+
+    ``a.b`` is ``a/b.py`` (or ``a/b/__init__.py``) under the scenario's own directory,
+    never a module found on ``sys.path`` (the standard library included).
+    """
     if base_dir is None:
         raise ModelError("class", "a python plant needs a scenario file: its module is looked up beside it")
     parts = module_name.split(".")

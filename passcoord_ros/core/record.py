@@ -103,8 +103,10 @@ def _rows(part: Path) -> Iterator[tuple[int, int, str]]:
 
 
 def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float]) -> int:
-    """Merge per-agent records (each in step order) into one sorted by (step, agent), adding
-    y_star; streams, so memory does not grow with the run. Returns the rows written."""
+    """Merge per-agent records (each in step order) into one sorted by (step, agent).
+
+    Adds y_star; streams, so memory does not grow with the run. Returns the rows written.
+    """
     parts = list(parts)
     last: dict[int, int] = {}
     for part in parts:

@@ -537,4 +537,3 @@ def describe_checks(scn: Scenario) -> str:
                  f"algebraic connectivity {scn.graph.algebraic_connectivity():.4g}")
     lines.append(f"time: dt = {scn.dt:g} s, t_final = {scn.t_final:g} s ({scn.steps} steps)")
     return "\n".join(lines)
-

@@ -21,6 +21,8 @@ from .record import COLUMNS, RecordWriter, agent_row, with_y_star
 from .scenario import Scenario
 
 Progress = Callable[[int, int], None]
+
+
 class ModelFailure(PasscoordError):
     """An agent's model (a user's plant, typically) raised during the run."""
 

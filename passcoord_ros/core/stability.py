@@ -1,4 +1,4 @@
-"""Can the sampled step be stable at the scenario's dt?
+"""Whether the sampled step can be stable at the scenario's dt.
 
 Each agent's modes are the eigenvalues of its closed loop (plant, lambda, z,
 observer; neighbours held, as the step holds them) linearized at its steady
