@@ -44,7 +44,7 @@ from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
 from .middleware import bound_reader_memory
 from .node_params import AGENT
-from .ros_params import declare_all
+from .ros_params import declare_all, process_parameters
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (Rejected, coupling_topic, decode_coupling_raw, encode_coupling, encode_coupling_raw,
                        encode_telemetry, load_key, status_topic, telemetry_period, telemetry_topic)
@@ -496,15 +496,7 @@ def options_from(p: dict, scn: Scenario) -> AgentOptions:
 
 def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     """The process's parameters (``-p`` and ``/**`` sections): which agents, which scenario."""
-    reader = Node("passcoord_agent_process", start_parameter_services=False)
-    try:
-        p = declare_all(reader, AGENT)
-    finally:
-        reader.destroy_node()
-    if not p["scenario"]:
-        raise PasscoordError("parameter scenario is required (-p scenario:=FILE)")
-    scn = load_scenario(p["scenario"])
-    scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
+    p, scn = process_parameters("passcoord_agent_process", AGENT)
     ids = [v for v in p["agent_ids"] if v] or ([p["agent_id"]] if p["agent_id"] else [])
     if not ids:
         raise PasscoordError("parameter agent_id (or agent_ids) is required")

@@ -24,7 +24,7 @@ from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
 from .middleware import bound_reader_memory
 from .node_params import MONITOR
-from .ros_params import declare_all
+from .ros_params import declare_all, process_parameters
 from .messages import decode_telemetry, status_topic, telemetry_period, telemetry_topic
 from .qos import latched_qos, overridable, telemetry_qos
 
@@ -215,15 +215,7 @@ def main(args: list[str] | None = None) -> int:
     node = None
     code = 0
     try:
-        reader = Node("passcoord_monitor_process", start_parameter_services=False)
-        try:
-            p = declare_all(reader, MONITOR)
-        finally:
-            reader.destroy_node()
-        if not p["scenario"]:
-            raise PasscoordError("parameter scenario is required (-p scenario:=FILE)")
-        scn = load_scenario(p["scenario"])
-        scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
+        p, scn = process_parameters("passcoord_monitor_process", MONITOR)
         node = MonitorNode(scn, p["rate_hz"], p["progress"], p["drop_after"], p["watch_scenario"])
         declare_all(node, MONITOR)          # ros2 param list/get/describe on the monitor itself
         exit_when_done = p["exit_when_done"]

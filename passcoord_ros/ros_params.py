@@ -60,3 +60,21 @@ def declare_all(node: Node, schema: tuple[Param, ...]) -> dict[str, Any]:
         raise UsageError("parameter use_sim_time: not supported: the network keeps its own simulated time "
                          "(telemetry field t, the record's t); run it without use_sim_time")
     return values
+
+
+def process_parameters(reader_name: str, schema: tuple[Param, ...]):
+    """Read a process's parameters with a throwaway node, and load the scenario they name.
+
+    ``scenario`` and ``t_final`` decide what the process's nodes are, so they are read
+    before those nodes exist (from ``-p`` and ``/**`` sections).
+    """
+    from .core.scenario import load_scenario
+    reader = Node(reader_name, start_parameter_services=False)
+    try:
+        values = declare_all(reader, schema)
+    finally:
+        reader.destroy_node()
+    if not values["scenario"]:
+        raise UsageError("parameter scenario is required (-p scenario:=FILE)")
+    scn = load_scenario(values["scenario"])
+    return values, scn.with_t_final(values["t_final"] if values["t_final"] > 0 else None)
