@@ -463,7 +463,8 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
     y_star_all = {i: y for i, y in zip(scn.ids, scn.optimum.y_star) if i in ids}
     record = plan.record or (run_dir / "run.csv")   # the summary reads the agents' parts; this is for failures
     try:
-        rows = merge_records(parts, record, y_star_all) if parts else 0
+        gone = {i for g in groups if g.gone for i in g.ids}
+        rows = merge_records(parts, record, y_star_all, [i for i in ids if i not in gone]) if parts else 0
     except OSError as exc:
         kept = f"the agents' parts are kept in {run_dir}"
         raise RunFailed(f"{record}: {exc.strerror or exc}; {kept}" + (f" (and {failure})" if failure else ""),

@@ -250,3 +250,19 @@ def test_list_based_step_equals_the_array_step():
             slow = m.step(t, s, scn.dt, c)
             m._fast = True
             assert np.max(np.abs(fast - slow)) <= 1e-12 * (1 + np.max(np.abs(slow)))
+
+
+def test_a_merged_record_keeps_the_rows_of_an_agent_that_left(tmp_path):
+    from passcoord_ros.core.record import AGENT_COLUMNS, merge_records, read_record
+    parts = []
+    for agent, last in ((1, 9), (2, 3), (3, 9)):          # agent 2 left after step 3
+        part = tmp_path / f"agent_{agent}.csv"
+        rows = [",".join([str(k), f"{0.1 * k!r}", str(agent)] + ["0.5"] * (len(AGENT_COLUMNS) - 5) + ["0", "0"])
+                for k in range(last + 1)]
+        part.write_text(",".join(AGENT_COLUMNS) + "\n" + "\n".join(rows) + "\n")
+        parts.append(part)
+    out = tmp_path / "run.csv"
+    assert merge_records(parts, out, {1: 1.0, 2: 2.0, 3: 3.0}, rectangular=[1, 3]) == 10 + 4 + 10
+    data = read_record(out)
+    assert data["step"][data["agent"] == 2].tolist() == [0, 1, 2, 3]
+    assert merge_records(parts, out, {1: 1.0, 2: 2.0, 3: 3.0}) == 3 * 4      # all: cut at agent 2's end

@@ -102,10 +102,13 @@ def _rows(part: Path) -> Iterator[tuple[int, int, str]]:
         yield int(fields[0]), int(fields[2]), line
 
 
-def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float]) -> int:
+def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float],
+                  rectangular: Iterable[int] | None = None) -> int:
     """Merge per-agent records (each in step order) into one sorted by (step, agent).
 
     Adds y_star; streams, so memory does not grow with the run. Returns the rows written.
+    The record ends at the last step every agent of ``rectangular`` (default: all of
+    ``y_star``) reached; an agent outside it (one that left) keeps its rows to its end.
     """
     parts = list(parts)
     last: dict[int, int] = {}
@@ -116,7 +119,8 @@ def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float])
             agent = int(fields[2])
             last[agent] = max(last.get(agent, -1), int(fields[0]))
     # Cut at the last step every agent reached: an interrupted run stays rectangular.
-    cut = min(last.get(a, -1) for a in y_star) if y_star else -1
+    square = list(y_star if rectangular is None else rectangular)
+    cut = min(last.get(a, -1) for a in square) if square else -1
     kept = 0
     with open(out, "w", encoding="utf-8", newline="") as f:
         f.write(",".join(COLUMNS) + "\n")
