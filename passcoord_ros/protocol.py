@@ -28,6 +28,7 @@ import hashlib
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 #: Coupling values beyond this are refused as absurd (the paper's examples stay below 1e2).
 MAX_MAGNITUDE = 1e9
@@ -59,8 +60,9 @@ class Rejected(Exception):
         self.run = run       # for ``run``: the foreign run's identity
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
+    """One decoded coupling sample (a tuple: cheap to make on the hot path)."""
+
     agent: int
     run: int
     epoch: int
@@ -85,8 +87,8 @@ class Failure:
 
 def check_values(values, expected_agent: int, run: int) -> Sample:
     """The checks every sample passes, whatever its encoding; raises :class:`Rejected`."""
-    if not all(math.isfinite(v) for v in values):
-        raise Rejected("nonfinite")
+    if not math.isfinite(sum(values)) and not all(math.isfinite(v) for v in values):
+        raise Rejected("nonfinite")       # a finite sum means every value is finite: one check
     agent, run_id, epoch, step, t, lam, z = values
     if agent != expected_agent:
         raise Rejected("sender", f"agent {agent:g} on agent {expected_agent}'s topic")
@@ -210,9 +212,11 @@ class LockstepInbox:
 
     def offer(self, j: int, s: Sample, now: float, wall_s: float, authenticated: bool = False) -> None:
         """Admit one decoded sample of neighbour j or raise :class:`Rejected`."""
-        if j not in self.nb.links:
+        link = self.nb.links.get(j)
+        if link is None:
             raise Rejected("sender", f"agent {j} is no neighbour")
-        verdict = self.nb.epoch_verdict(j, s, wall_s, authenticated)
+        # the known incarnation (every sample but the first): no clock or restart rule to apply
+        verdict = "same" if s.epoch == link.epoch else self.nb.epoch_verdict(j, s, wall_s, authenticated)
         if verdict == "new":
             self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
             raise Rejected("restarted")
@@ -226,7 +230,9 @@ class LockstepInbox:
         if verdict == "first":
             self.nb.adopt(j, s.epoch)
         slot[j] = (s.lam, s.z)
-        self.nb.heard_from(j, now)
+        link.heard = now
+        if link.lost_since is not None or link.dropped:
+            self.nb.heard_from(j, now)
 
     def ready(self) -> dict[int, tuple[float, float]] | None:
         """The neighbour values of step k when all are in (and the step is still to make), else None."""
