@@ -415,3 +415,20 @@ def test_a_user_plant_that_raises_during_the_run_is_named_without_a_traceback(tm
     assert "Traceback" not in proc.stderr and len(proc.stderr.splitlines()) == 1, proc.stderr
     assert proc.stderr.startswith("error: inventory.yaml: ")
     assert "ZeroDivisionError: the user's model broke" in proc.stderr
+
+
+def test_spawn_restarts_a_monitor_that_dies(network, tmp_path):
+    scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
+    try:
+        first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
+        wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
+        time.sleep(1.0)
+        os.kill(first, signal.SIGKILL)
+        again = wait_for(lambda: [p for p in pids_matching(str(scenario), "passcoord_ros.monitor_node")
+                                  if p != first], 30, "a new monitor")
+    finally:
+        code, out, err = finish(proc, 180)
+    assert again and "spawn: the monitor died (killed by signal 9); restarting it (restart 1)" in err
+    assert code == 0, err                                    # the run itself went on, to the end
+    assert assert_prefix_of_reference(record, scenario) == 12001
