@@ -426,7 +426,7 @@ class AgentNode(Node):
         ns = self.get_namespace().rstrip("/")
         for j in self.nbrs:
             for info in self.get_publishers_info_by_topic(f"{ns}/{coupling_topic(j)}"):
-                if info.node_name != f"agent_{j}":
+                if info.node_name != f"agent_{j}" and len(self.foreign) < 64:   # bounded, whatever joins
                     self.foreign.add(f"{info.node_namespace.rstrip('/')}/{info.node_name}")
 
     def _reload_if_changed(self) -> None:

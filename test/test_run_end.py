@@ -432,3 +432,11 @@ def test_spawn_restarts_a_monitor_that_dies(network, tmp_path):
     assert again and "spawn: the monitor died (killed by signal 9); restarting it (restart 1)" in err
     assert code == 0, err                                    # the run itself went on, to the end
     assert assert_prefix_of_reference(record, scenario) == 12001
+
+
+@pytest.mark.parametrize("value", ["abc", "-1", "233", "4 2"])
+def test_a_bad_ros_domain_id_in_the_environment_is_refused(network, value):
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=value, PYTHONPATH=str(ROOT))
+    code, out, err = finish(start_passcoord("spawn", str(network / "inventory.yaml"), env=env), 60)
+    assert code == 2 and err.strip().startswith("error: ROS_DOMAIN_ID: must be an integer in [0, 232]"), err
+    assert not agents_started(str(network / "inventory.yaml"))
