@@ -267,6 +267,12 @@ class LockstepInbox:
                                                           f"{self.stall_timeout:g} s"))
         return None
 
+    def forget(self, j: int) -> None:
+        """Neighbour j is no longer one (a scenario edit): its samples and its rules go."""
+        self.nb.remove(j)
+        for slot in self.slots.values():
+            slot.pop(j, None)
+
     def waiting(self) -> list[int]:
         slot = self.slots.get(self.k, {})
         return [j for j in self.nb.ids if j not in slot]

@@ -307,3 +307,15 @@ def test_randomized_hostile_flood_never_reaches_a_realtime_agents_values():
             counts[err.value.reason] += 1
         assert ib.latest[j] == s
     assert counts["future_epoch"] > 0 and counts["run"] > 0 and ib.nb.impostors == {1, 3}
+
+
+def test_a_neighbour_removed_from_the_scenario_is_forgotten_in_both_modes():
+    ib = lockstep()
+    ib.offer(1, genuine(1, 0), 0.0, NOW_WALL)
+    ib.forget(3)
+    assert ib.ready() == {1: (genuine(1, 0).lam, genuine(1, 0).z)}        # no longer waits for agent 3
+    assert reason_of(lambda: ib.offer(3, genuine(3, 0), 0.0, NOW_WALL)) == "sender"
+    rt = RealtimeInbox([1, 3])
+    rt.offer(3, genuine(3, 4), 0.0, NOW_WALL)
+    rt.forget(3)
+    assert rt.values(5) == ({}, 0)
