@@ -28,6 +28,8 @@ setup(
             "passcoord = passcoord_ros.cli:main",
             "agent_node = passcoord_ros.agent_node:main",
             "monitor_node = passcoord_ros.monitor_node:main",
+            "plant_node = passcoord_ros.plant_node:main",
+            "bag_node = passcoord_ros.bag_node:main",
         ],
     },
 )

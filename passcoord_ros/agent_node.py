@@ -33,7 +33,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, String
 
@@ -46,11 +46,14 @@ from .middleware import bound_reader_memory
 from .node_params import AGENT
 from .ros_params import declare_all, process_parameters
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
-from .messages import (Rejected, coupling_topic, decode_coupling_raw, encode_coupling, encode_coupling_raw,
-                       encode_telemetry, load_key, status_topic, telemetry_period, telemetry_topic)
-from .protocol import MAX_MAGNITUDE, Failure, LockstepInbox, RealtimeInbox, scenario_run_id
+from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, Rejected, coupling_topic, decode_coupling_raw,
+                       encode_coupling, encode_coupling_raw, encode_stamped, encode_telemetry, load_key,
+                       plant_topics, status_topic, telemetry_period, telemetry_topic)
+from .protocol import MAX_MAGNITUDE, Failure, LockstepInbox, PlantLink, RealtimeInbox, scenario_run_id
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
 
+#: The key of the plant's output among an agent's subscriptions (neighbours are ids >= 1).
+PLANT = -1
 #: Coupling history when a recorder reads too: this many samples may wait for it.
 RECORDED_DEPTH = 4096
 #: A neighbour silent (or without liveliness) this long shows STALE on /diagnostics.
@@ -139,6 +142,16 @@ class AgentNode(Node):
         self.status_subs: dict[int, object] = {}
         for j in self.nbrs:
             self._subscribe(j)
+        self.external = bool(self.model.plant.external)
+        self.plant_link = PlantLink(agent_id, self.model.plant.timeout, self.t_created) if self.external else None
+        self.y_meas: float | None = None
+        if self.external:   # the plant's output joins the coupling samples in the wait set (key PLANT)
+            y_topic, u_topic = plant_topics(agent_id, self.model.plant)
+            self.u_pub = self.create_publisher(Float64MultiArray, u_topic, coupling_qos(8))
+            self.subs[PLANT] = self.create_subscription(
+                Float64MultiArray, y_topic, partial(self._on_coupling, PLANT), coupling_reader_qos(self.lockstep),
+                raw=True, callback_group=self._group,
+                event_callbacks=SubscriptionEventCallbacks(liveliness=self._on_plant_liveliness))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._diagnostics)
         self._delayed: list[tuple[float, int, bytes]] = []
@@ -162,12 +175,18 @@ class AgentNode(Node):
     def _check_barrier(self) -> None:
         """Start once every neighbour's publisher and subscriber are matched."""
         matched = all(sub.get_publisher_count() > 0 for sub in self.subs.values())
-        heard = self.pub.get_subscription_count() >= len(self.subs) + self.opts.extra_readers
+        heard = self.pub.get_subscription_count() >= len(self.nbrs) + self.opts.extra_readers
+        if self.external:
+            heard = heard and self.u_pub.get_subscription_count() > 0
         if not self.lockstep and self.opts.join:
             heard = heard and all(j in self.inbox.latest for j in self.nbrs)
         if not (matched and heard):
             if time.monotonic() - self.t_created > self.opts.start_timeout:
                 missing = [j for j, sub in self.subs.items() if sub.get_publisher_count() == 0]
+                if PLANT in missing or (self.external and not self.u_pub.get_subscription_count()):
+                    self._fail(Failure("missing", self.model.id, f"its topics did not appear within "
+                                       f"{self.opts.start_timeout:g} s", part="plant"))
+                    return
                 culprit = missing[0] if len(missing) == 1 else None
                 self._fail(Failure("missing", culprit, f"neighbours {missing or self.nbrs} did not appear "
                                                        f"within {self.opts.start_timeout:g} s"))
@@ -218,7 +237,29 @@ class AgentNode(Node):
         if msg.data == "leaving" and not self.lockstep and self.inbox.leaving(j):
             self.get_logger().info(f"neighbour {j} left the network; dropped")
 
+    def _on_plant(self, msg: bytes) -> None:
+        try:
+            if len(msg) > MAX_COUPLING_BYTES:
+                raise Rejected("plant_oversized")
+            try:
+                values = [float(v) for v in deserialize_message(msg, Float64MultiArray).data]
+            except Exception:  # noqa: BLE001 - unusable bytes
+                raise Rejected("plant_malformed") from None
+            self.plant_link.offer(values, self.k, time.monotonic(), self.lockstep)
+        except Rejected as r:
+            self.nb.reject(r.reason)
+            self.get_logger().debug(f"refused a plant output: {r}", throttle_duration_sec=1.0)
+            return
+        if self.lockstep and self.started:
+            self._advance()
+
+    def _on_plant_liveliness(self, status) -> None:
+        self.plant_link.liveliness(status.alive_count, status.alive_count_change, time.monotonic())
+
     def _on_coupling(self, j: int, msg: bytes, delayed: bool = False) -> None:
+        if j == PLANT:
+            self._on_plant(msg)
+            return
         if not delayed:
             if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
                 self.lost_injected += 1
@@ -260,8 +301,18 @@ class AgentNode(Node):
     def _step_with(self, values: dict[int, tuple[float, float]]) -> bool:
         """One step of the model; False (and failed) when the state diverged."""
         c = self.model.coupling(values)
+        t = self.k * self.dt
         try:
-            self.state = self.model.step(self.k * self.dt, self.state, self.dt, c)
+            if self.external:
+                y = self.plant_link.take(self.k) if self.lockstep else self.plant_link.latest
+                self.y_meas = y
+                u = self.model.control(y, float(self.state[self.model.plant.n_states]))
+                self.u_pub.publish(encode_stamped(INPUT_FIELDS, self.k, t, u))
+                if self.record and self.k % self.opts.record_every == 0:
+                    self.record.write(agent_row(self.model, self.k, t, self.state, y))
+                self.state = self.model.controller_step(t, self.state, self.dt, c, y)
+            else:
+                self.state = self.model.step(t, self.state, self.dt, c)
         except Exception as exc:  # noqa: BLE001 - a user's plant may raise anything: name it, stop cleanly
             self._fail(Failure("crashed", self.model.id, f"its model raised at t = {self.k * self.dt:g}: "
                                f"{type(exc).__name__}: {' '.join(str(exc).split())}"))
@@ -288,12 +339,21 @@ class AgentNode(Node):
         """Lockstep: take every step whose neighbour data is complete."""
         inbox = self.inbox
         while (values := inbox.ready()) is not None:
+            if self.external and self.plant_link.peek(self.k) is None:
+                return      # y_k not in yet: its arrival calls this again
             if not self._step_with(values):
                 return
             inbox.stepped(time.monotonic())
         if inbox.failure and not self.failure:
             self._fail(inbox.failure)
         if not self.done and not self.failure and inbox.finished():
+            if self.external:
+                y = self.plant_link.peek(self.k)
+                if y is None:
+                    return  # the plant's last output, for the last row
+                self.y_meas = y
+                if self.record:
+                    self.record.write(agent_row(self.model, self.k, self.k * self.dt, self.state, y))
             self._finish()
 
     def _tick(self) -> None:
@@ -312,6 +372,8 @@ class AgentNode(Node):
         if self.k >= self.n_steps:
             self._finish()
             return
+        if self.external and self.plant_link.latest is None:
+            return          # no output from the plant yet
         values, age = self.inbox.values(self.k)
         self.max_age = max(self.max_age, age)
         self._step_with(values)
@@ -332,15 +394,17 @@ class AgentNode(Node):
             data = serialize_message(msg) if self.bus is not None else b""
         if self.bus is not None:
             self.bus.publish(self.model.id, data)
-        if self.record and (self.k % self.opts.record_every == 0 or self.k >= self.n_steps):
+        if self.record and not self.external and (self.k % self.opts.record_every == 0 or self.k >= self.n_steps):
             self.record.write(agent_row(self.model, self.k, t, self.state))
         if self.k >= self.n_steps or (self.k % self.opts.telemetry_every == 0
                                       and time.monotonic() - self._last_tel >= self._tel_period):
             self._telemetry(t)
 
     def _telemetry(self, t: float) -> None:
+        if self.external and self.y_meas is None:
+            return
         self._last_tel = time.monotonic()
-        tel = self.model.telemetry(t, self.state)
+        tel = self.model.telemetry(t, self.state, self.y_meas if self.external else None)
         nx = self.model.plant.n_states
         dropped, lost = self.nb.dropped(), self.nb.lost()
         live = len([j for j in self.nbrs if j not in dropped and j not in lost])
@@ -356,6 +420,16 @@ class AgentNode(Node):
         if self.done or self.failure or not self.started:
             return
         now = time.monotonic()
+        if self.external:
+            failure = self.plant_link.tick(now, self.done, self.k, self.lockstep)
+            if (failure is None and self.lockstep and self.inbox.ready() is not None
+                    and self.plant_link.peek(self.k) is None
+                    and now - self.inbox.last_progress > self.opts.stall_timeout):
+                failure = Failure("stalled", self.model.id, f"no output for step {self.k} for "
+                                  f"{self.opts.stall_timeout:g} s", part="plant")
+            if failure:
+                self._fail(failure)
+                return
         if self.lockstep:
             failure = self.inbox.tick(now)
             if failure:
@@ -378,6 +452,8 @@ class AgentNode(Node):
         self.status_pub.publish(String(data=text))
 
     def _finish(self, status: str = "done") -> None:
+        if self.external and not self.lockstep and self.record and self.plant_link.latest is not None:
+            self.record.write(agent_row(self.model, self.k, self.k * self.dt, self.state, self.plant_link.latest))
         self.done = True
         self.t_end = time.monotonic()
         if self._ticker is not None:

@@ -181,6 +181,19 @@ def cmd_spawn(args) -> int:
     return _report(summary, scn, args.json, extra)
 
 
+def cmd_plant(args) -> int:
+    """``passcoord plant``: the plant node of one agent, in the foreground, until Ctrl-C."""
+    import os
+    scn = _load(args.scenario)
+    if args.agent not in scn.ids or not scn.agent(args.agent).plant.external:
+        raise UsageError(f"--agent: agent {args.agent}'s plant is not of type topic in {scn.path.name}")
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    from .plant_node import main as plant_main
+    return plant_main(["--ros-args", "-p", f"scenario:={scn.path}", "-p", f"agent_id:={args.agent}",
+                       "-p", f"mode:={args.mode}", "-p", f"speed:={float(args.speed)}"])
+
+
 def cmd_plot(args) -> int:
     from .core.plot import plot_record
     if not Path(args.csv).is_file() and not (Path(args.csv) / "metadata.yaml").is_file():
@@ -254,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="centralized reference run")
     _run_arguments(s)
-    s.add_argument("--scheme", choices=("sampled", "exact"), default="sampled")
+    s.add_argument("--scheme", choices=("sampled", "split", "exact"), default="sampled")
     s.set_defaults(func=cmd_simulate)
 
     n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")
@@ -286,8 +299,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="testing: each agent discards this share of incoming coupling messages")
     n.add_argument("--inject-delay", type=_nonnegative_float, default=0.0, metavar="S",
                    help="testing (realtime): extra delay of incoming coupling messages, seconds")
+    n.add_argument("--inject-plant-nan", type=_positive_int, default=None, metavar="N",
+                   help="testing: simulated external plants send NaN as every N-th output")
+    n.add_argument("--inject-plant-noise", type=_nonnegative_float, default=0.0, metavar="S",
+                   help="testing: Gaussian noise of standard deviation S on simulated plants' outputs")
     n.set_defaults(func=cmd_spawn)
 
+    pt = sub.add_parser("plant", help="run an agent's external plant (type: topic) as a stand-in node")
+    pt.add_argument("scenario")
+    pt.add_argument("--agent", type=_positive_int, required=True, metavar="I", help="whose plant")
+    pt.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime")
+    pt.add_argument("--speed", type=_positive_float, default=1.0, help="realtime: simulated s per wall s")
+    pt.add_argument("--domain-id", type=int, default=None, metavar="D")
+    pt.set_defaults(func=cmd_plant)
     pl = sub.add_parser("plot", help="draw a run record (CSV) or bag (spawn --bag)")
     pl.add_argument("csv")
     pl.add_argument("-o", "--output", required=True, metavar="PNG")

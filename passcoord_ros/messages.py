@@ -154,3 +154,21 @@ def telemetry_topic(agent: int) -> str:
 
 def status_topic(agent: int) -> str:
     return f"agent_{agent}/status"
+
+
+PLANT_FIELDS = ("step", "t", "y")
+INPUT_FIELDS = ("step", "t", "u")
+
+
+def plant_topics(agent: int, plant) -> tuple[str, str]:
+    """The output and input topics of agent ``agent``'s external plant (relative: under agent_<id>/)."""
+    def resolve(name: str) -> str:
+        return name if name.startswith("/") else f"agent_{agent}/{name}"
+    return resolve(plant.output_topic), resolve(plant.input_topic)
+
+
+def encode_stamped(fields: tuple[str, ...], step: int, t: float, value: float) -> Float64MultiArray:
+    """A plant output or input sample ``[step, t, value]``, its fields named in the layout."""
+    msg = Float64MultiArray(data=array.array("d", (float(step), float(t), float(value))))
+    msg.layout.dim = [_layout(fields)]
+    return msg

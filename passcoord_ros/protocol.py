@@ -79,9 +79,13 @@ class Failure:
     cause: str            # lost, stalled, restarted, diverged, timeout
     culprit: int | None
     detail: str
+    part: str = ""        # "plant": the agent's external plant is at fault, not the agent
 
     def headline(self) -> str:
-        who = f"agent {self.culprit} {self.cause}" if self.culprit is not None else self.cause
+        if self.culprit is None:
+            who = self.cause
+        else:
+            who = (f"{self.part} of agent {self.culprit}" if self.part else f"agent {self.culprit}") + " " + self.cause
         return f"{who}: {self.detail}" if self.detail else who
 
 
@@ -357,3 +361,76 @@ class RealtimeInbox:
     def forget(self, j: int) -> None:
         self.latest.pop(j, None)
         self.nb.remove(j)
+
+
+class PlantLink:
+    """An agent's external plant: the measured outputs y_k it sends, checked and held.
+
+    A sample is ``[step, t, y]`` (a simulated plant node, lockstep or realtime) or ``[y]``
+    (a hardware driver; realtime only). Refused: wrong length (``plant_length``), not finite
+    (``plant_nonfinite``), beyond 1e9 (``plant_magnitude``), a bad step (``plant_step``).
+    Lockstep holds steps k and k + 1 only; realtime keeps the newest good value.
+    """
+
+    def __init__(self, agent: int, timeout: float, now: float) -> None:
+        self.agent = agent
+        self.timeout = timeout
+        self.by_step: dict[int, float] = {}
+        self.latest: float | None = None
+        self.latest_step = -1
+        self.heard: float | None = None
+        self.lost_since: float | None = None
+        self.created = now
+
+    def offer(self, values, k: int, now: float, lockstep: bool) -> None:
+        """Admit one sample while the agent is at step k, or raise :class:`Rejected`."""
+        if len(values) not in (1, 3):
+            raise Rejected("plant_length", f"{len(values)} values, expected [step, t, y] or [y]")
+        if not all(math.isfinite(v) for v in values):
+            raise Rejected("plant_nonfinite")
+        y = values[-1]
+        if abs(y) > MAX_MAGNITUDE:
+            raise Rejected("plant_magnitude")
+        step = int(values[0]) if len(values) == 3 else -1
+        if len(values) == 3 and (values[0] != step or step < 0):
+            raise Rejected("plant_step", f"step {values[0]:g}")
+        if lockstep:
+            if step < 0:
+                raise Rejected("plant_step", "lockstep needs [step, t, y]")
+            if step < k or step > k + 1:
+                raise Rejected("plant_step", f"step {step} while at {k}")
+            if step in self.by_step:
+                raise Rejected("plant_duplicate")
+            self.by_step[step] = y
+        elif step >= 0 and step < self.latest_step:
+            raise Rejected("plant_stale")
+        self.latest, self.latest_step = y, step
+        self.heard, self.lost_since = now, None
+
+    def take(self, k: int) -> float | None:
+        """Lockstep: y_k if it is in (and forget it); None to wait."""
+        return self.by_step.pop(k, None)
+
+    def peek(self, k: int) -> float | None:
+        return self.by_step.get(k)
+
+    def liveliness(self, alive_count: int, alive_change: int, now: float) -> None:
+        if alive_count == 0 and alive_change < 0:
+            self.lost_since = self.lost_since or now
+        elif alive_count > 0:
+            self.lost_since = None
+
+    def tick(self, now: float, finished: bool, step: int, lockstep: bool = False) -> Failure | None:
+        """The plant's faults: its writer lost (after the grace), or (realtime) silent past its timeout.
+
+        In lockstep a plant answers each input, so silence while the agent waits is no fault.
+        """
+        if finished:
+            return None
+        if self.lost_since is not None and now - self.lost_since >= LOST_GRACE_S and self.heard is not None:
+            return Failure("lost", self.agent, f"liveliness lease expired at step {step}", part="plant")
+        if lockstep:
+            return None
+        if self.heard is not None and now - self.heard > self.timeout:
+            return Failure("stalled", self.agent, f"no output for {self.timeout:g} s at step {step}", part="plant")
+        return None

@@ -59,9 +59,12 @@ class Group:
     restarts: int = 0
     gone: bool = False       # realtime drop: left the network
     reaped: bool = False     # finished, killed when its teardown hung
+    plant: bool = False      # a simulated external plant (plant_node), not agents
 
     @property
     def label(self) -> str:
+        if self.plant:
+            return f"plant of agent {self.ids[0]}"
         return "agent " + ", ".join(map(str, self.ids)) if len(self.ids) > 1 else f"agent {self.ids[0]}"
 
     def start(self, env: dict[str, str], extra: list[str] | None = None) -> None:
@@ -156,6 +159,7 @@ class SpawnPlan:
     only: tuple[int, ...] | None = None   # run just these agents here (the rest on other hosts)
     monitor: bool = True
     bag: Path | None = None     # record every topic of the run there (rosbag2, MCAP)
+    plant_params: dict[str, object] = field(default_factory=dict)   # test-only options of plant nodes
     run_id: int | None = None   # shared by every agent of the run (split runs: give the same one)
 
 
@@ -365,9 +369,15 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
     for name, value in plan.extra_params.items():
         common += _param(name, value)
     py = [sys.executable, "-m"]
-    groups = [Group(members, py + ["passcoord_ros.agent_node", "--ros-args"] +
-                    _param("agent_ids", members) + common, run_dir / f"agents_{members[0]}.log")
-              for members in agent_groups(scn, ids, k)]
+    plants = [Group([i], py + ["passcoord_ros.plant_node", "--ros-args"] + _param("scenario", scn.path) +
+                    _param("agent_id", i) + _param("mode", plan.mode) + _param("t_final", float(scn.t_final)) +
+                    _param("speed", float(plan.speed)) +
+                    [a for name, v in plan.plant_params.items() for a in _param(name, v)],
+                    run_dir / f"plant_{i}.log", plant=True)
+              for i in ids if scn.agent(i).plant.external and scn.agent(i).plant.simulated]
+    groups = plants + [Group(members, py + ["passcoord_ros.agent_node", "--ros-args"] +
+                             _param("agent_ids", members) + common, run_dir / f"agents_{members[0]}.log")
+                       for members in agent_groups(scn, ids, k)]
     monitor_cmd = py + ["passcoord_ros.monitor_node", "--ros-args"] + _param("scenario", scn.path) + \
         _param("t_final", float(scn.t_final)) + _param("exit_when_done", True) + \
         (_param("drop_after", 2.0) if plan.mode == "realtime" and plan.on_death == "drop" else []) + \
@@ -425,12 +435,12 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
                     running = True
                 elif rc != 0:
                     how = f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
-                    if plan.mode == "realtime" and plan.on_death == "restart" and g.restarts < 5:
+                    if plan.mode == "realtime" and plan.on_death == "restart" and g.restarts < 5 and not g.plant:
                         g.restarts += 1
                         shout(f"spawn: {g.label} died ({how}); restarting it (restart {g.restarts})")
                         g.start(env, _param("join", True))
                         running = True
-                    elif plan.mode == "realtime" and plan.on_death == "drop":
+                    elif plan.mode == "realtime" and plan.on_death == "drop" and not g.plant:
                         g.gone = True
                         shout(f"spawn: {g.label} died ({how}); dropped, the others go on")
                     else:
@@ -568,6 +578,8 @@ def run_spawn(scn: Scenario, args) -> dict:
                      auth_key=Path(args.auth_key) if args.auth_key else None,
                      telemetry_every=args.telemetry_every, quiet=args.json,
                      bag=Path(args.bag) if args.bag else None,
+                     plant_params={k: v for k, v in (("nan_every", args.inject_plant_nan),
+                                                     ("noise", args.inject_plant_noise)) if v},
                      extra_params={k: v for k, v in (("drop_probability", args.inject_loss),
                                                      ("delay_s", args.inject_delay)) if v})
     from .core.files import read_key
@@ -576,8 +588,9 @@ def run_spawn(scn: Scenario, args) -> dict:
             read_key(plan.auth_key)
         except UsageError as exc:
             raise UsageError(f"--auth-key: {exc}") from None
-    if args.mode == "lockstep" and (args.inject_loss or args.inject_delay):
-        raise UsageError("--inject-loss/--inject-delay: realtime mode only (lockstep needs every message)")
+    if args.mode == "lockstep" and (args.inject_loss or args.inject_delay or args.inject_plant_nan):
+        raise UsageError("--inject-loss/--inject-delay/--inject-plant-nan: realtime mode only "
+                         "(lockstep needs every message)")
     if args.agents:
         unknown = sorted(set(args.agents) - set(scn.ids))
         if unknown:

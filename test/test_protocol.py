@@ -319,3 +319,26 @@ def test_a_neighbour_removed_from_the_scenario_is_forgotten_in_both_modes():
     rt.offer(3, genuine(3, 4), 0.0, NOW_WALL)
     rt.forget(3)
     assert rt.values(5) == ({}, 0)
+
+
+def test_a_plants_outputs_are_checked_and_held():
+    from passcoord_ros.protocol import PlantLink
+    link = PlantLink(2, timeout=5.0, now=0.0)
+    link.offer([0.0, 0.0, 1.5], 0, 0.1, lockstep=True)
+    link.offer([1.0, 0.01, 1.6], 0, 0.1, lockstep=True)                 # one ahead is held
+    for values, reason in (([2.0, 0.02, 1.7], "plant_step"), ([0.0, 0.0, 9.9], "plant_duplicate"),
+                           ([1.7], "plant_step"), ([0.5, 0.0, 1.0], "plant_step"),
+                           ([0.0, float("nan"), 1.0], "plant_nonfinite"), ([0.0, 0.0, 1e12], "plant_magnitude"),
+                           ([1.0, 2.0], "plant_length")):
+        assert reason_of(lambda: link.offer(values, 0, 0.2, lockstep=True)) == reason, values
+    assert link.take(0) == 1.5 and link.take(0) is None and link.peek(1) == 1.6
+    rt = PlantLink(2, timeout=5.0, now=0.0)
+    rt.offer([1.25], 0, 0.1, lockstep=False)                            # a hardware driver: just y
+    assert reason_of(lambda: rt.offer([float("inf")], 0, 0.2, lockstep=False)) == "plant_nonfinite"
+    assert rt.latest == 1.25                                            # the last good value stands
+    assert rt.tick(5.0, False, 10) is None
+    f = rt.tick(5.2, False, 10)
+    assert f.headline().startswith("plant of agent 2 stalled: no output for 5 s")
+    assert rt.tick(5.2, False, 10, lockstep=True) is None               # lockstep: silence is waiting
+    rt.liveliness(0, -1, 6.0)
+    assert rt.tick(6.0 + LOST_GRACE_S, False, 10, lockstep=True).headline().startswith("plant of agent 2 lost")

@@ -154,9 +154,62 @@ class AgentModel:
         w = dt / 6.0
         return np.array([a + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)])
 
-    def telemetry(self, t: float, s: np.ndarray) -> Telemetry:
+    # -- the split scheme: the plant outside the agent ---------------------------------------
+    def plant_step(self, x: np.ndarray, u: float, dt: float) -> np.ndarray:
+        """One RK4 step of the plant alone with u held (zero-order hold): what a plant node does."""
+        g = self.plant.dynamics
+        x = np.asarray(x, dtype=float)
+        k1 = np.asarray(g(x, u), dtype=float)
+        k2 = np.asarray(g(x + (0.5 * dt) * k1, u), dtype=float)
+        k3 = np.asarray(g(x + (0.5 * dt) * k2, u), dtype=float)
+        k4 = np.asarray(g(x + dt * k3, u), dtype=float)
+        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+    def _controller_derivative(self, t: float, q: np.ndarray, c: Coupling, y: float) -> np.ndarray:
+        """d/dt of (lambda, z, eta) with the output held at the sampled y."""
+        lam, z, eta = q[0], q[1], q[2:]
+        d = self.sensor.measure(t)
+        lam_v = c.degree * lam - c.lam_sum
+        z_v = c.degree * z - c.z_sum
+        comp = float(self._de @ eta) if t >= self._t_comp else 0.0
+        out = np.empty_like(q)
+        out[0] = -lam_v - z_v + d - y - comp
+        out[1] = lam_v
+        out[2:] = self._a @ eta + self._l * d
+        return out
+
+    def controller_step(self, t: float, s: np.ndarray, dt: float, c: Coupling, y: float) -> np.ndarray:
+        """The agent's own part of a split step: RK4 over (lambda, z, eta) with y_i(t_k) held.
+
+        ``s`` is the full state; its plant part is returned unchanged (the plant steps itself).
+        """
+        nx = self._nx
+        q = s[nx:]
+        f = self._controller_derivative
+        k1 = f(t, q, c, y)
+        k2 = f(t + 0.5 * dt, q + (0.5 * dt) * k1, c, y)
+        k3 = f(t + 0.5 * dt, q + (0.5 * dt) * k2, c, y)
+        k4 = f(t + dt, q + dt * k3, c, y)
+        return np.concatenate([s[:nx], q + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)])
+
+    def split_step(self, t: float, s: np.ndarray, dt: float, c: Coupling) -> np.ndarray:
+        """Both halves of a split step, as the agent and its plant node take them (the reference).
+
+        y_k = h(x_k), u_k = control(y_k, lambda_k) held over the step; the plant steps x with
+        u_k, the agent steps (lambda, z, eta) with y_k.
+        """
+        nx = self._nx
+        y = self.plant.output(s[:nx])
+        u = self.control(y, float(s[nx]))
+        out = self.controller_step(t, s, dt, c, y)
+        out[:nx] = self.plant_step(s[:nx], u, dt)
+        return out
+
+    def telemetry(self, t: float, s: np.ndarray, y: float | None = None) -> Telemetry:
+        """Outputs of the agent at (t, s); ``y`` is the measured output of an external plant."""
         x, lam, _, eta = self.split(s)
-        y = self.plant.output(x)
+        if y is None:
+            y = self.plant.output(x)
         d = self.sensor.measure(t)
         return Telemetry(y, self.control(y, lam), d, d - float(self._de @ eta),
                          self.sensor.disturbance.active and t >= self.sensor.disturbance.start,

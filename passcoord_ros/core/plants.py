@@ -32,6 +32,8 @@ class Plant(ABC):
     #: Exponentially passive (V' <= -c V + (y - y*)(u - u*), c > 0): Corollary 1 then gives
     #: convergence for any gamma > 0, whatever Theorem 1's gain condition says.
     exponentially_passive: ClassVar[bool] = False
+    #: The plant lives outside the agent (hardware, or a plant node): see :class:`ExternalPlant`.
+    external: ClassVar[bool] = False
 
     @abstractmethod
     def dynamics(self, x: np.ndarray, u: float) -> np.ndarray:
@@ -228,7 +230,46 @@ class NonMinimumPhase(Plant):
         return "nonminimum_phase(eps=" + ", ".join(f"{e:g}" for e in self.eps) + ")"
 
 
-PLANT_TYPES = ("integrator", "inventory", "chua", "nonminimum_phase", "python")
+class ExternalPlant(Plant):
+    """A plant outside the agent: it publishes y_i and takes u_i on topics.
+
+    ``model`` is what is known of it: its steady-state maps, M_i, and, for a simulated
+    stand-in (a plant node), its dynamics.
+    """
+
+    kind = "topic"
+    external = True
+
+    def __init__(self, model: Plant, output: str, input: str, simulated: bool, timeout: float) -> None:
+        self.model, self.output_topic, self.input_topic = model, output, input
+        self.simulated, self.timeout = simulated, timeout
+        self.n_states = model.n_states
+        self.state_names = model.state_names
+        self.exponentially_passive = model.exponentially_passive
+
+    def dynamics(self, x, u):
+        return self.model.dynamics(x, u)
+
+    def output(self, x) -> float:
+        return self.model.output(x)
+
+    def steady_state(self, r):
+        return self.model.steady_state(r)
+
+    def steady_input(self, r) -> float:
+        return self.model.steady_input(r)
+
+    @property
+    def lipschitz(self) -> float:
+        return self.model.lipschitz
+
+    def describe(self) -> str:
+        return f"topic({self.model.describe()}{', simulated' if self.simulated else ''})"
+
+
+PLANT_TYPES = ("integrator", "inventory", "chua", "nonminimum_phase", "python", "topic")
+#: Topic names of an external plant are relative to the agent's namespace unless absolute.
+_TOPIC_RE = __import__("re").compile(r"^/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*$")
 #: What the agent model uses of a plant; a user class needs all of it.
 PLANT_INTERFACE = ("dynamics", "steady_state", "steady_input", "output", "lipschitz", "n_states", "describe")
 
@@ -322,6 +363,29 @@ def make_plant(spec: Any, base_dir: Path | None = None) -> Plant:
         d = Chua()
         return Chua(number(spec, "alpha", d.alpha, positive=True), number(spec, "beta", d.beta, positive=True),
                     number(spec, "a", d.a), number(spec, "b", d.b), number(spec, "c", d.c, positive=True))
+    if kind == "topic":
+        no_unknown(spec, ("type", "model", "output", "input", "simulated", "timeout"))
+        if "model" not in spec:
+            raise ModelError("model", "missing (the plant's model: its steady-state maps, and what a "
+                                      "simulated stand-in runs)")
+        inner = mapping(spec["model"], "model")
+        if inner.get("type") == "topic":
+            raise ModelError("model.type", "a topic plant's model cannot be a topic plant")
+        try:
+            model = make_plant(inner, base_dir)
+        except ModelError as exc:
+            raise exc.under("model") from None
+        topics = {}
+        for key, default in (("output", "plant/y"), ("input", "plant/u")):
+            name = spec.get(key, default)
+            if not isinstance(name, str) or not _TOPIC_RE.match(name):
+                raise ModelError(key, f"must be a ROS topic name like {default!r} (got {name!r})")
+            topics[key] = name
+        simulated = spec.get("simulated", True)
+        if not isinstance(simulated, bool):
+            raise ModelError("simulated", f"must be true or false (got {simulated!r})")
+        timeout = number(spec, "timeout", 5.0, positive=True)
+        return ExternalPlant(model, topics["output"], topics["input"], simulated, timeout)
     if kind == "nonminimum_phase":
         no_unknown(spec, ("type", "eps"))
         eps = spec.get("eps", [1.0] * 5)

@@ -20,9 +20,9 @@ AGENT_COLUMNS = ("step", "t", "agent", "y", "lambda", "z", "u", "d", "d0_hat", "
 COLUMNS = AGENT_COLUMNS[:4] + ("y_star",) + AGENT_COLUMNS[4:]
 
 
-def agent_row(model: AgentModel, step: int, t: float, s: np.ndarray) -> str:
-    """The CSV line (without y_star) of agent ``model`` at step ``step``."""
-    tel = model.telemetry(t, s)
+def agent_row(model: AgentModel, step: int, t: float, s: np.ndarray, y: float | None = None) -> str:
+    """The CSV line (without y_star) of agent ``model`` at step ``step`` (``y``: a measured output)."""
+    tel = model.telemetry(t, s, y)
     nx = model.plant.n_states
     return (f"{step},{float(t)!r},{model.id},{float(tel.y)!r},{float(s[nx])!r},{float(s[nx + 1])!r},"
             f"{float(tel.u)!r},{float(tel.d)!r},{float(tel.d0_hat)!r},{int(tel.disturbed)},{int(tel.compensating)}\n")

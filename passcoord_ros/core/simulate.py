@@ -27,8 +27,10 @@ class ModelFailure(PasscoordError):
     """An agent's model (a user's plant, typically) raised during the run."""
 
 
-def _guarded_step(a, t: float, s: np.ndarray, dt: float, c) -> np.ndarray:
+def _guarded_step(a, t: float, s: np.ndarray, dt: float, c, split: bool = False) -> np.ndarray:
     try:
+        if split and a.plant.external:
+            return a.split_step(t, s, dt, c)
         return a.step(t, s, dt, c)
     except Exception as exc:  # noqa: BLE001 - user code may raise anything; name it, no traceback
         raise ModelFailure(f"agent {a.id}'s model raised at t = {t:g}: {type(exc).__name__}: "
@@ -177,8 +179,13 @@ def _result(scn: Scenario, t: np.ndarray, y, lam, z, diverged: Divergence | None
                      scn.optimum.y_star.copy(), scn.tolerance, diverged, states or {}, tuple(scn.agents))
 
 
-def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progress | None = None) -> RunResult:
-    """The network's sampled-data scheme, step by step; rows go to ``record`` as they come."""
+def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progress | None = None,
+                     split: bool = False) -> RunResult:
+    """The network's sampled-data scheme, step by step; rows go to ``record`` as they come.
+
+    ``split``: agents whose plant is external (``type: topic``) take split steps, as they do
+    over ROS with a plant node: u held over the step for the plant, y held for the agent.
+    """
     agents = scn.agents
     n_steps, dt = scn.steps, scn.dt
     states = {a.id: scn.initial[a.id].copy() for a in agents}
@@ -211,7 +218,7 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
                 break
             values = {a.id: (lams[k, n], zs[k, n]) for n, a in enumerate(agents)}
             with np.errstate(all="ignore"):
-                states = {a.id: _guarded_step(a, t, states[a.id], dt, a.coupling(values)) for a in agents}
+                states = {a.id: _guarded_step(a, t, states[a.id], dt, a.coupling(values), split) for a in agents}
             if progress and k % every == 0:
                 progress(k, n_steps)
     finally:
@@ -291,10 +298,12 @@ def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
     ----------
     scn : Scenario
         From :func:`load_scenario` or :func:`scenario_from_dict`.
-    scheme : {"sampled", "exact"}
+    scheme : {"sampled", "split", "exact"}
         ``sampled`` (default) is the network's own scheme: every agent holds its
         neighbours' values over a step and takes one RK4 step, the very function the
-        agent nodes call (a lockstep ROS run equals it to the bit). ``exact`` integrates
+        agent nodes call (a lockstep ROS run equals it to the bit). ``split`` is the same
+        for agents whose plant is external (``type: topic``) as they run with a plant
+        node: the plant holds u_k over the step, the agent holds y_k. ``exact`` integrates
         the continuous closed loop (solve_ivp, DOP853) on the same grid.
     record : Path, optional
         Also write the run as CSV (the ``--record`` format).
@@ -316,6 +325,8 @@ def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
     """
     if scheme == "sampled":
         return simulate_sampled(scn, record, progress)
+    if scheme == "split":
+        return simulate_sampled(scn, record, progress, split=True)
     if scheme == "exact":
         return simulate_exact(scn, record, progress)
-    raise ValueError(f"unknown scheme {scheme!r} (expected sampled or exact)")
+    raise ValueError(f"unknown scheme {scheme!r} (expected sampled, split or exact)")

@@ -1,0 +1,146 @@
+"""A stand-in for hardware: runs an agent's external plant (``type: topic``) as its own node.
+
+    python -m passcoord_ros.plant_node --ros-args -p scenario:=FILE -p agent_id:=2 [-p mode:=realtime]
+
+It publishes y_i on the plant's output topic (``[step, t, y]``, ``std_msgs/Float64MultiArray``)
+and takes u_i from its input topic (``[step, t, u]``), on the QoS of the coupling topics
+(reliable, transient-local, liveliness lease 1 s). Lockstep: y_0 first; each u_k is answered
+with y_{k+1} from one RK4 step of the plant with u_k held (what ``simulate --scheme split``
+does, so the run equals it to the bit). Realtime: a wall-clock timer steps the plant with the
+newest u (zero-order hold) and publishes y. Test-only options: ``noise`` (std of Gaussian
+noise on y), ``delay_steps`` (input delay), ``nan_every`` (every N-th y is NaN).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from .core.errors import PasscoordError, UsageError
+from .core.scenario import Scenario, load_scenario
+from .messages import INPUT_FIELDS, PLANT_FIELDS, encode_stamped, plant_topics
+from .middleware import bound_reader_memory
+from .node_params import RCLPY_OWN
+from .qos import coupling_qos, coupling_reader_qos
+
+
+class PlantNode(Node):
+    """Agent ``agent_id``'s plant, stepped on its own (the agent node is its controller)."""
+
+    def __init__(self, scn: Scenario, agent_id: int, mode: str = "lockstep", speed: float = 1.0,
+                 noise: float = 0.0, delay_steps: int = 0, nan_every: int = 0) -> None:
+        super().__init__(f"plant_{agent_id}", namespace="/" + scn.name, start_parameter_services=False)
+        self.model = scn.agent(agent_id)
+        if not self.model.plant.external:
+            raise UsageError(f"parameter agent_id: agent {agent_id}'s plant is not of type topic")
+        self.lockstep = mode == "lockstep"
+        self.dt, self.n_steps = scn.dt, scn.steps
+        self.x = scn.initial[agent_id][:self.model.plant.n_states].copy()
+        self.k = 0
+        self.u = 0.0
+        self.pending: deque[float] = deque()
+        self.noise, self.delay_steps, self.nan_every = noise, delay_steps, nan_every
+        self.rng = np.random.default_rng(scn.seed + 1000 + agent_id)
+        self.rejected = 0
+        self.done = False
+        y_topic, u_topic = plant_topics(agent_id, self.model.plant)
+        self.pub = self.create_publisher(Float64MultiArray, y_topic, coupling_qos(8))
+        self.sub = self.create_subscription(Float64MultiArray, u_topic, self._on_input,
+                                            coupling_reader_qos(self.lockstep))
+        if self.lockstep:
+            self._publish()
+        else:
+            self.create_timer(self.dt / speed, self._tick)
+
+    def _publish(self) -> None:
+        y = self.model.plant.output(self.x)
+        if self.noise:
+            y += float(self.rng.normal(0.0, self.noise))
+        if self.nan_every and self.k % self.nan_every == self.nan_every - 1:
+            y = float("nan")
+        self.pub.publish(encode_stamped(PLANT_FIELDS, self.k, self.k * self.dt, y))
+
+    def _on_input(self, msg: Float64MultiArray) -> None:
+        values = [float(v) for v in msg.data]
+        if len(values) != len(INPUT_FIELDS) or not all(np.isfinite(values)) or values[0] != int(values[0]):
+            self.rejected += 1
+            return
+        step, _, u = values
+        if not self.lockstep:
+            self.pending.append(u)
+            while len(self.pending) > self.delay_steps:
+                self.u = self.pending.popleft()
+            return
+        if int(step) != self.k or self.done:
+            self.rejected += 1
+            return
+        self.x = self.model.plant_step(self.x, u, self.dt)
+        self.k += 1
+        self._publish()
+        self.done = self.k >= self.n_steps
+
+    def _tick(self) -> None:
+        # the plant keeps running while its agent reads it (their clocks started apart)
+        if self.k >= self.n_steps and (self.pub.get_subscription_count() == 0 or self.k >= 2 * self.n_steps):
+            self.done = True
+            return
+        self.x = self.model.plant_step(self.x, self.u, self.dt)
+        self.k += 1
+        self._publish()
+
+
+def main(args: list[str] | None = None) -> int:
+    bound_reader_memory()
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        reader = Node("passcoord_plant_process", automatically_declare_parameters_from_overrides=True,
+                      start_parameter_services=False)
+        p = {k: v.value for k, v in reader.get_parameters_by_prefix("").items()}
+        reader.destroy_node()
+        known = {"scenario", "agent_id", "mode", "speed", "t_final", "noise", "delay_steps", "nan_every",
+                 "use_sim_time"}
+        unknown = sorted(set(p) - known - set(RCLPY_OWN))
+        if unknown:
+            raise UsageError(f"unknown parameter {unknown[0]!r}; known: {', '.join(sorted(known))}")
+        if not p.get("scenario") or not p.get("agent_id"):
+            raise UsageError("parameters scenario and agent_id are required")
+        scn = load_scenario(p["scenario"])
+        t_final = float(p.get("t_final", 0.0) or 0.0)
+        scn = scn.with_t_final(t_final if t_final > 0 else None)
+        mode = str(p.get("mode", "lockstep"))
+        if mode not in ("lockstep", "realtime"):
+            raise UsageError(f"parameter mode: must be one of lockstep, realtime (got {mode!r})")
+        agent_id = int(p["agent_id"])
+        if agent_id not in scn.ids:
+            raise UsageError(f"parameter agent_id: {agent_id} is not in {scn.path.name}")
+        node = PlantNode(scn, agent_id, mode, float(p.get("speed", 1.0)), float(p.get("noise", 0.0)),
+                         int(p.get("delay_steps", 0)), int(p.get("nan_every", 0)))
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not node.done:
+            executor.spin_once(timeout_sec=0.1)
+        end = time.monotonic() + 2.0   # let the last output be taken
+        while rclpy.ok() and time.monotonic() < end and node.pub.get_subscription_count() > 0:
+            executor.spin_once(timeout_sec=0.1)
+    except (PasscoordError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
