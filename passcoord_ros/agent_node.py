@@ -475,10 +475,14 @@ class AgentNode(Node):
         bad = sum(nb.rejected.values())
         lost, dropped = nb.lost(), nb.dropped()
         stale = [] if self.done or self.failure else self.stale()
-        level = (DiagnosticStatus.STALE if stale else
+        link = self.plant_link
+        plant_silent = (not self.lockstep and link is not None and not self.done and not self.failure
+                        and link.heard is not None and time.monotonic() - link.heard > STALE_AFTER_S)
+        level = (DiagnosticStatus.STALE if stale or plant_silent else
                  DiagnosticStatus.WARN if bad or lost or self.foreign or nb.impostors else DiagnosticStatus.OK)
         text = (f"{bad} coupling messages rejected" if bad else "inputs clean") + \
             (f"; stale {stale}" if stale else "") + \
+            (f"; plant silent {time.monotonic() - link.heard:.1f} s" if plant_silent else "") + \
             (f"; lost {lost}" if lost else "") + \
             (f"; dropped {dropped}" if dropped else "") + \
             (f"; new epochs refused on {sorted(nb.impostors)}" if nb.impostors else "") + \
