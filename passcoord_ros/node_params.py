@@ -52,7 +52,9 @@ class Param:
 
 
 def _fmt(v: float | None) -> str:
-    return "..." if v is None else f"{v:.12g}"
+    if v is None:
+        return "..."
+    return str(v) if isinstance(v, int) else f"{v:.12g}"
 
 
 BIG = 1e9

@@ -1,6 +1,6 @@
 """Raw rclpy ping-pong between two processes: the one-hop baseline of a lockstep step.
 
-Same message type as the coupling (``Float64MultiArray``, 6 doubles), same QoS
+Same message type as the coupling (``Float64MultiArray``, 7 doubles), same QoS
 (:func:`coupling_qos`), with ``SingleThreadedExecutor`` or
 ``rclpy.experimental.EventsExecutor`` (``spin_once`` with a timeout), and
 ``waitset``: the agents' own hot path (a wait set on the subscription, the
