@@ -175,7 +175,8 @@ class AgentNode(Node):
     def _check_barrier(self) -> None:
         """Start once every neighbour's publisher and subscriber are matched."""
         matched = all(sub.get_publisher_count() > 0 for sub in self.subs.values())
-        heard = self.pub.get_subscription_count() >= len(self.nbrs) + self.opts.extra_readers
+        remote = len([j for j in self.subs if j != PLANT])      # co-located neighbours read through the bus
+        heard = self.pub.get_subscription_count() >= remote + self.opts.extra_readers
         if self.external:
             heard = heard and self.u_pub.get_subscription_count() > 0
         if not self.lockstep and self.opts.join:
