@@ -150,7 +150,8 @@ def test_a_bag_of_the_run_equals_its_record_to_the_bit(network, tmp_path):
                 else:
                     v = dict(zip(TELEMETRY_FIELDS, msg.data))
                     telemetry.setdefault(int(v["agent"]), {})[int(v["step"])] = v["y"]
-    assert {"/diagnostics", "/inventory/max_error", "/inventory/y_star", "/inventory/agent_3/status"} <= topics
+    # (max_error and residual come at the monitor's report rate: a 0.3 s run may end before one)
+    assert {"/diagnostics", "/inventory/y_star", "/inventory/agent_3/status"} <= topics
     data = read_record(record)
     for agent in (1, 2, 3, 4):
         sel = data["agent"] == agent
