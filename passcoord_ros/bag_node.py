@@ -104,8 +104,13 @@ def _message_class(msgtype: str):
 
 
 def main(args: list[str] | None = None) -> int:
-    # no bounded reader profile here: the recorder must hold what it has not written yet
-    rclpy.init(args=args)
+    # no bounded reader profile here: the recorder must hold what it has not written yet;
+    # no rclpy signal handler: a stop must not shut the context before the drain below
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *a: stop.append(True))
     node = None
     code = 0
     try:
@@ -120,13 +125,17 @@ def main(args: list[str] | None = None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         loop = CouplingLoop([node], executor.context)
-        signal.signal(signal.SIGTERM, signal.default_int_handler)
         next_service = 0.0
-        while rclpy.ok():
+        while rclpy.ok() and not stop:
             loop.run_once(0.05)
             if time.monotonic() >= next_service:
                 next_service = time.monotonic() + 0.05
                 serve_ready(executor)
+        # drain: what the readers hold when the run ends (the agents are gone by now) is written too
+        idle, deadline = 0, time.monotonic() + 10.0
+        while idle < 3 and time.monotonic() < deadline:
+            idle = idle + 1 if loop.run_once(0.1) == 0 else 0
+            serve_ready(executor)
     except PasscoordError as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2
