@@ -25,6 +25,7 @@ from .core.errors import PasscoordError, UsageError
 from .core.scenario import load_scenario
 from .messages import coupling_topic, status_topic, telemetry_topic
 from .hotpath import CouplingLoop, SelfServed, serve_ready
+from .ros_params import given_parameters
 
 #: The types of the run's topics (all from common_interfaces).
 TYPES = {"coupling": "std_msgs/msg/Float64MultiArray", "telemetry": "std_msgs/msg/Float64MultiArray",
@@ -114,10 +115,7 @@ def main(args: list[str] | None = None) -> int:
     node = None
     code = 0
     try:
-        reader = Node("passcoord_bag_process", automatically_declare_parameters_from_overrides=True,
-                      start_parameter_services=False)
-        p = {k: v.value for k, v in reader.get_parameters_by_prefix("").items()}
-        reader.destroy_node()
+        p = given_parameters("passcoord_bag_process")
         if not p.get("scenario") or not p.get("bag"):
             raise UsageError("parameters scenario and bag are required")
         scn = load_scenario(p["scenario"])

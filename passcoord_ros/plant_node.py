@@ -26,6 +26,7 @@ from .core.errors import PasscoordError, UsageError
 from .core.scenario import Scenario, load_scenario
 from .messages import INPUT_FIELDS, PLANT_FIELDS, encode_stamped, plant_topics
 from .middleware import bound_reader_memory
+from .ros_params import given_parameters
 from .node_params import RCLPY_OWN
 from .qos import coupling_qos, coupling_reader_qos
 
@@ -101,10 +102,7 @@ def main(args: list[str] | None = None) -> int:
     node = None
     code = 0
     try:
-        reader = Node("passcoord_plant_process", automatically_declare_parameters_from_overrides=True,
-                      start_parameter_services=False)
-        p = {k: v.value for k, v in reader.get_parameters_by_prefix("").items()}
-        reader.destroy_node()
+        p = given_parameters("passcoord_plant_process")
         known = {"scenario", "agent_id", "mode", "speed", "t_final", "noise", "delay_steps", "nan_every",
                  "use_sim_time"}
         unknown = sorted(set(p) - known - set(RCLPY_OWN))

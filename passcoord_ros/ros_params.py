@@ -78,3 +78,12 @@ def process_parameters(reader_name: str, schema: tuple[Param, ...]):
         raise UsageError("parameter scenario is required (-p scenario:=FILE)")
     scn = load_scenario(values["scenario"])
     return values, scn.with_t_final(values["t_final"] if values["t_final"] > 0 else None)
+
+
+def given_parameters(reader_name: str) -> dict[str, Any]:
+    """The values given to this process (``-p``, ``/**`` sections), read by a throwaway node."""
+    reader = Node(reader_name, start_parameter_services=False)
+    try:
+        return overrides(reader)
+    finally:
+        reader.destroy_node()
