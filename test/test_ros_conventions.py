@@ -160,7 +160,8 @@ def test_a_bag_of_the_run_equals_its_record_to_the_bit(network, tmp_path):
         assert np.array_equal(np.array([coupling[agent][k] for k in steps]),
                               np.column_stack([data["lambda"][sel], data["z"][sel]]))
         y_at = dict(zip(steps.tolist(), data["y"][sel]))
-        assert len(telemetry[agent]) > 10
+        # telemetry is rate-limited in wall time, so its count depends on the machine; the last step is always sent
+        assert 500 in telemetry[agent] and len(telemetry[agent]) >= 2
         assert all(y == y_at[k] for k, y in telemetry[agent].items())
     png = tmp_path / "bag.png"
     code, _, err = finish(start_passcoord("plot", str(bag), "-o", str(png)), 60)
