@@ -20,6 +20,7 @@ through the middleware too).
 from __future__ import annotations
 
 import faulthandler
+import os
 import signal
 import sys
 import time
@@ -124,6 +125,7 @@ class AgentNode(Node):
         self.fault: Failure | None = None
         self._warned_runs: set[int] = set()
         self.t_start = self.t_end = 0.0
+        self.cpu_start = self.cpu_end = 0.0
         self._last_tel = 0.0
         self._tel_period = telemetry_period(len(scn.ids))
         self._rng = np.random.default_rng(opts.seed + agent_id)
@@ -199,6 +201,7 @@ class AgentNode(Node):
             self.k = max(c.step for c in self.inbox.latest.values())
         self.started = True
         self.t_start = time.monotonic()
+        self.cpu_start = time.process_time()
         if self.lockstep:
             self.inbox.last_progress = self.t_start
         self._status("running")
@@ -457,6 +460,7 @@ class AgentNode(Node):
             self.record.write(agent_row(self.model, self.k, self.k * self.dt, self.state, self.plant_link.latest))
         self.done = True
         self.t_end = time.monotonic()
+        self.cpu_end = time.process_time()
         if self._ticker is not None:
             self._ticker.cancel()
         self._telemetry(self.k * self.dt)
@@ -557,6 +561,8 @@ class AgentNode(Node):
                 agent=self.model.id, steps=self.k, done=self.done, failure=self.failure,
                 cause=fault.cause if fault else None, culprit=fault.culprit if fault else None,
                 run_s=(self.t_end or time.monotonic()) - self.t_start if self.started else 0.0,
+                cpu_s=(self.cpu_end or time.process_time()) - self.cpu_start if self.started else 0.0,
+                pid=os.getpid(),
                 rejected=dict(self.nb.rejected), max_age_steps=self.max_age, left=self.left,
                 lost_injected=self.lost_injected, foreign=sorted(self.foreign),
                 impostors=sorted(self.nb.impostors), other_runs=sorted(self.nb.other_runs),

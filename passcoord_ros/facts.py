@@ -17,6 +17,8 @@ class AgentFacts:
     cause: str | None = None         # lost, stalled, restarted, diverged, missing
     culprit: int | None = None       # the agent at fault
     run_s: float = 0.0               # wall seconds from the start barrier to the last step
+    cpu_s: float = 0.0               # CPU seconds of the agent's process (all threads) over run_s
+    pid: int = 0                     # the agent's process (agents grouped in one share it)
     rejected: dict[str, int] = field(default_factory=dict)
     max_age_steps: int = 0
     left: bool = False

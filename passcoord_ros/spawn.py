@@ -559,6 +559,9 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float,
                "rejected": sum(sum(f.rejected.values()) for f in facts),
                "rejected_by_reason": dict(sum((Counter(f.rejected) for f in facts), Counter())),
                "max_age_steps": max((f.max_age_steps for f in facts), default=0)}
+    cpu = {f.pid: f.cpu_s for f in facts}    # one figure per process
+    if steps and ids and all(f.pid for f in facts):
+        summary["cpu_us_per_agent_step"] = 1e6 * sum(cpu.values()) / (steps * len(ids))
     other_runs = sorted({r for f in facts for r in f.other_runs})
     if other_runs:
         summary["other_runs"] = other_runs

@@ -65,6 +65,11 @@ class Cost(ABC):
     def describe(self) -> str:
         """Short human-readable formula, e.g. ``"0.1 y^2 - 0.05 y + 1"``."""
 
+    @classmethod
+    def stacked_grad(cls, costs: "list[Cost]") -> "Callable[[np.ndarray], np.ndarray] | None":
+        """f'(y) of these costs (all of this class) vectorized over them, or None (:mod:`.batch`)."""
+        return None
+
 
 class QuadraticCost(Cost):
     """``a y^2 + b y + c`` with ``a > 0``; f'' = 2a exactly, so the bounds are (2a, 2a)."""
@@ -83,6 +88,13 @@ class QuadraticCost(Cost):
 
     def grad(self, y: float) -> float:
         return self._two_a * float(y) + self.b
+
+    @classmethod
+    def stacked_grad(cls, costs: "list[QuadraticCost]"):
+        """f'(y) of these costs, vectorized over them, to the bit of :meth:`grad` each."""
+        two_a = np.array([c._two_a for c in costs])
+        b = np.array([c.b for c in costs])
+        return lambda y: two_a * y + b
 
     def hess(self, y: float) -> float:
         return self._two_a

@@ -66,6 +66,77 @@ class Plant(ABC):
     def describe(self) -> str:
         return self.kind
 
+    @classmethod
+    def stacked(cls, plants: "list[Plant]") -> "Stacked | None":
+        """These plants (all of this class) as one, vectorized over them; None if not supported.
+
+        Per plant, a stacked plant must do exactly the floating-point operations of
+        :meth:`dynamics`, :meth:`output` and :meth:`steady_input`, in the same order,
+        so that a batch of agents steps to the same bits as each agent alone
+        (:mod:`.batch`).
+        """
+        return None
+
+
+class Stacked:
+    """Plants of one class as arrays: ``x`` is a list of state rows, each an array over the plants."""
+
+    def __init__(self, plants: "list[Plant]", **params) -> None:
+        self.n = len(plants)
+        for name, values in params.items():
+            setattr(self, name, np.asarray(values, dtype=float))
+
+    def output(self, x: list[np.ndarray]) -> np.ndarray:
+        return x[0]
+
+    def dynamics(self, x: list[np.ndarray], u: np.ndarray) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def steady_input(self, r: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+
+class _StackedIntegrator(Stacked):
+    def dynamics(self, x, u):
+        return [u]
+
+    def steady_input(self, r):
+        return np.zeros_like(r)
+
+
+class _StackedInventory(Stacked):
+    def dynamics(self, x, u):
+        return [self.neg_theta * x[0] + u - self.demand]
+
+    def steady_input(self, r):
+        return self.theta * r + self.demand
+
+
+class _StackedChua(Stacked):
+    def _nonlinearity(self, x1):
+        return self.b * x1 + self.half_ab * (np.abs(x1 + self.c) - np.abs(x1 - self.c))
+
+    def dynamics(self, x, u):
+        x1, x2, x3 = x
+        force = u + self._nonlinearity(x1)
+        return [self.alpha * (x2 - x1 - self._nonlinearity(x1) + force), x1 - x2 + x3, self.neg_beta * x2]
+
+    def steady_input(self, r):
+        return r.copy()
+
+
+class _StackedNonMinimumPhase(Stacked):
+    def output(self, x):
+        return x[2]
+
+    def dynamics(self, x, u):
+        z1, z2, xx = x
+        z2c = z2 * z2 * z2
+        return [self.e1 * z2c, self.neg_e2 * z1 + self.e3 * xx, self.neg_e4 * z2c - self.e5 * xx + u]
+
+    def steady_input(self, r):
+        return self.e5 * r
+
 
 class Integrator(Plant):
     """x' = u, y = x: u(r) = 0, M = 0, V = (x - x*)^2 / 2."""
@@ -92,6 +163,10 @@ class Integrator(Plant):
     def storage_gradient(self, x, x_star):
         return np.array([x[0] - x_star[0]])
 
+    @classmethod
+    def stacked(cls, plants):
+        return _StackedIntegrator(plants)
+
 
 class Inventory(Plant):
     """Perishable inventory I' = -theta I + P - D (Section 5.1); y = I, u = P."""
@@ -112,6 +187,12 @@ class Inventory(Plant):
 
     def steady_input(self, r):
         return self.theta * r + self.demand
+
+    @classmethod
+    def stacked(cls, plants):
+        theta = [p.theta for p in plants]
+        return _StackedInventory(plants, theta=theta, neg_theta=[-v for v in theta],
+                                 demand=[p.demand for p in plants])
 
     @property
     def lipschitz(self):
@@ -178,6 +259,12 @@ class Chua(Plant):
     def describe(self):
         return f"chua(alpha={self.alpha:g}, beta={self.beta:g})"
 
+    @classmethod
+    def stacked(cls, plants):
+        return _StackedChua(plants, alpha=[p.alpha for p in plants], neg_beta=[-p.beta for p in plants],
+                            b=[p.b for p in plants], c=[p.c for p in plants],
+                            half_ab=[0.5 * (p.a - p.b) for p in plants])
+
 
 class NonMinimumPhase(Plant):
     """z1' = e1 z2^3, z2' = -e2 z1 + e3 x, x' = -e4 z2^3 - e5 x + u, y = x (Section 5.3).
@@ -228,6 +315,12 @@ class NonMinimumPhase(Plant):
 
     def describe(self):
         return "nonminimum_phase(eps=" + ", ".join(f"{e:g}" for e in self.eps) + ")"
+
+    @classmethod
+    def stacked(cls, plants):
+        e = [p.eps for p in plants]
+        return _StackedNonMinimumPhase(plants, e1=[v[0] for v in e], neg_e2=[-v[1] for v in e],
+                                       e3=[v[2] for v in e], neg_e4=[-v[3] for v in e], e5=[v[4] for v in e])
 
 
 class ExternalPlant(Plant):

@@ -1,0 +1,142 @@
+"""The raw rclpy floor of a lockstep exchange: what the middleware alone costs.
+
+The very pattern of a lockstep run, and nothing else: one process per agent
+on the scenario's graph, one ``Float64MultiArray`` topic per agent with the
+coupling's QoS (:func:`coupling_qos` writer, :func:`coupling_reader_qos`
+keep-all reader), 7 doubles per round as in a coupling sample, and round k
+starts when every neighbour's round k-1 sample is in. The loop is the leanest
+rclpy allows: one wait set over the subscriptions, serialized bytes taken and
+published (no message objects), the round read in place with ``struct``.
+
+Rate = rounds / the longest agent's time from its own start barrier, the way
+``spawn`` computes ``steps_per_s``. A child runs as
+``python -m passcoord_ros.bench.floor --agent I --neighbours J,K``; it prints
+one JSON line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROUNDS = 5000
+
+#: CDR of a Float64MultiArray with an empty layout: header, dim count 0, data_offset, data length 7,
+#: 4 bytes of padding (the doubles are 8-aligned).
+_HEAD = bytes((0, 1, 0, 0)) + struct.pack("<IIII", 0, 0, 7, 0)
+_DATA = struct.Struct("<7d")
+
+
+def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+    from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
+
+    from ..qos import coupling_qos, coupling_reader_qos
+
+    rclpy.init()
+    node = None
+    try:
+        node = Node(f"floor_{agent}", namespace=namespace)
+        pub = node.create_publisher(Float64MultiArray, f"agent_{agent}", coupling_qos(8))
+        subs = [node.create_subscription(Float64MultiArray, f"agent_{j}", lambda _m: None,
+                                         coupling_reader_qos(True), raw=True) for j in neighbours]
+        ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, node.context.handle)
+        handles = [s.handle for s in subs]
+        index = {h.pointer: n for n, h in enumerate(handles)}
+        deadline = time.monotonic() + timeout
+        while not (pub.get_subscription_count() >= len(subs) and all(s.get_publisher_count() for s in subs)):
+            if time.monotonic() > deadline:
+                raise TimeoutError("neighbours not discovered")
+            time.sleep(0.005)
+        heard = [0] * len(subs)   # rounds received from each neighbour
+        t0, cpu0 = time.monotonic(), time.process_time()
+        for k in range(rounds):
+            pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25))
+            while min(heard) <= k:
+                ws.clear_entities()
+                for h in handles:
+                    ws.add_subscription(h)
+                ws.wait(int(1e9))
+                for ptr in ws.get_ready_entities("subscription"):
+                    n = index[ptr]
+                    while (got := handles[n].take_message(Float64MultiArray, True)) is not None:
+                        heard[n] = int(_DATA.unpack_from(got[0], len(_HEAD))[3]) + 1
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"stuck at round {k}: heard {heard}")
+        t1, cpu1 = time.monotonic(), time.process_time()
+        pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, rounds, 0.0, 0.0, 0.0))  # the neighbours' last wait
+        print(json.dumps({"agent": agent, "rounds": rounds, "run_s": t1 - t0,
+                          "cpu_us_per_round": 1e6 * (cpu1 - cpu0) / rounds}), flush=True)
+        pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
+        time.sleep(0.2)
+        return 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        return 3
+    except Exception as exc:  # noqa: BLE001 - reported to the parent on stderr
+        print(f"floor agent {agent}: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        return 3
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeout: float = 60.0,
+              env_extra: dict[str, str] | None = None) -> dict:
+    """One floor exchange on ``scn``'s graph, one process per agent; its rate, or ``ok: False`` and why."""
+    from ..spawn import _stop, child_env
+    from .procs import popen
+    domain = domains.take()
+    env = child_env(domain, work)
+    env.update(env_extra or {})
+    err_path = work / f"floor_{domain}.err"
+    procs = []
+    try:
+        with open(err_path, "wb") as err:
+            for i in scn.ids:
+                nbrs = ",".join(str(j) for j, _ in scn.agent(i).neighbours)
+                procs.append(popen([sys.executable, "-m", "passcoord_ros.bench.floor", "--agent", str(i),
+                                    "--neighbours", nbrs, "--rounds", str(rounds), "--timeout", str(timeout),
+                                    "--tag", marker], env, stdout=subprocess.PIPE, stderr=err))
+            outs = []
+            for p in procs:
+                try:
+                    out, _ = p.communicate(timeout=timeout + 15)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    out, _ = p.communicate(timeout=5)
+                outs.append(out)
+    finally:
+        _stop(procs)
+    results = [json.loads(ln) for out in outs for ln in out.decode(errors="replace").splitlines()
+               if ln.startswith("{")]
+    if len(results) != len(scn.ids) or any(p.returncode for p in procs):
+        tail = err_path.read_text(errors="replace").strip().splitlines()[-3:]
+        return {"ok": False, "domain": domain, "error": f"exits {[p.returncode for p in procs]}: " + " | ".join(tail)}
+    run_s = max(r["run_s"] for r in results)
+    return {"ok": True, "domain": domain, "rounds": rounds, "run_s": run_s, "rounds_per_s": rounds / run_s,
+            "cpu_us_per_round": sum(r["cpu_us_per_round"] for r in results), "agents": results}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """One agent of the floor exchange, as the bench starts it."""
+    p = argparse.ArgumentParser(prog="python -m passcoord_ros.bench.floor")
+    p.add_argument("--agent", type=int, required=True)
+    p.add_argument("--neighbours", required=True, help="ids separated by commas")
+    p.add_argument("--rounds", type=int, default=3000)
+    p.add_argument("--timeout", type=float, default=60.0)
+    p.add_argument("--namespace", default="/passcoord_floor")
+    p.add_argument("--tag", default="", help="the bench's marker, for its /proc scan")
+    a = p.parse_args(argv)
+    return _child(a.agent, [int(v) for v in a.neighbours.split(",") if v], a.rounds, a.timeout, a.namespace)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
