@@ -46,6 +46,7 @@ from .core.scenario import Scenario, load_scenario
 from .middleware import bound_reader_memory
 from .node_params import AGENT
 from .ros_params import declare_all, process_parameters
+from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, Rejected, coupling_topic, decode_coupling_raw,
                        encode_coupling, encode_coupling_raw, encode_stamped, encode_telemetry, load_key,
@@ -91,31 +92,35 @@ class AgentOptions:
     extra_readers: int = 0                # readers beyond the neighbours the start waits for (a recorder)
     self_served: bool = False             # lockstep: coupling taken by CouplingLoop
     intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
+    batch: bool = True                    # lockstep, self-served: the process's agents step as one batch
 
 
 class AgentNode(Node):
     """One agent of the network; see the README for its topics."""
 
     def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None,
-                 declare: bool = True) -> None:
+                 declare: bool = True, group_ids: frozenset[int] = frozenset()) -> None:
         super().__init__(f"agent_{agent_id}", namespace="/" + scn.name)
         if declare:   # its own parameters (ros2 param works); a params file may key them by this node's name
             mine = options_from(declare_all(self, AGENT), scn)
             if mine.mode != opts.mode:
                 raise UsageError(f"parameter mode: agent_{agent_id} asks for {mine.mode}, its process runs "
                                  f"{opts.mode} (agents of one process share the mode)")
-            opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process)
+            opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process, batch=opts.batch)
         self.model = scn.agent(agent_id)
         self.opts = opts
         self.state = scn.initial[agent_id].copy()
         self.dt, self.n_steps = scn.dt, scn.steps
         self.k = 0
         self.nbrs = [j for j, _ in self.model.neighbours]
+        self.group = None               # the GroupStepper that steps this agent with its process (group.py)
+        self.group_ids = group_ids      # neighbours in that group are read from the batch, not the network
+        remote = [j for j in self.nbrs if j not in group_ids]
         self.epoch = time.time_ns() // 1000
         self.run_id = opts.run_id
         self.lockstep = opts.mode == "lockstep"
         self.t_created = time.monotonic()
-        self.inbox = (LockstepInbox(self.nbrs, self.n_steps, opts.stall_timeout, self.t_created) if self.lockstep
+        self.inbox = (LockstepInbox(remote, self.n_steps, opts.stall_timeout, self.t_created) if self.lockstep
                       else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / scn.dt))
         self.nb = self.inbox.nb
         self.lost_injected = 0
@@ -214,6 +219,8 @@ class AgentNode(Node):
     # -- incoming -------------------------------------------------------------
     def _subscribe(self, j: int) -> None:
         self.entities_version += 1
+        if j in self.group_ids:
+            return          # stepped in the same batch
         self.status_subs[j] = self.create_subscription(String, status_topic(j), partial(self._on_status, j),
                                                        latched_qos())
         if self.bus is not None and j in self.bus.local:
@@ -341,6 +348,9 @@ class AgentNode(Node):
 
     def _advance(self) -> None:
         """Lockstep: take every step whose neighbour data is complete."""
+        if self.group is not None:
+            self.group.advance()
+            return
         inbox = self.inbox
         while (values := inbox.ready()) is not None:
             if self.external and self.plant_link.peek(self.k) is None:
@@ -540,6 +550,9 @@ class AgentNode(Node):
         self.nbrs = new_nbrs
 
     def _fail(self, failure: Failure) -> None:
+        if self.group is not None and not self.group.stopped:
+            self.group._stop(self, failure)    # its process neighbours cannot step without it
+            return
         if self.failure is None:
             self.fault = failure
             self.failure = failure.headline()
@@ -595,6 +608,7 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     executor = p["executor"]
     opts.self_served = executor == "waitset" and opts.mode == "lockstep"
     opts.intra_process = p["intra_process"]
+    opts.batch = p["batch"]
     return scn, ids, opts, executor
 
 
@@ -606,15 +620,20 @@ def main(args: list[str] | None = None) -> int:
     code = 0
     try:
         scn, ids, opts, executor_kind = _read_parameters()
-        bus = LocalBus(ids) if opts.self_served and opts.intra_process and len(ids) > 1 else None
-        nodes = [AgentNode(scn, agent_id, opts, bus) for agent_id in ids]
+        batched = (opts.self_served and opts.batch and len(ids) > 1
+                   and not any(scn.agent(i).plant.external for i in ids))
+        bus = (LocalBus(ids) if opts.self_served and opts.intra_process and len(ids) > 1 and not batched
+               else None)
+        group_ids = frozenset(ids) if batched else frozenset()
+        nodes = [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids) for agent_id in ids]
+        group = GroupStepper(nodes) if batched else None
         # realtime is paced by the clock, not the middleware: the default there stays the events executor
         use_events = executor_kind == "events" or (executor_kind == "waitset" and not opts.self_served)
         executor = EventsExecutor() if use_events else SingleThreadedExecutor()
         for n in nodes:
             executor.add_node(n)
         loop = CouplingLoop(nodes, executor.context, bus) if opts.self_served else None
-        spin(nodes, executor, loop)
+        spin(nodes, executor, loop, group)
         failed = [n for n in nodes if n.failure]
         for n in failed:
             print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)

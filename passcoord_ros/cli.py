@@ -274,7 +274,11 @@ def build_parser() -> argparse.ArgumentParser:
     _run_arguments(n)
     n.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     n.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
-                   help="nodes per process (default 1; raised automatically past the discovery limit)")
+                   help="nodes per process (default: 1 for up to 4 per core; beyond, lockstep puts all into one "
+                        "process, realtime one process per core; raised past the discovery limit)")
+    n.add_argument("--no-batch", action="store_true",
+                   help="lockstep: agents sharing a process step one by one (through an in-process queue) "
+                        "instead of as one vectorized batch; the same numbers, slower")
     n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
                    help="ROS domain (default: a free one chosen for this run)")
     n.add_argument("--speed", type=_positive_float, default=1.0,

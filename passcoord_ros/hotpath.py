@@ -30,6 +30,8 @@ from std_msgs.msg import Float64MultiArray
 #: liveliness: none needs more), and more often before they start (the barrier).
 SERVICE_PERIOD_S = 0.5
 START_SERVICE_PERIOD_S = 0.01
+#: Lost neighbours and stalls are looked for this often (their timeouts are seconds).
+HOUSEKEEPING_PERIOD_S = 0.01
 
 
 class CouplingReceiver(Protocol):
@@ -151,9 +153,13 @@ def serve_ready(executor) -> None:
         return
 
 
-def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None) -> None:
-    """Run until every agent is done or failed; housekeeping between rounds."""
-    next_service = 0.0
+def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None, group=None) -> None:
+    """Run until every agent is done or failed; housekeeping between rounds.
+
+    ``group`` (a :class:`~passcoord_ros.group.GroupStepper`) steps in slices: while it has
+    more to do without waiting for anyone, the loop only polls.
+    """
+    next_service = next_housekeeping = 0.0
     running = False
     while rclpy.ok() and not all(n.done or n.failure for n in nodes):
         if loop is None:
@@ -161,13 +167,17 @@ def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None) -> 
         else:
             running = running or all(n.started for n in nodes)   # once started, always
             period = SERVICE_PERIOD_S if running else START_SERVICE_PERIOD_S
-            loop.run_once(period)
+            loop.run_once(0.0 if group is not None and group.more else period)
+            if group is not None and group.more:
+                group.advance()
             now = time.monotonic()
-            if now < next_service:
+            if now >= next_service:
+                next_service = now + period
+                serve_ready(executor)
+                if loop.bus:
+                    loop.bus.drain()
+            if now < next_housekeeping:
                 continue
-            next_service = now + period
-            serve_ready(executor)
-            if loop.bus:
-                loop.bus.drain()
+            next_housekeeping = now + HOUSEKEEPING_PERIOD_S
         for n in nodes:
             n.housekeeping()

@@ -78,6 +78,8 @@ AGENT = SHARED + (
     Param("executor", "waitset", "lockstep hot path: own wait set, or hand everything to an executor",
           choices=EXECUTORS),
     Param("intra_process", True, "lockstep: neighbours in this process get samples without the middleware"),
+    Param("batch", True, "lockstep, own wait set: the agents of this process step as one batch, "
+                         "vectorized where their models allow"),
     Param("start_timeout", 30.0, "seconds for the neighbours to appear", 0.1, BIG),
     Param("stall_timeout", 30.0, "lockstep: the longest wait for a step, seconds", 0.1, BIG),
     Param("auth_key_file", "", "HMAC-SHA256 key file for coupling samples ('': none)"),

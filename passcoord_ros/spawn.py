@@ -99,21 +99,23 @@ class Group:
             return []
 
 
-def choose_groups(n_agents: int, per_process: int | None) -> int:
-    """Choose the agents per process: as asked, or one each for a few agents, one process per core beyond.
+def choose_groups(n_agents: int, per_process: int | None, mode: str = "lockstep") -> int:
+    """Choose the agents per process: as asked, or one each for a few agents, few processes beyond.
 
-    As asked is raised so the process count fits discovery.
-
-    Agents of one process exchange their samples directly (:mod:`.hotpath`) and the
-    process count is what costs (DDS hops, scheduling): with one process per core and
-    groups that keep most edges inside, 128 agents step about 2x faster than with 4 per core.
+    As asked is raised so the process count fits discovery. Beyond 4 agents per core,
+    lockstep puts every agent into one process, where they step as one batch (:mod:`.group`):
+    measured on 2 cores, 128 agents make about 1500 steps/s in one process and 250 in two,
+    whose every cut edge is a DDS message per step (``passcoord bench``, docs/BENCHMARK.md).
+    Realtime agents keep their own timers, so they get one process per core.
     """
     cores = os.cpu_count() or 1
     limit = min(MAX_PROCESSES - 1, max(4, PROCESSES_PER_CORE * cores))
     needed = math.ceil(n_agents / limit)
     if per_process:
         return max(per_process, needed)
-    return 1 if n_agents <= limit else math.ceil(n_agents / cores)
+    if n_agents <= limit:
+        return 1
+    return n_agents if mode == "lockstep" else math.ceil(n_agents / cores)
 
 
 def agent_groups(scn: Scenario, ids: tuple[int, ...], k: int) -> list[list[int]]:
@@ -343,7 +345,7 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
     run_dir = Path(tempfile.mkdtemp(prefix=f"passcoord-{scn.name}-"))
     env = child_env(domain, run_dir)
     ids = tuple(plan.only or scn.ids)
-    k = choose_groups(len(ids), plan.per_process)
+    k = choose_groups(len(ids), plan.per_process, plan.mode)
     if plan.per_process and k != plan.per_process:
         log(f"spawn: {len(ids)} agents need {k} agents per process to stay within "
             f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
@@ -585,6 +587,8 @@ def run_spawn(scn: Scenario, args) -> dict:
                                                      ("noise", args.inject_plant_noise)) if v},
                      extra_params={k: v for k, v in (("drop_probability", args.inject_loss),
                                                      ("delay_s", args.inject_delay)) if v})
+    if getattr(args, "no_batch", False):
+        plan.extra_params["batch"] = False
     from .core.files import read_key
     if plan.auth_key:
         try:

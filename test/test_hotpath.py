@@ -130,10 +130,11 @@ def test_groups_partition_and_beat_consecutive_ids(n, k):
     assert inside > consecutive
 
 
-def test_spawn_groups_default_to_one_process_per_core_for_large_networks(monkeypatch):
+def test_spawn_groups_large_lockstep_networks_into_one_batch_and_realtime_ones_per_core(monkeypatch):
     monkeypatch.setattr("os.cpu_count", lambda: 2)
     assert choose_groups(4, None) == 1 and choose_groups(8, None) == 1
-    assert choose_groups(9, None) == 5 and choose_groups(128, None) == 64
+    assert choose_groups(9, None) == 9 and choose_groups(128, None) == 128     # lockstep: one batch
+    assert choose_groups(9, None, "realtime") == 5 and choose_groups(128, None, "realtime") == 64
     assert choose_groups(128, 2) == 16      # at most 4 agent processes per core
     scn = load_scenario_for_groups()
     groups = agent_groups(scn, scn.ids, 2)

@@ -120,3 +120,47 @@ def test_ctrl_c_leaves_a_complete_well_formed_record(network, tmp_path):
     for n, agent in enumerate((1, 2, 3, 4)):
         assert np.max(np.abs(data["y"][data["agent"] == agent] - ref.y[:, n])) <= 1e-9
     wait_for(lambda: not pids_matching(str(scenario)), 10, "every process to stop")
+
+
+def _ten_inventories(path: Path) -> Path:
+    """10 inventories on a ring with chords; agents 3 and 8 see a sinusoid (stepped alone in a batch)."""
+    import yaml
+    rng = np.random.default_rng(11)
+    agents = []
+    for i in range(1, 11):
+        a = {"id": i, "plant": {"type": "inventory", "theta": round(float(rng.uniform(1, 4)), 3),
+                                "demand": round(float(rng.uniform(1, 4)), 3)},
+             "cost": {"type": "quadratic", "a": round(float(rng.uniform(0.1, 0.4)), 3), "b": -0.1},
+             "resource": round(float(rng.uniform(1, 4)), 3)}
+        if i in (3, 8):
+            a["sensor"] = {"disturbance": {"start": 0.5, "terms": [{"amplitude": 0.5, "frequency": 2.0}]}}
+        agents.append(a)
+    edges = [[i, i % 10 + 1] for i in range(1, 11)] + [[1, 5], [2, 7], [4, 9]]
+    doc = {"version": 1, "name": "ten", "graph": {"edges": edges}, "time": {"dt": 0.01, "t_final": 3.0},
+           "controller": {"gamma": 1.0, "regulator": True}, "initial": {"seed": 3, "range": [0.0, 6.0]},
+           "agents": agents}
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, tmp_path):
+    """One batch of 10, batches of 3 and 4 across processes, one per process, and unbatched groups."""
+    scenario = _ten_inventories(network / "ten.yaml")
+    scn = load_scenario(scenario)
+    ref = simulate_sampled(scn)
+    runs = {"1 process": ["--agents-per-process", "10"], "groups of 3": ["--agents-per-process", "3"],
+            "1 per process": ["--agents-per-process", "1"],
+            "groups of 5, no batch": ["--agents-per-process", "5", "--no-batch"]}
+    texts = {}
+    for name, flags in runs.items():
+        record = tmp_path / f"{len(texts)}.csv"
+        summary, err = spawn_json(scenario, "--record", str(record), *flags)
+        assert summary["steps"] == scn.steps, (name, err[-2000:])
+        data = read_record(record)
+        for n, agent in enumerate(scn.ids):
+            sel = data["agent"] == agent
+            assert np.array_equal(data["step"][sel], np.arange(scn.steps + 1)), name
+            for col, want in (("y", ref.y), ("lambda", ref.lam), ("z", ref.z)):
+                assert np.array_equal(data[col][sel], want[:, n]), (name, agent, col)
+        texts[name] = record.read_text()
+    assert len(set(texts.values())) == 1

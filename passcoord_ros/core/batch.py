@@ -120,6 +120,7 @@ class Batch:
                 degree = degree + g.weights[s]
             g.degree = degree
             self.groups.append(g)
+        self._where = {n: (g, c) for g in self.groups for c, n in enumerate(g.columns.tolist())}
         self._single_state = {n: np.asarray(states[self.ids[n]], dtype=float).copy() for n in self.singles}
         self._values_lam = np.zeros(self._pad + 1)
         self._values_z = np.zeros(self._pad + 1)
@@ -141,11 +142,8 @@ class Batch:
         n = self.column[agent]
         if n in self._single_state:
             return self._single_state[n].copy()
-        for g in self.groups:
-            hit = np.flatnonzero(g.columns == n)
-            if hit.size:
-                return g.state[:, hit[0]].copy()
-        raise KeyError(agent)
+        g, c = self._where[n]
+        return g.state[:, c].copy()
 
     def states(self) -> dict[int, np.ndarray]:
         return {i: self.state(i) for i in self.ids}
@@ -174,4 +172,15 @@ class Batch:
             values.update({j: (vl[s], vz[s]) for s, j in enumerate(self.remote, start=n)})
             for c in self.singles:
                 m = self.models[c]
-                self._single_state[c] = m.step(t, self._single_state[c], dt, m.coupling(values))
+                try:
+                    self._single_state[c] = m.step(t, self._single_state[c], dt, m.coupling(values))
+                except Exception as exc:  # noqa: BLE001 - a user's plant: say whose
+                    raise AgentRaised(m.id, exc) from exc
+
+
+class AgentRaised(Exception):
+    """The model of agent ``agent`` raised ``error`` inside a batch step."""
+
+    def __init__(self, agent: int, error: BaseException) -> None:
+        super().__init__(f"agent {agent}: {type(error).__name__}: {error}")
+        self.agent, self.error = agent, error
