@@ -20,6 +20,8 @@ through the middleware too).
 from __future__ import annotations
 
 import faulthandler
+import gc
+import math
 import os
 import signal
 import sys
@@ -47,6 +49,8 @@ from .middleware import bound_reader_memory
 from .node_params import AGENT
 from .ros_params import declare_all, process_parameters
 from .group import GroupStepper
+from .sched import use_fifo
+from .timing import PeriodHistogram
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, Rejected, coupling_topic, decode_coupling_raw,
                        encode_coupling, encode_coupling_raw, encode_stamped, encode_telemetry, load_key,
@@ -82,6 +86,8 @@ class AgentOptions:
     stall_timeout: float = 30.0           # lockstep: no step for this long is a failure
     drop_after: float = 0.0               # realtime: drop a lost neighbour after this (0: never)
     join: bool = False                    # realtime: take the step from the neighbours (restart/join)
+    start_time: float = 0.0               # realtime: wall-clock time of step 0 (0: this agent's own start)
+    priority: int = 0                     # realtime: SCHED_FIFO priority of the process (0: normal)
     key: bytes | None = None
     drop_probability: float = 0.0         # test-only: discard this share of incoming coupling
     delay_s: float = 0.0                  # test-only: extra delay of incoming coupling (realtime)
@@ -131,6 +137,8 @@ class AgentNode(Node):
         self._warned_runs: set[int] = set()
         self.t_start = self.t_end = 0.0
         self.cpu_start = self.cpu_end = 0.0
+        self.periods = PeriodHistogram()     # realtime: wall time between steps
+        self.next_tick = 0.0                 # realtime, self-served: when the next step is due
         self._last_tel = 0.0
         self._tel_period = telemetry_period(len(scn.ids))
         self._rng = np.random.default_rng(opts.seed + agent_id)
@@ -204,6 +212,14 @@ class AgentNode(Node):
                                 f"epoch {self.epoch}, {self.opts.mode}")
         if self.opts.join and not self.lockstep and self.inbox.latest:
             self.k = max(c.step for c in self.inbox.latest.values())
+        period = self.dt / self.opts.speed
+        late = 0.0
+        if not self.lockstep and self.opts.start_time and not self.opts.join:
+            # the run's shared grid: step k at start_time + k period, for every agent alike
+            late = time.time() - self.opts.start_time
+            if late > 0:
+                self.k = min(self.n_steps, math.ceil(late / period))
+                self.get_logger().warn(f"started {late:.3f} s after the run's start time: joins at step {self.k}")
         self.started = True
         self.t_start = time.monotonic()
         self.cpu_start = time.process_time()
@@ -211,10 +227,14 @@ class AgentNode(Node):
             self.inbox.last_progress = self.t_start
         self._status("running")
         self._emit()
-        if not self.lockstep:
-            self._ticker = self.create_timer(self.dt / self.opts.speed, self._tick)
-        else:
+        if self.lockstep:
             self._advance()
+        elif self.opts.self_served:   # the process's loop calls _tick at next_tick (hotpath.spin)
+            self.next_tick = self.t_start + (self.k * period - late if self.opts.start_time else 0.0) + period
+            if late < 0:
+                self.t_start -= late          # run_s counts from step 0, not from the wait for it
+        else:
+            self._ticker = self.create_timer(self.dt / self.opts.speed, self._tick)
 
     # -- incoming -------------------------------------------------------------
     def _subscribe(self, j: int) -> None:
@@ -372,6 +392,7 @@ class AgentNode(Node):
 
     def _tick(self) -> None:
         """Realtime: one step with the latest neighbour values, whatever their age."""
+        self.periods.tick(time.monotonic())
         if self._delayed:
             now = time.monotonic()
             due = [m for m in self._delayed if m[0] <= now]
@@ -559,7 +580,7 @@ class AgentNode(Node):
             self.get_logger().error(self.failure)
             self._status("failed: " + self.failure)
 
-    def close(self, linger: float = 2.0) -> None:
+    def close(self, linger: float = 2.0, loop: CouplingLoop | None = None) -> None:
         """Flush the record, let reliable messages be acknowledged, write the run facts."""
         if self.record:
             self.record.close()
@@ -575,7 +596,8 @@ class AgentNode(Node):
                 cause=fault.cause if fault else None, culprit=fault.culprit if fault else None,
                 run_s=(self.t_end or time.monotonic()) - self.t_start if self.started else 0.0,
                 cpu_s=(self.cpu_end or time.process_time()) - self.cpu_start if self.started else 0.0,
-                pid=os.getpid(),
+                pid=os.getpid(), step_period_ms=self.periods.summary_ms() if self.periods.n else {},
+                wakeups=loop.wakeups if loop else 0, empty_wakeups=loop.empty_wakeups if loop else 0,
                 rejected=dict(self.nb.rejected), max_age_steps=self.max_age, left=self.left,
                 lost_injected=self.lost_injected, foreign=sorted(self.foreign),
                 impostors=sorted(self.nb.impostors), other_runs=sorted(self.nb.other_runs),
@@ -588,7 +610,8 @@ def options_from(p: dict, scn: Scenario) -> AgentOptions:
         mode=p["mode"], record_dir=Path(p["record_dir"]) if p["record_dir"] else None,
         telemetry_every=p["telemetry_every"] or max(1, round(0.05 / scn.dt)), record_every=p["record_every"],
         speed=p["speed"], start_timeout=p["start_timeout"], stall_timeout=p["stall_timeout"],
-        drop_after=p["drop_after"], join=p["join"], key=load_key(p["auth_key_file"]) if p["auth_key_file"] else None,
+        drop_after=p["drop_after"], join=p["join"], start_time=p["start_time"], priority=p["priority"],
+        key=load_key(p["auth_key_file"]) if p["auth_key_file"] else None,
         drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
         watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],
         run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name))
@@ -606,7 +629,7 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
                                  f"(agents: {list(scn.ids)})")
     opts = options_from(p, scn)
     executor = p["executor"]
-    opts.self_served = executor == "waitset" and opts.mode == "lockstep"
+    opts.self_served = executor == "waitset"
     opts.intra_process = p["intra_process"]
     opts.batch = p["batch"]
     return scn, ids, opts, executor
@@ -620,6 +643,10 @@ def main(args: list[str] | None = None) -> int:
     code = 0
     try:
         scn, ids, opts, executor_kind = _read_parameters()
+        if opts.priority and opts.mode == "realtime":
+            why = use_fifo(opts.priority)
+            if why:
+                print(f"warning: {why}; running with the normal scheduler", file=sys.stderr)
         batched = (opts.self_served and opts.batch and len(ids) > 1
                    and not any(scn.agent(i).plant.external for i in ids))
         bus = (LocalBus(ids) if opts.self_served and opts.intra_process and len(ids) > 1 and not batched
@@ -627,12 +654,12 @@ def main(args: list[str] | None = None) -> int:
         group_ids = frozenset(ids) if batched else frozenset()
         nodes = [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids) for agent_id in ids]
         group = GroupStepper(nodes) if batched else None
-        # realtime is paced by the clock, not the middleware: the default there stays the events executor
-        use_events = executor_kind == "events" or (executor_kind == "waitset" and not opts.self_served)
+        use_events = executor_kind == "events"
         executor = EventsExecutor() if use_events else SingleThreadedExecutor()
         for n in nodes:
             executor.add_node(n)
         loop = CouplingLoop(nodes, executor.context, bus) if opts.self_served else None
+        gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
         spin(nodes, executor, loop, group)
         failed = [n for n in nodes if n.failure]
         for n in failed:
@@ -660,7 +687,7 @@ def main(args: list[str] | None = None) -> int:
         # Fast DDS can livelock in destroy_participant (holding the GIL); results are on disk by now
         faulthandler.dump_traceback_later(TEARDOWN_LIMIT_S, exit=True)
         for n in nodes:
-            n.close(linger=2.0 if n.done else 0.0)
+            n.close(linger=2.0 if n.done else 0.0, loop=loop)
             n.destroy_node()
         rclpy.try_shutdown()
         faulthandler.cancel_dump_traceback_later()

@@ -281,6 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "instead of as one vectorized batch; the same numbers, slower")
     n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
                    help="ROS domain (default: a free one chosen for this run)")
+    n.add_argument("--priority", type=int, choices=range(1, 100), default=None, metavar="P",
+                   help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs "
+                        "CAP_SYS_NICE or ulimit -r)")
     n.add_argument("--speed", type=_positive_float, default=1.0,
                    help="realtime: simulated seconds per wall second (default 1)")
     n.add_argument("--timeout", type=_positive_float, default=None, metavar="S",
@@ -327,10 +330,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=_positive_int, default=2000, metavar="N",
                    help="lockstep steps per run (default 2000; large N get fewer to fit about 70 s)")
     b.add_argument("--json-out", metavar="FILE", default="bench.json", help="all figures (default bench.json)")
-    b.add_argument("--converge", action="store_true",
-                   help="also run the largest N through spawn until it converges (the 10-minute target)")
+    b.add_argument("--pairs", type=_positive_int, default=None, metavar="N",
+                   help="interleaved floor/network pairs (default 5)")
+    b.add_argument("--no-converge", action="store_true",
+                   help="skip running the largest N through spawn until it converges (the 2-minute target)")
     b.add_argument("--converge-cap", type=_positive_float, default=None, metavar="S",
-                   help="wall-clock limit of the --converge run (default 660 s)")
+                   help="wall-clock limit of the converge run (default 600 s)")
+    b.add_argument("--no-realtime", action="store_true", help="skip the realtime rates (about 3 minutes)")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -19,6 +19,9 @@ class AgentFacts:
     run_s: float = 0.0               # wall seconds from the start barrier to the last step
     cpu_s: float = 0.0               # CPU seconds of the agent's process (all threads) over run_s
     pid: int = 0                     # the agent's process (agents grouped in one share it)
+    step_period_ms: dict[str, float] = field(default_factory=dict)   # realtime: n, p50, p99, max
+    wakeups: int = 0                 # returns from the process's coupling wait (hotpath.CouplingLoop)
+    empty_wakeups: int = 0           # of those, with no sample ready
     rejected: dict[str, int] = field(default_factory=dict)
     max_age_steps: int = 0
     left: bool = False

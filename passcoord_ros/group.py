@@ -31,8 +31,9 @@ if TYPE_CHECKING:
 
 #: Whole states are checked for divergence every this many steps (lambda and z every step).
 FULL_CHECK_EVERY = 64
-#: An agent nobody outside the process reads still publishes every this many steps.
-IDLE_PUBLISH_EVERY = 16
+#: An agent nobody outside the process reads still publishes every this many steps (the agents
+#: take turns, so a step publishes for a few of them), and looks for a new reader then.
+IDLE_PUBLISH_EVERY = 64
 #: One call steps at most this long, so the process still serves its executor (parameters,
 #: status, Ctrl-C) when nothing outside holds it back (all agents in one process).
 BUDGET_S = 0.05
@@ -49,6 +50,7 @@ class GroupStepper:
         self.boundary = [n for n in nodes if n.inbox.nb.ids]
         self.stopped = False
         self.more = False        # stopped for the time budget, not for want of inputs
+        self.all_started = False
         self._idle_readers = {n.model.id: False for n in nodes}
         for n in nodes:
             n.group = self
@@ -56,8 +58,12 @@ class GroupStepper:
     def advance(self) -> None:
         """Take every step whose inputs are all in; finish when the last is made and acknowledged."""
         nodes = self.nodes
-        if self.stopped or not all(n.started for n in nodes):
+        if self.stopped:
             return
+        if not self.all_started:
+            self.all_started = all(n.started for n in nodes)
+            if not self.all_started:
+                return
         batch, dt = self.batch, self.dt
         self.more = False
         until = time.monotonic() + BUDGET_S
@@ -83,9 +89,10 @@ class GroupStepper:
             for n in nodes:
                 n.k = self.k
                 n.inbox.stepped(now)
-            if self._diverged():
+            lam_z = batch.lam_z()
+            if self._diverged(*lam_z):
                 return
-            self._emit()
+            self._emit(*lam_z)
             if now > until:
                 self.more = True
                 return
@@ -95,8 +102,7 @@ class GroupStepper:
                 n.state = batch.state(n.model.id)
                 n._finish()
 
-    def _diverged(self) -> bool:
-        lam, z = self.batch.lam_z()
+    def _diverged(self, lam: np.ndarray, z: np.ndarray) -> bool:
         if np.max(np.abs(lam)) <= MAX_MAGNITUDE and np.max(np.abs(z)) <= MAX_MAGNITUDE \
                 and self.k % FULL_CHECK_EVERY:
             return False
@@ -104,19 +110,19 @@ class GroupStepper:
         for n in self.nodes:
             found = first_divergence(n.model, self.k, t, self.batch.state(n.model.id))
             if found is not None:
-                self._stop(n, Failure("diverged", n.model.id, f"at t = {found.t:g} ({found.quantity} = "
-                                                                f"{found.value:g})"))
+                detail = f"at t = {found.t:g} ({found.quantity} = {found.value:g})"
+                self._stop(n, Failure("diverged", n.model.id, detail))
                 return True
         return False
 
-    def _emit(self) -> None:
+    def _emit(self, lam: np.ndarray, z: np.ndarray) -> None:
         """Each agent's step-k sample, record row and telemetry."""
         k, t = self.k, self.k * self.dt
-        lam, z = self.batch.lam_z()
         last = k >= self.n_steps
-        idle_turn = k % IDLE_PUBLISH_EVERY == 0 or last
+        now = time.monotonic()
         for c, n in enumerate(self.nodes):
             i = n.model.id
+            idle_turn = last or (k + c) % IDLE_PUBLISH_EVERY == 0
             if n.inbox.nb.ids or n.opts.extra_readers or self._idle_readers[i] or idle_turn:
                 if idle_turn and not n.inbox.nb.ids:   # someone outside reads (ros2 topic echo)?
                     self._idle_readers[i] = n.pub.get_subscription_count() > 0
@@ -126,7 +132,7 @@ class GroupStepper:
                     n.pub.publish(encode_coupling(i, n.run_id, n.epoch, k, t, lam[c], z[c], n.opts.key))
             if n.record and (k % n.opts.record_every == 0 or last):
                 n.record.write(agent_row(n.model, k, t, self.batch.state(i)))
-            if last or (k % n.opts.telemetry_every == 0 and time.monotonic() - n._last_tel >= n._tel_period):
+            if last or (k % n.opts.telemetry_every == 0 and now - n._last_tel >= n._tel_period):
                 n.state = self.batch.state(i)
                 n._telemetry(t)
 

@@ -20,6 +20,7 @@ from typing import Protocol
 
 import rclpy
 from rclpy.callback_groups import CallbackGroup
+from rclpy.event_handler import EventHandler, QoSSubscriptionEventType
 from rclpy.executors import ShutdownException, TimeoutException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition
@@ -28,8 +29,14 @@ from std_msgs.msg import Float64MultiArray
 
 #: The executor gets a turn this often while the agents step (diagnostics, status,
 #: liveliness: none needs more), and more often before they start (the barrier).
+LIVELINESS_CHANGED = QoSSubscriptionEventType.RCL_SUBSCRIPTION_LIVELINESS_CHANGED
 SERVICE_PERIOD_S = 0.5
 START_SERVICE_PERIOD_S = 0.01
+#: Realtime: a late agent takes at most this many missed steps in a row before it looks at its inputs.
+MAX_BURST = 8
+#: A wait may end this much before its deadline (timer rounding): the step is taken then, not after
+#: one more wake-up.
+EARLY_S = 5e-5
 #: Lost neighbours and stalls are looked for this often (their timeouts are seconds).
 HOUSEKEEPING_PERIOD_S = 0.01
 
@@ -47,14 +54,22 @@ class CouplingReceiver(Protocol):
     def housekeeping(self) -> None: ...
 
 
-class SelfServed(CallbackGroup):
-    """Subscriptions in this group are taken by :class:`CouplingLoop`, not by an executor.
+def _is_liveliness(entity) -> bool:
+    """A subscription's liveliness event handler (the rare QoS-mismatch events stay with the executor)."""
+    return isinstance(entity, EventHandler) and entity.event_type == LIVELINESS_CHANGED
 
-    Their QoS event handlers (liveliness) share the group and stay with the executor.
+
+class SelfServed(CallbackGroup):
+    """Subscriptions in this group, and their QoS event handlers, are served by :class:`CouplingLoop`.
+
+    Their liveliness events must be taken in the same wait set as their samples: with an
+    event pending, Fast DDS wakes every wait on the subscription (measured: the raw floor
+    with one untaken liveliness event per reader spins through millions of empty waits),
+    so an executor that takes events now and then still leaves several empty wake-ups per step.
     """
 
     def can_execute(self, entity) -> bool:
-        return not isinstance(entity, Subscription)
+        return not (isinstance(entity, Subscription) or _is_liveliness(entity))
 
     def beginning_execution(self, entity) -> bool:
         return self.can_execute(entity)
@@ -99,6 +114,10 @@ class CouplingLoop:
         self._ws = None
         self._key = None
         self._subs: list = []
+        self._events: list = []
+        self._entries: list = []
+        self._clock_ws = None
+        self.wakeups = self.empty_wakeups = 0     # waits that returned, and those with no sample ready
         self._routes: dict[int, tuple[Subscription, CouplingReceiver, int]] = {}
 
     def _refresh(self) -> None:
@@ -107,21 +126,37 @@ class CouplingLoop:
             return
         self._key = key
         entries = [(sub, n, j) for n in self.nodes if not (n.done or n.failure) for j, sub in n.subs.items()]
-        self._ws = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, 0, self.context.handle)
+        self._events = [h for sub, _, _ in entries for h in sub.event_handlers if _is_liveliness(h)]
+        self._ws = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, len(self._events), self.context.handle)
+        self._clock_ws = _rclpy.WaitSet(0, 1, 0, 0, 0, len(self._events), self.context.handle)
+        self._entries = entries
         self._subs = [sub.handle for sub, _, _ in entries]
         self._routes = {sub.handle.pointer: (sub, n, j) for sub, n, j in entries}
 
-    def run_once(self, timeout_s: float) -> int:
-        """Wait up to ``timeout_s`` for coupling data and hand all of it over; samples taken."""
+    def run_once(self, timeout_s: float, on_samples: bool = True) -> int:
+        """Wait up to ``timeout_s`` for coupling data and hand all of it over; samples taken.
+
+        ``on_samples=False`` (realtime): wait out ``timeout_s`` (the next step's time) without
+        waking for samples, then take whatever arrived: one wake-up per step, not one per sample.
+        """
         taken = self.bus.drain() if self.bus else 0
         self._refresh()
+        if not on_samples:
+            return self._run_on_clock(timeout_s)
         ws = self._ws
         ws.clear_entities()
         for handle in self._subs:
             ws.add_subscription(handle)
         ws.add_guard_condition(self._sigint.handle)
+        for handler in self._events:
+            handler.add_to_wait_set(ws)
         ws.wait(0 if taken else int(timeout_s * 1e9))
-        for ptr in ws.get_ready_entities("subscription"):
+        self._take_events(ws)
+        ready = ws.get_ready_entities("subscription")
+        self.wakeups += 1
+        if not ready:
+            self.empty_wakeups += 1
+        for ptr in ready:
             sub, node, j = self._routes[ptr]
             while True:
                 got = sub.handle.take_message(Float64MultiArray, True)
@@ -131,6 +166,31 @@ class CouplingLoop:
                 node._on_coupling(j, got[0])
                 if self.bus:
                     self.bus.drain()
+        return taken
+
+    def _take_events(self, ws) -> None:
+        for handler in self._events:
+            if handler.is_ready(ws):
+                data = handler.take_data()
+                if data:
+                    handler.callback(data)
+
+    def _run_on_clock(self, timeout_s: float) -> int:
+        ws = self._clock_ws
+        ws.clear_entities()
+        ws.add_guard_condition(self._sigint.handle)
+        for handler in self._events:
+            handler.add_to_wait_set(ws)
+        ws.wait(int(timeout_s * 1e9))
+        self._take_events(ws)
+        self.wakeups += 1
+        taken = 0
+        for sub, node, j in self._entries:
+            while (got := sub.handle.take_message(Float64MultiArray, True)) is not None:
+                taken += 1
+                node._on_coupling(j, got[0])
+        if not taken:
+            self.empty_wakeups += 1
         return taken
 
     def close(self) -> None:
@@ -153,6 +213,21 @@ def serve_ready(executor) -> None:
         return
 
 
+def _tick_due(nodes, now: float, step_period: float) -> None:
+    """Realtime: step every agent whose step is due, and catch up on late ones.
+
+    The agents of a run share one grid (step k at start time + k period), so a late agent
+    takes its missed steps back to back (at most :data:`MAX_BURST` per call, then the loop
+    takes in new samples) instead of falling behind its neighbours for the rest of the run.
+    """
+    for n in nodes:
+        burst = 0
+        while n.started and not (n.done or n.failure) and n.next_tick <= now + EARLY_S and burst < MAX_BURST:
+            n._tick()
+            n.next_tick += step_period
+            burst += 1
+
+
 def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None, group=None) -> None:
     """Run until every agent is done or failed; housekeeping between rounds.
 
@@ -161,16 +236,25 @@ def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None, gro
     """
     next_service = next_housekeeping = 0.0
     running = False
+    paced = loop is not None and not nodes[0].lockstep
+    step_period = nodes[0].dt / nodes[0].opts.speed if paced else 0.0
     while rclpy.ok() and not all(n.done or n.failure for n in nodes):
         if loop is None:
             executor.spin_once(timeout_sec=0.05)
         else:
             running = running or all(n.started for n in nodes)   # once started, always
             period = SERVICE_PERIOD_S if running else START_SERVICE_PERIOD_S
-            loop.run_once(0.0 if group is not None and group.more else period)
+            timeout = 0.0 if group is not None and group.more else period
+            if paced:
+                due = [n.next_tick for n in nodes if n.started and not (n.done or n.failure)]
+                if due:
+                    timeout = min(timeout, max(0.0, min(due) - time.monotonic()))
+            loop.run_once(timeout, on_samples=not (paced and running))
             if group is not None and group.more:
                 group.advance()
             now = time.monotonic()
+            if paced:
+                _tick_due(nodes, now, step_period)
             if now >= next_service:
                 next_service = now + period
                 serve_ready(executor)

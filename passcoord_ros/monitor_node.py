@@ -25,11 +25,13 @@ from .hotpath import serve_ready
 from .middleware import bound_reader_memory
 from .node_params import MONITOR
 from .ros_params import declare_all, process_parameters
-from .messages import decode_telemetry, status_topic, telemetry_period, telemetry_topic
+from .messages import decode_telemetry, status_topic, telemetry_topic
 from .qos import latched_qos, overridable, telemetry_qos
 
 STALE_AFTER_S = 2.0
 #: A last log line needs a moment on /rosout before its writer is destroyed.
+#: The monitor looks at its inputs this often (see main).
+POLL_S = 0.05
 ROSOUT_LINGER_S = 0.5
 
 
@@ -222,9 +224,10 @@ def main(args: list[str] | None = None) -> int:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         # one wait set per poll, all that is ready served from it: a wait set per message (two
-        # subscriptions per agent) cost a third of a core at 128 agents. Polled as often as an
-        # agent may send telemetry, so nothing queues up.
-        poll_s = min(0.1, telemetry_period(len(scn.ids)) / 2)
+        # subscriptions per agent) cost a third of a core at 128 agents. 20 polls a second: an
+        # agent sends at most 50 telemetry messages a second into a reader 20 deep, so none is
+        # lost, and each poll (about 0.5 ms) costs the agents' cores 1 % instead of 5 % at 100 Hz.
+        poll_s = min(POLL_S, 0.5 / p["rate_hz"])
         while rclpy.ok():
             serve_ready(executor)
             time.sleep(poll_s)

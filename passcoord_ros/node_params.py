@@ -86,6 +86,10 @@ AGENT = SHARED + (
     Param("run_id", -1, "the run's identity, shared by its agents (-1: derived from the scenario's name)",
           -1, 2 ** 48 - 1),
     Param("join", False, "realtime: take the step from the neighbours (a restart or a join)"),
+    Param("priority", 0, "realtime: SCHED_FIFO priority of this process's threads (0: the normal scheduler; "
+                         "needs CAP_SYS_NICE or ulimit -r)", 0, 99),
+    Param("start_time", 0.0, "realtime: wall-clock time (s since the epoch) of step 0, shared by the run's agents; "
+                             "an agent steps k at start_time + k dt / speed (0: at its own start)", 0.0, 1e11),
     Param("extra_readers", 0, "start only once this many readers beyond the neighbours read the coupling "
           "topic (spawn --bag: the recorder)", 0, 64),
     Param("leave_at", 0.0, "realtime: announce leaving and stop at this simulated time (0: never)", 0.0, BIG),

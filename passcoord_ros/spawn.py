@@ -33,8 +33,13 @@ from .protocol import RUN_ID_LIMIT, scenario_run_id
 MAX_PROCESSES = 30
 #: An agent process still alive this long after writing its results is stuck in teardown.
 TEARDOWN_GRACE_S = 10.0
-#: Without --record, the agents' own parts (read for the summary) hold about this many rows.
-SUMMARY_ROWS = 500_000
+#: Without --record, each agent's own part (read for the summary and a failure's last step) holds
+#: about this many rows: a row costs about 8 us of the step, so short runs must not write every step.
+SUMMARY_ROWS_PER_AGENT = 1000
+#: Realtime: step 0 is this long after spawn starts (plus this much per process), so every agent is
+#: usually at its start barrier by then and all step on one grid; a later one joins at the current step.
+START_ALLOWANCE_S = 3.0
+START_PER_PROCESS_S = 0.3
 #: Up to this many agents per core, one process each (the default); more only add DDS and
 #: scheduling cost, and larger networks get one process per core.
 PROCESSES_PER_CORE = 4
@@ -359,13 +364,16 @@ def _spawn_network(plan: SpawnPlan, guard: _SignalGuard) -> dict:
     common += _param("run_id", run_id)
     common += _param("record_dir", run_dir) + _param("speed", float(plan.speed))
     if not plan.record:  # the parts are only for the summary and failures: keep them small
-        common += _param("record_every", max(1, math.ceil(scn.steps * len(ids) / SUMMARY_ROWS)))
+        common += _param("record_every", max(1, math.ceil(scn.steps / SUMMARY_ROWS_PER_AGENT)))
     if plan.telemetry_every:
         common += _param("telemetry_every", plan.telemetry_every)
     if plan.auth_key:
         common += _param("auth_key_file", Path(plan.auth_key).resolve())
     if plan.mode == "realtime" and plan.on_death == "drop":
         common += _param("drop_after", 2.0)
+    if plan.mode == "realtime" and not plan.only:   # one step grid for all: ages count lag, not start order
+        allowance = START_ALLOWANCE_S + START_PER_PROCESS_S * math.ceil(len(ids) / k)
+        common += _param("start_time", round(time.time() + allowance, 6))
     if plan.bag:
         common += _param("extra_readers", 1)   # every agent waits for the recorder: the bag misses no step
     for name, value in plan.extra_params.items():
@@ -561,7 +569,14 @@ def _summary(scn: Scenario, groups: list[Group], parts: list[Path], wall: float,
                "rejected": sum(sum(f.rejected.values()) for f in facts),
                "rejected_by_reason": dict(sum((Counter(f.rejected) for f in facts), Counter())),
                "max_age_steps": max((f.max_age_steps for f in facts), default=0)}
+    periods = [f.step_period_ms for f in facts if f.step_period_ms]
+    if periods:    # realtime: the worst agent's
+        summary["step_period_ms"] = {q: max(p[q] for p in periods) for q in ("p50", "p99", "max")}
     cpu = {f.pid: f.cpu_s for f in facts}    # one figure per process
+    wakes = {f.pid: (f.wakeups, f.empty_wakeups) for f in facts}
+    if steps and any(w for w, _ in wakes.values()):
+        summary["wakeups_per_step"] = sum(w for w, _ in wakes.values()) / (steps * len(wakes))
+        summary["empty_wakeups_per_step"] = sum(e for _, e in wakes.values()) / (steps * len(wakes))
     if steps and ids and all(f.pid for f in facts):
         summary["cpu_us_per_agent_step"] = 1e6 * sum(cpu.values()) / (steps * len(ids))
     other_runs = sorted({r for f in facts for r in f.other_runs})
@@ -589,6 +604,10 @@ def run_spawn(scn: Scenario, args) -> dict:
                                                      ("delay_s", args.inject_delay)) if v})
     if getattr(args, "no_batch", False):
         plan.extra_params["batch"] = False
+    if getattr(args, "priority", None):
+        if args.mode != "realtime":
+            raise UsageError("--priority: realtime only (lockstep waits for its neighbours, not for the clock)")
+        plan.extra_params["priority"] = args.priority
     from .core.files import read_key
     if plan.auth_key:
         try:

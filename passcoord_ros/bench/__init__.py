@@ -1,14 +1,16 @@
 """``passcoord bench``: the ROS 2 network against raw rclpy, on this machine, in one run.
 
-1. raw rclpy ping-pong between two processes: SingleThreadedExecutor,
-   EventsExecutor and the agents' own wait-set loop (:mod:`.pingpong`);
-2. the paper's 4-agent inventory network in lockstep, 1, 2 and 4 agents per
-   process, with the agent node's default (``-p executor:=waitset``) and with
-   ``events`` and ``single``: steps/s against the fastest ping-pong's round
-   trips/s (a step needs one hop, a round trip two: target >= 1) (:mod:`.network`);
-3. N agents (default 4, 16, 64, 128) on random connected graphs with spawn's
-   grouping; ``--converge`` also runs the largest N to convergence;
-4. peak memory and CPU of every agent process, sampled from ``/proc``
+1. the floor: the raw rclpy exchange of a lockstep run (4 processes, Fig. 1 graph,
+   7 doubles per round, coupling QoS, own wait set) against the network through
+   spawn, in interleaved pairs: the ratio per pair and its median (:mod:`.floor`);
+2. (secondary) raw rclpy ping-pong between two processes (:mod:`.pingpong`);
+3. the paper's 4-agent network in lockstep, 1, 2 and 4 agents per process, with
+   the agent node's default (``-p executor:=waitset``) and ``events``, ``single``;
+4. N agents (default 4, 16, 64, 128) on random connected graphs with spawn's
+   grouping and others; the largest N then runs to convergence (:mod:`.network`);
+5. realtime: 4 agents at 100 Hz to 2 kHz, max age, convergence, step period
+   jitter (:mod:`.realtime`);
+6. peak memory and CPU of every agent process, sampled from ``/proc``
    (:mod:`.procs`); where an agent process's memory goes and the per-step
    hot path (:mod:`.footprint`).
 
@@ -30,6 +32,7 @@ from ..core.errors import UsageError
 DEFAULT_SIZES = "4,16,64,128"
 DEFAULT_STEPS = 2000
 DEFAULT_JSON = "bench.json"
+DEFAULT_PAIRS = 5
 
 
 def _sizes(text: str) -> list[int]:
@@ -46,16 +49,19 @@ def run_bench(args) -> int:
     """Run everything; 0 all targets met, 1 a target missed, 3 a run failed (details in the JSON)."""
     sizes = _sizes(getattr(args, "sizes", DEFAULT_SIZES))
     steps = int(getattr(args, "steps", DEFAULT_STEPS))
-    converge = bool(getattr(args, "converge", False))
+    pairs = int(getattr(args, "pairs", None) or DEFAULT_PAIRS)
+    converge = not getattr(args, "no_converge", False)
+    realtime = not getattr(args, "no_realtime", False)
     json_out = Path(getattr(args, "json_out", None) or DEFAULT_JSON)
     from . import report
-    cap = float(getattr(args, "converge_cap", None) or 1.1 * report.TARGET_CONVERGE_WALL_S)
+    cap = float(getattr(args, "converge_cap", None) or 5 * report.TARGET_CONVERGE_WALL_S)
     try:
         import rclpy  # noqa: F401 - fail early and clearly without ROS
     except ImportError as exc:
         raise UsageError(f"bench needs rclpy (pip install -r requirements.txt): {exc}") from None
     from ..core.scenario import load_scenario
-    from . import footprint, network, pingpong
+    from . import floor, footprint, network, pingpong
+    from . import realtime as rt
     from .procs import INTERRUPTS, Domains, kill_leftovers, log, machine_info, use_this_checkout
     from .scenarios import copy_scenario, find_inventory
 
@@ -63,7 +69,8 @@ def run_bench(args) -> int:
     work = Path(tempfile.mkdtemp(prefix="passcoord-bench-"))
     domains = Domains()
     t_start = time.monotonic()
-    out: dict = {"machine": machine_info(), "args": {"sizes": sizes, "steps": steps, "converge": converge,
+    out: dict = {"machine": machine_info(), "args": {"sizes": sizes, "steps": steps, "pairs": pairs,
+                                                     "converge": converge, "realtime": realtime,
                                                      "converge_cap_s": cap if converge else None},
                  "targets": report.TARGETS}
     m = out["machine"]
@@ -71,8 +78,9 @@ def run_bench(args) -> int:
         f"load {m['loadavg_at_start'][0]:.2f}; work dir {work}")
     with INTERRUPTS:
         try:
-            out["pingpong"] = pingpong.run_all(domains, work, str(work))
             inventory = find_inventory()
+            out["floor"] = floor.run_pairs(inventory, domains, work, pairs)
+            out["pingpong"] = pingpong.run_all(domains, work, str(work))
             out["lockstep"] = network.run_lockstep(inventory, steps, domains, work)
             own = copy_scenario(inventory, work / "footprint")
             out["import_footprint_mb"] = footprint.import_footprint(own, domains, work)
@@ -80,6 +88,8 @@ def run_bench(args) -> int:
             out["scale"] = network.run_scale(sizes, steps, domains, work)
             if converge:
                 out["converge"] = network.run_converge(out["scale"], domains, cap)
+            if realtime:
+                out["realtime"] = rt.run_rates(domains, work)
         except KeyboardInterrupt:
             log("interrupted; the table shows what finished")
             out["interrupted"] = True

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 ROUNDS = 5000
+PAIRS = 5
 
 #: CDR of a Float64MultiArray with an empty layout: header, dim count 0, data_offset, data length 7,
 #: 4 bytes of padding (the doubles are 8-aligned).
@@ -31,7 +32,8 @@ _HEAD = bytes((0, 1, 0, 0)) + struct.pack("<IIII", 0, 0, 7, 0)
 _DATA = struct.Struct("<7d")
 
 
-def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str) -> int:
+def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str,
+           scenario: str | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -40,6 +42,13 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
 
     from ..qos import coupling_qos, coupling_reader_qos
 
+    model = None
+    if scenario:    # the floor plus the one thing a step must compute: the agent's own model step
+        from ..core.agent import Coupling
+        from ..core.scenario import load_scenario
+        scn = load_scenario(scenario)
+        model, state, dt = scn.agent(agent), scn.initial[agent].copy(), scn.dt
+        held = Coupling(float(len(neighbours)), 0.5 * len(neighbours), 0.25 * len(neighbours))
     rclpy.init()
     node = None
     try:
@@ -56,15 +65,21 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
                 raise TimeoutError("neighbours not discovered")
             time.sleep(0.005)
         heard = [0] * len(subs)   # rounds received from each neighbour
+        waits = empty = 0
         t0, cpu0 = time.monotonic(), time.process_time()
         for k in range(rounds):
+            if model is not None:
+                state = model.step(k * dt, state, dt, held)
             pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25))
             while min(heard) <= k:
                 ws.clear_entities()
                 for h in handles:
                     ws.add_subscription(h)
                 ws.wait(int(1e9))
-                for ptr in ws.get_ready_entities("subscription"):
+                ready = ws.get_ready_entities("subscription")
+                waits += 1
+                empty += not ready
+                for ptr in ready:
                     n = index[ptr]
                     while (got := handles[n].take_message(Float64MultiArray, True)) is not None:
                         heard[n] = int(_DATA.unpack_from(got[0], len(_HEAD))[3]) + 1
@@ -72,7 +87,7 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
                     raise TimeoutError(f"stuck at round {k}: heard {heard}")
         t1, cpu1 = time.monotonic(), time.process_time()
         pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, rounds, 0.0, 0.0, 0.0))  # the neighbours' last wait
-        print(json.dumps({"agent": agent, "rounds": rounds, "run_s": t1 - t0,
+        print(json.dumps({"agent": agent, "rounds": rounds, "run_s": t1 - t0, "waits": waits, "empty_waits": empty,
                           "cpu_us_per_round": 1e6 * (cpu1 - cpu0) / rounds}), flush=True)
         pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
         time.sleep(0.2)
@@ -89,7 +104,7 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
 
 
 def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeout: float = 60.0,
-              env_extra: dict[str, str] | None = None) -> dict:
+              env_extra: dict[str, str] | None = None, with_model: bool = False) -> dict:
     """One floor exchange on ``scn``'s graph, one process per agent; its rate, or ``ok: False`` and why."""
     from ..spawn import _stop, child_env
     from .procs import popen
@@ -104,7 +119,8 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
                 nbrs = ",".join(str(j) for j, _ in scn.agent(i).neighbours)
                 procs.append(popen([sys.executable, "-m", "passcoord_ros.bench.floor", "--agent", str(i),
                                     "--neighbours", nbrs, "--rounds", str(rounds), "--timeout", str(timeout),
-                                    "--tag", marker], env, stdout=subprocess.PIPE, stderr=err))
+                                    "--tag", marker] + (["--scenario", str(scn.path)] if with_model else []),
+                                   env, stdout=subprocess.PIPE, stderr=err))
             outs = []
             for p in procs:
                 try:
@@ -134,9 +150,48 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=60.0)
     p.add_argument("--namespace", default="/passcoord_floor")
     p.add_argument("--tag", default="", help="the bench's marker, for its /proc scan")
+    p.add_argument("--scenario", default=None, help="also step this scenario's agent model every round")
     a = p.parse_args(argv)
-    return _child(a.agent, [int(v) for v in a.neighbours.split(",") if v], a.rounds, a.timeout, a.namespace)
+    return _child(a.agent, [int(v) for v in a.neighbours.split(",") if v], a.rounds, a.timeout, a.namespace,
+                  a.scenario)
 
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def run_pairs(inventory: Path, domains, work: Path, pairs: int = PAIRS, rounds: int = ROUNDS) -> dict:
+    """Floor and network in turn, ``pairs`` times: each pair's ratio, and their median.
+
+    The network is the paper's 4 agents through spawn as a user runs it (lockstep, one
+    process per agent, monitor on), ``rounds`` steps.
+    """
+    import statistics
+
+    from ..core.scenario import load_scenario
+    from .network import run_network
+    from .procs import log
+    from .scenarios import copy_scenario
+    scn = load_scenario(copy_scenario(inventory, work / "floor_pairs"))
+    net_scn = scn.with_t_final(round(rounds * scn.dt, 9))
+    out: list[dict] = []
+    for n in range(pairs):
+        f = run_floor(scn, domains, work, str(work), rounds)
+        fm = run_floor(scn, domains, work, str(work), rounds, with_model=True)
+        r = run_network(net_scn, domains, f"pair {n + 1} network", 1, timeout=120.0, attempts=2)
+        ratio = r["steps_per_s"] / f["rounds_per_s"] if f["ok"] and r["ok"] else None
+        model_ratio = fm["rounds_per_s"] / f["rounds_per_s"] if f["ok"] and fm["ok"] else None
+        out.append({"floor": f, "floor_with_model": fm, "network": r, "ratio": ratio,
+                    "floor_with_model_ratio": model_ratio})
+        log(f"pair {n + 1}/{pairs}: floor " + (f"{f['rounds_per_s']:.0f} rounds/s" if f["ok"] else "FAILED") +
+            ", floor + model " + (f"{fm['rounds_per_s']:.0f}" if fm["ok"] else "FAILED") +
+            ", network " + (f"{r['steps_per_s']:.0f} steps/s" if r["ok"] else "FAILED") +
+            (f", ratio {ratio:.2f}" if ratio else ""))
+    ratios = [p["ratio"] for p in out if p["ratio"]]
+    floors = [p["floor"]["rounds_per_s"] for p in out if p["floor"]["ok"]]
+    nets = [p["network"]["steps_per_s"] for p in out if p["network"]["ok"]]
+    with_model = [p["floor_with_model_ratio"] for p in out if p["floor_with_model_ratio"]]
+    return {"pairs": out, "rounds": rounds, "median_ratio": statistics.median(ratios) if ratios else None,
+            "median_floor_with_model_ratio": statistics.median(with_model) if with_model else None,
+            "median_floor_rounds_per_s": statistics.median(floors) if floors else None,
+            "median_network_steps_per_s": statistics.median(nets) if nets else None}

@@ -5,8 +5,8 @@
   ``-p executor:=single`` (``SpawnPlan.extra_params``);
 * N agents on random graphs with spawn's own grouping and defaults, and with
   2 processes per core where spawn would start more (``--agents-per-process``);
-* ``--converge``: the largest N through spawn up to a little past the time the
-  reference needs to converge, against the 10-minute target.
+* the largest N through spawn up to a little past the time the reference needs
+  to converge, against the 2-minute target.
 
 Every run gets its own domain and its own copy of the scenario (the path marks
 its processes for the sampler); spawn's run directory, kept when a run fails,
@@ -33,7 +33,7 @@ LOCKSTEP_REPEATS = 3
 #: Seconds of stepping allowed to one scale run; larger N get fewer steps to fit.
 SCALE_BUDGET_S = 70.0
 MIN_STEPS = 200
-#: The --converge run goes this far past the reference's convergence time (and 1 s more):
+#: The converge run goes this far past the reference's convergence time (and 1 s more):
 #: just enough for the sampled network to be inside the tolerance at its last step, so the
 #: run's wall time is the time to converge (the sampled and the continuous loop differ by O(dt)).
 CONVERGE_MARGIN = 1.02
@@ -94,7 +94,8 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
     res.update(steps=summary["steps"], steps_per_s=steps_per_s, run_s=run_s,
                startup_and_teardown_s=summary["wall_s"] - (run_s or 0.0),
                agent_steps_per_s=steps_per_s * len(scn.ids), converged=summary["converged"],
-               max_abs_error=summary["max_abs_error"], tolerance=scn.tolerance, rejected=summary["rejected"])
+               max_abs_error=summary["max_abs_error"], tolerance=scn.tolerance, rejected=summary["rejected"],
+               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"))
     res["procs"] = sampler.report(run_s, len(scn.ids), steps_per_s)
     return res
 

@@ -6,13 +6,17 @@ failed runs); :func:`format_table` renders it.
 """
 from __future__ import annotations
 
-#: Targets (see the README): a step needs one hop, a round trip two.
-TARGET_RATIO = 1.0
+#: Targets (docs/BENCHMARK.md): the network against the raw rclpy floor of the same exchange,
+#: 128 agents to convergence, realtime at 1 kHz, memory.
+TARGET_FLOOR_RATIO = 0.9
 TARGET_RSS_PER_PROCESS_MB = 80.0
 TARGET_EXTRA_PER_AGENT_MB = 15.0
-TARGET_CONVERGE_WALL_S = 600.0
-TARGETS = {"lockstep_steps_per_round_trip": TARGET_RATIO, "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
-           "extra_mb_per_grouped_agent": TARGET_EXTRA_PER_AGENT_MB, "converge_wall_s": TARGET_CONVERGE_WALL_S}
+TARGET_CONVERGE_WALL_S = 120.0
+TARGET_MAX_AGE_STEPS = 2
+TARGET_P99_PERIOD_MS = 2.0
+TARGETS = {"network_over_floor_median": TARGET_FLOOR_RATIO, "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
+           "extra_mb_per_grouped_agent": TARGET_EXTRA_PER_AGENT_MB, "converge_wall_s": TARGET_CONVERGE_WALL_S,
+           "realtime_1khz_max_age_steps": TARGET_MAX_AGE_STEPS, "realtime_1khz_p99_period_ms": TARGET_P99_PERIOD_MS}
 
 EXECUTOR_NAMES = {"waitset": "own wait set (raw take)", "events": "EventsExecutor",
                   "single": "SingleThreadedExecutor"}
@@ -65,6 +69,24 @@ def _spawn_grouping_verdict(out: dict) -> dict | None:
             "ok": bool(r["ok"])}
 
 
+def _realtime_verdict(out: dict) -> list[dict]:
+    from .realtime import TARGET_RATE_HZ
+    row = next((r for r in out.get("realtime") or [] if r["rate_hz"] == TARGET_RATE_HZ and not r.get("priority")),
+               None)
+    if row is None:
+        return []
+    ok = row["ok"]
+    p99 = (row.get("step_period_ms") or {}).get("p99") if ok else None
+    age = row.get("max_age_steps") if ok else None
+    return [{"figure": f"realtime {TARGET_RATE_HZ:g} Hz, 4 agents 1/process, {row['seconds']:g} s: max_age_steps",
+             "value": age, "target": f"<= {TARGET_MAX_AGE_STEPS}",
+             "ok": age is not None and age <= TARGET_MAX_AGE_STEPS},
+            {"figure": f"realtime {TARGET_RATE_HZ:g} Hz: converged to {row['tolerance']:g} (1 = yes)",
+             "value": float(bool(ok and row.get("converged"))), "target": "1", "ok": bool(ok and row.get("converged"))},
+            {"figure": f"realtime {TARGET_RATE_HZ:g} Hz: p99 step period (ms)", "value": p99,
+             "target": f"< {TARGET_P99_PERIOD_MS:g}", "ok": p99 is not None and p99 < TARGET_P99_PERIOD_MS}]
+
+
 def summarize(out: dict) -> None:
     """Add ``steps_per_round_trip`` to the lockstep runs, and ``memory``, ``verdict``, ``failed_runs``."""
     rt = (out.get("pingpong") or {}).get("best_round_trips_per_s")
@@ -74,11 +96,13 @@ def summarize(out: dict) -> None:
             r["steps_per_round_trip"] = r["steps_per_s"] / rt
     out["memory"] = mem = _memory(out)
     v = []
-    b = lock.get("best", {}).get(f"{SHIPPED}/k1")
-    v.append({"figure": f"4 agents, 1/process, {EXECUTOR_NAMES[SHIPPED]}: steps/s / ping-pong RT/s",
-              "value": b.get("steps_per_round_trip") if b else None, "target": f">= {TARGET_RATIO:g}",
-              "ok": bool(b and b.get("steps_per_round_trip", 0) >= TARGET_RATIO)})
+    fl = out.get("floor") or {}
+    x = fl.get("median_ratio")
+    if fl:
+        v.append({"figure": "4 agents, lockstep, 1/process: network / raw floor, median of pairs", "value": x,
+                  "target": f">= {TARGET_FLOOR_RATIO:g}", "ok": x is not None and x >= TARGET_FLOOR_RATIO})
     v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out)) if x]
+    v += _realtime_verdict(out)
     x = mem[SHIPPED]["rss_mb_k1"]
     v.append({"figure": "peak RSS per agent process, 1 agent/process (MB)", "value": x,
               "target": f"< {TARGET_RSS_PER_PROCESS_MB:g}", "ok": x is not None and x < TARGET_RSS_PER_PROCESS_MB})
@@ -92,6 +116,9 @@ def summarize(out: dict) -> None:
     failed = [f"ping-pong {k}" for k, b in (out.get("pingpong") or {}).get("best", {}).items() if b is None]
     failed += [r["label"] for r in lock.get("runs", []) if not r["ok"]]
     failed += [r["label"] for r in out.get("scale") or [] if not r["ok"]]
+    failed += [f"floor pair {n + 1}" for n, p in enumerate((out.get("floor") or {}).get("pairs", []))
+               if not (p["floor"]["ok"] and p["network"]["ok"])]
+    failed += [f"realtime {r['rate_hz']:g} Hz" for r in out.get("realtime") or [] if not r["ok"]]
     if out.get("converge") and not out["converge"]["ok"]:
         failed.append(out["converge"]["label"])
     out["failed_runs"] = failed
@@ -122,9 +149,59 @@ def _machine(out: dict) -> list[str]:
             f"{end[0]:.2f} {end[1]:.2f} {end[2]:.2f} at end", ""]
 
 
+def _floor(fl: dict) -> list[str]:
+    lines = [f"1. the network against the raw rclpy floor of the same exchange: 4 processes, Fig. 1 graph, "
+             f"{fl['rounds']} rounds, interleaved pairs",
+             "   floor: one Float64MultiArray topic per agent, 7 doubles, coupling QoS, own wait set, raw take and",
+             "   publish; round k starts when every neighbour's round k-1 is in. network: spawn lockstep, "
+             "1 agent/process, monitor on",
+             f"   {'pair':>4s} {'floor rounds/s':>15s} {'CPU us/round':>13s} {'floor+model':>12s} "
+             f"{'/floor':>7s} {'network steps/s':>16s} {'CPU us/step':>12s} {'ratio':>6s}"]
+    for n, p in enumerate(fl["pairs"]):
+        f, fm, r = p["floor"], p.get("floor_with_model") or {}, p["network"]
+        cpu = r.get("cpu_us_per_agent_step")
+        bad = [x.get("error", "") for x in (f, fm, r) if not x.get("ok")]
+        lines.append(f"   {n + 1:4d} {_f(f.get('rounds_per_s'), '.0f'):>15s} "
+                     f"{_f(f.get('cpu_us_per_round'), '.0f'):>13s} "
+                     f"{_f(fm.get('rounds_per_s'), '.0f'):>12s} {_f(p.get('floor_with_model_ratio'), '.2f'):>7s} "
+                     f"{_f(r.get('steps_per_s'), '.0f'):>16s} {_f(4 * cpu if cpu else None, '.0f'):>12s} "
+                     f"{_f(p['ratio'], '.2f'):>6s}" + ("   FAILED: " + bad[0][:100] if bad else ""))
+    lines.append(f"   median ratio {_f(fl['median_ratio'], '.2f')} (target >= {TARGET_FLOOR_RATIO:g}); medians: floor "
+                 f"{_f(fl['median_floor_rounds_per_s'], '.0f')} rounds/s, network "
+                 f"{_f(fl['median_network_steps_per_s'], '.0f')} steps/s")
+    lines.append("   floor+model: the floor that also steps each agent's model (AgentModel.step) every round: what "
+                 "computing the step alone costs;")
+    lines.append(f"   median {_f(fl.get('median_floor_with_model_ratio'), '.2f')} of the floor")
+    lines.append("   CPU: all 4 agent processes, all threads, per round/step (the network's from its start barrier)")
+    return lines + [""]
+
+
+def _realtime(rows: list[dict]) -> list[str]:
+    lines = ["5. realtime: 4 agents (random inventory, N = 4), 1 agent/process, speed 1, dt = 1 / rate",
+             f"   {'rate Hz':>8s} {'FIFO':>4s} {'run s':>6s} {'steps/s':>8s} {'max age':>8s} {'converged':>9s} "
+             f"{'err at end':>10s} "
+             f"{'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} {'CPU us/ag-step':>14s}"]
+    for r in rows:
+        if not r["ok"]:
+            lines.append(f"   {r['rate_hz']:8.0f} {r.get('priority') or '-':>4} {r['seconds']:6.0f} FAILED: "
+                         f"{r['error'][:120]}")
+            continue
+        p = r.get("step_period_ms") or {}
+        lines.append(f"   {r['rate_hz']:8.0f} {r.get('priority') or '-':>4} {r['seconds']:6.0f} "
+                     f"{r['steps_per_s']:8.0f} "
+                     f"{r['max_age_steps']:8d} "
+                     f"{str(bool(r['converged'])):>9s} {r['max_abs_error']:10.2e} {_f(p.get('p50'), '.2f'):>7s} "
+                     f"{_f(p.get('p99'), '.2f'):>7s} {_f(p.get('max'), '.1f'):>7s} "
+                     f"{_f(r.get('cpu_us_per_agent_step'), '.0f'):>14s}")
+    lines.append("   max age: the oldest neighbour value any agent stepped with, in steps; periods: the worst agent's;")
+    lines.append("   FIFO: spawn --priority P (SCHED_FIFO for every thread of the agent processes); the verdict uses "
+                 "the '-' row")
+    return lines + [""]
+
+
 def _pingpong(pp: dict) -> list[str]:
     from .pingpong import REPEATS, ROUND_TRIPS, WARMUP
-    lines = [f"1. raw rclpy ping-pong, 2 processes, Float64MultiArray x6, coupling_qos(8); "
+    lines = [f"2. (secondary) raw rclpy ping-pong, 2 processes, Float64MultiArray x6, coupling_qos(8); "
              f"{ROUND_TRIPS} round trips after {WARMUP} warm-up, best of {REPEATS}",
              f"   {'executor':24s} {'round trips/s':>14s} {'median RTT us':>14s} {'p99 RTT us':>11s} "
              f"{'ping CPU us/RT':>15s} {'publish() us':>13s} {'RSS MB':>7s}"]
@@ -145,7 +222,7 @@ def _pingpong(pp: dict) -> list[str]:
 
 def _lockstep(out: dict) -> list[str]:
     lock = out["lockstep"]
-    lines = [f"2. the paper's inventory network (4 agents, Fig. 1 graph) through spawn, lockstep, "
+    lines = [f"3. the paper's inventory network (4 agents, Fig. 1 graph) through spawn, lockstep, "
              f"{out['args']['steps']} steps, monitor on; best of the runs",
              f"   {'agents/process, executor':34s} {'procs':>5s} {'steps/s':>8s} {'/RT/s':>6s} {'':7s}"
              f"{'wall s':>7s} {'RSS MB/proc':>12s} {'CPU cores':>10s} {'CPU us/agent-step':>18s}"]
@@ -157,7 +234,7 @@ def _lockstep(out: dict) -> list[str]:
         runs = ", ".join(f"{x['steps_per_s']:.0f}" for x in lock["runs"]
                          if x["ok"] and x["executor"] == ex and x["agents_per_process"] == int(k))
         lines.append(f"   {name:34s} {r['processes']:5d} {r['steps_per_s']:8.0f} {_f(ratio, '.2f'):>6s} "
-                     f"{_ok(ratio >= TARGET_RATIO) if k == '1' and ratio else '':7s}{r['wall_s']:7.1f} "
+                     f"{'':7s}{r['wall_s']:7.1f} "
                      f"{_f(a.get('rss_peak_mb_mean')):>12s} {_f(a.get('cpu_cores_steady'), '.2f'):>10s} "
                      f"{_f(a.get('cpu_us_per_agent_step'), '.0f'):>18s}   (runs: {runs})")
     for r in lock["runs"]:
@@ -169,7 +246,7 @@ def _lockstep(out: dict) -> list[str]:
         if e and s:
             x = e["steps_per_s"] / s["steps_per_s"]
             lines.append(f"   K={k}: EventsExecutor / SingleThreadedExecutor = {x:.2f}x steps/s")
-    lines.append("   /RT/s: steps/s / round trips/s of the fastest ping-pong variant (target >= 1 for K=1)")
+    lines.append("   /RT/s: steps/s / round trips/s of the fastest ping-pong variant (for comparison; no target)")
     b = lock["best"].get(f"{SHIPPED}/k1")
     cpu = b["procs"].get("agent", {}).get("cpu_us_per_agent_step") if b else None
     if cpu:
@@ -186,7 +263,7 @@ def _lockstep(out: dict) -> list[str]:
 def _scale(out: dict) -> list[str]:
     from .network import SCALE_BUDGET_S
     from .scenarios import TOLERANCE
-    lines = ["3. scale: random connected graph (tree + N/2 chords) through spawn (default executor), lockstep",
+    lines = ["4. scale: random connected graph (tree + N/2 chords) through spawn (default executor), lockstep",
              f"   {'N':>4s} {'edges':>5s} {'grouping':8s} {'K':>3s} {'procs':>5s} {'steps':>6s} {'steps/s':>8s} "
              f"{'agent-steps/s':>13s} {'wall s':>7s} {'start+stop':>10s} {'err at end':>10s} {'RSS MB/proc':>11s} "
              f"{'MB/agent':>8s} {'CPU us/ag-step':>14s} {'ref t_conv s':>12s} {'proj. wall s':>12s}"]
@@ -209,15 +286,14 @@ def _scale(out: dict) -> list[str]:
     lines += _retries(out["scale"])
     if any(r.get("steps_reduced") for r in out["scale"] if r["ok"]):
         lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
-    lines += ["   grouping: spawn = spawn's default (1 agent per process up to 4 per core, else 1 process per core,",
-              "   groups by spectral bisection; co-located neighbours skip DDS); 2/core, 4/core, 1 proc = "
-              "--agents-per-process K for that many processes",
+    lines += ["   grouping: spawn = spawn's default (1 agent per process up to 4 per core, else all in one process,",
+              "   stepped as one batch); 2/core, 4/core, 1 proc = --agents-per-process K for that many processes",
               "   MB/agent: total PSS of the agent processes (shared pages split) / N.  ref t_conv: simulated time the",
               f"   continuous closed loop needs to stay within {TOLERANCE:g} of y* (matrix exponential).  proj. wall: "
               "start+stop + ref steps / steps/s."]
     c = out.get("converge")
     if c:
-        lines.append(f"   --converge N={c['agents']} ({c['grouping']}: {c['processes']} processes x "
+        lines.append(f"   converge N={c['agents']} ({c['grouping']}: {c['processes']} processes x "
                      f"{c['agents_per_process']}), "
                      f"{c['horizon_steps']} steps to t = {c['t_final']:g} s: {c['outcome']}, wall {c['wall_s']:.0f} s"
                      + (f", {c['steps_per_s']:.1f} steps/s, max |y - y*| {c['max_abs_error']:.2e}" if c["ok"] else ""))
@@ -225,7 +301,7 @@ def _scale(out: dict) -> list[str]:
 
 
 def _memory_lines(out: dict) -> list[str]:
-    lines = ["4. memory: peak RSS (VmHWM) per agent process, max over the lockstep runs"]
+    lines = ["6. memory: peak RSS (VmHWM) per agent process, max over the lockstep runs"]
     for ex, m in out["memory"].items():
         x = m["extra_mb_per_agent_k4"]
         lines.append(f"   {EXECUTOR_NAMES[ex]:24s} K=1 {_f(m['rss_mb_k1'])} MB, K=2 {_f(m['rss_mb_k2'])} MB, "
@@ -252,17 +328,21 @@ def _memory_lines(out: dict) -> list[str]:
 def format_table(out: dict) -> str:
     """The human-readable report."""
     lines = _machine(out)
+    if out.get("floor"):
+        lines += _floor(out["floor"])
     if out.get("pingpong"):
         lines += _pingpong(out["pingpong"])
     if out.get("lockstep"):
         lines += _lockstep(out)
     if out.get("scale"):
         lines += _scale(out)
+    if out.get("realtime"):
+        lines += _realtime(out["realtime"])
     if out.get("lockstep"):
         lines += _memory_lines(out)
     hp = out.get("hot_path_us")
     if hp:
-        lines += ["5. hot path of one agent step, in-process, no ROS traffic (us per call, best of 5 batches):",
+        lines += ["7. hot path of one agent step, in-process, no ROS traffic (us per call, best of 5 batches):",
                   "   " + ", ".join(f"{k} {v:.1f}" for k, v in hp.items()), ""]
     lines.append("verdict")
     for v in out.get("verdict", []):

@@ -39,7 +39,7 @@ def copy_scenario(src: Path, dst_dir: Path) -> Path:
     return dst
 
 
-def scale_scenario(n: int, seed: int, path: Path, t_final: float = T_FINAL) -> Path:
+def scale_scenario(n: int, seed: int, path: Path, t_final: float = T_FINAL, dt: float = 0.01) -> Path:
     """An inventory network of ``n`` agents on a random connected graph, parameters from ``seed``."""
     import numpy as np
     import yaml
@@ -60,7 +60,7 @@ def scale_scenario(n: int, seed: int, path: Path, t_final: float = T_FINAL) -> P
     doc = {"version": 1, "name": f"bench_n{n}",
            "description": f"benchmark: {n} inventories on a random connected graph (seed {seed})",
            "graph": {"edges": [[a, b] for a, b in sorted(graph.edges)]},
-           "time": {"dt": 0.01, "t_final": t_final},
+           "time": {"dt": dt, "t_final": t_final},
            "controller": {"gamma": 1.0, "regulator": True},
            "initial": {"seed": seed, "range": [0.0, 6.0]},
            "convergence": {"tolerance": TOLERANCE},

@@ -144,13 +144,39 @@ class AgentModel:
         return s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
     def _step_list(self, t: float, s: np.ndarray, dt: float, c: Coupling) -> np.ndarray:
-        f = self._derivative_list
+        """RK4 on floats: :meth:`_derivative_list`'s arithmetic, in its order, with the lookups done once."""
+        nx = self._nx
+        degree, lam_sum, z_sum = c
+        output, dynamics, grad, measure = self.plant.output, self.plant.dynamics, self.cost.grad, self.sensor.measure
+        steady = self.plant.steady_input if self.regulator else None
+        gamma, t_comp = self.gamma, self._t_comp
+        one = self.observer.dim == 1
+        if one:
+            a0, l0, de0 = self._a_rows[0][0], self._l_list[0], self._de_list[0]
+
+        def f(tt: float, x: list[float]) -> list[float]:
+            xs = x[:nx]
+            lam = x[nx]
+            y = output(xs)
+            d = measure(tt)
+            lam_v = degree * lam - lam_sum
+            z_v = degree * x[nx + 1] - z_sum
+            u = -gamma * grad(y) + lam
+            if steady is not None:
+                u += steady(y)
+            if one:
+                e = x[nx + 2]
+                comp = 0 + de0 * e if tt >= t_comp else 0.0
+                return [*dynamics(xs, u), -lam_v - z_v + d - y - comp, lam_v, 0 + a0 * e + l0 * d]
+            comp = 0 if tt >= t_comp else 0.0
+            return [*dynamics(xs, u), -lam_v - z_v + d - y - comp, lam_v]
+
         s0 = s.tolist()
         h = 0.5 * dt
-        k1 = f(t, s0, c)
-        k2 = f(t + h, [a + h * b for a, b in zip(s0, k1)], c)
-        k3 = f(t + h, [a + h * b for a, b in zip(s0, k2)], c)
-        k4 = f(t + dt, [a + dt * b for a, b in zip(s0, k3)], c)
+        k1 = f(t, s0)
+        k2 = f(t + h, [a + h * b for a, b in zip(s0, k1)])
+        k3 = f(t + h, [a + h * b for a, b in zip(s0, k2)])
+        k4 = f(t + dt, [a + dt * b for a, b in zip(s0, k3)])
         w = dt / 6.0
         return np.array([a + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)])
 

@@ -44,7 +44,7 @@ class _Group:
         self.d = np.array([m.sensor.measure(0.0) for m in models])   # no sinusoids: d0 + 0.0 at any t
         if self.dim:
             self.a = np.array([m._a_rows[0][0] for m in models])
-            self.l = np.array([m._l_list[0] for m in models])
+            self.gain = np.array([m._l_list[0] for m in models])
             self.de = np.array([m._de_list[0] for m in models])
             self.t_comp = np.array([m._t_comp for m in models])
         self.state = np.zeros((m0.n_state, len(models)))
@@ -66,7 +66,7 @@ class _Group:
         if self.dim:
             e = eta[0]
             comp = np.where(t >= self.t_comp, 0.0 + self.de * e, 0.0)
-            return [*dx, -lam_v - z_v + self.d - y - comp, lam_v, 0.0 + self.a * e + self.l * self.d]
+            return [*dx, -lam_v - z_v + self.d - y - comp, lam_v, 0.0 + self.a * e + self.gain * self.d]
         return [*dx, -lam_v - z_v + self.d - y, lam_v]
 
     def step(self, t: float, dt: float, lam_sum: np.ndarray, z_sum: np.ndarray) -> None:
@@ -78,7 +78,8 @@ class _Group:
         k3 = f(t + h, [a + h * b for a, b in zip(s0, k2)], lam_sum, z_sum)
         k4 = f(t + dt, [a + dt * b for a, b in zip(s0, k3)], lam_sum, z_sum)
         w = dt / 6.0
-        self.state = np.array([a + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)])
+        self.state = np.array([a + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                               for a, b1, b2, b3, b4 in zip(s0, k1, k2, k3, k4)])
 
 
 class Batch:

@@ -1,0 +1,52 @@
+"""Realtime rates: 4 agents, one process each, at control rates up to the target's 1 kHz and past it.
+
+Each rate runs the bench's 4-agent random inventory (the scale scenario, N = 4)
+at dt = 1 / rate and speed 1 through spawn, as a user would. What counts: the
+steps made per second against the rate, the oldest neighbour value used
+(``max_age_steps``), convergence at the end, and the step period of the
+worst agent (p50, p99, longest).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..spawn import RunFailed, SpawnPlan, spawn_network
+from .procs import Domains, ProcSampler, kill_leftovers, log
+from .scenarios import scale_scenario
+
+#: (rate Hz, simulated = wall seconds, SCHED_FIFO priority or 0). The target's rate runs 60 s,
+#: with the normal scheduler and with ``spawn --priority 50``.
+RATES = ((100.0, 30.0, 0), (500.0, 30.0, 0), (1000.0, 60.0, 0), (1000.0, 60.0, 50), (2000.0, 30.0, 0))
+TARGET_RATE_HZ = 1000.0
+
+
+def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
+    from ..core.scenario import load_scenario
+    out = []
+    for rate, seconds, priority in rates:
+        path = scale_scenario(4, seed=4, path=work / f"realtime_{rate:g}" / "bench_n4.yaml", t_final=seconds,
+                              dt=1.0 / rate)
+        scn = load_scenario(path)
+        row = {"rate_hz": rate, "seconds": seconds, "steps_asked": scn.steps, "tolerance": scn.tolerance,
+               "priority": priority}
+        log(f"realtime {rate:g} Hz for {seconds:g} s" + (f", SCHED_FIFO {priority}" if priority else "") + " ...")
+        with ProcSampler(str(path.parent)) as sampler:
+            try:
+                s = spawn_network(SpawnPlan(scn, mode="realtime", per_process=1, domain_id=domains.take(),
+                                            quiet=True, timeout=seconds + 120.0,
+                                            extra_params={"priority": priority} if priority else {}))
+                row.update(ok=True, steps=s["steps"], steps_per_s=s["steps_per_s"], max_age_steps=s["max_age_steps"],
+                           converged=s["converged"], max_abs_error=s["max_abs_error"],
+                           step_period_ms=s.get("step_period_ms", {}),
+                           cpu_us_per_agent_step=s.get("cpu_us_per_agent_step"))
+            except RunFailed as exc:
+                row.update(ok=False, error=exc.reason)
+        row["leftovers_killed"] = kill_leftovers(str(path.parent))
+        row["procs"] = sampler.report(None, 4)
+        out.append(row)
+        p = row.get("step_period_ms") or {}
+        log(f"realtime {rate:g} Hz: " + (
+            f"{row['steps_per_s']:.0f} steps/s, max age {row['max_age_steps']} steps, "
+            f"p99 period {p.get('p99', 0):.2f} ms, converged {row['converged']}" if row["ok"] else
+            "FAILED: " + row["error"]))
+    return out

@@ -1,0 +1,53 @@
+"""The bench's verdict follows its targets, from the figures of the runs (no ROS traffic here)."""
+from __future__ import annotations
+
+import statistics
+
+from passcoord_ros.bench import report
+
+
+def _pair(floor: float, network: float) -> dict:
+    return {"floor": {"ok": True, "rounds_per_s": floor, "cpu_us_per_round": 600.0},
+            "floor_with_model": {"ok": True, "rounds_per_s": 0.9 * floor},
+            "network": {"ok": True, "steps_per_s": network, "cpu_us_per_agent_step": 160.0},
+            "ratio": network / floor, "floor_with_model_ratio": 0.9}
+
+
+def _out(ratios: list[float], rt_age: int, rt_p99: float, converge_wall: float) -> dict:
+    pairs = [_pair(3000.0, 3000.0 * r) for r in ratios]
+    return {"machine": {"nproc": 2, "cpu_model": "test", "mem_total_mb": 1, "python": "3", "rclpy": "x", "rmw": "y",
+                        "loadavg_at_start": [0, 0, 0], "loadavg_at_end": [0, 0, 0]},
+            "args": {"steps": 2000},
+            "floor": {"pairs": pairs, "rounds": 5000, "median_ratio": statistics.median(ratios),
+                      "median_floor_rounds_per_s": 3000.0, "median_network_steps_per_s": 3000.0,
+                      "median_floor_with_model_ratio": 0.9},
+            "converge": {"ok": True, "converged": True, "wall_s": converge_wall, "agents": 128, "t_final": 577.0,
+                         "label": "converge N=128", "grouping": "spawn", "processes": 1, "agents_per_process": 128,
+                         "horizon_steps": 57700, "outcome": "converged", "steps_per_s": 1500.0, "max_abs_error": 9e-4},
+            "realtime": [{"rate_hz": 1000.0, "seconds": 60.0, "ok": True, "steps_per_s": 1000.0,
+                          "max_age_steps": rt_age, "converged": True, "max_abs_error": 1e-4, "tolerance": 1e-3,
+                          "step_period_ms": {"p50": 1.0, "p99": rt_p99, "max": 3.0}}]}
+
+
+def _verdict(out: dict) -> dict[str, bool]:
+    report.summarize(out)
+    return {v["figure"]: v["ok"] for v in out["verdict"]}
+
+
+def test_targets_met_and_missed_are_told_apart():
+    good = _verdict(_out([0.95, 0.92, 0.88], rt_age=2, rt_p99=1.6, converge_wall=80.0))
+    assert good["4 agents, lockstep, 1/process: network / raw floor, median of pairs"] is True   # median 0.92
+    assert all(ok for name, ok in good.items() if "realtime" in name or "N=128" in name)
+    bad = _verdict(_out([0.95, 0.85, 0.80], rt_age=3, rt_p99=2.4, converge_wall=130.0))
+    assert bad["4 agents, lockstep, 1/process: network / raw floor, median of pairs"] is False   # median 0.85
+    assert [ok for name, ok in bad.items() if "realtime" in name] == [False, True, False]
+    assert [ok for name, ok in bad.items() if "N=128" in name] == [False]
+
+
+def test_the_table_shows_every_pair_and_the_median():
+    out = _out([0.5, 0.7, 0.6], rt_age=1, rt_p99=1.2, converge_wall=60.0)
+    report.summarize(out)
+    text = report.format_table(out)
+    assert "median ratio 0.60" in text
+    assert sum(1 for line in text.splitlines() if line.strip().startswith(("1 ", "2 ", "3 "))) >= 3
+    assert "1000" in text and "p99" in text
