@@ -8,13 +8,15 @@ Run one or several agents per process::
 Every step goes through :meth:`AgentModel.step`, the function the centralized
 simulator calls, so a lockstep run equals the reference to the last bit.
 
-Lockstep's hot path does not go through an executor (:mod:`.hotpath`): the
-process waits on its coupling subscriptions itself, takes the serialized
-messages and steps (``-p executor:=waitset``, the default, chosen by
-``passcoord bench``); a ``SingleThreadedExecutor`` serves the rest (timers,
-status, liveliness events) between waits. ``-p executor:=events|single``
-hands everything to that executor instead. Neighbours in the same process
-get each other's samples directly (``-p intra_process:=false`` sends them
+The hot path does not go through an executor (:mod:`.hotpath`): the process
+waits on its coupling subscriptions and their liveliness events itself, takes
+the serialized messages and steps (``-p executor:=waitset``, the default, chosen
+by ``passcoord bench``); in realtime it sleeps to the next step of the run's
+shared grid and takes whatever arrived. A ``SingleThreadedExecutor`` serves the
+rest (timers, status, parameters) between waits. ``-p executor:=events|single``
+hands everything to that executor instead. Lockstep agents that share a
+process step as one batch (:mod:`.group`; ``-p batch:=false`` steps them one by
+one, neighbours' samples through an in-process queue, ``-p intra_process:=false``
 through the middleware too).
 """
 from __future__ import annotations
@@ -214,7 +216,8 @@ class AgentNode(Node):
             self.k = max(c.step for c in self.inbox.latest.values())
         period = self.dt / self.opts.speed
         late = 0.0
-        if not self.lockstep and self.opts.start_time and not self.opts.join:
+        grid = not self.lockstep and bool(self.opts.start_time) and not self.opts.join
+        if grid:
             # the run's shared grid: step k at start_time + k period, for every agent alike
             late = time.time() - self.opts.start_time
             if late > 0:
@@ -230,7 +233,7 @@ class AgentNode(Node):
         if self.lockstep:
             self._advance()
         elif self.opts.self_served:   # the process's loop calls _tick at next_tick (hotpath.spin)
-            self.next_tick = self.t_start + (self.k * period - late if self.opts.start_time else 0.0) + period
+            self.next_tick = self.t_start + (self.k * period - late if grid else 0.0) + period
             if late < 0:
                 self.t_start -= late          # run_s counts from step 0, not from the wait for it
         else:

@@ -1,11 +1,14 @@
-"""Lockstep's hot path: the agents of one process take their coupling data themselves.
+"""The hot path: the agents of one process take their coupling data themselves.
 
 An executor rebuilds its wait set from every entity of every node (with QoS
 event handlers, 150 and more for 16 agents) and turns each sample into a
 Python message object. :class:`CouplingLoop` waits on the coupling
-subscriptions only and takes the serialized bytes (``WaitSet`` and
-``take_message`` are what ``rclpy.wait_for_message`` uses); the executor
-serves the rest (timers, status, liveliness events) between waits.
+subscriptions and their liveliness events only and takes the serialized bytes
+(``WaitSet`` and ``take_message`` are what ``rclpy.wait_for_message`` uses);
+the executor serves the rest (timers, status, parameters) between waits.
+Lockstep wakes when a sample arrives; realtime (:func:`spin` with paced agents)
+sleeps to the next step of the run's grid and takes what arrived meanwhile:
+one wake-up per step.
 
 :class:`LocalBus` hands a coupling sample to neighbours in the same process
 directly, as rclcpp's intra-process communication does: the sample is still

@@ -80,6 +80,7 @@ def run_bench(args) -> int:
         try:
             inventory = find_inventory()
             out["floor"] = floor.run_pairs(inventory, domains, work, pairs)
+            out["factors"] = floor.run_factors(inventory, domains, work)
             out["pingpong"] = pingpong.run_all(domains, work, str(work))
             out["lockstep"] = network.run_lockstep(inventory, steps, domains, work)
             own = copy_scenario(inventory, work / "footprint")

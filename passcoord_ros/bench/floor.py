@@ -32,8 +32,15 @@ _HEAD = bytes((0, 1, 0, 0)) + struct.pack("<IIII", 0, 0, 7, 0)
 _DATA = struct.Struct("<7d")
 
 
+#: What the network does beyond the floor, switched on one at a time by ``--extras`` (the factors):
+#: ``model``: the agent's AgentModel.step every round; ``events``: liveliness event handlers on the
+#: readers, taken in the same wait set (as the agents do); ``profile``: the agents' Fast DDS reader
+#: profile (fastdds_profile.xml, DYNAMIC memory, 4 samples).
+EXTRAS = ("model", "events", "profile")
+
+
 def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str,
-           scenario: str | None = None) -> int:
+           scenario: str | None = None, extras: frozenset[str] = frozenset()) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -43,7 +50,10 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
     from ..qos import coupling_qos, coupling_reader_qos
 
     model = None
-    if scenario:    # the floor plus the one thing a step must compute: the agent's own model step
+    if "profile" in extras:
+        from ..middleware import bound_reader_memory
+        bound_reader_memory()
+    if "model" in extras:    # the floor plus the one thing a step must compute: the agent's own model step
         from ..core.agent import Coupling
         from ..core.scenario import load_scenario
         scn = load_scenario(scenario)
@@ -54,9 +64,15 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
     try:
         node = Node(f"floor_{agent}", namespace=namespace)
         pub = node.create_publisher(Float64MultiArray, f"agent_{agent}", coupling_qos(8))
+        events = {}
+        if "events" in extras:
+            from rclpy.event_handler import SubscriptionEventCallbacks
+            events = {"event_callbacks": SubscriptionEventCallbacks(liveliness=lambda _s: None)}
         subs = [node.create_subscription(Float64MultiArray, f"agent_{j}", lambda _m: None,
-                                         coupling_reader_qos(True), raw=True) for j in neighbours]
-        ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, node.context.handle)
+                                         coupling_reader_qos(True), raw=True, **events) for j in neighbours]
+        from ..hotpath import _is_liveliness
+        live = [h for s in subs for h in s.event_handlers if _is_liveliness(h)]
+        ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, len(live), node.context.handle)
         handles = [s.handle for s in subs]
         index = {h.pointer: n for n, h in enumerate(handles)}
         deadline = time.monotonic() + timeout
@@ -75,7 +91,12 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
                 ws.clear_entities()
                 for h in handles:
                     ws.add_subscription(h)
+                for h in live:
+                    h.add_to_wait_set(ws)
                 ws.wait(int(1e9))
+                for h in live:
+                    if h.is_ready(ws):
+                        h.take_data()
                 ready = ws.get_ready_entities("subscription")
                 waits += 1
                 empty += not ready
@@ -104,7 +125,7 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
 
 
 def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeout: float = 60.0,
-              env_extra: dict[str, str] | None = None, with_model: bool = False) -> dict:
+              env_extra: dict[str, str] | None = None, extras: tuple[str, ...] = ()) -> dict:
     """One floor exchange on ``scn``'s graph, one process per agent; its rate, or ``ok: False`` and why."""
     from ..spawn import _stop, child_env
     from .procs import popen
@@ -119,7 +140,7 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
                 nbrs = ",".join(str(j) for j, _ in scn.agent(i).neighbours)
                 procs.append(popen([sys.executable, "-m", "passcoord_ros.bench.floor", "--agent", str(i),
                                     "--neighbours", nbrs, "--rounds", str(rounds), "--timeout", str(timeout),
-                                    "--tag", marker] + (["--scenario", str(scn.path)] if with_model else []),
+                                    "--tag", marker, "--scenario", str(scn.path), "--extras", ",".join(extras)],
                                    env, stdout=subprocess.PIPE, stderr=err))
             outs = []
             for p in procs:
@@ -150,10 +171,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=60.0)
     p.add_argument("--namespace", default="/passcoord_floor")
     p.add_argument("--tag", default="", help="the bench's marker, for its /proc scan")
-    p.add_argument("--scenario", default=None, help="also step this scenario's agent model every round")
+    p.add_argument("--scenario", default=None, help="the scenario whose agent models --extras model steps")
+    p.add_argument("--extras", default="", help="what to add to the floor, separated by commas: " + ", ".join(EXTRAS))
     a = p.parse_args(argv)
+    extras = frozenset(v for v in a.extras.split(",") if v)
+    if extras - set(EXTRAS) or ("model" in extras and not a.scenario):
+        p.error(f"--extras: choose from {', '.join(EXTRAS)} (model needs --scenario)")
     return _child(a.agent, [int(v) for v in a.neighbours.split(",") if v], a.rounds, a.timeout, a.namespace,
-                  a.scenario)
+                  a.scenario, extras)
 
 
 if __name__ == "__main__":
@@ -177,7 +202,7 @@ def run_pairs(inventory: Path, domains, work: Path, pairs: int = PAIRS, rounds: 
     out: list[dict] = []
     for n in range(pairs):
         f = run_floor(scn, domains, work, str(work), rounds)
-        fm = run_floor(scn, domains, work, str(work), rounds, with_model=True)
+        fm = run_floor(scn, domains, work, str(work), rounds, extras=("model",))
         r = run_network(net_scn, domains, f"pair {n + 1} network", 1, timeout=120.0, attempts=2)
         ratio = r["steps_per_s"] / f["rounds_per_s"] if f["ok"] and r["ok"] else None
         model_ratio = fm["rounds_per_s"] / f["rounds_per_s"] if f["ok"] and fm["ok"] else None
@@ -195,3 +220,45 @@ def run_pairs(inventory: Path, domains, work: Path, pairs: int = PAIRS, rounds: 
             "median_floor_with_model_ratio": statistics.median(with_model) if with_model else None,
             "median_floor_rounds_per_s": statistics.median(floors) if floors else None,
             "median_network_steps_per_s": statistics.median(nets) if nets else None}
+
+
+#: The factor runs: the floor, each extra alone, all of them; then the network without its monitor.
+FACTORS = ((), ("model",), ("events",), ("profile",), EXTRAS)
+
+
+def run_factors(inventory: Path, domains, work: Path, repeats: int = 2, rounds: int = ROUNDS) -> dict:
+    """The floor with what the network adds, one factor at a time, interleaved ``repeats`` times.
+
+    Each figure is the median of its runs, also as a fraction of the plain floor's median; the
+    network without its monitor (``--no-monitor``) closes the table, so the monitor's share shows
+    against the pairs' network (monitor on).
+    """
+    import statistics
+
+    from ..core.scenario import load_scenario
+    from .network import run_network
+    from .procs import log
+    from .scenarios import copy_scenario
+    scn = load_scenario(copy_scenario(inventory, work / "floor_factors"))
+    net_scn = scn.with_t_final(round(rounds * scn.dt, 9))
+    runs: dict[str, list[dict]] = {}
+    for _ in range(repeats):
+        for extras in FACTORS:
+            name = "+".join(extras) or "floor"
+            runs.setdefault(name, []).append(run_floor(scn, domains, work, str(work), rounds, extras=extras))
+        r = run_network(net_scn, domains, "network without monitor", 1, timeout=120.0, monitor=False)
+        runs.setdefault("network, no monitor", []).append(
+            {"ok": r["ok"], "rounds_per_s": r.get("steps_per_s"), "error": r.get("error"),
+             "cpu_us_per_round": 4 * r["cpu_us_per_agent_step"] if r.get("cpu_us_per_agent_step") else None})
+    out = {}
+    for name, rs in runs.items():
+        ok = [r for r in rs if r["ok"]]
+        out[name] = {"rounds_per_s": statistics.median(r["rounds_per_s"] for r in ok) if ok else None,
+                     "cpu_us_per_round": statistics.median(r["cpu_us_per_round"] for r in ok
+                                                           if r.get("cpu_us_per_round")) if ok else None,
+                     "runs": [r.get("rounds_per_s") for r in rs], "failed": [r.get("error") for r in rs if not r["ok"]]}
+    base = out["floor"]["rounds_per_s"]
+    for v in out.values():
+        v["of_floor"] = v["rounds_per_s"] / base if base and v["rounds_per_s"] else None
+    log("factors: " + ", ".join(f"{k} {v['of_floor']:.2f}" for k, v in out.items() if v["of_floor"]))
+    return out

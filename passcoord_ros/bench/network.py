@@ -41,11 +41,12 @@ CONVERGE_EXTRA_S = 1.0
 
 
 def run_network(scn, domains: Domains, label: str, per_process: int | None = None,
-                executor: str | None = None, timeout: float | None = None, attempts: int = 1) -> dict:
+                executor: str | None = None, timeout: float | None = None, attempts: int = 1,
+                monitor: bool = True) -> dict:
     """One lockstep run (retried ``attempts - 1`` times if it fails, e.g. under load)."""
     errors = []
     for attempt in range(attempts):
-        res = _run_once(scn, domains, label, per_process, executor, timeout)
+        res = _run_once(scn, domains, label, per_process, executor, timeout, monitor)
         if res["ok"]:
             break
         errors.append({k: res.get(k) for k in ("error", "steps_reached", "wall_s")})
@@ -59,11 +60,11 @@ def run_network(scn, domains: Domains, label: str, per_process: int | None = Non
 
 
 def _run_once(scn, domains: Domains, label: str, per_process: int | None, executor: str | None,
-              timeout: float | None) -> dict:
+              timeout: float | None, monitor: bool = True) -> dict:
     domain = domains.take()
     marker = str(scn.path.parent)
     plan = SpawnPlan(scn, mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
-                     timeout=timeout, extra_params={"executor": executor} if executor else {})
+                     timeout=timeout, extra_params={"executor": executor} if executor else {}, monitor=monitor)
     k = choose_groups(len(scn.ids), per_process)
     res = {"label": label, "agents": len(scn.ids), "agents_per_process": k, "executor": executor or "default",
            "processes": math.ceil(len(scn.ids) / k), "steps_asked": scn.steps, "domain": domain,
@@ -177,16 +178,18 @@ def _timeout_for(steps: int, n: int, prev: dict | None) -> float:
 def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
     """Groupings to measure: spawn's, and what shows what the process count costs.
 
-    2 processes per core too when spawn's gives more than that; for N >= 64 also
-    4 per core and a single process.
+    From N = 16 one process per core too (the default before batching), from N = 64 also
+    4 per core, and a single process where spawn's is not that already.
     """
     out: list[tuple[str, int | None]] = [("spawn", None)]
-    k = math.ceil(n / (2 * cores))
-    if math.ceil(n / choose_groups(n, None)) > 2 * cores and k > choose_groups(n, None):
-        out.append(("2/core", k))
+    spawn_k = choose_groups(n, None)
+    candidates = [("1/core", math.ceil(n / cores))] if n >= 16 else []
     if n >= 64:
-        out.append(("4/core", math.ceil(n / (4 * cores))))   # the old default, for the trade-off
-        out.append(("1 proc", n))                             # no DDS between agents at all
+        candidates.append(("4/core", math.ceil(n / (4 * cores))))
+    candidates.append(("1 proc", n))                     # no DDS between agents at all
+    for name, k in candidates:
+        if k != spawn_k and math.ceil(n / k) > 0 and all(k != kk for _, kk in out[1:]):
+            out.append((name, k))
     return out
 
 

@@ -176,6 +176,18 @@ def _floor(fl: dict) -> list[str]:
     return lines + [""]
 
 
+def _factors(fx: dict) -> list[str]:
+    lines = ["   the gap, one factor at a time: the floor with what the network adds (median of 2 interleaved runs)",
+             f"   {'configuration':32s} {'rounds/s':>9s} {'of floor':>9s} {'CPU us/round':>13s}   runs"]
+    for name, v in fx.items():
+        runs = ", ".join(f"{x:.0f}" for x in v["runs"] if x)
+        lines.append(f"   {name:32s} {_f(v['rounds_per_s'], '.0f'):>9s} {_f(v['of_floor'], '.2f'):>9s} "
+                     f"{_f(v['cpu_us_per_round'], '.0f'):>13s}   ({runs})")
+    lines.append("   model: AgentModel.step every round; events: liveliness handlers taken in the wait set; profile: "
+                 "the agents' reader profile")
+    return lines + [""]
+
+
 def _realtime(rows: list[dict]) -> list[str]:
     lines = ["5. realtime: 4 agents (random inventory, N = 4), 1 agent/process, speed 1, dt = 1 / rate",
              f"   {'rate Hz':>8s} {'FIFO':>4s} {'run s':>6s} {'steps/s':>8s} {'max age':>8s} {'converged':>9s} "
@@ -287,7 +299,7 @@ def _scale(out: dict) -> list[str]:
     if any(r.get("steps_reduced") for r in out["scale"] if r["ok"]):
         lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
     lines += ["   grouping: spawn = spawn's default (1 agent per process up to 4 per core, else all in one process,",
-              "   stepped as one batch); 2/core, 4/core, 1 proc = --agents-per-process K for that many processes",
+              "   stepped as one batch); 1/core, 4/core, 1 proc = --agents-per-process K for that many processes",
               "   MB/agent: total PSS of the agent processes (shared pages split) / N.  ref t_conv: simulated time the",
               f"   continuous closed loop needs to stay within {TOLERANCE:g} of y* (matrix exponential).  proj. wall: "
               "start+stop + ref steps / steps/s."]
@@ -330,6 +342,8 @@ def format_table(out: dict) -> str:
     lines = _machine(out)
     if out.get("floor"):
         lines += _floor(out["floor"])
+    if out.get("factors"):
+        lines += _factors(out["factors"])
     if out.get("pingpong"):
         lines += _pingpong(out["pingpong"])
     if out.get("lockstep"):
