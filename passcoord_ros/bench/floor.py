@@ -154,11 +154,13 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
         _stop(procs)
     results = [json.loads(ln) for out in outs for ln in out.decode(errors="replace").splitlines()
                if ln.startswith("{")]
-    if len(results) != len(scn.ids) or any(p.returncode for p in procs):
+    codes = [p.returncode for p in procs]
+    if len({r["agent"] for r in results}) != len(scn.ids):   # a teardown that had to be killed still measured
         tail = err_path.read_text(errors="replace").strip().splitlines()[-3:]
-        return {"ok": False, "domain": domain, "error": f"exits {[p.returncode for p in procs]}: " + " | ".join(tail)}
+        return {"ok": False, "domain": domain, "error": f"exits {codes}: " + " | ".join(tail)}
     run_s = max(r["run_s"] for r in results)
-    return {"ok": True, "domain": domain, "rounds": rounds, "run_s": run_s, "rounds_per_s": rounds / run_s,
+    return {"ok": True, "domain": domain, "exit_codes": codes, "rounds": rounds, "run_s": run_s,
+            "rounds_per_s": rounds / run_s,
             "cpu_us_per_round": sum(r["cpu_us_per_round"] for r in results), "agents": results}
 
 
