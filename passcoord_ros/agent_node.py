@@ -650,8 +650,8 @@ def main(args: list[str] | None = None) -> int:
             why = use_fifo(opts.priority)
             if why:
                 print(f"warning: {why}; running with the normal scheduler", file=sys.stderr)
-        batched = (opts.self_served and opts.batch and len(ids) > 1
-                   and not any(scn.agent(i).plant.external for i in ids))
+        batched = (opts.mode == "lockstep" and opts.self_served and opts.batch and len(ids) > 1
+                   and not any(scn.agent(i).plant.external for i in ids))   # realtime agents keep their clocks
         bus = (LocalBus(ids) if opts.self_served and opts.intra_process and len(ids) > 1 and not batched
                else None)
         group_ids = frozenset(ids) if batched else frozenset()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import secrets
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +42,10 @@ def network_nodes(scenario: str, mode: str = "lockstep", t_final: float = 0.0, s
     common = {"scenario": path, "mode": mode, "t_final": float(t_final), "speed": float(speed), "run_id": run}
     ids = list(scn.ids)
     k = max(1, agents_per_process)
+    if mode == "realtime":   # one step grid for the run, as spawn gives it
+        from .spawn import START_ALLOWANCE_S, START_PER_PROCESS_S
+        common["start_time"] = round(time.time() + START_ALLOWANCE_S + START_PER_PROCESS_S * math.ceil(len(ids) / k),
+                                     6)
     specs = [NodeSpec("agent_node", dict(common, agent_ids=ids[n:n + k]), f"agents {ids[n:n + k]}")
              for n in range(0, len(ids), k)]
     assert len(specs) == math.ceil(len(ids) / k)

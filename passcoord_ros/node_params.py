@@ -69,7 +69,7 @@ SHARED = (
 AGENT = SHARED + (
     Param("agent_id", 0, "the agent this process runs (or agent_ids)", 0, 2 ** 31 - 1),
     Param("agent_ids", [0], "the agents this process runs, e.g. [1,2] ([0]: agent_id)", 0, 2 ** 31 - 1),
-    Param("mode", "lockstep", "lockstep (deterministic) or realtime (wall-clock timer)",
+    Param("mode", "lockstep", "lockstep (deterministic) or realtime (wall-clock step grid)",
           choices=("lockstep", "realtime")),
     Param("speed", 1.0, "realtime: simulated seconds per wall second", 1e-6, 1e6),
     Param("record_dir", "", "write agent_<id>.csv and agent_<id>.json there ('': none)"),

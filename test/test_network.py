@@ -63,11 +63,13 @@ def test_grouped_processes_equal_one_process_per_agent(network, tmp_path):
     assert_equals_reference(b, network / "chua_consensus.yaml", 5.0)
 
 
-@pytest.mark.parametrize("name", ["inventory", "chua_consensus", "nonminimum_phase"])
-def test_realtime_converges_to_the_same_tolerance(network, name):
+@pytest.mark.parametrize("name,per_process", [("inventory", "1"), ("chua_consensus", "1"), ("nonminimum_phase", "1"),
+                                              ("inventory", "2")])
+def test_realtime_converges_to_the_same_tolerance(network, name, per_process):
+    """One agent per process, and two (co-located neighbours through the in-process queue)."""
     scn = load_scenario(network / f"{name}.yaml")
     summary, _ = spawn_json(network / f"{name}.yaml", "--mode", "realtime", "--speed", "4",
-                            timeout=60 + 2 * scn.t_final / 4 + 120)
+                            "--agents-per-process", per_process, timeout=60 + 2 * scn.t_final / 4 + 120)
     assert summary["mode"] == "realtime"
     assert summary["converged"], summary
     assert summary["max_abs_error"] <= scn.tolerance
