@@ -50,7 +50,7 @@ from .core.scenario import Scenario, load_scenario
 from .middleware import bound_reader_memory
 from .node_params import AGENT
 from .ros_params import declare_all, process_parameters
-from .group import GroupStepper
+from .group import FULL_CHECK_EVERY, GroupStepper
 from .sched import use_fifo
 from .timing import PeriodHistogram
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
@@ -66,13 +66,13 @@ PLANT = -1
 RECORDED_DEPTH = 4096
 #: A neighbour silent (or without liveliness) this long shows STALE on /diagnostics.
 STALE_AFTER_S = 2.0
-#: The whole state is checked for divergence every this many steps (lambda and z every step).
-FULL_CHECK_EVERY = 64
 #: A teardown (participant destruction) longer than this is a middleware hang: exit 1 with stacks.
 TEARDOWN_LIMIT_S = 30.0
 #: An agent whose coupling topic has no reader (its neighbours share its process) still
 #: publishes every this many steps, so a late reader finds a recent sample.
 IDLE_PUBLISH_EVERY = 16
+#: Realtime: a run's start_time may lie at most this far ahead of the clock.
+MAX_START_LEAD_S = 3600.0
 #: Foreign publishers are looked for on every this many diagnostics rounds (1 s each).
 FOREIGN_CHECK_EVERY = 5
 
@@ -416,22 +416,22 @@ class AgentNode(Node):
         self.max_age = max(self.max_age, age)
         self._step_with(values)
 
+    def coupling_sample(self, k: int, t: float, lam: float, z: float) -> bytes | Float64MultiArray:
+        """This agent's step-k sample: serialized bytes, or a signed message with a key."""
+        if self.opts.key is None:
+            return encode_coupling_raw(self.model.id, self.run_id, self.epoch, k, t, lam, z)
+        return encode_coupling(self.model.id, self.run_id, self.epoch, k, t, lam, z, self.opts.key)
+
     def _emit(self) -> None:
         t = self.k * self.dt
         nx = self.model.plant.n_states
-        lam, z = self.state[nx], self.state[nx + 1]
-        if self.opts.key is None:
-            data = encode_coupling_raw(self.model.id, self.run_id, self.epoch, self.k, t, lam, z)
-            # nobody reading (all neighbours in this process): keep the history fresh, not every step
-            if (self.bus is None or self.k % IDLE_PUBLISH_EVERY == 0 or self.k >= self.n_steps
-                    or self.pub.get_subscription_count() > 0):
-                self.pub.publish(data)
-        else:
-            msg = encode_coupling(self.model.id, self.run_id, self.epoch, self.k, t, lam, z, self.opts.key)
-            self.pub.publish(msg)
-            data = serialize_message(msg) if self.bus is not None else b""
+        sample = self.coupling_sample(self.k, t, self.state[nx], self.state[nx + 1])
+        # nobody reading (all neighbours in this process): keep the history fresh, not every step
+        if (self.bus is None or self.opts.key is not None or self.k % IDLE_PUBLISH_EVERY == 0
+                or self.k >= self.n_steps or self.pub.get_subscription_count() > 0):
+            self.pub.publish(sample)
         if self.bus is not None:
-            self.bus.publish(self.model.id, data)
+            self.bus.publish(self.model.id, sample if isinstance(sample, bytes) else serialize_message(sample))
         if self.record and not self.external and (self.k % self.opts.record_every == 0 or self.k >= self.n_steps):
             self.record.write(agent_row(self.model, self.k, t, self.state))
         if self.k >= self.n_steps or (self.k % self.opts.telemetry_every == 0
@@ -609,6 +609,10 @@ class AgentNode(Node):
 
 def options_from(p: dict, scn: Scenario) -> AgentOptions:
     """An agent's options from its checked parameter values (:data:`node_params.AGENT`)."""
+    lead = p["start_time"] - time.time()
+    if lead > MAX_START_LEAD_S:   # a step grid that far off would hold the agent without a word
+        raise UsageError(f"parameter start_time: {lead:.0f} s ahead of this host's clock "
+                         f"(at most {MAX_START_LEAD_S:g} s)")
     return AgentOptions(
         mode=p["mode"], record_dir=Path(p["record_dir"]) if p["record_dir"] else None,
         telemetry_every=p["telemetry_every"] or max(1, round(0.05 / scn.dt)), record_every=p["record_every"],

@@ -229,6 +229,7 @@ _positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive fi
 _nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
 _probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
 _positive_int = _checked(int, lambda v: v > 0, "a positive integer")
+_fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
 _domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in 0..232")
 
 
@@ -281,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "instead of as one vectorized batch; the same numbers, slower")
     n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
                    help="ROS domain (default: a free one chosen for this run)")
-    n.add_argument("--priority", type=int, choices=range(1, 100), default=None, metavar="P",
+    n.add_argument("--priority", type=_fifo_priority, default=None, metavar="P",
                    help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs "
                         "CAP_SYS_NICE or ulimit -r)")
     n.add_argument("--speed", type=_positive_float, default=1.0,

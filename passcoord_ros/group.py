@@ -23,13 +23,13 @@ import numpy as np
 from .core.batch import AgentRaised, Batch
 from .core.divergence import first_divergence
 from .core.record import agent_row
-from .messages import encode_coupling, encode_coupling_raw
 from .protocol import MAX_MAGNITUDE, Failure
 
 if TYPE_CHECKING:
     from .agent_node import AgentNode
 
-#: Whole states are checked for divergence every this many steps (lambda and z every step).
+#: Whole states are checked for divergence every this many steps (lambda and z every step; the
+#: agent node's own check uses the same period).
 FULL_CHECK_EVERY = 64
 #: An agent nobody outside the process reads still publishes every this many steps (the agents
 #: take turns, so a step publishes for a few of them), and looks for a new reader then.
@@ -126,10 +126,7 @@ class GroupStepper:
             if n.inbox.nb.ids or n.opts.extra_readers or self._idle_readers[i] or idle_turn:
                 if idle_turn and not n.inbox.nb.ids:   # someone outside reads (ros2 topic echo)?
                     self._idle_readers[i] = n.pub.get_subscription_count() > 0
-                if n.opts.key is None:
-                    n.pub.publish(encode_coupling_raw(i, n.run_id, n.epoch, k, t, lam[c], z[c]))
-                else:
-                    n.pub.publish(encode_coupling(i, n.run_id, n.epoch, k, t, lam[c], z[c], n.opts.key))
+                n.pub.publish(n.coupling_sample(k, t, lam[c], z[c]))
             if n.record and (k % n.opts.record_every == 0 or last):
                 n.record.write(agent_row(n.model, k, t, self.batch.state(i)))
             if last or (k % n.opts.telemetry_every == 0 and now - n._last_tel >= n._tel_period):

@@ -146,13 +146,17 @@ def _ten_inventories(path: Path) -> Path:
 
 
 def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, tmp_path):
-    """One batch of 10, batches of 3 and 4 across processes, one per process, and unbatched groups."""
+    """One batch of 10, batches of 3 across processes (also signed), one per process, unbatched groups."""
     scenario = _ten_inventories(network / "ten.yaml")
+    key = tmp_path / "key"
+    key.write_bytes(bytes(range(32)))
+    key.chmod(0o600)
     scn = load_scenario(scenario)
     ref = simulate_sampled(scn)
     runs = {"1 process": ["--agents-per-process", "10"], "groups of 3": ["--agents-per-process", "3"],
             "1 per process": ["--agents-per-process", "1"],
-            "groups of 5, no batch": ["--agents-per-process", "5", "--no-batch"]}
+            "groups of 5, no batch": ["--agents-per-process", "5", "--no-batch"],
+            "groups of 3, signed": ["--agents-per-process", "3", "--auth-key", str(key)]}
     texts = {}
     for name, flags in runs.items():
         record = tmp_path / f"{len(texts)}.csv"

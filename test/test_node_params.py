@@ -22,6 +22,9 @@ INV = str(ROOT / "config" / "inventory.yaml")
      "parameter executor: must be one of waitset, events, single"),
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "t_final:=0.015"], "multiple of dt"),
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "auth_key_file:=/nonexistent/key"], "/nonexistent/key"),
+    ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=realtime", "start_time:=99999999999.0"],
+     "parameter start_time: "),
+    ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=realtime", "priority:=100"], "priority"),
     ("monitor_node", ["scenario:=nope.yaml"], "nope.yaml: no such file"),
 ], ids=lambda v: v if isinstance(v, str) and len(v) < 14 else None)
 def test_bad_node_parameter_is_one_line(node, params, fragment):

@@ -386,6 +386,8 @@ BAD_FLAGS = {
     "subcommand-unknown": (["frobnicate", "{x}"], "frobnicate"),
     "no-subcommand": ([], "passcoord"),
     "domain-id-out-of-range": (["spawn", "{x}", "--domain-id", "999"], "999"),
+    "priority-in-lockstep": (["spawn", "{x}", "--priority", "5"], "--priority: realtime only"),
+    "priority-out-of-range": (["spawn", "{x}", "--mode", "realtime", "--priority", "100"], "--priority"),
     "plot-missing-csv": (["plot", "{dir}/missing.csv", "-o", "{dir}/x.png"], "missing.csv"),
     "plot-without-output": (["plot", "{dir}/missing.csv"], "-o"),
     "unknown-flag": (["check", "{x}", "--verbose"], "--verbose"),

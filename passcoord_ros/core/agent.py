@@ -113,21 +113,6 @@ class AgentModel:
         out[nx + 2:] = self._a @ eta + self._l * d
         return out
 
-    def _derivative_list(self, t: float, s: list[float], c: Coupling) -> list[float]:
-        """:meth:`derivative` on a list of floats (built-in plants; see ``Plant.takes_sequences``)."""
-        nx = self._nx
-        x = s[:nx]
-        lam = s[nx]
-        eta = s[nx + 2:]
-        y = self.plant.output(x)
-        d = self.sensor.measure(t)
-        lam_v = c.degree * lam - c.lam_sum
-        z_v = c.degree * s[nx + 1] - c.z_sum
-        dx = self.plant.dynamics(x, self.control(y, lam))
-        comp = sum([w * e for w, e in zip(self._de_list, eta)]) if t >= self._t_comp else 0.0
-        deta = [sum([a * e for a, e in zip(row, eta)]) + g * d for row, g in zip(self._a_rows, self._l_list)]
-        return [*dx, -lam_v - z_v + d - y - comp, lam_v, *deta]
-
     def step(self, t: float, s: np.ndarray, dt: float, c: Coupling) -> np.ndarray:
         """One classical RK4 step over [t, t + dt] with the neighbours held at ``c``.
 
@@ -144,7 +129,11 @@ class AgentModel:
         return s + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
     def _step_list(self, t: float, s: np.ndarray, dt: float, c: Coupling) -> np.ndarray:
-        """RK4 on floats: :meth:`_derivative_list`'s arithmetic, in its order, with the lookups done once."""
+        """RK4 on floats (built-in plants, observers of dimension <= 1; see ``Plant.takes_sequences``).
+
+        :meth:`derivative`'s equations, each sum taken left to right from 0 as Python's ``sum``
+        would, with the lookups done once; :mod:`.batch` does these operations on arrays.
+        """
         nx = self._nx
         degree, lam_sum, z_sum = c
         output, dynamics, grad, measure = self.plant.output, self.plant.dynamics, self.cost.grad, self.sensor.measure
