@@ -1,0 +1,63 @@
+"""The run's MACs and the raw CDR layout, against rclpy's own serializer and hmac's reference."""
+import hashlib
+import hmac
+import random
+import struct
+
+import pytest
+
+from passcoord_ros.signing import RawLayout, Signer
+
+FIELDS = ("agent", "run", "epoch", "step", "t", "lambda", "z")
+KEY = bytes(range(32))
+
+
+def test_mac_is_hmac_sha256_of_kind_and_packed_values():
+    values = (2.0, 5.0, 7.0, 3.0, 0.03, 1.5, -2.25)
+    want = hmac.new(KEY, b"coupling\0" + struct.pack("<7d", *values), hashlib.sha256).hexdigest()
+    assert Signer(KEY).digest("coupling", values) == want
+    assert Signer(KEY).verify("coupling", values, want)
+    # bound to the kind and to every value
+    assert not Signer(KEY).verify("telemetry", values, want)
+    assert not Signer(KEY).verify("coupling", values[:-1] + (-2.2500000000000004,), want)
+    assert not Signer(b"other" * 8).verify("coupling", values, want)
+
+
+def test_signed_text_opens_only_with_its_kind_and_key():
+    s = Signer(KEY)
+    signed = s.sign_text("status", "done|123|2|456")
+    assert s.open_text("status", signed) == "done|123|2|456"
+    assert s.open_text("telemetry", signed) is None
+    assert Signer(b"x" * 32).open_text("status", signed) is None
+    assert s.open_text("status", "done|123|2|456") is None           # no MAC
+    assert s.open_text("status", signed.replace("done", "leaving")) is None
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_raw_layout_is_what_rclpy_reads_and_writes(signed):
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray
+    layout = RawLayout(FIELDS, signed)
+    rng = random.Random(7)
+    for _ in range(200):
+        values = tuple(rng.uniform(-1e6, 1e6) for _ in FIELDS)
+        mac = Signer(KEY).digest("coupling", values) if signed else ""
+        buf = layout.encode(values, mac)
+        msg = deserialize_message(buf, Float64MultiArray)
+        assert tuple(msg.data) == values
+        assert msg.layout.dim[0].label == ",".join(FIELDS)
+        assert (msg.layout.dim[-1].label == "hmac-sha256:" + mac) if signed else len(msg.layout.dim) == 1
+        assert layout.decode(buf) == (values, mac)
+        assert layout.decode(bytes(serialize_message(msg))) in (None, (values, mac))
+
+
+def test_raw_layout_refuses_other_shapes():
+    signed, plain = RawLayout(FIELDS, True), RawLayout(FIELDS, False)
+    values = tuple(float(i) for i in range(7))
+    buf = signed.encode(values, "0" * 64)
+    assert plain.decode(buf) is None
+    assert signed.decode(plain.encode(values)) is None
+    assert signed.decode(buf[:-1]) is None
+    assert signed.decode(buf + b"\0") is None
+    assert signed.decode(buf.replace(b"agent", b"agenT")) is None
+    assert signed.decode(buf[:signed._mac_at] + b"\xff" * 64 + buf[signed._mac_at + 64:]) is None
