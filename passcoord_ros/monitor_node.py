@@ -6,6 +6,10 @@ STALE), ``<ns>/max_error`` and ``<ns>/residual`` (sum y - sum d0) as
 prints a compact progress line on stderr.
 
     python -m passcoord_ros.monitor_node --ros-args -p scenario:=config/inventory.yaml
+    python -m passcoord_ros.monitor_node --help    # its parameters (node_params.MONITOR), with ranges
+
+It ends on SIGTERM or Ctrl-C without a traceback (exit 0), and by itself after the verdict
+with ``-p exit_when_done:=true``.
 """
 from __future__ import annotations
 
@@ -23,8 +27,8 @@ from .core.errors import PasscoordError
 from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
 from .middleware import bound_reader_memory
-from .node_params import MONITOR
-from .ros_params import declare_all, process_parameters
+from .node_params import MONITOR, validate
+from .ros_params import declare_all, process_values
 from .messages import decode_telemetry, status_topic, telemetry_topic
 from .qos import latched_qos, overridable, telemetry_qos
 
@@ -38,15 +42,19 @@ ROSOUT_LINGER_S = 0.5
 class MonitorNode(Node):
     """Subscribes to every agent's telemetry and reports the distance to y*."""
 
-    def __init__(self, scn: Scenario, rate_hz: float = 4.0, progress: bool = True,
-                 drop_after: float = 0.0, watch: bool = False) -> None:
+    def __init__(self, scn: Scenario, params: dict | None = None) -> None:
         super().__init__("monitor", namespace="/" + scn.name)
+        # its own parameters (ros2 param list/get/describe), whether from -p, /** or a section
+        # under its name: the values shown are the values used
+        p = declare_all(self, MONITOR) if params is None else validate(MONITOR, params)
+        scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
+        self.params = p
         self.scn = scn
         self.latest: dict[int, dict[str, float]] = {}
         self.heard: dict[int, float] = {}
         self.status: dict[int, str] = {}
         self.active = set(scn.ids)
-        self.progress = progress
+        self.progress = p["progress"]
         self._last_print = 0.0
         self._stale: list[int] = []
         self._last_logged = 0.0
@@ -58,12 +66,12 @@ class MonitorNode(Node):
         self.star_pub = self.create_publisher(Float64MultiArray, "y_star", latched_qos())
         self._publish_y_star()
         self.components = [list(scn.ids)]
-        self.drop_after = drop_after
-        self.watch = watch
+        self.drop_after = p["drop_after"]
+        self.watch = p["watch_scenario"]
         self._mtime = scn.path.stat().st_mtime
         for agent_id in scn.ids:
             self._subscribe(agent_id)
-        self.create_timer(1.0 / rate_hz, self._report)
+        self.create_timer(1.0 / p["rate_hz"], self._report)
         self.create_timer(0.5, self._housekeeping)
 
     def _subscribe(self, agent_id: int) -> None:
@@ -212,22 +220,22 @@ class MonitorNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run the monitor (``--help``: its parameters); exit 0, or 2 on a bad parameter."""
     bound_reader_memory()
     rclpy.init(args=args)
     node = None
     code = 0
     try:
-        p, scn = process_parameters("passcoord_monitor_process", MONITOR)
-        node = MonitorNode(scn, p["rate_hz"], p["progress"], p["drop_after"], p["watch_scenario"])
-        declare_all(node, MONITOR)          # ros2 param list/get/describe on the monitor itself
-        exit_when_done = p["exit_when_done"]
+        scn = load_scenario(process_values(MONITOR)["scenario"])
+        node = MonitorNode(scn)
+        exit_when_done = node.params["exit_when_done"]
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         # one wait set per poll, all that is ready served from it: a wait set per message (two
         # subscriptions per agent) cost a third of a core at 128 agents. 20 polls a second: an
         # agent sends at most 50 telemetry messages a second into a reader 20 deep, so none is
         # lost, and each poll (about 0.5 ms) costs the agents' cores 1 % instead of 5 % at 100 Hz.
-        poll_s = min(POLL_S, 0.5 / p["rate_hz"])
+        poll_s = min(POLL_S, 0.5 / node.params["rate_hz"])
         while rclpy.ok():
             serve_ready(executor)
             time.sleep(poll_s)
@@ -237,14 +245,17 @@ def main(args: list[str] | None = None) -> int:
                 if exit_when_done:
                     time.sleep(ROSOUT_LINGER_S)   # let /rosout deliver the verdict before the node goes
                     break
-        if sys.stderr.isatty():
-            sys.stderr.write("\n")
     except PasscoordError as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:  # noqa: BLE001 - SIGTERM/SIGINT shut the context under a call: a stop, not a crash
+        if rclpy.ok():
+            raise
     finally:
+        if sys.stderr.isatty() and node is not None and node._last_print:
+            sys.stderr.write("\n")
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

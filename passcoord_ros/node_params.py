@@ -2,21 +2,35 @@
 
 One schema yields the ``declare_parameter`` calls with their descriptors (so
 ``ros2 param list/get/describe`` document every node), the validation of the
-values (a bad one names the parameter) and the README's table. ROS-free: the
-ROS side is :func:`passcoord_ros.ros_params.declare_all`.
+values (a bad one names the parameter), each executable's ``--help`` and the
+README's table. ROS-free: the ROS side is :mod:`passcoord_ros.ros_params`.
+
+Every parameter has a range: numbers an interval, strings a set of choices or
+what the text must be, booleans true/false. :func:`check_value` checks one value
+by name against it (the CLI checks its flags with it, before anything starts).
+
+    python -m passcoord_ros.node_params        # the README's parameter table
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from .core.errors import UsageError
 
 EXECUTORS = ("waitset", "events", "single")
+MODES = ("lockstep", "realtime")
 
 
 @dataclass(frozen=True)
 class Param:
+    """One parameter: its name, default (whose type is the parameter's), meaning and range.
+
+    ``per_process`` marks what a process reads before its nodes exist (which scenario,
+    which agents, the executor): it can be given with ``-p`` or in a ``/**`` section,
+    never in a section under one node's name. ``text_range`` documents a string's range.
+    """
+
     name: str
     default: Any                   # its type is the parameter's type (bool, int, float, str, list of int)
     description: str
@@ -24,12 +38,24 @@ class Param:
     high: float | None = None
     choices: tuple[str, ...] = ()
     read_only: bool = True         # read once at start; changing it later would do nothing
+    per_process: bool = False
+    text_range: str = ""
 
     @property
     def kind(self) -> str:
+        """The ROS parameter type: bool, integer, double, string or integer_array."""
         if isinstance(self.default, list):
             return "integer_array"
         return {bool: "bool", int: "integer", float: "double", str: "string"}[type(self.default)]
+
+    @property
+    def range_text(self) -> str:
+        """The range as the README and ``--help`` show it."""
+        if self.choices:
+            return ", ".join(self.choices)
+        if self.low is not None or self.high is not None:
+            return f"[{_fmt(self.low)}, {_fmt(self.high)}]"
+        return "true, false" if self.kind == "bool" else self.text_range
 
     def check(self, value: Any) -> Any:
         """``value`` if it is valid for this parameter; raises :class:`UsageError` naming it."""
@@ -57,39 +83,54 @@ def _fmt(v: float | None) -> str:
     return str(v) if isinstance(v, int) else f"{v:.12g}"
 
 
+def _process(*params: Param) -> tuple[Param, ...]:
+    return tuple(replace(p, per_process=True) for p in params)
+
+
 BIG = 1e9
+INT32 = 2 ** 31 - 1
+
+SCENARIO = Param("scenario", "", "the scenario file (required)", text_range="a scenario file (YAML)",
+                 per_process=True)
+T_FINAL = Param("t_final", 0.0, "horizon in simulated seconds; 0: the scenario's", 0.0, BIG)
+MODE = Param("mode", "lockstep", "lockstep (deterministic) or realtime (wall-clock step grid)", choices=MODES)
+SPEED = Param("speed", 1.0, "realtime: simulated seconds per wall second", 1e-3, 1e3)
 
 SHARED = (
-    Param("scenario", "", "the scenario file (required)"),
-    Param("t_final", 0.0, "horizon in simulated seconds; 0: the scenario's", 0.0, BIG),
+    SCENARIO, T_FINAL,
     Param("drop_after", 0.0, "realtime: drop a neighbour silent this many seconds (0: never)", 0.0, BIG),
     Param("watch_scenario", False, "realtime: follow edits of the scenario file (joins, leaves)"),
 )
 
-AGENT = SHARED + (
-    Param("agent_id", 0, "the agent this process runs (or agent_ids)", 0, 2 ** 31 - 1),
-    Param("agent_ids", [0], "the agents this process runs, e.g. [1,2] ([0]: agent_id)", 0, 2 ** 31 - 1),
-    Param("mode", "lockstep", "lockstep (deterministic) or realtime (wall-clock step grid)",
-          choices=("lockstep", "realtime")),
-    Param("speed", 1.0, "realtime: simulated seconds per wall second", 1e-6, 1e6),
-    Param("record_dir", "", "write agent_<id>.csv and agent_<id>.json there ('': none)"),
-    Param("record_every", 1, "write every N-th step to the record (and the last)", 1, 2 ** 31 - 1),
-    Param("telemetry_every", 0, "telemetry every N steps (0: about 20 per simulated second)", 0, 2 ** 31 - 1),
+AGENT = SHARED[:1] + _process(T_FINAL) + SHARED[2:] + _process(
+    Param("agent_id", 0, "the agent this process runs (or agent_ids)", 0, INT32),
+    Param("agent_ids", [0], "the agents this process runs, e.g. [1,2] ([0]: agent_id)", 0, INT32),
+    MODE, SPEED,
+) + (
+    Param("record_dir", "", "write agent_<id>.csv and agent_<id>.json there ('': none)",
+          text_range="a directory, or ''"),
+    Param("record_every", 1, "write every N-th step to the record (and the last)", 1, INT32),
+    Param("telemetry_every", 0, "telemetry every N steps (0: about 20 per simulated second)", 0, INT32),
+) + _process(
     Param("executor", "waitset", "lockstep hot path: own wait set, or hand everything to an executor",
           choices=EXECUTORS),
     Param("intra_process", True, "lockstep: neighbours in this process get samples without the middleware"),
     Param("batch", True, "lockstep, own wait set: the agents of this process step as one batch, "
                          "vectorized where their models allow"),
+) + (
     Param("start_timeout", 30.0, "seconds for the neighbours to appear", 0.1, BIG),
     Param("stall_timeout", 30.0, "lockstep: the longest wait for a step, seconds", 0.1, BIG),
-    Param("auth_key_file", "", "HMAC-SHA256 key file for coupling samples ('': none)"),
+    Param("auth_key_file", "", "HMAC-SHA256 key file for coupling samples ('': none)",
+          text_range="a key file (mode 0600), or ''"),
     Param("run_id", -1, "the run's identity, shared by its agents (-1: derived from the scenario's name)",
           -1, 2 ** 48 - 1),
     Param("join", False, "realtime: take the step from the neighbours (a restart or a join)"),
+) + _process(
     Param("priority", 0, "realtime: SCHED_FIFO priority of this process's threads (0: the normal scheduler; "
                          "needs CAP_SYS_NICE or ulimit -r)", 0, 99),
     Param("start_time", 0.0, "realtime: wall-clock time (s since the epoch) of step 0, shared by the run's agents; "
                              "an agent steps k at start_time + k dt / speed (0: at its own start)", 0.0, 1e11),
+) + (
     Param("extra_readers", 0, "start only once this many readers beyond the neighbours read the coupling "
           "topic (spawn --bag: the recorder)", 0, 64),
     Param("leave_at", 0.0, "realtime: announce leaving and stop at this simulated time (0: never)", 0.0, BIG),
@@ -103,14 +144,91 @@ MONITOR = SHARED + (
     Param("exit_when_done", False, "exit once every agent is done"),
 )
 
+PLANT = (
+    SCENARIO, T_FINAL,
+    Param("agent_id", 0, "the agent whose plant (type: topic) this node runs (required)", 0, INT32,
+          per_process=True),
+    MODE, SPEED,
+    Param("noise", 0.0, "testing: standard deviation of Gaussian noise on y", 0.0, BIG),
+    Param("delay_steps", 0, "testing (realtime): input delay, steps", 0, 1_000_000),
+    Param("nan_every", 0, "testing: every N-th output is NaN (0: never)", 0, INT32),
+)
+
+BAG = (
+    SCENARIO,
+    Param("bag", "", "the rosbag2 directory to write (required; must not exist)",
+          text_range="a new directory", per_process=True),
+)
+
+FOXGLOVE = (
+    SCENARIO,
+    Param("port", 8765, "TCP port of the Foxglove WebSocket server on 127.0.0.1 (0: any free port)",
+          0, 65535, per_process=True),
+)
+
+#: Not a node parameter: the ROS domain (ROS_DOMAIN_ID, the CLI's --domain-id); checked by :func:`check_value`.
+DOMAIN_ID = Param("domain_id", 0, "the ROS domain (ROS_DOMAIN_ID)", 0, 232)
+
+#: Every executable, its parameters and its command line.
+NODES = {
+    "agent_node": (AGENT, "-p scenario:=FILE -p agent_id:=N (or agent_ids:=[N,...])"),
+    "monitor_node": (MONITOR, "-p scenario:=FILE"),
+    "plant_node": (PLANT, "-p scenario:=FILE -p agent_id:=N"),
+    "bag_node": (BAG, "-p scenario:=FILE -p bag:=DIR"),
+    "foxglove_node": (FOXGLOVE, "-p scenario:=FILE [-p port:=8765]"),
+}
+
 #: Parameters rclpy itself declares or reads; never refused as unknown.
 RCLPY_OWN = ("use_sim_time", "start_type_description_service")
 
 
-def validate(schema: tuple[Param, ...], values: dict[str, Any]) -> dict[str, Any]:
-    """Every value checked against its parameter; unknown names refused."""
+def _by_name() -> dict[str, Param]:
+    out: dict[str, Param] = {DOMAIN_ID.name: DOMAIN_ID}
+    for schema, _ in NODES.values():
+        for p in schema:
+            out.setdefault(p.name, p)
+    return out
+
+
+#: Every parameter of every node, by name (a name means the same on every node that has it).
+ALL = _by_name()
+
+
+def check_value(name: str, value: Any) -> None:
+    """Check one value against the range of the parameter ``name`` (of any node, or ``domain_id``).
+
+    Parameters
+    ----------
+    name : str
+        A parameter name of :data:`ALL`, e.g. ``"telemetry_every"``, ``"speed"``, ``"delay_s"``,
+        ``"domain_id"``.
+    value : Any
+        The value as the node would get it (an int for an integer, a float or int for a double).
+
+    Raises
+    ------
+    UsageError
+        One line naming the parameter, its range and the value (or the unknown name).
+    """
+    if name not in ALL:
+        raise UsageError(f"unknown parameter {name!r}")
+    ALL[name].check(value)
+
+
+def _is_rclpy_own(name: str) -> bool:
+    return name in RCLPY_OWN or name.startswith("qos_overrides.")
+
+
+def validate(schema: tuple[Param, ...], values: dict[str, Any], strict: set[str] | None = None) -> dict[str, Any]:
+    """Every value checked against its parameter; unknown names refused.
+
+    A name unknown to ``schema`` is refused if it is in ``strict`` (given to this node by
+    name, or with ``-p``; all names when ``strict`` is None) or if no passcoord node knows
+    it (a typo); otherwise it is another node's (a shared ``/**`` file) and ignored.
+    """
     known = {p.name: p for p in schema}
-    unknown = sorted(n for n in values if n not in known and n not in RCLPY_OWN and not n.startswith("qos_overrides."))
+    unknown = sorted(n for n in values if n not in known and not _is_rclpy_own(n)
+                     and (strict is None or n in strict or n not in ALL))
     if unknown:
         raise UsageError(f"unknown parameter {unknown[0]!r}" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1
                          else "") + f"; known: {', '.join(sorted(known))}")
@@ -125,9 +243,32 @@ def readme_table(node: str, schema: tuple[Param, ...]) -> str:
     """The README's rows for ``node``: name, type, default, range, meaning."""
     rows = []
     for p in schema:
-        rng = ", ".join(p.choices) if p.choices else (
-            f"[{_fmt(p.low)}, {_fmt(p.high)}]" if p.low is not None or p.high is not None else "")
         default = repr(p.default) if isinstance(p.default, str) else str(p.default).lower() \
             if isinstance(p.default, bool) else str(p.default)
-        rows.append(f"| {node} | `{p.name}` | {p.kind} | `{default}` | {rng} | {p.description} |")
+        rows.append(f"| {node} | `{p.name}` | {p.kind} | `{default}` | {p.range_text} | {p.description} |")
     return "\n".join(rows)
+
+
+def readme_tables() -> str:
+    """The README's whole parameter table: header and every node's rows."""
+    rows = ["| node | parameter | type | default | range | meaning |", "|---|---|---|---|---|---|"]
+    rows += [readme_table(exe.removesuffix("_node"), schema) for exe, (schema, _) in NODES.items()]
+    return "\n".join(rows)
+
+
+def usage(executable: str) -> str:
+    """``--help`` of an executable: its command line and its parameters with type, default and range."""
+    schema, line = NODES[executable]
+    width = max(len(p.name) for p in schema)
+    lines = [f"usage: ros2 run passcoord_ros {executable} --ros-args {line} [-p NAME:=VALUE ...]",
+             f"   or: python -m passcoord_ros.{executable} --ros-args {line} ...",
+             "", "parameters (-p NAME:=VALUE, or a --params-file; all read once at start):"]
+    for p in schema:
+        where = " (per process: -p or /**)" if p.per_process else ""
+        lines.append(f"  {p.name:<{width}}  {p.kind:<13} default {p.default!r}; {p.range_text}{where}")
+        lines.append(f"  {'':<{width}}  {p.description}")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(readme_tables())

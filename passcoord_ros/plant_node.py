@@ -1,6 +1,7 @@
 """A stand-in for hardware: runs an agent's external plant (``type: topic``) as its own node.
 
     python -m passcoord_ros.plant_node --ros-args -p scenario:=FILE -p agent_id:=2 [-p mode:=realtime]
+    python -m passcoord_ros.plant_node --help      # its parameters (node_params.PLANT), with ranges
 
 It publishes y_i on the plant's output topic (``[step, t, y]``, ``std_msgs/Float64MultiArray``)
 and takes u_i from its input topic (``[step, t, u]``), on the QoS of the coupling topics
@@ -26,20 +27,25 @@ from .core.errors import PasscoordError, UsageError
 from .core.scenario import Scenario, load_scenario
 from .messages import INPUT_FIELDS, PLANT_FIELDS, encode_stamped, plant_topics
 from .middleware import bound_reader_memory
-from .ros_params import given_parameters
-from .node_params import RCLPY_OWN
+from .node_params import PLANT, validate
+from .ros_params import declare_all, process_values
 from .qos import coupling_qos, coupling_reader_qos
 
 
 class PlantNode(Node):
     """Agent ``agent_id``'s plant, stepped on its own (the agent node is its controller)."""
 
-    def __init__(self, scn: Scenario, agent_id: int, mode: str = "lockstep", speed: float = 1.0,
-                 noise: float = 0.0, delay_steps: int = 0, nan_every: int = 0) -> None:
-        super().__init__(f"plant_{agent_id}", namespace="/" + scn.name, start_parameter_services=False)
+    def __init__(self, scn: Scenario, agent_id: int, params: dict | None = None) -> None:
+        super().__init__(f"plant_{agent_id}", namespace="/" + scn.name)
+        # its own parameters (ros2 param list/get/describe): the values shown are the values used
+        p = declare_all(self, PLANT) if params is None else validate(PLANT, params)
+        scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
+        self.params = p
         self.model = scn.agent(agent_id)
         if not self.model.plant.external:
             raise UsageError(f"parameter agent_id: agent {agent_id}'s plant is not of type topic")
+        mode, speed = p["mode"], p["speed"]
+        noise, delay_steps, nan_every = p["noise"], p["delay_steps"], p["nan_every"]
         self.lockstep = mode == "lockstep"
         self.dt, self.n_steps = scn.dt, scn.steps
         self.x = scn.initial[agent_id][:self.model.plant.n_states].copy()
@@ -97,30 +103,17 @@ class PlantNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
+    """Run one plant (``--help``: its parameters); exit 0, or 2 on a bad parameter."""
     bound_reader_memory()
     rclpy.init(args=args)
     node = None
     code = 0
     try:
-        p = given_parameters("passcoord_plant_process")
-        known = {"scenario", "agent_id", "mode", "speed", "t_final", "noise", "delay_steps", "nan_every",
-                 "use_sim_time"}
-        unknown = sorted(set(p) - known - set(RCLPY_OWN))
-        if unknown:
-            raise UsageError(f"unknown parameter {unknown[0]!r}; known: {', '.join(sorted(known))}")
-        if not p.get("scenario") or not p.get("agent_id"):
-            raise UsageError("parameters scenario and agent_id are required")
+        p = process_values(PLANT, required=("scenario", "agent_id"))
         scn = load_scenario(p["scenario"])
-        t_final = float(p.get("t_final", 0.0) or 0.0)
-        scn = scn.with_t_final(t_final if t_final > 0 else None)
-        mode = str(p.get("mode", "lockstep"))
-        if mode not in ("lockstep", "realtime"):
-            raise UsageError(f"parameter mode: must be one of lockstep, realtime (got {mode!r})")
-        agent_id = int(p["agent_id"])
-        if agent_id not in scn.ids:
-            raise UsageError(f"parameter agent_id: {agent_id} is not in {scn.path.name}")
-        node = PlantNode(scn, agent_id, mode, float(p.get("speed", 1.0)), float(p.get("noise", 0.0)),
-                         int(p.get("delay_steps", 0)), int(p.get("nan_every", 0)))
+        if p["agent_id"] not in scn.ids:
+            raise UsageError(f"parameter agent_id: {p['agent_id']} is not in {scn.path.name}")
+        node = PlantNode(scn, p["agent_id"])
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while rclpy.ok() and not node.done:
@@ -133,6 +126,9 @@ def main(args: list[str] | None = None) -> int:
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
+    except Exception:  # noqa: BLE001 - SIGTERM/SIGINT shut the context under a call: a stop, not a crash
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
