@@ -7,6 +7,7 @@ subscribed with the QoS their publishers offer (reliable, transient-local coupli
 included), so the recording sees what a neighbour sees.
 
     python -m passcoord_ros.bag_node --ros-args -p scenario:=FILE -p bag:=DIR
+    python -m passcoord_ros.bag_node --help       # its parameters (node_params.BAG)
 """
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ from .core.errors import PasscoordError, UsageError
 from .core.scenario import load_scenario
 from .messages import coupling_topic, status_topic, telemetry_topic
 from .hotpath import CouplingLoop, SelfServed, serve_ready
-from .ros_params import given_parameters
+from .node_params import BAG
+from .ros_params import declare_all, process_values
 
 #: The types of the run's topics (all from common_interfaces).
 TYPES = {"coupling": "std_msgs/msg/Float64MultiArray", "telemetry": "std_msgs/msg/Float64MultiArray",
@@ -115,11 +117,10 @@ def main(args: list[str] | None = None) -> int:
     node = None
     code = 0
     try:
-        p = given_parameters("passcoord_bag_process")
-        if not p.get("scenario") or not p.get("bag"):
-            raise UsageError("parameters scenario and bag are required")
+        p = process_values(BAG, required=("scenario", "bag"))   # --help: usage, exit 0
         scn = load_scenario(p["scenario"])
         node = BagRecorder(scn.name, scn.ids, Path(p["bag"]))
+        declare_all(node, BAG)   # ros2 param list/get/describe; its values are the process's (per_process)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         loop = CouplingLoop([node], executor.context)
