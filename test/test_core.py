@@ -266,3 +266,49 @@ def test_a_merged_record_keeps_the_rows_of_an_agent_that_left(tmp_path):
     data = read_record(out)
     assert data["step"][data["agent"] == 2].tolist() == [0, 1, 2, 3]
     assert merge_records(parts, out, {1: 1.0, 2: 2.0, 3: 3.0}) == 3 * 4      # all: cut at agent 2's end
+
+
+# -- stability of the sampled step -------------------------------------------------
+
+def test_the_nyquist_refusal_is_one_exact_product():
+    from passcoord_ros.core.stability import check_nyquist
+    dt = 0.01
+    below = np.nextafter(np.pi / dt, 0.0)
+    while below * dt >= np.pi:                           # the largest w with w dt < pi in floating point
+        below = np.nextafter(below, 0.0)
+    check_nyquist(below, dt, "f", 2)                     # accepted
+    for w in (np.nextafter(below, np.inf), 1e12):
+        with pytest.raises(ModelError) as exc:
+            check_nyquist(w, dt, "sensor.disturbance.terms[0].frequency", 2)
+        assert exc.value.field == "sensor.disturbance.terms[0].frequency"
+        assert exc.value.message.startswith(f"agent 2: frequency {w:g} rad/s is not below the Nyquist rate "
+                                            f"pi/dt = {np.pi / dt:.6g} rad/s")
+
+
+def test_an_observer_frequency_above_nyquist_is_refused_where_it_is_given(tmp_path):
+    import yaml
+    raw = yaml.safe_load((CONFIG / "inventory.yaml").read_text())
+    raw["graph"] = str(CONFIG / "graphs" / "fig1.yaml")
+    raw["agents"][2]["observer"] = {"frequencies": [1.0, 400.0]}
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(Exception) as exc:
+        load_scenario(path)
+    assert str(exc.value).startswith("s.yaml: agents[2].observer.frequencies[1]: agent 3: frequency 400 rad/s "
+                                     "is not below the Nyquist rate")
+
+
+def test_a_modes_condition_is_the_closed_form_and_decides_only_what_it_can():
+    from passcoord_ros.core.stability import EPS_JACOBIAN, Mode, _verdict, modes_with_radius
+    a, c, b = -1.0, -3.0, 40.0        # upper triangular: kappa(a) = kappa(c) = sqrt(1 + (b / (a - c))^2)
+    modes = sorted(modes_with_radius(np.array([[a, b], [0.0, c]])), key=lambda m: m.value.real)
+    kappa = np.sqrt(1 + (b / (a - c)) ** 2)
+    assert [m.condition for m in modes] == pytest.approx([kappa, kappa], rel=1e-9)
+    norm = np.linalg.norm([[a, b], [0.0, c]], 2)
+    assert modes[0].radius == pytest.approx(kappa * EPS_JACOBIAN * norm, rel=1e-9)
+    assert all(m.condition == pytest.approx(1.0) for m in modes_with_radius(np.diag([-1.0, -2.0])))
+    # RK4 on the real axis is stable down to q = -2.785...; at dt = 1: -2 is stable, -3 unstable, and a
+    # disc around -2.785 of radius 0.1 cannot be decided
+    assert _verdict(Mode(-2.0, 1e-6, 1.0), 1.0) is False
+    assert _verdict(Mode(-3.0, 1e-6, 1.0), 1.0) is True
+    assert _verdict(Mode(-2.785, 0.1, 1e7), 1.0) is None

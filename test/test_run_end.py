@@ -182,20 +182,40 @@ def variant(tmp_path: Path, source: str, edit) -> Path:
     return path
 
 
+def rk4_real_limit() -> float:
+    """The left end of RK4's stability interval on the real axis: R(q) = 1, q < 0 (a cubic's real root)."""
+    roots = np.roots([1 / 24, 1 / 6, 1 / 2, 1])          # R(q) - 1 = q (1 + q/2 + q^2/6 + q^3/24)
+    return float(min(r.real for r in roots if abs(r.imag) < 1e-12))
+
+
 def test_gamma_1e6_and_a_1e12_frequency_are_refused_naming_agent_mode_and_largest_dt(tmp_path, capsys):
+    """gamma = 1e6 makes agent 1's plant mode -2 a gamma (f_1'' = 2 a = 0.2; the regulator cancels theta):
+    refused by RK4's interval, dt <= 2.785 / (2 a gamma). A 1e12 rad/s sinusoid is refused for sampling:
+    it is far above the Nyquist rate pi/dt, decided by one product, whatever the eigenvalues would say."""
     def big_gamma(raw):
         raw["controller"]["gamma"] = 1e6
 
     def fast_sinusoid(raw):
         raw["agents"][1]["sensor"] = {"disturbance": {"terms": [{"amplitude": 1.0, "frequency": 1e12}]}}
-    for edit, agent, mode in ((big_gamma, 1, "-2e+05"), (fast_sinusoid, 2, "-5.5")):
+    mode = -2 * 0.1 * 1e6
+    largest = -rk4_real_limit() / -mode
+    nyquist = f"frequency 1e+12 rad/s is not below the Nyquist rate pi/dt = {np.pi / 0.01:.6g} rad/s"
+    for edit in (big_gamma, fast_sinusoid):
         path = variant(tmp_path, "inventory.yaml", edit)
         for cmd in (["check"], ["simulate", "--json"], ["spawn", "--json"], ["optimum"]):
             assert main([cmd[0], str(path), *cmd[1:]]) == 2
             out, err = capsys.readouterr()
             assert out == "" and len(err.splitlines()) == 1, err
-            assert f"agent {agent}: the sampled step is unstable at dt = 0.01: mode {mode}" in err
-            assert "needs dt <= " in err
+            if edit is fast_sinusoid:
+                assert err.startswith("error: inventory.yaml: agents[1].sensor.disturbance.terms[0].frequency: "
+                                      f"agent 2: {nyquist}"), err
+                continue
+            assert err.startswith("error: inventory.yaml: agents[0]: agent 1: the sampled step is unstable at "
+                                  "dt = 0.01: mode "), err
+            said_mode = float(err.split(" mode ")[1].split()[0])
+            said_dt = float(err.split("needs dt <= ")[1].split()[0])
+            assert said_mode == pytest.approx(mode, rel=1e-3)     # printed to 4 digits: -2e+05
+            assert said_dt == pytest.approx(largest, rel=5e-3)    # printed to 3 digits: 1.39e-05
 
 
 def diverging(tmp_path: Path) -> Path:

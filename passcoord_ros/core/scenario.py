@@ -27,7 +27,7 @@ from .optimum import Optimum, solve_optimum
 from .params import check_number, mapping, no_unknown, number_list
 from .plants import check_steady_state, make_plant
 from .sensor import Disturbance, Sensor, make_disturbance
-from .stability import unstable_modes
+from .stability import check_nyquist, stability_report
 
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 TOP_FIELDS = ("version", "name", "description", "graph", "time", "controller", "initial",
@@ -306,7 +306,7 @@ def _observer(spec: dict, dist: Disturbance, agent_id: int, warnings: list[str])
     return Observer(freqs, gain, comp), eig
 
 
-def _agent(raw: Any, base: Path, warnings: list[str]) -> dict:
+def _agent(raw: Any, base: Path, warnings: list[str], dt: float) -> dict:
     spec = mapping(raw, "")
     no_unknown(spec, AGENT_FIELDS)
     for key in ("id", "plant", "cost", "resource"):
@@ -332,6 +332,12 @@ def _agent(raw: Any, base: Path, warnings: list[str]) -> dict:
         dist = make_disturbance(sensor["disturbance"]) if "disturbance" in sensor else Disturbance()
     except ModelError as exc:
         raise ModelError(exc.field, f"agent {agent_id}: {exc.message}").under("sensor.disturbance") from None
+    for n, w in enumerate(dist.frequencies):
+        check_nyquist(w, dt, f"sensor.disturbance.terms[{n}].frequency", agent_id)
+    given = mapping(spec.get("observer", {}), "observer").get("frequencies")
+    for n, w in enumerate(given if isinstance(given, list) else ()):
+        if isinstance(w, (int, float)) and not isinstance(w, bool) and w > 0:
+            check_nyquist(float(w), dt, f"observer.frequencies[{n}]", agent_id)
     try:
         observer, eig = _observer(mapping(spec.get("observer", {}), ""), dist, agent_id, warnings)
     except ModelError as exc:
@@ -396,7 +402,7 @@ def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
     seen: dict[int, int] = {}
     for n, item in enumerate(agents_raw):
         try:
-            part = _agent(item, base, warnings)
+            part = _agent(item, base, warnings, dt)
         except ModelError as exc:
             raise exc.under(f"agents[{n}]") from None
         if part["id"] in seen:
@@ -422,7 +428,9 @@ def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
         d0 = plant.output(x) if p["resource"] == "initial_output" else p["resource"]
         model = AgentModel(p["id"], plant, p["cost"], Sensor(float(d0), p["dist"]), obs, gamma,
                            regulator, graph.neighbours(p["id"]))
-        unstable = unstable_modes(model, dt, t_final)
+        unstable, undecided = stability_report(model, dt, t_final)
+        if undecided:
+            warnings.append(undecided)
         if unstable:
             raise ModelError(f"agents[{p['index']}]", unstable[0].describe(dt))
         agents.append(model)
