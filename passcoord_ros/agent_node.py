@@ -47,6 +47,7 @@ from .facts import AgentFacts
 from .core.errors import PasscoordError, UsageError
 from .core.record import AGENT_COLUMNS, RecordWriter, agent_row
 from .core.scenario import Scenario, load_scenario
+from .core.files import read_key as load_key
 from .middleware import bound_reader_memory
 from .node_params import AGENT
 from .ros_params import declare_all, process_parameters
@@ -55,7 +56,7 @@ from .sched import use_fifo
 from .timing import PeriodHistogram
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, Rejected, coupling_topic, decode_coupling_raw,
-                       encode_coupling, encode_coupling_raw, encode_stamped, encode_telemetry, load_key,
+                       encode_coupling, encode_coupling_raw, encode_stamped, encode_telemetry,
                        plant_topics, status_topic, telemetry_period, telemetry_topic)
 from .protocol import MAX_MAGNITUDE, Failure, LockstepInbox, PlantLink, RealtimeInbox, scenario_run_id
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
