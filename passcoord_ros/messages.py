@@ -23,17 +23,14 @@ import hashlib
 import hmac
 import math
 import struct
-from pathlib import Path
 
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from .core.files import read_key
+from .core.wire import (COUPLING_FIELDS, INPUT_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS,  # noqa: F401 - re-exported
+                        coupling_topic, status_topic, telemetry_topic)
 from .protocol import MAX_MAGNITUDE, Rejected, Sample, check_values  # noqa: F401 - re-exported
 
-COUPLING_FIELDS = ("agent", "run", "epoch", "step", "t", "lambda", "z")
-TELEMETRY_FIELDS = ("agent", "step", "t", "y", "u", "d", "d0_hat", "lambda", "z",
-                    "age_steps", "rejected", "neighbours")
 HMAC_PREFIX = "hmac-sha256:"
 #: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
 #: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
@@ -64,11 +61,6 @@ def _raw_head() -> bytes:
 
 _RAW_HEAD = _raw_head()
 _RAW_SIZE = len(_RAW_HEAD) + _RAW_DATA.size
-
-
-def load_key(path: str | Path) -> bytes:
-    """The shared HMAC key, from a file (never from the command line); see :func:`read_key`."""
-    return read_key(path)
 
 
 def _digest(key: bytes, values) -> str:
@@ -132,6 +124,7 @@ def decode_coupling(msg: Float64MultiArray, expected_agent: int, run: int, key: 
 
 
 def encode_telemetry(values: tuple[float, ...]) -> Float64MultiArray:
+    """A telemetry sample, ``values`` in the order of :data:`TELEMETRY_FIELDS` (named in the layout)."""
     msg = Float64MultiArray()
     msg.data = array.array("d", values)
     msg.layout.dim = [_layout(TELEMETRY_FIELDS)]
@@ -139,25 +132,10 @@ def encode_telemetry(values: tuple[float, ...]) -> Float64MultiArray:
 
 
 def decode_telemetry(msg: Float64MultiArray) -> dict[str, float] | None:
+    """A telemetry message's fields by name; None when its length is not ours."""
     if len(msg.data) != len(TELEMETRY_FIELDS):
         return None
     return dict(zip(TELEMETRY_FIELDS, (float(v) for v in msg.data)))
-
-
-def coupling_topic(agent: int) -> str:
-    return f"agent_{agent}/coupling"
-
-
-def telemetry_topic(agent: int) -> str:
-    return f"agent_{agent}/telemetry"
-
-
-def status_topic(agent: int) -> str:
-    return f"agent_{agent}/status"
-
-
-PLANT_FIELDS = ("step", "t", "y")
-INPUT_FIELDS = ("step", "t", "u")
 
 
 def plant_topics(agent: int, plant) -> tuple[str, str]:

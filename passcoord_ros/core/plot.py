@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .bag import is_bag, read_bag
 from .record import read_record
 
 
@@ -14,37 +15,21 @@ def _first_switch(t: np.ndarray, flag: np.ndarray) -> float | None:
     return float(t[on[0]]) if on.size and on[0] > 0 else None
 
 
-def read_bag(bag: Path | str) -> dict[str, np.ndarray]:
-    """A recorded run (``spawn --bag``) as record-like columns: t, agent, y (from telemetry), y_star."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
-    from ..messages import TELEMETRY_FIELDS
-    rows: list[tuple[float, float, float]] = []
-    y_star: list[float] = []
-    with AnyReader([Path(bag)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        for conn, _, raw in reader.messages([c for c in reader.connections
-                                             if c.topic.endswith(("/telemetry", "/y_star"))]):
-            msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic.endswith("/y_star"):
-                y_star = [float(v) for v in msg.data]
-            elif len(msg.data) == len(TELEMETRY_FIELDS):
-                tel = dict(zip(TELEMETRY_FIELDS, (float(v) for v in msg.data)))
-                rows.append((tel["t"], tel["agent"], tel["y"]))
-    rows.sort()
-    data = {"t": np.array([r[0] for r in rows]), "agent": np.array([r[1] for r in rows]),
-            "y": np.array([r[2] for r in rows])}
-    ids = sorted(set(data["agent"].tolist()))
-    if len(y_star) == len(ids):
-        star = dict(zip(ids, y_star))
-        data["y_star"] = np.array([star[a] for a in data["agent"]])
-    return data
-
-
 def plot_record(csv_path: Path | str, png_path: Path | str, title: str | None = None) -> None:
-    """The figure of a run from its CSV record, or from its bag (a directory with metadata.yaml)."""
+    """Draw the figure of a run from its CSV record, or from its bag (a directory with metadata.yaml).
+
+    Parameters
+    ----------
+    csv_path : Path or str
+        A record written by ``--record``, or a bag directory written by ``spawn --bag``.
+    png_path : Path or str
+        Where the PNG goes.
+    title : str, optional
+        The figure's title (default: the record's name).
+    """
     from matplotlib.figure import Figure   # no pyplot: the caller's backend is left alone
 
-    data = read_bag(csv_path) if Path(csv_path).is_dir() else read_record(csv_path)
+    data = read_bag(csv_path) if is_bag(csv_path) else read_record(csv_path)
     if not data or "agent" not in data or data["agent"].size == 0:
         raise ValueError(f"{csv_path}: no rows to plot")
     fig = Figure(figsize=(8, 6.5))
