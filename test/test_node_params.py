@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -38,3 +39,62 @@ def test_bad_node_parameter_is_one_line(node, params, fragment):
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], res.stderr
     assert "Traceback" not in res.stderr + res.stdout
+
+
+EXECUTABLES = ("agent_node", "monitor_node", "plant_node", "bag_node", "foxglove_node")
+
+
+@pytest.mark.parametrize("exe", EXECUTABLES)
+@pytest.mark.parametrize("how", ["module", "console_script"])
+def test_every_executable_answers_help_with_its_usage_and_parameters(exe, how):
+    from passcoord_ros.node_params import NODES
+    script = Path(sys.executable).parent / exe
+    if how == "console_script" and not script.exists():
+        pytest.skip(f"{exe} not installed as a console script (pip install -e . installs it)")
+    cmd = [str(script)] if how == "console_script" else [sys.executable, "-m", f"passcoord_ros.{exe}"]
+    env = ros_env()
+    env["ROS_DOMAIN_ID"] = str(fresh_domain())
+    res = subprocess.run([*cmd, "--help"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert res.stdout.startswith(f"usage: ros2 run passcoord_ros {exe} --ros-args -p scenario:=FILE")
+    schema, _ = NODES[exe]
+    for p in schema:
+        assert f"  {p.name} " in res.stdout and p.description in res.stdout and p.range_text in res.stdout
+
+
+def test_every_parameter_has_a_documented_range_and_one_meaning_across_nodes():
+    from passcoord_ros.node_params import ALL, NODES
+    for schema, _ in NODES.values():
+        for p in schema:
+            assert p.range_text, p.name
+            same = ALL[p.name]
+            assert (p.kind, p.low, p.high, p.choices, p.default) == \
+                (same.kind, same.low, same.high, same.choices, same.default), p.name
+
+
+@pytest.mark.parametrize("name,value,fragment", [
+    ("telemetry_every", 2 ** 31, "parameter telemetry_every: must be in [0, 2147483647] (got 2147483648)"),
+    ("speed", 1e9, "parameter speed: must be in [0.001, 1000] (got 1000000000.0)"),
+    ("delay_s", 1e9, "parameter delay_s: must be in [0, 60]"),
+    ("domain_id", 999, "parameter domain_id: must be in [0, 232] (got 999)"),
+    ("domain_id", -1, "parameter domain_id: must be in [0, 232] (got -1)"),
+    ("port", 70000, "parameter port: must be in [0, 65535]"),
+    ("mode", "fast", "parameter mode: must be one of lockstep, realtime (got 'fast')"),
+    ("record_every", 0, "parameter record_every: must be in [1, 2147483647] (got 0)"),
+    ("agent_id", True, "parameter agent_id: expected integer (got True)"),
+    ("speed", float("nan"), "parameter speed: must be in"),
+    ("stal_timeout", 1.0, "unknown parameter 'stal_timeout'"),
+])
+def test_check_value_refuses_out_of_range_in_one_line(name, value, fragment):
+    from passcoord_ros.core.errors import UsageError
+    from passcoord_ros.node_params import check_value
+    with pytest.raises(UsageError) as err:
+        check_value(name, value)
+    assert str(err.value).startswith(fragment) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("name,value", [("telemetry_every", 0), ("speed", 4), ("delay_s", 0.5), ("domain_id", 232),
+                                        ("domain_id", 0), ("port", 8765), ("t_final", 10)])
+def test_check_value_takes_values_in_range(name, value):
+    from passcoord_ros.node_params import check_value
+    assert check_value(name, value) is None

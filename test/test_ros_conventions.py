@@ -5,6 +5,7 @@ keyed by node name and by ``/**``, the verdict on /rosout, QoS overrides, bags.
 """
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -186,8 +187,56 @@ def test_qos_overrides_reach_the_coupling_and_telemetry_topics(network, tmp_path
 
 
 def test_the_readme_parameter_table_is_the_schemas():
-    from passcoord_ros.node_params import readme_table
+    from passcoord_ros.node_params import readme_tables
     text = (ROOT / "README.md").read_text()
     table = text.split("<!-- parameters:begin -->\n", 1)[1].split("<!-- parameters:end -->", 1)[0]
-    assert table.strip().splitlines()[2:] == (readme_table("agent", AGENT) + "\n" +
-                                              readme_table("monitor", MONITOR)).splitlines()
+    assert table.strip() == readme_tables()     # python -m passcoord_ros.node_params prints it
+
+
+def _catches_sigterm(pid: int) -> bool:
+    """Whether the process has its SIGTERM handler installed (rclpy.init has run)."""
+    try:
+        caught = next(line for line in open(f"/proc/{pid}/status") if line.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return False
+    return bool(int(caught.split()[1], 16) & (1 << (signal.SIGTERM - 1)))
+
+
+def _big_scenario(directory, external_plant: bool):
+    import yaml
+    from passcoord_ros.bench.scenarios import scale_scenario
+    path = scale_scenario(1024, 3, directory / "big.yaml")     # loading it takes seconds: a wide start-up
+    if external_plant:
+        raw = yaml.safe_load(path.read_text())
+        raw["agents"][0]["plant"] = {"type": "topic", "model": raw["agents"][0]["plant"]}
+        path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+@pytest.mark.parametrize("module", ["monitor_node", "plant_node"])
+@pytest.mark.parametrize("when", ["starting", "running"])
+def test_sigterm_ends_the_monitor_and_a_plant_node_without_a_traceback(network, tmp_path, module, when):
+    import os
+    from rosutil import fresh_domain, wait_for
+    if when == "starting":
+        scenario = _big_scenario(network, module == "plant_node")
+    else:
+        from test_plants import external
+        scenario = external(network, agents=(1,)) if module == "plant_node" else network / "inventory.yaml"
+    env = ros_env()
+    env["ROS_DOMAIN_ID"] = str(fresh_domain())
+    args = ["-p", f"scenario:={scenario}"] + (["-p", "agent_id:=1"] if module == "plant_node" else [])
+    proc = subprocess.Popen([sys.executable, "-m", f"passcoord_ros.{module}", "--ros-args", *args], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        wait_for(lambda: _catches_sigterm(proc.pid), 60, "rclpy.init")
+        if when == "running":
+            time.sleep(3.0)     # its node is up and serving (the small scenario loads at once)
+        os.kill(proc.pid, signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0 and "Traceback" not in out and "error" not in out.lower(), out[-3000:]
