@@ -28,6 +28,7 @@ import hashlib
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import NamedTuple
 
 #: Coupling values beyond this are refused as absurd (the paper's examples stay below 1e2).
@@ -41,6 +42,17 @@ LOST_GRACE_S = 2.0
 MAX_LEAD_S = 5.0
 #: Run identities are integers below this (exact in a double).
 RUN_ID_LIMIT = 2 ** 48
+#: Without a key, a new epoch is a restart only when the known incarnation has been silent this
+#: long (and a writer on its topic lapsed): a crashed agent is silent for its whole lease (1 s).
+OLD_SILENT_S = 0.5
+#: Realtime: this many samples of the known incarnation in a row, step after step, refused as
+#: stale mean the sample ahead of them was forged; the genuine stream is taken back, the topic flagged.
+RACE_STREAK = 3
+#: Realtime: a sample more than this many steps ahead of its predecessor is a jump; the stream
+#: behind a jump may take the newest place back (see :data:`RACE_STREAK`).
+RACE_JUMP = 2
+#: Epochs found to be an impostor's, remembered per neighbour (bounded).
+MAX_BANNED_EPOCHS = 16
 
 
 def scenario_run_id(name: str) -> int:
@@ -72,16 +84,38 @@ class Sample(NamedTuple):
     z: float
 
 
+class Cause(str, Enum):
+    """Why a run failed; the value is the word used on the wire, in the facts and in the docs."""
+
+    LOST = "lost"              # liveliness lease expired (killed, partitioned)
+    STALLED = "stalled"        # no step (lockstep) or no output (a plant) for the stall timeout
+    RESTARTED = "restarted"    # a neighbour came back in a new epoch (lockstep cannot absorb it)
+    DIVERGED = "diverged"      # the state left the finite world
+    TIMEOUT = "timeout"        # the run's wall-clock limit
+    MISSING = "missing"        # neighbours or a plant never appeared within the start timeout
+    CRASHED = "crashed"        # the model (a user's plant) raised
+    IMPOSTOR = "impostor"      # two different samples for one step on a neighbour's topic
+
+    def __str__(self) -> str:
+        """Return the word itself (``lost``), as the headlines and JSON show it."""
+        return self.value
+
+
 @dataclass(frozen=True)
 class Failure:
     """Why a run cannot go on, and the agent at fault (``culprit``; None: nobody in particular)."""
 
-    cause: str            # lost, stalled, restarted, diverged, timeout
+    cause: Cause          # a Cause, or its word (converted)
     culprit: int | None
     detail: str
     part: str = ""        # "plant": the agent's external plant is at fault, not the agent
 
+    def __post_init__(self) -> None:
+        """Take a cause's word (``"lost"``) as the :class:`Cause` it names; an unknown word is an error."""
+        object.__setattr__(self, "cause", Cause(self.cause))
+
     def headline(self) -> str:
+        """One line: who failed how, and the detail (``agent 3 lost: liveliness lease expired ...``)."""
         if self.culprit is None:
             who = self.cause
         else:
@@ -116,6 +150,13 @@ class Link:
     heard: float | None = None    # when its last sample was accepted (monotonic)
     status: str = ""
     dropped: bool = False
+    previous: int | None = None   # the epoch an unauthenticated restart replaced (to undo a takeover)
+    banned: set = field(default_factory=set)   # epochs found to be an impostor's
+    previous_step: int = -1       # the last step heard of that replaced epoch
+    behind: int = 0               # realtime: samples refused as stale in a row, each newer than the last
+    behind_step: int = -1
+    anchor: int = -1              # realtime: the newest step of the stream without a jump ahead
+    in_sequence: int = 0          # realtime: samples in a row, each at most RACE_JUMP after the last
 
 
 @dataclass
@@ -135,24 +176,33 @@ class Neighbours:
             self.links.setdefault(j, Link())
 
     def add(self, j: int) -> None:
+        """Make j a neighbour (a scenario edit); known ones are kept as they are."""
         if j not in self.ids:
             self.ids.append(j)
         self.links.setdefault(j, Link())
 
     def remove(self, j: int) -> None:
+        """Forget neighbour j (a scenario edit)."""
         if j in self.ids:
             self.ids.remove(j)
         self.links.pop(j, None)
 
-    def reject(self, reason: str, run: int | None = None) -> None:
-        self.rejected[reason] += 1
+    def reject(self, reason: str, run: int | None = None, count: int = 1) -> None:
+        """Count ``count`` refused samples under ``reason``; ``run``: the foreign run's identity."""
+        self.rejected[reason] += count
         if reason == "run" and run is not None and len(self.other_runs) < 16:
             self.other_runs.add(run)
 
-    def epoch_verdict(self, j: int, s: Sample, wall_s: float, authenticated: bool) -> str:
-        """``first``, ``same`` or ``new`` (a new incarnation of j), or raise :class:`Rejected`.
+    def epoch_verdict(self, j: int, s: Sample, wall_s: float, authenticated: bool,
+                      now: float | None = None) -> str:
+        """``first``, ``same``, ``new`` (a new incarnation of j) or ``revert``, or raise :class:`Rejected`.
 
-        Changes nothing but the impostor record: :meth:`adopt` takes the epoch.
+        Without a key a new epoch is taken only when the known incarnation is gone: a
+        writer on the topic lapsed and the known epoch has been silent for
+        :data:`OLD_SILENT_S` (at ``now``, monotonic). ``revert``: the incarnation an
+        unauthenticated restart replaced still speaks, so that restart was an impostor's
+        (:meth:`revert` undoes it). Changes nothing but the impostor record: :meth:`adopt`
+        takes the epoch.
         """
         link = self.links[j]
         if s.epoch > (wall_s + CLOCK_SKEW_S) * 1e6:
@@ -162,24 +212,44 @@ class Neighbours:
             return "first"
         if s.epoch == link.epoch:
             return "same"
+        if s.epoch in link.banned:
+            raise Rejected("impostor")
         if s.epoch < link.epoch:
+            if s.epoch == link.previous and s.step > link.previous_step:
+                return "revert"           # the replaced incarnation goes on: it was never gone
             raise Rejected("stale_epoch")
-        if not (link.lapsed or authenticated):
+        if authenticated:
+            return "new"
+        speaking = now is not None and link.heard is not None and now - link.heard < OLD_SILENT_S
+        if not link.lapsed or speaking:
             self.impostors.add(j)
             raise Rejected("future_epoch", f"agent {j}'s known incarnation is alive")
         return "new"
 
-    def adopt(self, j: int, epoch: int) -> None:
+    def adopt(self, j: int, epoch: int, restart_unauthenticated: bool = False, last_step: int = -1) -> None:
+        """Take ``epoch`` as j's incarnation; an unauthenticated restart keeps the old one to undo it."""
         link = self.links[j]
+        link.previous = link.epoch if restart_unauthenticated else None
+        link.previous_step = last_step
         link.epoch, link.lapsed = epoch, False
 
+    def revert(self, j: int) -> None:
+        """The restart to j's current epoch was an impostor's: ban that epoch, go back to the old one."""
+        link = self.links[j]
+        if len(link.banned) < MAX_BANNED_EPOCHS:
+            link.banned.add(link.epoch)
+        link.epoch, link.previous = link.previous, None
+        self.impostors.add(j)
+
     def heard_from(self, j: int, now: float) -> None:
+        """A sample of j was taken at ``now``: j is alive and not dropped."""
         link = self.links[j]
         link.heard = now
         link.lost_since = None
         link.dropped = False
 
     def liveliness(self, j: int, alive_count: int, alive_change: int, now: float) -> None:
+        """A liveliness change on j's topic: note a lapse, and since when j has no live writer."""
         link = self.links.get(j)
         if link is None:
             return
@@ -192,9 +262,11 @@ class Neighbours:
             link.lost_since = None
 
     def lost(self) -> list[int]:
+        """Neighbours without a live writer on their topic, in id order."""
         return sorted(j for j, link in self.links.items() if link.lost_since is not None)
 
     def dropped(self) -> list[int]:
+        """Neighbours dropped (realtime: left or gone too long), in id order."""
         return sorted(j for j, link in self.links.items() if link.dropped)
 
 
@@ -220,7 +292,7 @@ class LockstepInbox:
         if link is None:
             raise Rejected("sender", f"agent {j} is no neighbour")
         # the known incarnation (every sample but the first): no clock or restart rule to apply
-        verdict = "same" if s.epoch == link.epoch else self.nb.epoch_verdict(j, s, wall_s, authenticated)
+        verdict = "same" if s.epoch == link.epoch else self.nb.epoch_verdict(j, s, wall_s, authenticated, now)
         if verdict == "new":
             self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
             raise Rejected("restarted")
@@ -230,7 +302,12 @@ class LockstepInbox:
             raise Rejected("future")
         slot = self.slots.setdefault(s.step, {})
         if j in slot:
-            raise Rejected("conflict" if slot[j] != (s.lam, s.z) else "duplicate")
+            if slot[j] == (s.lam, s.z):
+                raise Rejected("duplicate")
+            self.nb.impostors.add(j)     # two values for one step: someone else writes on j's topic
+            self._fail(Failure("impostor", None, f"two different step {s.step} samples on agent {j}'s topic: "
+                                                 f"a publisher other than agent {j} writes there (run with a key)"))
+            raise Rejected("conflict")
         if verdict == "first":
             self.nb.adopt(j, s.epoch)
         slot[j] = (s.lam, s.z)
@@ -246,6 +323,7 @@ class LockstepInbox:
         return slot if len(slot) == len(self.nb.ids) else None
 
     def stepped(self, now: float) -> None:
+        """Step k was made at ``now``: its slot goes, k + 1 is next."""
         self.slots.pop(self.k, None)
         self.k += 1
         self.last_progress = now
@@ -278,6 +356,7 @@ class LockstepInbox:
             slot.pop(j, None)
 
     def waiting(self) -> list[int]:
+        """Neighbours whose step-k sample has not come yet."""
         slot = self.slots.get(self.k, {})
         return [j for j in self.nb.ids if j not in slot]
 
@@ -307,21 +386,46 @@ class RealtimeInbox:
         """Admit one decoded sample or raise :class:`Rejected`; True when j restarted."""
         if j not in self.nb.links:
             raise Rejected("sender", f"agent {j} is no neighbour")
-        verdict = self.nb.epoch_verdict(j, s, wall_s, authenticated)
+        verdict = self.nb.epoch_verdict(j, s, wall_s, authenticated, now)
+        if verdict == "revert":
+            self.nb.revert(j)
         restarted = verdict == "new"
-        prev = None if restarted else self.latest.get(j)
+        prev = None if restarted or verdict == "revert" else self.latest.get(j)
         if prev is not None:
-            if s.step <= prev.step:
-                raise Rejected("stale" if s.step < prev.step else "duplicate")
-            heard = self.nb.links[j].heard
-            silent = now - heard if heard is not None else 0.0
-            if self.steps_per_s and s.step - prev.step > self.steps_per_s * (MAX_LEAD_S + 2.0 * silent):
-                raise Rejected("future", f"step {s.step} leads step {prev.step} by more than it can")
-        if verdict != "same":
-            self.nb.adopt(j, s.epoch)
+            self._check_order(j, s, prev, now)
+        if verdict in ("first", "new"):
+            old = self.latest.get(j)
+            self.nb.adopt(j, s.epoch, restarted and not authenticated, old.step if old else -1)
+        if prev is None:
+            self.nb.links[j].anchor = s.step
         self.latest[j] = s
         self.nb.heard_from(j, now)
         return restarted
+
+    def _check_order(self, j: int, s: Sample, prev: Sample, now: float) -> None:
+        """Refuse a sample not after ``prev`` or too far ahead of it; a forged lead does not lock j out."""
+        link = self.nb.links[j]
+        if s.step > prev.step:
+            silent = now - link.heard if link.heard is not None else 0.0
+            if self.steps_per_s and s.step - prev.step > self.steps_per_s * (MAX_LEAD_S + 2.0 * silent):
+                raise Rejected("future", f"step {s.step} leads step {prev.step} by more than it can")
+            link.behind = 0
+            link.in_sequence = link.in_sequence + 1 if s.step - prev.step <= RACE_JUMP else 0
+            if s.step - link.anchor <= RACE_JUMP or link.in_sequence >= RACE_STREAK:
+                link.anchor = s.step      # the stream goes on (or a jump was confirmed by its successors)
+            return
+        if s.step == prev.step:
+            raise Rejected("duplicate")
+        if s.step <= link.anchor:       # a replay of what was already passed
+            raise Rejected("stale")
+        in_order = 0 < s.step - link.behind_step <= RACE_JUMP    # the stream behind goes on step by step
+        link.behind = link.behind + 1 if in_order else 1
+        link.behind_step = s.step
+        if link.behind < RACE_STREAK:
+            raise Rejected("stale")
+        # a stream going on between the sample before the newest and the newest: the newest was forged
+        link.behind, link.anchor = 0, s.step
+        self.nb.impostors.add(j)
 
     def values(self, k: int) -> tuple[dict[int, tuple[float, float]], int]:
         """Neighbour values for step k (dropped ones left out) and their largest age in steps."""
@@ -352,6 +456,7 @@ class RealtimeInbox:
         return new
 
     def leaving(self, j: int) -> bool:
+        """Neighbour j announced it leaves: drop it; True when it was not dropped already."""
         link = self.nb.links.get(j)
         if link is None or link.dropped:
             return False
@@ -359,6 +464,7 @@ class RealtimeInbox:
         return True
 
     def forget(self, j: int) -> None:
+        """Neighbour j is no longer one (a scenario edit)."""
         self.latest.pop(j, None)
         self.nb.remove(j)
 
@@ -412,9 +518,11 @@ class PlantLink:
         return self.by_step.pop(k, None)
 
     def peek(self, k: int) -> float | None:
+        """Lockstep: y_k if it is in (kept), else None."""
         return self.by_step.get(k)
 
     def liveliness(self, alive_count: int, alive_change: int, now: float) -> None:
+        """A liveliness change of the plant's writer: since when it has none alive."""
         if alive_count == 0 and alive_change < 0:
             self.lost_since = self.lost_since or now
         elif alive_count > 0:

@@ -141,7 +141,7 @@ def test_realtime_future_epoch_is_taken_only_after_the_old_incarnation_is_gone()
     ib.nb.liveliness(1, 0, -1, 1.0)                          # killed: its lease expired
     assert ib.offer(1, new, 2.0, NOW_WALL) is True           # the restart is taken
     assert ib.latest[1] == new
-    assert reason_of(lambda: ib.offer(1, genuine(1, 11), 2.1, NOW_WALL)) == "stale_epoch"
+    assert reason_of(lambda: ib.offer(1, genuine(1, 10), 2.1, NOW_WALL)) == "stale_epoch"   # its last, again
 
 
 def test_realtime_authenticated_new_epoch_is_a_restart_at_once():
