@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import ModelError
 from .params import mapping, no_unknown, number, number_list
+from .usercode import DEFAULT_BUDGET_S, MAX_BUDGET_S, UserCodeError, call, guarded_class
 
 
 class Plant(ABC):
@@ -404,7 +405,10 @@ def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
     Such a scenario is code: loading it runs the module. Nothing of the class is
     called before it is known to subclass :class:`Plant`.
     """
-    no_unknown(spec, ("type", "class", "params"))
+    no_unknown(spec, ("type", "class", "params", "budget"))
+    budget = number(spec, "budget", DEFAULT_BUDGET_S, positive=True)
+    if budget > MAX_BUDGET_S:
+        raise ModelError("budget", f"must be at most {MAX_BUDGET_S:g} s (got {budget:g})")
     target = spec.get("class")
     if not isinstance(target, str) or target.count(":") != 1:
         raise ModelError("class", f"must be \"module:ClassName\" (got {target!r})")
@@ -418,7 +422,7 @@ def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
             loader_spec = importlib.util.spec_from_file_location(unique, path)
             module = importlib.util.module_from_spec(loader_spec)
             sys.modules[unique] = module
-            loader_spec.loader.exec_module(module)
+            call("the module", budget, loader_spec.loader.exec_module, module)
         except Exception as exc:  # the user's module: any import failure is a model error
             sys.modules.pop(unique, None)
             raise ModelError("class", f"cannot import module {module_name!r}: {_one_line(exc)}") from None
@@ -429,10 +433,11 @@ def _user_plant(spec: Mapping[str, Any], base_dir: Path | None) -> Plant:
         raise ModelError("class", f"{target} is not a subclass of passcoord_ros.core.plants.Plant "
                                   f"(nothing of it was called)")
     try:
-        plant = cls(**params)
+        plant = call(f"{class_name}(...)", budget, guarded_class(cls, budget, Plant), **params)
     except Exception as exc:
         args = ", ".join(_one_line(k) for k in params)
-        raise ModelError("params", f"{target}({args}) failed: {_one_line(exc)}") from None
+        why = exc.what if isinstance(exc, UserCodeError) else _one_line(exc)
+        raise ModelError("params", f"{target}({args}) failed: {why}") from None
     for method in PLANT_INTERFACE:
         if not hasattr(type(plant), method) and method not in getattr(plant, "__dict__", {}):
             raise ModelError("class", f"{target} has no {method!r} (subclass passcoord_ros.core.plants.Plant)")
@@ -498,6 +503,10 @@ def check_steady_state(plant: Plant, r: float = 1.0) -> None:
         residual = float(np.max(np.abs(plant.dynamics(x, u)))) if x.size else 0.0
         y = float(plant.output(x))
         n_states, lipschitz = int(plant.n_states), float(plant.lipschitz)
+        if not isinstance(plant.describe(), str):
+            raise TypeError("describe() must return a str")
+    except UserCodeError as exc:
+        raise ModelError("", f"checking the plant at r = {r:g}: {exc.message}") from None
     except Exception as exc:
         raise ModelError("", f"checking the plant at r = {r:g} failed: {type(exc).__name__}: "
                              f"{_one_line(exc)}") from None

@@ -28,6 +28,7 @@ from .params import check_number, mapping, no_unknown, number_list
 from .plants import check_steady_state, make_plant
 from .sensor import Disturbance, Sensor, make_disturbance
 from .stability import check_nyquist, stability_report
+from .usercode import UserCodeError, validating
 
 NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 TOP_FIELDS = ("version", "name", "description", "graph", "time", "controller", "initial",
@@ -306,6 +307,54 @@ def _observer(spec: dict, dist: Disturbance, agent_id: int, warnings: list[str])
     return Observer(freqs, gain, comp), eig
 
 
+def _runs_user_code(spec: Any) -> bool:
+    """Whether a plant spec is a python plant, or a topic plant whose model is one."""
+    model = spec.get("model") if isinstance(spec, dict) else None
+    return isinstance(spec, dict) and (spec.get("type") == "python" or _runs_user_code(model))
+
+
+def _label_user_code(plant, agent_id: int) -> None:
+    """Name the agent in what the watchdog says of a python plant's code (see :mod:`.usercode`)."""
+    for p in (plant, getattr(plant, "model", None)):
+        if p is not None and hasattr(type(p), "_passcoord_budget"):
+            p._passcoord_label = f"agent {agent_id}'s plant"
+
+
+def _agent_plant(spec: dict, base: Path, agent_id: int):
+    try:
+        plant = make_plant(spec["plant"], base)
+        _label_user_code(plant, agent_id)
+        check_steady_state(plant)
+    except ModelError as exc:
+        if _runs_user_code(spec["plant"]):      # the one line names the agent, as a run's failure would
+            exc = ModelError(exc.field, f"agent {agent_id}: {exc.message}")
+        raise exc.under("plant") from None
+    return plant
+
+
+def _check_sampling(spec: dict, dist: Disturbance, dt: float, agent_id: int) -> None:
+    """Every sinusoid's frequency, the disturbance's and the observer's, below the Nyquist rate of dt."""
+    for n, w in enumerate(dist.frequencies):
+        check_nyquist(w, dt, f"sensor.disturbance.terms[{n}].frequency", agent_id)
+    given = mapping(spec.get("observer", {}), "observer").get("frequencies")
+    for n, w in enumerate(given if isinstance(given, list) else ()):
+        if isinstance(w, (int, float)) and not isinstance(w, bool) and w > 0:
+            check_nyquist(float(w), dt, f"observer.frequencies[{n}]", agent_id)
+
+
+def _given_initial(spec: dict, n_states: int, obs_dim: int) -> dict[str, Any]:
+    init = _section(spec, "initial", ("x", "lambda", "z", "eta"))
+    given: dict[str, Any] = {}
+    if "x" in init:
+        given["x"] = number_list(init["x"], "initial.x", n_states)
+    for key in ("lambda", "z"):
+        if key in init:
+            given[key] = check_number(init[key], f"initial.{key}")
+    if "eta" in init:
+        given["eta"] = number_list(init["eta"], "initial.eta", obs_dim)
+    return given
+
+
 def _agent(raw: Any, base: Path, warnings: list[str], dt: float) -> dict:
     spec = mapping(raw, "")
     no_unknown(spec, AGENT_FIELDS)
@@ -313,11 +362,7 @@ def _agent(raw: Any, base: Path, warnings: list[str], dt: float) -> dict:
         if key not in spec:
             raise ModelError(key, "missing")
     agent_id = _positive_int(spec["id"], "id")
-    try:
-        plant = make_plant(spec["plant"], base)
-        check_steady_state(plant)
-    except ModelError as exc:
-        raise exc.under("plant") from None
+    plant = _agent_plant(spec, base, agent_id)
     try:
         cost = make_cost(mapping(spec["cost"], ""))
     except ModelError as exc:
@@ -332,34 +377,25 @@ def _agent(raw: Any, base: Path, warnings: list[str], dt: float) -> dict:
         dist = make_disturbance(sensor["disturbance"]) if "disturbance" in sensor else Disturbance()
     except ModelError as exc:
         raise ModelError(exc.field, f"agent {agent_id}: {exc.message}").under("sensor.disturbance") from None
-    for n, w in enumerate(dist.frequencies):
-        check_nyquist(w, dt, f"sensor.disturbance.terms[{n}].frequency", agent_id)
-    given = mapping(spec.get("observer", {}), "observer").get("frequencies")
-    for n, w in enumerate(given if isinstance(given, list) else ()):
-        if isinstance(w, (int, float)) and not isinstance(w, bool) and w > 0:
-            check_nyquist(float(w), dt, f"observer.frequencies[{n}]", agent_id)
+    _check_sampling(spec, dist, dt, agent_id)
     try:
         observer, eig = _observer(mapping(spec.get("observer", {}), ""), dist, agent_id, warnings)
     except ModelError as exc:
         known = exc.field.startswith(("sensor.", "observer."))
         raise (exc if known else exc.under("observer")) from None
-    init = _section(spec, "initial", ("x", "lambda", "z", "eta"))
-    given: dict[str, Any] = {}
-    if "x" in init:
-        given["x"] = number_list(init["x"], "initial.x", plant.n_states)
-    for key in ("lambda", "z"):
-        if key in init:
-            given[key] = check_number(init[key], f"initial.{key}")
-    if "eta" in init:
-        given["eta"] = number_list(init["eta"], "initial.eta", observer.dim)
+    given = _given_initial(spec, plant.n_states, observer.dim)
     lo, hi = cost.curvature_bounds()
     return dict(id=agent_id, plant=plant, cost=cost, resource=resource, dist=dist, observer=observer,
                 eig=eig, given=given, h=lo)
 
 
 def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
-    raw = mapping(raw, "")
-    no_unknown(raw, TOP_FIELDS)
+    with validating():
+        return _validated(raw, path, base)
+
+
+def _header(raw: dict) -> tuple[str, str]:
+    """The file's version (checked), name and description."""
     if "version" not in raw:
         raise ModelError("version", "missing (this reader knows version 1)")
     if raw["version"] != 1 or isinstance(raw["version"], bool):
@@ -370,6 +406,10 @@ def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise ModelError("description", "must be text")
+    return name, description
+
+
+def _time_and_controller(raw: dict) -> tuple[float, float, float, bool]:
     time = _section(raw, "time", ("dt", "t_final"), required=True)
     dt = _required_number(time, "dt", "time", positive=True)
     if "t_final" not in time:
@@ -380,6 +420,10 @@ def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
     regulator = ctrl.get("regulator", True)
     if not isinstance(regulator, bool):
         raise ModelError("controller.regulator", f"must be true or false (got {regulator!r})")
+    return dt, t_final, gamma, regulator
+
+
+def _initial_and_tolerance(raw: dict) -> tuple[int, tuple[float, float], float]:
     init = _section(raw, "initial", ("seed", "range"))
     seed = init.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -391,13 +435,16 @@ def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
         raise ModelError("initial.range", f"is too wide: high - low overflows (got {list(rng_range)})")
     conv = _section(raw, "convergence", ("tolerance",))
     tolerance = check_number(conv.get("tolerance", 1e-3), "convergence.tolerance", positive=True)
+    return seed, rng_range, tolerance
 
+
+def _parts(raw: dict, base: Path, warnings: list[str], dt: float) -> list[dict]:
+    """Every agent's validated parts, in id order (``index``: its place in the file)."""
     agents_raw = raw.get("agents")
     if not isinstance(agents_raw, list) or not agents_raw:
         raise ModelError("agents", "must be a non-empty list of agents")
     if len(agents_raw) > MAX_AGENTS:
         raise ModelError("agents", f"{len(agents_raw)} agents; at most {MAX_AGENTS} are supported")
-    warnings: list[str] = []
     parts = []
     seen: dict[int, int] = {}
     for n, item in enumerate(agents_raw):
@@ -410,33 +457,52 @@ def _build(raw: Any, path: Path | None, base: Path) -> Scenario:
         seen[part["id"]] = n
         part["index"] = n
         parts.append(part)
-    parts.sort(key=lambda p: p["id"])
-    graph = _load_graph(raw, base, [p["id"] for p in parts])
+    return sorted(parts, key=lambda p: p["id"])
 
-    rng = np.random.default_rng(seed)
+
+def _model(p: dict, rng, rng_range, gamma: float, regulator: bool, graph: Graph, dt: float, t_final: float,
+           warnings: list[str]) -> tuple[AgentModel, np.ndarray, AgentCheck]:
+    """Agent ``p``'s model, initial state and check facts; refused if its sampled step is unstable."""
+    plant, obs, g = p["plant"], p["observer"], p["given"]
     lo, hi = rng_range
-    initial: dict[int, np.ndarray] = {}
-    agents, checks = [], {}
-    for p in parts:
-        plant, obs, g = p["plant"], p["observer"], p["given"]
-        x = rng.uniform(lo, hi, plant.n_states)
-        lam, z = rng.uniform(lo, hi, 2)
-        eta = rng.uniform(lo, hi, obs.dim)
-        x = np.array(g.get("x", x), dtype=float)
-        lam, z = g.get("lambda", float(lam)), g.get("z", float(z))
-        eta = np.array(g.get("eta", eta), dtype=float)
+    x = rng.uniform(lo, hi, plant.n_states)
+    lam, z = rng.uniform(lo, hi, 2)
+    eta = rng.uniform(lo, hi, obs.dim)
+    x = np.array(g.get("x", x), dtype=float)
+    lam, z = g.get("lambda", float(lam)), g.get("z", float(z))
+    eta = np.array(g.get("eta", eta), dtype=float)
+    try:
         d0 = plant.output(x) if p["resource"] == "initial_output" else p["resource"]
         model = AgentModel(p["id"], plant, p["cost"], Sensor(float(d0), p["dist"]), obs, gamma,
                            regulator, graph.neighbours(p["id"]))
         unstable, undecided = stability_report(model, dt, t_final)
-        if undecided:
-            warnings.append(undecided)
-        if unstable:
-            raise ModelError(f"agents[{p['index']}]", unstable[0].describe(dt))
-        agents.append(model)
-        initial[p["id"]] = model.pack(x, lam, z, eta)
         m = float(plant.lipschitz)
-        checks[p["id"]] = AgentCheck(m, p["h"], (1 + m) / p["h"], p["eig"])
+    except UserCodeError as exc:
+        raise ModelError(f"agents[{p['index']}].plant", f"agent {p['id']}: linearizing the closed loop: "
+                                                        f"{exc.message}") from None
+    if undecided:
+        warnings.append(undecided)
+    if unstable:
+        raise ModelError(f"agents[{p['index']}]", unstable[0].describe(dt))
+    return model, model.pack(x, lam, z, eta), AgentCheck(m, p["h"], (1 + m) / p["h"], p["eig"])
+
+
+def _validated(raw: Any, path: Path | None, base: Path) -> Scenario:
+    raw = mapping(raw, "")
+    no_unknown(raw, TOP_FIELDS)
+    name, description = _header(raw)
+    dt, t_final, gamma, regulator = _time_and_controller(raw)
+    seed, rng_range, tolerance = _initial_and_tolerance(raw)
+    warnings: list[str] = []
+    parts = _parts(raw, base, warnings, dt)
+    graph = _load_graph(raw, base, [p["id"] for p in parts])
+    rng = np.random.default_rng(seed)
+    initial: dict[int, np.ndarray] = {}
+    agents, checks = [], {}
+    for p in parts:
+        model, initial[p["id"]], checks[p["id"]] = _model(p, rng, rng_range, gamma, regulator, graph, dt,
+                                                          t_final, warnings)
+        agents.append(model)
     bound = max(c.gain_bound for c in checks.values())
     if not gamma > bound and not all(a.plant.exponentially_passive for a in agents):
         warnings.append(f"gamma = {gamma:g} does not satisfy Theorem 1's sufficient condition "

@@ -19,6 +19,7 @@ from .divergence import DIVERGENCE_BOUND, Divergence, first_divergence, strict  
 from .errors import PasscoordError
 from .record import COLUMNS, RecordWriter, agent_row, with_y_star
 from .scenario import Scenario
+from .usercode import UserCodeError
 
 Progress = Callable[[int, int], None]
 
@@ -32,6 +33,8 @@ def _guarded_step(a, t: float, s: np.ndarray, dt: float, c, split: bool = False)
         if split and a.plant.external:
             return a.split_step(t, s, dt, c)
         return a.step(t, s, dt, c)
+    except UserCodeError as exc:
+        raise ModelFailure(f"agent {a.id}'s plant at t = {t:g}: {exc.message}") from None
     except Exception as exc:  # noqa: BLE001 - user code may raise anything; name it, no traceback
         raise ModelFailure(f"agent {a.id}'s model raised at t = {t:g}: {type(exc).__name__}: "
                            f"{' '.join(str(exc).split())}") from None
@@ -264,6 +267,8 @@ def simulate_exact(scn: Scenario, record: Path | None = None, progress: Progress
         t_eval = np.append(grid[mask], hi) if not mask.any() or grid[mask][-1] != hi else grid[mask]
         try:
             sol = solve_ivp(rhs, (lo, hi), big, method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
+        except UserCodeError as exc:
+            raise ModelFailure(f"{exc.who} on [{lo:g}, {hi:g}]: {exc.message}") from None
         except Exception as exc:  # noqa: BLE001 - a user's plant raised inside the integrator
             raise ModelFailure(f"the model raised on [{lo:g}, {hi:g}]: {type(exc).__name__}: "
                                f"{' '.join(str(exc).split())}") from None
