@@ -2,9 +2,11 @@
 
 Coupling (``std_msgs/Float64MultiArray``), ``data`` =
 ``[agent, run, epoch, step, t, lambda, z]``, named in ``layout.dim[0].label``;
-with authentication on, ``layout.dim[1].label`` = ``hmac-sha256:<hex>`` over
-the packed data (run and epoch included). What ``run`` and ``epoch`` mean and
-which samples an agent takes is :mod:`.protocol`'s business.
+with authentication on, ``layout.dim[1].label`` = ``blake2b-256:<hex>``, the
+MAC of :mod:`.signing` over the packed data (run and epoch included). What
+``run`` and ``epoch`` mean and which samples an agent takes is
+:mod:`.protocol`'s business. Signed or not, the agents' own samples take the
+raw path both ways.
 
 On the wire a coupling message is the CDR serialization of that
 ``Float64MultiArray``; the agents write and read those bytes directly
@@ -19,7 +21,6 @@ Telemetry (``std_msgs/Float64MultiArray``), ``data`` in the order of
 from __future__ import annotations
 
 import array
-import hashlib
 import hmac
 import math
 import struct
@@ -30,8 +31,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from .core.wire import (COUPLING_FIELDS, INPUT_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS,  # noqa: F401 - re-exported
                         coupling_topic, status_topic, telemetry_topic)
 from .protocol import MAX_MAGNITUDE, Rejected, Sample, check_values  # noqa: F401 - re-exported
+from .signing import HMAC_PREFIX, RawLayout, Signer
 
-HMAC_PREFIX = "hmac-sha256:"
 #: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
 #: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
 TELEMETRY_MIN_PERIOD_S = 0.02
@@ -63,8 +64,22 @@ _RAW_HEAD = _raw_head()
 _RAW_SIZE = len(_RAW_HEAD) + _RAW_DATA.size
 
 
+_SIGNERS: dict[bytes, Signer] = {}
+_RAW_SIGNED = RawLayout(COUPLING_FIELDS, signed=True)
+
+
+def signer(key: bytes) -> Signer:
+    """The (cached) :class:`Signer` of a key."""
+    s = _SIGNERS.get(key)
+    if s is None:
+        if len(_SIGNERS) > 8:
+            _SIGNERS.clear()
+        s = _SIGNERS[key] = Signer(key)
+    return s
+
+
 def _digest(key: bytes, values) -> str:
-    return hmac.new(key, struct.pack(f"<{len(values)}d", *values), hashlib.sha256).hexdigest()
+    return signer(key).digest("coupling", values)
 
 
 def _values(agent: int, run: int, epoch: int, step: int, t: float, lam: float, z: float) -> tuple[float, ...]:
@@ -83,10 +98,14 @@ def encode_coupling(agent: int, run: int, epoch: int, step: int, t: float, lam: 
     return msg
 
 
-def encode_coupling_raw(agent: int, run: int, epoch: int, step: int, t: float, lam: float, z: float) -> bytes:
-    """The serialized form of :func:`encode_coupling` (no key), for ``Publisher.publish(bytes)``."""
-    return _RAW_HEAD + _RAW_DATA.pack(float(agent), float(run), float(epoch), float(step), float(t),
-                                      float(lam), float(z))
+def encode_coupling_raw(agent: int, run: int, epoch: int, step: int, t: float, lam: float, z: float,
+                        key: bytes | None = None) -> bytes:
+    """The serialized form of :func:`encode_coupling`, for ``Publisher.publish(bytes)``; signed with ``key``."""
+    if key is None:
+        return _RAW_HEAD + _RAW_DATA.pack(float(agent), float(run), float(epoch), float(step), float(t),
+                                          float(lam), float(z))
+    values = (float(agent), float(run), float(epoch), float(step), float(t), float(lam), float(z))
+    return _RAW_SIGNED.encode(values, signer(key).digest("coupling", values))
 
 
 def decode_coupling_raw(buf: bytes, expected_agent: int, run: int, key: bytes | None = None) -> Sample:
@@ -100,6 +119,13 @@ def decode_coupling_raw(buf: bytes, expected_agent: int, run: int, key: bytes | 
         raise Rejected("oversized", f"{len(buf)} bytes")
     if key is None and len(buf) == _RAW_SIZE and buf.startswith(_RAW_HEAD):
         return check_values(_RAW_DATA.unpack_from(buf, len(_RAW_HEAD)), expected_agent, run)
+    if key is not None and (raw := _RAW_SIGNED.decode(buf)) is not None:
+        values, mac = raw
+        if not math.isfinite(sum(values)):
+            raise Rejected("nonfinite")
+        if not signer(key).verify("coupling", values, mac):
+            raise Rejected("auth")
+        return check_values(values, expected_agent, run)
     try:
         msg = deserialize_message(buf, Float64MultiArray)
     except Exception:  # noqa: BLE001 - whatever the middleware says, the bytes are unusable

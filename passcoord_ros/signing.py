@@ -1,8 +1,8 @@
 """Authentication of the run's messages and their CDR bytes, without rclpy.
 
 Every message the computation or the verdict depends on is a ``std_msgs`` message
-whose values name its run and its sender; with a key, an HMAC-SHA256 over a kind
-tag and those values travels beside them, so a message is bound to its kind, its
+whose values name its run and its sender; with a key, a MAC (keyed BLAKE2b-256, RFC 7693) over a
+kind tag and those values travels beside them, so a message is bound to its kind, its
 run and its sender, and nothing forged or copied from another kind is taken:
 
 ========== ============================ ===============================================
@@ -14,7 +14,7 @@ telemetry  Float64MultiArray            every telemetry field (``run`` and ``epo
 status     String                       ``text|run|agent|epoch``
 ========== ============================ ===============================================
 
-On a ``Float64MultiArray`` the MAC is the label ``hmac-sha256:<hex>`` of
+On a ``Float64MultiArray`` the MAC is the label ``blake2b-256:<hex>`` of
 ``layout.dim[1]``; on a ``String`` it is the last ``|``-separated field.
 
 :class:`RawLayout` writes and reads the CDR serialization of such a
@@ -27,16 +27,19 @@ import hashlib
 import hmac
 import struct
 
-HMAC_PREFIX = "hmac-sha256:"
+#: Keyed BLAKE2b is a MAC by design and, in CPython, a third of HMAC-SHA256's cost per sample.
+HMAC_PREFIX = "blake2b-256:"
 _DIGEST_HEX = 64
 _CDR_LE = b"\x00\x01\x00\x00"     # encapsulation: plain CDR, little endian
 
 
 class Signer:
-    """HMAC-SHA256 of a kind tag and a tuple of doubles under the run's key."""
+    """The MAC (keyed BLAKE2b-256) of a kind tag and a tuple of doubles under the run's key."""
 
     def __init__(self, key: bytes) -> None:
-        self._base = hmac.new(key, digestmod=hashlib.sha256)
+        if len(key) > hashlib.blake2b.MAX_KEY_SIZE:
+            key = hashlib.sha256(key).digest()
+        self._base = hashlib.blake2b(key=key, digest_size=32)
 
     def digest(self, kind: str, values) -> str:
         """The hex MAC of ``values`` (packed as little-endian doubles) for messages of ``kind``."""

@@ -1,6 +1,5 @@
-"""The run's MACs and the raw CDR layout, against rclpy's own serializer and hmac's reference."""
+"""The run's MACs and the raw CDR layout, against rclpy's own serializer and hashlib's BLAKE2b."""
 import hashlib
-import hmac
 import random
 import struct
 
@@ -12,9 +11,9 @@ FIELDS = ("agent", "run", "epoch", "step", "t", "lambda", "z")
 KEY = bytes(range(32))
 
 
-def test_mac_is_hmac_sha256_of_kind_and_packed_values():
+def test_mac_is_keyed_blake2b_of_kind_and_packed_values():
     values = (2.0, 5.0, 7.0, 3.0, 0.03, 1.5, -2.25)
-    want = hmac.new(KEY, b"coupling\0" + struct.pack("<7d", *values), hashlib.sha256).hexdigest()
+    want = hashlib.blake2b(b"coupling\0" + struct.pack("<7d", *values), key=KEY, digest_size=32).hexdigest()
     assert Signer(KEY).digest("coupling", values) == want
     assert Signer(KEY).verify("coupling", values, want)
     # bound to the kind and to every value
@@ -46,7 +45,7 @@ def test_raw_layout_is_what_rclpy_reads_and_writes(signed):
         msg = deserialize_message(buf, Float64MultiArray)
         assert tuple(msg.data) == values
         assert msg.layout.dim[0].label == ",".join(FIELDS)
-        assert (msg.layout.dim[-1].label == "hmac-sha256:" + mac) if signed else len(msg.layout.dim) == 1
+        assert (msg.layout.dim[-1].label == "blake2b-256:" + mac) if signed else len(msg.layout.dim) == 1
         assert layout.decode(buf) == (values, mac)
         assert layout.decode(bytes(serialize_message(msg))) in (None, (values, mac))
 
