@@ -149,12 +149,30 @@ def decode_coupling(msg: Float64MultiArray, expected_agent: int, run: int, key: 
     return check_values(values, expected_agent, run)
 
 
-def encode_telemetry(values: tuple[float, ...]) -> Float64MultiArray:
-    """A telemetry sample, ``values`` in the order of :data:`TELEMETRY_FIELDS` (named in the layout)."""
+def _sign(msg: Float64MultiArray, kind: str, values, key: bytes | None) -> Float64MultiArray:
+    if key is not None:
+        msg.layout.dim.append(MultiArrayDimension(label=HMAC_PREFIX + signer(key).digest(kind, values)))
+    return msg
+
+
+def _check_mac(msg: Float64MultiArray, kind: str, values, key: bytes | None) -> None:
+    """Raise ``Rejected('auth')`` unless ``msg`` carries this key's MAC of ``values`` (no key: nothing)."""
+    if key is None:
+        return
+    label = msg.layout.dim[-1].label if len(msg.layout.dim) > 1 else ""
+    if not label.startswith(HMAC_PREFIX) or not signer(key).verify(kind, values, label[len(HMAC_PREFIX):]):
+        raise Rejected("auth")
+
+
+def encode_telemetry(values: tuple[float, ...], key: bytes | None = None) -> Float64MultiArray:
+    """A telemetry sample, ``values`` in the order of :data:`TELEMETRY_FIELDS` (named in the layout).
+
+    ``run`` and ``epoch`` are among the fields; with ``key`` the MAC is ``layout.dim[1].label``.
+    """
     msg = Float64MultiArray()
     msg.data = array.array("d", values)
     msg.layout.dim = [_layout(TELEMETRY_FIELDS)]
-    return msg
+    return _sign(msg, "telemetry", tuple(float(v) for v in values), key)
 
 
 def decode_telemetry(msg: Float64MultiArray) -> dict[str, float] | None:
@@ -164,6 +182,49 @@ def decode_telemetry(msg: Float64MultiArray) -> dict[str, float] | None:
     return dict(zip(TELEMETRY_FIELDS, (float(v) for v in msg.data)))
 
 
+def check_telemetry(msg: Float64MultiArray, agent: int, run: int, key: bytes | None = None) -> dict[str, float]:
+    """Agent ``agent``'s telemetry of run ``run`` by name, or raise :class:`Rejected` (a counter key)."""
+    if len(msg.data) != len(TELEMETRY_FIELDS):
+        raise Rejected("length")
+    values = tuple(float(v) for v in msg.data)
+    if not all(math.isfinite(v) for v in values[:3]):
+        raise Rejected("nonfinite")
+    _check_mac(msg, "telemetry", values, key)
+    tel = dict(zip(TELEMETRY_FIELDS, values))
+    if tel["agent"] != agent:
+        raise Rejected("sender")
+    if tel["run"] != run:
+        raise Rejected("run")
+    return tel
+
+
+#: A status message is ``<text>|run=<run>|agent=<id>|epoch=<epoch>``, signed: ``...|<mac>``.
+MAX_STATUS_CHARS = 512
+
+
+def encode_status(text: str, agent: int, run: int, epoch: int, key: bytes | None = None) -> str:
+    """The ``std_msgs/String`` data of agent ``agent``'s status ``text`` in run ``run``."""
+    body = f"{text}|run={run}|agent={agent}|epoch={epoch}"
+    return signer(key).sign_text("status", body) if key is not None else body
+
+
+def decode_status(data: str, agent: int, run: int, key: bytes | None = None) -> str:
+    """The text of agent ``agent``'s status in run ``run``, or raise :class:`Rejected`."""
+    if len(data) > MAX_STATUS_CHARS:
+        raise Rejected("oversized")
+    body = data if key is None else signer(key).open_text("status", data)
+    if body is None:
+        raise Rejected("auth")
+    parts = body.rsplit("|", 3)
+    if len(parts) != 4 or not parts[1].startswith("run=") or not parts[2].startswith("agent="):
+        raise Rejected("malformed")
+    if parts[2] != f"agent={agent}":
+        raise Rejected("sender")
+    if parts[1] != f"run={run}":
+        raise Rejected("run")
+    return parts[0]
+
+
 def plant_topics(agent: int, plant) -> tuple[str, str]:
     """The output and input topics of agent ``agent``'s external plant (relative: under agent_<id>/)."""
     def resolve(name: str) -> str:
@@ -171,8 +232,47 @@ def plant_topics(agent: int, plant) -> tuple[str, str]:
     return resolve(plant.output_topic), resolve(plant.input_topic)
 
 
-def encode_stamped(fields: tuple[str, ...], step: int, t: float, value: float) -> Float64MultiArray:
-    """A plant output or input sample ``[step, t, value]``, its fields named in the layout."""
-    msg = Float64MultiArray(data=array.array("d", (float(step), float(t), float(value))))
+#: A plant output or input bound to its run: ``[step, t, value, run, agent, incarnation]``.
+BOUND_FIELDS = ("run", "agent", "incarnation")
+
+
+def encode_stamped(fields: tuple[str, ...], step: int, t: float, value: float, run: int | None = None,
+                   agent: int = 0, incarnation: int = 0, key: bytes | None = None) -> Float64MultiArray:
+    """A plant output or input sample ``[step, t, value]``, its fields named in the layout.
+
+    With ``run``: ``[step, t, value, run, agent, incarnation]`` (the sender's start time, µs),
+    and with ``key`` the MAC in ``layout.dim[1].label``.
+    """
+    values = (float(step), float(t), float(value))
+    if run is not None:
+        values += (float(run), float(agent), float(incarnation))
+        fields = fields + BOUND_FIELDS
+    msg = Float64MultiArray(data=array.array("d", values))
     msg.layout.dim = [_layout(fields)]
-    return msg
+    return _sign(msg, "plant:" + fields[2], values, key)
+
+
+def check_stamped(msg: Float64MultiArray, fields: tuple[str, ...], agent: int, run: int,
+                  key: bytes | None = None) -> tuple[tuple[float, ...], int | None]:
+    """``([step, t, value] or [value], incarnation)`` of a plant message for ``agent`` in ``run``.
+
+    With a key only the bound, signed form is taken; without one the bare forms of a
+    hand-written driver (``[step, t, value]``, ``[value]``) too (incarnation None).
+    Raises :class:`Rejected` with a ``plant_`` reason.
+    """
+    values = tuple(float(v) for v in msg.data)
+    if len(values) != 6:
+        if key is not None:
+            raise Rejected("plant_auth", f"{len(values)} values, unsigned")
+        return values, None
+    if not all(math.isfinite(v) for v in values):
+        raise Rejected("plant_nonfinite")
+    try:
+        _check_mac(msg, "plant:" + fields[2], values, key)
+    except Rejected:
+        raise Rejected("plant_auth") from None
+    if values[4] != agent:
+        raise Rejected("plant_sender", f"agent {values[4]:g}")
+    if values[3] != run:
+        raise Rejected("plant_run")
+    return values[:3], int(values[5])

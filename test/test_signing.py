@@ -60,3 +60,45 @@ def test_raw_layout_refuses_other_shapes():
     assert signed.decode(buf + b"\0") is None
     assert signed.decode(buf.replace(b"agent", b"agenT")) is None
     assert signed.decode(buf[:signed._mac_at] + b"\xff" * 64 + buf[signed._mac_at + 64:]) is None
+
+
+def test_status_is_bound_to_its_run_sender_and_key():
+    from passcoord_ros.messages import decode_status, encode_status
+    from passcoord_ros.protocol import Rejected
+
+    def reason(data, agent=2, run=77, key=KEY):
+        try:
+            return decode_status(data, agent, run, key)
+        except Rejected as r:
+            return r.reason
+    signed = encode_status("done", 2, 77, 123, KEY)
+    assert reason(signed) == "done"
+    assert reason(signed, run=78) == "run" and reason(signed, agent=3) == "sender"
+    assert reason("done") == "auth"                                    # a bare forged "done"
+    assert reason(encode_status("done", 2, 77, 123)) == "auth"         # well-formed, unsigned
+    assert reason(encode_status("leaving", 2, 77, 123, b"wrong" * 8)) == "auth"
+    assert reason(encode_status("failed: a|b", 2, 77, 123, KEY)) == "failed: a|b"
+    assert reason("x" * 600) == "oversized"
+    assert reason(encode_status("done", 2, 77, 123), key=None) == "done"     # without a key: bound only
+    assert reason(encode_status("done", 2, 76, 123), key=None) == "run"
+
+
+def test_plant_samples_are_bound_to_run_agent_and_key():
+    from passcoord_ros.messages import PLANT_FIELDS, check_stamped, encode_stamped
+    from passcoord_ros.protocol import Rejected
+
+    def reason(msg, agent=2, run=77, key=KEY):
+        try:
+            return check_stamped(msg, PLANT_FIELDS, agent, run, key)
+        except Rejected as r:
+            return r.reason
+    good = encode_stamped(PLANT_FIELDS, 5, 0.05, 1.25, run=77, agent=2, incarnation=99, key=KEY)
+    assert reason(good) == ((5.0, 0.05, 1.25), 99)
+    assert reason(good, run=78) == "plant_run" and reason(good, agent=3) == "plant_sender"
+    assert reason(encode_stamped(PLANT_FIELDS, 5, 0.05, 1e8)) == "plant_auth"          # the bare forgery
+    assert reason(encode_stamped(PLANT_FIELDS, 2**40, 0.05, 10.0, run=77, agent=2, incarnation=99,
+                                 key=b"guess" * 8)) == "plant_auth"
+    forged = encode_stamped(PLANT_FIELDS, 5, 0.05, 1.25, run=77, agent=2, incarnation=99, key=KEY)
+    forged.data[2] = 50.0
+    assert reason(forged) == "plant_auth"
+    assert reason(encode_stamped(PLANT_FIELDS, 5, 0.05, 1.25), key=None) == ((5.0, 0.05, 1.25), None)
