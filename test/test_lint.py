@@ -26,3 +26,29 @@ def test_pep257():
     from ament_pep257.main import main
     rc = main(argv=[*PATHS, "--add-ignore", "D213", "D401", "D413"])
     assert rc == 0, "pep257 errors (see the output above)"
+
+
+@pytest.mark.linter
+def test_every_public_module_class_and_function_has_a_docstring():
+    """pep257 D100-D103 on the package (the tests' own functions need none)."""
+    from pydocstyle import check
+    errors = [str(e) for e in check([str(p) for p in (ROOT / "passcoord_ros").rglob("*.py")],
+                                    select=["D100", "D101", "D102", "D103"])]
+    assert not errors, f"{len(errors)} missing docstrings:\n" + "\n".join(errors[:20])
+
+
+#: The most branches a function of the package may have (radon's cyclomatic complexity).
+MAX_COMPLEXITY = 20
+
+
+@pytest.mark.linter
+def test_no_function_is_more_complex_than_the_bound():
+    from radon.complexity import cc_visit
+    worst = set()
+    for path in sorted((ROOT / "passcoord_ros").rglob("*.py")):
+        for block in cc_visit(path.read_text()):
+            for b in [block, *getattr(block, "methods", [])]:
+                if b.complexity > MAX_COMPLEXITY:
+                    worst.add(f"{path.relative_to(ROOT)}:{b.lineno} {b.name} {b.complexity}")
+    worst = sorted(worst)
+    assert not worst, f"{len(worst)} functions above complexity {MAX_COMPLEXITY}:\n" + "\n".join(worst)
