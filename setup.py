@@ -14,6 +14,7 @@ setup(
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
         ("share/" + package_name + "/config/graphs", glob("config/graphs/*.yaml")),
+        ("share/" + package_name + "/config/foxglove", glob("config/foxglove/*.json")),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
     ],
     install_requires=["setuptools"],
@@ -30,6 +31,7 @@ setup(
             "monitor_node = passcoord_ros.monitor_node:main",
             "plant_node = passcoord_ros.plant_node:main",
             "bag_node = passcoord_ros.bag_node:main",
+            "foxglove_node = passcoord_ros.foxglove_node:main",
         ],
     },
 )

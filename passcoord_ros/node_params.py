@@ -70,11 +70,14 @@ class Param:
         if self.choices and value not in self.choices:
             raise UsageError(f"parameter {self.name}: must be one of {', '.join(self.choices)} (got {value!r})")
         for v in (value if isinstance(value, list) else [value]):
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                if self.low is not None and not v >= self.low or self.high is not None and not v <= self.high:
-                    raise UsageError(f"parameter {self.name}: must be in [{_fmt(self.low)}, {_fmt(self.high)}] "
-                                     f"(got {v!r})")
+            self._check_range(v)
         return value
+
+    def _check_range(self, v: Any) -> None:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            if self.low is not None and not v >= self.low or self.high is not None and not v <= self.high:
+                raise UsageError(f"parameter {self.name}: must be in [{_fmt(self.low)}, {_fmt(self.high)}] "
+                                 f"(got {v!r})")
 
 
 def _fmt(v: float | None) -> str:

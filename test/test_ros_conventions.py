@@ -55,7 +55,8 @@ def test_every_agent_and_the_monitor_declare_their_parameters(network, tmp_path,
         desc = call(node, ctx, agent.describe_parameters(["speed", "mode"]), "describe").descriptors
         assert desc[0].type == ParameterType.PARAMETER_DOUBLE and desc[0].read_only
         assert desc[0].description == next(p.description for p in AGENT if p.name == "speed")
-        assert desc[0].floating_point_range[0].from_value == pytest.approx(1e-6)
+        assert desc[0].floating_point_range[0].from_value == pytest.approx(next(p.low for p in AGENT
+                                                                                if p.name == "speed"))
         assert "lockstep, realtime" in desc[1].additional_constraints
         monitor = AsyncParameterClient(node, "/inventory/monitor")
         assert monitor.wait_for_services(30.0)

@@ -1,0 +1,200 @@
+"""The live view: every topic of a run, served over the Foxglove WebSocket protocol on localhost.
+
+A node that finds the run's topics by graph discovery (every topic under ``/<scenario>/``,
+``/diagnostics`` and ``/rosout``), takes their samples as raw CDR bytes and logs them
+unchanged on Foxglove channels named as the ROS topics, with the ROS 2 message definitions
+as ``ros2msg`` schemas (``std_msgs/msg/Float64MultiArray``, ``std_msgs/msg/String``,
+``diagnostic_msgs/msg/DiagnosticArray``, ``rcl_interfaces/msg/Log`` ...). No ROS install is
+needed on either side: the server is the ``foxglove-sdk`` package, the viewer the Foxglove app
+(``config/foxglove/passcoord.json`` is a layout for it).
+
+Parameters (``--help`` lists them with ranges, :data:`node_params.FOXGLOVE`):
+
+- ``scenario`` (required): the run's scenario file; its name is the namespace served.
+- ``port`` (default 8765): the TCP port; 0 picks a free one. The host is always 127.0.0.1.
+
+It prints ``foxglove: serving /<scenario> on ws://127.0.0.1:PORT`` on stderr once the server
+listens, and ends (exit 0) a moment after the monitor says its verdict on ``/rosout``, or on
+SIGTERM / Ctrl-C; a port in use is one ``error:`` line, exit 2. How spawn starts it (the
+same domain as the run, next to the monitor; it needs no other part)::
+
+    python -m passcoord_ros.foxglove_node --ros-args -p scenario:=FILE -p port:=8765
+"""
+from __future__ import annotations
+
+import sys
+import threading
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+
+from .core.errors import PasscoordError, UsageError
+from .core.scenario import load_scenario
+from .node_params import FOXGLOVE
+from .ros_params import declare_all, process_values
+
+HOST = "127.0.0.1"
+#: How often the graph is looked at for new topics, and how long the view stays after the verdict.
+DISCOVERY_S = 0.5
+LINGER_S = 1.5
+
+
+def topic_qos(node: Node, topic: str) -> QoSProfile:
+    """A reader QoS that matches the topic's publishers (latched ones get their history)."""
+    pubs = node.get_publishers_info_by_topic(topic)
+    latched = any(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in pubs)
+    reliable = bool(pubs) and all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in pubs)
+    if topic.endswith("/coupling"):   # many samples a second: a live view must never hold back the run
+        reliable = False
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100 if latched else 20,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+class FoxgloveBridge(Node):
+    """Subscribes to a run's topics (raw CDR) and logs every sample on a Foxglove channel."""
+
+    def __init__(self, scenario_name: str, context) -> None:
+        super().__init__("foxglove_bridge", namespace="/" + scenario_name)
+        from rosbags.typesys import Stores, get_typestore
+        self.params = declare_all(self, FOXGLOVE)
+        self.prefix = f"/{scenario_name}/"
+        self.monitor_logger = f"{scenario_name}.monitor"
+        self.context_fox = context
+        self.store = get_typestore(Stores.ROS2_JAZZY)
+        self.channels: dict[str, object] = {}
+        self.subs = []
+        self.verdict_at: float | None = None
+        self.count = 0
+        self.latched: dict[str, tuple[object, bytes]] = {}   # the last sample of each latched topic
+        self.create_timer(DISCOVERY_S, self.discover)
+
+    def wanted(self, topic: str) -> bool:
+        """The run's topics: its namespace, /diagnostics and /rosout (not this node's own)."""
+        return (topic.startswith(self.prefix) or topic in ("/diagnostics", "/rosout")) and \
+            not topic.startswith(self.prefix + "foxglove_bridge/")
+
+    def discover(self) -> None:
+        """Serve every new topic of the run that has a publisher and a standard type."""
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.channels or not self.wanted(topic) or len(types) != 1:
+                continue
+            if not self.get_publishers_info_by_topic(topic):
+                continue
+            self.serve(topic, types[0])
+
+    def serve(self, topic: str, msgtype: str) -> None:
+        """One Foxglove channel for ``topic``, fed by a raw subscription."""
+        import foxglove
+        try:
+            definition, _ = self.store.generate_msgdef(msgtype, ros_version=2)
+            package, _, name = msgtype.split("/")
+            cls = getattr(__import__(f"{package}.msg", fromlist=[name]), name)
+        except (KeyError, ImportError, AttributeError, ValueError):
+            self.get_logger().warn(f"{topic}: type {msgtype} unknown here, not served")
+            self.channels[topic] = None
+            return
+        schema = foxglove.Schema(name=msgtype, encoding="ros2msg", data=definition.encode())
+        channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.context_fox)
+        self.channels[topic] = channel
+        is_rosout = topic == "/rosout"
+        qos = topic_qos(self, topic)
+        latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and not is_rosout
+        self.subs.append(self.create_subscription(
+            cls, topic, lambda data: self.forward(channel, data, is_rosout, latched), qos, raw=True))
+
+    def forward(self, channel, data: bytes, is_rosout: bool = False, latched: bool = False) -> None:
+        """Log one sample as it came (CDR); the monitor's verdict on /rosout ends the view."""
+        data = bytes(data)
+        channel.log(data, log_time=time.time_ns())
+        self.count += 1
+        if latched:
+            self.latched[channel.topic()] = (channel, data)
+        if is_rosout and self.verdict_at is None:
+            from rcl_interfaces.msg import Log
+            msg = deserialize_message(bytes(data), Log)
+            if msg.name == self.monitor_logger and msg.msg.startswith("verdict: "):
+                self.verdict_at = time.monotonic()
+
+    def resend(self, topics: set[str]) -> None:
+        """Log again the last sample of latched topics a client has just subscribed to (y*, status)."""
+        for topic in topics:
+            if topic in self.latched:
+                channel, data = self.latched[topic]
+                channel.log(data, log_time=time.time_ns())
+
+
+class Subscriptions:
+    """Which channels clients have subscribed to since last asked (called from the server's thread)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._new: set[str] = set()
+
+    def on_subscribe(self, client, channel) -> None:
+        """A client subscribed to ``channel``: its latched sample is sent again."""
+        with self._lock:
+            self._new.add(channel.topic)
+
+    def take(self) -> set[str]:
+        """The topics subscribed to since the last call."""
+        with self._lock:
+            new, self._new = self._new, set()
+        return new
+
+
+def start_server(port: int, name: str, listener: Subscriptions | None = None):
+    """The Foxglove WebSocket server on 127.0.0.1 and its logging context; a busy port is a UsageError."""
+    import foxglove
+    context = foxglove.Context()
+    try:
+        server = foxglove.start_server(name=f"passcoord {name}", host=HOST, port=port, context=context,
+                                       server_listener=listener)
+    except Exception as exc:  # noqa: BLE001 - the SDK raises its own error type for a bind failure
+        raise UsageError(f"parameter port: cannot serve on {HOST}:{port}: {exc}") from None
+    return server, context
+
+
+def main(args: list[str] | None = None) -> int:
+    """Serve the run live until its verdict or a signal (``--help``: its parameters)."""
+    rclpy.init(args=args)
+    node = server = None
+    code = 0
+    try:
+        p = process_values(FOXGLOVE)
+        scn = load_scenario(p["scenario"])
+        listener = Subscriptions()
+        server, context = start_server(p["port"], scn.name, listener)
+        node = FoxgloveBridge(scn.name, context)
+        print(f"foxglove: serving /{scn.name} on ws://{HOST}:{server.port}", file=sys.stderr, flush=True)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        node.discover()
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+            node.resend(listener.take())
+            if node.verdict_at is not None and time.monotonic() - node.verdict_at > LINGER_S:
+                break
+    except PasscoordError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # noqa: BLE001 - SIGTERM/SIGINT shut the context under a call: a stop, not a crash
+        if rclpy.ok():
+            raise
+    finally:
+        if server is not None:
+            server.stop()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
