@@ -80,13 +80,14 @@ class BagRecorder(Node):
             if topic.endswith("/coupling"):
                 j = int(topic.rsplit("/", 2)[-2].split("_")[1])
                 self._coupling_conn[j] = conn
-                self.subs[j] = self.create_subscription(cls, topic, partial(self._on_coupling, j), _qos(True),
+                self.subs[j] = self.create_subscription(cls, topic, partial(self.on_coupling, j), _qos(True),
                                                         raw=True, callback_group=group)
             else:
                 self._others.append(self.create_subscription(cls, topic, partial(self._write, conn),
                                                              _qos(latched), raw=True))
 
-    def _on_coupling(self, j: int, data: bytes) -> None:
+    def on_coupling(self, j: int, data: bytes) -> None:
+        """Write one coupling message as it came (hotpath.CouplingLoop calls this)."""
         self._write(self._coupling_conn[j], data)
 
     def housekeeping(self) -> None:

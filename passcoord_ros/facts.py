@@ -5,6 +5,8 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from .protocol import Cause
+
 
 @dataclass
 class AgentFacts:
@@ -14,7 +16,7 @@ class AgentFacts:
     steps: int = 0
     done: bool = False
     failure: str | None = None       # the headline, e.g. "agent 3 lost: liveliness lease expired at step 812"
-    cause: str | None = None         # lost, stalled, restarted, diverged, missing
+    cause: Cause | None = None       # lost, stalled, restarted, diverged, missing, crashed, impostor
     culprit: int | None = None       # the agent at fault
     run_s: float = 0.0               # wall seconds from the start barrier to the last step
     cpu_s: float = 0.0               # CPU seconds of the agent's process (all threads) over run_s
@@ -30,7 +32,16 @@ class AgentFacts:
     impostors: list[int] = field(default_factory=list)
     other_runs: list[int] = field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        """Take a cause's word as its :class:`~passcoord_ros.protocol.Cause` (an unknown word stays text)."""
+        if self.cause is not None and not isinstance(self.cause, Cause):
+            try:
+                self.cause = Cause(self.cause)
+            except ValueError:
+                pass
+
     def write(self, directory: Path) -> Path:
+        """Write ``agent_<id>.json`` in ``directory`` atomically; its path."""
         path = directory / f"agent_{self.agent}.json"
         tmp = path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(asdict(self)))

@@ -1,17 +1,18 @@
 """Lockstep: the agents of one process step as one batch, one wake-up per step for all of them.
 
-Each agent is still its own node (its topics, parameters, status, diagnostics,
-record), and each keeps its :class:`~passcoord_ros.protocol.LockstepInbox`, but
-only over its neighbours in other processes: neighbours in the process are read
-from the :class:`~passcoord_ros.core.batch.Batch` itself, at step k, without a
-message. Step k is taken for every agent at once when every inbox holds step k;
-then each agent publishes its sample where someone outside reads it (every
-:data:`IDLE_PUBLISH_EVERY` steps where nobody does, for a late reader), writes
-its record and sends its telemetry at the usual rates.
+Each agent is still its own runtime (:class:`~passcoord_ros.agent.AgentRuntime`: its
+topics, status, diagnostics, record), and each keeps its
+:class:`~passcoord_ros.protocol.LockstepInbox`, but only over its neighbours in other
+processes: neighbours in the process are read from the
+:class:`~passcoord_ros.core.batch.Batch` itself, at step k, without a message. Step k is
+taken for every agent at once when every inbox holds step k; then each agent publishes its
+sample where someone outside reads it (every :data:`~passcoord_ros.agent.IDLE_PUBLISH_EVERY`
+steps where nobody does, for a late reader), writes its record and sends its telemetry at
+the usual rates, all through the runtime's public methods.
 
 The batch does per agent what :meth:`AgentModel.step` does, to the bit
-(:mod:`.core.batch`), so a grouped run equals ``simulate`` as a one-agent-per-
-process run does.
+(:mod:`.core.batch`), so a grouped run equals ``simulate`` as a one-agent-per-process
+run does.
 """
 from __future__ import annotations
 
@@ -20,48 +21,41 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .agent.constants import FULL_CHECK_EVERY
+from .agent.runtime import divergence_failure, model_failure
 from .core.batch import AgentRaised, Batch
-from .core.divergence import first_divergence
-from .core.record import agent_row
-from .protocol import MAX_MAGNITUDE, Failure
+from .protocol import MAX_MAGNITUDE, Cause, Failure
 
 if TYPE_CHECKING:
-    from .agent_node import AgentNode
+    from .agent.runtime import AgentRuntime
 
-#: Whole states are checked for divergence every this many steps (lambda and z every step; the
-#: agent node's own check uses the same period).
-FULL_CHECK_EVERY = 64
-#: An agent nobody outside the process reads still publishes every this many steps (the agents
-#: take turns, so a step publishes for a few of them), and looks for a new reader then.
-IDLE_PUBLISH_EVERY = 64
 #: One call steps at most this long, so the process still serves its executor (parameters,
 #: status, Ctrl-C) when nothing outside holds it back (all agents in one process).
 BUDGET_S = 0.05
 
 
 class GroupStepper:
-    """Steps ``nodes`` (all lockstep, all of one process) together."""
+    """Steps ``agents`` (all lockstep, all of one process) together."""
 
-    def __init__(self, nodes: list["AgentNode"]) -> None:
-        self.nodes = nodes
-        self.batch = Batch([n.model for n in nodes], {n.model.id: n.state for n in nodes})
+    def __init__(self, agents: list["AgentRuntime"]) -> None:
+        self.agents = agents
+        self.batch = Batch([a.model for a in agents], {a.model.id: a.state for a in agents})
         self.k = 0
-        self.dt, self.n_steps = nodes[0].dt, nodes[0].n_steps
-        self.boundary = [n for n in nodes if n.inbox.nb.ids]
+        self.dt, self.n_steps = agents[0].dt, agents[0].n_steps
+        self.boundary = [a for a in agents if a.inbox.nb.ids]
         self.stopped = False
         self.more = False        # stopped for the time budget, not for want of inputs
         self.all_started = False
-        self._idle_readers = {n.model.id: False for n in nodes}
-        for n in nodes:
-            n.group = self
+        for a in agents:
+            a.group = self
 
     def advance(self) -> None:
         """Take every step whose inputs are all in; finish when the last is made and acknowledged."""
-        nodes = self.nodes
+        agents = self.agents
         if self.stopped:
             return
         if not self.all_started:
-            self.all_started = all(n.started for n in nodes)
+            self.all_started = all(a.started for a in agents)
             if not self.all_started:
                 return
         batch, dt = self.batch, self.dt
@@ -69,26 +63,25 @@ class GroupStepper:
         until = time.monotonic() + BUDGET_S
         while self.k < self.n_steps:
             remote: dict[int, tuple[float, float]] = {}
-            for n in self.boundary:
-                values = n.inbox.ready()
+            for a in self.boundary:
+                values = a.inbox.ready()
                 if values is None:
-                    if n.inbox.failure:
-                        self._stop(n, n.inbox.failure)
+                    if a.inbox.failure:
+                        self.stop(a, a.inbox.failure)
                     return
                 remote.update(values)
             t = self.k * dt
             try:
                 batch.step(t, dt, remote)
             except AgentRaised as exc:
-                culprit = next(n for n in nodes if n.model.id == exc.agent)
-                self._stop(culprit, Failure("crashed", exc.agent, f"its model raised at t = {t:g}: "
-                                            f"{type(exc.error).__name__}: {' '.join(str(exc.error).split())}"))
+                culprit = next(a for a in agents if a.model.id == exc.agent)
+                self.stop(culprit, model_failure(exc.agent, t, exc.error))
                 return
             self.k += 1
             now = time.monotonic()
-            for n in nodes:
-                n.k = self.k
-                n.inbox.stepped(now)
+            for a in agents:
+                a.k = self.k
+                a.inbox.stepped(now)
             lam_z = batch.lam_z()
             if self._diverged(*lam_z):
                 return
@@ -96,50 +89,44 @@ class GroupStepper:
             if now > until:
                 self.more = True
                 return
-        if all(n.inbox.finished() for n in self.boundary) and not self.stopped:
+        if all(a.inbox.finished() for a in self.boundary) and not self.stopped:
             self.stopped = True
-            for n in nodes:
-                n.state = batch.state(n.model.id)
-                n._finish()
+            for a in agents:
+                a.state = batch.state(a.model.id)
+                a.finish()
 
     def _diverged(self, lam: np.ndarray, z: np.ndarray) -> bool:
         if np.max(np.abs(lam)) <= MAX_MAGNITUDE and np.max(np.abs(z)) <= MAX_MAGNITUDE \
                 and self.k % FULL_CHECK_EVERY:
             return False
         t = self.k * self.dt
-        for n in self.nodes:
-            found = first_divergence(n.model, self.k, t, self.batch.state(n.model.id))
-            if found is not None:
-                detail = f"at t = {found.t:g} ({found.quantity} = {found.value:g})"
-                self._stop(n, Failure("diverged", n.model.id, detail))
+        for a in self.agents:
+            failure = divergence_failure(a.model, self.k, t, self.batch.state(a.model.id))
+            if failure is not None:
+                self.stop(a, failure)
                 return True
         return False
 
     def _emit(self, lam: np.ndarray, z: np.ndarray) -> None:
         """Each agent's step-k sample, record row and telemetry."""
         k, t = self.k, self.k * self.dt
-        last = k >= self.n_steps
-        now = time.monotonic()
-        for c, n in enumerate(self.nodes):
-            i = n.model.id
-            idle_turn = last or (k + c) % IDLE_PUBLISH_EVERY == 0
-            if n.inbox.nb.ids or n.opts.extra_readers or self._idle_readers[i] or idle_turn:
-                if idle_turn and not n.inbox.nb.ids:   # someone outside reads (ros2 topic echo)?
-                    self._idle_readers[i] = n.pub.get_subscription_count() > 0
-                n.pub.publish(n.coupling_sample(k, t, lam[c], z[c]))
-            if n.record and (k % n.opts.record_every == 0 or last):
-                n.record.write(agent_row(n.model, k, t, self.batch.state(i)))
-            if last or (k % n.opts.telemetry_every == 0 and now - n._last_tel >= n._tel_period):
-                n.state = self.batch.state(i)
-                n._telemetry(t)
+        for c, a in enumerate(self.agents):
+            a.publish_step(k, t, lam[c], z[c], turn=c)
+            record, telemetry = a.record_due(k), a.telemetry_due(k)
+            if record or telemetry:
+                a.state = self.batch.state(a.model.id)
+                if record:
+                    a.write_row(k, t)
+                if telemetry:
+                    a.telemetry(t)
 
-    def _stop(self, culprit: "AgentNode", failure: Failure) -> None:
+    def stop(self, culprit: "AgentRuntime", failure: Failure) -> None:
         """One agent failed: it fails, and its process neighbours with it (they cannot step without it)."""
         self.stopped = True
-        for n in self.nodes:
-            n.state = self.batch.state(n.model.id)
-        culprit._fail(failure)
-        for n in self.nodes:
-            if n is not culprit and not n.failure:
-                n._fail(Failure("stalled", failure.culprit, f"at step {self.k}: agent {culprit.model.id} of "
-                                                            f"the same process failed ({failure.cause})"))
+        for a in self.agents:
+            a.state = self.batch.state(a.model.id)
+        culprit.fail(failure)
+        for a in self.agents:
+            if a is not culprit and not a.failure:
+                a.fail(Failure(Cause.STALLED, failure.culprit, f"at step {self.k}: agent {culprit.model.id} of "
+                                                               f"the same process failed ({failure.cause})"))

@@ -25,14 +25,18 @@ import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.event_handler import EventHandler, QoSSubscriptionEventType
 from rclpy.executors import ShutdownException, TimeoutException
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 from std_msgs.msg import Float64MultiArray
 
+from .compat import ready_callbacks, wait_set
+
+#: The subscription events the loop takes in its own wait set (with the samples they concern).
+LIVELINESS_CHANGED = QoSSubscriptionEventType.RCL_SUBSCRIPTION_LIVELINESS_CHANGED
+MESSAGE_LOST = QoSSubscriptionEventType.RCL_SUBSCRIPTION_MESSAGE_LOST
+LOOP_EVENTS = (LIVELINESS_CHANGED, MESSAGE_LOST)
 #: The executor gets a turn this often while the agents step (diagnostics, status,
 #: liveliness: none needs more), and more often before they start (the barrier).
-LIVELINESS_CHANGED = QoSSubscriptionEventType.RCL_SUBSCRIPTION_LIVELINESS_CHANGED
 SERVICE_PERIOD_S = 0.5
 START_SERVICE_PERIOD_S = 0.01
 #: Realtime: a late agent takes at most this many missed steps in a row before it looks at its inputs.
@@ -45,21 +49,20 @@ HOUSEKEEPING_PERIOD_S = 0.01
 
 
 class CouplingReceiver(Protocol):
-    """What the loop needs of an agent node."""
+    """What the loop needs of a node whose subscriptions it serves (an agent node, the recorder)."""
 
     subs: dict[int, Subscription]
-    started: bool
     done: bool
     failure: str | None
     entities_version: int
 
-    def _on_coupling(self, j: int, msg: bytes) -> None: ...
-    def housekeeping(self) -> None: ...
+    def on_coupling(self, j: int, msg: bytes) -> None:
+        """Take one serialized message of input j."""
 
 
-def _is_liveliness(entity) -> bool:
-    """A subscription's liveliness event handler (the rare QoS-mismatch events stay with the executor)."""
-    return isinstance(entity, EventHandler) and entity.event_type == LIVELINESS_CHANGED
+def _is_loop_event(entity) -> bool:
+    """A subscription's liveliness or message-lost handler (the rare QoS-mismatch events stay with the executor)."""
+    return isinstance(entity, EventHandler) and entity.event_type in LOOP_EVENTS
 
 
 class SelfServed(CallbackGroup):
@@ -72,13 +75,15 @@ class SelfServed(CallbackGroup):
     """
 
     def can_execute(self, entity) -> bool:
-        return not (isinstance(entity, Subscription) or _is_liveliness(entity))
+        """Whether the executor may run ``entity``: not the loop's subscriptions or their events."""
+        return not (isinstance(entity, Subscription) or _is_loop_event(entity))
 
     def beginning_execution(self, entity) -> bool:
+        """The executor is about to run ``entity``: allowed as :meth:`can_execute` says."""
         return self.can_execute(entity)
 
     def ending_execution(self, entity) -> None:
-        pass
+        """Nothing to release."""
 
 
 class LocalBus:
@@ -90,18 +95,21 @@ class LocalBus:
         self._queue: deque[tuple[CouplingReceiver, int, bytes]] = deque()
 
     def subscribe(self, source: int, node: CouplingReceiver) -> None:
+        """Hand ``source``'s samples to ``node`` too."""
         self._readers.setdefault(source, []).append(node)
 
     def publish(self, source: int, data: bytes) -> None:
+        """Queue ``source``'s serialized sample for its readers in the process."""
         for node in self._readers.get(source, ()):
             self._queue.append((node, source, data))
 
     def drain(self) -> int:
+        """Deliver everything queued (and what delivery queues meanwhile); the number delivered."""
         n = 0
         while self._queue:
             node, source, data = self._queue.popleft()
             if not (node.done or node.failure):
-                node._on_coupling(source, data)
+                node.on_coupling(source, data)
             n += 1
         return n
 
@@ -129,9 +137,9 @@ class CouplingLoop:
             return
         self._key = key
         entries = [(sub, n, j) for n in self.nodes if not (n.done or n.failure) for j, sub in n.subs.items()]
-        self._events = [h for sub, _, _ in entries for h in sub.event_handlers if _is_liveliness(h)]
-        self._ws = _rclpy.WaitSet(len(entries), 1, 0, 0, 0, len(self._events), self.context.handle)
-        self._clock_ws = _rclpy.WaitSet(0, 1, 0, 0, 0, len(self._events), self.context.handle)
+        self._events = [h for sub, _, _ in entries for h in sub.event_handlers if _is_loop_event(h)]
+        self._ws = wait_set(len(entries), 1, len(self._events), self.context)
+        self._clock_ws = wait_set(0, 1, len(self._events), self.context)
         self._entries = entries
         self._subs = [sub.handle for sub, _, _ in entries]
         self._routes = {sub.handle.pointer: (sub, n, j) for sub, n, j in entries}
@@ -166,7 +174,7 @@ class CouplingLoop:
                 if got is None:
                     break
                 taken += 1
-                node._on_coupling(j, got[0])
+                node.on_coupling(j, got[0])
                 if self.bus:
                     self.bus.drain()
         return taken
@@ -191,12 +199,13 @@ class CouplingLoop:
         for sub, node, j in self._entries:
             while (got := sub.handle.take_message(Float64MultiArray, True)) is not None:
                 taken += 1
-                node._on_coupling(j, got[0])
+                node.on_coupling(j, got[0])
         if not taken:
             self.empty_wakeups += 1
         return taken
 
     def close(self) -> None:
+        """Release the loop's guard condition."""
         self._sigint.destroy()
 
 
@@ -207,7 +216,7 @@ def serve_ready(executor) -> None:
     only to find nothing; the executor's own generator yields what one build found.
     """
     try:
-        for handler, _, _ in executor._wait_for_ready_callbacks(timeout_sec=0.0):
+        for handler, _, _ in ready_callbacks(executor, timeout_sec=0.0):
             handler()
             exc = handler.exception()
             if exc is not None:
@@ -216,23 +225,33 @@ def serve_ready(executor) -> None:
         return
 
 
-def _tick_due(nodes, now: float, step_period: float) -> None:
+def tick_due(agents, now: float, step_period: float) -> None:
     """Realtime: step every agent whose step is due, and catch up on late ones.
 
     The agents of a run share one grid (step k at start time + k period), so a late agent
     takes its missed steps back to back (at most :data:`MAX_BURST` per call, then the loop
     takes in new samples) instead of falling behind its neighbours for the rest of the run.
     """
-    for n in nodes:
+    for n in agents:
         burst = 0
         while n.started and not (n.done or n.failure) and n.next_tick <= now + EARLY_S and burst < MAX_BURST:
-            n._tick()
+            n.tick()
             n.next_tick += step_period
             burst += 1
 
 
-def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None, group=None) -> None:
-    """Run until every agent is done or failed; housekeeping between rounds.
+def _wait_for(nodes, group, paced: bool, period: float) -> float:
+    """How long the loop may wait now: not at all while the batch has more, at most to the next tick."""
+    timeout = 0.0 if group is not None and group.more else period
+    if paced:
+        due = [n.next_tick for n in nodes if n.started and not (n.done or n.failure)]
+        if due:
+            timeout = min(timeout, max(0.0, min(due) - time.monotonic()))
+    return timeout
+
+
+def spin(nodes, executor, loop: CouplingLoop | None, group=None) -> None:
+    """Run the agents ``nodes`` (runtimes) until every one is done or failed; housekeeping between rounds.
 
     ``group`` (a :class:`~passcoord_ros.group.GroupStepper`) steps in slices: while it has
     more to do without waiting for anyone, the loop only polls.
@@ -247,17 +266,12 @@ def spin(nodes: list[CouplingReceiver], executor, loop: CouplingLoop | None, gro
         else:
             running = running or all(n.started for n in nodes)   # once started, always
             period = SERVICE_PERIOD_S if running else START_SERVICE_PERIOD_S
-            timeout = 0.0 if group is not None and group.more else period
-            if paced:
-                due = [n.next_tick for n in nodes if n.started and not (n.done or n.failure)]
-                if due:
-                    timeout = min(timeout, max(0.0, min(due) - time.monotonic()))
-            loop.run_once(timeout, on_samples=not (paced and running))
+            loop.run_once(_wait_for(nodes, group, paced, period), on_samples=not (paced and running))
             if group is not None and group.more:
                 group.advance()
             now = time.monotonic()
             if paced:
-                _tick_due(nodes, now, step_period)
+                tick_due(nodes, now, step_period)
             if now >= next_service:
                 next_service = now + period
                 serve_ready(executor)

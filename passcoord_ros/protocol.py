@@ -266,7 +266,7 @@ class Neighbours:
         return sorted(j for j, link in self.links.items() if link.lost_since is not None)
 
     def dropped(self) -> list[int]:
-        """Neighbours dropped (realtime: left or gone too long), in id order."""
+        """Neighbours dropped in realtime (they left or were gone too long), in id order."""
         return sorted(j for j, link in self.links.items() if link.dropped)
 
 

@@ -16,6 +16,7 @@ class PeriodHistogram:
         self._last: float | None = None
 
     def tick(self, now: float) -> None:
+        """Count the interval since the previous tick (the first tick only starts the clock)."""
         last, self._last = self._last, now
         if last is None:
             return
@@ -38,5 +39,6 @@ class PeriodHistogram:
         return self.longest
 
     def summary_ms(self) -> dict[str, float]:
+        """The count, median, 99th percentile and longest period, in milliseconds."""
         return {"n": self.n, "p50": 1e3 * self.percentile(50), "p99": 1e3 * self.percentile(99),
                 "max": 1e3 * self.longest}

@@ -83,7 +83,7 @@ class _Agent:
         for j in nbrs:
             bus.subscribe(j, self)
 
-    def _on_coupling(self, j: int, data: bytes) -> None:
+    def on_coupling(self, j: int, data: bytes) -> None:
         step = decode_coupling_raw(data, j, 0).step
         self.got.setdefault(step, set()).add(j)
         while len(self.got.get(self.k, ())) == len(self.nbrs) and self.k < self.steps:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from passcoord_ros.hotpath import MAX_BURST, _tick_due
+from passcoord_ros.hotpath import MAX_BURST, tick_due
 from passcoord_ros.timing import BIN_S, PeriodHistogram
 
 
@@ -25,14 +25,14 @@ def test_the_period_histogram_agrees_with_numpy_to_its_bin_width():
 
 
 class _Agent:
-    """What _tick_due needs of an agent node; records the steps it is made to take."""
+    """What tick_due needs of an agent node; records the steps it is made to take."""
 
     def __init__(self, next_tick: float) -> None:
         self.started, self.done, self.failure = True, False, None
         self.next_tick = next_tick
         self.k = 0
 
-    def _tick(self) -> None:
+    def tick(self) -> None:
         self.k += 1
 
 
@@ -40,17 +40,17 @@ def test_a_late_agent_catches_up_on_the_grid_in_bounded_bursts():
     period = 1e-3
     on_time, late = _Agent(0.001), _Agent(0.001)
     now = 0.001
-    _tick_due([on_time, late], now, period)
+    tick_due([on_time, late], now, period)
     assert on_time.k == late.k == 1
     # the late one was away for 20 periods: it takes the missed steps, at most MAX_BURST per call
     now += 20 * period
-    _tick_due([late], now, period)
+    tick_due([late], now, period)
     assert late.k == 1 + MAX_BURST
     while late.next_tick <= now:
-        _tick_due([late], now, period)
+        tick_due([late], now, period)
     assert late.k == 21 and abs(late.next_tick - (now + period)) < 1e-9    # back on the grid, not behind it
     # a stopped or unstarted agent is never stepped
     gone = _Agent(0.0)
     gone.done = True
-    _tick_due([gone], 1.0, period)
+    tick_due([gone], 1.0, period)
     assert gone.k == 0

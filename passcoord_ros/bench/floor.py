@@ -43,7 +43,6 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
            scenario: str | None = None, extras: frozenset[str] = frozenset()) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
 
@@ -70,9 +69,10 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
             events = {"event_callbacks": SubscriptionEventCallbacks(liveliness=lambda _s: None)}
         subs = [node.create_subscription(Float64MultiArray, f"agent_{j}", lambda _m: None,
                                          coupling_reader_qos(True), raw=True, **events) for j in neighbours]
-        from ..hotpath import _is_liveliness
-        live = [h for s in subs for h in s.event_handlers if _is_liveliness(h)]
-        ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, len(live), node.context.handle)
+        from ..compat import wait_set
+        from ..hotpath import LIVELINESS_CHANGED
+        live = [h for s in subs for h in s.event_handlers if h.event_type == LIVELINESS_CHANGED]
+        ws = wait_set(len(subs), 0, len(live), node.context)
         handles = [s.handle for s in subs]
         index = {h.pointer: n for n, h in enumerate(handles)}
         deadline = time.monotonic() + timeout

@@ -1,0 +1,16 @@
+"""An agent without ROS: its start rule, stepping, faults, records and telemetry, driven through a port.
+
+:class:`~.runtime.AgentRuntime` is one agent of the network as plain Python over the
+model (:class:`~passcoord_ros.core.agent.AgentModel`) and the protocol's inboxes
+(:mod:`passcoord_ros.protocol`). It talks to the world only through an
+:class:`~.port.AgentPort` (publish a sample, write a row, send telemetry and status,
+report a failure); the ROS node (:mod:`passcoord_ros.agent_node`) is one such port, a
+test's in-memory fake is another. Nothing here imports rclpy.
+"""
+from .constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, PLANT, STALE_AFTER_S
+from .options import AgentOptions, options_from
+from .port import AgentPort, Matching
+from .runtime import AgentRuntime, Clock
+
+__all__ = ["AgentOptions", "AgentPort", "AgentRuntime", "Clock", "FULL_CHECK_EVERY", "IDLE_PUBLISH_EVERY",
+           "Matching", "PLANT", "STALE_AFTER_S", "options_from"]

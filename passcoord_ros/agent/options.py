@@ -1,0 +1,61 @@
+"""An agent's options, from its checked parameter values (ROS-free)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..core.errors import UsageError
+from ..core.files import read_key
+from ..protocol import scenario_run_id
+from .constants import MAX_START_LEAD_S
+
+
+@dataclass
+class AgentOptions:
+    """How one agent runs: mode, outputs, timeouts, faults to inject (see ``node_params.AGENT``)."""
+
+    mode: str = "lockstep"                # or "realtime"
+    record_dir: Path | None = None
+    telemetry_every: int = 5
+    record_every: int = 1                 # write every this many steps to the record (and the last)
+    speed: float = 1.0                    # realtime: simulated seconds per wall second
+    start_timeout: float = 30.0           # neighbours must appear within this
+    stall_timeout: float = 30.0           # lockstep: no step for this long is a failure
+    drop_after: float = 0.0               # realtime: drop a lost neighbour after this (0: never)
+    join: bool = False                    # realtime: take the step from the neighbours (restart/join)
+    start_time: float = 0.0               # realtime: wall-clock time of step 0 (0: this agent's own start)
+    priority: int = 0                     # realtime: SCHED_FIFO priority of the process (0: normal)
+    key: bytes | None = None
+    drop_probability: float = 0.0         # test-only: discard this share of incoming coupling
+    delay_s: float = 0.0                  # test-only: extra delay of incoming coupling (realtime)
+    leave_at: float = 0.0                 # announce "leaving" and stop at this simulated time (0: never)
+    watch_scenario: bool = False          # realtime: reload the scenario file when it changes
+    seed: int = 0
+    run_id: int = 0                       # the run's identity, shared by all its agents
+    extra_readers: int = 0                # readers beyond the neighbours the start waits for (a recorder)
+    self_served: bool = False             # the process's own loop takes the coupling (hotpath.CouplingLoop)
+    intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
+    batch: bool = True                    # lockstep, self-served: the process's agents step as one batch
+
+    @property
+    def lockstep(self) -> bool:
+        """True in lockstep mode, False in realtime."""
+        return self.mode == "lockstep"
+
+
+def options_from(p: dict, scn) -> AgentOptions:
+    """An agent's options from its checked parameter values (:data:`node_params.AGENT`) and scenario."""
+    lead = p["start_time"] - time.time()
+    if lead > MAX_START_LEAD_S:   # a step grid that far off would hold the agent without a word
+        raise UsageError(f"parameter start_time: {lead:.0f} s ahead of this host's clock "
+                         f"(at most {MAX_START_LEAD_S:g} s)")
+    return AgentOptions(
+        mode=p["mode"], record_dir=Path(p["record_dir"]) if p["record_dir"] else None,
+        telemetry_every=p["telemetry_every"] or max(1, round(0.05 / scn.dt)), record_every=p["record_every"],
+        speed=p["speed"], start_timeout=p["start_timeout"], stall_timeout=p["stall_timeout"],
+        drop_after=p["drop_after"], join=p["join"], start_time=p["start_time"], priority=p["priority"],
+        key=read_key(p["auth_key_file"]) if p["auth_key_file"] else None,
+        drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
+        watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],
+        run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name))

@@ -1,0 +1,517 @@
+"""One agent of the network as plain Python: start, steps, faults, housekeeping, end.
+
+:class:`AgentRuntime` holds the agent's model, state and inbox and makes every
+decision; its side effects go through an :class:`~.port.AgentPort`. Every step goes
+through :meth:`AgentModel.step` (or ``controller_step`` with an external plant), the
+function the centralized simulator calls, so a lockstep run equals the reference to
+the last bit. Time comes from a :class:`Clock`, so a test can drive stalls and losses.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+from ..core.divergence import first_divergence
+from ..core.record import agent_row
+from ..facts import AgentFacts
+from ..protocol import (MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
+                        Sample)
+from ..timing import PeriodHistogram
+from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, MIDDLEWARE_LOST,
+                        PLANT, STALE_AFTER_S)
+from .diagnostics import Report, input_report
+from .options import AgentOptions
+from .port import AgentPort
+from .start import START, WAIT, start_point, start_verdict
+
+if TYPE_CHECKING:
+    from ..core.agent import AgentModel
+    from .reload import ScenarioWatcher
+
+
+class Clock:
+    """Where the runtime reads time: monotonic and wall-clock seconds, and the process's CPU seconds."""
+
+    monotonic: Callable[[], float] = staticmethod(time.monotonic)
+    wall: Callable[[], float] = staticmethod(time.time)
+    wall_ns: Callable[[], int] = staticmethod(time.time_ns)
+    cpu: Callable[[], float] = staticmethod(time.process_time)
+
+
+def record_path(directory: Path, agent: int) -> Path:
+    """``agent_<id>.csv`` in ``directory``, or ``agent_<id>_r<n>.csv`` when a predecessor wrote one."""
+    path, n = directory / f"agent_{agent}.csv", 1
+    while path.exists():   # a restarted agent keeps what its predecessor wrote
+        path = directory / f"agent_{agent}_r{n}.csv"
+        n += 1
+    return path
+
+
+def model_failure(agent: int, t: float, exc: BaseException) -> Failure:
+    """The failure of a model (a user's plant) that raised at time t."""
+    return Failure(Cause.CRASHED, agent, f"its model raised at t = {t:g}: {type(exc).__name__}: "
+                                         f"{' '.join(str(exc).split())}")
+
+
+def divergence_failure(model, k: int, t: float, state: np.ndarray) -> Failure | None:
+    """The failure of a state past the bound at step k, or None."""
+    found = first_divergence(model, k, t, state)
+    if found is None:
+        return None
+    return Failure(Cause.DIVERGED, model.id, f"at t = {found.t:g} ({found.quantity} = {found.value:g})")
+
+
+class AgentRuntime:
+    """Agent ``model.id``, from its initial ``state``, stepping ``n_steps`` of ``dt`` through ``port``.
+
+    Parameters
+    ----------
+    model, state, dt, n_steps
+        The agent's model, its initial state and the run's step grid.
+    opts
+        Mode, timeouts, outputs and injected faults.
+    port
+        Its side effects (:class:`~.port.AgentPort`).
+    local
+        Neighbours in the same process (read without the middleware).
+    batched
+        Those of them stepped in the same batch (:mod:`passcoord_ros.group`): not in the inbox.
+    tel_period
+        The shortest wall-clock time between two telemetry samples.
+    recording
+        Whether rows are written (``port.write_row``).
+    clock
+        Where time is read (:class:`Clock`).
+    epoch
+        This incarnation's start time, microseconds (default: now).
+    where
+        The run as warnings name it (``inventory in ROS domain 7``).
+    """
+
+    def __init__(self, model: "AgentModel", state: np.ndarray, dt: float, n_steps: int, opts: AgentOptions,
+                 port: AgentPort, *, local: frozenset[int] = frozenset(), batched: frozenset[int] = frozenset(),
+                 tel_period: float = 0.0, recording: bool = False, clock: Clock = Clock(),
+                 epoch: int | None = None, where: str = "this run") -> None:
+        self.model, self.state, self.dt, self.n_steps = model, state, dt, n_steps
+        self.opts, self.port, self.clock, self.where = opts, port, clock, where
+        self.lockstep = opts.lockstep
+        self.k = 0
+        self.nbrs = [j for j, _ in model.neighbours]
+        self.local, self.batched = local, batched
+        self.epoch = clock.wall_ns() // 1000 if epoch is None else epoch
+        self.run_id = opts.run_id
+        now = clock.monotonic()
+        self.t_created = now
+        remote = [j for j in self.nbrs if j not in batched]
+        self.inbox = (LockstepInbox(remote, n_steps, opts.stall_timeout, now) if self.lockstep
+                      else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
+        self.nb = self.inbox.nb
+        self.external = bool(model.plant.external)
+        self.plant_link = PlantLink(model.id, model.plant.timeout, now) if self.external else None
+        self.y_meas: float | None = None
+        self.recording = recording
+        self.tel_period = tel_period
+        self.last_tel = 0.0
+        self.lost_injected = self.max_age = 0
+        self.started = self.done = self.left = False
+        self.failure: str | None = None
+        self.fault: Failure | None = None
+        self.t_start = self.t_end = self.cpu_start = self.cpu_end = 0.0
+        self.periods = PeriodHistogram()     # realtime: wall time between steps
+        self.next_tick = 0.0                 # realtime, paced by the process's loop: when the next step is due
+        self.group = None                    # the GroupStepper that steps this agent (group.py), if any
+        self.watcher: ScenarioWatcher | None = None
+        self.foreign: set[str] = set()
+        self._rng = np.random.default_rng(opts.seed + model.id)
+        self._delayed: list[tuple[float, int, object]] = []
+        self._warned_runs: set[int] = set()
+        self._reported: set[str] = set()
+        self._lost_warned: set[int] = set()
+        self._echo = False                   # someone outside reads a topic no neighbour outside reads
+        self._set_readers()
+        port.send_status("waiting for neighbours")
+
+    def _set_readers(self) -> None:
+        self.readers_outside = any(j not in self.local for j in self.nbrs) or self.opts.extra_readers > 0
+        self.via_bus = any(j in self.local and j not in self.batched for j in self.nbrs)
+
+    # -- start ----------------------------------------------------------------
+    def check_start(self) -> bool:
+        """Apply the start rule once (:func:`~.start.start_verdict`); True once started."""
+        if self.started or self.failure:
+            return self.started
+        now = self.clock.monotonic()
+        joined = self.lockstep or not self.opts.join or all(j in self.inbox.latest for j in self.nbrs)
+        verdict = start_verdict(self.port.matching(), self.opts.extra_readers, joined, now - self.t_created,
+                                self.opts.start_timeout, self.model.id, self.nbrs)
+        if verdict == WAIT:
+            return False
+        if verdict != START:
+            self.fail(verdict)
+            return False
+        self.port.log("debug", f"start barrier passed: neighbours {self.nbrs} matched; run {self.run_id}, "
+                               f"epoch {self.epoch}, {self.opts.mode}")
+        self.start()
+        return True
+
+    def start(self) -> None:
+        """Take the first step's place and go: lockstep steps what it can, realtime sets its first tick."""
+        opts = self.opts
+        period = self.dt / opts.speed
+        latest = [c.step for c in self.inbox.latest.values()] if not self.lockstep else []
+        point = start_point(self.lockstep, opts.join, opts.start_time, latest, self.n_steps, period,
+                            self.clock.wall())
+        self.k = point.k
+        if point.late_s > 0:
+            self.port.log("warn", f"started {point.late_s:.3f} s after the run's start time: joins at step {self.k}")
+        self.started = True
+        self.t_start = self.clock.monotonic()
+        self.cpu_start = self.clock.cpu()
+        self.port.send_status("running")
+        if self.lockstep:
+            self.inbox.last_progress = self.t_start
+            self.emit()
+            self.advance()
+            return
+        self.emit()
+        self.next_tick = self.t_start + (self.k * period - point.late_s if point.grid else 0.0) + period
+        if point.late_s < 0 and opts.self_served:
+            self.t_start -= point.late_s          # run_s counts from step 0, not from the wait for it
+
+    # -- incoming -------------------------------------------------------------
+    def on_coupling(self, j: int, data, delayed: bool = False) -> None:
+        """One message on neighbour j's coupling topic (or, j = PLANT, the plant's output)."""
+        if j == PLANT:
+            self.on_plant(data)
+            return
+        if not delayed:
+            if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
+                self.lost_injected += 1
+                return
+            if self.opts.delay_s > 0:
+                if len(self._delayed) < MAX_DELAYED:
+                    self._delayed.append((self.clock.monotonic() + self.opts.delay_s, j, data))
+                else:
+                    self.lost_injected += 1
+                return
+        try:
+            sample = self.port.decode(data, j)
+            if self.inbox.offer(j, sample, self.clock.monotonic(), self.clock.wall(), self.opts.key is not None):
+                self.port.log("info", f"neighbour {j} restarted (new epoch)")
+        except Rejected as r:
+            self._rejected(j, r)
+            if self.lockstep and self.inbox.failure and not self.failure:
+                self.fail(self.inbox.failure)
+            return
+        if self.lockstep and self.started:
+            self.advance()
+
+    def _rejected(self, j: int, r: Rejected) -> None:
+        self.nb.reject(r.reason, r.run)
+        if r.reason not in self._reported:      # each reason said once; all are counted
+            self._reported.add(r.reason)
+            self.port.log("info", f"refused a sample on agent {j}'s topic: {r} (counted as {r.reason}; "
+                                  f"further ones are counted without a word)")
+        if r.run is not None and r.run not in self._warned_runs:
+            self._warned_runs.add(r.run)
+            self.port.log("warn", f"another run (run id {r.run}) of {self.where} is active; "
+                                  f"its samples are refused (counted as run)")
+
+    def on_lost_messages(self, j: int, count: int) -> None:
+        """The middleware dropped ``count`` samples of j's topic before they could be taken (a full reader)."""
+        if count > 0:
+            self._rejected(j, Rejected(MIDDLEWARE_LOST, f"{count} samples dropped by the middleware"))
+            self.nb.rejected[MIDDLEWARE_LOST] += count - 1
+
+    def on_plant(self, data) -> None:
+        """One message on the external plant's output topic."""
+        try:
+            values = self.port.decode_plant(data)
+            self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep)
+        except Rejected as r:
+            self._rejected(PLANT, r)
+            return
+        if self.lockstep and self.started:
+            self.advance()
+
+    def on_plant_liveliness(self, alive_count: int, alive_change: int) -> None:
+        """A liveliness change of the plant's writer."""
+        self.plant_link.liveliness(alive_count, alive_change, self.clock.monotonic())
+
+    def on_liveliness(self, j: int, alive_count: int, alive_change: int) -> None:
+        """A liveliness change on j's coupling topic (the warning, if any, comes from :meth:`housekeeping`)."""
+        self.nb.liveliness(j, alive_count, alive_change, self.clock.monotonic())
+        link = self.nb.links.get(j)
+        if link is not None and link.lost_since is None and j in self._lost_warned:
+            self._lost_warned.discard(j)
+            self.port.log("info", f"neighbour {j} alive again")
+
+    def on_status(self, j: int, text: str) -> None:
+        """Neighbour j's status; a realtime ``leaving`` drops it."""
+        link = self.nb.links.get(j)
+        if link is None:
+            return
+        link.status = text[:200]
+        if text == "leaving" and not self.lockstep and self.inbox.leaving(j):
+            self.port.log("info", f"neighbour {j} left the network; dropped")
+
+    def ended_cleanly(self, j: int) -> bool:
+        """Neighbour j said it is done or leaving, or (lockstep) its last step is in: its going is no loss."""
+        link = self.nb.links.get(j)
+        if link is not None and (link.status in ("done", "leaving") or link.dropped):
+            return True
+        return self.lockstep and j in self.inbox.slots.get(self.n_steps, {})
+
+    # -- stepping -------------------------------------------------------------
+    def _step_with(self, values: dict[int, tuple[float, float]]) -> bool:
+        """One step of the model; False (and failed) when the model raised or the state diverged."""
+        c = self.model.coupling(values)
+        k, t = self.k, self.k * self.dt
+        try:
+            if self.external:
+                y = self.plant_link.take(k) if self.lockstep else self.plant_link.latest
+                self.y_meas = y
+                self.port.send_input(k, t, self.model.control(y, float(self.state[self.model.plant.n_states])))
+                if self.recording and k % self.opts.record_every == 0:
+                    self.port.write_row(agent_row(self.model, k, t, self.state, y))
+                self.state = self.model.controller_step(t, self.state, self.dt, c, y)
+            else:
+                self.state = self.model.step(t, self.state, self.dt, c)
+        except Exception as exc:  # noqa: BLE001 - a user's plant may raise anything: name it, stop cleanly
+            self.fail(model_failure(self.model.id, t, exc))
+            return False
+        self.k += 1
+        if self._diverged():
+            return False
+        self.emit()
+        return True
+
+    def _diverged(self) -> bool:
+        """Check lambda and z every step (neighbours would refuse them), the whole state now and then."""
+        nx = self.model.plant.n_states
+        if abs(self.state[nx]) <= MAX_MAGNITUDE and abs(self.state[nx + 1]) <= MAX_MAGNITUDE \
+                and self.k % FULL_CHECK_EVERY:
+            return False
+        failure = divergence_failure(self.model, self.k, self.k * self.dt, self.state)
+        if failure is None:
+            return False
+        self.fail(failure)
+        return True
+
+    def advance(self) -> None:
+        """Lockstep: take every step whose neighbour data is complete; finish after the last."""
+        if self.group is not None:
+            self.group.advance()
+            return
+        inbox = self.inbox
+        while (values := inbox.ready()) is not None:
+            if self.external and self.plant_link.peek(self.k) is None:
+                return      # y_k not in yet: its arrival calls this again
+            if not self._step_with(values):
+                return
+            inbox.stepped(self.clock.monotonic())
+        if inbox.failure and not self.failure:
+            self.fail(inbox.failure)
+        if not self.done and not self.failure and inbox.finished():
+            if self.external:
+                y = self.plant_link.peek(self.k)
+                if y is None:
+                    return  # the plant's last output, for the last row
+                self.y_meas = y
+                if self.recording:
+                    self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, y))
+            self.finish()
+
+    def tick(self) -> None:
+        """Realtime: one step with the latest neighbour values, whatever their age."""
+        now = self.clock.monotonic()
+        self.periods.tick(now)
+        if self._delayed:
+            due = [m for m in self._delayed if m[0] <= now]
+            self._delayed = [m for m in self._delayed if m[0] > now]
+            for _, j, data in due:
+                self.on_coupling(j, data, delayed=True)
+        if self.opts.leave_at and self.k * self.dt >= self.opts.leave_at:
+            self.left = True
+            self.finish(status="leaving")
+            return
+        if self.k >= self.n_steps:
+            self.finish()
+            return
+        if self.external and self.plant_link.latest is None:
+            return          # no output from the plant yet
+        values, age = self.inbox.values(self.k)
+        self.max_age = max(self.max_age, age)
+        self._step_with(values)
+
+    def sample(self, k: int, t: float, lam: float, z: float) -> Sample:
+        """This agent's step-k coupling sample."""
+        return Sample(self.model.id, self.run_id, self.epoch, k, t, float(lam), float(z))
+
+    def publish_step(self, k: int, t: float, lam: float, z: float, turn: int = 0) -> None:
+        """Send the step-k sample where someone reads it; nobody outside: every IDLE_PUBLISH_EVERY steps.
+
+        ``turn`` staggers the idle steps of a batch's agents; a reader outside (``ros2 topic
+        echo``) is looked for on those steps.
+        """
+        last = k >= self.n_steps
+        idle_turn = last or (k + turn) % IDLE_PUBLISH_EVERY == 0
+        network = self.readers_outside or self._echo or idle_turn
+        if idle_turn and not self.readers_outside:
+            self._echo = self.port.reader_count() > 0
+        if network or self.via_bus:
+            self.port.publish(self.sample(k, t, lam, z), network)
+
+    def record_due(self, k: int) -> bool:
+        """Whether step k goes to the record (every ``record_every`` steps, and the last)."""
+        return self.recording and (k % self.opts.record_every == 0 or k >= self.n_steps)
+
+    def telemetry_due(self, k: int) -> bool:
+        """Whether step k sends telemetry (every ``telemetry_every`` steps, rate-limited; and the last)."""
+        return k >= self.n_steps or (k % self.opts.telemetry_every == 0
+                                     and self.clock.monotonic() - self.last_tel >= self.tel_period)
+
+    def write_row(self, k: int, t: float) -> None:
+        """Write the current state as step k's record row."""
+        self.port.write_row(agent_row(self.model, k, t, self.state))
+
+    def emit(self) -> None:
+        """The current step's sample, record row and telemetry."""
+        k, t = self.k, self.k * self.dt
+        nx = self.model.plant.n_states
+        self.publish_step(k, t, self.state[nx], self.state[nx + 1])
+        if not self.external and self.record_due(k):
+            self.write_row(k, t)
+        if self.telemetry_due(k):
+            self.telemetry(t)
+
+    def telemetry(self, t: float) -> None:
+        """Send one telemetry sample of the current state (an external plant: once it has spoken)."""
+        if self.external and self.y_meas is None:
+            return
+        self.last_tel = self.clock.monotonic()
+        tel = self.model.telemetry(t, self.state, self.y_meas if self.external else None)
+        nx = self.model.plant.n_states
+        dropped, lost = self.nb.dropped(), self.nb.lost()
+        live = len([j for j in self.nbrs if j not in dropped and j not in lost])
+        age = 0 if self.lockstep else self.inbox.values(self.k)[1]
+        self.port.send_telemetry((
+            float(self.model.id), float(self.k), t, tel.y, tel.u, tel.d, tel.d0_hat,
+            float(self.state[nx]), float(self.state[nx + 1]), float(age),
+            float(sum(self.nb.rejected.values())), float(live)))
+
+    # -- housekeeping ---------------------------------------------------------
+    def housekeeping(self) -> None:
+        """Between steps: a reload to apply, lost neighbours, stalls, drops, a silent plant."""
+        if self.done or self.failure or not self.started:
+            return
+        if self.watcher is not None:
+            update = self.watcher.take()
+            if update is not None:
+                self.apply_update(update)
+        now = self.clock.monotonic()
+        self._warn_lost(now)
+        if self.external:
+            failure = self.plant_link.tick(now, self.done, self.k, self.lockstep)
+            if (failure is None and self.lockstep and self.inbox.ready() is not None
+                    and self.plant_link.peek(self.k) is None
+                    and now - self.inbox.last_progress > self.opts.stall_timeout):
+                failure = Failure(Cause.STALLED, self.model.id, f"no output for step {self.k} for "
+                                  f"{self.opts.stall_timeout:g} s", part="plant")
+            if failure:
+                self.fail(failure)
+                return
+        if self.lockstep:
+            failure = self.inbox.tick(now)
+            if failure:
+                self.fail(failure)
+            return
+        for j in self.inbox.tick(now):
+            self.port.log("warn", f"neighbour {j} dropped after {self.opts.drop_after:g} s without "
+                                  f"liveliness or samples")
+
+    def _warn_lost(self, now: float) -> None:
+        """Warn once per loss of a neighbour that did not end cleanly (after LOST_WARN_AFTER_S)."""
+        for j, link in self.nb.links.items():
+            if (link.lost_since is not None and j not in self._lost_warned
+                    and now - link.lost_since >= LOST_WARN_AFTER_S and not self.ended_cleanly(j)):
+                self._lost_warned.add(j)
+                self.port.log("warn", f"neighbour {j} lost (no liveliness within the lease)")
+
+    def apply_update(self, update) -> None:
+        """A reload's outcome (:class:`~.reload.Update`): new neighbours, or the refusal said in one line."""
+        if update.error:
+            self.port.log("error", f"scenario update refused, the running scenario stays: {update.error}")
+            return
+        if update.absent:
+            return
+        new = [j for j, _ in update.neighbours]
+        for j in set(self.nbrs) - set(new):
+            self.port.unfollow(j)
+            self.inbox.forget(j)
+        for j in set(new) - set(self.nbrs):
+            self.nb.add(j)
+            self.port.follow(j)
+        if new != self.nbrs:
+            self.port.log("info", f"scenario updated: neighbours {self.nbrs} -> {new}")
+        self.model.neighbours = tuple(update.neighbours)
+        self.nbrs = new
+        self._set_readers()
+
+    def stale(self) -> list[int]:
+        """Neighbours this agent has not heard from (or seen alive) for STALE_AFTER_S."""
+        now = self.clock.monotonic()
+        if not self.lockstep:
+            return self.inbox.stale(now, STALE_AFTER_S)
+        lost = [j for j in self.nb.lost() if now - self.nb.links[j].lost_since > STALE_AFTER_S]
+        waiting = self.inbox.waiting() if self.started and now - self.inbox.last_progress > STALE_AFTER_S else []
+        return sorted(set(lost) | set(waiting))
+
+    def report(self) -> Report:
+        """The /diagnostics fields of this agent's inputs now."""
+        link = self.plant_link
+        running = not self.done and not self.failure
+        silent = (self.clock.monotonic() - link.heard if not self.lockstep and link is not None and running
+                  and link.heard is not None else 0.0)
+        return input_report(self.nb, self.k, self.max_age, self.stale() if running else [],
+                            silent if silent > STALE_AFTER_S else None, self.foreign)
+
+    # -- end ------------------------------------------------------------------
+    def finish(self, status: str = "done") -> None:
+        """The agent is done (or leaves): last row and telemetry, status, diagnostics."""
+        if self.external and not self.lockstep and self.recording and self.plant_link.latest is not None:
+            self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, self.plant_link.latest))
+        self.done = True
+        self.t_end = self.clock.monotonic()
+        self.cpu_end = self.clock.cpu()
+        self.telemetry(self.k * self.dt)
+        self.port.send_status(status)
+        self.port.ended()
+
+    def fail(self, failure: Failure) -> None:
+        """The run cannot go on here: fail, once, and the batch with it."""
+        if self.group is not None and not self.group.stopped:
+            self.group.stop(self, failure)    # its process neighbours cannot step without it
+            return
+        if self.failure is None:
+            self.fault = failure
+            self.failure = failure.headline()
+            self.port.report_failure(failure)
+            self.port.send_status("failed: " + self.failure)
+
+    def facts(self, pid: int = 0, wakeups: int = 0, empty_wakeups: int = 0) -> AgentFacts:
+        """What this agent tells spawn when it ends (``agent_<id>.json``)."""
+        fault, started = self.fault, self.started
+        return AgentFacts(
+            agent=self.model.id, steps=self.k, done=self.done, failure=self.failure,
+            cause=fault.cause if fault else None, culprit=fault.culprit if fault else None,
+            run_s=(self.t_end or self.clock.monotonic()) - self.t_start if started else 0.0,
+            cpu_s=(self.cpu_end or self.clock.cpu()) - self.cpu_start if started else 0.0,
+            pid=pid, step_period_ms=self.periods.summary_ms() if self.periods.n else {},
+            wakeups=wakeups, empty_wakeups=empty_wakeups, rejected=dict(self.nb.rejected),
+            max_age_steps=self.max_age, left=self.left, lost_injected=self.lost_injected,
+            foreign=sorted(self.foreign), impostors=sorted(self.nb.impostors),
+            other_runs=sorted(self.nb.other_runs))

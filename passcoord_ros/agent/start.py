@@ -1,0 +1,58 @@
+"""The start rule: when an agent may take its first step, and which step that is (pure functions)."""
+from __future__ import annotations
+
+import math
+from typing import Iterable, NamedTuple
+
+from ..protocol import Cause, Failure
+from .constants import PLANT
+from .port import Matching
+
+#: :func:`start_verdict`'s answer while the agent must go on waiting.
+WAIT = "wait"
+#: :func:`start_verdict`'s answer when every input and reader is matched.
+START = "start"
+
+
+def start_verdict(m: Matching, extra_readers: int, joined: bool, waited_s: float, timeout_s: float,
+                  agent: int, neighbours: Iterable[int]) -> str | Failure:
+    """:data:`START`, :data:`WAIT` or the :class:`Failure` of a start that timed out.
+
+    An agent starts once every input read through the middleware has a publisher, its own
+    coupling topic has a reader per such neighbour plus ``extra_readers`` (a recorder), an
+    external plant reads its input, and (a realtime join) every neighbour's step is known.
+    Past ``timeout_s`` the missing part is named: the plant, one neighbour, or the list.
+    """
+    matched = all(n > 0 for n in m.publishers.values())
+    remote = sum(1 for j in m.publishers if j != PLANT)     # co-located neighbours read without the middleware
+    heard = m.readers >= remote + extra_readers and (m.input_readers is None or m.input_readers > 0)
+    if matched and heard and joined:
+        return START
+    if waited_s <= timeout_s:
+        return WAIT
+    missing = [j for j, n in m.publishers.items() if n == 0]
+    if PLANT in missing or m.input_readers == 0:
+        return Failure(Cause.MISSING, agent, f"its topics did not appear within {timeout_s:g} s", part="plant")
+    culprit = missing[0] if len(missing) == 1 else None
+    return Failure(Cause.MISSING, culprit, f"neighbours {missing or list(neighbours)} did not appear "
+                                           f"within {timeout_s:g} s")
+
+
+class StartPoint(NamedTuple):
+    """Where a started agent begins: its first step, how late it is on the run's grid, whether there is one."""
+
+    k: int
+    late_s: float        # seconds after the grid's step 0 (negative: early)
+    grid: bool           # realtime with a shared start_time (not a join)
+
+
+def start_point(lockstep: bool, join: bool, start_time: float, neighbour_steps: Iterable[int], n_steps: int,
+                period_s: float, wall_s: float) -> StartPoint:
+    """The first step: 0, the neighbours' newest (a realtime join), or the grid's current step (late start)."""
+    steps = list(neighbour_steps)
+    k = max(steps) if join and not lockstep and steps else 0
+    grid = not lockstep and bool(start_time) and not join
+    late = wall_s - start_time if grid else 0.0
+    if late > 0:
+        k = min(n_steps, math.ceil(late / period_s))
+    return StartPoint(k, late, grid)

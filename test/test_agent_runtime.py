@@ -1,0 +1,436 @@
+"""The agent runtime without ROS: agents wired in memory through fake ports, against ``simulate``.
+
+Every test here runs with rclpy (and the ROS message packages) unimportable: a fixture
+blocks them for each test, and one test runs this whole file in a fresh interpreter where
+they were never importable. Time is a fake clock, so losses and stalls are exact.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import threading
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from passcoord_ros.agent import PLANT, AgentOptions, AgentRuntime, Matching
+from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
+from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
+from passcoord_ros.agent.start import START, WAIT, start_verdict
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.core.simulate import simulate
+from passcoord_ros.group import GroupStepper
+from passcoord_ros.protocol import LOST_GRACE_S, Cause, Sample, check_values
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config"
+ROS = ("rclpy", "std_msgs", "diagnostic_msgs", "rosidl_runtime_py", "rcl_interfaces")
+RUN = 4242
+
+
+@pytest.fixture(autouse=True)
+def no_rclpy(monkeypatch):
+    """Make every ROS package unimportable while a test runs (what is already loaded stays, unused)."""
+    for name in ROS:
+        monkeypatch.setitem(sys.modules, name, None)
+    yield
+
+
+class FakeClock:
+    """A clock the test moves by hand."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def wall(self) -> float:
+        return 1.7e9 + self.t
+
+    def wall_ns(self) -> int:
+        return int(self.wall() * 1e9)
+
+    def cpu(self) -> float:
+        return self.t
+
+
+class FakePort:
+    """One agent's port: samples go into the network's queue, everything else is kept for the test."""
+
+    def __init__(self, net: "Net", agent: int) -> None:
+        self.net, self.agent = net, agent
+        self.rows: list[list[float]] = []
+        self.logs: list[tuple[str, str]] = []
+        self.statuses: list[str] = []
+        self.telemetry: list[tuple] = []
+        self.failures: list = []
+        self.published: list[int] = []
+        self.followed: list[int] = []
+
+    def publish(self, sample: Sample, network: bool) -> None:
+        self.published.append(sample.step)
+        if network:
+            for j in self.net.readers[self.agent]:
+                self.net.queue.append((j, self.agent, tuple(sample)))
+
+    def write_row(self, line: str) -> None:
+        self.rows.append([float(v) for v in line.split(",")])
+
+    def send_telemetry(self, values) -> None:
+        self.telemetry.append(values)
+
+    def send_status(self, text: str) -> None:
+        self.statuses.append(text)
+        self.net.status(self.agent, text)
+
+    def send_input(self, step, t, u) -> None:
+        raise AssertionError("no external plant here")
+
+    def report_failure(self, failure) -> None:
+        self.failures.append(failure)
+
+    def log(self, level: str, text: str) -> None:
+        self.logs.append((level, text))
+
+    def decode(self, data, sender: int) -> Sample:
+        return check_values(data, sender, RUN)
+
+    def decode_plant(self, data):
+        raise AssertionError("no external plant here")
+
+    def matching(self) -> Matching:
+        rt = self.net.rts[self.agent]
+        remote = [j for j in rt.nbrs if j not in rt.batched]
+        return Matching({j: int(j in self.net.alive) for j in remote},
+                        sum(1 for j in self.net.readers[self.agent] if j in self.net.alive))
+
+    def reader_count(self) -> int:
+        return 0
+
+    def follow(self, j: int) -> None:
+        self.followed.append(j)
+
+    def unfollow(self, j: int) -> None:
+        self.followed.append(-j)
+
+    def ended(self) -> None:
+        pass
+
+
+class Net:
+    """The scenario's agents, each a runtime with a fake port; ``groups`` step as batches."""
+
+    def __init__(self, scn, groups: tuple[tuple[int, ...], ...] = (), clock: FakeClock | None = None,
+                 **options) -> None:
+        self.scn, self.clock = scn, clock or FakeClock()
+        self.queue: deque = deque()
+        self.alive = set(scn.ids)
+        group_of = {i: frozenset(g) for g in groups for i in g}
+        nbrs = {i: [j for j, _ in scn.agent(i).neighbours] for i in scn.ids}
+        # who reads i through the middleware: its neighbours outside its batch
+        self.readers = {i: [j for j in nbrs[i] if j not in group_of.get(i, ())] for i in scn.ids}
+        self.ports = {i: FakePort(self, i) for i in scn.ids}
+        self.rts: dict[int, AgentRuntime] = {}
+        opts = AgentOptions(run_id=RUN, **options)
+        for i in scn.ids:
+            batched = group_of.get(i, frozenset())
+            self.rts[i] = AgentRuntime(scn.agent(i), scn.initial[i].copy(), scn.dt, scn.steps, opts,
+                                       self.ports[i], local=batched, batched=batched, recording=True,
+                                       clock=self.clock, epoch=1000 + i)
+        self.groups = [GroupStepper([self.rts[i] for i in g]) for g in groups]
+
+    def status(self, agent: int, text: str) -> None:
+        for j in self.readers[agent]:
+            if j in self.rts:
+                self.rts[j].on_status(agent, text)
+
+    def start(self) -> None:
+        for rt in self.rts.values():
+            rt.check_start()
+
+    def drain(self, limit: int = 10 ** 7) -> None:
+        while self.queue and limit:
+            dest, src, data = self.queue.popleft()
+            rt = self.rts[dest]
+            if dest in self.alive and not (rt.done or rt.failure):
+                rt.on_coupling(src, data)
+            limit -= 1
+
+    def run(self) -> None:
+        self.start()
+        self.drain()
+
+
+def rows_of(port: FakePort) -> np.ndarray:
+    """The record rows as an array: step, t, agent, y, lambda, z, u, d, d0_hat, disturbed, compensating."""
+    return np.array(port.rows)
+
+
+def inventory(t_final: float = 3.0):
+    return load_scenario(CONFIG / "inventory.yaml").with_t_final(t_final)
+
+
+def assert_equals_simulate(net: Net) -> None:
+    ref = simulate(net.scn)
+    for n, i in enumerate(net.scn.ids):
+        rows = rows_of(net.ports[i])
+        assert np.array_equal(rows[:, 0], np.arange(net.scn.steps + 1))
+        assert np.array_equal(rows[:, 3], ref.y[:, n]), i       # y, to the bit
+        assert np.array_equal(rows[:, 4], ref.lam[:, n]), i
+        assert np.array_equal(rows[:, 5], ref.z[:, n]), i
+        assert np.array_equal(net.rts[i].state, ref.states[i][-1]), i
+    assert not np.array_equal(ref.states[1][-1], net.scn.initial[1])    # and it moved
+
+
+# -- lockstep equals the reference ---------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["inventory", "chua_consensus"])
+def test_a_lockstep_run_in_memory_equals_simulate_to_the_bit(name):
+    net = Net(load_scenario(CONFIG / f"{name}.yaml").with_t_final(2.0))
+    net.run()
+    assert all(rt.done and not rt.failure for rt in net.rts.values())
+    assert_equals_simulate(net)
+    for i, port in net.ports.items():
+        assert port.statuses == ["waiting for neighbours", "running", "done"]
+        facts = net.rts[i].facts()
+        assert facts.done and facts.steps == net.scn.steps and facts.rejected == {}
+        assert port.telemetry[-1][1] == net.scn.steps        # the last step's telemetry is sent
+        assert not [t for level, t in port.logs if level in ("warn", "error")]
+
+
+def test_a_batch_of_runtimes_equals_simulate_and_publishes_only_for_outside_readers():
+    scn = inventory()
+    net = Net(scn, groups=((1, 2, 3),))     # agent 4 alone; 1-3 step as one batch
+    net.run()
+    assert all(rt.done for rt in net.rts.values())
+    assert_equals_simulate(net)
+    # agent 1 is read by nobody outside the batch (its neighbours are 2 and 3): idle publishing only
+    assert 4 not in net.readers[1] and net.readers[3] == [4]
+    idle = net.ports[1].published
+    assert idle == [0] + [k for k in range(1, scn.steps + 1) if k % IDLE_PUBLISH_EVERY == 0 or k == scn.steps]
+    assert net.ports[3].published == list(range(scn.steps + 1))
+
+
+def test_hostile_samples_are_counted_once_per_reason_and_change_nothing():
+    net = Net(inventory())
+    net.start()
+    hostile = [(2, 1, (1.0, RUN, 1001.0, 1.0, 0.01, math.nan, 0.0)),        # nonfinite
+               (2, 1, (3.0, RUN, 1001.0, 1.0, 0.01, 0.5, 0.0)),             # another sender
+               (2, 1, (1.0, RUN + 1, 1001.0, 1.0, 0.01, 0.5, 0.0)),         # another run
+               (2, 1, (1.0, RUN + 1, 1001.0, 2.0, 0.01, 0.5, 0.0)),
+               (2, 1, (1.0, RUN, 1001.0, 1.0, 0.01, 1e12, 0.0))]            # absurd magnitude
+    for _ in range(3):
+        net.queue.extendleft(reversed(hostile))
+        net.drain(limit=len(hostile) + 4)
+    net.drain()
+    assert all(rt.done for rt in net.rts.values())
+    assert_equals_simulate(net)
+    rejected = net.rts[2].facts().rejected
+    assert rejected == {"nonfinite": 3, "sender": 3, "run": 6, "magnitude": 3}
+    refused = [t for level, t in net.ports[2].logs if t.startswith("refused a sample")]
+    assert len(refused) == 4                                     # one line per reason, not per sample
+    assert [t for level, t in net.ports[2].logs if level == "warn"] == [
+        f"another run (run id {RUN + 1}) of this run is active; its samples are refused (counted as run)"]
+    assert net.rts[2].facts().other_runs == [RUN + 1]
+
+
+# -- faults --------------------------------------------------------------------------------------
+
+def test_a_lost_neighbour_is_warned_of_then_fails_the_run_naming_it():
+    net = Net(inventory())
+    net.start()
+    net.drain(limit=200)                        # under way, not done
+    rt2 = net.rts[2]
+    assert rt2.started and not rt2.done
+    net.alive.discard(3)                        # agent 3 is killed: its writer's liveliness lapses
+    for j in (2, 4):
+        net.rts[j].on_liveliness(3, 0, -1)
+    net.queue.clear()
+    net.clock.t += LOST_WARN_AFTER_S
+    rt2.housekeeping()
+    assert ("warn", "neighbour 3 lost (no liveliness within the lease)") in net.ports[2].logs
+    assert rt2.failure is None
+    net.clock.t += LOST_GRACE_S - LOST_WARN_AFTER_S
+    rt2.housekeeping()
+    assert rt2.fault.cause is Cause.LOST and rt2.fault.culprit == 3
+    assert rt2.failure == f"agent 3 lost: liveliness lease expired at step {rt2.k}"
+    assert net.ports[2].statuses[-1] == "failed: " + rt2.failure
+    assert rt2.facts().cause == "lost" and rt2.facts().culprit == 3
+    assert [t for level, t in net.ports[2].logs if "lost" in t and level == "warn"] == [
+        "neighbour 3 lost (no liveliness within the lease)"]     # said once
+
+
+def test_a_neighbour_that_ended_cleanly_is_never_called_lost():
+    """A neighbour that said done, then went (its process exits): no warning, no failure."""
+    net = Net(inventory())
+    net.run()
+    for rt in net.rts.values():
+        rt.done = False                          # still running here: look at what the rule says
+        for j in rt.nbrs:
+            rt.on_liveliness(j, 0, -1)
+    net.clock.t += 10 * LOST_GRACE_S
+    for rt in net.rts.values():
+        rt._warn_lost(net.clock.t)
+        assert all(rt.ended_cleanly(j) for j in rt.nbrs)
+    assert not [t for p in net.ports.values() for _, t in p.logs if "lost" in t]
+
+
+def test_a_diverging_agent_fails_naming_what_simulate_names(tmp_path):
+    import yaml
+    raw = yaml.safe_load((CONFIG / "nonminimum_phase.yaml").read_text())
+    raw["agents"][2]["initial"] = {"x": [0.0, 1000.0, 0.0]}     # cubic zero dynamics far out
+    path = tmp_path / "nonminimum_phase.yaml"
+    graph = raw["graph"]
+    if isinstance(graph, str):
+        raw["graph"] = {"edges": yaml.safe_load((CONFIG / graph).read_text())["edges"]}
+    path.write_text(yaml.safe_dump(raw))
+    scn = load_scenario(path).with_t_final(1.0)
+    ref = simulate(scn).diverged
+    assert ref is not None
+    net = Net(scn)
+    net.run()
+    culprit = net.rts[ref.agent]
+    assert culprit.fault.cause is Cause.DIVERGED and culprit.fault.culprit == ref.agent
+    assert culprit.failure == f"agent {ref.agent} diverged: at t = {ref.t:g} ({ref.quantity} = {ref.value:g})"
+    assert culprit.k == ref.step
+
+
+def test_a_neighbour_that_never_appears_fails_the_start_naming_it():
+    net = Net(inventory(), start_timeout=5.0)
+    net.alive.discard(4)
+    rt = net.rts[3]
+    assert not rt.check_start()
+    net.clock.t += 5.1
+    assert not rt.check_start()
+    assert rt.fault.cause is Cause.MISSING and rt.fault.culprit == 4
+    assert rt.failure == "agent 4 missing: neighbours [4] did not appear within 5 s"
+
+
+def test_the_start_rule_waits_for_every_reader_and_names_the_plant():
+    m = Matching({2: 1, 3: 1}, readers=2)
+    assert start_verdict(m, 0, True, 0.0, 1.0, 1, [2, 3]) == START
+    assert start_verdict(m, 1, True, 0.0, 1.0, 1, [2, 3]) == WAIT            # the recorder is not there yet
+    assert start_verdict(m, 0, False, 0.0, 1.0, 1, [2, 3]) == WAIT           # a join without the steps
+    plant = start_verdict(Matching({2: 1, PLANT: 0}, 1, 1), 0, True, 2.0, 1.0, 1, [2])
+    assert plant.cause is Cause.MISSING and plant.part == "plant" and plant.culprit == 1
+    several = start_verdict(Matching({2: 0, 3: 0}, 0), 0, True, 2.0, 1.0, 1, [2, 3])
+    assert several.culprit is None and "neighbours [2, 3]" in several.detail
+
+
+def test_injected_loss_is_counted_and_a_lockstep_run_then_waits_and_stalls():
+    net = Net(inventory(), drop_probability=1.0, stall_timeout=3.0)
+    net.run()
+    assert all(rt.k == 0 for rt in net.rts.values())        # every sample dropped: nobody can step
+    assert all(rt.lost_injected == len(rt.nbrs) for rt in net.rts.values())   # every step-0 sample, counted
+    net.clock.t += 3.1
+    net.rts[1].housekeeping()
+    assert net.rts[1].fault.cause is Cause.STALLED
+
+
+# -- realtime: ticks, leave, reloads off the stepping thread ----------------------------------
+
+def realtime(t_final: float = 2.0, **options) -> Net:
+    net = Net(inventory(t_final), mode="realtime", speed=1.0, **options)
+    net.start()
+    return net
+
+
+def test_realtime_agents_step_on_their_ticks_and_leave_when_told():
+    net = realtime(leave_at=0.5)
+    for _ in range(80):
+        for rt in net.rts.values():
+            if not rt.done:
+                rt.tick()
+        net.drain()
+        net.clock.t += 0.01
+    for i, rt in net.rts.items():
+        assert rt.done and rt.left and rt.k == 50
+        assert net.ports[i].statuses[-1] == "leaving"
+        assert rt.facts().max_age_steps <= 1 and rt.facts().left
+
+
+class BlockingLoad:
+    """A scenario load that takes as long as the test says (a huge file), then gives ``update``."""
+
+    def __init__(self, update: Update) -> None:
+        self.update, self.release, self.calls = update, threading.Event(), 0
+
+    def __call__(self, path, agent) -> Update:
+        self.calls += 1
+        assert self.release.wait(30)
+        return self.update
+
+
+def test_a_slow_reload_never_holds_the_steps_and_is_taken_at_a_step_boundary(tmp_path):
+    path = tmp_path / "inventory.yaml"
+    path.write_text((CONFIG / "inventory.yaml").read_text())
+    net = realtime(t_final=10.0)
+    rt = net.rts[1]
+    load = BlockingLoad(Update(neighbours=((2, 1.0), (3, 1.0))))
+    rt.watcher = ScenarioWatcher(path, 1, load=load, poll_s=0.01)
+    path.write_text(path.read_text() + "\n# edited\n")
+    deadline = 200
+    while not load.calls and deadline:
+        threading.Event().wait(0.01)
+        deadline -= 1
+    assert load.calls == 1                       # the load is under way on the worker thread
+    for _ in range(100):                         # meanwhile the agent steps on, every tick
+        rt.tick()
+        rt.housekeeping()
+        net.clock.t += 0.01
+    assert rt.k == 100 and rt.nbrs == [2]
+    load.release.set()
+    for _ in range(300):
+        rt.housekeeping()
+        if rt.nbrs != [2]:
+            break
+        threading.Event().wait(0.01)
+    assert rt.nbrs == [2, 3] and net.ports[1].followed == [3] and 3 in rt.nb.links
+    assert ("info", "scenario updated: neighbours [2] -> [2, 3]") in net.ports[1].logs
+    rt.watcher.close()
+
+
+def test_a_refused_reload_keeps_the_running_scenario_and_says_why_in_one_line(tmp_path):
+    path = tmp_path / "inventory.yaml"
+    path.write_text((CONFIG / "inventory.yaml").read_text().replace("dt: 0.01", "dt: -1"))
+    update = load_in_child(path, 1)
+    assert update.error and "\n" not in update.error and "dt" in update.error
+    net = realtime()
+    rt = net.rts[1]
+    rt.apply_update(update)
+    assert rt.nbrs == [2] and net.ports[1].followed == []
+    assert net.ports[1].logs[-1] == ("error", "scenario update refused, the running scenario stays: "
+                                              + update.error)
+    good = load_in_child(CONFIG / "inventory.yaml", 1)
+    assert good.neighbours == tuple(load_scenario(CONFIG / "inventory.yaml").agent(1).neighbours)
+
+
+def test_middleware_losses_are_counted_under_their_own_reason():
+    net = realtime()
+    net.rts[1].on_lost_messages(2, 7)
+    net.rts[1].on_lost_messages(2, 3)
+    assert net.rts[1].facts().rejected == {"middleware_lost": 10}
+    assert len([t for _, t in net.ports[1].logs if "middleware" in t]) == 1
+
+
+# -- without rclpy, for real --------------------------------------------------------------------
+
+@pytest.mark.skipif(os.environ.get("PASSCOORD_NO_ROS") == "1", reason="this is that run")
+def test_this_file_passes_where_rclpy_was_never_importable():
+    blocker = ("import sys\n"
+               f"for name in {ROS!r}:\n"
+               "    sys.modules[name] = None\n"
+               "import pytest\n"
+               f"code = pytest.main(['-o', 'addopts=', '-p', 'no:cacheprovider', {str(Path(__file__))!r}])\n"
+               "assert all(sys.modules[name] is None for name in %r)\n"
+               "sys.exit(code)\n" % (ROS,))
+    env = dict(os.environ, PASSCOORD_NO_ROS="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    done = subprocess.run([sys.executable, "-c", blocker], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    assert " 14 passed, 1 skipped" in done.stdout and "failed" not in done.stdout, done.stdout[-2000:]
