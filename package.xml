@@ -11,7 +11,8 @@
   <maintainer email="maintainers@passcoord.invalid">passcoord_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 
-  <exec_depend>rclpy</exec_depend>
+  <!-- passcoord_ros.compat uses private rclpy API checked against Jazzy (7.1.x); it refuses others at import -->
+  <exec_depend version_gte="7.1.0" version_lt="8.0.0">rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

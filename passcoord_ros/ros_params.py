@@ -31,6 +31,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from .compat import parameter_overrides
 from .core.errors import UsageError
 from .node_params import NODES, RCLPY_OWN, Param, usage, validate
 
@@ -110,7 +111,7 @@ def answer_help(executable: str, argv: list[str] | None = None) -> None:
 
 def overrides(node: Node) -> dict[str, Any]:
     """The parameter values given to this node (command line and parameter files)."""
-    return {name: param.value for name, param in getattr(node, "_parameter_overrides", {}).items()}
+    return {name: param.value for name, param in parameter_overrides(node).items()}
 
 
 def shared_overrides(context=None) -> dict[str, Any]:
@@ -156,7 +157,7 @@ def declare_all(node: Node, schema: tuple[Param, ...]) -> dict[str, Any]:
     values = validate(schema, {k: v for k, v in given.items() if k not in RCLPY_OWN},
                       strict=set(own) | command_line_names())
     _per_process_refused(node, schema, own)
-    fixed = getattr(node, "_parameter_overrides", {})
+    fixed = parameter_overrides(node)
     for p in schema:
         value = values[p.name]
         if p.kind == "double" and isinstance(given.get(p.name), int):   # -p t_final:=10 means 10.0

@@ -175,3 +175,29 @@ def test_spawn_reaps_a_finished_agent_whose_teardown_hangs(tmp_path):
     assert not g.finished_but_stuck(tmp_path)                       # just written: give it time
     os.utime(tmp_path / "agent_4.json", (old, old))
     assert g.finished_but_stuck(tmp_path)
+
+
+def test_compat_refuses_an_rclpy_outside_the_checked_range_in_one_line():
+    """The private rclpy API is checked against one range, the same as package.xml's bound."""
+    import subprocess
+    import sys
+    import xml.etree.ElementTree as ET
+
+    from passcoord_ros import compat
+    from rosutil import ROOT
+    assert compat.mismatch(compat.installed_versions()[0]) is None            # what is installed here passes
+    for version in ("8.0.0", "7.0.3", "6.1"):
+        why = compat.mismatch(version)
+        assert why.startswith(f"rclpy {version} is not supported: passcoord_ros needs rclpy >= 7.1, < 8.0")
+    assert "Executor._wait_for_ready_callbacks" in compat.mismatch("7.1.6", [compat.PRIVATE[1]])
+    dep = next(e for e in ET.parse(ROOT / "package.xml").getroot().findall("exec_depend") if e.text == "rclpy")
+    assert (dep.get("version_gte"), dep.get("version_lt")) == ("7.1.0", "8.0.0")
+    assert compat.SUPPORTED == ((7, 1), (8, 0))
+    fake = ("import importlib.metadata as m\n"
+            "real = m.version\n"
+            "m.version = lambda name: '8.1.0' if 'rclpy' in name else real(name)\n"
+            "import passcoord_ros.hotpath\n")
+    proc = subprocess.run([sys.executable, "-c", fake], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines()[-1].startswith(
+        "passcoord_ros.compat.RclpyMismatch: rclpy 8.1.0 is not supported: passcoord_ros needs rclpy >= 7.1, < 8.0")
