@@ -244,12 +244,14 @@ def validate(schema: tuple[Param, ...], values: dict[str, Any], strict: set[str]
 
 def readme_table(node: str, schema: tuple[Param, ...]) -> str:
     """The README's rows for ``node``: name, type, default, range, meaning."""
-    rows = []
-    for p in schema:
-        default = repr(p.default) if isinstance(p.default, str) else str(p.default).lower() \
-            if isinstance(p.default, bool) else str(p.default)
-        rows.append(f"| {node} | `{p.name}` | {p.kind} | `{default}` | {p.range_text} | {p.description} |")
-    return "\n".join(rows)
+    return "\n".join(f"| {node} | `{p.name}` | {p.kind} | `{_default(p)}` | {p.range_text} | {p.description} |"
+                     for p in schema)
+
+
+def _default(p: Param) -> str:
+    if isinstance(p.default, str):
+        return repr(p.default)
+    return str(p.default).lower() if isinstance(p.default, bool) else str(p.default)
 
 
 def readme_tables() -> str:
@@ -268,7 +270,7 @@ def usage(executable: str) -> str:
              "", "parameters (-p NAME:=VALUE, or a --params-file; all read once at start):"]
     for p in schema:
         where = " (per process: -p or /**)" if p.per_process else ""
-        lines.append(f"  {p.name:<{width}}  {p.kind:<13} default {p.default!r}; {p.range_text}{where}")
+        lines.append(f"  {p.name:<{width}}  {p.kind:<13} default {_default(p)}; {p.range_text}{where}")
         lines.append(f"  {'':<{width}}  {p.description}")
     return "\n".join(lines)
 
