@@ -53,6 +53,7 @@ def _warn(scn) -> None:
 
 
 def cmd_check(args) -> int:
+    """``passcoord check``: validate a scenario, print its checks."""
     from .core.scenario import describe_checks
     scn = _load(args.scenario)
     _warn(scn)
@@ -62,6 +63,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_optimum(args) -> int:
+    """``passcoord optimum``: the centralized optimum y*."""
     scn = _load(args.scenario)
     opt = scn.optimum
     if args.json:
@@ -119,6 +121,7 @@ def _check_outputs(args, scn) -> None:
 
 
 def cmd_simulate(args) -> int:
+    """``passcoord simulate``: the centralized reference run."""
     from .core.simulate import ModelFailure, simulate
     scn = _load(args.scenario, args.t_final)
     _check_outputs(args, scn)
@@ -148,6 +151,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_spawn(args) -> int:
+    """``passcoord spawn``: run the ROS 2 network on this host."""
     try:
         from .spawn import RunFailed, run_spawn
     except ImportError as exc:
@@ -195,6 +199,7 @@ def cmd_plant(args) -> int:
 
 
 def cmd_plot(args) -> int:
+    """``passcoord plot``: draw a record or a bag."""
     from .core.plot import plot_record
     if not Path(args.csv).is_file() and not (Path(args.csv) / "metadata.yaml").is_file():
         raise UsageError(f"{args.csv}: no such record file or bag directory")
@@ -207,6 +212,7 @@ def cmd_plot(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    """``passcoord bench``: the benchmark (docs/BENCHMARK.md)."""
     from .bench import run_bench
     return run_bench(args)
 
@@ -253,6 +259,7 @@ def _run_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``passcoord``: every subcommand and flag, with its range."""
     p = _Parser(prog="passcoord", description="Distributed optimal coordination of passive agents "
                 "(Tang & Yi) on ROS 2.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -343,6 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``passcoord`` with ``argv``; returns the exit status (0-3, see the module)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

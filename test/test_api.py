@@ -104,3 +104,22 @@ def test_the_docstring_examples_hold(monkeypatch):
         for test in doctest.DocTestFinder().find(obj, globs=dict(globs)):
             result = doctest.DocTestRunner(optionflags=doctest.NORMALIZE_WHITESPACE).run(test)
             assert result.failed == 0 and result.attempted > 0, obj.__name__
+
+
+def test_the_network_runs_from_python_and_reads_as_simulate(network, tmp_path):
+    """spawn_network(plan) returns RunResult's signals (bit-equal to simulate's) and the network's figures."""
+    from passcoord_ros import NetworkResult, RunOptions, load_scenario, network_plan, simulate, spawn_network
+    from rosutil import fresh_domain
+    scn = load_scenario(network / "inventory.yaml").with_t_final(1.0)
+    plan = network_plan(scn, RunOptions(domain_id=fresh_domain(), quiet=True, record=tmp_path / "run.csv"))
+    run = spawn_network(plan)
+    ref = simulate(scn)
+    assert isinstance(run, NetworkResult) and run.mode == "lockstep" and run.ids == ref.ids
+    assert run.y.shape == ref.y.shape == (101, 4)
+    assert np.array_equal(run.y, ref.y) and np.array_equal(run.lam, ref.lam) and np.array_equal(run.z, ref.z)
+    assert np.array_equal(run.u, ref.u) and np.array_equal(run.d0_hat, ref.d0_hat)
+    assert run.max_abs_error == ref.max_abs_error and run.converged is False and run.steps == 100
+    assert run.steps_per_s > 0 and run.rejected == 0 and run.impostors == []
+    assert list(run.to_dataframe().columns) == list(ref.to_dataframe().columns)
+    assert run.plot().axes[0].lines
+    assert run.summary()["steps"] == run["steps"] == 100

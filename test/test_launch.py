@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.launch_plan import LAUNCH_ARGUMENTS, network_nodes
 
 from conftest import CONFIG
@@ -25,11 +26,13 @@ def test_the_plan_starts_every_agent_of_the_scenario_and_the_monitor():
     assert [s.parameters["agent_ids"] for s in agents] == [[1], [2], [3], [4]]
     assert {s.parameters["run_id"] for s in agents} == {agents[0].parameters["run_id"]}   # one run
     assert all(s.parameters["mode"] == "realtime" and s.parameters["t_final"] == 10.0 for s in agents)
-    assert specs[-1].executable == "monitor_node"
-    assert Path(specs[-1].parameters["scenario"]).is_absolute()
+    monitor = [s for s in specs if s.executable == "monitor_node"]
+    assert len(monitor) == 1 and monitor[0].parameters["exit_when_done"] is True
+    assert Path(monitor[0].parameters["scenario"]).is_absolute()
     grouped = network_nodes(str(CONFIG / "inventory.yaml"), agents_per_process=3, monitor=False)
-    assert [s.parameters["agent_ids"] for s in grouped] == [[1, 2, 3], [4]]
-    assert network_nodes(str(CONFIG / "inventory.yaml"), run_id=7)[0].parameters["run_id"] == 7
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    assert [s.parameters["agent_ids"] for s in grouped] == [sorted(g) for g in scn.graph.groups(3)]
+    assert network_nodes(str(CONFIG / "inventory.yaml"), run_id=7)[-1].parameters["run_id"] == 7
 
 
 def _stand_ins(made: list) -> dict[str, types.ModuleType]:
@@ -43,8 +46,14 @@ def _stand_ins(made: list) -> dict[str, types.ModuleType]:
     launch = types.ModuleType("launch")
     launch.LaunchDescription = recorder("LaunchDescription")
     actions = types.ModuleType("launch.actions")
-    actions.DeclareLaunchArgument = recorder("DeclareLaunchArgument")
-    actions.OpaqueFunction = recorder("OpaqueFunction")
+    for name in ("DeclareLaunchArgument", "OpaqueFunction", "EmitEvent", "LogInfo", "RegisterEventHandler",
+                 "TimerAction"):
+        setattr(actions, name, recorder(name))
+    handlers = types.ModuleType("launch.event_handlers")
+    handlers.OnProcessExit = recorder("OnProcessExit")
+    handlers.OnShutdown = recorder("OnShutdown")
+    events = types.ModuleType("launch.events")
+    events.Shutdown = recorder("Shutdown")
     subs = types.ModuleType("launch.substitutions")
 
     class LaunchConfiguration:
@@ -58,6 +67,7 @@ def _stand_ins(made: list) -> dict[str, types.ModuleType]:
     ros_actions = types.ModuleType("launch_ros.actions")
     ros_actions.Node = recorder("Node")
     return {"launch": launch, "launch.actions": actions, "launch.substitutions": subs,
+            "launch.event_handlers": handlers, "launch.events": events,
             "launch_ros": launch_ros, "launch_ros.actions": ros_actions}
 
 
@@ -76,10 +86,24 @@ def test_the_launch_file_declares_its_arguments_and_starts_the_plan(monkeypatch)
     opaque = next(a for a in ld.args[0] if a.kind == "OpaqueFunction")
     context = {name: default for name, (default, _) in LAUNCH_ARGUMENTS.items()}
     context.update(scenario=str(CONFIG / "inventory.yaml"), mode="realtime")
-    nodes = opaque.kwargs["function"](context)
-    assert [n.kwargs["executable"] for n in nodes] == ["agent_node"] * 4 + ["monitor_node"]
+    made.clear()
+    entities = opaque.kwargs["function"](context)
+    nodes = [n for n in entities if n.kind == "Node"]
+    assert [n.kwargs["executable"] for n in nodes] == ["monitor_node"] + ["agent_node"] * 4
     assert all(n.kwargs["package"] == "passcoord_ros" for n in nodes)
-    assert [n.kwargs["parameters"][0].get("agent_ids") for n in nodes[:4]] == [[1], [2], [3], [4]]
+    assert [n.kwargs["parameters"][0].get("agent_ids") for n in nodes[1:]] == [[1], [2], [3], [4]]
+    watched = [h.args[0] for h in entities if h.kind == "RegisterEventHandler"]
+    exits = [w for w in watched if w.kind == "OnProcessExit"]
+    assert [w.kwargs["target_action"] for w in exits] == nodes        # every process's exit is watched
+    assert sum(w.kind == "OnShutdown" for w in watched) == 1
+    # the rules through the launch file's own callbacks: 4 clean agent exits, then the monitor's
+    for w in exits[1:]:
+        out = w.kwargs["on_exit"](types.SimpleNamespace(returncode=0), context)
+    assert [a.kind for a in out] == ["TimerAction"]                    # the monitor gets its grace
+    made.clear()
+    out = exits[0].kwargs["on_exit"](types.SimpleNamespace(returncode=0), context)
+    assert [a.kind for a in out] == ["EmitEvent", "LogInfo"]           # shut down; the verdict last
+    assert out[0].kwargs["event"].kwargs["reason"] == "the run ended"
 
 
 def test_the_real_launch_file_where_launch_ros_imports():
@@ -96,7 +120,8 @@ def test_the_real_launch_file_where_launch_ros_imports():
     context.launch_configurations.update({k: v for k, (v, _) in LAUNCH_ARGUMENTS.items()})
     context.launch_configurations["scenario"] = str(CONFIG / "inventory.yaml")
     opaque = next(e for e in ld.entities if isinstance(e, OpaqueFunction))
-    nodes = opaque.execute(context)
+    from launch_ros.actions import Node
+    nodes = [e for e in opaque.execute(context) if isinstance(e, Node)]
     assert len(nodes) == 5
 
 
