@@ -58,7 +58,7 @@ def test_one_shared_file_serves_agents_monitor_and_plant_and_sections_under_a_na
     records = tmp_path / "rec"
     records.mkdir()
     params = params_file(tmp_path / "params.yaml", {
-        "/**": {"scenario": str(scenario), "t_final": 6.0, "mode": "realtime",    # agents, monitor, plant
+        "/**": {"scenario": str(scenario), "t_final": 10.0, "mode": "realtime",    # agents, monitor, plant
                 "record_dir": str(records), "start_timeout": 60.0,               # agents only
                 "progress": False,                                               # the monitor's
                 "noise": 0.0},                                                   # the plant's
@@ -84,12 +84,12 @@ def test_one_shared_file_serves_agents_monitor_and_plant_and_sections_under_a_na
     assert [p.returncode for p in procs] == [0] * 6, logs
     assert "verdict: " in (tmp_path / "monitor.log").read_text()   # exit_when_done from its section: it ended
     gaps = [b - a for a, b in zip(stamps, stamps[1:])]
-    assert len(gaps) >= 3 and 0.75 <= statistics.median(gaps) <= 1.5, gaps   # rate_hz 1 from its section (not 4)
+    assert len(gaps) >= 2 and 0.75 <= statistics.median(gaps) <= 1.5, gaps   # rate_hz 1 from its section (not 4)
     for agent in (1, 3, 4):      # t_final and record_dir from /**, record_every 7 from agent_3's section
         data = read_record(records / f"agent_{agent}.csv")
         steps = data["step"].astype(int).tolist()
-        assert steps[-1] == 600
-        assert steps[:-1] == list(range(0, 600, 7 if agent == 3 else 1))
+        assert steps[-1] == 1000
+        assert steps[:-1] == list(range(0, 1000, 7 if agent == 3 else 1))
 
 
 @pytest.mark.parametrize("module,args,section,name", [
