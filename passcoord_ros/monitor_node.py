@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import Counter
 from functools import partial
 
 import rclpy
@@ -24,12 +25,14 @@ from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from .core.errors import PasscoordError
+from .core.files import read_key
 from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
 from .middleware import bound_reader_memory
 from .node_params import MONITOR, validate
 from .ros_params import declare_all, process_values
-from .messages import decode_telemetry, status_topic, telemetry_topic
+from .messages import Rejected, check_telemetry, decode_status, status_topic, telemetry_topic
+from .protocol import scenario_run_id
 from .qos import latched_qos, overridable, telemetry_qos
 
 STALE_AFTER_S = 2.0
@@ -50,6 +53,10 @@ class MonitorNode(Node):
         scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
         self.params = p
         self.scn = scn
+        # only this run's telemetry and status count (signed under its key, when it has one)
+        self.run_id = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
+        self.key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
+        self.refused: Counter = Counter()
         self.latest: dict[int, dict[str, float]] = {}
         self.heard: dict[int, float] = {}
         self.status: dict[int, str] = {}
@@ -119,18 +126,33 @@ class MonitorNode(Node):
             except (OSError, PasscoordError) as exc:
                 self.get_logger().error(f"scenario update ignored: {exc}")
 
+    def _refuse(self, agent_id: int, kind: str, reason: str) -> None:
+        key = f"{kind}_{reason}"
+        if not self.refused[key]:
+            self.get_logger().warn(f"refused {kind} on agent {agent_id}'s topic ({reason}): not this run's "
+                                   "(counted from now on, once per reason)")
+        self.refused[key] += 1
+
     def _on_telemetry(self, agent_id: int, msg: Float64MultiArray) -> None:
-        tel = decode_telemetry(msg)
-        if tel is not None and int(tel["agent"]) == agent_id:
-            self.latest[agent_id] = tel
-            self.heard[agent_id] = time.monotonic()
-            if agent_id not in self.active and self.status.get(agent_id) != "leaving":
-                self.get_logger().info(f"agent {agent_id} is back")
-                self.set_active(self.active | {agent_id})
+        try:
+            tel = check_telemetry(msg, agent_id, self.run_id, self.key)
+        except Rejected as r:
+            self._refuse(agent_id, "telemetry", r.reason)
+            return
+        self.latest[agent_id] = tel
+        self.heard[agent_id] = time.monotonic()
+        if agent_id not in self.active and self.status.get(agent_id) != "leaving":
+            self.get_logger().info(f"agent {agent_id} is back")
+            self.set_active(self.active | {agent_id})
 
     def _on_status(self, agent_id: int, msg: String) -> None:
-        self.status[agent_id] = msg.data
-        if msg.data == "leaving" and agent_id in self.active and len(self.active) > 1:
+        try:
+            text = decode_status(msg.data, agent_id, self.run_id, self.key)
+        except Rejected as r:
+            self._refuse(agent_id, "status", r.reason)
+            return
+        self.status[agent_id] = text
+        if text == "leaving" and agent_id in self.active and len(self.active) > 1:
             self.get_logger().info(f"agent {agent_id} announced it leaves")
             self.set_active(self.active - {agent_id})
 

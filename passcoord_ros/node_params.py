@@ -98,6 +98,10 @@ SCENARIO = Param("scenario", "", "the scenario file (required)", text_range="a s
 T_FINAL = Param("t_final", 0.0, "horizon in simulated seconds; 0: the scenario's", 0.0, BIG)
 MODE = Param("mode", "lockstep", "lockstep (deterministic) or realtime (wall-clock step grid)", choices=MODES)
 SPEED = Param("speed", 1.0, "realtime: simulated seconds per wall second", 1e-3, 1e3)
+AUTH_KEY_FILE = Param("auth_key_file", "", "key file signing every message of the run: coupling, plant, telemetry, "
+                      "status ('': unauthenticated)", text_range="a key file (mode 0600), or ''")
+RUN_ID = Param("run_id", -1, "the run's identity, shared by its nodes (-1: derived from the scenario's name)",
+               -1, 2 ** 48 - 1)
 
 SHARED = (
     SCENARIO, T_FINAL,
@@ -123,10 +127,7 @@ AGENT = SHARED[:1] + _process(T_FINAL) + SHARED[2:] + _process(
 ) + (
     Param("start_timeout", 30.0, "seconds for the neighbours to appear", 0.1, BIG),
     Param("stall_timeout", 30.0, "lockstep: the longest wait for a step, seconds", 0.1, BIG),
-    Param("auth_key_file", "", "HMAC-SHA256 key file for coupling samples ('': none)",
-          text_range="a key file (mode 0600), or ''"),
-    Param("run_id", -1, "the run's identity, shared by its agents (-1: derived from the scenario's name)",
-          -1, 2 ** 48 - 1),
+    AUTH_KEY_FILE, RUN_ID,
     Param("join", False, "realtime: take the step from the neighbours (a restart or a join)"),
 ) + _process(
     Param("priority", 0, "realtime: SCHED_FIFO priority of this process's threads (0: the normal scheduler; "
@@ -145,6 +146,7 @@ MONITOR = SHARED + (
     Param("rate_hz", 4.0, "report rate of /diagnostics, max_error, residual", 0.1, 1000.0),
     Param("progress", True, "print the progress line on stderr (it goes to /rosout either way)"),
     Param("exit_when_done", False, "exit once every agent is done"),
+    AUTH_KEY_FILE, RUN_ID,
 )
 
 PLANT = (
@@ -155,6 +157,7 @@ PLANT = (
     Param("noise", 0.0, "testing: standard deviation of Gaussian noise on y", 0.0, BIG),
     Param("delay_steps", 0, "testing (realtime): input delay, steps", 0, 1_000_000),
     Param("nan_every", 0, "testing: every N-th output is NaN (0: never)", 0, INT32),
+    AUTH_KEY_FILE, RUN_ID,
 )
 
 BAG = (

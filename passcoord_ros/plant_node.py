@@ -3,8 +3,10 @@
     python -m passcoord_ros.plant_node --ros-args -p scenario:=FILE -p agent_id:=2 [-p mode:=realtime]
     python -m passcoord_ros.plant_node --help      # its parameters (node_params.PLANT), with ranges
 
-It publishes y_i on the plant's output topic (``[step, t, y]``, ``std_msgs/Float64MultiArray``)
-and takes u_i from its input topic (``[step, t, u]``), on the QoS of the coupling topics
+It publishes y_i on the plant's output topic (``[step, t, y, run, agent, incarnation]``,
+``std_msgs/Float64MultiArray``; the incarnation is this node's start time, µs) and takes u_i
+from its input topic (``[step, t, u, run, agent, epoch]``), both signed under the run's key
+when it has one (``auth_key_file``), on the QoS of the coupling topics
 (reliable, transient-local, liveliness lease 1 s). Lockstep: y_0 first; each u_k is answered
 with y_{k+1} from one RK4 step of the plant with u_k held (what ``simulate --scheme split``
 does, so the run equals it to the bit). Realtime: a wall-clock timer steps the plant with the
@@ -24,8 +26,10 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from .core.errors import PasscoordError, UsageError
+from .core.files import read_key
 from .core.scenario import Scenario, load_scenario
-from .messages import INPUT_FIELDS, PLANT_FIELDS, encode_stamped, plant_topics
+from .messages import INPUT_FIELDS, PLANT_FIELDS, Rejected, check_stamped, encode_stamped, plant_topics
+from .protocol import scenario_run_id
 from .middleware import bound_reader_memory
 from .node_params import PLANT, validate
 from .ros_params import declare_all, process_values
@@ -56,6 +60,12 @@ class PlantNode(Node):
         self.rng = np.random.default_rng(scn.seed + 1000 + agent_id)
         self.rejected = 0
         self.done = False
+        self.agent_id = agent_id
+        self.run_id = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
+        self.key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
+        self.incarnation = time.time_ns() // 1000
+        self.agent_epoch = 0      # the controller's incarnation: an older one's inputs are replays
+        self.last_input = -1
         y_topic, u_topic = plant_topics(agent_id, self.model.plant)
         self.pub = self.create_publisher(Float64MultiArray, y_topic, coupling_qos(8))
         self.sub = self.create_subscription(Float64MultiArray, u_topic, self._on_input,
@@ -71,15 +81,35 @@ class PlantNode(Node):
             y += float(self.rng.normal(0.0, self.noise))
         if self.nan_every and self.k % self.nan_every == self.nan_every - 1:
             y = float("nan")
-        self.pub.publish(encode_stamped(PLANT_FIELDS, self.k, self.k * self.dt, y))
+        self.pub.publish(encode_stamped(PLANT_FIELDS, self.k, self.k * self.dt, y, self.run_id, self.agent_id,
+                                        self.incarnation, self.key))
 
-    def _on_input(self, msg: Float64MultiArray) -> None:
-        values = [float(v) for v in msg.data]
+    def _checked_input(self, msg: Float64MultiArray) -> tuple[float, ...] | None:
+        """The input's ``(step, t, u)`` when it is this run's agent's (and signed), else None (counted)."""
+        try:
+            values, epoch = check_stamped(msg, INPUT_FIELDS, self.agent_id, self.run_id, self.key)
+        except Rejected:
+            values, epoch = (), None
+        if epoch is not None:
+            if epoch < self.agent_epoch:
+                values = ()
+            else:
+                self.agent_epoch = epoch
         if len(values) != len(INPUT_FIELDS) or not all(np.isfinite(values)) or values[0] != int(values[0]):
             self.rejected += 1
+            return None
+        return values
+
+    def _on_input(self, msg: Float64MultiArray) -> None:
+        values = self._checked_input(msg)
+        if values is None:
             return
         step, _, u = values
         if not self.lockstep:
+            if step < self.last_input:
+                self.rejected += 1
+                return
+            self.last_input = step
             self.pending.append(u)
             while len(self.pending) > self.delay_steps:
                 self.u = self.pending.popleft()

@@ -10,7 +10,7 @@ from typing import Iterable
 
 COUPLING_FIELDS = ("agent", "run", "epoch", "step", "t", "lambda", "z")
 TELEMETRY_FIELDS = ("agent", "step", "t", "y", "u", "d", "d0_hat", "lambda", "z",
-                    "age_steps", "rejected", "neighbours")
+                    "age_steps", "rejected", "neighbours", "run", "epoch")
 PLANT_FIELDS = ("step", "t", "y")
 INPUT_FIELDS = ("step", "t", "u")
 
