@@ -233,8 +233,11 @@ def test_the_run_bag_has_rosout_the_offered_qos_and_plots_under_a_bag_name(netwo
 
 
 def test_a_recorder_killed_mid_run_leaves_a_readable_mcap(network, tmp_path):
-    """Realtime (about 60 kB/s of messages): chunks close every second, so a few seconds in, the MCAP
-    holds complete chunks, channels first; rosbags' own 1 MiB chunk, schemas inside, would still be open."""
+    """Kill the recorder a few seconds into a realtime run: its complete chunks decode.
+
+    Realtime writes about 60 kB/s: chunks close every second, channels first; rosbags' own
+    1 MiB chunk, with the schemas inside, would still be open.
+    """
     scenario, bag = network / "inventory.yaml", tmp_path / "killed_bag"
     proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--bag", str(bag),
                            "--domain-id", str(fresh_domain()))

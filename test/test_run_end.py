@@ -189,9 +189,12 @@ def rk4_real_limit() -> float:
 
 
 def test_gamma_1e6_and_a_1e12_frequency_are_refused_naming_agent_mode_and_largest_dt(tmp_path, capsys):
-    """gamma = 1e6 makes agent 1's plant mode -2 a gamma (f_1'' = 2 a = 0.2; the regulator cancels theta):
+    """Refuse both, saying what a closed form predicts, never digits of an eigenvalue solver.
+
+    gamma = 1e6 makes agent 1's plant mode -2 a gamma (f_1'' = 2 a = 0.2; the regulator cancels theta):
     refused by RK4's interval, dt <= 2.785 / (2 a gamma). A 1e12 rad/s sinusoid is refused for sampling:
-    it is far above the Nyquist rate pi/dt, decided by one product, whatever the eigenvalues would say."""
+    it is far above the Nyquist rate pi/dt, decided by one product, whatever the eigenvalues would say.
+    """
     def big_gamma(raw):
         raw["controller"]["gamma"] = 1e6
 

@@ -31,6 +31,8 @@ class Coupling(NamedTuple):
 
 
 class Telemetry(NamedTuple):
+    """What an agent reports of itself at one time (telemetry, records)."""
+
     y: float
     u: float
     d: float
@@ -68,13 +70,16 @@ class AgentModel:
 
     @property
     def n_state(self) -> int:
+        """Length of the agent's state vector."""
         return self._nx + 2 + self.observer.dim
 
     def split(self, s: np.ndarray) -> tuple[np.ndarray, float, float, np.ndarray]:
+        """The state as (x, lambda, z, eta)."""
         nx = self._nx
         return s[:nx], float(s[nx]), float(s[nx + 1]), s[nx + 2:]
 
     def pack(self, x: np.ndarray, lam: float, z: float, eta: np.ndarray) -> np.ndarray:
+        """The state vector of (x, lambda, z, eta)."""
         return np.concatenate([np.asarray(x, dtype=float), [lam, z], np.asarray(eta, dtype=float)])
 
     def control(self, y: float, lam: float) -> float:
@@ -96,6 +101,7 @@ class AgentModel:
         return Coupling(degree, lam_sum, z_sum)
 
     def derivative(self, t: float, s: np.ndarray, c: Coupling) -> np.ndarray:
+        """Return s', the closed loop's derivative at (t, s), the neighbours' sums held at ``c``."""
         nx = self._nx
         x = s[:nx]
         lam = s[nx]

@@ -147,6 +147,7 @@ class Batch:
         return g.state[:, c].copy()
 
     def states(self) -> dict[int, np.ndarray]:
+        """Every agent's state, by id."""
         return {i: self.state(i) for i in self.ids}
 
     # -- one step ----------------------------------------------------------------------------

@@ -83,10 +83,12 @@ class QuadraticCost(Cost):
         self._two_a = 2.0 * self.a
 
     def value(self, y: float) -> float:
+        """f(y)."""
         y = float(y)
         return (self.a * y + self.b) * y + self.c
 
     def grad(self, y: float) -> float:
+        """f'(y)."""
         return self._two_a * float(y) + self.b
 
     @classmethod
@@ -97,12 +99,15 @@ class QuadraticCost(Cost):
         return lambda y: two_a * y + b
 
     def hess(self, y: float) -> float:
+        """f''(y)."""
         return self._two_a
 
     def curvature_bounds(self) -> tuple[float, float]:
+        """(inf, sup) of f'' over the reals: h_i and the largest curvature."""
         return self._two_a, self._two_a
 
     def describe(self) -> str:
+        """The cost as ``check`` prints it."""
         text = "y^2" if self.a == 1 else f"{_num(self.a)} y^2"
         for coef, unit in ((self.b, " y"), (self.c, "")):
             if coef:
@@ -207,18 +212,23 @@ class ExpressionCost(Cost):
         return lo, hi
 
     def value(self, y: float) -> float:
+        """f(y)."""
         return self._jet(y)[0]
 
     def grad(self, y: float) -> float:
+        """f'(y)."""
         return self._jet(y)[1]
 
     def hess(self, y: float) -> float:
+        """f''(y)."""
         return self._jet(y)[2]
 
     def curvature_bounds(self) -> tuple[float, float]:
+        """(inf, sup) of f'' over the reals: h_i and the largest curvature."""
         return self._bounds
 
     def describe(self) -> str:
+        """The cost as ``check`` prints it."""
         return self.expression.text.strip()
 
     def __repr__(self) -> str:

@@ -22,9 +22,11 @@ class Divergence:
     value: float
 
     def describe(self) -> str:
+        """The divergence in words, as the error line gives it."""
         return f"diverged at t = {self.t:g}, agent {self.agent} ({self.quantity} = {self.value:g})"
 
     def as_dict(self) -> dict:
+        """The divergence as the ``--json`` object's ``divergence`` field."""
         return {"t": self.t, "step": self.step, "agent": self.agent, "quantity": self.quantity,
                 "value": self.value if math.isfinite(self.value) else None}
 

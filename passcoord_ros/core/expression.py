@@ -59,10 +59,13 @@ class Node:
 
 @dataclass(frozen=True)
 class Const(Node):
+    """A numeric constant."""
+
     value: float
 
     @property
     def prec(self) -> int:  # type: ignore[override]
+        """Binding strength, for parenthesizing the printed text."""
         return 3 if self.value < 0 else 9
 
     def __str__(self) -> str:
@@ -71,6 +74,8 @@ class Const(Node):
 
 @dataclass(frozen=True)
 class Var(Node):
+    """The variable y."""
+
     def __str__(self) -> str:
         return "y"
 
@@ -92,27 +97,39 @@ class _Bin(Node):
 
 
 class Add(_Bin):
+    """a + b."""
+
     sym, prec = "+", 1
 
 
 class Sub(_Bin):
+    """a - b."""
+
     sym, prec = "-", 1
 
 
 class Mul(_Bin):
+    """a * b."""
+
     sym, prec = "*", 2
 
 
 class Div(_Bin):
+    """a / b."""
+
     sym, prec = "/", 2
 
 
 class Pow(_Bin):
+    """a ** b."""
+
     sym, prec, right_assoc = "**", 4, True
 
 
 @dataclass(frozen=True)
 class Neg(Node):
+    """-a."""
+
     operand: Node
     prec = 3
 
@@ -123,6 +140,8 @@ class Neg(Node):
 
 @dataclass(frozen=True)
 class Func(Node):
+    """A named function of one argument (exp, log, ...)."""
+
     name: str
     args: tuple
 
@@ -618,6 +637,7 @@ class Expression:
         return tuple(np.array(np.broadcast_to(p, arr.shape), dtype=float) for p in parts)
 
     def __call__(self, y: ArrayLike) -> ArrayLike:
+        """Evaluate at y (a number or an array)."""
         return self.derivatives(y)[0]
 
     def __repr__(self) -> str:

@@ -25,6 +25,7 @@ class Graph:
     edges: Mapping[tuple[int, int], float]
 
     def weight(self, i: int, j: int) -> float:
+        """a_ij (0 if i and j are not neighbours)."""
         return self.edges.get((min(i, j), max(i, j)), 0.0)
 
     def neighbours(self, i: int) -> tuple[tuple[int, float], ...]:
@@ -33,6 +34,7 @@ class Graph:
         return tuple(sorted(out))
 
     def laplacian(self) -> np.ndarray:
+        """The weighted Laplacian, rows and columns in id order."""
         index = {k: n for n, k in enumerate(self.ids)}
         lap = np.zeros((len(self.ids), len(self.ids)))
         for (i, j), w in self.edges.items():
@@ -66,6 +68,7 @@ class Graph:
         return sorted(comps, key=lambda c: (-len(c), c))
 
     def is_connected(self) -> bool:
+        """Whether the graph is one connected component."""
         return len(self.components()) == 1
 
     def algebraic_connectivity(self) -> float:

@@ -84,6 +84,7 @@ def check_gain(frequencies: tuple[float, ...], gain: np.ndarray) -> np.ndarray:
 
 
 def format_eigenvalues(eig: np.ndarray) -> str:
+    """Eigenvalues as ``check`` prints them, sorted, 3 digits."""
     parts = []
     for e in sorted(np.asarray(eig, dtype=complex), key=lambda z: (z.real, z.imag)):
         parts.append(f"{e.real:.3g}" if abs(e.imag) < 1e-12 else f"{e.real:.3g}{e.imag:+.3g}j")
@@ -107,7 +108,9 @@ class Observer:
 
     @property
     def dim(self) -> int:
+        """The observer's dimension, 2k + 1."""
         return 2 * len(self.frequencies) + 1
 
     def eigenvalues(self) -> np.ndarray:
+        """Eigenvalues of S - L D."""
         return np.linalg.eigvals(self.A)

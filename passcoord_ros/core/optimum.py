@@ -16,6 +16,8 @@ from .costs import Cost
 
 @dataclass(frozen=True)
 class Optimum:
+    """The centralized optimum: y*, the multiplier nu and the total sum of d_i^0."""
+
     y_star: np.ndarray
     multiplier: float    # nu in f_i'(y_i*) + nu = 0
     total: float

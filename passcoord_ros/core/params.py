@@ -26,6 +26,7 @@ def number(spec: Mapping[str, Any], key: str, default: float | None = None, *,
 
 def check_number(value: Any, field: str, *, positive: bool = False,
                  nonnegative: bool = False) -> float:
+    """A finite number (not a bool) with the asked sign, else a :class:`ModelError` naming ``field``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         hint = ""
         if isinstance(value, str) and _NUMERIC_TEXT.match(value.strip()):
@@ -46,6 +47,7 @@ def check_number(value: Any, field: str, *, positive: bool = False,
 
 
 def number_list(value: Any, field: str, length: int | None = None) -> list[float]:
+    """A list of numbers (of ``length`` when given), else a :class:`ModelError`."""
     if not isinstance(value, list):
         raise ModelError(field, f"must be a list of numbers (got {value!r})")
     if length is not None and len(value) != length:
@@ -54,6 +56,7 @@ def number_list(value: Any, field: str, length: int | None = None) -> list[float
 
 
 def no_unknown(spec: Mapping[str, Any], allowed: Iterable[str]) -> None:
+    """Refuse a key of ``spec`` not in ``allowed``, naming it and the known ones."""
     allowed = list(allowed)
     for key in spec:
         if key not in allowed:
@@ -63,6 +66,7 @@ def no_unknown(spec: Mapping[str, Any], allowed: Iterable[str]) -> None:
 
 
 def mapping(value: Any, field: str) -> Mapping[str, Any]:
+    """``value`` if it is a mapping, else a :class:`ModelError` naming ``field``."""
     if not isinstance(value, dict):
         raise ModelError(field, f"must be a mapping (got {type(value).__name__}: {value!r})")
     return value

@@ -62,9 +62,11 @@ class Plant(ABC):
         return None
 
     def storage_gradient(self, x: np.ndarray, x_star: np.ndarray) -> np.ndarray | None:
+        """The gradient of :meth:`storage` in x."""
         return None
 
     def describe(self) -> str:
+        """The plant as ``check`` prints it."""
         return self.kind
 
     @classmethod
@@ -88,12 +90,15 @@ class Stacked:
             setattr(self, name, np.asarray(values, dtype=float))
 
     def output(self, x: list[np.ndarray]) -> np.ndarray:
+        """Return y = h(x)."""
         return x[0]
 
     def dynamics(self, x: list[np.ndarray], u: np.ndarray) -> list[np.ndarray]:
+        """Return x' = g(x, u), the law in the class docstring."""
         raise NotImplementedError
 
     def steady_input(self, r: np.ndarray) -> np.ndarray:
+        """Return u(r), the regulator term."""
         raise NotImplementedError
 
 
@@ -146,26 +151,33 @@ class Integrator(Plant):
     takes_sequences = True
 
     def dynamics(self, x, u):
+        """Return x' = g(x, u), the law in the class docstring."""
         return np.array([u])
 
     def steady_state(self, r):
+        """Return (x(r), u(r)), the regulator map in the class docstring."""
         return np.array([r]), 0.0
 
     def steady_input(self, r):
+        """Return u(r), the regulator term."""
         return 0.0
 
     @property
     def lipschitz(self):
+        """M, a Lipschitz constant of u(.)."""
         return 0.0
 
     def storage(self, x, x_star):
+        """The incremental storage V(x, x*) in the class docstring."""
         return 0.5 * float(x[0] - x_star[0]) ** 2
 
     def storage_gradient(self, x, x_star):
+        """The gradient of :meth:`storage` in x."""
         return np.array([x[0] - x_star[0]])
 
     @classmethod
     def stacked(cls, plants):
+        """These plants as one, vectorized over them (see :meth:`Plant.stacked`)."""
         return _StackedIntegrator(plants)
 
 
@@ -181,31 +193,39 @@ class Inventory(Plant):
         self.theta, self.demand = theta, demand
 
     def dynamics(self, x, u):
+        """Return x' = g(x, u), the law in the class docstring."""
         return np.array([-self.theta * x[0] + u - self.demand])
 
     def steady_state(self, r):
+        """Return (x(r), u(r)), the regulator map in the class docstring."""
         return np.array([r]), self.theta * r + self.demand
 
     def steady_input(self, r):
+        """Return u(r), the regulator term."""
         return self.theta * r + self.demand
 
     @classmethod
     def stacked(cls, plants):
+        """These plants as one, vectorized over them (see :meth:`Plant.stacked`)."""
         theta = [p.theta for p in plants]
         return _StackedInventory(plants, theta=theta, neg_theta=[-v for v in theta],
                                  demand=[p.demand for p in plants])
 
     @property
     def lipschitz(self):
+        """M, a Lipschitz constant of u(.)."""
         return self.theta
 
     def storage(self, x, x_star):
+        """The incremental storage V(x, x*) in the class docstring."""
         return 0.5 * float(x[0] - x_star[0]) ** 2
 
     def storage_gradient(self, x, x_star):
+        """The gradient of :meth:`storage` in x."""
         return np.array([x[0] - x_star[0]])
 
     def describe(self):
+        """The plant as ``check`` prints it."""
         return f"inventory(theta={self.theta:g}, demand={self.demand:g})"
 
 
@@ -228,9 +248,11 @@ class Chua(Plant):
         self.alpha, self.beta, self.a, self.b, self.c = alpha, beta, a, b, c
 
     def nonlinearity(self, x1: float) -> float:
+        """Chua's diode characteristic f(x1)."""
         return self.b * x1 + 0.5 * (self.a - self.b) * (abs(x1 + self.c) - abs(x1 - self.c))
 
     def dynamics(self, x, u):
+        """Return x' = g(x, u), the law in the class docstring."""
         x1, x2, x3 = x
         force = u + self.nonlinearity(x1)
         return np.array([
@@ -240,28 +262,35 @@ class Chua(Plant):
         ])
 
     def steady_state(self, r):
+        """Return (x(r), u(r)), the regulator map in the class docstring."""
         return np.array([r, 0.0, -r]), r
 
     def steady_input(self, r):
+        """Return u(r), the regulator term."""
         return r
 
     @property
     def lipschitz(self):
+        """M, a Lipschitz constant of u(.)."""
         return 1.0
 
     def storage(self, x, x_star):
+        """The incremental storage V(x, x*) in the class docstring."""
         e = np.asarray(x) - np.asarray(x_star)
         return float(e[0] ** 2 / (2 * self.alpha) + e[1] ** 2 / 2 + e[2] ** 2 / (2 * self.beta))
 
     def storage_gradient(self, x, x_star):
+        """The gradient of :meth:`storage` in x."""
         e = np.asarray(x) - np.asarray(x_star)
         return np.array([e[0] / self.alpha, e[1], e[2] / self.beta])
 
     def describe(self):
+        """The plant as ``check`` prints it."""
         return f"chua(alpha={self.alpha:g}, beta={self.beta:g})"
 
     @classmethod
     def stacked(cls, plants):
+        """These plants as one, vectorized over them (see :meth:`Plant.stacked`)."""
         return _StackedChua(plants, alpha=[p.alpha for p in plants], neg_beta=[-p.beta for p in plants],
                             b=[p.b for p in plants], c=[p.c for p in plants],
                             half_ab=[0.5 * (p.a - p.b) for p in plants])
@@ -285,40 +314,49 @@ class NonMinimumPhase(Plant):
         self.eps = tuple(eps or (1.0, 1.0, 1.0, 1.0, 1.0))
 
     def output(self, x):
+        """Return y = h(x)."""
         return float(x[2])
 
     def dynamics(self, x, u):
+        """Return x' = g(x, u), the law in the class docstring."""
         e1, e2, e3, e4, e5 = self.eps
         z1, z2, xx = x
         z2c = z2 * z2 * z2
         return np.array([e1 * z2c, -e2 * z1 + e3 * xx, -e4 * z2c - e5 * xx + u])
 
     def steady_state(self, r):
+        """Return (x(r), u(r)), the regulator map in the class docstring."""
         e1, e2, e3, e4, e5 = self.eps
         return np.array([e3 * r / e2, 0.0, r]), e5 * r
 
     def steady_input(self, r):
+        """Return u(r), the regulator term."""
         return self.eps[4] * r
 
     @property
     def lipschitz(self):
+        """M, a Lipschitz constant of u(.)."""
         return self.eps[4]
 
     def storage(self, x, x_star):
+        """The incremental storage V(x, x*) in the class docstring."""
         e1, e2, e3, e4, _ = self.eps
         d = np.asarray(x) - np.asarray(x_star)
         return float(e2 * e4 / (2 * e1 * e3) * d[0] ** 2 + e4 / (4 * e3) * x[1] ** 4 + d[2] ** 2 / 2)
 
     def storage_gradient(self, x, x_star):
+        """The gradient of :meth:`storage` in x."""
         e1, e2, e3, e4, _ = self.eps
         d = np.asarray(x) - np.asarray(x_star)
         return np.array([e2 * e4 / (e1 * e3) * d[0], e4 / e3 * x[1] ** 3, d[2]])
 
     def describe(self):
+        """The plant as ``check`` prints it."""
         return "nonminimum_phase(eps=" + ", ".join(f"{e:g}" for e in self.eps) + ")"
 
     @classmethod
     def stacked(cls, plants):
+        """These plants as one, vectorized over them (see :meth:`Plant.stacked`)."""
         e = [p.eps for p in plants]
         return _StackedNonMinimumPhase(plants, e1=[v[0] for v in e], neg_e2=[-v[1] for v in e],
                                        e3=[v[2] for v in e], neg_e4=[-v[3] for v in e], e5=[v[4] for v in e])
@@ -342,22 +380,28 @@ class ExternalPlant(Plant):
         self.exponentially_passive = model.exponentially_passive
 
     def dynamics(self, x, u):
+        """Return x' = g(x, u), the law in the class docstring."""
         return self.model.dynamics(x, u)
 
     def output(self, x) -> float:
+        """Return y = h(x)."""
         return self.model.output(x)
 
     def steady_state(self, r):
+        """Return (x(r), u(r)), the regulator map in the class docstring."""
         return self.model.steady_state(r)
 
     def steady_input(self, r) -> float:
+        """Return u(r), the regulator term."""
         return self.model.steady_input(r)
 
     @property
     def lipschitz(self) -> float:
+        """M, a Lipschitz constant of u(.)."""
         return self.model.lipschitz
 
     def describe(self) -> str:
+        """The plant as ``check`` prints it."""
         return f"topic({self.model.describe()}{', simulated' if self.simulated else ''})"
 
 

@@ -46,6 +46,7 @@ class RecordWriter:
         self._flush_every = flush_every
 
     def write(self, line: str) -> None:
+        """Append one CSV line."""
         self._file.write(line)
         self._pending += 1
         if self._pending >= self._flush_every:
@@ -53,6 +54,7 @@ class RecordWriter:
             self._pending = 0
 
     def close(self) -> None:
+        """Flush and close the record."""
         if not self._file.closed:
             self._file.close()
 

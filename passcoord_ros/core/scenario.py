@@ -96,13 +96,16 @@ class Scenario:
 
     @property
     def ids(self) -> tuple[int, ...]:
+        """The agents' ids, in ascending order."""
         return tuple(a.id for a in self.agents)
 
     @property
     def steps(self) -> int:
+        """Steps of the horizon, t_final / dt."""
         return int(round(self.t_final / self.dt))
 
     def agent(self, agent_id: int) -> AgentModel:
+        """The model of agent ``agent_id``."""
         for a in self.agents:
             if a.id == agent_id:
                 return a
@@ -110,6 +113,7 @@ class Scenario:
 
     @cached_property
     def optimum(self) -> Optimum:
+        """y* of the whole network (computed once)."""
         return solve_optimum([a.cost for a in self.agents], [a.sensor.d0 for a in self.agents])
 
     def optimum_of(self, active: set[int] | None = None) -> tuple[dict[int, float], list[list[int]]]:
@@ -130,6 +134,7 @@ class Scenario:
         return y_star, comps
 
     def with_t_final(self, t_final: float | None) -> "Scenario":
+        """The same scenario with another horizon (None: unchanged); checked like the file's."""
         if t_final is None:
             return self
         return replace(self, t_final=_check_horizon(t_final, self.dt, "--t-final"))
@@ -195,6 +200,7 @@ def regular_file_problem(path: Path) -> str | None:
 
 
 def read_yaml(path: Path, display: str) -> Any:
+    """Parse a scenario or graph file, one :class:`ScenarioError` on bad YAML."""
     problem = regular_file_problem(path)
     if problem:
         raise ScenarioError(display, "", problem)

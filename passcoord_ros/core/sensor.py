@@ -19,6 +19,7 @@ class Disturbance:
     phases: tuple[float, ...] = ()
 
     def __call__(self, t: float) -> float:
+        """The disturbance at time t (0 before it starts)."""
         if t < self.start or not self.amplitudes:
             return 0.0
         return sum(a * math.sin(w * t + p)
@@ -26,6 +27,7 @@ class Disturbance:
 
     @property
     def active(self) -> bool:
+        """Whether the disturbance has any term."""
         return bool(self.amplitudes)
 
 
@@ -37,6 +39,7 @@ class Sensor:
     disturbance: Disturbance = field(default_factory=Disturbance)
 
     def measure(self, t: float) -> float:
+        """d_i(t) = d_i^0 + the disturbance at t."""
         return self.d0 + self.disturbance(t)
 
 

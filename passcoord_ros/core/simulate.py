@@ -151,18 +151,22 @@ class RunResult:
 
     @property
     def steps(self) -> int:
+        """Steps of the run."""
         return len(self.t) - 1
 
     @property
     def errors(self) -> np.ndarray:
+        """|y_i - y_i*| over the run, (K+1, N)."""
         return np.abs(self.y - self.y_star)
 
     @property
     def max_abs_error(self) -> float:
+        """max_i |y_i - y_i*| at the end."""
         return float(np.max(np.abs(self.y[-1] - self.y_star)))
 
     @property
     def converged(self) -> bool:
+        """Whether the run ended within the tolerance without diverging."""
         return self.diverged is None and bool(self.max_abs_error <= self.tolerance)
 
     def summary(self) -> dict:
