@@ -293,6 +293,12 @@ class LockstepInbox:
             raise Rejected("sender", f"agent {j} is no neighbour")
         # the known incarnation (every sample but the first): no clock or restart rule to apply
         verdict = "same" if s.epoch == link.epoch else self.nb.epoch_verdict(j, s, wall_s, authenticated, now)
+        if verdict == "new" and self.k == 0 and authenticated:
+            # before the first step nothing used the older epoch: a sample of an earlier run or start,
+            # replayed before the genuine one came, gives way to it
+            self.forget_samples(j)
+            self.nb.adopt(j, s.epoch)
+            verdict = "same"
         if verdict == "new":
             self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
             raise Rejected("restarted")
@@ -352,6 +358,11 @@ class LockstepInbox:
     def forget(self, j: int) -> None:
         """Neighbour j is no longer one (a scenario edit): its samples and its rules go."""
         self.nb.remove(j)
+        for slot in self.slots.values():
+            slot.pop(j, None)
+
+    def forget_samples(self, j: int) -> None:
+        """Drop what is held of neighbour j (its samples of steps k and k + 1)."""
         for slot in self.slots.values():
             slot.pop(j, None)
 

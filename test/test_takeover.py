@@ -146,3 +146,25 @@ def test_randomized_lapses_and_races_never_hold_a_realtime_agent_on_forged_value
     assert forged_steps <= RACE_STREAK * races, (forged_steps, races)
     assert locked_out <= RACE_STREAK * races, (locked_out, races)
     assert ib.latest[1].epoch == EPOCH
+
+
+def test_a_signed_replay_of_an_earlier_start_gives_way_to_the_genuine_first_sample():
+    """Split runs: an earlier run's signed first samples, replayed before the genuine one, stall nothing."""
+    ib = LockstepInbox([1], n_steps=100, stall_timeout=30.0, now=0.0)
+    earlier = EPOCH - 600 * 10**6
+    old = Sample(1, RUN, earlier, 0, 0.0, 9.0, 9.0)
+    assert ib.offer(1, old, 0.0, NOW_WALL, authenticated=True) is None
+    assert ib.offer(1, genuine(0), 0.01, NOW_WALL, authenticated=True) is None
+    assert ib.failure is None
+    assert ib.ready() == {1: (genuine(0).lam, genuine(0).z)}
+    ib.stepped(0.02)
+    # once a step is made, a newer epoch is a restart (lockstep cannot absorb it), named
+    assert offer_signed(ib, genuine(1, EPOCH + 10**6), 0.03) == "restarted"
+    assert ib.failure.cause == "restarted" and ib.failure.culprit == 1
+
+
+def offer_signed(ib, s, now):
+    try:
+        return ib.offer(1, s, now, NOW_WALL + now, authenticated=True)
+    except Rejected as r:
+        return r.reason
