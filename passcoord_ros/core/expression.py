@@ -259,71 +259,84 @@ def _fail(node: ast.AST, reason: str, lead: int, col: int | None = None) -> Mode
     return ModelError(_FIELD, f"{reason}{where}")
 
 
+def _convert_binop(node: ast.BinOp, d: int, lead: int, src: str) -> Node:
+    op = type(node.op)
+    if op not in _BINOPS:
+        sym = _BAD_OPS.get(op, op.__name__)
+        at = src.find(sym, node.left.end_col_offset or 0)
+        hint = "use ** for powers" if op is ast.BitXor else "allowed: + - * / **"
+        raise _fail(node, f"operator '{sym}' is not allowed ({hint})", lead, at if at >= 0 else None)
+    return _binop(_BINOPS[op], _convert(node.left, d, lead, src), _convert(node.right, d, lead, src))
+
+
+def _convert_unary(node: ast.UnaryOp, d: int, lead: int, src: str) -> Node:
+    if isinstance(node.op, ast.UAdd):
+        return _convert(node.operand, d, lead, src)
+    if isinstance(node.op, ast.USub):
+        return _neg(_convert(node.operand, d, lead, src))
+    raise _fail(node, f"operator '{_BAD_OPS.get(type(node.op), '?')}' is not allowed", lead)
+
+
+def _convert_constant(node: ast.Constant, d: int, lead: int, src: str) -> Node:
+    v = node.value
+    if isinstance(v, bool) or v is None or v is Ellipsis:
+        raise _fail(node, f"{v!r} is not allowed (only numbers and y)", lead)
+    if isinstance(v, complex):
+        raise _fail(node, f"complex numbers are not allowed (got {v!r})", lead)
+    if isinstance(v, (str, bytes)):
+        raise _fail(node, "strings are not allowed", lead)
+    if not isinstance(v, (int, float)):
+        raise _fail(node, f"constant {v!r} is not allowed", lead)
+    try:
+        value = float(v)
+    except OverflowError:
+        value = math.inf
+    if not math.isfinite(value):
+        raise _fail(node, "number is too large (overflows to inf)", lead)
+    return Const(value)
+
+
+def _convert_name(node: ast.Name, d: int, lead: int, src: str) -> Node:
+    if node.id == "y":
+        return Var()
+    if node.id in FUNCTIONS:
+        raise _fail(node, f"'{node.id}' is a function; call it like {node.id}(y)", lead)
+    raise _fail(node, f"unknown name '{node.id}' (the variable is y)", lead)
+
+
+def _convert_call(node: ast.Call, d: int, lead: int, src: str) -> Node:
+    if not isinstance(node.func, ast.Name):
+        raise _fail(node, f"only plain calls of {_ALLOWED} are allowed", lead)
+    name = node.func.id
+    if name == "y":
+        raise _fail(node, "'y' is the variable, not a function", lead)
+    if name not in FUNCTIONS:
+        raise _fail(node, f"function '{name}' is not allowed (allowed: {_ALLOWED})", lead)
+    if node.keywords:
+        raise _fail(node, f"keyword arguments are not allowed in {name}()", lead)
+    if any(isinstance(a, ast.Starred) for a in node.args):
+        raise _fail(node, f"argument unpacking (*) is not allowed in {name}()", lead)
+    if len(node.args) != FUNCTIONS[name]:
+        n = FUNCTIONS[name]
+        raise _fail(node, f"{name}() takes {n} argument{'s' if n > 1 else ''} (got {len(node.args)})", lead)
+    return _func(name, tuple(_convert(a, d, lead, src) for a in node.args))
+
+
+_CONVERTERS = {ast.BinOp: _convert_binop, ast.UnaryOp: _convert_unary, ast.Constant: _convert_constant,
+               ast.Name: _convert_name, ast.Call: _convert_call}
+
+
 def _convert(node: ast.AST, depth: int, lead: int, src: str = "") -> Node:
     """Whitelist walk of the Python AST into our tree (folding and rewriting on the way)."""
     if depth > MAX_DEPTH:
         raise ModelError(_FIELD, f"is nested too deeply (more than {MAX_DEPTH} levels)")
-    d = depth + 1
     if isinstance(node, ast.Expression):
-        return _convert(node.body, d, lead, src)
-    if isinstance(node, ast.BinOp):
-        op = type(node.op)
-        if op not in _BINOPS:
-            sym = _BAD_OPS.get(op, op.__name__)
-            at = src.find(sym, node.left.end_col_offset or 0)
-            hint = "use ** for powers" if op is ast.BitXor else "allowed: + - * / **"
-            raise _fail(node, f"operator '{sym}' is not allowed ({hint})", lead,
-                        at if at >= 0 else None)
-        return _binop(_BINOPS[op], _convert(node.left, d, lead, src),
-                      _convert(node.right, d, lead, src))
-    if isinstance(node, ast.UnaryOp):
-        if isinstance(node.op, ast.UAdd):
-            return _convert(node.operand, d, lead, src)
-        if isinstance(node.op, ast.USub):
-            return _neg(_convert(node.operand, d, lead, src))
-        raise _fail(node, f"operator '{_BAD_OPS.get(type(node.op), '?')}' is not allowed", lead)
-    if isinstance(node, ast.Constant):
-        v = node.value
-        if isinstance(v, bool) or v is None or v is Ellipsis:
-            raise _fail(node, f"{v!r} is not allowed (only numbers and y)", lead)
-        if isinstance(v, complex):
-            raise _fail(node, f"complex numbers are not allowed (got {v!r})", lead)
-        if isinstance(v, (str, bytes)):
-            raise _fail(node, "strings are not allowed", lead)
-        if not isinstance(v, (int, float)):
-            raise _fail(node, f"constant {v!r} is not allowed", lead)
-        try:
-            value = float(v)
-        except OverflowError:
-            value = math.inf
-        if not math.isfinite(value):
-            raise _fail(node, "number is too large (overflows to inf)", lead)
-        return Const(value)
-    if isinstance(node, ast.Name):
-        if node.id == "y":
-            return Var()
-        if node.id in FUNCTIONS:
-            raise _fail(node, f"'{node.id}' is a function; call it like {node.id}(y)", lead)
-        raise _fail(node, f"unknown name '{node.id}' (the variable is y)", lead)
-    if isinstance(node, ast.Call):
-        if not isinstance(node.func, ast.Name):
-            raise _fail(node, f"only plain calls of {_ALLOWED} are allowed", lead)
-        name = node.func.id
-        if name == "y":
-            raise _fail(node, "'y' is the variable, not a function", lead)
-        if name not in FUNCTIONS:
-            raise _fail(node, f"function '{name}' is not allowed (allowed: {_ALLOWED})", lead)
-        if node.keywords:
-            raise _fail(node, f"keyword arguments are not allowed in {name}()", lead)
-        if any(isinstance(a, ast.Starred) for a in node.args):
-            raise _fail(node, f"argument unpacking (*) is not allowed in {name}()", lead)
-        if len(node.args) != FUNCTIONS[name]:
-            n = FUNCTIONS[name]
-            raise _fail(node, f"{name}() takes {n} argument{'s' if n > 1 else ''} "
-                              f"(got {len(node.args)})", lead)
-        return _func(name, tuple(_convert(a, d, lead, src) for a in node.args))
-    what = _BAD_NODES.get(type(node), f"'{type(node).__name__}' syntax is")
-    raise _fail(node, f"{what} not allowed", lead)
+        return _convert(node.body, depth + 1, lead, src)
+    convert = _CONVERTERS.get(type(node))
+    if convert is None:
+        what = _BAD_NODES.get(type(node), f"'{type(node).__name__}' syntax is")
+        raise _fail(node, f"{what} not allowed", lead)
+    return convert(node, depth + 1, lead, src)
 
 
 def _parse(text: object) -> Node:
