@@ -28,6 +28,7 @@ class AgentFacts:
     max_age_steps: int = 0
     left: bool = False
     lost_injected: int = 0
+    middleware_lost: int = 0         # samples the middleware reported lost before this agent took them
     foreign: list[str] = field(default_factory=list)
     impostors: list[int] = field(default_factory=list)
     other_runs: list[int] = field(default_factory=list)

@@ -16,7 +16,7 @@ class PeriodHistogram:
         self._last: float | None = None
 
     def tick(self, now: float) -> None:
-        """Count the interval since the previous tick (the first tick only starts the clock)."""
+        """Count the interval since the previous call; the first call only starts the clock."""
         last, self._last = self._last, now
         if last is None:
             return

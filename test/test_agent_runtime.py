@@ -406,16 +406,21 @@ def test_a_refused_reload_keeps_the_running_scenario_and_says_why_in_one_line(tm
     assert rt.nbrs == [2] and net.ports[1].followed == []
     assert net.ports[1].logs[-1] == ("error", "scenario update refused, the running scenario stays: "
                                               + update.error)
+    for _ in range(20):                          # and the run goes on with it
+        rt.tick()
+    assert rt.k == 20 and not rt.failure and rt.model.neighbours == ((2, 1.0),)
     good = load_in_child(CONFIG / "inventory.yaml", 1)
     assert good.neighbours == tuple(load_scenario(CONFIG / "inventory.yaml").agent(1).neighbours)
 
 
-def test_middleware_losses_are_counted_under_their_own_reason():
+def test_middleware_losses_are_counted_apart_from_refusals_and_said_once():
     net = realtime()
     net.rts[1].on_lost_messages(2, 7)
     net.rts[1].on_lost_messages(2, 3)
-    assert net.rts[1].facts().rejected == {"middleware_lost": 10}
+    facts = net.rts[1].facts()
+    assert facts.middleware_lost == 10 and facts.rejected == {}
     assert len([t for _, t in net.ports[1].logs if "middleware" in t]) == 1
+    assert ("middleware_lost", "10") in net.rts[1].report().values
 
 
 # -- without rclpy, for real --------------------------------------------------------------------

@@ -302,3 +302,97 @@ def test_realtime_converges_under_10_percent_message_loss(network):
     summary = json.loads(out)
     assert summary["converged"], summary
     assert np.allclose(summary["y"], load_scenario(scenario).optimum.y_star, atol=1e-6)
+
+
+# -- ends, signals and reloads (issues 18 and 20) ------------------------------------------------
+
+def test_a_clean_lockstep_end_warns_of_no_lost_neighbour(network, tmp_path):
+    """Neighbours that said done and then went are not lost (the SIGKILL case above still warns)."""
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", t_final=3.0)
+             for i in (1, 2, 3, 4)]
+    try:
+        for p in procs:
+            p.wait(120)
+    finally:
+        stop_all(procs)
+    assert [p.returncode for p in procs] == [0, 0, 0, 0]
+    for i in (1, 2, 3, 4):
+        text = (tmp_path / f"a{i}.log").read_text()
+        assert "lost (no liveliness" not in text and "WARN" not in text, text[-2000:]
+
+
+def test_sigterm_ends_an_agent_with_exit_3_no_traceback_and_its_record_kept(network, tmp_path):
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", record_dir=str(rec))
+             for i in (1, 2, 3, 4)]
+    try:
+        wait_for(lambda: (rec / "agent_1.csv").exists() and (rec / "agent_1.csv").stat().st_size > 50_000, 60,
+                 "the run to be under way")
+        procs[0].send_signal(signal.SIGTERM)
+        procs[0].wait(30)
+    finally:
+        stop_all(procs)
+    assert procs[0].returncode == 3
+    text = (tmp_path / "a1.log").read_text()
+    assert "Traceback" not in text and "error: stopped by SIGTERM" in text, text[-2000:]
+    facts = json.loads((rec / "agent_1.json").read_text())
+    data = read_record(rec / "agent_1.csv")
+    assert not facts["done"] and 0 < facts["steps"] < N_STEPS
+    assert np.array_equal(data["step"], np.arange(data["step"].size)) and data["step"][-1] >= facts["steps"] - 1
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
+    assert np.array_equal(data["y"], ref.y[:data["step"].size, 0])      # what it kept is the run, to the bit
+
+
+def big_inventory(path: Path, n: int = 1024) -> dict:
+    """The inventory scenario grown to ``n`` agents; agents 1-3 keep their neighbours (4 gains 5)."""
+    raw = yaml.safe_load(path.read_text())
+    raw["graph"] = {"edges": [[1, 2], [2, 3], [2, 4], [3, 4], [4, 5]] + [[i, i + 1] for i in range(5, n)]
+                    + [[i, i + 7] for i in range(5, n - 7, 9)]}
+    for i in range(5, n + 1):
+        raw["agents"].append({"id": i, "plant": {"type": "inventory", "theta": 1.0 + i % 3, "demand": 1.0 + i % 4},
+                              "cost": {"type": "quadratic", "a": 0.1 + 0.01 * (i % 7), "b": -0.05, "c": 1.0},
+                              "resource": 1.0 + i % 5})
+    return raw
+
+
+def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
+    """Agent 4's neighbours 2 and 3 watch the file, agent 4 does not: their samples stay fresh throughout.
+
+    (A bad file's refusal, by the same child process, is tested in test_agent_runtime.py.)
+    """
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    speed, t_final = 4.0, 240.0
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="realtime", speed=speed,
+                         t_final=t_final, record_dir=str(rec), watch_scenario=i in (2, 3)) for i in (1, 2, 3, 4)]
+    logs = [tmp_path / f"a{i}.log" for i in (2, 3)]
+
+    def all_say(text: str) -> bool:
+        return all(text in log.read_text() for log in logs)
+    try:
+        wait_for(lambda: all((rec / f"agent_{i}.csv").exists() and (rec / f"agent_{i}.csv").stat().st_size > 20_000
+                             for i in (1, 2, 3, 4)), 60, "the run to be under way")
+        big = tmp_path / "big.yaml"
+        big.write_text(yaml.safe_dump(big_inventory(scenario)))
+        began = time.monotonic()
+        load_scenario(big)
+        blocking_s = time.monotonic() - began          # what a reload on the stepping thread would hold it
+        os.replace(big, scenario)
+        wait_for(lambda: all_say("scenario reloaded (1024 agents): neighbours unchanged"), 150, "the large reload")
+        for p in procs:
+            p.wait(180)
+    finally:
+        stop_all(procs)
+    assert [p.returncode for p in procs] == [0, 0, 0, 0]
+    steps = round(t_final / 0.01)
+    for i in (1, 2, 3, 4):
+        facts = json.loads((rec / f"agent_{i}.json").read_text())
+        assert facts["done"] and facts["steps"] == steps
+    # agent 4 steps with its neighbours' newest samples; had they stopped stepping while the file
+    # was read, their samples would have aged by at least the time a load takes, in steps
+    frozen_steps = blocking_s * speed / 0.01
+    assert json.loads((rec / "agent_4.json").read_text())["max_age_steps"] < 0.5 * frozen_steps

@@ -20,5 +20,3 @@ MAX_START_LEAD_S = 3600.0
 FOREIGN_CHECK_EVERY = 5
 #: Test-only delayed samples held at most (bounded, whatever arrives; beyond, they count as injected loss).
 MAX_DELAYED = 10_000
-#: The counter key of samples the middleware reported lost before the agent could take them.
-MIDDLEWARE_LOST = "middleware_lost"

@@ -27,7 +27,7 @@ def _ids(ids) -> str:
 
 
 def input_report(nb, step: int, max_age: int, stale: list[int], plant_silent_s: float | None,
-                 foreign: set[str]) -> Report:
+                 foreign: set[str], middleware_lost: int = 0) -> Report:
     """The report from the agent's neighbour table ``nb`` (``protocol.Neighbours``) and what it saw.
 
     STALE when a neighbour or the plant has been silent, WARN when anything was refused,
@@ -55,5 +55,6 @@ def input_report(nb, step: int, max_age: int, stale: list[int], plant_silent_s: 
     values = tuple((f"rejected.{k}", str(v)) for k, v in sorted(nb.rejected.items())) + (
         ("rejected", str(bad)), ("step", str(step)), ("max_age_steps", str(max_age)),
         ("stale", _ids(stale)), ("lost", _ids(lost)), ("dropped", _ids(dropped)),
-        ("impostors", _ids(impostors)), ("foreign_publishers", ",".join(sorted(foreign))))
+        ("impostors", _ids(impostors)), ("foreign_publishers", ",".join(sorted(foreign))),
+        ("middleware_lost", str(middleware_lost)))
     return Report(level, "; ".join(parts), values)

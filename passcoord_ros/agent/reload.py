@@ -29,6 +29,7 @@ class Update(NamedTuple):
     neighbours: tuple[tuple[int, float], ...] = ()
     absent: bool = False          # the agent is not in the new version: nothing changes for it
     error: str | None = None      # the one line saying why the version was refused
+    agents: int = 0               # how many agents the new version has
 
 
 def load_in_child(path: Path, agent: int, timeout_s: float = RELOAD_TIMEOUT_S) -> Update:
@@ -52,7 +53,7 @@ def load_in_child(path: Path, agent: int, timeout_s: float = RELOAD_TIMEOUT_S) -
         return Update(error=out["error"])
     if out.get("absent"):
         return Update(absent=True)
-    return Update(neighbours=tuple((int(j), float(a)) for j, a in out["neighbours"]))
+    return Update(neighbours=tuple((int(j), float(a)) for j, a in out["neighbours"]), agents=int(out["agents"]))
 
 
 class ScenarioWatcher:
@@ -102,8 +103,9 @@ class ScenarioWatcher:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Child side: print ``{"neighbours": [[j, a], ...]}``, ``{"absent": true}`` or ``{"error": LINE}``."""
+    """Child side: print ``{"neighbours": [[j, a], ...], "agents": N}``, ``{"absent": true}`` or ``{"error": LINE}``."""
     path, agent = (argv if argv is not None else sys.argv[1:])[:2]
+    os.nice(19)     # the agent's steps come first: this child takes the CPU they leave
     from ..core.errors import PasscoordError
     from ..core.scenario import load_scenario
     try:
@@ -114,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     if int(agent) not in scn.ids:
         print(json.dumps({"absent": True}))
         return 0
-    print(json.dumps({"neighbours": [[j, a] for j, a in scn.agent(int(agent)).neighbours]}))
+    print(json.dumps({"neighbours": [[j, a] for j, a in scn.agent(int(agent)).neighbours], "agents": len(scn.ids)}))
     return 0
 
 

@@ -20,8 +20,7 @@ from ..facts import AgentFacts
 from ..protocol import (MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
                         Sample)
 from ..timing import PeriodHistogram
-from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, MIDDLEWARE_LOST,
-                        PLANT, STALE_AFTER_S)
+from .constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S
 from .diagnostics import Report, input_report
 from .options import AgentOptions
 from .port import AgentPort
@@ -115,7 +114,7 @@ class AgentRuntime:
         self.recording = recording
         self.tel_period = tel_period
         self.last_tel = 0.0
-        self.lost_injected = self.max_age = 0
+        self.lost_injected = self.max_age = self.middleware_lost = 0
         self.started = self.done = self.left = False
         self.failure: str | None = None
         self.fault: Failure | None = None
@@ -221,10 +220,19 @@ class AgentRuntime:
                                   f"its samples are refused (counted as run)")
 
     def on_lost_messages(self, j: int, count: int) -> None:
-        """The middleware dropped ``count`` samples of j's topic before they could be taken (a full reader)."""
-        if count > 0:
-            self._rejected(j, Rejected(MIDDLEWARE_LOST, f"{count} samples dropped by the middleware"))
-            self.nb.rejected[MIDDLEWARE_LOST] += count - 1
+        """The middleware reports ``count`` samples on j's topic that never reached this reader.
+
+        Counted apart from the refusals: in realtime a writer keeps its newest sample only, so
+        samples superseded before delivery are lost by design; in lockstep (keep-all) a loss
+        means a reader was full, a flood.
+        """
+        if count <= 0:
+            return
+        if not self.middleware_lost:
+            self.port.log("info" if not self.lockstep else "warn",
+                          f"the middleware lost {count} samples on agent {j}'s topic before they reached "
+                          f"this agent (counted as middleware_lost)")
+        self.middleware_lost += count
 
     def on_plant(self, data) -> None:
         """One message on the external plant's output topic."""
@@ -401,7 +409,7 @@ class AgentRuntime:
         self.port.send_telemetry((
             float(self.model.id), float(self.k), t, tel.y, tel.u, tel.d, tel.d0_hat,
             float(self.state[nx]), float(self.state[nx + 1]), float(age),
-            float(sum(self.nb.rejected.values())), float(live)))
+            float(sum(self.nb.rejected.values())), float(live), float(self.run_id), float(self.epoch)))
 
     # -- housekeeping ---------------------------------------------------------
     def housekeeping(self) -> None:
@@ -457,6 +465,8 @@ class AgentRuntime:
             self.port.follow(j)
         if new != self.nbrs:
             self.port.log("info", f"scenario updated: neighbours {self.nbrs} -> {new}")
+        else:
+            self.port.log("info", f"scenario reloaded ({update.agents} agents): neighbours unchanged")
         self.model.neighbours = tuple(update.neighbours)
         self.nbrs = new
         self._set_readers()
@@ -477,7 +487,7 @@ class AgentRuntime:
         silent = (self.clock.monotonic() - link.heard if not self.lockstep and link is not None and running
                   and link.heard is not None else 0.0)
         return input_report(self.nb, self.k, self.max_age, self.stale() if running else [],
-                            silent if silent > STALE_AFTER_S else None, self.foreign)
+                            silent if silent > STALE_AFTER_S else None, self.foreign, self.middleware_lost)
 
     # -- end ------------------------------------------------------------------
     def finish(self, status: str = "done") -> None:
@@ -513,5 +523,6 @@ class AgentRuntime:
             pid=pid, step_period_ms=self.periods.summary_ms() if self.periods.n else {},
             wakeups=wakeups, empty_wakeups=empty_wakeups, rejected=dict(self.nb.rejected),
             max_age_steps=self.max_age, left=self.left, lost_injected=self.lost_injected,
+            middleware_lost=self.middleware_lost,
             foreign=sorted(self.foreign), impostors=sorted(self.nb.impostors),
             other_runs=sorted(self.nb.other_runs))
