@@ -105,6 +105,14 @@ def _plot(record: Path, png: str, title: str) -> None:
 
 #: A record row is about this many bytes (12 columns of round-trip floats).
 RECORD_ROW_BYTES = 170
+#: A bag holds about this many bytes per agent per step (its coupling sample and its share of
+#: telemetry, status and the monitor's topics, with MCAP's overhead): 195 measured (inventory, 10 s).
+BAG_BYTES_PER_AGENT_STEP = 200
+
+
+def bag_bytes(scn) -> int:
+    """About how much a bag of the run takes (checked free before the run starts)."""
+    return BAG_BYTES_PER_AGENT_STEP * (scn.steps + 1) * len(scn.ids)
 
 
 def _check_outputs(args, scn) -> None:
@@ -115,9 +123,12 @@ def _check_outputs(args, scn) -> None:
     if args.plot:
         check_output(args.plot, "--plot")
     if getattr(args, "bag", None):
-        check_output(args.bag, "--bag")
-        if Path(args.bag).exists():
-            raise UsageError(f"--bag: {args.bag}: exists (a bag is a new directory)")
+        bag = Path(args.bag)
+        if bag.is_symlink() and not bag.exists():
+            raise UsageError(f"--bag: {bag}: is a dangling symbolic link (a bag is a new directory)")
+        if bag.exists() or bag.is_symlink():
+            raise UsageError(f"--bag: {bag}: exists (a bag is a new directory)")
+        check_output(bag, "--bag", bag_bytes(scn))
 
 
 def cmd_simulate(args) -> int:
@@ -231,12 +242,34 @@ def _checked(convert, ok, rule: str):
     return parse
 
 
+def _in_schema(name: str, convert, ok=None, rule: str = ""):
+    """An argparse type checked against the node parameter ``name``'s range (one schema: node_params)."""
+    from .node_params import ALL
+    param = ALL[name]
+    base = _checked(convert, ok or (lambda v: True), rule)
+
+    def parse(text: str):
+        value = base(text)
+        try:
+            param.check(float(value) if param.kind == "double" else value)
+        except UsageError as exc:
+            raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
+        return value
+    return parse
+
+
+def _range(name: str) -> str:
+    """`` (range [low, high])`` of a node parameter, for --help."""
+    from .node_params import ALL
+    return f" (range {ALL[name].range_text})"
+
+
 _positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive finite number")
 _nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
 _probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
 _positive_int = _checked(int, lambda v: v > 0, "a positive integer")
 _fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
-_domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in 0..232")
+_domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in [0, 232]")
 
 
 def _id_list(text: str) -> tuple[int, ...]:
@@ -292,15 +325,16 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--priority", type=_fifo_priority, default=None, metavar="P",
                    help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs "
                         "CAP_SYS_NICE or ulimit -r)")
-    n.add_argument("--speed", type=_positive_float, default=1.0,
-                   help="realtime: simulated seconds per wall second (default 1)")
+    n.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
+                   help="realtime: simulated seconds per wall second (default 1)" + _range("speed"))
     n.add_argument("--timeout", type=_positive_float, default=None, metavar="S",
                    help="wall-clock limit of the run (default: generous, from the horizon)")
     n.add_argument("--on-death", choices=("stop", "restart", "drop"), default="stop",
                    help="realtime: what to do when an agent dies (default stop)")
     n.add_argument("--auth-key", metavar="FILE", help="HMAC-SHA256 key file for coupling messages")
-    n.add_argument("--telemetry-every", type=_positive_int, default=None, metavar="N",
-                   help="publish telemetry every N steps (default: about 20 per simulated second)")
+    n.add_argument("--telemetry-every", type=_in_schema("telemetry_every", int, lambda v: v > 0, "positive"),
+                   default=None, metavar="N", help="publish telemetry every N steps (default: about 20 per "
+                   "simulated second)" + _range("telemetry_every"))
     n.add_argument("--agents", type=_id_list, default=None, metavar="I,J,...",
                    help="start only these agents here; the others run on other hosts (same domain)")
     n.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
@@ -308,15 +342,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the run's identity (default: a random one; with --agents, one derived from the "
                         "scenario's name, so every host agrees)")
     n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
+    n.add_argument("--foxglove", type=_checked(int, lambda v: 1 <= v <= 65535, "a TCP port in [1, 65535]"),
+                   nargs="?", const=8765, default=None, metavar="PORT",
+                   help="serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT (default 8765)")
     n.add_argument("--bag", metavar="DIR", default=None,
                    help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
     n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
                    help="testing: each agent discards this share of incoming coupling messages")
-    n.add_argument("--inject-delay", type=_nonnegative_float, default=0.0, metavar="S",
-                   help="testing (realtime): extra delay of incoming coupling messages, seconds")
-    n.add_argument("--inject-plant-nan", type=_positive_int, default=None, metavar="N",
+    n.add_argument("--inject-delay", type=_in_schema("delay_s", float), default=0.0, metavar="S",
+                   help="testing (realtime): extra delay of incoming coupling messages, seconds" + _range("delay_s"))
+    n.add_argument("--inject-plant-nan", type=_in_schema("nan_every", int, lambda v: v > 0, "positive"),
+                   default=None, metavar="N",
                    help="testing: simulated external plants send NaN as every N-th output")
-    n.add_argument("--inject-plant-noise", type=_nonnegative_float, default=0.0, metavar="S",
+    n.add_argument("--inject-plant-noise", type=_in_schema("noise", float), default=0.0, metavar="S",
                    help="testing: Gaussian noise of standard deviation S on simulated plants' outputs")
     n.set_defaults(func=cmd_spawn)
 
@@ -324,8 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("scenario")
     pt.add_argument("--agent", type=_positive_int, required=True, metavar="I", help="whose plant")
     pt.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime")
-    pt.add_argument("--speed", type=_positive_float, default=1.0, help="realtime: simulated s per wall s")
-    pt.add_argument("--domain-id", type=int, default=None, metavar="D")
+    pt.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
+                    help="realtime: simulated s per wall s" + _range("speed"))
+    pt.add_argument("--domain-id", type=_domain_id, default=None, metavar="D", help="ROS domain (0-232)")
     pt.set_defaults(func=cmd_plant)
     pl = sub.add_parser("plot", help="draw a run record (CSV) or bag (spawn --bag)")
     pl.add_argument("csv")
@@ -349,12 +388,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _reader_gone() -> int:
+    """stdout's reader closed the pipe (``| head``): end quietly, as ``cat`` does, with nothing more to say."""
+    import os
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())    # the interpreter's last flush must not fail again
+    except (OSError, ValueError):
+        pass
+    return EXIT_OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``passcoord`` with ``argv``; returns the exit status (0-3, see the module)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()      # a reader that has gone (| head) is found here, not at exit
+        return code
+    except BrokenPipeError:
+        return _reader_gone()
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_INVALID

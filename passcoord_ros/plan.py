@@ -373,8 +373,8 @@ def _check_options(opts: RunOptions, scn: Scenario) -> None:
         unknown = sorted(set(opts.only) - set(scn.ids))
         if unknown:
             raise UsageError(f"--agents: {unknown} not in {scn.path.name} (agents: {list(scn.ids)})")
-    if opts.foxglove is not None and not 1024 <= opts.foxglove <= 65535:
-        raise UsageError(f"--foxglove: must be a port in [1024, 65535] (got {opts.foxglove})")
+    if opts.foxglove is not None and not 1 <= opts.foxglove <= 65535:
+        raise UsageError(f"--foxglove: must be a TCP port in [1, 65535] (got {opts.foxglove})")
 
 
 def _run_id(opts: RunOptions, scn: Scenario) -> int:
@@ -411,9 +411,11 @@ def _side_nodes(scn: Scenario, opts: RunOptions, ids: tuple[int, ...], run_id: i
                 monitor: MonitorSettings | None) -> tuple[list[NodePlan], list[NodePlan]]:
     """The plant nodes, and the recorder, monitor and bridge (in start order)."""
     path = str(scn.path)
+    bound = (("run_id", run_id),) + ((("auth_key_file", str(Path(opts.auth_key).resolve())),)
+                                     if opts.auth_key else ())   # the run's messages name it, signed
     plants = [NodePlan("plant", "plant_node", (("scenario", path), ("agent_id", i), ("mode", opts.mode),
                                                ("t_final", float(scn.t_final)), ("speed", float(opts.speed)))
-                       + opts.plant_params, (i,))
+                       + bound + opts.plant_params, (i,))
               for i in ids if scn.agent(i).plant.external and scn.agent(i).plant.simulated]
     side = []
     if opts.bag:
@@ -423,7 +425,7 @@ def _side_nodes(scn: Scenario, opts: RunOptions, ids: tuple[int, ...], run_id: i
         if monitor.drop_after:
             params.append(("drop_after", monitor.drop_after))
         params.append(("progress", monitor.progress))
-        side.append(NodePlan("monitor", "monitor_node", tuple(params)))
+        side.append(NodePlan("monitor", "monitor_node", tuple(params) + bound))
     if opts.foxglove is not None:
         side.append(NodePlan("foxglove", "foxglove_node", (("scenario", path), ("port", opts.foxglove),
                                                            ("run_id", run_id))))

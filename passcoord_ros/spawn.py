@@ -105,8 +105,8 @@ def spawn_network(plan: NetworkPlan | Scenario, policy: Policy = Policy(), signa
     return result
 
 
-def options_from_args(scn: Scenario, args) -> RunOptions:
-    """``passcoord spawn``'s flags as :class:`RunOptions` (cross-flag rules checked here)."""
+def _extra_params(args) -> dict[str, object]:
+    """The agents' parameters of the testing and tuning flags (realtime-only ones refused in lockstep)."""
     extra: dict[str, object] = {k: v for k, v in (("drop_probability", args.inject_loss),
                                                   ("delay_s", args.inject_delay)) if v}
     if getattr(args, "no_batch", False):
@@ -118,6 +118,16 @@ def options_from_args(scn: Scenario, args) -> RunOptions:
     if args.mode == "lockstep" and (args.inject_loss or args.inject_delay or args.inject_plant_nan):
         raise UsageError("--inject-loss/--inject-delay/--inject-plant-nan: realtime mode only "
                          "(lockstep needs every message)")
+    return extra
+
+
+def options_from_args(scn: Scenario, args) -> RunOptions:
+    """``passcoord spawn``'s flags as :class:`RunOptions` (cross-flag rules checked here)."""
+    extra = _extra_params(args)
+    if getattr(args, "foxglove", None) is not None:
+        import importlib.util
+        if importlib.util.find_spec("passcoord_ros.foxglove_node") is None:
+            raise UsageError("--foxglove: this installation has no Foxglove bridge (passcoord_ros.foxglove_node)")
     if args.auth_key:
         from .core.files import read_key
         try:

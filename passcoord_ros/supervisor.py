@@ -181,12 +181,12 @@ class Child:
             return []
 
 
-def stop_processes(procs: list, grace: float = 5.0) -> None:
-    """SIGINT, then SIGKILL whatever is still there after ``grace`` seconds."""
+def stop_processes(procs: list, grace: float = 5.0, sig: int = signal.SIGINT) -> None:
+    """``sig`` (SIGINT), then SIGKILL whatever is still there after ``grace`` seconds."""
     live = [p for p in procs if p is not None and p.poll() is None]
     for p in live:
         try:
-            p.send_signal(signal.SIGINT)
+            p.send_signal(sig)
         except ProcessLookupError:
             pass
     deadline = time.monotonic() + grace
@@ -417,8 +417,9 @@ class Supervisor:
     # watching
     def _side_child_ended(self, child: Child, rc: int) -> None:
         """The monitor, bridge or recorder ended: by the policy, restart, go on without it, or fail."""
-        if child.role == "recorder":
-            self.failure = self._recorder_failure(f"died ({how_it_ended(rc)})", child)
+        if child.role == "recorder":    # whatever ended it: a bag with a hole is no record of the run
+            what = f"died ({how_it_ended(rc)})" if rc != 0 else "stopped before the run ended (exit code 0)"
+            self.failure = self._recorder_failure(what, child)
             return
         if rc == 0:   # the verdict said: the agents' facts follow within their linger
             child.ended_at = child.ended_at or time.monotonic()
@@ -517,7 +518,9 @@ class Supervisor:
                 monitor[0].proc.wait(self.policy.monitor_wait_s)
             except subprocess.TimeoutExpired:
                 pass
-        stop_processes([c.proc for c in self._role("monitor", "foxglove")] + agents, self.policy.stop_grace_s)
+        # SIGTERM: a monitor still importing ends without a KeyboardInterrupt traceback on spawn's stderr
+        stop_processes([c.proc for c in self._role("monitor", "foxglove")], self.policy.stop_grace_s, signal.SIGTERM)
+        stop_processes(agents, self.policy.stop_grace_s)
         for rec in self._role("recorder"):
             ended_before = rec.poll() is not None
             stop_processes([rec.proc], self.policy.recorder_grace_s)
@@ -569,7 +572,8 @@ class Supervisor:
         record = plan.record or (self.run_dir / "run.csv")   # the summary reads the parts; this is for failures
         y_star = {i: y for i, y in zip(plan.scenario.ids, plan.scenario.optimum.y_star) if i in plan.ids}
         try:
-            rows = merge_records(parts, record, y_star, [i for i in plan.ids if i not in gone]) if parts else 0
+            rows = merge_records(parts, record, y_star, [i for i in plan.ids if i not in gone]) \
+                if parts or plan.record else 0     # a --record is written even if no agent wrote a row
         except OSError as exc:
             kept = f"the agents' parts are kept in {self.run_dir}"
             raise RunFailed(f"{record}: {exc.strerror or exc}; {kept}" +

@@ -283,3 +283,72 @@ def test_json_prints_nothing_but_the_json(argv, capfd):
     rc, data = run_json(capfd, argv)
     assert rc in (0, 1)
     assert data["ids"] == [1, 2, 3, 4]
+
+
+# -- flags: one schema, ranges checked before anything starts (issue 20) -------------------------------
+
+@pytest.mark.parametrize("argv, flag", [
+    (["spawn", str(INVENTORY), "--telemetry-every", str(2 ** 31)], "--telemetry-every"),
+    (["spawn", str(INVENTORY), "--mode", "realtime", "--speed", "1e9"], "--speed"),
+    (["spawn", str(INVENTORY), "--mode", "realtime", "--inject-delay", "1e9"], "--inject-delay"),
+    (["plant", str(INVENTORY), "--agent", "2", "--domain-id", "999"], "--domain-id"),
+    (["plant", str(INVENTORY), "--agent", "2", "--domain-id", "-1"], "--domain-id"),
+], ids=["telemetry-2^31", "speed-1e9", "delay-1e9", "domain-999", "domain--1"])
+def test_a_flag_out_of_its_range_is_refused_in_one_line_before_anything_starts(argv, flag, capfd, monkeypatch):
+    import subprocess
+    started = []
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: started.append(a) or pytest.fail("a process started"))
+    assert main(argv) == 2
+    err = capfd.readouterr().err
+    assert len(err.splitlines()) == 1 and f"argument {flag}: must be" in err and "(got " in err, err
+    assert not started
+
+
+def test_each_spawn_flag_range_is_the_node_parameters_range(capfd):
+    """One schema: --help shows each flag's range as node_params declares it for the nodes."""
+    from passcoord_ros.node_params import ALL
+    with pytest.raises(SystemExit):
+        main(["spawn", "--help"])
+    text = " ".join(capfd.readouterr().out.split())
+    for name in ("speed", "telemetry_every", "delay_s"):
+        assert f"(range {ALL[name].range_text})" in text, name
+
+
+def test_a_reader_that_closes_the_pipe_gets_no_error_line():
+    """``passcoord check ... | head``: the reader goes away; no ``error: : Broken pipe``."""
+    import subprocess
+    import sys
+    proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.cli", "check", str(CHUA)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()                           # gone before the first line is written
+    err = proc.stderr.read().decode()
+    assert proc.wait(60) == 0 and err == "", err
+
+
+def test_bag_refuses_a_dangling_symlink_and_an_existing_path(tmp_path, capfd):
+    link = tmp_path / "bag"
+    link.symlink_to(tmp_path / "gone" / "target")
+    assert main(["spawn", str(INVENTORY), "--bag", str(link)]) == 2
+    assert capfd.readouterr().err.strip() == f"error: --bag: {link}: is a dangling symbolic link " \
+                                             f"(a bag is a new directory)"
+    assert not (tmp_path / "gone").exists()
+    assert main(["spawn", str(INVENTORY), "--bag", str(tmp_path)]) == 2
+    assert "exists (a bag is a new directory)" in capfd.readouterr().err
+
+
+def test_a_failure_headline_names_each_reporter_once(tmp_path):
+    """Agents 2 and 3 blame agent 1; agent 2's plant node shares its id: "(reported by agents 2, 3)"."""
+    from passcoord_ros.facts import AgentFacts
+    from passcoord_ros.plan import RunOptions, network_plan
+    from passcoord_ros.supervisor import Policy, Supervisor
+    from test_plan import external
+    from passcoord_ros.core.scenario import load_scenario
+    plan = network_plan(load_scenario(external(tmp_path, agents=(2,))), RunOptions(domain_id=3),
+                        run_dir=tmp_path)
+    for i in (2, 3):
+        AgentFacts(agent=i, failure="agent 1 lost: liveliness lease expired at step 81", cause="lost",
+                   culprit=1).write(tmp_path)
+    sup = Supervisor(plan, Policy(culprit_wait_s=0.5))
+    assert [c.label for c in sup.children if 2 in c.ids] == ["plant of agent 2", "agent 2"]
+    headline = sup._culprit(sup.agents[1], "exit code 3").split(";")[0]
+    assert headline == "agent 1 lost: liveliness lease expired at step 81 (reported by agents 2, 3)"

@@ -51,6 +51,22 @@ def agents_started(marker: str) -> list[int]:
     return pids_matching(marker, "passcoord_ros.agent_node")
 
 
+def wait_until_stepping(marker: str, rows: int = 20, timeout: float = 90) -> None:
+    """Wait until every agent of the run has written ``rows`` rows (its record_dir, read from its command line)."""
+    def stepped():
+        pids = agents_started(marker)
+        if len(pids) < 4:
+            return False
+        try:
+            cmd = Path(f"/proc/{pids[0]}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            return False
+        run_dir = Path(next(a for a in cmd if a.startswith(b"record_dir:=")).decode().split(":=", 1)[1])
+        parts = list(run_dir.glob("agent_*.csv"))
+        return len(parts) == 4 and all(p.read_text().count("\n") > rows for p in parts)
+    wait_for(stepped, timeout, f"every agent's first {rows} steps")
+
+
 # -- signals -----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("signals", [("SIGTERM",), ("SIGHUP",), ("SIGINT", "SIGINT")],
@@ -59,8 +75,7 @@ def test_a_signal_ends_the_run_with_its_record_and_one_reason(network, tmp_path,
     scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
     proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
     try:
-        wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
-        time.sleep(3.0)
+        wait_until_stepping(str(scenario))
         for name in signals:
             proc.send_signal(getattr(signal, name))
             time.sleep(0.1)
@@ -463,3 +478,53 @@ def test_a_bad_ros_domain_id_in_the_environment_is_refused(network, value):
     code, out, err = finish(start_passcoord("spawn", str(network / "inventory.yaml"), env=env), 60)
     assert code == 2 and err.strip().startswith("error: ROS_DOMAIN_ID: must be an integer in [0, 232]"), err
     assert not agents_started(str(network / "inventory.yaml"))
+
+
+# -- the recorder and the monitor are supervised parts of the run (issue 20) --------------------------
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["sigkill", "sigterm"])
+def test_a_recorder_that_dies_ends_the_run_naming_the_bag(network, tmp_path, sig):
+    scenario, bag, record = network / "inventory.yaml", tmp_path / "bag", tmp_path / "run.csv"
+    proc = start_passcoord("spawn", str(scenario), "--bag", str(bag), "--record", str(record),
+                           "--domain-id", str(fresh_domain()))
+    try:
+        recorder = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.bag_node"), 60, "the recorder")[0]
+        wait_until_stepping(str(scenario))
+        os.kill(recorder, sig)
+    finally:
+        code, out, err = finish(proc, 120)
+    assert code == 3, err
+    failed = [line for line in err.splitlines() if "run failed" in line]
+    assert len(failed) == 1 and f"the recorder of bag {bag} " in failed[0], err
+    assert "died (killed by signal 9)" in failed[0] if sig == signal.SIGKILL else \
+        ("died (killed by signal 15)" in failed[0] or "stopped before the run ended" in failed[0])
+    assert "Traceback" not in err
+    assert 20 < assert_prefix_of_reference(record, scenario) < 12001    # the record of what ran is kept
+
+
+def test_a_bag_that_cannot_fit_is_refused_before_anything_starts(network, tmp_path):
+    scenario = network / "inventory.yaml"
+    with tmpfs(tmp_path / "fs", "1m") as fs:     # the 120 s run's bag needs about 9.6 MB
+        code, out, err = finish(start_passcoord("spawn", str(scenario), "--bag", str(fs / "bag"),
+                                                "--domain-id", str(fresh_domain())), 30)
+        assert code == 2 and err.startswith(f"error: --bag: {fs / 'bag'}: needs about 9.6 MB"), err
+        assert len(err.splitlines()) == 1 and not agents_started(str(scenario)) and not (fs / "bag").exists()
+
+
+def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
+    """Every child's death is treated alike whatever the signal: SIGTERM as SIGKILL."""
+    scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
+    try:
+        first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
+        wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
+        time.sleep(1.0)
+        os.kill(first, signal.SIGTERM)
+        again = wait_for(lambda: [p for p in pids_matching(str(scenario), "passcoord_ros.monitor_node")
+                                  if p != first], 30, "a new monitor")
+    finally:
+        code, out, err = finish(proc, 180)
+    assert again and "spawn: the monitor died (" in err and "); restarting it (restart 1)" in err, err
+    assert "Traceback" not in err
+    assert code == 0, err
+    assert assert_prefix_of_reference(record, scenario) == 12001
