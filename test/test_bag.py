@@ -244,8 +244,8 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_mcap(network, tmp_path):
     try:
         rec = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.bag_node"), 60, "the recorder")[0]
         mcap = bag / "killed_bag.mcap"
-        wait_for(lambda: len(pids_matching(str(scenario), "passcoord_ros.agent_node")) >= 1, 60, "the agents")
-        time.sleep(6.0)                                 # a few seconds of the run, then the fault
+        wait_for(lambda: mcap.exists(), 90, "the recorder's bag")
+        time.sleep(5.0)                                 # a few seconds of recording, then the fault
         os.kill(rec, signal.SIGKILL)
     finally:
         finish(proc, 180)
