@@ -306,10 +306,15 @@ def test_realtime_converges_under_10_percent_message_loss(network):
 
 # -- ends, signals and reloads (issues 18 and 20) ------------------------------------------------
 
-def test_a_clean_lockstep_end_warns_of_no_lost_neighbour(network, tmp_path):
-    """Neighbours that said done and then went are not lost (the SIGKILL case above still warns)."""
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_clean_end_warns_of_no_lost_neighbour(network, tmp_path, mode):
+    """Neighbours that said done and then went are not lost (the SIGKILL case above still warns).
+
+    Realtime agents started by hand end on their own clocks, so the first to end goes while
+    its neighbours still step.
+    """
     scenario, domain = network / "inventory.yaml", fresh_domain()
-    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", t_final=3.0)
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode=mode, t_final=12.0, speed=4.0)
              for i in (1, 2, 3, 4)]
     try:
         for p in procs:
