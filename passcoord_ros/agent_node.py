@@ -32,7 +32,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray, String
 
@@ -45,9 +45,9 @@ from .core.record import AGENT_COLUMNS, RecordWriter
 from .core.scenario import Scenario
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
-from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, Rejected, coupling_topic, decode_coupling_raw,
-                       encode_coupling, encode_coupling_raw, encode_stamped, encode_telemetry, plant_topics,
-                       status_topic, telemetry_period, telemetry_topic)
+from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, PLANT_FIELDS, Rejected, check_stamped, coupling_topic,
+                       decode_coupling_raw, decode_status, encode_coupling_raw, encode_stamped, encode_status,
+                       encode_telemetry, plant_topics, status_topic, telemetry_period, telemetry_topic)
 from .middleware import bound_reader_memory
 from .node_params import AGENT
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
@@ -75,12 +75,14 @@ class AgentNode(Node):
                                  f"{opts.mode} (agents of one process share the mode)")
             opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process, batch=opts.batch)
         self.opts, self.bus, self.group_ids = opts, bus, group_ids
+        self.model_id = agent_id
         self.subs: dict[int, object] = {}
         self.status_subs: dict[int, object] = {}
         self.entities_version = 0
         self._group = SelfServed() if opts.self_served else None
         self._ticker = None
         self._diag_count = 0
+        self._plant_incarnation = 0
         # a recorder (spawn --bag) must not lose a sample to a full keep-last history while it catches up
         depth = RECORDED_DEPTH if opts.extra_readers else 8 if opts.lockstep else 1
         self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth),
@@ -95,8 +97,9 @@ class AgentNode(Node):
         if model.plant.external:
             y_topic, u_topic = plant_topics(agent_id, model.plant)
             self.u_pub = self.create_publisher(Float64MultiArray, u_topic, coupling_qos(8))
+        self.epoch = time.time_ns() // 1000     # this incarnation: its messages name it from the first
         self.rt = rt = AgentRuntime(
-            model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self,
+            model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self, epoch=self.epoch,
             local=frozenset(bus.local) if bus is not None else group_ids, batched=group_ids,
             tel_period=telemetry_period(len(scn.ids)), recording=self.record is not None,
             where=f"{scn.name} in ROS domain {self.context.get_domain_id()}")
@@ -157,12 +160,11 @@ class AgentNode(Node):
     # -- the runtime's port ------------------------------------------------------
     def publish(self, sample, network: bool) -> None:
         """Send a coupling sample: on the topic if ``network``, to in-process neighbours through the bus."""
-        key = self.opts.key
-        msg = encode_coupling_raw(*sample) if key is None else encode_coupling(*sample, key)
+        msg = encode_coupling_raw(*sample, key=self.opts.key)    # signed or not, serialized by hand
         if network:
             self.pub.publish(msg)
         if self.bus is not None:
-            self.bus.publish(sample.agent, msg if key is None else serialize_message(msg))
+            self.bus.publish(sample.agent, msg)
 
     def write_row(self, line: str) -> None:
         """Append a line to the agent's record."""
@@ -170,15 +172,17 @@ class AgentNode(Node):
 
     def send_telemetry(self, values) -> None:
         """Publish a telemetry sample."""
-        self.tel_pub.publish(encode_telemetry(values))
+        self.tel_pub.publish(encode_telemetry(values, self.opts.key))
 
     def send_status(self, text: str) -> None:
         """Publish the agent's status (latched)."""
-        self.status_pub.publish(String(data=text))
+        self.status_pub.publish(String(data=encode_status(text, self.model_id, self.opts.run_id, self.epoch,
+                                                          self.opts.key)))
 
     def send_input(self, step: int, t: float, u: float) -> None:
         """Publish the external plant's input of step k."""
-        self.u_pub.publish(encode_stamped(INPUT_FIELDS, step, t, u))
+        rt = self.rt
+        self.u_pub.publish(encode_stamped(INPUT_FIELDS, step, t, u, rt.run_id, rt.model.id, rt.epoch, self.opts.key))
 
     def report_failure(self, failure) -> None:
         """Log the failure's headline (it reaches /rosout)."""
@@ -197,9 +201,15 @@ class AgentNode(Node):
         if len(data) > MAX_COUPLING_BYTES:
             raise Rejected("plant_oversized")
         try:
-            return [float(v) for v in deserialize_message(data, Float64MultiArray).data]
+            msg = deserialize_message(data, Float64MultiArray)
         except Exception:  # noqa: BLE001 - unusable bytes
             raise Rejected("plant_malformed") from None
+        values, incarnation = check_stamped(msg, PLANT_FIELDS, self.model.id, self.rt.run_id, self.opts.key)
+        if incarnation is not None:     # a plant node's start time: an older one's outputs are a replay
+            if incarnation < self._plant_incarnation:
+                raise Rejected("plant_stale_epoch")
+            self._plant_incarnation = incarnation
+        return list(values)
 
     def matching(self) -> Matching:
         """Matched publishers per input, readers of the coupling topic and of the plant input."""
@@ -217,8 +227,8 @@ class AgentNode(Node):
         if j in self.group_ids:
             return          # stepped in the same batch
         rt = self.rt
-        self.status_subs[j] = self.create_subscription(String, status_topic(j),
-                                                       lambda msg: rt.on_status(j, msg.data), latched_qos())
+        self.status_subs[j] = self.create_subscription(String, status_topic(j), partial(self._on_status, j),
+                                                       latched_qos())
         if self.bus is not None and j in self.bus.local:
             self.bus.subscribe(j, self)   # same process: no middleware in between
             return
@@ -228,6 +238,15 @@ class AgentNode(Node):
             event_callbacks=SubscriptionEventCallbacks(
                 liveliness=lambda s: rt.on_liveliness(j, s.alive_count, s.alive_count_change),
                 message_lost=lambda s: rt.on_lost_messages(j, s.total_count_change)))
+
+    def _on_status(self, j: int, msg: String) -> None:
+        """A neighbour's status, taken only when it is that neighbour's, of this run (and signed)."""
+        try:
+            text = decode_status(msg.data, j, self.rt.run_id, self.opts.key)
+        except Rejected as r:
+            self.rt.nb.reject("status_" + r.reason)
+            return
+        self.rt.on_status(j, text)
 
     def unfollow(self, j: int) -> None:
         """Destroy neighbour j's subscriptions."""
