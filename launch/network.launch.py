@@ -43,7 +43,7 @@ def _network(context):
     actions = [RegisterEventHandler(OnShutdown(on_shutdown=lambda event, context: end.interrupted()))]
     for spec in node_specs(plan):
         node = Node(package="passcoord_ros", executable=spec.executable, parameters=[spec.parameters],
-                    output="screen", emulate_tty=True)
+                    output="screen", emulate_tty=False)   # no tty: the monitor prints no \r progress line
         actions += [node, RegisterEventHandler(OnProcessExit(target_action=node, on_exit=_ending(end, spec.label)))]
     return actions
 

@@ -92,6 +92,12 @@ def launch_plan(args: Mapping[str, str]) -> NetworkPlan:
                       run_id=run_id if run_id >= 0 else None, monitor=monitor in ("true", "1", "yes"),
                       telemetry_every=every or None, auth_key=_text(args, "auth_key") or None,
                       bag=_text(args, "bag") or None)
+    if opts.auth_key is not None:   # as spawn does: a bad key ends the start here, not in every agent
+        from .core.files import read_key
+        try:
+            read_key(opts.auth_key)
+        except UsageError as exc:
+            raise UsageError(f"launch argument auth_key: {exc}") from None
     if opts.bag is not None and (opts.bag.exists() or opts.bag.is_symlink()):
         raise UsageError(f"bag:={opts.bag}: exists (a bag is a new directory)")
     return network_plan(scn, opts, probe_domain=False, flags=LAUNCH_FLAGS)

@@ -133,3 +133,37 @@ def test_the_package_does_not_import_launch_at_run_time():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+RUN_LAUNCH = """
+import sys
+import launch
+from launch.actions import IncludeLaunchDescription
+from launch.launch_description_sources import PythonLaunchDescriptionSource
+service = launch.LaunchService()
+service.include_launch_description(launch.LaunchDescription([IncludeLaunchDescription(
+    PythonLaunchDescriptionSource(sys.argv[1]), launch_arguments=[a.split(":=", 1) for a in sys.argv[2:]])]))
+sys.exit(service.run())
+"""
+
+
+def test_the_real_launch_ends_by_itself_with_the_verdict_last():
+    """``ros2 launch passcoord_ros network.launch.py``: ends when the run ends, its last line the verdict."""
+    pytest.importorskip("launch_ros", reason="launch_ros is not on PyPI: only a full ROS 2 install has it")
+    import subprocess
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    try:
+        get_package_prefix("passcoord_ros")
+    except PackageNotFoundError:
+        pytest.skip("passcoord_ros is not installed in an ament prefix (colcon build)")
+    from passcoord_ros.core.simulate import simulate
+    from rosutil import fresh_domain, ros_env
+    env = dict(ros_env(), ROS_DOMAIN_ID=str(fresh_domain()))
+    out = subprocess.run([sys.executable, "-c", RUN_LAUNCH, str(LAUNCH_FILE), f"scenario:={CONFIG / 'inventory.yaml'}",
+                          "t_final:=2"], env=env, capture_output=True, text=True, timeout=180)
+    ref = simulate(load_scenario(CONFIG / "inventory.yaml").with_t_final(2.0))
+    lines = [x for x in (out.stdout + out.stderr).splitlines() if x.strip()]
+    assert out.returncode == 0, lines[-10:]
+    assert lines[-1].endswith(f"inventory: t = 2 s, 200 steps: max |y_i - y_i*| = {ref.max_abs_error:.3g} "
+                              f"(tolerance 1e-06): NOT converged"), lines[-5:]
+    assert "Traceback" not in out.stdout + out.stderr
