@@ -121,13 +121,25 @@ def _extra_params(args) -> dict[str, object]:
     return extra
 
 
+def _check_port(port: int) -> None:
+    """The Foxglove bridge's port is free on 127.0.0.1 (else one line, before anything starts)."""
+    import importlib.util
+    import socket
+    if importlib.util.find_spec("passcoord_ros.foxglove_node") is None:
+        raise UsageError("--foxglove: this installation has no Foxglove bridge (passcoord_ros.foxglove_node)")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise UsageError(f"--foxglove: port {port} on 127.0.0.1: {exc.strerror or exc}") from None
+
+
 def options_from_args(scn: Scenario, args) -> RunOptions:
     """``passcoord spawn``'s flags as :class:`RunOptions` (cross-flag rules checked here)."""
     extra = _extra_params(args)
     if getattr(args, "foxglove", None) is not None:
-        import importlib.util
-        if importlib.util.find_spec("passcoord_ros.foxglove_node") is None:
-            raise UsageError("--foxglove: this installation has no Foxglove bridge (passcoord_ros.foxglove_node)")
+        _check_port(args.foxglove)
     if args.auth_key:
         from .core.files import read_key
         try:

@@ -528,3 +528,30 @@ def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
     assert "Traceback" not in err
     assert code == 0, err
     assert assert_prefix_of_reference(record, scenario) == 12001
+
+
+def test_spawn_serves_the_run_live_to_foxglove_as_a_supervised_child(network, tmp_path):
+    """``spawn --foxglove PORT``: the bridge is part of the run's plan; a client receives the run's topics."""
+    import asyncio
+    import socket
+    pytest.importorskip("websockets")
+    from test_foxglove import watch
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--t-final", "20", "--foxglove", str(port),
+                           "--domain-id", str(fresh_domain()))
+    try:
+        wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.foxglove_node", f"port:={port}"), 60,
+                 "the bridge")
+        wait_until_stepping(str(scenario))
+        channels, received = asyncio.run(watch(port, lambda: None, time.monotonic() + 15))
+    finally:
+        code, out, err = finish(proc, 240)
+    assert code == 1, err                                   # done, not converged at t = 20
+    topics = {c["topic"] for c in channels.values()}
+    assert {"/inventory/agent_1/telemetry", "/inventory/max_error"} <= topics, topics
+    assert received, "no message arrived"
+    assert not pids_matching(str(scenario), "passcoord_ros.foxglove_node")
+    assert f"connect to ws://127.0.0.1:{port}" in err and "Traceback" not in err
