@@ -189,8 +189,20 @@ class AgentNode(Node):
         self.get_logger().error(failure.headline())
 
     def log(self, level: str, text: str) -> None:
-        """One line on the node's logger."""
-        getattr(self.get_logger(), level)(text)
+        """One line on the node's logger.
+
+        rclpy ties a severity to each line that logs (it refuses another one from the same
+        line), so each level is logged from a line of its own.
+        """
+        logger = self.get_logger()
+        if level == "debug":
+            logger.debug(text)
+        elif level == "info":
+            logger.info(text)
+        elif level in ("warn", "warning"):
+            logger.warning(text)
+        else:
+            logger.error(text)
 
     def decode(self, data, sender: int):
         """A neighbour's serialized coupling message, checked (raises Rejected)."""
