@@ -205,8 +205,32 @@ def cmd_plant(args) -> int:
     if args.domain_id is not None:
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     from .plant_node import main as plant_main
+    extra = []
+    if args.auth_key:
+        from .core.files import read_key
+        read_key(args.auth_key)
+        extra += ["-p", f"auth_key_file:={Path(args.auth_key).resolve()}"]
+    if args.run_id is not None:
+        extra += ["-p", f"run_id:={args.run_id}"]
     return plant_main(["--ros-args", "-p", f"scenario:={scn.path}", "-p", f"agent_id:={args.agent}",
-                       "-p", f"mode:={args.mode}", "-p", f"speed:={float(args.speed)}"])
+                       "-p", f"mode:={args.mode}", "-p", f"speed:={float(args.speed)}", *extra])
+
+
+def cmd_key(args) -> int:
+    """``passcoord key FILE``: a fresh random key (64 hex digits), mode 0600; an existing file is kept."""
+    import os
+    import secrets
+    path = Path(args.file)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        raise UsageError(f"{path}: exists; a key file is never overwritten") from None
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "w") as f:
+        f.write(secrets.token_hex(32) + "\n")
+    print(f"key: {path} (mode 0600): give it to every part of the run with --auth-key", file=sys.stderr)
+    return EXIT_OK
 
 
 def cmd_plot(args) -> int:
@@ -331,7 +355,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall-clock limit of the run (default: generous, from the horizon)")
     n.add_argument("--on-death", choices=("stop", "restart", "drop"), default="stop",
                    help="realtime: what to do when an agent dies (default stop)")
-    n.add_argument("--auth-key", metavar="FILE", help="HMAC-SHA256 key file for coupling messages")
+    n.add_argument("--auth-key", metavar="FILE",
+                   help="the run's key file, signing every message (default: a fresh random key per run; "
+                        "the parts of a run split across hosts share one: passcoord key FILE)")
+    n.add_argument("--insecure", action="store_true",
+                   help="run without a key: nothing is signed, anyone in the domain can forge the run's "
+                        "messages (takeovers are flagged, not prevented)")
     n.add_argument("--telemetry-every", type=_in_schema("telemetry_every", int, lambda v: v > 0, "positive"),
                    default=None, metavar="N", help="publish telemetry every N steps (default: about 20 per "
                    "simulated second)" + _range("telemetry_every"))
@@ -365,7 +394,13 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
                     help="realtime: simulated s per wall s" + _range("speed"))
     pt.add_argument("--domain-id", type=_domain_id, default=None, metavar="D", help="ROS domain (0-232)")
+    pt.add_argument("--auth-key", metavar="FILE", help="the run's key file (as the agents have it)")
+    pt.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
+                    default=None, metavar="N", help="the run's identity (as spawn printed it)")
     pt.set_defaults(func=cmd_plant)
+    k = sub.add_parser("key", help="write a fresh random key file (mode 0600) for runs split across hosts")
+    k.add_argument("file")
+    k.set_defaults(func=cmd_key)
     pl = sub.add_parser("plot", help="draw a run record (CSV) or bag (spawn --bag)")
     pl.add_argument("csv")
     pl.add_argument("-o", "--output", required=True, metavar="PNG")

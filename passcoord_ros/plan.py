@@ -16,6 +16,7 @@ Examples
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import random
@@ -24,12 +25,13 @@ import socket
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
 from . import node_params
 from .core.errors import UsageError
+from .core.files import read_key
 from .core.scenario import Scenario
 from .protocol import RUN_ID_LIMIT, scenario_run_id
 
@@ -50,7 +52,7 @@ DROP_AFTER_S = 2.0
 #: The default port of the Foxglove bridge (``spawn --foxglove``).
 FOXGLOVE_PORT = 8765
 #: Parameters drawn afresh for each run: present in every plan, equal in none.
-PER_RUN = ("run_id", "start_time", "record_dir")
+PER_RUN = ("run_id", "start_time", "record_dir", "auth_key_file")
 #: ROS domain ids a participant may take (the RTPS port formula's range).
 DOMAIN_RANGE = (0, 232)
 ON_DEATH = ("stop", "restart", "drop")
@@ -169,7 +171,11 @@ class RunOptions:
     on_death : str
         Realtime: ``stop``, ``restart`` or ``drop`` an agent that dies.
     auth_key : Path, optional
-        HMAC-SHA256 key file of the coupling samples.
+        The run's key file, shared by every part of a run split across hosts (default: a fresh
+        random key written into the run's directory, mode 0600).
+    insecure : bool
+        Run without a key: nothing is signed (an outsider in the domain can forge messages;
+        takeovers are flagged, see the README's security section).
     extra_params, plant_params : mapping
         More agent parameters, test-only plant parameters.
     only : tuple of int, optional
@@ -196,6 +202,7 @@ class RunOptions:
     plant_params: tuple[tuple[str, Any], ...] = ()
     run_id: int | None = None
     foxglove: int | None = None
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         """Mappings become tuples of pairs, paths become Paths: the options are immutable."""
@@ -236,6 +243,7 @@ class NetworkPlan:
     keep_dir: bool = False
     foxglove: int | None = None
     asked_per_process: int | None = None
+    fresh_key: bool = False      # the key is drawn for this run: :func:`prepare` writes it
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -377,12 +385,55 @@ def _check_options(opts: RunOptions, scn: Scenario) -> None:
         raise UsageError(f"--foxglove: must be a TCP port in [1, 65535] (got {opts.foxglove})")
 
 
-def _run_id(opts: RunOptions, scn: Scenario) -> int:
+#: The parts of a run split across hosts agree on its identity when started within one window.
+SPLIT_WINDOW_S = 600.0
+
+
+def split_run_id(key: bytes, name: str, now: float) -> int:
+    """The run id of a split run: from the shared key and the start (a new one every window, never repeating).
+
+    Parts started in the same :data:`SPLIT_WINDOW_S` window (UTC) agree without being told; an
+    earlier run's samples carry an earlier id and are refused as another run's.
+    """
+    window = int(now // SPLIT_WINDOW_S)
+    digest = hashlib.sha256(b"passcoord-split-run\0" + key + b"\0" + name.encode() + b"\0" + str(window).encode())
+    return int.from_bytes(digest.digest()[:6], "big") % RUN_ID_LIMIT
+
+
+def _run_id(opts: RunOptions, scn: Scenario, now: float) -> int:
     if opts.run_id is not None:
         return opts.run_id
-    if opts.only:   # a run split across hosts: every part must agree without being told
+    if opts.only and opts.auth_key:   # a run split across hosts: every part agrees without being told
+        return split_run_id(read_key(opts.auth_key), scn.name, now)
+    if opts.only:                     # --insecure: the scenario's name is all the parts share
         return scenario_run_id(scn.name)
     return secrets.randbelow(RUN_ID_LIMIT)
+
+
+def _keyed(opts: RunOptions, run_dir: Path) -> tuple[RunOptions, bool]:
+    """The options with the run's key file: given, or a fresh one in the run's directory (insecure: none)."""
+    if opts.auth_key or opts.insecure:
+        return opts, False
+    if opts.only:
+        raise UsageError("--agents: the parts of a run split across hosts need one key: give every part the "
+                         "same --auth-key FILE (passcoord key FILE writes one), or --insecure")
+    return replace(opts, auth_key=Path(run_dir) / RUN_KEY_NAME), True
+
+
+#: The name of a run's fresh key file in its directory.
+RUN_KEY_NAME = "run.key"
+
+
+def prepare(plan: NetworkPlan) -> None:
+    """Make the run's private directory and, when the plan draws one, write its fresh key (mode 0600).
+
+    The key never appears on a command line, in a parameter dump or in a log: the nodes get its path.
+    """
+    plan.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    if plan.fresh_key and plan.key is not None and not plan.key.exists():
+        fd = os.open(plan.key, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32) + "\n")
 
 
 def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path, n_procs: int,
@@ -474,12 +525,14 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     ids = tuple(opts.only or scn.ids)
     k = choose_groups(len(ids), opts.per_process, opts.mode)
     groups = tuple(tuple(g) for g in agent_groups(scn, ids, k))
-    run_id = _run_id(opts, scn)
+    run_dir = run_dir if run_dir is not None else new_run_dir(scn.name)
+    now = time.time() if now is None else now
+    opts, fresh_key = _keyed(opts, run_dir)
+    run_id = _run_id(opts, scn, now)
     drop = DROP_AFTER_S if opts.mode == "realtime" and opts.on_death == "drop" else 0.0
     monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor else None
     domain, source = choose_domain(opts.domain_id, probe=probe_domain)
-    run_dir = run_dir if run_dir is not None else new_run_dir(scn.name)
-    common = tuple(_agent_common(scn, opts, run_id, run_dir, len(groups), time.time() if now is None else now))
+    common = tuple(_agent_common(scn, opts, run_id, run_dir, len(groups), now))
     plants, side = _side_nodes(scn, opts, ids, run_id, monitor)
     agents = [NodePlan("agents", "agent_node", (("agent_ids", g),) + common, g) for g in groups]
     first = [n for n in side if n.role in ("recorder", "monitor")]   # up before the agents look for them
@@ -489,7 +542,7 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     return NetworkPlan(scn, Path(scn.path), opts.mode, run_id, domain, source, Path(run_dir), groups, nodes,
                        monitor, opts.timeout or default_timeout(scn, opts.mode, opts.speed), opts.on_death,
                        Path(opts.auth_key).resolve() if opts.auth_key else None, opts.record, opts.bag,
-                       opts.only, opts.quiet, opts.keep_dir, opts.foxglove, opts.per_process)
+                       opts.only, opts.quiet, opts.keep_dir, opts.foxglove, opts.per_process, fresh_key)
 
 
 def comparable(node: NodePlan) -> tuple:

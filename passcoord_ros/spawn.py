@@ -33,13 +33,17 @@ def SpawnPlan(scn: Scenario, **options) -> NetworkPlan:  # noqa: N802 - the form
 
 def _announce(plan: NetworkPlan, log) -> None:
     scn = plan.scenario
+    if plan.key is None:   # said even with --json: the first line of every insecure run
+        print(f"spawn: INSECURE: no key, nothing is signed: anyone in ROS domain {plan.domain} can forge this "
+              "run's messages (takeovers are flagged, not prevented)", file=sys.stderr)
     if plan.asked_per_process and plan.per_process != plan.asked_per_process:
         log(f"spawn: {len(plan.ids)} agents need {plan.per_process} agents per process to stay within "
             f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
     log(f"spawn: {scn.name}: ROS domain {plan.domain} ({plan.domain_source}); watch it with "
         f"ROS_DOMAIN_ID={plan.domain} ros2 topic echo /{scn.name}/max_error")
     n_procs = len(plan.agent_processes) + len(plan.role("plant"))
-    log(f"spawn: {len(plan.ids)} agents in {n_procs} processes, {plan.mode}, run {plan.run_id}, "
+    signed = ("signed with a fresh key" if plan.fresh_key else f"signed with {plan.key}") if plan.key else "unsigned"
+    log(f"spawn: {len(plan.ids)} agents in {n_procs} processes, {plan.mode}, run {plan.run_id} ({signed}), "
         f"{scn.steps} steps of {scn.dt:g} s; the run's parts and logs: {plan.run_dir}")
     if plan.foxglove is not None:
         log(f"spawn: live view: open Foxglove and connect to ws://127.0.0.1:{plan.foxglove}")
@@ -140,6 +144,8 @@ def options_from_args(scn: Scenario, args) -> RunOptions:
     extra = _extra_params(args)
     if getattr(args, "foxglove", None) is not None:
         _check_port(args.foxglove)
+    if args.auth_key and getattr(args, "insecure", False):
+        raise UsageError("--insecure: a run with --auth-key is signed; give one or the other")
     if args.auth_key:
         from .core.files import read_key
         try:
@@ -153,7 +159,8 @@ def options_from_args(scn: Scenario, args) -> RunOptions:
                       plant_params={k: v for k, v in (("nan_every", args.inject_plant_nan),
                                                       ("noise", args.inject_plant_noise)) if v},
                       extra_params=extra, only=tuple(sorted(args.agents)) if args.agents else None,
-                      run_id=args.run_id, monitor=not args.no_monitor, foxglove=getattr(args, "foxglove", None))
+                      run_id=args.run_id, monitor=not args.no_monitor, foxglove=getattr(args, "foxglove", None),
+                      insecure=getattr(args, "insecure", False))
 
 
 def run_spawn(scn: Scenario, args) -> dict:

@@ -31,7 +31,7 @@ from pathlib import Path
 from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, last_complete_line, merge_records
 from .facts import AgentFacts
-from .plan import NetworkPlan, NodePlan
+from .plan import NetworkPlan, NodePlan, prepare
 
 
 @dataclass(frozen=True)
@@ -597,7 +597,7 @@ class Supervisor:
 
     def run(self) -> Outcome:
         """Run the plan to its end; raises :class:`RunFailed` (reason, logs, record) if it cannot."""
-        self.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        prepare(self.plan)      # the private run directory, and the run's fresh key in it
         with SignalGuard() as guard:
             shm_before = shm_files()
             try:
