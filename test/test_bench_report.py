@@ -1,26 +1,29 @@
 """The bench's verdict follows its targets, from the figures of the runs (no ROS traffic here)."""
 from __future__ import annotations
 
-import statistics
+import pytest
 
+from passcoord_ros.bench import floor as bench_floor
 from passcoord_ros.bench import report
 
 
-def _pair(floor: float, network: float) -> dict:
-    return {"floor": {"ok": True, "rounds_per_s": floor, "cpu_us_per_round": 600.0},
-            "floor_with_model": {"ok": True, "rounds_per_s": 0.9 * floor},
-            "network": {"ok": True, "steps_per_s": network, "cpu_us_per_agent_step": 160.0},
-            "ratio": network / floor, "floor_with_model_ratio": 0.9}
+def _pair(floor: float, network: float, insecure: float | None = None) -> dict:
+    unsigned = {"ok": False, "error": "spawn failed"} if insecure is None else \
+        {"ok": True, "steps_per_s": insecure, "cpu_us_per_agent_step": 150.0, "signed": False}
+    return bench_floor.pair_figures({"ok": True, "rounds_per_s": floor, "cpu_us_per_round": 600.0},
+                                    {"ok": True, "rounds_per_s": 0.9 * floor},
+                                    {"ok": True, "steps_per_s": network, "cpu_us_per_agent_step": 160.0,
+                                     "signed": True}, unsigned)
 
 
-def _out(ratios: list[float], rt_age: int, rt_p99: float, converge_wall: float) -> dict:
-    pairs = [_pair(3000.0, 3000.0 * r) for r in ratios]
+def _out(ratios: list[float], rt_age: int, rt_p99: float, converge_wall: float,
+         insecure: list[float | None] | None = None) -> dict:
+    pairs = [_pair(3000.0, 3000.0 * r, 3000.0 * r / a if a else None)
+             for r, a in zip(ratios, insecure or [1.0] * len(ratios))]
     return {"machine": {"nproc": 2, "cpu_model": "test", "mem_total_mb": 1, "python": "3", "rclpy": "x", "rmw": "y",
                         "loadavg_at_start": [0, 0, 0], "loadavg_at_end": [0, 0, 0]},
             "args": {"steps": 2000},
-            "floor": {"pairs": pairs, "rounds": 5000, "median_ratio": statistics.median(ratios),
-                      "median_floor_rounds_per_s": 3000.0, "median_network_steps_per_s": 3000.0,
-                      "median_floor_with_model_ratio": 0.9},
+            "floor": {"pairs": pairs, "rounds": 5000, **bench_floor.pair_medians(pairs)},
             "converge": {"ok": True, "converged": True, "wall_s": converge_wall, "agents": 128, "t_final": 577.0,
                          "label": "converge N=128", "grouping": "spawn", "processes": 1, "agents_per_process": 128,
                          "horizon_steps": 57700, "outcome": "converged", "steps_per_s": 1500.0, "max_abs_error": 9e-4},
@@ -51,3 +54,23 @@ def test_the_table_shows_every_pair_and_the_median():
     assert "median ratio 0.60" in text
     assert sum(1 for line in text.splitlines() if line.strip().startswith(("1 ", "2 ", "3 "))) >= 3
     assert "1000" in text and "p99" in text
+
+
+AUTH = "4 agents, lockstep: signed / --insecure steps/s, median of pairs"
+
+
+def test_the_signed_network_is_judged_against_the_unsigned_one_of_its_pairs():
+    # signed / insecure per pair 0.97, 0.93, 0.96: median 0.96 >= 0.95, whatever the floor ratios
+    out = _out([0.5, 0.7, 0.6], rt_age=1, rt_p99=1.2, converge_wall=60.0, insecure=[0.97, 0.93, 0.96])
+    assert out["floor"]["median_auth_ratio"] == pytest.approx(0.96)
+    assert _verdict(out)[AUTH] is True
+    text = report.format_table(out)
+    assert "median signed / insecure 0.960" in text
+    rows = [ln.split() for ln in text.splitlines() if ln.split()[:1] in (["1"], ["2"], ["3"]) and "." in ln]
+    assert [r[-1] for r in rows] == ["0.970", "0.930", "0.960"]
+    # 0.97, 0.90, 0.94: median 0.94 misses; an unsigned run that failed drops its pair and is listed
+    out = _out([0.5, 0.7, 0.6, 0.6], rt_age=1, rt_p99=1.2, converge_wall=60.0, insecure=[0.97, 0.90, 0.94, None])
+    assert out["floor"]["median_auth_ratio"] == pytest.approx(0.94)
+    assert out["floor"]["pairs"][3]["auth_ratio"] is None
+    assert _verdict(out)[AUTH] is False
+    assert "floor pair 4" in out["failed_runs"]

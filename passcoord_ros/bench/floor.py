@@ -39,78 +39,111 @@ _DATA = struct.Struct("<7d")
 EXTRAS = ("model", "events", "profile")
 
 
+class _Model:
+    """The agent's own model step, as the floor plus model computes it every round."""
+
+    def __init__(self, scenario: str, agent: int, neighbours: list[int]) -> None:
+        from ..core.agent import Coupling
+        from ..core.scenario import load_scenario
+        scn = load_scenario(scenario)
+        self.model, self.state, self.dt = scn.agent(agent), scn.initial[agent].copy(), scn.dt
+        self.held = Coupling(float(len(neighbours)), 0.5 * len(neighbours), 0.25 * len(neighbours))
+
+    def step(self, k: int) -> None:
+        """Step the model once, at round ``k``."""
+        self.state = self.model.step(k * self.dt, self.state, self.dt, self.held)
+
+
+class _Exchange:
+    """One floor agent's endpoints: its topic, its neighbours' readers and one wait set over them."""
+
+    def __init__(self, node, agent: int, neighbours: list[int], extras: frozenset[str]) -> None:
+        from std_msgs.msg import Float64MultiArray
+
+        from ..compat import wait_set
+        from ..hotpath import LIVELINESS_CHANGED
+        from ..qos import coupling_qos, coupling_reader_qos
+        self.msg_type = Float64MultiArray
+        self.pub = node.create_publisher(Float64MultiArray, f"agent_{agent}", coupling_qos(8))
+        events = {}
+        if "events" in extras:
+            from rclpy.event_handler import SubscriptionEventCallbacks
+            events = {"event_callbacks": SubscriptionEventCallbacks(liveliness=lambda _s: None)}
+        self.subs = [node.create_subscription(Float64MultiArray, f"agent_{j}", lambda _m: None,
+                                              coupling_reader_qos(True), raw=True, **events) for j in neighbours]
+        self.live = [h for s in self.subs for h in s.event_handlers if h.event_type == LIVELINESS_CHANGED]
+        self.ws = wait_set(len(self.subs), 0, len(self.live), node.context)
+        self.handles = [s.handle for s in self.subs]
+        self.index = {h.pointer: n for n, h in enumerate(self.handles)}
+
+    def discover(self, deadline: float) -> None:
+        """Wait until every neighbour reads this agent's topic and this agent reads every neighbour's."""
+        subs = self.subs
+        while not (self.pub.get_subscription_count() >= len(subs) and all(s.get_publisher_count() for s in subs)):
+            if time.monotonic() > deadline:
+                raise TimeoutError("neighbours not discovered")
+            time.sleep(0.005)
+
+    def wait(self, heard: list[int]) -> bool:
+        """One wait over the readers; take every ready sample into ``heard``. True if the wait was empty."""
+        ws = self.ws
+        ws.clear_entities()
+        for h in self.handles:
+            ws.add_subscription(h)
+        for h in self.live:
+            h.add_to_wait_set(ws)
+        ws.wait(int(1e9))
+        for h in self.live:
+            if h.is_ready(ws):
+                h.take_data()
+        ready = ws.get_ready_entities("subscription")
+        for ptr in ready:
+            n = self.index[ptr]
+            while (got := self.handles[n].take_message(self.msg_type, True)) is not None:
+                heard[n] = int(_DATA.unpack_from(got[0], len(_HEAD))[3]) + 1
+        return not ready
+
+
+def _rounds(ex: _Exchange, agent: int, rounds: int, deadline: float, model: _Model | None) -> dict:
+    """The exchange itself: ``rounds`` rounds, each after every neighbour's previous one is in."""
+    heard = [0] * len(ex.subs)   # rounds received from each neighbour
+    waits = empty = 0
+    t0, cpu0 = time.monotonic(), time.process_time()
+    for k in range(rounds):
+        if model is not None:
+            model.step(k)
+        ex.pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25))
+        while min(heard) <= k:
+            empty += ex.wait(heard)
+            waits += 1
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"stuck at round {k}: heard {heard}")
+    t1, cpu1 = time.monotonic(), time.process_time()
+    ex.pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, rounds, 0.0, 0.0, 0.0))  # the neighbours' last wait
+    return {"agent": agent, "rounds": rounds, "run_s": t1 - t0, "waits": waits, "empty_waits": empty,
+            "cpu_us_per_round": 1e6 * (cpu1 - cpu0) / rounds}
+
+
 def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str,
            scenario: str | None = None, extras: frozenset[str] = frozenset()) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
-    from std_msgs.msg import Float64MultiArray
 
-    from ..qos import coupling_qos, coupling_reader_qos
-
-    model = None
     if "profile" in extras:
         from ..middleware import bound_reader_memory
         bound_reader_memory()
-    if "model" in extras:    # the floor plus the one thing a step must compute: the agent's own model step
-        from ..core.agent import Coupling
-        from ..core.scenario import load_scenario
-        scn = load_scenario(scenario)
-        model, state, dt = scn.agent(agent), scn.initial[agent].copy(), scn.dt
-        held = Coupling(float(len(neighbours)), 0.5 * len(neighbours), 0.25 * len(neighbours))
+    # the floor plus the one thing a step must compute: the agent's own model step
+    model = _Model(scenario, agent, neighbours) if "model" in extras else None
     rclpy.init()
     node = None
     try:
         node = Node(f"floor_{agent}", namespace=namespace)
-        pub = node.create_publisher(Float64MultiArray, f"agent_{agent}", coupling_qos(8))
-        events = {}
-        if "events" in extras:
-            from rclpy.event_handler import SubscriptionEventCallbacks
-            events = {"event_callbacks": SubscriptionEventCallbacks(liveliness=lambda _s: None)}
-        subs = [node.create_subscription(Float64MultiArray, f"agent_{j}", lambda _m: None,
-                                         coupling_reader_qos(True), raw=True, **events) for j in neighbours]
-        from ..compat import wait_set
-        from ..hotpath import LIVELINESS_CHANGED
-        live = [h for s in subs for h in s.event_handlers if h.event_type == LIVELINESS_CHANGED]
-        ws = wait_set(len(subs), 0, len(live), node.context)
-        handles = [s.handle for s in subs]
-        index = {h.pointer: n for n, h in enumerate(handles)}
+        ex = _Exchange(node, agent, neighbours, extras)
         deadline = time.monotonic() + timeout
-        while not (pub.get_subscription_count() >= len(subs) and all(s.get_publisher_count() for s in subs)):
-            if time.monotonic() > deadline:
-                raise TimeoutError("neighbours not discovered")
-            time.sleep(0.005)
-        heard = [0] * len(subs)   # rounds received from each neighbour
-        waits = empty = 0
-        t0, cpu0 = time.monotonic(), time.process_time()
-        for k in range(rounds):
-            if model is not None:
-                state = model.step(k * dt, state, dt, held)
-            pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25))
-            while min(heard) <= k:
-                ws.clear_entities()
-                for h in handles:
-                    ws.add_subscription(h)
-                for h in live:
-                    h.add_to_wait_set(ws)
-                ws.wait(int(1e9))
-                for h in live:
-                    if h.is_ready(ws):
-                        h.take_data()
-                ready = ws.get_ready_entities("subscription")
-                waits += 1
-                empty += not ready
-                for ptr in ready:
-                    n = index[ptr]
-                    while (got := handles[n].take_message(Float64MultiArray, True)) is not None:
-                        heard[n] = int(_DATA.unpack_from(got[0], len(_HEAD))[3]) + 1
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"stuck at round {k}: heard {heard}")
-        t1, cpu1 = time.monotonic(), time.process_time()
-        pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, rounds, 0.0, 0.0, 0.0))  # the neighbours' last wait
-        print(json.dumps({"agent": agent, "rounds": rounds, "run_s": t1 - t0, "waits": waits, "empty_waits": empty,
-                          "cpu_us_per_round": 1e6 * (cpu1 - cpu0) / rounds}), flush=True)
-        pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
+        ex.discover(deadline)
+        print(json.dumps(_rounds(ex, agent, rounds, deadline, model)), flush=True)
+        ex.pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
         time.sleep(0.2)
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -183,84 +216,150 @@ def main(argv: list[str] | None = None) -> int:
                   a.scenario, extras)
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def _median(values) -> float | None:
+    """The median of the values that are there (None and 0 are runs that failed), or None."""
+    import statistics
+    values = [v for v in values if v]
+    return statistics.median(values) if values else None
+
+
+def _ratio(a: dict, a_key: str, b: dict, b_key: str) -> float | None:
+    """``a[a_key] / b[b_key]`` when both runs succeeded, else None."""
+    return a[a_key] / b[b_key] if a.get("ok") and b.get("ok") and b.get(b_key) else None
+
+
+def _networks(n: int, net_scn, domains) -> dict[str, dict]:
+    """Pair ``n``'s two networks, signed (spawn's default, a fresh key) and ``--insecure``.
+
+    Which goes first alternates from pair to pair, so a drift of the machine's load does not
+    favour one of them.
+    """
+    from .network import run_network
+    order = (True, False) if n % 2 else (False, True)
+    nets = {}
+    for insecure in order:
+        kind = "insecure" if insecure else "signed"
+        nets[kind] = run_network(net_scn, domains, f"pair {n + 1} network ({kind})", 1, timeout=120.0,
+                                 attempts=2, insecure=insecure)
+    nets["order"] = "insecure first" if order[0] else "signed first"
+    return nets
+
+
+def _pair(n: int, scn, net_scn, domains, work: Path, rounds: int) -> dict:
+    """One pair: the floor, the floor plus model, the signed and the unsigned network."""
+    f = run_floor(scn, domains, work, str(work), rounds)
+    fm = run_floor(scn, domains, work, str(work), rounds, extras=("model",))
+    nets = _networks(n, net_scn, domains)
+    return pair_figures(f, fm, nets["signed"], nets["insecure"], nets["order"])
+
+
+def pair_figures(floor: dict, floor_with_model: dict, network: dict, network_insecure: dict,
+                 order: str = "") -> dict:
+    """One pair's runs and ratios.
+
+    ``ratio``: the signed network's steps/s over the floor's rounds/s; ``floor_with_model_ratio``:
+    the floor plus model over the floor; ``auth_ratio``: signed over ``--insecure`` steps/s.
+    A ratio with a failed run is None.
+    """
+    return {"floor": floor, "floor_with_model": floor_with_model, "network": network,
+            "network_insecure": network_insecure, "order": order,
+            "ratio": _ratio(network, "steps_per_s", floor, "rounds_per_s"),
+            "floor_with_model_ratio": _ratio(floor_with_model, "rounds_per_s", floor, "rounds_per_s"),
+            "auth_ratio": _ratio(network, "steps_per_s", network_insecure, "steps_per_s")}
+
+
+def _pair_line(n: int, pairs: int, p: dict) -> str:
+    """The progress line of one pair."""
+    def rate(run: dict, key: str, unit: str = "") -> str:
+        return f"{run[key]:.0f}{unit}" if run.get("ok") else "FAILED"
+    f, fm, r, ri = p["floor"], p["floor_with_model"], p["network"], p["network_insecure"]
+    return (f"pair {n + 1}/{pairs}: floor {rate(f, 'rounds_per_s', ' rounds/s')}, floor + model "
+            f"{rate(fm, 'rounds_per_s')}, network signed {rate(r, 'steps_per_s', ' steps/s')}, insecure "
+            f"{rate(ri, 'steps_per_s', ' steps/s')}" + (f", ratio {p['ratio']:.2f}" if p["ratio"] else "")
+            + (f", signed/insecure {p['auth_ratio']:.3f}" if p["auth_ratio"] else ""))
 
 
 def run_pairs(inventory: Path, domains, work: Path, pairs: int = PAIRS, rounds: int = ROUNDS) -> dict:
-    """Floor and network in turn, ``pairs`` times: each pair's ratio, and their median.
+    """Floor and network in turn, ``pairs`` times: each pair's ratios, and their medians.
 
     The network is the paper's 4 agents through spawn as a user runs it (lockstep, one
-    process per agent, monitor on), ``rounds`` steps.
+    process per agent, monitor on), ``rounds`` steps, signed with a fresh key (spawn's
+    default): ``ratio`` is that network over the floor (which signs nothing). Each pair
+    also runs the same network ``--insecure``: ``auth_ratio`` is signed over unsigned steps/s.
     """
-    import statistics
-
     from ..core.scenario import load_scenario
-    from .network import run_network
     from .procs import log
     from .scenarios import copy_scenario
     scn = load_scenario(copy_scenario(inventory, work / "floor_pairs"))
     net_scn = scn.with_t_final(round(rounds * scn.dt, 9))
     out: list[dict] = []
     for n in range(pairs):
-        f = run_floor(scn, domains, work, str(work), rounds)
-        fm = run_floor(scn, domains, work, str(work), rounds, extras=("model",))
-        r = run_network(net_scn, domains, f"pair {n + 1} network", 1, timeout=120.0, attempts=2)
-        ratio = r["steps_per_s"] / f["rounds_per_s"] if f["ok"] and r["ok"] else None
-        model_ratio = fm["rounds_per_s"] / f["rounds_per_s"] if f["ok"] and fm["ok"] else None
-        out.append({"floor": f, "floor_with_model": fm, "network": r, "ratio": ratio,
-                    "floor_with_model_ratio": model_ratio})
-        log(f"pair {n + 1}/{pairs}: floor " + (f"{f['rounds_per_s']:.0f} rounds/s" if f["ok"] else "FAILED") +
-            ", floor + model " + (f"{fm['rounds_per_s']:.0f}" if fm["ok"] else "FAILED") +
-            ", network " + (f"{r['steps_per_s']:.0f} steps/s" if r["ok"] else "FAILED") +
-            (f", ratio {ratio:.2f}" if ratio else ""))
-    ratios = [p["ratio"] for p in out if p["ratio"]]
-    floors = [p["floor"]["rounds_per_s"] for p in out if p["floor"]["ok"]]
-    nets = [p["network"]["steps_per_s"] for p in out if p["network"]["ok"]]
-    with_model = [p["floor_with_model_ratio"] for p in out if p["floor_with_model_ratio"]]
-    return {"pairs": out, "rounds": rounds, "median_ratio": statistics.median(ratios) if ratios else None,
-            "median_floor_with_model_ratio": statistics.median(with_model) if with_model else None,
-            "median_floor_rounds_per_s": statistics.median(floors) if floors else None,
-            "median_network_steps_per_s": statistics.median(nets) if nets else None}
+        out.append(_pair(n, scn, net_scn, domains, work, rounds))
+        log(_pair_line(n, pairs, out[-1]))
+    res = {"pairs": out, "rounds": rounds, **pair_medians(out),
+           "network_signed": all(p["network"].get("signed") for p in out if p["network"]["ok"])}
+    if res["median_auth_ratio"]:
+        log(f"signed / insecure network, median of {pairs} pairs: {res['median_auth_ratio']:.3f}")
+    return res
+
+
+def pair_medians(pairs: list[dict]) -> dict:
+    """The medians over the pairs (of :func:`pair_figures`) whose runs succeeded."""
+    res = {"median_ratio": _median(p["ratio"] for p in pairs),
+           "median_floor_with_model_ratio": _median(p["floor_with_model_ratio"] for p in pairs),
+           "median_floor_rounds_per_s": _median(p["floor"].get("rounds_per_s") for p in pairs if p["floor"]["ok"]),
+           "median_auth_ratio": _median(p["auth_ratio"] for p in pairs)}
+    for kind in ("network", "network_insecure"):
+        ok = [p[kind] for p in pairs if p[kind]["ok"]]
+        res[f"median_{kind}_steps_per_s"] = _median(r.get("steps_per_s") for r in ok)
+        res[f"median_{kind}_cpu_us_per_agent_step"] = _median(r.get("cpu_us_per_agent_step") for r in ok)
+    return res
 
 
 #: The factor runs: the floor, each extra alone, all of them; then the network without its monitor.
 FACTORS = ((), ("model",), ("events",), ("profile",), EXTRAS)
 
 
-def run_factors(inventory: Path, domains, work: Path, repeats: int = 2, rounds: int = ROUNDS) -> dict:
-    """The floor with what the network adds, one factor at a time, interleaved ``repeats`` times.
-
-    Each figure is the median of its runs, also as a fraction of the plain floor's median; the
-    network without its monitor (``--no-monitor``) closes the table, so the monitor's share shows
-    against the pairs' network (monitor on).
-    """
-    import statistics
-
-    from ..core.scenario import load_scenario
+def _factor_runs(scn, net_scn, domains, work: Path, repeats: int, rounds: int) -> dict[str, list[dict]]:
+    """Every factor's runs, interleaved: the floor variants, then the network without its monitor (signed)."""
     from .network import run_network
-    from .procs import log
-    from .scenarios import copy_scenario
-    scn = load_scenario(copy_scenario(inventory, work / "floor_factors"))
-    net_scn = scn.with_t_final(round(rounds * scn.dt, 9))
     runs: dict[str, list[dict]] = {}
     for _ in range(repeats):
         for extras in FACTORS:
             name = "+".join(extras) or "floor"
             runs.setdefault(name, []).append(run_floor(scn, domains, work, str(work), rounds, extras=extras))
         r = run_network(net_scn, domains, "network without monitor", 1, timeout=120.0, monitor=False)
+        cpu = r.get("cpu_us_per_agent_step")
         runs.setdefault("network, no monitor", []).append(
             {"ok": r["ok"], "rounds_per_s": r.get("steps_per_s"), "error": r.get("error"),
-             "cpu_us_per_round": 4 * r["cpu_us_per_agent_step"] if r.get("cpu_us_per_agent_step") else None})
+             "cpu_us_per_round": len(scn.ids) * cpu if cpu else None})
+    return runs
+
+
+def run_factors(inventory: Path, domains, work: Path, repeats: int = 2, rounds: int = ROUNDS) -> dict:
+    """The floor with what the network adds, one factor at a time, interleaved ``repeats`` times.
+
+    Each figure is the median of its runs, also as a fraction of the plain floor's median; the
+    network without its monitor (``--no-monitor``, signed as spawn's default) closes the table,
+    so the monitor's share shows against the pairs' network (monitor on).
+    """
+    from ..core.scenario import load_scenario
+    from .procs import log
+    from .scenarios import copy_scenario
+    scn = load_scenario(copy_scenario(inventory, work / "floor_factors"))
+    net_scn = scn.with_t_final(round(rounds * scn.dt, 9))
     out = {}
-    for name, rs in runs.items():
+    for name, rs in _factor_runs(scn, net_scn, domains, work, repeats, rounds).items():
         ok = [r for r in rs if r["ok"]]
-        out[name] = {"rounds_per_s": statistics.median(r["rounds_per_s"] for r in ok) if ok else None,
-                     "cpu_us_per_round": statistics.median(r["cpu_us_per_round"] for r in ok
-                                                           if r.get("cpu_us_per_round")) if ok else None,
+        out[name] = {"rounds_per_s": _median(r["rounds_per_s"] for r in ok),
+                     "cpu_us_per_round": _median(r.get("cpu_us_per_round") for r in ok),
                      "runs": [r.get("rounds_per_s") for r in rs], "failed": [r.get("error") for r in rs if not r["ok"]]}
     base = out["floor"]["rounds_per_s"]
     for v in out.values():
         v["of_floor"] = v["rounds_per_s"] / base if base and v["rounds_per_s"] else None
     log("factors: " + ", ".join(f"{k} {v['of_floor']:.2f}" for k, v in out.items() if v["of_floor"]))
     return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

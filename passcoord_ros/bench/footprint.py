@@ -71,11 +71,14 @@ def import_footprint(scenario: Path, domains: Domains, work: Path) -> list | Non
 def hot_path_costs(scn, repeats: int = 3000) -> dict:
     """Microseconds per call of the agent node's per-step work (best of 5 batches each)."""
     from ..core.record import agent_row
-    from ..messages import decode_coupling, encode_coupling, encode_telemetry
+    from ..messages import decode_coupling, decode_coupling_raw, encode_coupling, encode_coupling_raw, encode_telemetry
     a = scn.agents[1] if len(scn.agents) > 1 else scn.agents[0]
     s = scn.initial[a.id].copy()
     values = {j: (0.5, 0.25) for j, _ in a.neighbours}
     msg = encode_coupling(2, 9, 123, 7, 0.07, 0.5, 0.25)
+    key = bytes(range(32))   # a fixed key: what a sample costs to sign and check, not a secret
+    raw, signed = encode_coupling_raw(2, 9, 123, 7, 0.07, 0.5, 0.25), encode_coupling_raw(2, 9, 123, 7, 0.07, 0.5,
+                                                                                          0.25, key=key)
 
     def timeit(fn, batches: int = 5) -> float:
         """Best of ``batches``: a preempted batch on a busy machine says nothing about the code."""
@@ -95,6 +98,10 @@ def hot_path_costs(scn, repeats: int = 3000) -> dict:
         "model.coupling": timeit(lambda: a.coupling(values)),
         "encode_coupling": timeit(lambda: encode_coupling(2, 9, 123, 7, 0.07, 0.5, 0.25)),
         "decode_coupling": timeit(lambda: decode_coupling(msg, 2, 9)),
+        "encode_coupling_raw": timeit(lambda: encode_coupling_raw(2, 9, 123, 7, 0.07, 0.5, 0.25)),
+        "decode_coupling_raw": timeit(lambda: decode_coupling_raw(raw, 2, 9)),
+        "encode_coupling_raw signed": timeit(lambda: encode_coupling_raw(2, 9, 123, 7, 0.07, 0.5, 0.25, key=key)),
+        "decode_coupling_raw signed": timeit(lambda: decode_coupling_raw(signed, 2, 9, key)),
         "agent_row (CSV record)": timeit(lambda: agent_row(a, 7, 0.07, s)),
         "telemetry (model + encode)": timeit(lambda: (a.telemetry(0.07, s), encode_telemetry(tuple(
             float(v) for v in range(12))))),

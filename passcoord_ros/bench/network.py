@@ -42,11 +42,15 @@ CONVERGE_EXTRA_S = 1.0
 
 def run_network(scn, domains: Domains, label: str, per_process: int | None = None,
                 executor: str | None = None, timeout: float | None = None, attempts: int = 1,
-                monitor: bool = True) -> dict:
-    """One lockstep run (retried ``attempts - 1`` times if it fails, e.g. under load)."""
+                monitor: bool = True, insecure: bool = False) -> dict:
+    """One lockstep run (retried ``attempts - 1`` times if it fails, e.g. under load).
+
+    Signed with a fresh key as spawn's default, or unsigned with ``insecure`` (``--insecure``);
+    the result's ``signed`` says which the plan was.
+    """
     errors = []
     for attempt in range(attempts):
-        res = _run_once(scn, domains, label, per_process, executor, timeout, monitor)
+        res = _run_once(scn, domains, label, per_process, executor, timeout, monitor, insecure)
         if res["ok"]:
             break
         errors.append({k: res.get(k) for k in ("error", "steps_reached", "wall_s")})
@@ -60,15 +64,16 @@ def run_network(scn, domains: Domains, label: str, per_process: int | None = Non
 
 
 def _run_once(scn, domains: Domains, label: str, per_process: int | None, executor: str | None,
-              timeout: float | None, monitor: bool = True) -> dict:
+              timeout: float | None, monitor: bool = True, insecure: bool = False) -> dict:
     domain = domains.take()
     marker = str(scn.path.parent)
     plan = SpawnPlan(scn, mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
-                     timeout=timeout, extra_params={"executor": executor} if executor else {}, monitor=monitor)
+                     timeout=timeout, extra_params={"executor": executor} if executor else {}, monitor=monitor,
+                     insecure=insecure)
     k = choose_groups(len(scn.ids), per_process)
     res = {"label": label, "agents": len(scn.ids), "agents_per_process": k, "executor": executor or "default",
            "processes": math.ceil(len(scn.ids) / k), "steps_asked": scn.steps, "domain": domain,
-           "loadavg_before": os.getloadavg()[0]}
+           "signed": plan.key is not None, "loadavg_before": os.getloadavg()[0]}
     t0 = time.monotonic()
     summary = err = None
     with ProcSampler(marker) as sampler:
@@ -106,35 +111,58 @@ def _failure(record_dir: str | None, err: str | None, ids: tuple[int, ...]) -> d
     path = Path(record_dir) if record_dir else None
     if path is None or not path.is_dir():
         return {"error": err or "spawn reported a failed run"}
-    facts, last = {}, {}
-    for part in path.glob("agent_*.json"):
-        try:
-            f = json.loads(part.read_text())
-            facts[f["agent"]] = f
-        except (OSError, ValueError, KeyError):
-            continue
-    for part in path.glob("agent_*.csv"):
-        line = last_complete_line(part)
-        last[int(part.stem.split("_")[1])] = int(line.split(",")[0]) if line and line[0].isdigit() else 0
-    failed = sorted((i for i, f in facts.items() if f.get("failure")),
-                    key=lambda i: (facts[i]["failure"].startswith("stalled"), i))  # stalls follow a cause
-    reasons = [f"agent {i}: {facts[i]['failure']}" for i in failed]
-    if not reasons:
-        for agents_log in sorted(path.glob("agents_*.log")):
-            tail = [ln for ln in agents_log.read_text(errors="replace").splitlines() if "error" in ln.lower()]
-            if tail:
-                reasons.append(f"{agents_log.name}: {tail[-1].strip()}")
-                break
-    unfinished = [i for i in ids if not facts.get(i, {}).get("done")]
-    if not reasons and unfinished:
-        at = ", ".join(f"{i} at step {last.get(i, 0)}" for i in unfinished[:6])
-        reasons.append(f"not finished: agent {at}" + (f" (+{len(unfinished) - 6} more)" if len(unfinished) > 6 else ""))
+    facts, last = _kept_facts(path), _kept_last_steps(path)
+    reasons = _failure_reasons(path, facts, ids, last)
     text = "; ".join(reasons[:2]) + (f" (+{len(reasons) - 2} more)" if len(reasons) > 2 else "")
     if path.name.startswith("passcoord-") and path.parent == Path(tempfile.gettempdir()):
         shutil.rmtree(path, ignore_errors=True)
         log(f"removed {path} again; the failure is in the table and the JSON")
     return {"error": "; ".join(x for x in (err, text) if x) or "spawn reported a failed run",
             "steps_reached": min(last.values()) if last else 0}
+
+
+def _kept_facts(path: Path) -> dict[int, dict]:
+    """The agents' facts files of a kept run directory, by agent id (unreadable ones skipped)."""
+    facts = {}
+    for part in path.glob("agent_*.json"):
+        try:
+            f = json.loads(part.read_text())
+            facts[f["agent"]] = f
+        except (OSError, ValueError, KeyError):
+            continue
+    return facts
+
+
+def _kept_last_steps(path: Path) -> dict[int, int]:
+    """The last complete step of each agent's CSV record in a kept run directory."""
+    last = {}
+    for part in path.glob("agent_*.csv"):
+        line = last_complete_line(part)
+        last[int(part.stem.split("_")[1])] = int(line.split(",")[0]) if line and line[0].isdigit() else 0
+    return last
+
+
+def _failure_reasons(path: Path, facts: dict[int, dict], ids: tuple[int, ...], last: dict[int, int]) -> list[str]:
+    """The agents' own failures (stalls after their cause), else a log's last error, else who did not finish."""
+    failed = sorted((i for i, f in facts.items() if f.get("failure")),
+                    key=lambda i: (facts[i]["failure"].startswith("stalled"), i))
+    reasons = [f"agent {i}: {facts[i]['failure']}" for i in failed]
+    if not reasons:
+        reasons = _log_error(path)
+    unfinished = [i for i in ids if not facts.get(i, {}).get("done")]
+    if not reasons and unfinished:
+        at = ", ".join(f"{i} at step {last.get(i, 0)}" for i in unfinished[:6])
+        reasons.append(f"not finished: agent {at}" + (f" (+{len(unfinished) - 6} more)" if len(unfinished) > 6 else ""))
+    return reasons
+
+
+def _log_error(path: Path) -> list[str]:
+    """The last line mentioning an error in the first agents log that has one."""
+    for agents_log in sorted(path.glob("agents_*.log")):
+        tail = [ln for ln in agents_log.read_text(errors="replace").splitlines() if "error" in ln.lower()]
+        if tail:
+            return [f"{agents_log.name}: {tail[-1].strip()}"]
+    return []
 
 
 def run_lockstep(inventory: Path, steps: int, domains: Domains, work: Path) -> dict:

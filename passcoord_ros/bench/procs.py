@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..spawn import _die_with_parent
+from ..supervisor import _die_with_parent
 
 #: Domains 1..101 are what spawn and the tests pick at random; stay clear of them.
 DOMAIN_RANGE = (160, 230)
@@ -186,6 +186,7 @@ class ProcSampler(threading.Thread):
         self.join(5)
 
     def run(self) -> None:
+        """Sample the marked processes every ``period`` seconds until the context ends."""
         while not self._halt.is_set():
             self._sample()
             self._halt.wait(self.period)

@@ -21,6 +21,7 @@ TARGET_RATE_HZ = 1000.0
 
 
 def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
+    """One realtime run per ``(rate, seconds, priority)`` of ``rates``, signed as spawn's default."""
     from ..core.scenario import load_scenario
     out = []
     for rate, seconds, priority in rates:

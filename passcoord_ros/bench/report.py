@@ -9,12 +9,15 @@ from __future__ import annotations
 #: Targets (docs/BENCHMARK.md): the network against the raw rclpy floor of the same exchange,
 #: 128 agents to convergence, realtime at 1 kHz, memory.
 TARGET_FLOOR_RATIO = 0.9
+#: Issue 17: the signed network (spawn's default, a fresh key) against the same network ``--insecure``.
+TARGET_AUTH_RATIO = 0.95
 TARGET_RSS_PER_PROCESS_MB = 80.0
 TARGET_EXTRA_PER_AGENT_MB = 15.0
 TARGET_CONVERGE_WALL_S = 120.0
 TARGET_MAX_AGE_STEPS = 2
 TARGET_P99_PERIOD_MS = 2.0
-TARGETS = {"network_over_floor_median": TARGET_FLOOR_RATIO, "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
+TARGETS = {"network_over_floor_median": TARGET_FLOOR_RATIO, "signed_over_insecure_median": TARGET_AUTH_RATIO,
+           "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
            "extra_mb_per_grouped_agent": TARGET_EXTRA_PER_AGENT_MB, "converge_wall_s": TARGET_CONVERGE_WALL_S,
            "realtime_1khz_max_age_steps": TARGET_MAX_AGE_STEPS, "realtime_1khz_p99_period_ms": TARGET_P99_PERIOD_MS}
 
@@ -87,41 +90,64 @@ def _realtime_verdict(out: dict) -> list[dict]:
              "target": f"< {TARGET_P99_PERIOD_MS:g}", "ok": p99 is not None and p99 < TARGET_P99_PERIOD_MS}]
 
 
+def _floor_verdicts(fl: dict) -> list[dict]:
+    """The pairs' two targets: the signed network over the floor, and signed over ``--insecure``."""
+    if not fl:
+        return []
+    x = fl.get("median_ratio")
+    out = [{"figure": "4 agents, lockstep, 1/process: network / raw floor, median of pairs", "value": x,
+            "target": f">= {TARGET_FLOOR_RATIO:g}", "ok": x is not None and x >= TARGET_FLOOR_RATIO}]
+    if any("auth_ratio" in p for p in fl.get("pairs", [])):
+        x = fl.get("median_auth_ratio")
+        out.append({"figure": "4 agents, lockstep: signed / --insecure steps/s, median of pairs", "value": x,
+                    "target": f">= {TARGET_AUTH_RATIO:g}", "ok": x is not None and x >= TARGET_AUTH_RATIO})
+    return out
+
+
+def _memory_verdicts(mem: dict) -> list[dict]:
+    """Peak RSS of one agent process, and what each grouped agent adds."""
+    x = mem[SHIPPED]["rss_mb_k1"]
+    y = mem[SHIPPED]["extra_mb_per_agent_k4"]
+    return [{"figure": "peak RSS per agent process, 1 agent/process (MB)", "value": x,
+             "target": f"< {TARGET_RSS_PER_PROCESS_MB:g}", "ok": x is not None and x < TARGET_RSS_PER_PROCESS_MB},
+            {"figure": "extra peak RSS per grouped agent, (K=4 - K=1) / 3 (MB)", "value": y,
+             "target": f"< {TARGET_EXTRA_PER_AGENT_MB:g}", "ok": y is not None and y < TARGET_EXTRA_PER_AGENT_MB}]
+
+
+def _pair_failed(p: dict) -> bool:
+    """A pair with a run that failed (a pair from before the unsigned network has none of it)."""
+    return not (p["floor"]["ok"] and p["network"]["ok"] and p.get("network_insecure", {"ok": True})["ok"])
+
+
+def _failed_runs(out: dict) -> list[str]:
+    """The label of every run that failed."""
+    failed = [f"ping-pong {k}" for k, b in (out.get("pingpong") or {}).get("best", {}).items() if b is None]
+    failed += [r["label"] for r in (out.get("lockstep") or {}).get("runs", []) if not r["ok"]]
+    failed += [r["label"] for r in out.get("scale") or [] if not r["ok"]]
+    failed += [f"floor pair {n + 1}" for n, p in enumerate((out.get("floor") or {}).get("pairs", []))
+               if _pair_failed(p)]
+    failed += [f"realtime {r['rate_hz']:g} Hz" for r in out.get("realtime") or [] if not r["ok"]]
+    if out.get("converge") and not out["converge"]["ok"]:
+        failed.append(out["converge"]["label"])
+    return failed
+
+
 def summarize(out: dict) -> None:
     """Add ``steps_per_round_trip`` to the lockstep runs, and ``memory``, ``verdict``, ``failed_runs``."""
     rt = (out.get("pingpong") or {}).get("best_round_trips_per_s")
-    lock = out.get("lockstep") or {}
-    for r in lock.get("runs", []):
+    for r in (out.get("lockstep") or {}).get("runs", []):
         if r["ok"] and rt:
             r["steps_per_round_trip"] = r["steps_per_s"] / rt
     out["memory"] = mem = _memory(out)
-    v = []
-    fl = out.get("floor") or {}
-    x = fl.get("median_ratio")
-    if fl:
-        v.append({"figure": "4 agents, lockstep, 1/process: network / raw floor, median of pairs", "value": x,
-                  "target": f">= {TARGET_FLOOR_RATIO:g}", "ok": x is not None and x >= TARGET_FLOOR_RATIO})
+    v = _floor_verdicts(out.get("floor") or {})
     v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out)) if x]
     v += _realtime_verdict(out)
-    x = mem[SHIPPED]["rss_mb_k1"]
-    v.append({"figure": "peak RSS per agent process, 1 agent/process (MB)", "value": x,
-              "target": f"< {TARGET_RSS_PER_PROCESS_MB:g}", "ok": x is not None and x < TARGET_RSS_PER_PROCESS_MB})
-    x = mem[SHIPPED]["extra_mb_per_agent_k4"]
-    v.append({"figure": "extra peak RSS per grouped agent, (K=4 - K=1) / 3 (MB)", "value": x,
-              "target": f"< {TARGET_EXTRA_PER_AGENT_MB:g}", "ok": x is not None and x < TARGET_EXTRA_PER_AGENT_MB})
+    v += _memory_verdicts(mem)
     if out.get("interrupted"):
         for x in v:
             x["ok"] = x["ok"] if x["value"] is not None else None
     out["verdict"] = v
-    failed = [f"ping-pong {k}" for k, b in (out.get("pingpong") or {}).get("best", {}).items() if b is None]
-    failed += [r["label"] for r in lock.get("runs", []) if not r["ok"]]
-    failed += [r["label"] for r in out.get("scale") or [] if not r["ok"]]
-    failed += [f"floor pair {n + 1}" for n, p in enumerate((out.get("floor") or {}).get("pairs", []))
-               if not (p["floor"]["ok"] and p["network"]["ok"])]
-    failed += [f"realtime {r['rate_hz']:g} Hz" for r in out.get("realtime") or [] if not r["ok"]]
-    if out.get("converge") and not out["converge"]["ok"]:
-        failed.append(out["converge"]["label"])
-    out["failed_runs"] = failed
+    out["failed_runs"] = _failed_runs(out)
 
 
 def _f(v, fmt: str = ".1f") -> str:
@@ -149,30 +175,47 @@ def _machine(out: dict) -> list[str]:
             f"{end[0]:.2f} {end[1]:.2f} {end[2]:.2f} at end", ""]
 
 
+def _pair_row(n: int, p: dict) -> str:
+    """One pair of the floor table: floor, floor + model, the signed network, the unsigned one, the ratios."""
+    f, fm, r, ri = p["floor"], p.get("floor_with_model") or {}, p["network"], p.get("network_insecure") or {}
+    cpu, cpu_i = r.get("cpu_us_per_agent_step"), ri.get("cpu_us_per_agent_step")
+    agents = r.get("agents", 4)
+    bad = [x.get("error", "") for x in (f, fm, r, ri) if x and not x.get("ok")]
+    return (f"   {n + 1:4d} {_f(f.get('rounds_per_s'), '.0f'):>9s} {_f(f.get('cpu_us_per_round'), '.0f'):>7s} "
+            f"{_f(fm.get('rounds_per_s'), '.0f'):>9s} {_f(p.get('floor_with_model_ratio'), '.2f'):>6s} "
+            f"{_f(r.get('steps_per_s'), '.0f'):>9s} {_f(agents * cpu if cpu else None, '.0f'):>7s} "
+            f"{_f(p['ratio'], '.2f'):>6s} {_f(ri.get('steps_per_s'), '.0f'):>9s} "
+            f"{_f(agents * cpu_i if cpu_i else None, '.0f'):>7s} {_f(p.get('auth_ratio'), '.3f'):>8s}"
+            + ("   FAILED: " + bad[0][:100] if bad else ""))
+
+
 def _floor(fl: dict) -> list[str]:
     lines = [f"1. the network against the raw rclpy floor of the same exchange: 4 processes, Fig. 1 graph, "
              f"{fl['rounds']} rounds, interleaved pairs",
              "   floor: one Float64MultiArray topic per agent, 7 doubles, coupling QoS, own wait set, raw take and",
-             "   publish; round k starts when every neighbour's round k-1 is in. network: spawn lockstep, "
-             "1 agent/process, monitor on",
-             f"   {'pair':>4s} {'floor rounds/s':>15s} {'CPU us/round':>13s} {'floor+model':>12s} "
-             f"{'/floor':>7s} {'network steps/s':>16s} {'CPU us/step':>12s} {'ratio':>6s}"]
-    for n, p in enumerate(fl["pairs"]):
-        f, fm, r = p["floor"], p.get("floor_with_model") or {}, p["network"]
-        cpu = r.get("cpu_us_per_agent_step")
-        bad = [x.get("error", "") for x in (f, fm, r) if not x.get("ok")]
-        lines.append(f"   {n + 1:4d} {_f(f.get('rounds_per_s'), '.0f'):>15s} "
-                     f"{_f(f.get('cpu_us_per_round'), '.0f'):>13s} "
-                     f"{_f(fm.get('rounds_per_s'), '.0f'):>12s} {_f(p.get('floor_with_model_ratio'), '.2f'):>7s} "
-                     f"{_f(r.get('steps_per_s'), '.0f'):>16s} {_f(4 * cpu if cpu else None, '.0f'):>12s} "
-                     f"{_f(p['ratio'], '.2f'):>6s}" + ("   FAILED: " + bad[0][:100] if bad else ""))
+             "   publish, nothing signed; round k starts when every neighbour's round k-1 is in. network: spawn "
+             "lockstep,",
+             "   1 agent/process, monitor on, signed with a fresh key (spawn's default); insecure: the same network "
+             "with --insecure",
+             f"   {'':4s} {'floor':>17s} {'floor+model':>16s} {'network (signed)':>24s} "
+             f"{'network --insecure':>17s} {'signed/':>8s}",
+             f"   {'pair':>4s} {'rounds/s':>9s} {'CPU us':>7s} {'rounds/s':>9s} {'/floor':>6s} {'steps/s':>9s} "
+             f"{'CPU us':>7s} {'/floor':>6s} {'steps/s':>9s} {'CPU us':>7s} {'insecure':>8s}"]
+    lines += [_pair_row(n, p) for n, p in enumerate(fl["pairs"])]
     lines.append(f"   median ratio {_f(fl['median_ratio'], '.2f')} (target >= {TARGET_FLOOR_RATIO:g}); medians: floor "
                  f"{_f(fl['median_floor_rounds_per_s'], '.0f')} rounds/s, network "
                  f"{_f(fl['median_network_steps_per_s'], '.0f')} steps/s")
+    if any("auth_ratio" in p for p in fl["pairs"]):
+        lines.append(f"   median signed / insecure {_f(fl.get('median_auth_ratio'), '.3f')} (target >= "
+                     f"{TARGET_AUTH_RATIO:g}); medians: insecure network "
+                     f"{_f(fl.get('median_network_insecure_steps_per_s'), '.0f')} steps/s; CPU us per agent-step "
+                     f"{_f(fl.get('median_network_cpu_us_per_agent_step'), '.0f')} signed, "
+                     f"{_f(fl.get('median_network_insecure_cpu_us_per_agent_step'), '.0f')} insecure")
+        lines.append("   the two networks of a pair run one after the other, which goes first alternating")
     lines.append("   floor+model: the floor that also steps each agent's model (AgentModel.step) every round: what "
                  "computing the step alone costs;")
     lines.append(f"   median {_f(fl.get('median_floor_with_model_ratio'), '.2f')} of the floor")
-    lines.append("   CPU: all 4 agent processes, all threads, per round/step (the network's from its start barrier)")
+    lines.append("   CPU us: all 4 agent processes, all threads, per round/step (the network's from its start barrier)")
     return lines + [""]
 
 
