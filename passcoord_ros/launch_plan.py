@@ -33,7 +33,8 @@ LAUNCH_ARGUMENTS = {
     "run_id": ("-1", "the run's identity (-1: a fresh random one)"),
     "monitor": ("true", "start the monitor"),
     "telemetry_every": ("0", "telemetry every N steps (0: about 20 per simulated second)"),
-    "auth_key": ("''", "HMAC-SHA256 key file of the coupling samples ('': none)"),
+    "auth_key": ("''", "the run's key file signing every message ('': a fresh random key for this run)"),
+    "insecure": ("false", "run without a key: nothing is signed (anyone in the domain can forge messages)"),
     "bag": ("''", "record every topic as a rosbag2 (MCAP) in this new directory ('': none)"),
 }
 
@@ -88,10 +89,15 @@ def launch_plan(args: Mapping[str, str]) -> NetworkPlan:
     if monitor not in ("true", "false", "1", "0", "yes", "no"):
         raise UsageError(f"monitor:={monitor}: must be true or false")
     every = _number(args, "telemetry_every", int)
+    insecure = _text(args, "insecure").lower()
+    if insecure not in ("true", "false", "1", "0", "yes", "no"):
+        raise UsageError(f"insecure:={insecure}: must be true or false")
     opts = RunOptions(mode=_text(args, "mode"), per_process=per_process or None, speed=_number(args, "speed", float),
                       run_id=run_id if run_id >= 0 else None, monitor=monitor in ("true", "1", "yes"),
                       telemetry_every=every or None, auth_key=_text(args, "auth_key") or None,
-                      bag=_text(args, "bag") or None)
+                      bag=_text(args, "bag") or None, insecure=insecure in ("true", "1", "yes"))
+    if opts.insecure and opts.auth_key:
+        raise UsageError("insecure:=true: a run with auth_key:= is signed; give one or the other")
     if opts.auth_key is not None:   # as spawn does: a bad key ends the start here, not in every agent
         from .core.files import read_key
         try:
@@ -193,6 +199,7 @@ class LaunchEnd:
 
 
 def prepare(plan: NetworkPlan) -> Path:
-    """Make the run directory the agents write their parts and facts into."""
-    plan.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    """Make the run directory the agents write their parts and facts into, and the run's fresh key in it."""
+    from .plan import prepare as prepare_run
+    prepare_run(plan)
     return plan.run_dir

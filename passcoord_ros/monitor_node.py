@@ -225,7 +225,14 @@ class MonitorNode(Node):
             sys.stderr.flush()
 
     def all_done(self) -> bool:
-        return all(self.status.get(i) == "done" for i in self.active)
+        """Whether every active agent is done: said by its status, or by its telemetry of the last step.
+
+        The telemetry counts too, so a flood of forged statuses that pushes the genuine ``done``
+        out of the reader's queue cannot keep the verdict back.
+        """
+        last = self.scn.steps
+        return all(self.status.get(i) == "done" or self.latest.get(i, {}).get("step", -1) >= last
+                   for i in self.active)
 
     def say_verdict(self) -> None:
         """The run's result, once, through the node's logger (so on /rosout)."""

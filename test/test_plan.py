@@ -21,7 +21,7 @@ from passcoord_ros.cli import build_parser
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
-from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, node_specs
+from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, node_specs, prepare
 from passcoord_ros.plan import PER_RUN, NetworkPlan, RunOptions, network_plan
 from passcoord_ros.spawn import options_from_args
 
@@ -204,7 +204,7 @@ def test_a_launch_with_a_simulated_topic_plant_reaches_its_verdict(network, tmp_
     plan = launch_plan({"scenario": str(path)})
     specs = node_specs(plan)
     assert [s.executable for s in specs].count("plant_node") == 1
-    plan.run_dir.mkdir(mode=0o700)
+    prepare(plan)      # as the launch file does: the run directory and its fresh key
     end = LaunchEnd(plan)
     env = dict(ros_env(), ROS_DOMAIN_ID=str(plan.domain))
     procs = {s.label: subprocess.Popen([sys.executable, "-m", f"passcoord_ros.{s.executable}", "--ros-args",
