@@ -31,11 +31,12 @@ def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
         row = {"rate_hz": rate, "seconds": seconds, "steps_asked": scn.steps, "tolerance": scn.tolerance,
                "priority": priority}
         log(f"realtime {rate:g} Hz for {seconds:g} s" + (f", SCHED_FIFO {priority}" if priority else "") + " ...")
+        plan = SpawnPlan(scn, mode="realtime", per_process=1, domain_id=domains.take(), quiet=True,
+                         timeout=seconds + 120.0, extra_params={"priority": priority} if priority else {})
+        row["signed"] = plan.key is not None    # spawn's default: a fresh key
         with ProcSampler(str(path.parent)) as sampler:
             try:
-                s = spawn_network(SpawnPlan(scn, mode="realtime", per_process=1, domain_id=domains.take(),
-                                            quiet=True, timeout=seconds + 120.0,
-                                            extra_params={"priority": priority} if priority else {}))
+                s = spawn_network(plan)
                 row.update(ok=True, steps=s["steps"], steps_per_s=s["steps_per_s"], max_age_steps=s["max_age_steps"],
                            converged=s["converged"], max_abs_error=s["max_abs_error"],
                            step_period_ms=s.get("step_period_ms", {}),
