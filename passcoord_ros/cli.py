@@ -424,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _reader_gone() -> int:
-    """stdout's reader closed the pipe (``| head``): end quietly, as ``cat`` does, with nothing more to say."""
+    """End quietly when stdout's reader closed the pipe (``| head``), as ``cat`` does, with nothing more to say."""
     import os
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)

@@ -157,6 +157,7 @@ class MonitorNode(Node):
             self.set_active(self.active - {agent_id})
 
     def errors(self) -> dict[int, float]:
+        """|y_i - y_i*| of every active agent heard from."""
         return {i: abs(self.latest[i]["y"] - self.y_star[i]) for i in self.active if i in self.latest}
 
     def _report(self) -> None:

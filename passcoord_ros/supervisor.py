@@ -133,7 +133,7 @@ class Child:
 
     @property
     def plant(self) -> bool:
-        """Tell whether this is a simulated external plant (plant_node), not agents."""
+        """Whether this process runs a simulated external plant, a plant node, rather than agents."""
         return self.role == "plant"
 
     @property

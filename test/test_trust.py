@@ -32,7 +32,7 @@ def assert_equals(record: Path, ref) -> None:
 
 
 def summary_of(out: str, err: str) -> dict:
-    """spawn's JSON summary, or the failure with its stderr."""
+    """Return spawn's JSON summary, or fail with its stderr."""
     assert out.strip(), err[-3000:]
     return json.loads(out)
 
@@ -213,7 +213,7 @@ def test_two_realtime_runs_with_one_run_id_in_one_domain_have_separate_verdicts(
 
 
 def test_the_agents_log_takes_every_level_in_any_order():
-    """rclpy refuses a second severity from one logging line; an auth refusal (info) then a warning crashed agents."""
+    """Log every level in any order: rclpy refuses a second severity from one logging line (agents crashed)."""
     from types import SimpleNamespace
     from rclpy.logging import get_logger
     from passcoord_ros.agent_node import AgentNode
