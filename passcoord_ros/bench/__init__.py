@@ -1,8 +1,9 @@
 """``passcoord bench``: the ROS 2 network against raw rclpy, on this machine, in one run.
 
 1. the floor: the raw rclpy exchange of a lockstep run (4 processes, Fig. 1 graph,
-   7 doubles per round, coupling QoS, own wait set) against the network through
-   spawn, in interleaved pairs: the ratio per pair and its median (:mod:`.floor`);
+   7 doubles per round, coupling QoS, own wait set, unsigned) against the network through
+   spawn (signed, its default), and the same network ``--insecure``, in interleaved pairs:
+   network / floor and signed / insecure per pair and their medians (:mod:`.floor`);
 2. (secondary) raw rclpy ping-pong between two processes (:mod:`.pingpong`);
 3. the paper's 4-agent network in lockstep, 1, 2 and 4 agents per process, with
    the agent node's default (``-p executor:=waitset``) and ``events``, ``single``;
