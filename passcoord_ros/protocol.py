@@ -95,6 +95,7 @@ class Cause(str, Enum):
     MISSING = "missing"        # neighbours or a plant never appeared within the start timeout
     CRASHED = "crashed"        # the model (a user's plant) raised
     IMPOSTOR = "impostor"      # two different samples for one step on a neighbour's topic
+    UNVERIFIED = "unverified"  # a neighbour's samples never verify with this run's key (another key)
 
     def __str__(self) -> str:
         """Return the word itself (``lost``), as the headlines and JSON show it."""

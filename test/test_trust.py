@@ -220,3 +220,22 @@ def test_the_agents_log_takes_every_level_in_any_order():
     port = SimpleNamespace(get_logger=lambda: get_logger("test_levels"))
     for level in ("info", "warning", "debug", "error", "warn", "info"):
         AgentNode.log(port, level, f"a {level} line")
+
+
+def test_two_hosts_with_mismatched_keys_fail_at_once_in_one_line(network, tmp_path):
+    from rosutil import fresh_domain
+    scenario, domain = network / "inventory.yaml", fresh_domain()
+    keys = []
+    for name in ("a.key", "b.key"):
+        code, _, err = finish(start_passcoord("key", str(tmp_path / name)), 30)
+        assert code == 0, err
+        keys.append(tmp_path / name)
+    procs = [start_passcoord("spawn", str(scenario), "--agents", "1,2", "--auth-key", str(keys[0]),
+                             "--domain-id", str(domain)),
+             start_passcoord("spawn", str(scenario), "--agents", "3,4", "--auth-key", str(keys[1]), "--no-monitor",
+                             "--domain-id", str(domain))]
+    results = [finish(p, 120) for p in procs]
+    for code, out, err in results:     # named as the key mismatch, not a neighbour missing or a stall
+        assert code == 3, err
+        headline = [line for line in err.splitlines() if "run failed" in line]
+        assert len(headline) == 1 and "unverified" in headline[0] and "--auth-key" in headline[0], err

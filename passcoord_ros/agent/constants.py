@@ -20,3 +20,8 @@ MAX_START_LEAD_S = 3600.0
 FOREIGN_CHECK_EVERY = 5
 #: Test-only delayed samples held at most (bounded, whatever arrives; beyond, they count as injected loss).
 MAX_DELAYED = 10_000
+#: A neighbour never heard from whose samples (this many at least) all fail the key check this long
+#: has another key (a split run started with mismatched --auth-key files): the run fails, naming it.
+#: A lockstep neighbour sends its step 0 and waits, so one sample is all there is to see.
+UNVERIFIED_AFTER_S = 5.0
+UNVERIFIED_SAMPLES = 1

@@ -20,7 +20,8 @@ from ..facts import AgentFacts
 from ..protocol import (MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
                         Sample)
 from ..timing import PeriodHistogram
-from .constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S
+from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S,
+                        UNVERIFIED_AFTER_S, UNVERIFIED_SAMPLES)
 from .diagnostics import Report, input_report
 from .options import AgentOptions
 from .port import AgentPort
@@ -129,6 +130,7 @@ class AgentRuntime:
         self._warned_runs: set[int] = set()
         self._reported: set[str] = set()
         self._lost_warned: set[int] = set()
+        self._unverified: dict[int, list] = {}   # neighbour -> [samples refused as auth, first at]
         self._echo = False                   # someone outside reads a topic no neighbour outside reads
         self._set_readers()
         port.send_status("waiting for neighbours")
@@ -147,6 +149,7 @@ class AgentRuntime:
         verdict = start_verdict(self.port.matching(), self.opts.extra_readers, joined, now - self.t_created,
                                 self.opts.start_timeout, self.model.id, self.nbrs)
         if verdict == WAIT:
+            self._check_keys(now)
             return False
         if verdict != START:
             self.fail(verdict)
@@ -210,6 +213,9 @@ class AgentRuntime:
 
     def _rejected(self, j: int, r: Rejected) -> None:
         self.nb.reject(r.reason, r.run)
+        if r.reason == "auth" and self.nb.links.get(j) is not None and self.nb.links[j].heard is None:
+            seen = self._unverified.setdefault(j, [0, self.clock.monotonic()])
+            seen[0] += 1
         if r.reason not in self._reported:      # each reason said once; all are counted
             self._reported.add(r.reason)
             self.port.log("info", f"refused a sample on agent {j}'s topic: {r} (counted as {r.reason}; "
@@ -422,6 +428,8 @@ class AgentRuntime:
                 self.apply_update(update)
         now = self.clock.monotonic()
         self._warn_lost(now)
+        if self._check_keys(now):
+            return
         if self.external:
             failure = self.plant_link.tick(now, self.done, self.k, self.lockstep)
             if (failure is None and self.lockstep and self.inbox.ready() is not None
@@ -440,6 +448,23 @@ class AgentRuntime:
         for j in self.inbox.tick(now):
             self.port.log("warn", f"neighbour {j} dropped after {self.opts.drop_after:g} s without "
                                   f"liveliness or samples")
+
+    def _check_keys(self, now: float) -> bool:
+        """Fail when a neighbour's samples never verify: its part of the run has another key.
+
+        Only a neighbour never heard from counts, and only after :data:`UNVERIFIED_AFTER_S` with
+        :data:`UNVERIFIED_SAMPLES` refusals: a forger cannot end a run whose neighbours speak.
+        """
+        for j, (count, since) in self._unverified.items():
+            link = self.nb.links.get(j)
+            if link is None or link.heard is not None:
+                continue
+            if count >= UNVERIFIED_SAMPLES and now - since >= UNVERIFIED_AFTER_S:
+                self.fail(Failure(Cause.UNVERIFIED, j, f"none of its {count} samples verified with this run's key "
+                                                       f"in {now - since:.0f} s: every part of a run split across "
+                                                       "hosts needs the same --auth-key FILE"))
+                return True
+        return False
 
     def _warn_lost(self, now: float) -> None:
         """Warn once per loss of a neighbour that did not end cleanly (after LOST_WARN_AFTER_S)."""
