@@ -61,7 +61,7 @@ def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(netw
     node, domain, ctx = ros_node
     scenario = network / "inventory.yaml"
     proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
-                           "--domain-id", str(domain))
+                           "--domain-id", str(domain), "--insecure")     # the epoch rules without a key
     seen = coupling_log(node, 2)
     pub = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_reader_qos(True))
     sent = 0
@@ -130,7 +130,7 @@ def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path
     try:
         for rec in records:
             procs.append(start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--record", str(rec),
-                                         "--domain-id", str(domain)))
+                                         "--domain-id", str(domain), "--insecure"))   # apart by run id alone
             time.sleep(1.0)
         results = [finish(p, 300) for p in procs]
     finally:
@@ -216,10 +216,11 @@ def test_a_frozen_agent_is_stale_in_realtime_and_the_culprit_in_lockstep(network
     print(f"frozen agent 3: STALE from the monitor after {seen_after:.1f} s")
     assert seen_after < 5.0
 
+    seen3 = coupling_log(node, 3)
     proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
-        time.sleep(3.0)
+        spin_until(node, ctx, lambda: len(seen3) > 20, 90, "agent 3 stepping")   # not a fixed start-up time
         os.kill(victim, signal.SIGSTOP)
         code, out, err = finish(proc, 60)
     finally:

@@ -28,7 +28,7 @@ from passcoord_ros.core.wire import TELEMETRY_FIELDS
 
 from rosutil import ROOT, finish, fresh_domain, pids_matching, start_passcoord, wait_for
 
-#: A child that writes 12-double telemetry messages through BagWriter as fast as it can, printing
+#: A child that writes telemetry messages (every TELEMETRY_FIELDS value) through BagWriter as fast as it can, printing
 #: "complete count" each time a chunk is closed (flushed).
 WRITER = """
 import sys
@@ -43,7 +43,7 @@ c = w.connection("/t/agent_1/telemetry", "std_msgs/msg/Float64MultiArray")
 limit = int(sys.argv[2]) if len(sys.argv) > 2 else None
 k = 0
 while limit is None or k < limit:
-    values = [1.0, k, 0.01 * k, 3.0 + k % 7, 0.5, 0.0, 1.0, 0.25, 0.0, 0.0, 0.0, 2.0]
+    values = [1.0, k, 0.01 * k, 3.0 + k % 7, 0.5, 0.0, 1.0, 0.25, 0.0, 0.0, 0.0, 2.0, 7.0, 1.0]
     data = store.serialize_cdr(F(layout=L(dim=[], data_offset=0), data=np.array(values)),
                                "std_msgs/msg/Float64MultiArray")
     done = w.complete
@@ -118,7 +118,7 @@ def test_a_closed_bag_is_a_whole_mcap_and_reads_without_rclpy(tmp_path):
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary.statistics.message_count == 3000
-        got = [doubles(m.data, 12)[1] for _, _, m in reader.iter_messages()]
+        got = [doubles(m.data, len(TELEMETRY_FIELDS))[1] for _, _, m in reader.iter_messages()]
     assert got == list(range(3000))
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert meta["message_count"] == 3000 and meta["relative_file_paths"] == ["run.bag.mcap"]

@@ -118,8 +118,11 @@ def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
     domain = str(fresh_domain())
     env = dict(os.environ, FASTDDS_BUILTIN_TRANSPORTS="UDPv4", ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
                PYTHONPATH=str(ROOT))
+    key = tmp_path / "shared.key"          # the parts of a split run share one key (signed by default)
+    key.write_text(os.urandom(32).hex())
+    key.chmod(0o600)
     cmd = [sys.executable, "-m", "passcoord_ros.cli", "spawn", str(scenario), "--t-final", "10", "--json",
-           "--domain-id", domain]
+           "--domain-id", domain, "--auth-key", str(key)]
     runs = [subprocess.Popen([IP, "netns", "exec", hosts[0], *cmd, "--agents", "1,2",
                               "--record", str(tmp_path / "a.csv")], cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True),

@@ -109,13 +109,16 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
     assert any(n == "inventory.monitor" and m.startswith("progress: t = ") for n, m in seen)
 
     seen.clear()
+    from std_msgs.msg import Float64MultiArray
+    samples3: list = []
+    node.create_subscription(Float64MultiArray, "/inventory/agent_3/coupling", samples3.append, 10)
     proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
     try:
         from rosutil import pids_matching, wait_for
         import os
         import signal
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
-        time.sleep(3.0)
+        spin_until(node, ctx, lambda: len(samples3) > 20, 90, "agent 3 stepping")   # not a fixed start-up time
         os.kill(victim, signal.SIGSTOP)     # frozen: its neighbours find out, and say so
         spin_until(node, ctx, lambda: any("agent 3 lost" in m for _, m in seen), 30, "the failure on /rosout")
     finally:

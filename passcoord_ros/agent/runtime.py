@@ -460,9 +460,9 @@ class AgentRuntime:
             if link is None or link.heard is not None:
                 continue
             if count >= UNVERIFIED_SAMPLES and now - since >= UNVERIFIED_AFTER_S:
-                self.fail(Failure(Cause.UNVERIFIED, j, f"none of its {count} samples verified with this run's key "
-                                                       f"in {now - since:.0f} s: every part of a run split across "
-                                                       "hosts needs the same --auth-key FILE"))
+                self.fail(Failure(Cause.UNVERIFIED, j, f"its samples did not verify with this run's key for "
+                                                       f"{now - since:.0f} s ({count} refused): every part of a run "
+                                                       "split across hosts needs the same --auth-key FILE"))
                 return True
         return False
 
