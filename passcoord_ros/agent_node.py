@@ -320,6 +320,16 @@ def _stop_on_sigterm(signum, frame) -> None:
     raise Stopped()
 
 
+#: Ctrl-C (SIGINT) is a stop asked for: the agent keeps its record and exits 0, as ROS nodes do,
+#: so ``ros2 launch`` reports no error for it. SIGTERM stays a stop of the run (exit 3).
+_INTERRUPTED: list[bool] = []
+
+
+def _stop_on_sigint(signum, frame) -> None:
+    _INTERRUPTED.append(True)
+    raise KeyboardInterrupt
+
+
 def _run(proc: SimpleNamespace) -> int:
     """Build the process's agents (into ``proc``), step them to the end; 0, or 3 for a failure or a stop."""
     scn, ids, opts, executor_kind = _read_parameters()
@@ -340,6 +350,9 @@ def _run(proc: SimpleNamespace) -> int:
     gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
     spin(runtimes, executor, loop, group)
     if not all(rt.done or rt.failure for rt in runtimes):
+        if _INTERRUPTED:
+            print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
+            return 0
         print("error: stopped by a signal", file=sys.stderr)    # the context was shut down under the loop
         return 3
     failed = [n for n in nodes if n.failure]
@@ -351,8 +364,9 @@ def _run(proc: SimpleNamespace) -> int:
 
 
 def main(args: list[str] | None = None) -> int:
-    """The ``agent_node`` executable: exit 0 done, 2 bad parameters, 3 failed or stopped (SIGINT, SIGTERM)."""
+    """The ``agent_node`` executable: exit 0 done or stopped by Ctrl-C, 2 bad parameters, 3 failed or SIGTERM."""
     signal.signal(signal.SIGTERM, _stop_on_sigterm)   # rclpy chains to it after shutting its context down
+    signal.signal(signal.SIGINT, _stop_on_sigint)
     bound_reader_memory()
     proc = SimpleNamespace(nodes=[], loop=None)
     code = 0
@@ -366,12 +380,14 @@ def main(args: list[str] | None = None) -> int:
         print("error: stopped by SIGTERM", file=sys.stderr)
         code = 3
     except (KeyboardInterrupt, ExternalShutdownException):
-        code = 3
+        if _INTERRUPTED:
+            print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
+        code = 0 if _INTERRUPTED else 3
     except Exception:  # noqa: BLE001 - a signal shut the context down under a wait: that is a stop, not a crash
         if rclpy.ok():
             raise
-        print("error: stopped by a signal", file=sys.stderr)
-        code = 3
+        print("stopped by SIGINT (Ctrl-C)" if _INTERRUPTED else "error: stopped by a signal", file=sys.stderr)
+        code = 0 if _INTERRUPTED else 3
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)  # a second signal must not abort the teardown

@@ -401,3 +401,21 @@ def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
     # was read, their samples would have aged by at least the time a load takes, in steps
     frozen_steps = blocking_s * speed / 0.01
     assert json.loads((rec / "agent_4.json").read_text())["max_age_steps"] < 0.5 * frozen_steps
+
+
+def test_ctrl_c_stops_agents_as_asked_exit_0_without_a_traceback(network, tmp_path):
+    """What ``ros2 launch`` sends on Ctrl-C: a stopped agent is no error (exit 0), its record kept."""
+    domain = fresh_domain()
+    procs = [start_agent(network / "inventory.yaml", i, domain, tmp_path / f"a{i}.log", mode="realtime",
+                         record_dir=str(tmp_path)) for i in (1, 2, 3, 4)]
+    try:
+        wait_for(lambda: all((tmp_path / f"agent_{i}.csv").exists() and (tmp_path / f"agent_{i}.csv").stat().st_size
+                             > 2000 for i in (1, 2, 3, 4)), 90, "the agents stepping")
+        for p in procs:
+            p.send_signal(signal.SIGINT)
+        codes = [p.wait(30) for p in procs]
+    finally:
+        stop_all(procs)
+    logs = [(tmp_path / f"a{i}.log").read_text() for i in (1, 2, 3, 4)]
+    assert codes == [0, 0, 0, 0], logs
+    assert all("Traceback" not in log and "stopped by SIGINT" in log for log in logs), logs
