@@ -67,7 +67,7 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
     proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
-                           "--domain-id", str(domain))
+                           "--domain-id", str(domain), "--insecure")   # every reason, not just auth
     seen = real_coupling_log(node)
     # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
     pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_reader_qos(True))

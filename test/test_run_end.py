@@ -386,7 +386,7 @@ def test_shared_memory_files_of_killed_agents_are_removed(network):
     proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()))
     try:
         victims = wait_for(lambda: (p := agents_started(str(scenario))) and len(p) == 4 and p, 60, "the agents")
-        time.sleep(2.0)
+        wait_for(lambda: len(shm_files() - before) >= 8, 60, "the run's shared-memory files")   # not a fixed wait
         during = shm_files()
         for pid in victims[:2]:
             os.kill(pid, signal.SIGKILL)

@@ -74,4 +74,4 @@ def test_a_stock_client_reads_every_topic_and_sees_the_optimum(network):
     coupling = got["coupling"][-1]
     assert len(coupling.data) == 7 and coupling.data[0] == 1
     assert coupling.layout.dim[0].label == "agent,run,epoch,step,t,lambda,z"
-    assert got["status"][-1].data == "done"
+    assert got["status"][-1].data.startswith("done|run=")     # bound to its run and sender, signed
