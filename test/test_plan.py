@@ -27,22 +27,9 @@ from passcoord_ros.spawn import options_from_args
 
 from conftest import CONFIG
 from rosutil import fresh_domain, ros_env
+from test_plants import external
 
 SHIPPED = sorted(CONFIG.glob("*.yaml"))
-
-
-def external(directory: Path, agents=(2, 4), t_final: float | None = None) -> Path:
-    """The inventory scenario with the plants of ``agents`` outside (``type: topic``, simulated)."""
-    raw = yaml.safe_load((CONFIG / "inventory.yaml").read_text())
-    raw["graph"] = {"edges": yaml.safe_load((CONFIG / "graphs" / "fig1.yaml").read_text())["edges"]}
-    if t_final:
-        raw["time"]["t_final"] = t_final
-    for a in raw["agents"]:
-        if a["id"] in agents:
-            a["plant"] = {"type": "topic", "model": a["plant"], "simulated": True}
-    path = directory / "inventory_external.yaml"
-    path.write_text(yaml.safe_dump(raw, sort_keys=False))
-    return path
 
 
 def spawn_side(path: Path, *flags: str) -> list[tuple]:
