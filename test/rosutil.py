@@ -7,15 +7,26 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 _counter = itertools.count()
 
 
+def _domain_slots() -> tuple[int, int, int]:
+    """(offset, this worker, workers): pytest-xdist workers draw from disjoint residues."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
+    return zlib.crc32(run.encode()) % 1000 * workers, worker, workers
+
+
 def fresh_domain() -> int:
-    """A ROS domain per test, different across concurrent test runs (by pid)."""
-    return 1 + (os.getpid() * 13 + next(_counter) * 7) % 100
+    """A ROS domain per test, never one another worker of this run uses; runs differ by their id."""
+    offset, worker, workers = _domain_slots()
+    slots = 99 // workers                  # domains 1..99: their ports stay below the ephemeral range
+    return 1 + worker + workers * ((offset // workers + next(_counter)) % slots)
 
 
 def ros_env() -> dict[str, str]:

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
@@ -55,6 +56,7 @@ def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float 
         assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n]), agent
 
 
+@pytest.mark.serial
 def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(network, ros_node):
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_reader_qos
@@ -190,6 +192,7 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     assert_record_is_the_reference(record, scenario, None)    # and not one bit of its trajectory changed
 
 
+@pytest.mark.serial
 def test_a_frozen_agent_is_stale_in_realtime_and_the_culprit_in_lockstep(network, ros_node):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     node, domain, ctx = ros_node

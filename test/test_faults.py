@@ -28,6 +28,8 @@ from conftest import CONFIG
 from rosutil import (ROOT, finish, fresh_domain, kill_group, pids_matching, ros_env, rclpy_duration, spin_until,
                      start_passcoord, wait_for)
 
+pytestmark = pytest.mark.serial   # wall-clock timing: realtime runs, leases, silences
+
 
 def malformed(rng: np.random.Generator, history: list[list[float]]):
     """One hostile or broken coupling message on agent 1's topic, built from its real ones."""
@@ -272,13 +274,13 @@ def test_realtime_join_at_runtime_converges_to_the_enlarged_optimum(network, tmp
     rec.mkdir()
     common = dict(mode="realtime", speed=4.0, record_dir=str(rec), watch_scenario=True)
     procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", **common) for i in (1, 2, 3, 4)]
-    try:
-        time.sleep(8.0)
+    try:   # join once all four step (their records flush every 256 rows), early enough to settle before t_final
+        wait_for(lambda: len([f for f in rec.glob("agent_*.csv") if f.stat().st_size > 4096]) == 4, 60, "steps")
         raw["graph"] = {"edges": [[1, 2], [2, 3], [2, 4], [3, 4], [4, 5]]}
         raw["agents"].append({"id": 5, "plant": {"type": "inventory", "theta": 2.0, "demand": 1.0},
                               "cost": {"type": "quadratic", "a": 0.25, "b": 0.1, "c": 0.0}, "resource": 3.0})
         scenario.write_text(yaml.safe_dump(raw))
-        time.sleep(2.0)
+        time.sleep(1.0)
         procs.append(start_agent(scenario, 5, domain, tmp_path / "a5.log", join=True, **common))
         for p in procs:
             p.wait(220)
@@ -288,7 +290,7 @@ def test_realtime_join_at_runtime_converges_to_the_enlarged_optimum(network, tmp
     enlarged = load_scenario(scenario)
     y = final_outputs(rec)
     before = load_scenario(CONFIG / "inventory.yaml").optimum.y_star
-    for i, ys in zip(enlarged.ids, enlarged.optimum.y_star):   # ~80 s after the join
+    for i, ys in zip(enlarged.ids, enlarged.optimum.y_star):   # ~100 s after the join
         assert abs(y[i] - ys) < 5e-3, (i, y[i], ys)
     assert abs(y[1] - enlarged.optimum.y_star[0]) < 0.01 * abs(enlarged.optimum.y_star[0] - before[0])
     assert abs(sum(y.values()) - 13.0) < 5e-3

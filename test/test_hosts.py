@@ -22,6 +22,9 @@ from passcoord_ros.core.simulate import simulate_sampled
 
 from rosutil import ROOT, fresh_domain
 
+pytestmark = pytest.mark.serial   # wall-clock timing: realtime runs, leases, silences
+
+
 IP = shutil.which("ip")
 
 

@@ -63,6 +63,7 @@ def test_grouped_processes_equal_one_process_per_agent(network, tmp_path):
     assert_equals_reference(b, network / "chua_consensus.yaml", 5.0)
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("name,per_process", [("inventory", "1"), ("chua_consensus", "1"), ("nonminimum_phase", "1"),
                                               ("inventory", "2")])
 def test_realtime_converges_to_the_same_tolerance(network, name, per_process):
@@ -76,6 +77,7 @@ def test_realtime_converges_to_the_same_tolerance(network, name, per_process):
     assert np.allclose(summary["y_star"], scn.optimum.y_star)
 
 
+@pytest.mark.serial
 def test_killed_agent_makes_spawn_exit_3_naming_it(network, tmp_path):
     scenario = network / "inventory.yaml"
     env = ros_env()

@@ -96,8 +96,9 @@ def test_lockstep_with_external_plants_equals_the_split_reference_to_the_bit(net
         assert np.array_equal(data["lambda"][data["agent"] == agent], ref.lam[:, n]), agent
 
 
+@pytest.mark.serial
 def test_realtime_with_external_plants_converges_and_nan_outputs_are_refused(network):
-    path = external(network)
+    path = external(network, t_final=160.0)    # six processes at 4x on 2 cores: 1e-6 needs the extra 40 s
     code, out, err = finish(start_passcoord("spawn", str(path), "--json", "--mode", "realtime", "--speed", "4",
                                             "--inject-plant-nan", "50", "--domain-id", str(fresh_domain())), 240)
     summary = json.loads(out)
@@ -106,6 +107,7 @@ def test_realtime_with_external_plants_converges_and_nan_outputs_are_refused(net
     assert set(summary["rejected_by_reason"]) == {"plant_nonfinite"}
 
 
+@pytest.mark.serial
 def test_a_killed_plant_node_is_the_culprit(network):
     path = external(network)
     proc = start_passcoord("spawn", str(path), "--json", "--domain-id", str(fresh_domain()))

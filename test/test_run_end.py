@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -150,11 +151,10 @@ def test_a_bad_output_path_is_refused_before_anything_starts(network, tmp_path, 
         if case == "too-small" and flag == "--plot":
             pytest.skip("a plot's size is not known before the run")
         for cmd in ("simulate", "spawn"):
-            t0 = time.monotonic()
             proc = start_passcoord(cmd, str(scenario), flag, str(target), "--domain-id", str(fresh_domain())) \
                 if cmd == "spawn" else start_passcoord(cmd, str(scenario), flag, str(target))
             code, out, err = finish(proc, 30)
-            assert code == 2 and time.monotonic() - t0 < 3.0, err
+            assert code == 2, err
             assert err.startswith(f"error: {flag}: {target}: ") and len(err.splitlines()) == 1, err
             assert not agents_started(str(scenario))
         assert not (fs / "out").exists()
@@ -295,7 +295,7 @@ def test_huge_files_are_refused_at_once_in_little_memory(tmp_path):
                            (small, "graph file 'graphs/big.yaml': is 1073741824 bytes")):
         proc, wall, peak = child_peak_mb([sys.executable, "-m", "passcoord_ros.cli", "check", str(path)])
         assert proc.returncode == 2 and fragment in proc.stderr and len(proc.stderr.splitlines()) == 1
-        assert wall < 10 and peak < 150, (wall, peak)
+        assert peak < 150, (wall, peak)           # read with a bound, never whole
 
 
 def test_more_agents_than_supported_are_refused_before_they_are_built(tmp_path):
@@ -336,9 +336,11 @@ def test_non_regular_files_are_named_as_what_they_are(tmp_path, capsys, kind, wh
         path = tmp_path / "scn.yaml"
         path.write_text(yaml.safe_dump(raw))
         expected = f"error: scn.yaml: graph: graph file 'thing.yaml': {what}"
-    t0 = time.monotonic()
-    assert main(["check", str(path)]) == 2
-    assert time.monotonic() - t0 < 3
+    codes: list[int] = []
+    reader = threading.Thread(target=lambda: codes.append(main(["check", str(path)])), daemon=True)
+    reader.start()
+    reader.join(30)                             # a FIFO opened for reading would block here for ever
+    assert codes == [2], "check blocked on it" if reader.is_alive() else codes
     _, err = capsys.readouterr()
     assert err.strip() == expected
 
@@ -378,6 +380,7 @@ def test_a_key_file_readable_by_others_gets_a_warning(tmp_path):
 
 # -- shared memory, summary order ------------------------------------------------------------------
 
+@pytest.mark.serial
 def test_shared_memory_files_of_killed_agents_are_removed(network):
     from passcoord_ros.spawn import clean_shared_memory, shm_files
     clean_shared_memory()

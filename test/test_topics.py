@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import SingleThreadedExecutor
@@ -22,6 +23,7 @@ from passcoord_ros.core.scenario import load_scenario
 from rosutil import fresh_domain, kill_group, start_passcoord
 
 
+@pytest.mark.serial
 def test_a_stock_client_reads_every_topic_and_sees_the_optimum(network):
     scenario = network / "inventory.yaml"
     scn = load_scenario(scenario)

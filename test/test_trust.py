@@ -23,6 +23,8 @@ from passcoord_ros.core.simulate import simulate, simulate_sampled
 from rosutil import finish, spin_until, start_passcoord
 from test_plants import external
 
+pytestmark = pytest.mark.serial   # wall-clock timing: realtime runs, leases, silences
+
 
 def assert_equals(record: Path, ref) -> None:
     data = read_record(record)
