@@ -28,8 +28,6 @@ from conftest import CONFIG
 from rosutil import (ROOT, finish, fresh_domain, kill_group, pids_matching, ros_env, rclpy_duration, spin_until,
                      start_passcoord, wait_for)
 
-pytestmark = pytest.mark.serial   # wall-clock timing: realtime runs, leases, silences
-
 
 def malformed(rng: np.random.Generator, history: list[list[float]]):
     """One hostile or broken coupling message on agent 1's topic, built from its real ones."""
@@ -203,6 +201,7 @@ def final_outputs(record_dir: Path) -> dict[int, float]:
     return {k: v[1] for k, v in out.items()}
 
 
+@pytest.mark.serial
 def test_lockstep_neighbours_detect_a_killed_agent_within_the_lease(network, tmp_path):
     scenario, domain = network / "inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
@@ -229,6 +228,7 @@ def realtime_scenario(network: Path, t_final: float = 120.0) -> Path:
     return network / "inventory.yaml"
 
 
+@pytest.mark.serial
 def test_realtime_kill9_and_restart_reconverges(network):
     scenario = network / "inventory.yaml"
     proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
@@ -243,6 +243,7 @@ def test_realtime_kill9_and_restart_reconverges(network):
     assert np.allclose(summary["y"], load_scenario(scenario).optimum.y_star, atol=1e-4), summary
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("leaver,remaining", [(1, {2, 3, 4}), (2, {1, 3, 4})], ids=["leave", "partition"])
 def test_realtime_leave_reconverges_to_the_optimum_of_the_rest(network, tmp_path, leaver, remaining):
     scenario, domain = network / "inventory.yaml", fresh_domain()
@@ -267,6 +268,7 @@ def test_realtime_leave_reconverges_to_the_optimum_of_the_rest(network, tmp_path
         or leaver == 2
 
 
+@pytest.mark.serial
 def test_realtime_join_at_runtime_converges_to_the_enlarged_optimum(network, tmp_path):
     scenario, domain = network / "inventory.yaml", fresh_domain()
     raw = yaml.safe_load(scenario.read_text())
@@ -296,6 +298,7 @@ def test_realtime_join_at_runtime_converges_to_the_enlarged_optimum(network, tmp
     assert abs(sum(y.values()) - 13.0) < 5e-3
 
 
+@pytest.mark.serial
 def test_realtime_converges_under_10_percent_message_loss(network):
     scenario = network / "inventory.yaml"
     proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
@@ -308,6 +311,7 @@ def test_realtime_converges_under_10_percent_message_loss(network):
 
 # -- ends, signals and reloads (issues 18 and 20) ------------------------------------------------
 
+@pytest.mark.serial
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_a_clean_end_warns_of_no_lost_neighbour(network, tmp_path, mode):
     """Neighbours that said done and then went are not lost (the SIGKILL case above still warns).
@@ -329,6 +333,7 @@ def test_a_clean_end_warns_of_no_lost_neighbour(network, tmp_path, mode):
         assert "lost (no liveliness" not in text and "WARN" not in text, text[-2000:]
 
 
+@pytest.mark.serial
 def test_sigterm_ends_an_agent_with_exit_3_no_traceback_and_its_record_kept(network, tmp_path):
     scenario, domain = network / "inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
@@ -365,6 +370,7 @@ def big_inventory(path: Path, n: int = 1024) -> dict:
     return raw
 
 
+@pytest.mark.serial
 def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
     """Agent 4's neighbours 2 and 3 watch the file, agent 4 does not: their samples stay fresh throughout.
 
@@ -405,6 +411,7 @@ def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
     assert json.loads((rec / "agent_4.json").read_text())["max_age_steps"] < 0.5 * frozen_steps
 
 
+@pytest.mark.serial
 def test_ctrl_c_stops_agents_as_asked_exit_0_without_a_traceback(network, tmp_path):
     """What ``ros2 launch`` sends on Ctrl-C: a stopped agent is no error (exit 0), its record kept."""
     domain = fresh_domain()

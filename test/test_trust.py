@@ -23,8 +23,6 @@ from passcoord_ros.core.simulate import simulate, simulate_sampled
 from rosutil import finish, spin_until, start_passcoord
 from test_plants import external
 
-pytestmark = pytest.mark.serial   # wall-clock timing: realtime runs, leases, silences
-
 
 def assert_equals(record: Path, ref) -> None:
     data = read_record(record)
@@ -110,6 +108,7 @@ def test_forged_plant_outputs_and_inputs_change_nothing_under_the_default_key(ne
     assert_equals(record, simulate(scn, "split"))
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("insecure", [False, True], ids=["default-key", "insecure"])
 def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(network, tmp_path, ros_node, insecure):
     """A writer of the attacker's on agent 2's topic goes away, then 'agent 2' speaks with a fresh epoch."""
@@ -153,6 +152,7 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
     assert_equals(record, simulate_sampled(load_scenario(scenario).with_t_final(30.0)))
 
 
+@pytest.mark.serial
 def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_node):
     from std_msgs.msg import Float64MultiArray, String
     from passcoord_ros.messages import TELEMETRY_FIELDS, encode_status, encode_telemetry
@@ -198,6 +198,7 @@ def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_no
     assert "refused status" in err and "refused telemetry" in err
 
 
+@pytest.mark.serial
 def test_two_realtime_runs_with_one_run_id_in_one_domain_have_separate_verdicts(network):
     from rosutil import fresh_domain
     scenario, domain = network / "inventory.yaml", fresh_domain()
@@ -224,6 +225,7 @@ def test_the_agents_log_takes_every_level_in_any_order():
         AgentNode.log(port, level, f"a {level} line")
 
 
+@pytest.mark.serial
 def test_two_hosts_with_mismatched_keys_fail_at_once_in_one_line(network, tmp_path):
     from rosutil import fresh_domain
     scenario, domain = network / "inventory.yaml", fresh_domain()
