@@ -28,6 +28,7 @@ from std_msgs.msg import Float64MultiArray
 from .core.errors import PasscoordError, UsageError
 from .core.files import read_key
 from .core.scenario import Scenario, load_scenario
+from .core.usercode import UserCodeError
 from .messages import INPUT_FIELDS, PLANT_FIELDS, Rejected, check_stamped, encode_stamped, plant_topics
 from .protocol import scenario_run_id
 from .middleware import bound_reader_memory
@@ -60,6 +61,8 @@ class PlantNode(Node):
         self.rng = np.random.default_rng(scn.seed + 1000 + agent_id)
         self.rejected = 0
         self.done = False
+        self.failure = ""
+        self.file = scn.path.name
         self.agent_id = agent_id
         self.run_id = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
         self.key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
@@ -117,23 +120,36 @@ class PlantNode(Node):
         if int(step) != self.k or self.done:
             self.rejected += 1
             return
-        self.x = self.model.plant_step(self.x, u, self.dt)
+        if self._step(u):
+            self._publish()
+        self.done = self.done or self.k >= self.n_steps
+
+    def _step(self, u: float) -> bool:
+        """One step of the plant; a model that raises ends the node with :attr:`failure` (exit 3)."""
+        try:
+            self.x = self.model.plant_step(self.x, u, self.dt)
+        except UserCodeError as exc:
+            self.failure = f"{self.file}: agent {self.agent_id}'s plant at t = {self.k * self.dt:g}: {exc.message}"
+        except Exception as exc:  # noqa: BLE001 - user code may raise anything: name it, no traceback
+            self.failure = (f"{self.file}: agent {self.agent_id}'s plant raised at t = {self.k * self.dt:g}: "
+                            f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+        if self.failure:
+            self.done = True
+            return False
         self.k += 1
-        self._publish()
-        self.done = self.k >= self.n_steps
+        return True
 
     def _tick(self) -> None:
         # the plant keeps running while its agent reads it (their clocks started apart)
         if self.k >= self.n_steps and (self.pub.get_subscription_count() == 0 or self.k >= 2 * self.n_steps):
             self.done = True
             return
-        self.x = self.model.plant_step(self.x, self.u, self.dt)
-        self.k += 1
-        self._publish()
+        if self._step(self.u):
+            self._publish()
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run one plant (``--help``: its parameters); exit 0, or 2 on a bad parameter."""
+    """Run one plant (``--help``: its parameters); exit 0, 2 on a bad parameter, 3 when its model fails."""
     bound_reader_memory()
     rclpy.init(args=args)
     node = None
@@ -149,8 +165,11 @@ def main(args: list[str] | None = None) -> int:
         while rclpy.ok() and not node.done:
             executor.spin_once(timeout_sec=0.1)
         end = time.monotonic() + 2.0   # let the last output be taken
-        while rclpy.ok() and time.monotonic() < end and node.pub.get_subscription_count() > 0:
+        while rclpy.ok() and time.monotonic() < end and node.pub.get_subscription_count() > 0 and not node.failure:
             executor.spin_once(timeout_sec=0.1)
+        if node.failure:
+            print(f"error: {node.failure}", file=sys.stderr)
+            code = 3
     except (PasscoordError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2

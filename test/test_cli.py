@@ -352,3 +352,24 @@ def test_a_failure_headline_names_each_reporter_once(tmp_path):
     assert [c.label for c in sup.children if 2 in c.ids] == ["plant of agent 2", "agent 2"]
     headline = sup._culprit(sup.agents[1], "exit code 3").split(";")[0]
     assert headline == "agent 1 lost: liveliness lease expired at step 81 (reported by agents 2, 3)"
+
+
+def test_a_key_file_is_written_once_private_and_never_overwritten(tmp_path, capfd):
+    key = tmp_path / "run.key"
+    assert main(["key", str(key)]) == 0
+    first = key.read_bytes()
+    assert key.stat().st_mode & 0o777 == 0o600 and len(first) >= 32
+    said = "".join(capfd.readouterr())                              # the key itself is never printed
+    assert first.hex() not in said and first.decode(errors="replace").strip() not in said
+    assert main(["key", str(key)]) == 2 and key.read_bytes() == first
+    assert capfd.readouterr().err.splitlines() == [f"error: {key}: exists; a key file is never overwritten"]
+
+
+def test_insecure_and_a_shared_key_together_are_refused_before_anything_starts(tmp_path, capfd, monkeypatch):
+    key = tmp_path / "run.key"
+    assert main(["key", str(key)]) == 0
+    capfd.readouterr()
+    monkeypatch.setattr("passcoord_ros.spawn.spawn_network", lambda *a, **k: pytest.fail("a network started"))
+    assert main(["spawn", str(CONFIG / "inventory.yaml"), "--insecure", "--auth-key", str(key)]) == 2
+    assert capfd.readouterr().err.splitlines() == ["error: --insecure: a run with --auth-key is signed; "
+                                                   "give one or the other"]

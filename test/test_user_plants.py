@@ -19,7 +19,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.usercode import UserCodeError, call
 
 from conftest import CONFIG
-from rosutil import ROOT, finish, fresh_domain, start_passcoord
+from rosutil import ROOT, finish, fresh_domain, ros_env, start_passcoord
 
 PLANT = '''
 import numpy as np
@@ -164,3 +164,18 @@ def test_systemexit_in_an_agent_nodes_plant_fails_the_run_naming_agent_and_metho
     assert code == 3 and out == ""
     headline = next(x for x in err.splitlines() if "run failed" in x)
     assert "agent 1 crashed" in headline and "dynamics() raised SystemExit: 0" in headline, err
+
+
+def test_a_plant_node_whose_user_plant_raises_mid_run_fails_with_exit_3_in_one_line(tmp_path):
+    """Exit 2 is for what is wrong before the start; a plant that breaks while it runs is a failed run."""
+    path = scenario(tmp_path, "exit")
+    raw = yaml.safe_load(path.read_text())
+    raw["agents"][0]["plant"] = {"type": "topic", "model": raw["agents"][0]["plant"], "simulated": True}
+    raw["agents"][0]["initial"] = {"x": [4.5]}     # alone (u = 0) it decays: it starts where dynamics() breaks
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    env = dict(ros_env(), ROS_DOMAIN_ID=str(fresh_domain()))
+    proc = subprocess.run([sys.executable, "-m", "passcoord_ros.plant_node", "--ros-args", "-p", f"scenario:={path}",
+                           "-p", "agent_id:=1", "-p", "mode:=realtime", "-p", "t_final:=5.0"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=60, input="")
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stderr.splitlines() == ["error: tricky.yaml: agent 1's plant at t = 0: dynamics() raised SystemExit: 0"]
