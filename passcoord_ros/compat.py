@@ -1,7 +1,8 @@
 """The one place that uses rclpy's private API, checked against the installed rclpy at import.
 
 The hot path builds its own wait sets (``_rclpy.WaitSet``, as ``rclpy.wait_for_message``
-does), serves an executor's ready callbacks from one wait set build
+does) and puts its event handlers' rcl handles in them (``EventHandler.__event``, optional),
+serves an executor's ready callbacks from one wait set build
 (``Executor._wait_for_ready_callbacks``), and the parameter layer reads which overrides apply
 to a node (``Node._parameter_overrides``). None of these is public, so they may change in any
 rclpy release: they were checked against :data:`SUPPORTED` (ROS 2 Jazzy), and importing this
@@ -17,7 +18,8 @@ from typing import Any, Iterable
 SUPPORTED = ((7, 1), (8, 0))
 #: The private names used here, each ``(module or class, attribute)``.
 PRIVATE = ("rclpy.impl.implementation_singleton.rclpy_implementation.WaitSet",
-           "rclpy.executors.Executor._wait_for_ready_callbacks", "rclpy.node.Node._parameter_overrides")
+           "rclpy.executors.Executor._wait_for_ready_callbacks", "rclpy.node.Node._parameter_overrides",
+           "rclpy.event_handler.EventHandler.__event")
 
 
 class RclpyMismatch(ImportError):
@@ -93,3 +95,12 @@ def parameter_overrides(node) -> dict:
         return node._parameter_overrides
     except AttributeError:
         raise RclpyMismatch(mismatch(None, [PRIVATE[2]])) from None
+
+
+def event_handle(handler) -> Any | None:
+    """The rcl event handle of an rclpy ``EventHandler``, or None (the caller then uses the public methods).
+
+    The hot path adds it to its wait set and takes its event directly: the public
+    ``add_to_wait_set``/``is_ready``/``take_data`` cost a Python frame and a lock each, per wake-up.
+    """
+    return getattr(handler, "_EventHandler__event", None)

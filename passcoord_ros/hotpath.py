@@ -29,7 +29,7 @@ from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 from std_msgs.msg import Float64MultiArray
 
-from .compat import ready_callbacks, wait_set
+from .compat import event_handle, ready_callbacks, wait_set
 
 #: The subscription events the loop takes in its own wait set (with the samples they concern).
 LIVELINESS_CHANGED = QoSSubscriptionEventType.RCL_SUBSCRIPTION_LIVELINESS_CHANGED
@@ -126,18 +126,21 @@ class CouplingLoop:
         self._key = None
         self._subs: list = []
         self._events: list = []
+        self._raw_events: list | None = None     # the events' rcl handles (None: through their handlers)
         self._entries: list = []
         self._clock_ws = None
         self.wakeups = self.empty_wakeups = 0     # waits that returned, and those with no sample ready
         self._routes: dict[int, tuple[Subscription, CouplingReceiver, int]] = {}
 
     def _refresh(self) -> None:
-        key = tuple((n.entities_version, bool(n.done or n.failure)) for n in self.nodes)
+        key = [(n.entities_version, n.done or n.failure) for n in self.nodes]
         if key == self._key:
             return
         self._key = key
         entries = [(sub, n, j) for n in self.nodes if not (n.done or n.failure) for j, sub in n.subs.items()]
         self._events = [h for sub, _, _ in entries for h in sub.event_handlers if _is_loop_event(h)]
+        raw = [event_handle(h) for h in self._events]
+        self._raw_events = None if None in raw else raw
         self._ws = wait_set(len(entries), 1, len(self._events), self.context)
         self._clock_ws = wait_set(0, 1, len(self._events), self.context)
         self._entries = entries
@@ -156,33 +159,51 @@ class CouplingLoop:
             return self._run_on_clock(timeout_s)
         ws = self._ws
         ws.clear_entities()
+        add = ws.add_subscription
         for handle in self._subs:
-            ws.add_subscription(handle)
+            add(handle)
         ws.add_guard_condition(self._sigint.handle)
-        for handler in self._events:
-            handler.add_to_wait_set(ws)
+        marks = self._add_events(ws)
         ws.wait(0 if taken else int(timeout_s * 1e9))
-        self._take_events(ws)
+        self._take_events(ws, marks)
         ready = ws.get_ready_entities("subscription")
         self.wakeups += 1
         if not ready:
             self.empty_wakeups += 1
+        bus = self.bus
         for ptr in ready:
             sub, node, j = self._routes[ptr]
-            while True:
-                got = sub.handle.take_message(Float64MultiArray, True)
-                if got is None:
-                    break
+            take, on_coupling = sub.handle.take_message, node.on_coupling
+            while (got := take(Float64MultiArray, True)) is not None:
                 taken += 1
-                node.on_coupling(j, got[0])
-                if self.bus:
-                    self.bus.drain()
+                on_coupling(j, got[0])
+                if bus:
+                    bus.drain()
         return taken
 
-    def _take_events(self, ws) -> None:
+    def _add_events(self, ws) -> list[int] | None:
+        """Put the loop's event handlers in ``ws``: their rcl handles directly (their indices), else each one."""
+        if self._raw_events is not None:
+            add = ws.add_event
+            return [add(r) for r in self._raw_events]
         for handler in self._events:
-            if handler.is_ready(ws):
-                data = handler.take_data()
+            handler.add_to_wait_set(ws)
+        return None
+
+    def _take_events(self, ws, marks: list[int] | None) -> None:
+        """Take and hand over the ready events (``marks``: their indices from :meth:`_add_events`)."""
+        if marks is None:
+            for handler in self._events:
+                if handler.is_ready(ws):
+                    data = handler.take_data()
+                    if data:
+                        handler.callback(data)
+            return
+        is_ready = ws.is_ready
+        for i, handler, raw in zip(marks, self._events, self._raw_events):
+            if is_ready("event", i):
+                with raw:
+                    data = raw.take_event()
                 if data:
                     handler.callback(data)
 
@@ -190,10 +211,9 @@ class CouplingLoop:
         ws = self._clock_ws
         ws.clear_entities()
         ws.add_guard_condition(self._sigint.handle)
-        for handler in self._events:
-            handler.add_to_wait_set(ws)
+        marks = self._add_events(ws)
         ws.wait(int(timeout_s * 1e9))
-        self._take_events(ws)
+        self._take_events(ws, marks)
         self.wakeups += 1
         taken = 0
         for sub, node, j in self._entries:
