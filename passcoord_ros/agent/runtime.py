@@ -31,6 +31,9 @@ if TYPE_CHECKING:
     from ..core.agent import AgentModel
     from .reload import ScenarioWatcher
 
+#: A Sample from its fields without NamedTuple's Python-level ``__new__`` (one frame less per step).
+_new_sample = tuple.__new__
+
 
 class Clock:
     """Where the runtime reads time: monotonic and wall-clock seconds, and the process's CPU seconds."""
@@ -132,6 +135,8 @@ class AgentRuntime:
         self._lost_warned: set[int] = set()
         self._unverified: dict[int, list] = {}   # neighbour -> [samples refused as auth, first at]
         self._echo = False                   # someone outside reads a topic no neighbour outside reads
+        self._nx = model.plant.n_states      # lambda and z are state[nx], state[nx + 1]
+        self._inject = bool(opts.drop_probability) or opts.delay_s > 0
         self._set_readers()
         port.send_status("waiting for neighbours")
 
@@ -189,19 +194,12 @@ class AgentRuntime:
         if j == PLANT:
             self.on_plant(data)
             return
-        if not delayed:
-            if self.opts.drop_probability and self._rng.random() < self.opts.drop_probability:
-                self.lost_injected += 1
-                return
-            if self.opts.delay_s > 0:
-                if len(self._delayed) < MAX_DELAYED:
-                    self._delayed.append((self.clock.monotonic() + self.opts.delay_s, j, data))
-                else:
-                    self.lost_injected += 1
-                return
+        if self._inject and not delayed and self._injected(j, data):
+            return
+        clock = self.clock
         try:
             sample = self.port.decode(data, j)
-            if self.inbox.offer(j, sample, self.clock.monotonic(), self.clock.wall(), self.opts.key is not None):
+            if self.inbox.offer(j, sample, clock.monotonic(), clock.wall(), self.opts.key is not None):
                 self.port.log("info", f"neighbour {j} restarted (new epoch)")
         except Rejected as r:
             self._rejected(j, r)
@@ -210,6 +208,20 @@ class AgentRuntime:
             return
         if self.lockstep and self.started:
             self.advance()
+
+    def _injected(self, j: int, data) -> bool:
+        """Testing faults: drop the message (counted) or hold it back; True when it is not taken now."""
+        opts = self.opts
+        if opts.drop_probability and self._rng.random() < opts.drop_probability:
+            self.lost_injected += 1
+            return True
+        if opts.delay_s > 0:
+            if len(self._delayed) < MAX_DELAYED:
+                self._delayed.append((self.clock.monotonic() + opts.delay_s, j, data))
+            else:
+                self.lost_injected += 1
+            return True
+        return False
 
     def _rejected(self, j: int, r: Rejected) -> None:
         self.nb.reject(r.reason, r.run)
@@ -282,30 +294,34 @@ class AgentRuntime:
     # -- stepping -------------------------------------------------------------
     def _step_with(self, values: dict[int, tuple[float, float]]) -> bool:
         """One step of the model; False (and failed) when the model raised or the state diverged."""
-        c = self.model.coupling(values)
-        k, t = self.k, self.k * self.dt
+        model = self.model
+        c = model.coupling(values)
+        k = self.k
+        t = k * self.dt
         try:
             if self.external:
                 y = self.plant_link.take(k) if self.lockstep else self.plant_link.latest
                 self.y_meas = y
-                self.port.send_input(k, t, self.model.control(y, float(self.state[self.model.plant.n_states])))
+                self.port.send_input(k, t, model.control(y, float(self.state[self._nx])))
                 if self.recording and k % self.opts.record_every == 0:
-                    self.port.write_row(agent_row(self.model, k, t, self.state, y))
-                self.state = self.model.controller_step(t, self.state, self.dt, c, y)
+                    self.port.write_row(agent_row(model, k, t, self.state, y))
+                self.state = state = model.controller_step(t, self.state, self.dt, c, y)
             else:
-                self.state = self.model.step(t, self.state, self.dt, c)
+                self.state = state = model.step(t, self.state, self.dt, c)
         except Exception as exc:  # noqa: BLE001 - a user's plant may raise anything: name it, stop cleanly
-            self.fail(model_failure(self.model.id, t, exc))
+            self.fail(model_failure(model.id, t, exc))
             return False
-        self.k += 1
-        if self._diverged():
+        self.k = k = k + 1
+        nx = self._nx
+        lam, z = state.item(nx), state.item(nx + 1)
+        if not (abs(lam) <= MAX_MAGNITUDE and abs(z) <= MAX_MAGNITUDE and k % FULL_CHECK_EVERY) and self._diverged():
             return False
-        self.emit()
+        self._emit(k, k * self.dt, lam, z)
         return True
 
     def _diverged(self) -> bool:
         """Check lambda and z every step (neighbours would refuse them), the whole state now and then."""
-        nx = self.model.plant.n_states
+        nx = self._nx
         if abs(self.state[nx]) <= MAX_MAGNITUDE and abs(self.state[nx + 1]) <= MAX_MAGNITUDE \
                 and self.k % FULL_CHECK_EVERY:
             return False
@@ -329,7 +345,7 @@ class AgentRuntime:
             inbox.stepped(self.clock.monotonic())
         if inbox.failure and not self.failure:
             self.fail(inbox.failure)
-        if not self.done and not self.failure and inbox.finished():
+        if inbox.k >= self.n_steps and not self.done and not self.failure and inbox.finished():
             if self.external:
                 y = self.plant_link.peek(self.k)
                 if y is None:
@@ -363,7 +379,7 @@ class AgentRuntime:
 
     def sample(self, k: int, t: float, lam: float, z: float) -> Sample:
         """This agent's step-k coupling sample."""
-        return Sample(self.model.id, self.run_id, self.epoch, k, t, float(lam), float(z))
+        return _new_sample(Sample, (self.model.id, self.run_id, self.epoch, k, t, float(lam), float(z)))
 
     def publish_step(self, k: int, t: float, lam: float, z: float, turn: int = 0) -> None:
         """Send the step-k sample where someone reads it; nobody outside: every IDLE_PUBLISH_EVERY steps.
@@ -371,6 +387,10 @@ class AgentRuntime:
         ``turn`` staggers the idle steps of a batch's agents; a reader outside (``ros2 topic
         echo``) is looked for on those steps.
         """
+        if self.readers_outside:     # the common case: a neighbour in another process
+            self.port.publish(_new_sample(Sample, (self.model.id, self.run_id, self.epoch, k, t, float(lam),
+                                                   float(z))), True)
+            return
         last = k >= self.n_steps
         idle_turn = last or (k + turn) % IDLE_PUBLISH_EVERY == 0
         network = self.readers_outside or self._echo or idle_turn
@@ -394,12 +414,15 @@ class AgentRuntime:
 
     def emit(self) -> None:
         """The current step's sample, record row and telemetry."""
-        k, t = self.k, self.k * self.dt
-        nx = self.model.plant.n_states
-        self.publish_step(k, t, self.state[nx], self.state[nx + 1])
-        if not self.external and self.record_due(k):
-            self.write_row(k, t)
-        if self.telemetry_due(k):
+        nx = self._nx
+        self._emit(self.k, self.k * self.dt, self.state.item(nx), self.state.item(nx + 1))
+
+    def _emit(self, k: int, t: float, lam: float, z: float) -> None:
+        self.publish_step(k, t, lam, z)
+        if self.recording and not self.external and (k % self.opts.record_every == 0 or k >= self.n_steps):
+            self.port.write_row(agent_row(self.model, k, t, self.state))
+        if k >= self.n_steps or (k % self.opts.telemetry_every == 0
+                                 and self.clock.monotonic() - self.last_tel >= self.tel_period):
             self.telemetry(t)
 
     def telemetry(self, t: float) -> None:
