@@ -61,7 +61,9 @@ def _raw_head() -> bytes:
 
 
 _RAW_HEAD = _raw_head()
-_RAW_SIZE = len(_RAW_HEAD) + _RAW_DATA.size
+_RAW_AT = len(_RAW_HEAD)
+_RAW_SIZE = _RAW_AT + _RAW_DATA.size
+_COUPLING_PREFIX = b"coupling\0"     # the MAC's kind tag (Signer.digest)
 
 
 _SIGNERS: dict[bytes, Signer] = {}
@@ -101,11 +103,10 @@ def encode_coupling(agent: int, run: int, epoch: int, step: int, t: float, lam: 
 def encode_coupling_raw(agent: int, run: int, epoch: int, step: int, t: float, lam: float, z: float,
                         key: bytes | None = None) -> bytes:
     """The serialized form of :func:`encode_coupling`, for ``Publisher.publish(bytes)``; signed with ``key``."""
+    packed = _RAW_DATA.pack(float(agent), float(run), float(epoch), float(step), float(t), float(lam), float(z))
     if key is None:
-        return _RAW_HEAD + _RAW_DATA.pack(float(agent), float(run), float(epoch), float(step), float(t),
-                                          float(lam), float(z))
-    values = (float(agent), float(run), float(epoch), float(step), float(t), float(lam), float(z))
-    return _RAW_SIGNED.encode(values, signer(key).digest("coupling", values))
+        return _RAW_HEAD + packed
+    return _RAW_SIGNED.encode_packed(packed, signer(key).digest_packed(_COUPLING_PREFIX, packed))
 
 
 def decode_coupling_raw(buf: bytes, expected_agent: int, run: int, key: bytes | None = None) -> Sample:
@@ -118,12 +119,13 @@ def decode_coupling_raw(buf: bytes, expected_agent: int, run: int, key: bytes | 
     if len(buf) > MAX_COUPLING_BYTES:
         raise Rejected("oversized", f"{len(buf)} bytes")
     if key is None and len(buf) == _RAW_SIZE and buf.startswith(_RAW_HEAD):
-        return check_values(_RAW_DATA.unpack_from(buf, len(_RAW_HEAD)), expected_agent, run)
-    if key is not None and (raw := _RAW_SIGNED.decode(buf)) is not None:
-        values, mac = raw
+        return check_values(_RAW_DATA.unpack_from(buf, _RAW_AT), expected_agent, run)
+    if key is not None and (raw := _RAW_SIGNED.decode_signed(buf)) is not None:
+        values, mac, packed = raw
         if not math.isfinite(sum(values)):
             raise Rejected("nonfinite")
-        if not signer(key).verify("coupling", values, mac):
+        # the MAC covers the packed values: these very bytes (finite doubles unpack and pack back exactly)
+        if not hmac.compare_digest(mac, signer(key).digest_packed(_COUPLING_PREFIX, packed)):
             raise Rejected("auth")
         return check_values(values, expected_agent, run)
     try:
@@ -173,6 +175,18 @@ def encode_telemetry(values: tuple[float, ...], key: bytes | None = None) -> Flo
     msg.data = array.array("d", values)
     msg.layout.dim = [_layout(TELEMETRY_FIELDS)]
     return _sign(msg, "telemetry", tuple(float(v) for v in values), key)
+
+
+_TEL_DATA = struct.Struct(f"<{len(TELEMETRY_FIELDS)}d")
+_TEL_RAW = {False: RawLayout(TELEMETRY_FIELDS, signed=False), True: RawLayout(TELEMETRY_FIELDS, signed=True)}
+
+
+def encode_telemetry_raw(values: tuple[float, ...], key: bytes | None = None) -> bytes:
+    """The serialized form of :func:`encode_telemetry`, for ``Publisher.publish(bytes)``: no message object."""
+    packed = _TEL_DATA.pack(*values)
+    if key is None:
+        return _TEL_RAW[False].encode_packed(packed)
+    return _TEL_RAW[True].encode_packed(packed, signer(key).digest_packed(b"telemetry\0", packed))
 
 
 def decode_telemetry(msg: Float64MultiArray) -> dict[str, float] | None:

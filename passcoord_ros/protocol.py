@@ -84,6 +84,10 @@ class Sample(NamedTuple):
     z: float
 
 
+#: A Sample from its fields without NamedTuple's Python-level ``__new__`` (the hot path makes one per message).
+_tuple_new = tuple.__new__
+
+
 class Cause(str, Enum):
     """Why a run failed; the value is the word used on the wire, in the facts and in the docs."""
 
@@ -134,11 +138,12 @@ def check_values(values, expected_agent: int, run: int) -> Sample:
     if run_id != run:
         raise Rejected("run", f"run {run_id:.0f}, this run is {run}",
                        int(run_id) if 0 <= run_id < RUN_ID_LIMIT and run_id == int(run_id) else None)
-    if step < 0 or step != int(step) or epoch != int(epoch) or epoch < 0:
+    step_i, epoch_i = int(step), int(epoch)
+    if step < 0 or step != step_i or epoch != epoch_i or epoch < 0:
         raise Rejected("step", f"step {step:g}, epoch {epoch:g}")
     if abs(lam) > MAX_MAGNITUDE or abs(z) > MAX_MAGNITUDE or abs(t) > MAX_MAGNITUDE:
         raise Rejected("magnitude")
-    return Sample(int(agent), int(run_id), int(epoch), int(step), t, lam, z)
+    return _tuple_new(Sample, (int(agent), int(run_id), epoch_i, step_i, t, lam, z))
 
 
 @dataclass
@@ -303,16 +308,19 @@ class LockstepInbox:
         if verdict == "new":
             self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
             raise Rejected("restarted")
-        if s.step < self.k:
+        step = s.step
+        if step < self.k:
             raise Rejected("stale")
-        if s.step > self.k + 1:
+        if step > self.k + 1:
             raise Rejected("future")
-        slot = self.slots.setdefault(s.step, {})
-        if j in slot:
+        slot = self.slots.get(step)
+        if slot is None:
+            slot = self.slots[step] = {}
+        elif j in slot:
             if slot[j] == (s.lam, s.z):
                 raise Rejected("duplicate")
             self.nb.impostors.add(j)     # two values for one step: someone else writes on j's topic
-            self._fail(Failure("impostor", None, f"two different step {s.step} samples on agent {j}'s topic: "
+            self._fail(Failure("impostor", None, f"two different step {step} samples on agent {j}'s topic: "
                                                  f"a publisher other than agent {j} writes there (run with a key)"))
             raise Rejected("conflict")
         if verdict == "first":
@@ -326,7 +334,9 @@ class LockstepInbox:
         """The neighbour values of step k when all are in (and the step is still to make), else None."""
         if self.failure or self.k >= self.n_steps:
             return None
-        slot = self.slots.get(self.k, {})
+        slot = self.slots.get(self.k)
+        if slot is None:
+            return None if self.nb.ids else {}
         return slot if len(slot) == len(self.nb.ids) else None
 
     def stepped(self, now: float) -> None:

@@ -43,8 +43,12 @@ class Signer:
 
     def digest(self, kind: str, values) -> str:
         """The hex MAC of ``values`` (packed as little-endian doubles) for messages of ``kind``."""
+        return self.digest_packed(kind.encode() + b"\0", struct.pack(f"<{len(values)}d", *values))
+
+    def digest_packed(self, prefix: bytes, packed: bytes) -> str:
+        """:meth:`digest` of values already packed, ``prefix`` being ``kind`` and a NUL byte."""
         h = self._base.copy()
-        h.update(kind.encode() + b"\0" + struct.pack(f"<{len(values)}d", *values))
+        h.update(prefix + packed)
         return h.hexdigest()
 
     def text_digest(self, kind: str, text: str) -> str:
@@ -108,9 +112,25 @@ class RawLayout:
 
     def encode(self, values, mac: str = "") -> bytes:
         """The serialized message: ``values`` and (signed) the hex ``mac``."""
+        return self.encode_packed(self._data.pack(*values), mac)
+
+    def encode_packed(self, packed: bytes, mac: str = "") -> bytes:
+        """:meth:`encode` of the values already packed (little-endian doubles)."""
         if self.signed:
-            return self._head + mac.encode() + self._tail + self._data.pack(*values)
-        return self._head + self._tail + self._data.pack(*values)
+            return self._head + mac.encode() + self._tail + packed
+        return self._head + self._tail + packed
+
+    def decode_signed(self, buf: bytes) -> tuple[tuple[float, ...], str, bytes] | None:
+        """``(values, mac, packed values)`` of signed bytes of exactly this layout, else None."""
+        if len(buf) != self.size or not buf.startswith(self._head):
+            return None
+        at = self._mac_at + _DIGEST_HEX
+        end = at + len(self._tail)
+        mac = buf[self._mac_at:at]
+        if buf[at:end] != self._tail or not mac.isascii():
+            return None
+        packed = buf[end:]
+        return self._data.unpack(packed), mac.decode("ascii"), packed
 
     def decode(self, buf: bytes) -> tuple[tuple[float, ...], str] | None:
         """``(values, mac)`` of bytes of exactly this layout (mac '' unsigned), else None."""
