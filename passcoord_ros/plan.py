@@ -248,7 +248,8 @@ class NetworkPlan:
     @property
     def ids(self) -> tuple[int, ...]:
         """The agents run here, in scenario order."""
-        return tuple(i for i in self.scenario.ids if any(i in g for g in self.groups))
+        members = {i for g in self.groups for i in g}     # a set: 1024 agents in one group, N x N otherwise
+        return tuple(i for i in self.scenario.ids if i in members)
 
     def role(self, role: str) -> tuple[NodePlan, ...]:
         """Select the processes of one role: ``agents``, ``plant``, ``monitor``, ``recorder`` or ``foxglove``."""
