@@ -52,3 +52,46 @@ def test_no_function_is_more_complex_than_the_bound():
                     worst.add(f"{path.relative_to(ROOT)}:{b.lineno} {b.name} {b.complexity}")
     worst = sorted(worst)
     assert not worst, f"{len(worst)} functions above complexity {MAX_COMPLEXITY}:\n" + "\n".join(worst)
+
+
+def _module_imports() -> dict[str, set[str]]:
+    """Each package module and the package modules it imports at import time (not inside functions)."""
+    import ast
+    files = {".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): f
+             for f in (ROOT / "passcoord_ros").rglob("*.py")}
+    edges: dict[str, set[str]] = {}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        edges[name] = set()
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                continue
+            for sub in ast.walk(node) if isinstance(node, (ast.If, ast.Try)) else [node]:
+                if isinstance(sub, ast.ImportFrom):
+                    parts = package.split(".")[:len(package.split(".")) - max(sub.level - 1, 0)]
+                    base = ".".join(parts + [sub.module]) if sub.level and sub.module else \
+                        (".".join(parts) if sub.level else sub.module or "")
+                    found = [base] + [f"{base}.{a.name}" for a in sub.names]
+                    edges[name] |= {t for t in found if t in files and t != name}
+                elif isinstance(sub, ast.Import):
+                    edges[name] |= {a.name for a in sub.names if a.name in files and a.name != name}
+    return edges
+
+
+def test_the_package_imports_form_no_circle_and_core_imports_only_core():
+    edges = _module_imports()
+    for name, deps in edges.items():
+        if name.startswith("passcoord_ros.core"):
+            assert all(d.startswith("passcoord_ros.core") for d in deps), (name, deps)
+    seen: dict[str, int] = {}              # depth-first search: 1 on the path, 2 done
+
+    def visit(name: str, path: list[str]) -> None:
+        seen[name] = 1
+        for dep in sorted(edges[name]):
+            assert seen.get(dep) != 1, "import circle: " + " -> ".join(path + [name, dep])
+            if dep not in seen:
+                visit(dep, path + [name])
+        seen[name] = 2
+    for name in sorted(edges):
+        if name not in seen:
+            visit(name, [])
