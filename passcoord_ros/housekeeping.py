@@ -78,11 +78,7 @@ class GraphScan:
         self._watch = watched_topics(self.runtimes, self.namespace)
         own = Counter(self.local)
         queue = []
-        try:
-            listed = self.graph.get_node_names_and_namespaces()
-        except Exception:  # noqa: BLE001 - the context is shutting down: nothing to ask
-            listed = []
-        for name, ns in listed:
+        for name, ns in self.graph.get_node_names_and_namespaces():
             key = (name, _ns(ns))
             if own[key] > 0:
                 own[key] -= 1
