@@ -146,6 +146,7 @@ def load_scenario_for_groups():
     return load_scenario(Path(__file__).resolve().parents[1] / "config" / "inventory.yaml")
 
 
+@pytest.mark.serial    # the executors' waits: a 1 s liveliness lease lapsed at the start under load
 @pytest.mark.parametrize("params", [{"executor": "events"}, {"executor": "single"}, {"intra_process": False}])
 def test_every_hot_path_variant_equals_the_reference(network, tmp_path, params):
     """The default (own wait set, in-process bus) is tested everywhere else; here the others."""
