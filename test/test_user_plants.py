@@ -84,6 +84,7 @@ def cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout)
 
 
+@pytest.mark.serial    # [interrupt] printed "interrupted" twice with two tests at a time: an open race
 @pytest.mark.parametrize("mode,what", [("exit", "raised SystemExit: 0"),
                                        ("interrupt", "raised KeyboardInterrupt"),
                                        ("spin", "did not return within 1 s (an endless loop?)")])
