@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import faulthandler
 import gc
+import json
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import replace
 from functools import partial
@@ -29,33 +31,48 @@ from types import SimpleNamespace
 
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, String
 
 from .agent import PLANT, AgentOptions, AgentRuntime, Matching, options_from  # noqa: F401 - AgentOptions: API
-from .agent.constants import FOREIGN_CHECK_EVERY, RECORDED_DEPTH
+from .agent.constants import RECORDED_DEPTH
+from .agent.diagnostics import encode_statuses
 from .agent.reload import ScenarioWatcher
 from .agent.runtime import record_path
 from .core.errors import PasscoordError, UsageError
 from .core.record import AGENT_COLUMNS, RecordWriter
+from .compat import SlicedExecutor, parameter_overrides
 from .core.scenario import Scenario
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
+from .housekeeping import Housekeeper
 from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, PLANT_FIELDS, Rejected, check_stamped, coupling_topic,
                        decode_coupling_raw, decode_status, encode_coupling_raw, encode_stamped, encode_status,
-                       encode_telemetry, plant_topics, status_topic, telemetry_period, telemetry_topic)
+                       encode_telemetry_raw, plant_topics, status_topic, telemetry_period, telemetry_topic)
 from .middleware import bound_reader_memory
-from .node_params import AGENT
+from .node_params import AGENT, RCLPY_OWN
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
-from .ros_params import declare_all, process_parameters
+from .ros_params import declare_all, descriptor, process_parameters
 from .sched import use_fifo
 
-#: A teardown (participant destruction) longer than this is a middleware hang: exit 1 with stacks.
+#: A teardown (participant destruction) longer than this is a middleware hang: the stacks are dumped
+#: and the process exits with the run's own code (0 for a finished run: its results are on disk).
 TEARDOWN_LIMIT_S = 30.0
+#: A middleware hang that holds the GIL past this is ended by faulthandler (exit 1, stacks).
+TEARDOWN_BACKSTOP_S = TEARDOWN_LIMIT_S + 15.0
+#: Reliable samples of all the process's agents get this long in all to be acknowledged at the end.
+LINGER_S = 2.0
+#: A process with more agents than this gives them no parameter services (and no type description
+#: service) of their own: one node per process, ``agent_process_<first id>``, serves their parameters
+#: (README, Parameters). Each service is two DDS endpoints, and every endpoint created or destroyed
+#: in a participant republishes the participant's whole graph: with them, 1024 agents took minutes
+#: to start and to end; without, seconds.
+SERVICES_MAX_AGENTS = 128
 
 
 class Stopped(Exception):
@@ -66,10 +83,21 @@ class AgentNode(Node):
     """One agent of the network: its ROS entities, and the port of its :class:`AgentRuntime`."""
 
     def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None,
-                 declare: bool = True, group_ids: frozenset[int] = frozenset()) -> None:
-        super().__init__(f"agent_{agent_id}", namespace="/" + scn.name)
+                 declare: bool = True, group_ids: frozenset[int] = frozenset(), lean: bool = False,
+                 own_keeper: bool = True, checked: tuple[dict, dict] | None = None) -> None:
+        # lean (one of more than SERVICES_MAX_AGENTS in its process): no parameter or type description
+        # services, no /diagnostics publisher of its own (the process node has them)
+        super().__init__(f"agent_{agent_id}", namespace="/" + scn.name, start_parameter_services=not lean,
+                         parameter_overrides=[Parameter("start_type_description_service", value=False)]
+                         if lean else None)
+        self.param_values: dict = {}
+        self._lean = lean
         if declare:   # its own parameters (ros2 param works); a params file may key them by this node's name
-            mine = options_from(declare_all(self, AGENT), scn)
+            given = _given(self) if checked else None
+            # a lean agent given what its process node was given has its values, checked once
+            self.param_values = (dict(checked[1]) if checked and given == checked[0] else
+                                 declare_all(self, AGENT, declare=not lean))
+            mine = options_from(self.param_values, scn)
             if mine.mode != opts.mode:
                 raise UsageError(f"parameter mode: agent_{agent_id} asks for {mine.mode}, its process runs "
                                  f"{opts.mode} (agents of one process share the mode)")
@@ -81,16 +109,15 @@ class AgentNode(Node):
         self.entities_version = 0
         self._group = SelfServed() if opts.self_served else None
         self._ticker = None
-        self._diag_count = 0
         self._plant_incarnation = 0
         # a recorder (spawn --bag) must not lose a sample to a full keep-last history while it catches up
         depth = RECORDED_DEPTH if opts.extra_readers else 8 if opts.lockstep else 1
         self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth),
-                                         qos_overriding_options=overridable())
+                                         qos_overriding_options=self._overridable(coupling_topic(agent_id)))
         self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos(),
-                                             qos_overriding_options=overridable())
+                                             qos_overriding_options=self._overridable(telemetry_topic(agent_id)))
         self.status_pub = self.create_publisher(String, status_topic(agent_id), latched_qos())
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.diag_pub = None if lean else self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.record = (RecordWriter(record_path(opts.record_dir, agent_id), AGENT_COLUMNS)
                        if opts.record_dir is not None else None)
         model = scn.agent(agent_id)
@@ -101,7 +128,7 @@ class AgentNode(Node):
         self.rt = rt = AgentRuntime(
             model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self, epoch=self.epoch,
             local=frozenset(bus.local) if bus is not None else group_ids, batched=group_ids,
-            tel_period=telemetry_period(len(scn.ids)), recording=self.record is not None,
+            tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
             where=f"{scn.name} in ROS domain {self.context.get_domain_id()}")
         self.model, self.on_coupling = model, rt.on_coupling
         for j in rt.nbrs:
@@ -111,10 +138,21 @@ class AgentNode(Node):
                 Float64MultiArray, y_topic, partial(rt.on_coupling, PLANT), coupling_reader_qos(rt.lockstep),
                 raw=True, callback_group=self._group, event_callbacks=SubscriptionEventCallbacks(
                     liveliness=lambda s: rt.on_plant_liveliness(s.alive_count, s.alive_count_change)))
-        self.create_timer(1.0, self._diagnostics)
         if opts.watch_scenario:   # read and checked off the stepping thread, taken at a step boundary
             rt.watcher = ScenarioWatcher(scn.path, agent_id)
-        self._barrier = self.create_timer(0.02, self._check_start)
+        # the start barrier and the 1 Hz diagnostics: the process's Housekeeper drives them for all its agents
+        self.keeper = (Housekeeper(self, [self], publish_each, self.get_namespace()) if own_keeper else None)
+
+    def _overridable(self, topic: str):
+        """The QoS overrides of ``topic``: always, but on a lean agent only when some are given for it.
+
+        rclpy declares three parameters per overridable topic; a lean agent declares none of
+        its own (its process node shows them), so it takes overrides only where they exist.
+        """
+        if not self._lean:
+            return overridable()
+        prefix = f"qos_overrides.{self.resolve_topic_name(topic)}."
+        return overridable() if any(name.startswith(prefix) for name in parameter_overrides(self)) else None
 
     @property
     def done(self) -> bool:
@@ -127,35 +165,24 @@ class AgentNode(Node):
         return self.rt.failure
 
     # -- ROS callbacks -> runtime ----------------------------------------------
-    def _check_start(self) -> None:
+    def check_start(self) -> bool:
+        """Apply the start barrier (the Housekeeper calls it); True once started or failed."""
         rt = self.rt
         if rt.check_start() or rt.failure:
-            self._barrier.cancel()
             if rt.started and not rt.lockstep and not self.opts.self_served:
                 self._ticker = self.create_timer(rt.dt / self.opts.speed, rt.tick)
+            return True
+        return False
 
-    def _diagnostics(self) -> None:
-        """Per-agent input health on /diagnostics: what was refused, and why."""
-        self._diag_count += 1
-        if self._diag_count % FOREIGN_CHECK_EVERY == 1 or self.rt.done:  # a graph query per neighbour
-            self._check_publishers()
+    def status(self) -> tuple:
+        """Per-agent input health, as its /diagnostics status: what was refused, and why."""
         report = self.rt.report()
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        st = DiagnosticStatus(level=bytes([int(report.level)]), message=report.message,
-                              name=f"{self.get_namespace().strip('/')}/agent_{self.model.id}/inputs",
-                              hardware_id=f"agent_{self.model.id}")
-        st.values = [KeyValue(key=k, value=v) for k, v in report.values]
-        arr.status.append(st)
-        self.diag_pub.publish(arr)
+        return (int(report.level), f"{self.get_namespace().strip('/')}/agent_{self.model.id}/inputs", report.message,
+                f"agent_{self.model.id}", report.values)
 
-    def _check_publishers(self) -> None:
-        """Note publishers on a neighbour's coupling topic that are not that neighbour's node."""
-        ns, foreign = self.get_namespace().rstrip("/"), self.rt.foreign
-        for j in self.rt.nbrs:
-            for info in self.get_publishers_info_by_topic(f"{ns}/{coupling_topic(j)}"):
-                if info.node_name != f"agent_{j}" and len(foreign) < 64:   # bounded, whatever joins
-                    foreign.add(f"{info.node_namespace.rstrip('/')}/{info.node_name}")
+    def publish_diagnostics(self) -> None:
+        """This agent's status on /diagnostics, one array of its own."""
+        self.diag_pub.publish(encode_statuses(*self.get_clock().now().seconds_nanoseconds(), [self.status()]))
 
     # -- the runtime's port ------------------------------------------------------
     def publish(self, sample, network: bool) -> None:
@@ -172,7 +199,7 @@ class AgentNode(Node):
 
     def send_telemetry(self, values) -> None:
         """Publish a telemetry sample."""
-        self.tel_pub.publish(encode_telemetry(values, self.opts.key))
+        self.tel_pub.publish(encode_telemetry_raw(values, self.opts.key))
 
     def send_status(self, text: str) -> None:
         """Publish the agent's status (latched)."""
@@ -246,7 +273,7 @@ class AgentNode(Node):
             return
         self.subs[j] = self.create_subscription(
             Float64MultiArray, coupling_topic(j), partial(rt.on_coupling, j), coupling_reader_qos(rt.lockstep),
-            raw=True, callback_group=self._group, qos_overriding_options=overridable(),
+            raw=True, callback_group=self._group, qos_overriding_options=self._overridable(coupling_topic(j)),
             event_callbacks=SubscriptionEventCallbacks(
                 liveliness=lambda s: rt.on_liveliness(j, s.alive_count, s.alive_count_change),
                 message_lost=lambda s: rt.on_lost_messages(j, s.total_count_change)))
@@ -272,7 +299,7 @@ class AgentNode(Node):
         """The agent finished: stop its ticker, show its last diagnostics."""
         if self._ticker is not None:
             self._ticker.cancel()
-        self._diagnostics()
+        self.keeper.ended(self)
 
     def close(self, linger: float = 2.0, loop: CouplingLoop | None = None) -> None:
         """Flush the record, let reliable messages be acknowledged, write the run facts."""
@@ -290,14 +317,55 @@ class AgentNode(Node):
                           loop.empty_wakeups if loop else 0).write(self.opts.record_dir)
 
 
+def _given(node: Node) -> dict:
+    """The values given to ``node`` (``-p``, ``/**``, its own section), rclpy's own left out."""
+    return {name: p.value for name, p in parameter_overrides(node).items() if name not in RCLPY_OWN}
+
+
+def publish_each(nodes: list[AgentNode]) -> None:
+    """Each agent's status in an array of its own, from its own publisher (up to SERVICES_MAX_AGENTS)."""
+    for n in nodes:
+        n.publish_diagnostics()
+
+
+class ProcessNode(Node):
+    """``agent_process_<first id>``: the parameters, diagnostics and timers of a process of many agents.
+
+    Its parameters are the values every agent of the process uses (``-p``, ``/**``); a value
+    one agent has of its own (a params-file section under its name) is ``agent_<id>.<name>``
+    here. Its /diagnostics array holds one status per agent, as each agent's own would.
+    """
+
+    def __init__(self, scn: Scenario, ids: list[int]) -> None:
+        super().__init__(f"agent_process_{min(ids)}", namespace="/" + scn.name)
+        self.values = declare_all(self, AGENT)
+        #: what it was given and the checked values: an agent given the same has the same values
+        self.checked = (_given(self), self.values)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def declare_own(self, nodes: list[AgentNode]) -> None:
+        """Declare ``agent_<id>.<name>`` for each value an agent has that differs from the process's."""
+        by_name = {p.name: p for p in AGENT}
+        for n in nodes:
+            for name, value in n.param_values.items():
+                if value != self.values.get(name):
+                    self.declare_parameter(f"agent_{n.model_id}.{name}", value, descriptor(by_name[name]))
+
+    def publish(self, nodes: list[AgentNode]) -> None:
+        """One array with the status of each of ``nodes``."""
+        stamp = self.get_clock().now().seconds_nanoseconds()
+        self.diag_pub.publish(encode_statuses(*stamp, [n.status() for n in nodes]))
+
+
 def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     """The process's parameters (``-p`` and ``/**`` sections): which agents, which scenario."""
     p, scn = process_parameters("passcoord_agent_process", AGENT)
     ids = [v for v in p["agent_ids"] if v] or ([p["agent_id"]] if p["agent_id"] else [])
     if not ids:
         raise PasscoordError("parameter agent_id (or agent_ids) is required")
+    known = set(scn.ids)
     for agent_id in ids:
-        if agent_id not in scn.ids:
+        if agent_id not in known:
             raise PasscoordError(f"parameter agent_id: {agent_id} is not in {scn.path.name} "
                                  f"(agents: {list(scn.ids)})")
     opts = options_from(p, scn)
@@ -330,6 +398,30 @@ def _stop_on_sigint(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOptions, executor_kind: str):
+    """The process's nodes (into ``proc``), its housekeeper, batch, executor and coupling loop."""
+    batched, bus = _layout(scn, ids, opts)
+    proc.record_dir = opts.record_dir
+    group_ids = frozenset(ids) if batched else frozenset()
+    lean = len(ids) > SERVICES_MAX_AGENTS
+    host = proc.host = ProcessNode(scn, ids) if lean else None
+    nodes = proc.nodes
+    nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids, lean=lean, own_keeper=False,
+                        checked=host.checked if host else None) for agent_id in ids]
+    keeper = proc.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
+                                       "/" + scn.name)
+    for n in nodes:
+        n.keeper = keeper
+    if host is not None:
+        host.declare_own(nodes)
+    group = GroupStepper([n.rt for n in nodes]) if batched else None
+    executor = EventsExecutor() if executor_kind == "events" else SlicedExecutor()
+    for n in nodes + ([host] if host else []):
+        executor.add_node(n)
+    loop = proc.loop = CouplingLoop(nodes, executor.context, bus) if opts.self_served else None
+    return executor, loop, group
+
+
 def _run(proc: SimpleNamespace) -> int:
     """Build the process's agents (into ``proc``), step them to the end; 0, or 3 for a failure or a stop."""
     scn, ids, opts, executor_kind = _read_parameters()
@@ -337,18 +429,14 @@ def _run(proc: SimpleNamespace) -> int:
         why = use_fifo(opts.priority)
         if why:
             print(f"warning: {why}; running with the normal scheduler", file=sys.stderr)
-    batched, bus = _layout(scn, ids, opts)
-    group_ids = frozenset(ids) if batched else frozenset()
-    nodes = proc.nodes
-    nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids) for agent_id in ids]
+    executor, loop, group = _build(proc, scn, ids, opts, executor_kind)
+    nodes, keeper = proc.nodes, proc.keeper
     runtimes = [n.rt for n in nodes]
-    group = GroupStepper(runtimes) if batched else None
-    executor = EventsExecutor() if executor_kind == "events" else SingleThreadedExecutor()
-    for n in nodes:
-        executor.add_node(n)
-    loop = proc.loop = CouplingLoop(nodes, executor.context, bus) if opts.self_served else None
     gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
+    proc.timing.update(built=time.time(), cpu_built=time.process_time())
     spin(runtimes, executor, loop, group)
+    proc.timing.update(_stepping_span(runtimes), cpu_stepped=time.process_time())
+    keeper.finish()    # the last graph sweep (the facts name what it finds) and every agent's last status
     if not all(rt.done or rt.failure for rt in runtimes):
         if _INTERRUPTED:
             print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
@@ -368,7 +456,8 @@ def main(args: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop_on_sigterm)   # rclpy chains to it after shutting its context down
     signal.signal(signal.SIGINT, _stop_on_sigint)
     bound_reader_memory()
-    proc = SimpleNamespace(nodes=[], loop=None)
+    proc = SimpleNamespace(nodes=[], loop=None, host=None, keeper=None, record_dir=None,
+                           timing={"process_start": _process_start()})
     code = 0
     try:
         rclpy.init(args=args)
@@ -391,16 +480,109 @@ def main(args: list[str] | None = None) -> int:
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)  # a second signal must not abort the teardown
-        if proc.loop is not None:
-            proc.loop.close()
-        # Fast DDS can livelock in destroy_participant (holding the GIL); results are on disk by now
-        faulthandler.dump_traceback_later(TEARDOWN_LIMIT_S, exit=True)
-        for n in proc.nodes:
-            n.close(linger=2.0 if n.done else 0.0, loop=proc.loop)
-            n.destroy_node()
-        rclpy.try_shutdown()
-        faulthandler.cancel_dump_traceback_later()
+        teardown(proc, 1 if sys.exc_info()[0] is not None else code, TEARDOWN_LIMIT_S)
     return code
+
+
+def _overrun(code: int, limit: float) -> None:
+    """The teardown outlived ``limit``: the stacks on stderr, then exit ``code`` (results are on disk)."""
+    print(f"warning: the middleware teardown took longer than {limit:g} s; the results are on disk, "
+          f"exiting ({code}) without it", file=sys.stderr, flush=True)
+    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    os._exit(code)
+
+
+def teardown(proc: SimpleNamespace, code: int, limit: float = TEARDOWN_LIMIT_S) -> None:
+    """End the process's agents: every result on disk first, then the middleware, bounded.
+
+    Each agent's record is closed and its facts written (reliable samples get
+    :data:`LINGER_S` in all to be acknowledged) before any node is destroyed; then the
+    context is shut down and the nodes go. A teardown longer than ``limit`` is a middleware
+    hang (Fast DDS can livelock in ``destroy_participant``): the stacks are dumped and the
+    process exits with ``code``, so a finished run stays finished. A hang that holds the GIL
+    is ended by faulthandler at :data:`TEARDOWN_BACKSTOP_S` (exit 1).
+
+    A process of more than :data:`SERVICES_MAX_AGENTS` agents destroys no node: each entity
+    destroyed republishes the participant's whole graph (minutes for 1024 agents, measured),
+    so once the results are on disk it exits at once (:func:`_leave`).
+    """
+    if proc.loop is not None:
+        proc.loop.close()
+    faulthandler.dump_traceback_later(TEARDOWN_BACKSTOP_S - TEARDOWN_LIMIT_S + limit, exit=True)
+    watchdog = threading.Timer(limit, _overrun, args=(code, limit))
+    watchdog.daemon = True
+    watchdog.start()
+    if proc.keeper is not None:
+        proc.keeper.close()
+    deadline = time.monotonic() + LINGER_S
+    for n in proc.nodes:
+        n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=proc.loop)
+    _write_timing(proc, "results_on_disk")
+    if proc.host is not None:
+        _leave(proc, code)
+    rclpy.try_shutdown()    # the participant goes with the context: no graph update per entity destroyed
+    for n in proc.nodes + ([proc.host] if proc.host is not None else []):
+        try:
+            n.destroy_node()
+        except Exception:  # noqa: BLE001 - the context is shut down: what is left goes with the process
+            pass
+    watchdog.cancel()
+    _write_timing(proc, "torn_down")
+    faulthandler.cancel_dump_traceback_later()
+
+
+def _leave(proc: SimpleNamespace, code: int) -> None:
+    """Exit with ``code`` now, the nodes' DDS entities ending with the process.
+
+    Peers drop the participant when its lease runs out (they are done, as its agents are);
+    spawn removes the shared-memory files it leaves (``supervisor.clean_shared_memory``).
+    """
+    _write_timing(proc, "torn_down")
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
+def _process_start() -> float:
+    """When this process started (wall clock, from /proc), or now where /proc cannot say."""
+    try:
+        ticks = int(open("/proc/self/stat").read().rsplit(")", 1)[1].split()[19])
+        boot = next(float(line.split()[1]) for line in open("/proc/stat") if line.startswith("btime"))
+        return boot + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, StopIteration):
+        return time.time()
+
+
+def _stepping_span(runtimes: list[AgentRuntime]) -> dict:
+    """Wall-clock times of the first agent's start barrier and of the last agent's last step."""
+    offset = time.time() - time.monotonic()
+    started = [rt.t_start for rt in runtimes if rt.started]
+    ended = [rt.t_end for rt in runtimes if rt.t_end]
+    return {"stepping_from": offset + min(started) if started else None,
+            "stepping_to": offset + max(ended) if ended else None}
+
+
+def _write_timing(proc: SimpleNamespace, stage: str) -> None:
+    """``timing_<first id>.json`` in the record directory: when the process started, built, stepped, ended.
+
+    Wall-clock times, and the process's CPU seconds at each (``cpu_<stage>``).
+
+    Read by ``passcoord bench`` (start-up, stepping and teardown of a large process); spawn ignores it.
+    """
+    if proc.record_dir is None or not proc.nodes:
+        return
+    proc.timing.update({stage: time.time(), f"cpu_{stage}": time.process_time()}, pid=os.getpid(),
+                       agents=len(proc.nodes))
+    path = proc.record_dir / f"timing_{min(n.model_id for n in proc.nodes)}.json"
+    try:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(proc.timing))
+        tmp.replace(path)
+    except OSError:
+        pass
 
 
 if __name__ == "__main__":

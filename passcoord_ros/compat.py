@@ -3,11 +3,12 @@
 The hot path builds its own wait sets (``_rclpy.WaitSet``, as ``rclpy.wait_for_message``
 does) and puts its event handlers' rcl handles in them (``EventHandler.__event``, optional),
 serves an executor's ready callbacks from one wait set build
-(``Executor._wait_for_ready_callbacks``), and the parameter layer reads which overrides apply
-to a node (``Node._parameter_overrides``). None of these is public, so they may change in any
-rclpy release: they were checked against :data:`SUPPORTED` (ROS 2 Jazzy), and importing this
-module with any other rclpy raises :class:`RclpyMismatch` with one line saying so. The bound is
-also in ``package.xml`` (``exec_depend rclpy``).
+(``Executor._wait_for_ready_callbacks``, whose node list :class:`SlicedExecutor` bounds), and
+the parameter layer reads which overrides apply to a node (``Node._parameter_overrides``).
+None of these is public, so they may change in any rclpy release: they were checked against
+:data:`SUPPORTED` (ROS 2 Jazzy), and importing this module with any other rclpy raises
+:class:`RclpyMismatch` with one line saying so. The bound is also in ``package.xml``
+(``exec_depend rclpy``).
 """
 from __future__ import annotations
 
@@ -73,7 +74,11 @@ def _check() -> None:
 
 _check()
 
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: E402 - after the check
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402 - after the check
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: E402
+
+#: :class:`SlicedExecutor` looks at this many of the nodes that only publish per turn, in rotation.
+EXECUTOR_SLICE = 64
 
 
 def wait_set(subscriptions: int, guard_conditions: int, events: int, context) -> Any:
@@ -104,3 +109,41 @@ def event_handle(handler) -> Any | None:
     ``add_to_wait_set``/``is_ready``/``take_data`` cost a Python frame and a lock each, per wake-up.
     """
     return getattr(handler, "_EventHandler__event", None)
+
+
+def serves_only_publishers(node) -> bool:
+    """Whether ``node`` has nothing for an executor but its publishers' QoS event handlers."""
+    return not any(True for kind in (node.timers, node.services, node.clients, node.subscriptions, node.guards)
+                   for _ in kind)
+
+
+class SlicedExecutor(SingleThreadedExecutor):
+    """A ``SingleThreadedExecutor`` whose turn looks at a bounded number of nodes that only publish.
+
+    Nodes with timers, services, clients or subscriptions are in every wait set; nodes with
+    publishers only (their QoS event handlers: an incompatible reader's warning) take turns,
+    :data:`EXECUTOR_SLICE` at a time, so a wait does not grow with the agents of the process.
+    """
+
+    def __init__(self, slice_size: int = EXECUTOR_SLICE) -> None:
+        super().__init__()
+        self.slice_size = slice_size
+        self._turn = 0
+
+    def pick(self) -> list:
+        """The nodes of this turn: the busy ones and the next slice of the others."""
+        nodes = self.get_nodes()
+        if len(nodes) <= self.slice_size:
+            return nodes
+        busy, passive = [], []
+        for n in nodes:
+            (passive if serves_only_publishers(n) else busy).append(n)
+        if len(passive) <= self.slice_size:
+            return nodes
+        start = self._turn % len(passive)
+        chunk = (passive + passive)[start:start + self.slice_size]
+        self._turn = start + self.slice_size
+        return busy + chunk
+
+    def _wait_for_ready_callbacks(self, timeout_sec=None, nodes=None, condition=lambda: False):
+        return super()._wait_for_ready_callbacks(timeout_sec, self.pick() if nodes is None else nodes, condition)

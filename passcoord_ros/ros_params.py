@@ -142,8 +142,11 @@ def _per_process_refused(node: Node, schema: tuple[Param, ...], own: dict[str, A
                              f"nodes exist: give it with -p {p.name}:=VALUE or in a /** section")
 
 
-def declare_all(node: Node, schema: tuple[Param, ...]) -> dict[str, Any]:
+def declare_all(node: Node, schema: tuple[Param, ...], declare: bool = True) -> dict[str, Any]:
     """Declare every parameter of ``schema`` on ``node`` and return the checked values.
+
+    ``declare=False`` checks the values alike and declares none (an agent whose process node
+    shows them: ``agent_node.ProcessNode``).
 
     An unknown name given to this node (``-p`` or its own section), a value of the wrong
     type or out of range, or a per-process parameter in its own section is a
@@ -157,6 +160,9 @@ def declare_all(node: Node, schema: tuple[Param, ...]) -> dict[str, Any]:
     values = validate(schema, {k: v for k, v in given.items() if k not in RCLPY_OWN},
                       strict=set(own) | command_line_names())
     _per_process_refused(node, schema, own)
+    if not declare:
+        _sim_time_refused(node.get_parameter("use_sim_time").value)
+        return values
     fixed = parameter_overrides(node)
     for p in schema:
         value = values[p.name]

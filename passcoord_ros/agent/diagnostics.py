@@ -1,6 +1,7 @@
 """An agent's input health, as the fields of its ``/diagnostics`` status (pure: the node sends them)."""
 from __future__ import annotations
 
+import struct
 from enum import IntEnum
 from typing import NamedTuple
 
@@ -58,3 +59,50 @@ def input_report(nb, step: int, max_age: int, stale: list[int], plant_silent_s: 
         ("impostors", _ids(impostors)), ("foreign_publishers", ",".join(sorted(foreign))),
         ("middleware_lost", str(middleware_lost)))
     return Report(level, "; ".join(parts), values)
+
+
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+#: CDR little-endian encapsulation (what rclpy's serializer writes first).
+_HEADER = b"\x00\x01\x00\x00"
+#: Padding to the next multiple of 4, by the length modulo 4.
+_PAD = (b"", b"\0\0\0", b"\0\0", b"\0")
+#: Encoded strings (length, bytes, NUL) seen before: names, keys and most values repeat every round.
+_ENCODED: dict[str, bytes] = {}
+_MAX_ENCODED = 1 << 16
+
+
+def _piece(text: str) -> bytes:
+    piece = _ENCODED.get(text)
+    if piece is None:
+        data = text.encode("utf-8") + b"\0"
+        piece = _U32.pack(len(data)) + data
+        if len(_ENCODED) < _MAX_ENCODED:
+            _ENCODED[text] = piece
+    return piece
+
+
+def encode_statuses(sec: int, nanosec: int, statuses: list[tuple[int, str, str, str, tuple]]) -> bytes:
+    """A serialized ``diagnostic_msgs/DiagnosticArray`` of ``(level, name, message, hardware_id, values)``.
+
+    The bytes ``rclpy.serialization.serialize_message`` writes for the same message (tested),
+    made without building one Python message object per status and key: a process of 1024
+    agents sends one such array per second.
+    """
+    buf = bytearray(_STAMP.pack(sec, nanosec))
+    buf += _piece("")                                  # header.frame_id
+    buf += _PAD[len(buf) & 3]
+    buf += _U32.pack(len(statuses))
+    for level, name, message, hardware_id, values in statuses:
+        buf.append(level)
+        for text in (name, message, hardware_id):
+            buf += _PAD[len(buf) & 3]
+            buf += _piece(text)
+        buf += _PAD[len(buf) & 3]
+        buf += _U32.pack(len(values))
+        for key, value in values:
+            buf += _PAD[len(buf) & 3]
+            buf += _piece(key)
+            buf += _PAD[len(buf) & 3]
+            buf += _piece(value)
+    return _HEADER + bytes(buf)
