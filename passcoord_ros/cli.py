@@ -419,6 +419,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--converge-cap", type=_positive_float, default=None, metavar="S",
                    help="wall-clock limit of the converge run (default 600 s)")
     b.add_argument("--no-realtime", action="store_true", help="skip the realtime rates (about 3 minutes)")
+    b.add_argument("--large", type=int, default=None, metavar="N",
+                   help="agents of the large run against simulate (default 1024, the scenario limit; 0 skips it)")
+    b.add_argument("--large-steps", type=_positive_int, default=None, metavar="N",
+                   help="steps of the large run (default 1000)")
     b.set_defaults(func=cmd_bench)
     return p
 

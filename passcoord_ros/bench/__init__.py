@@ -13,7 +13,10 @@
    jitter (:mod:`.realtime`);
 6. peak memory and CPU of every agent process, sampled from ``/proc``
    (:mod:`.procs`); where an agent process's memory goes and the per-step
-   hot path (:mod:`.footprint`).
+   hot path (:mod:`.footprint`);
+8. large (``--large N``, default 1024, the scenario limit; 0 skips it): N agents, 1000
+   steps (``--large-steps``) through spawn in its default grouping, start-up, stepping
+   and teardown, peak memory and steps/s, against ``simulate`` of the same scenario.
 
 Prints a table on stdout (:mod:`.report`), progress on stderr, and writes
 everything as JSON. ``python -m passcoord_ros.bench`` and ``scripts/bench.py``
@@ -53,6 +56,8 @@ def run_bench(args) -> int:
     pairs = int(getattr(args, "pairs", None) or DEFAULT_PAIRS)
     converge = not getattr(args, "no_converge", False)
     realtime = not getattr(args, "no_realtime", False)
+    large = getattr(args, "large", None)
+    large_steps = int(getattr(args, "large_steps", None) or 1000)
     json_out = Path(getattr(args, "json_out", None) or DEFAULT_JSON)
     from . import report
     cap = float(getattr(args, "converge_cap", None) or 5 * report.TARGET_CONVERGE_WALL_S)
@@ -72,7 +77,8 @@ def run_bench(args) -> int:
     t_start = time.monotonic()
     out: dict = {"machine": machine_info(), "args": {"sizes": sizes, "steps": steps, "pairs": pairs,
                                                      "converge": converge, "realtime": realtime,
-                                                     "converge_cap_s": cap if converge else None},
+                                                     "converge_cap_s": cap if converge else None,
+                                                     "large": large, "large_steps": large_steps},
                  "targets": report.TARGETS}
     m = out["machine"]
     log(f"{m['nproc']} cores, {m['cpu_model']}, Python {m['python']}, rclpy {m['rclpy']}, "
@@ -92,6 +98,9 @@ def run_bench(args) -> int:
                 out["converge"] = network.run_converge(out["scale"], domains, cap)
             if realtime:
                 out["realtime"] = rt.run_rates(domains, work)
+            n_large = network.LARGE_N if large is None else int(large)
+            if n_large:
+                out["large"] = network.run_large(domains, work, n_large, large_steps)
         except KeyboardInterrupt:
             log("interrupted; the table shows what finished")
             out["interrupted"] = True

@@ -287,3 +287,140 @@ def run_converge(scale: list[dict], domains: Domains, cap_s: float) -> dict:
             f" at step {r.get('steps_reached', 0)} of {scn.steps}"
     log(f"converge N={n}: {r['outcome']}, wall {r['wall_s']:.0f} s")
     return r
+
+
+#: The large network (the issue's: 1024 agents, spawn's default single process, 1000 steps, seed 2).
+LARGE_N = 1024
+LARGE_STEPS = 1000
+LARGE_SEED = 2
+
+_SIMULATE_CHILD = """
+import json, resource, sys, time
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.core.simulate import simulate
+scn = load_scenario(sys.argv[1]).with_t_final(float(sys.argv[2]))
+t0 = time.monotonic()
+run = simulate(scn)
+wall = time.monotonic() - t0
+use = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"wall_s": wall, "steps": scn.steps, "y": [float(v) for v in run.y[-1]],
+                  "max_abs_error": float(run.max_abs_error), "converged": bool(run.converged),
+                  "rss_peak_mb": use.ru_maxrss / 1024, "cpu_s": use.ru_utime + use.ru_stime}))
+"""
+
+
+def run_simulate(scenario: Path, t_final: float, timeout: float) -> dict:
+    """``simulate`` of the scenario in a child process: wall time, steps/s, its peak RSS and CPU seconds."""
+    import subprocess
+    import sys
+    from .procs import popen
+    from ..supervisor import child_env
+    env = child_env(0, scenario.parent)
+    proc = popen([sys.executable, "-c", _SIMULATE_CHILD, str(scenario), repr(t_final)], env,
+                 stdout=subprocess.PIPE)
+    t0 = time.monotonic()
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        return {"ok": False, "error": f"timeout: simulate took longer than {timeout:g} s"}
+    wall = time.monotonic() - t0
+    try:
+        res = json.loads(out.decode().strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        return {"ok": False, "error": f"simulate failed (exit {proc.returncode})", "process_wall_s": wall}
+    res.update(ok=proc.returncode == 0, process_wall_s=wall, steps_per_s=res["steps"] / res["wall_s"])
+    return res
+
+
+def _timing(run_dir: Path) -> dict:
+    """The agent processes' ``timing_<id>.json`` (agent_node): the earliest start, the latest of the rest."""
+    parts = []
+    for path in run_dir.glob("timing_*.json"):
+        try:
+            parts.append(json.loads(path.read_text()))
+        except (OSError, ValueError):
+            continue
+    if not parts:
+        return {}
+    out = {"processes": len(parts)}
+    for key, pick in (("process_start", min), ("built", max), ("stepping_from", min), ("stepping_to", max),
+                      ("results_on_disk", max), ("torn_down", max)):
+        values = [p[key] for p in parts if p.get(key)]
+        out[key] = pick(values) if values else None
+    return out
+
+
+def _phases(t0: float, t1: float, tm: dict) -> dict:
+    """Start-up, stepping and teardown (seconds) from spawn's call and return and the agents' timing."""
+    def span(a, b):
+        return tm[b] - (tm[a] if isinstance(a, str) else a) if tm.get(b) and (not isinstance(a, str) or tm.get(a)) \
+            else None
+    return {"startup_s": span(t0, "stepping_from"), "build_s": span("process_start", "built"),
+            "stepping_s": span("stepping_from", "stepping_to"),
+            "teardown_s": span("stepping_to", "torn_down"), "results_on_disk_s": span("stepping_to", "results_on_disk"),
+            "end_s": t1 - tm["stepping_to"] if tm.get("stepping_to") else None, "wall_s": t1 - t0}
+
+
+def run_large_network(scn, domains: Domains, timeout: float) -> dict:
+    """The network of ``scn`` through spawn (its default grouping, signed): phases, memory, steps/s."""
+    from ..plan import RunOptions, network_plan
+    domain = domains.take()
+    plan = network_plan(scn, RunOptions(mode="lockstep", domain_id=domain, quiet=True, keep_dir=True,
+                                        timeout=timeout))
+    res = {"agents": len(scn.ids), "steps_asked": scn.steps, "domain": domain, "processes": len(plan.agent_processes),
+           "signed": plan.key is not None, "loadavg_before": os.getloadavg()[0]}
+    summary = err = None
+    t0 = time.time()
+    with ProcSampler(str(scn.path.parent)) as sampler:
+        try:
+            summary = spawn_network(plan, signals=False)
+        except RunFailed as exc:
+            err = exc.reason
+            INTERRUPTS.seen |= exc.interrupted
+        except Exception as exc:  # noqa: BLE001 - one failed run must not lose the others
+            err = f"{type(exc).__name__}: {exc}"
+    t1 = time.time()
+    res["leftovers_killed"] = kill_leftovers(str(scn.path.parent))
+    res.update(_phases(t0, t1, _timing(plan.run_dir)))
+    res["procs"] = sampler.report(res.get("stepping_s"), len(scn.ids))
+    if summary is None:
+        res.update(ok=False, exit_code=3, **_failure(plan.run_dir, err, scn.ids))
+        INTERRUPTS.check()
+        return res
+    shutil.rmtree(plan.run_dir, ignore_errors=True)
+    res.update(ok=True, exit_code=0, steps=summary["steps"], steps_per_s=summary["steps_per_s"],
+               y=list(summary["y"]), converged=summary["converged"], max_abs_error=summary["max_abs_error"],
+               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"), rejected=summary["rejected"])
+    return res
+
+
+def run_large(domains: Domains, work: Path, n: int = LARGE_N, steps: int = LARGE_STEPS,
+              seed: int = LARGE_SEED) -> dict:
+    """N agents (the scenario limit) in spawn's default grouping against ``simulate`` of the same scenario.
+
+    Start-up, stepping and teardown wall times, peak RSS and steps/s of both; the network's
+    last y against simulate's (equal to the bit: they step the same floating-point operations).
+    """
+    from ..core.scenario import load_scenario
+    path = scale_scenario(n, seed=seed, path=work / f"large_n{n}" / f"bench_n{n}.yaml")
+    scn = load_scenario(path)
+    scn = scn.with_t_final(round(steps * scn.dt, 9))
+    log(f"large: N={n}, {len(scn.graph.edges)} edges, {scn.steps} steps through spawn ...")
+    net = run_large_network(scn, domains, timeout=900.0 + 2.0 * scn.steps)
+    log("large: network " + (f"{net['steps_per_s']:.1f} steps/s, start-up {net['startup_s']:.1f} s, "
+                             f"teardown {_fmt(net.get('teardown_s'))} s" if net["ok"] else "FAILED: " + net["error"]))
+    log(f"large: simulate of the same scenario, {scn.steps} steps ...")
+    sim = run_simulate(path, scn.t_final, timeout=1800.0)
+    out = {"agents": n, "edges": len(scn.graph.edges), "seed": seed, "steps": scn.steps, "network": net,
+           "simulate": sim}
+    if net["ok"] and sim.get("ok"):
+        out["ratio"] = net["steps_per_s"] / sim["steps_per_s"]
+        out["max_abs_y_difference"] = max(abs(a - b) for a, b in zip(net["y"], sim["y"]))
+    log(f"large: simulate {_fmt(sim.get('steps_per_s'))} steps/s; network / simulate {_fmt(out.get('ratio'))}")
+    return out
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.2f}"

@@ -16,7 +16,15 @@ TARGET_EXTRA_PER_AGENT_MB = 15.0
 TARGET_CONVERGE_WALL_S = 120.0
 TARGET_MAX_AGE_STEPS = 2
 TARGET_P99_PERIOD_MS = 2.0
-TARGETS = {"network_over_floor_median": TARGET_FLOOR_RATIO, "signed_over_insecure_median": TARGET_AUTH_RATIO,
+#: The large network (``--large N``, 1024 agents): its steps/s against ``simulate``'s of the same
+#: scenario, and its start-up (spawn's call to the first step) and teardown (last step to the agent
+#: process's end), which must stay below the supervisor's teardown grace: a finished run never fails.
+TARGET_LARGE_OVER_SIMULATE = 0.5
+TARGET_LARGE_STARTUP_S = 60.0
+TARGET_LARGE_TEARDOWN_S = 10.0
+TARGETS = {"large_network_over_simulate": TARGET_LARGE_OVER_SIMULATE, "large_startup_s": TARGET_LARGE_STARTUP_S,
+           "large_teardown_s": TARGET_LARGE_TEARDOWN_S, "network_over_floor_median": TARGET_FLOOR_RATIO,
+           "signed_over_insecure_median": TARGET_AUTH_RATIO,
            "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
            "extra_mb_per_grouped_agent": TARGET_EXTRA_PER_AGENT_MB, "converge_wall_s": TARGET_CONVERGE_WALL_S,
            "realtime_1khz_max_age_steps": TARGET_MAX_AGE_STEPS, "realtime_1khz_p99_period_ms": TARGET_P99_PERIOD_MS}
@@ -90,6 +98,24 @@ def _realtime_verdict(out: dict) -> list[dict]:
              "target": f"< {TARGET_P99_PERIOD_MS:g}", "ok": p99 is not None and p99 < TARGET_P99_PERIOD_MS}]
 
 
+def _large_verdicts(lg: dict | None) -> list[dict]:
+    """The large network: completed with exit 0, steps/s against simulate's, start-up and teardown."""
+    if not lg:
+        return []
+    net, n = lg["network"], lg["agents"]
+    ratio = lg.get("ratio")
+    start, down = net.get("startup_s") if net["ok"] else None, net.get("teardown_s") if net["ok"] else None
+    return [{"figure": f"N={n}, {lg['steps']} steps, spawn's grouping: exit code (0 = finished)",
+             "value": float(net.get("exit_code", 3)), "target": "0", "ok": net.get("exit_code") == 0},
+            {"figure": f"N={n}: network / simulate steps/s", "value": ratio,
+             "target": f">= {TARGET_LARGE_OVER_SIMULATE:g}",
+             "ok": ratio is not None and ratio >= TARGET_LARGE_OVER_SIMULATE},
+            {"figure": f"N={n}: start-up, spawn to the first step (s)", "value": start,
+             "target": f"< {TARGET_LARGE_STARTUP_S:g}", "ok": start is not None and start < TARGET_LARGE_STARTUP_S},
+            {"figure": f"N={n}: teardown, last step to the process's end (s)", "value": down,
+             "target": f"< {TARGET_LARGE_TEARDOWN_S:g}", "ok": down is not None and down < TARGET_LARGE_TEARDOWN_S}]
+
+
 def _floor_verdicts(fl: dict) -> list[dict]:
     """The pairs' two targets: the signed network over the floor, and signed over ``--insecure``."""
     if not fl:
@@ -129,7 +155,15 @@ def _failed_runs(out: dict) -> list[str]:
     failed += [f"realtime {r['rate_hz']:g} Hz" for r in out.get("realtime") or [] if not r["ok"]]
     if out.get("converge") and not out["converge"]["ok"]:
         failed.append(out["converge"]["label"])
-    return failed
+    return failed + _large_failed(out.get("large"))
+
+
+def _large_failed(lg: dict | None) -> list[str]:
+    """The large section's failed runs: the network, simulate."""
+    if not lg:
+        return []
+    return ([f"large N={lg['agents']}"] if not lg["network"]["ok"] else []) + \
+        ([f"large N={lg['agents']} simulate"] if not lg["simulate"].get("ok") else [])
 
 
 def summarize(out: dict) -> None:
@@ -142,6 +176,7 @@ def summarize(out: dict) -> None:
     v = _floor_verdicts(out.get("floor") or {})
     v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out)) if x]
     v += _realtime_verdict(out)
+    v += _large_verdicts(out.get("large"))
     v += _memory_verdicts(mem)
     if out.get("interrupted"):
         for x in v:
@@ -355,6 +390,42 @@ def _scale(out: dict) -> list[str]:
     return lines + [""]
 
 
+def _large(lg: dict) -> list[str]:
+    """The large network against simulate: phases, memory, steps/s, CPU."""
+    net, sim = lg["network"], lg["simulate"]
+    a = (net.get("procs") or {}).get("agent", {})
+    mon = (net.get("procs") or {}).get("monitor", {})
+    lines = [f"8. large: N={lg['agents']} inventories, random connected graph (seed {lg['seed']}, "
+             f"{lg['edges']} edges), "
+             f"{lg['steps']} steps, lockstep, spawn's grouping ({net.get('processes', '?')} agent process(es)), signed",
+             f"   {'':10s} {'start-up s':>10s} {'stepping s':>10s} {'teardown s':>10s} {'wall s':>7s} "
+             f"{'steps/s':>8s} {'peak RSS MB':>11s} {'CPU s':>7s}  exit"]
+    if net["ok"]:
+        lines.append(f"   {'network':10s} {_f(net.get('startup_s')):>10s} {_f(net.get('stepping_s')):>10s} "
+                     f"{_f(net.get('teardown_s')):>10s} {_f(net.get('wall_s')):>7s} {_f(net['steps_per_s']):>8s} "
+                     f"{_f(a.get('rss_peak_mb_max')):>11s} {_f(a.get('cpu_s_total')):>7s}  {net['exit_code']}")
+    else:
+        lines.append(f"   {'network':10s} FAILED after {_f(net.get('wall_s'), '.0f')} s (exit {net.get('exit_code')}): "
+                     f"{net.get('error', '')[:140]}")
+    if sim.get("ok"):
+        lines.append(f"   {'simulate':10s} {'-':>10s} {_f(sim['wall_s']):>10s} {'-':>10s} "
+                     f"{_f(sim['process_wall_s']):>7s} "
+                     f"{_f(sim['steps_per_s']):>8s} {_f(sim.get('rss_peak_mb')):>11s} {_f(sim.get('cpu_s')):>7s}  0")
+    else:
+        lines.append(f"   {'simulate':10s} FAILED: {sim.get('error', '')[:140]}")
+    lines.append(f"   network / simulate steps/s {_f(lg.get('ratio'), '.2f')} "
+                 f"(target >= {TARGET_LARGE_OVER_SIMULATE:g}); "
+                 f"max |y_network - y_simulate| at the end {_f(lg.get('max_abs_y_difference'), '.1e')}")
+    if net["ok"]:
+        lines.append(f"   start-up: spawn's call to the first step (the agent process built its nodes in "
+                     f"{_f(net.get('build_s'))} s); teardown: last step to the agent process's end (results on disk "
+                     f"after {_f(net.get('results_on_disk_s'))} s); spawn returned {_f(net.get('end_s'))} s after "
+                     f"the last step")
+        lines.append(f"   monitor process: {_f(mon.get('rss_peak_mb_max'))} MB peak RSS, {_f(mon.get('cpu_s_total'))} "
+                     f"CPU s; load average before {net.get('loadavg_before', 0):.2f}")
+    return lines + [""]
+
+
 def _memory_lines(out: dict) -> list[str]:
     lines = ["6. memory: peak RSS (VmHWM) per agent process, max over the lockstep runs"]
     for ex, m in out["memory"].items():
@@ -395,6 +466,8 @@ def format_table(out: dict) -> str:
         lines += _scale(out)
     if out.get("realtime"):
         lines += _realtime(out["realtime"])
+    if out.get("large"):
+        lines += _large(out["large"])
     if out.get("lockstep"):
         lines += _memory_lines(out)
     hp = out.get("hot_path_us")
