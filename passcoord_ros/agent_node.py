@@ -436,13 +436,13 @@ def _run(proc: SimpleNamespace) -> int:
     proc.timing.update(built=time.time(), cpu_built=time.process_time())
     spin(runtimes, executor, loop, group)
     proc.timing.update(_stepping_span(runtimes), cpu_stepped=time.process_time())
-    keeper.finish()    # the last graph sweep (the facts name what it finds) and every agent's last status
     if not all(rt.done or rt.failure for rt in runtimes):
         if _INTERRUPTED:
             print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
             return 0
         print("error: stopped by a signal", file=sys.stderr)    # the context was shut down under the loop
         return 3
+    keeper.finish()    # the last graph sweep (the facts name what it finds) and every agent's last status
     failed = [n for n in nodes if n.failure]
     for n in failed:
         print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)

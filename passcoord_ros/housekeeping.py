@@ -78,7 +78,11 @@ class GraphScan:
         self._watch = watched_topics(self.runtimes, self.namespace)
         own = Counter(self.local)
         queue = []
-        for name, ns in self.graph.get_node_names_and_namespaces():
+        try:
+            listed = self.graph.get_node_names_and_namespaces()
+        except Exception:  # noqa: BLE001 - the context is shutting down: nothing to ask
+            listed = []
+        for name, ns in listed:
             key = (name, _ns(ns))
             if own[key] > 0:
                 own[key] -= 1
