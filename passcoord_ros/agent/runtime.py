@@ -314,16 +314,14 @@ class AgentRuntime:
         self.k = k = k + 1
         nx = self._nx
         lam, z = state.item(nx), state.item(nx + 1)
-        if not (abs(lam) <= MAX_MAGNITUDE and abs(z) <= MAX_MAGNITUDE and k % FULL_CHECK_EVERY) and self._diverged():
+        if self._diverged(lam, z):
             return False
         self._emit(k, k * self.dt, lam, z)
         return True
 
-    def _diverged(self) -> bool:
+    def _diverged(self, lam: float, z: float) -> bool:
         """Check lambda and z every step (neighbours would refuse them), the whole state now and then."""
-        nx = self._nx
-        if abs(self.state[nx]) <= MAX_MAGNITUDE and abs(self.state[nx + 1]) <= MAX_MAGNITUDE \
-                and self.k % FULL_CHECK_EVERY:
+        if abs(lam) <= MAX_MAGNITUDE and abs(z) <= MAX_MAGNITUDE and self.k % FULL_CHECK_EVERY:
             return False
         failure = divergence_failure(self.model, self.k, self.k * self.dt, self.state)
         if failure is None:
@@ -388,8 +386,7 @@ class AgentRuntime:
         echo``) is looked for on those steps.
         """
         if self.readers_outside:     # the common case: a neighbour in another process
-            self.port.publish(_new_sample(Sample, (self.model.id, self.run_id, self.epoch, k, t, float(lam),
-                                                   float(z))), True)
+            self.port.publish(self.sample(k, t, lam, z), True)
             return
         last = k >= self.n_steps
         idle_turn = last or (k + turn) % IDLE_PUBLISH_EVERY == 0
@@ -419,10 +416,9 @@ class AgentRuntime:
 
     def _emit(self, k: int, t: float, lam: float, z: float) -> None:
         self.publish_step(k, t, lam, z)
-        if self.recording and not self.external and (k % self.opts.record_every == 0 or k >= self.n_steps):
-            self.port.write_row(agent_row(self.model, k, t, self.state))
-        if k >= self.n_steps or (k % self.opts.telemetry_every == 0
-                                 and self.clock.monotonic() - self.last_tel >= self.tel_period):
+        if not self.external and self.record_due(k):
+            self.write_row(k, t)
+        if self.telemetry_due(k):
             self.telemetry(t)
 
     def telemetry(self, t: float) -> None:
