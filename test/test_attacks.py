@@ -124,6 +124,7 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
     assert_record_is_the_reference(record, scenario, 20.0)
 
 
+@pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load
 def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path):
     from rosutil import fresh_domain
     scenario, domain = network / "inventory.yaml", fresh_domain()

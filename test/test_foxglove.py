@@ -68,6 +68,7 @@ async def watch(port: int, start_run, deadline: float) -> tuple[dict[int, dict],
     return channels, received
 
 
+@pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load
 def test_the_live_view_serves_every_topic_of_the_run_as_ros2_cdr(network, tmp_path):
     from rosbags.typesys import Stores, get_typestore
     from passcoord_ros.core.optimum import solve_optimum

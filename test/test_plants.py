@@ -124,6 +124,7 @@ def test_a_killed_plant_node_is_the_culprit(network):
     assert "plant of agent 2 died (killed by signal 9)" in headline, err
 
 
+@pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load
 def test_a_plant_that_never_appears_is_named(network):
     from passcoord_ros.spawn import RunFailed, SpawnPlan, spawn_network
     path = external(network, agents=(3,), simulated=False)
