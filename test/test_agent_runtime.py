@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -322,6 +323,44 @@ def test_the_start_rule_waits_for_every_reader_and_names_the_plant():
     assert several.culprit is None and "neighbours [2, 3]" in several.detail
 
 
+def test_realtime_neighbours_discovered_one_by_one_start_the_hub_after_the_first_has_ended():
+    """Discovery as logged on a loaded CI runner: the hub sees its neighbours 0.3, 2.4 and 3.7 s
+    after it starts; neighbour 1 saw the hub at once, ran its 3 s and ended before the hub saw 4
+    (3 and 4 saw each other at 1.4 s).
+    The hub starts once each neighbour is matched or heard from, instead of failing as `missing`."""
+    net = Net(inventory(3.0), mode="realtime", speed=1.0, start_timeout=30.0)
+    hub = net.rts[2]
+    seen: set[int] = set()
+    net.ports[2].matching = lambda: Matching({j: int(j in seen and j in net.alive) for j in hub.nbrs},
+                                             sum(1 for j in hub.nbrs if j in seen and j in net.alive))
+    receive = hub.on_coupling
+    hub.on_coupling = lambda j, data, delayed=False: receive(j, data, delayed) if j in seen else None
+    discovered, t0 = {0.3: 1, 2.4: 3, 3.7: 4}, net.clock.t
+    for _ in range(1200):
+        now = round(net.clock.t - t0, 2)
+        if now in discovered:
+            seen.add(discovered[now])
+        for i, rt in net.rts.items():
+            if i in net.alive and not rt.started and not rt.failure and (i < 3 or now >= 1.4):
+                rt.check_start()
+            if rt.started and not rt.done:
+                rt.tick()
+            if rt.done and i != 2:
+                net.alive.discard(i)        # the neighbour ends and goes
+        net.drain()
+        net.clock.t += 0.01
+    assert 1 not in net.alive and net.rts[1].done                 # 1 ended before the hub saw 4
+    assert hub.failure is None and hub.started and hub.done and hub.k == hub.n_steps
+    assert 3.7 <= hub.t_start - t0 < 4.0
+
+
+def test_the_start_rule_counts_a_heard_realtime_neighbour_as_present():
+    gone = Matching({2: 0, 3: 1, 4: 1}, readers=2)        # 2 ran, was heard, and went
+    assert start_verdict(gone, 0, True, 1.0, 30.0, 1, [2, 3, 4], heard={2}) == START
+    assert start_verdict(gone, 0, True, 1.0, 30.0, 1, [2, 3, 4]) == WAIT           # never heard: wait
+    assert start_verdict(Matching({2: 1, 3: 1}, readers=1), 0, True, 1.0, 30.0, 1, [2, 3], heard={2}) == WAIT
+
+
 def test_injected_loss_is_counted_and_a_lockstep_run_then_waits_and_stalls():
     net = Net(inventory(), drop_probability=1.0, stall_timeout=3.0)
     net.run()
@@ -438,4 +477,5 @@ def test_this_file_passes_where_rclpy_was_never_importable():
     done = subprocess.run([sys.executable, "-c", blocker], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
-    assert " 14 passed, 1 skipped" in done.stdout and "failed" not in done.stdout, done.stdout[-2000:]
+    collected = re.search(r"collected (\d+) items", done.stdout)
+    assert collected and f" {int(collected[1]) - 1} passed, 1 skipped" in done.stdout, done.stdout[-2000:]

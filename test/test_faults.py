@@ -327,9 +327,9 @@ def test_a_clean_end_warns_of_no_lost_neighbour(network, tmp_path, mode):
             p.wait(120)
     finally:
         stop_all(procs)
-    assert [p.returncode for p in procs] == [0, 0, 0, 0]
-    for i in (1, 2, 3, 4):
-        text = (tmp_path / f"a{i}.log").read_text()
+    logs = {i: (tmp_path / f"a{i}.log").read_text() for i in (1, 2, 3, 4)}
+    assert [p.returncode for p in procs] == [0, 0, 0, 0], {i: t[-1500:] for i, t in logs.items()}
+    for text in logs.values():
         assert "lost (no liveliness" not in text and "WARN" not in text, text[-2000:]
 
 

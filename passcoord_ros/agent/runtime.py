@@ -150,9 +150,10 @@ class AgentRuntime:
         if self.started or self.failure:
             return self.started
         now = self.clock.monotonic()
-        joined = self.lockstep or not self.opts.join or all(j in self.inbox.latest for j in self.nbrs)
+        heard = () if self.lockstep else self.inbox.latest.keys()
+        joined = self.lockstep or not self.opts.join or all(j in heard for j in self.nbrs)
         verdict = start_verdict(self.port.matching(), self.opts.extra_readers, joined, now - self.t_created,
-                                self.opts.start_timeout, self.model.id, self.nbrs)
+                                self.opts.start_timeout, self.model.id, self.nbrs, heard)
         if verdict == WAIT:
             self._check_keys(now)
             return False

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from typing import Iterable, NamedTuple
+from typing import Collection, Iterable, NamedTuple
 
 from ..protocol import Cause, Failure
 from .constants import PLANT
@@ -15,16 +15,22 @@ START = "start"
 
 
 def start_verdict(m: Matching, extra_readers: int, joined: bool, waited_s: float, timeout_s: float,
-                  agent: int, neighbours: Iterable[int]) -> str | Failure:
+                  agent: int, neighbours: Iterable[int], heard: Collection[int] = ()) -> str | Failure:
     """:data:`START`, :data:`WAIT` or the :class:`Failure` of a start that timed out.
 
     An agent starts once every input read through the middleware has a publisher, its own
     coupling topic has a reader per such neighbour plus ``extra_readers`` (a recorder), an
     external plant reads its input, and (a realtime join) every neighbour's step is known.
     Past ``timeout_s`` the missing part is named: the plant, one neighbour, or the list.
+
+    ``heard`` (realtime) are the neighbours whose samples already arrived: each is present
+    even when its publisher is gone, and its reader is not awaited. Realtime neighbours
+    start and end on their own clocks, so they need not all be matched at one moment: one
+    that ran and ended before the last was discovered does not keep this agent waiting.
     """
-    matched = all(n > 0 for n in m.publishers.values())
-    remote = sum(1 for j in m.publishers if j != PLANT)     # co-located neighbours read without the middleware
+    matched = all(n > 0 or j in heard for j, n in m.publishers.items())
+    # co-located neighbours read without the middleware; a heard neighbour now gone reads nothing
+    remote = sum(1 for j, n in m.publishers.items() if j != PLANT and (n > 0 or j not in heard))
     heard = m.readers >= remote + extra_readers and (m.input_readers is None or m.input_readers > 0)
     if matched and heard and joined:
         return START
