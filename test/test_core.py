@@ -1,7 +1,9 @@
 """The ROS-free core against independent numbers: closed forms, SLSQP, the paper."""
 from __future__ import annotations
 
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +19,8 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_exact, simulate_sampled
 
 from conftest import CONFIG
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_core_imports_without_rclpy():
@@ -266,6 +270,32 @@ def test_a_merged_record_keeps_the_rows_of_an_agent_that_left(tmp_path):
     data = read_record(out)
     assert data["step"][data["agent"] == 2].tolist() == [0, 1, 2, 3]
     assert merge_records(parts, out, {1: 1.0, 2: 2.0, 3: 3.0}) == 3 * 4      # all: cut at agent 2's end
+
+
+def test_a_record_of_more_parts_than_the_open_file_limit_merges_in_step_then_agent_order(tmp_path):
+    """1024 agents are 1024 part files; a stock soft limit is 1024 open files (here lowered to 64)."""
+    script = f"""
+import resource, sys
+from pathlib import Path
+from passcoord_ros.core.record import AGENT_COLUMNS, merge_records
+resource.setrlimit(resource.RLIMIT_NOFILE, (64, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
+d = Path({str(tmp_path)!r})
+parts = []
+for agent in range(200, 0, -1):                          # listed in reverse agent order
+    part = d / f"agent_{{agent}}.csv"
+    rows = "".join(f"{{k}},{{0.1 * k!r}},{{agent}},{{agent + k / 7!r}},0.5,0.5,0.5,0.5,0.5,0,0\\n" for k in range(5))
+    part.write_text(",".join(AGENT_COLUMNS) + "\\n" + rows + "{{torn")
+    parts.append(part)
+print(merge_records(parts, d / "run.csv", {{a: a / 3 for a in range(1, 201)}}))
+"""
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "1000", done.stderr[-2000:]
+    from passcoord_ros.core.record import read_record
+    data = read_record(tmp_path / "run.csv")
+    order = list(zip(data["step"].tolist(), data["agent"].tolist()))
+    assert order == [(k, a) for k in range(5) for a in range(1, 201)]
+    assert data["y_star"].tolist() == [a / 3 for _, a in order]          # each row's own y_star, bit-exact
+    assert data["y"].tolist() == [a + k / 7 for k, a in order]
 
 
 # -- stability of the sampled step -------------------------------------------------

@@ -7,7 +7,6 @@ with ``repr`` so a value read back is bit-identical to the one computed.
 from __future__ import annotations
 
 import csv
-import heapq
 import io
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping, TextIO
@@ -96,12 +95,64 @@ def last_complete_line(path: Path, chunk: int = 4096) -> str | None:
     return None
 
 
-def _rows(part: Path) -> Iterator[tuple[int, int, str]]:
-    lines = _iter_complete(part)
-    next(lines, None)  # header
-    for line in lines:
-        fields = line.split(",", 3)
-        yield int(fields[0]), int(fields[2]), line
+class _Part:
+    """One agent's part file read a row at a time: its agent, the current row's step and line."""
+
+    __slots__ = ("agent", "step", "line", "_lines", "_file")
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, encoding="utf-8", newline="")
+        self._lines = iter(self._file)
+        self.agent, self.step, self.line = -1, -1, None
+        next(self._lines, None)  # header
+        if self.advance():
+            self.agent = int(self.line.split(",", 3)[2])
+
+    def advance(self) -> bool:
+        """The next complete row (a torn last line and blank lines skipped); False at the end."""
+        for line in self._lines:
+            if line.endswith("\n") and line.strip():
+                self.line, self.step = line, int(line[:line.index(",")])
+                return True
+        self.line = None
+        self._file.close()
+        return False
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _insert_y_star(line: str, y_star: str) -> str:
+    """``line`` with ``y_star`` (",<repr>") after its fourth field."""
+    i = line.index(",", line.index(",", line.index(",", line.index(",") + 1) + 1) + 1)
+    return line[:i] + y_star + line[i:]
+
+
+def _raise_file_limit(n: int) -> None:
+    """Let this process hold ``n`` more files open (a record of 1024 agents has 1024 parts)."""
+    try:
+        import resource
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        if soft != resource.RLIM_INFINITY and soft < n + 64:
+            resource.setrlimit(resource.RLIMIT_NOFILE,
+                               (n + 64 if hard == resource.RLIM_INFINITY else min(n + 64, hard), hard))
+    except (ImportError, ValueError, OSError):
+        pass
+
+
+def _open_parts(paths: list[Path]) -> list[_Part]:
+    """The parts with rows, open, in (agent, given order) order."""
+    _raise_file_limit(len(paths))
+    parts: list[_Part] = []
+    try:
+        for path in paths:
+            parts.append(_Part(path))
+    except BaseException:
+        for part in parts:
+            part.close()
+        raise
+    ranked = sorted(enumerate(parts), key=lambda np_: (np_[1].agent, np_[0]))
+    return [p for _, p in ranked if p.line is not None]
 
 
 def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float],
@@ -126,12 +177,27 @@ def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float],
     kept = 0
     with open(out, "w", encoding="utf-8", newline="") as f:
         f.write(",".join(COLUMNS) + "\n")
-        for step, agent, line in heapq.merge(*(_rows(p) for p in parts), key=lambda r: (r[0], r[1])):
-            if step > cut:
-                break
-            if agent in y_star:
-                f.write(with_y_star(line, y_star[agent]))
-                kept += 1
+        live = _open_parts(parts)
+        try:
+            step = min((p.step for p in live), default=cut + 1)
+            while live and step <= cut:     # a step at a time, its rows in agent order: no heap, O(rows)
+                rows, nxt, ended = [], None, False
+                for p in live:
+                    ys = f",{float(y_star[p.agent])!r}" if p.agent in y_star else None
+                    while p.line is not None and p.step <= step:
+                        if ys is not None:
+                            rows.append(_insert_y_star(p.line, ys))
+                        ended = not p.advance() or ended
+                    if p.line is not None and (nxt is None or p.step < nxt):
+                        nxt = p.step
+                f.writelines(rows)
+                kept += len(rows)
+                if ended:
+                    live = [p for p in live if p.line is not None]
+                step = nxt if nxt is not None else cut + 1
+        finally:
+            for p in live:
+                p.close()
     return kept
 
 
