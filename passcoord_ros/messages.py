@@ -31,7 +31,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from .core.wire import (COUPLING_FIELDS, INPUT_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS,  # noqa: F401 - re-exported
                         coupling_topic, status_topic, telemetry_topic)
 from .protocol import MAX_MAGNITUDE, Rejected, Sample, check_values  # noqa: F401 - re-exported
-from .signing import HMAC_PREFIX, RawLayout, Signer
+from .signing import HMAC_PREFIX, RawLayout, Signer, kind_tag
 
 #: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
 #: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
@@ -63,7 +63,8 @@ def _raw_head() -> bytes:
 _RAW_HEAD = _raw_head()
 _RAW_AT = len(_RAW_HEAD)
 _RAW_SIZE = _RAW_AT + _RAW_DATA.size
-_COUPLING_PREFIX = b"coupling\0"     # the MAC's kind tag (Signer.digest)
+_COUPLING_TAG = kind_tag("coupling")
+_TELEMETRY_TAG = kind_tag("telemetry")
 
 
 _SIGNERS: dict[bytes, Signer] = {}
@@ -106,7 +107,7 @@ def encode_coupling_raw(agent: int, run: int, epoch: int, step: int, t: float, l
     packed = _RAW_DATA.pack(float(agent), float(run), float(epoch), float(step), float(t), float(lam), float(z))
     if key is None:
         return _RAW_HEAD + packed
-    return _RAW_SIGNED.encode_packed(packed, signer(key).digest_packed(_COUPLING_PREFIX, packed))
+    return _RAW_SIGNED.encode_packed(packed, signer(key).digest_packed(_COUPLING_TAG, packed))
 
 
 def decode_coupling_raw(buf: bytes, expected_agent: int, run: int, key: bytes | None = None) -> Sample:
@@ -125,7 +126,7 @@ def decode_coupling_raw(buf: bytes, expected_agent: int, run: int, key: bytes | 
         if not math.isfinite(sum(values)):
             raise Rejected("nonfinite")
         # the MAC covers the packed values: these very bytes (finite doubles unpack and pack back exactly)
-        if not hmac.compare_digest(mac, signer(key).digest_packed(_COUPLING_PREFIX, packed)):
+        if not hmac.compare_digest(mac, signer(key).digest_packed(_COUPLING_TAG, packed)):
             raise Rejected("auth")
         return check_values(values, expected_agent, run)
     try:
@@ -186,7 +187,7 @@ def encode_telemetry_raw(values: tuple[float, ...], key: bytes | None = None) ->
     packed = _TEL_DATA.pack(*values)
     if key is None:
         return _TEL_RAW[False].encode_packed(packed)
-    return _TEL_RAW[True].encode_packed(packed, signer(key).digest_packed(b"telemetry\0", packed))
+    return _TEL_RAW[True].encode_packed(packed, signer(key).digest_packed(_TELEMETRY_TAG, packed))
 
 
 def decode_telemetry(msg: Float64MultiArray) -> dict[str, float] | None:

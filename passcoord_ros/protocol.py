@@ -84,8 +84,8 @@ class Sample(NamedTuple):
     z: float
 
 
-#: A Sample from its fields without NamedTuple's Python-level ``__new__`` (the hot path makes one per message).
-_tuple_new = tuple.__new__
+#: ``new_sample(Sample, fields)``: a Sample without NamedTuple's Python-level ``__new__`` (one per message).
+new_sample = tuple.__new__
 
 
 class Cause(str, Enum):
@@ -143,7 +143,7 @@ def check_values(values, expected_agent: int, run: int) -> Sample:
         raise Rejected("step", f"step {step:g}, epoch {epoch:g}")
     if abs(lam) > MAX_MAGNITUDE or abs(z) > MAX_MAGNITUDE or abs(t) > MAX_MAGNITUDE:
         raise Rejected("magnitude")
-    return _tuple_new(Sample, (int(agent), int(run_id), epoch_i, step_i, t, lam, z))
+    return new_sample(Sample, (int(agent), int(run_id), epoch_i, step_i, t, lam, z))
 
 
 @dataclass

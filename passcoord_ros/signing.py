@@ -33,6 +33,11 @@ _DIGEST_HEX = 64
 _CDR_LE = b"\x00\x01\x00\x00"     # encapsulation: plain CDR, little endian
 
 
+def kind_tag(kind: str) -> bytes:
+    """The bytes a MAC of ``kind`` starts with: the kind's name and a NUL."""
+    return kind.encode() + b"\0"
+
+
 class Signer:
     """The MAC (keyed BLAKE2b-256) of a kind tag and a tuple of doubles under the run's key."""
 
@@ -43,10 +48,10 @@ class Signer:
 
     def digest(self, kind: str, values) -> str:
         """The hex MAC of ``values`` (packed as little-endian doubles) for messages of ``kind``."""
-        return self.digest_packed(kind.encode() + b"\0", struct.pack(f"<{len(values)}d", *values))
+        return self.digest_packed(kind_tag(kind), struct.pack(f"<{len(values)}d", *values))
 
     def digest_packed(self, prefix: bytes, packed: bytes) -> str:
-        """:meth:`digest` of values already packed, ``prefix`` being ``kind`` and a NUL byte."""
+        """:meth:`digest` of values already packed, ``prefix`` being :func:`kind_tag` of the kind."""
         h = self._base.copy()
         h.update(prefix + packed)
         return h.hexdigest()
@@ -54,7 +59,7 @@ class Signer:
     def text_digest(self, kind: str, text: str) -> str:
         """The hex MAC of a text message of ``kind``."""
         h = self._base.copy()
-        h.update(kind.encode() + b"\0" + text.encode())
+        h.update(kind_tag(kind) + text.encode())
         return h.hexdigest()
 
     def verify(self, kind: str, values, mac: str) -> bool:

@@ -18,7 +18,7 @@ from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
 from ..protocol import (MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
-                        Sample)
+                        Sample, new_sample)
 from ..timing import PeriodHistogram
 from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S,
                         UNVERIFIED_AFTER_S, UNVERIFIED_SAMPLES)
@@ -30,9 +30,6 @@ from .start import START, WAIT, start_point, start_verdict
 if TYPE_CHECKING:
     from ..core.agent import AgentModel
     from .reload import ScenarioWatcher
-
-#: A Sample from its fields without NamedTuple's Python-level ``__new__`` (one frame less per step).
-_new_sample = tuple.__new__
 
 
 class Clock:
@@ -378,7 +375,7 @@ class AgentRuntime:
 
     def sample(self, k: int, t: float, lam: float, z: float) -> Sample:
         """This agent's step-k coupling sample."""
-        return _new_sample(Sample, (self.model.id, self.run_id, self.epoch, k, t, float(lam), float(z)))
+        return new_sample(Sample, (self.model.id, self.run_id, self.epoch, k, t, float(lam), float(z)))
 
     def publish_step(self, k: int, t: float, lam: float, z: float, turn: int = 0) -> None:
         """Send the step-k sample where someone reads it; nobody outside: every IDLE_PUBLISH_EVERY steps.
