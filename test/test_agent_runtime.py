@@ -324,10 +324,12 @@ def test_the_start_rule_waits_for_every_reader_and_names_the_plant():
 
 
 def test_realtime_neighbours_discovered_one_by_one_start_the_hub_after_the_first_has_ended():
-    """Discovery as logged on a loaded CI runner: the hub sees its neighbours 0.3, 2.4 and 3.7 s
+    """A hub starts when each neighbour was matched or heard from, not all at one moment.
+
+    Discovery as logged on a loaded CI runner: the hub sees its neighbours 0.3, 2.4 and 3.7 s
     after it starts; neighbour 1 saw the hub at once, ran its 3 s and ended before the hub saw 4
-    (3 and 4 saw each other at 1.4 s).
-    The hub starts once each neighbour is matched or heard from, instead of failing as `missing`."""
+    (3 and 4 saw each other at 1.4 s). The hub used to wait and fail as `missing`.
+    """
     net = Net(inventory(3.0), mode="realtime", speed=1.0, start_timeout=30.0)
     hub = net.rts[2]
     seen: set[int] = set()
