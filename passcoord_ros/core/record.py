@@ -155,6 +155,28 @@ def _open_parts(paths: list[Path]) -> list[_Part]:
     return [p for _, p in ranked if p.line is not None]
 
 
+def _write_steps(f: TextIO, live: list[_Part], y_star: Mapping[int, float], cut: int) -> int:
+    """Write the parts' rows up to step ``cut``, a step at a time in agent order (no heap, O(rows))."""
+    kept = 0
+    step = min((p.step for p in live), default=cut + 1)
+    while live and step <= cut:
+        rows, nxt, ended = [], None, False
+        for p in live:
+            ys = f",{float(y_star[p.agent])!r}" if p.agent in y_star else None
+            while p.line is not None and p.step <= step:
+                if ys is not None:
+                    rows.append(_insert_y_star(p.line, ys))
+                ended = not p.advance() or ended
+            if p.line is not None and (nxt is None or p.step < nxt):
+                nxt = p.step
+        f.writelines(rows)
+        kept += len(rows)
+        if ended:
+            live = [p for p in live if p.line is not None]
+        step = nxt if nxt is not None else cut + 1
+    return kept
+
+
 def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float],
                   rectangular: Iterable[int] | None = None) -> int:
     """Merge per-agent records (each in step order) into one sorted by (step, agent).
@@ -174,27 +196,11 @@ def merge_records(parts: Iterable[Path], out: Path, y_star: Mapping[int, float],
     # Cut at the last step every agent reached: an interrupted run stays rectangular.
     square = list(y_star if rectangular is None else rectangular)
     cut = min(last.get(a, -1) for a in square) if square else -1
-    kept = 0
     with open(out, "w", encoding="utf-8", newline="") as f:
         f.write(",".join(COLUMNS) + "\n")
         live = _open_parts(parts)
         try:
-            step = min((p.step for p in live), default=cut + 1)
-            while live and step <= cut:     # a step at a time, its rows in agent order: no heap, O(rows)
-                rows, nxt, ended = [], None, False
-                for p in live:
-                    ys = f",{float(y_star[p.agent])!r}" if p.agent in y_star else None
-                    while p.line is not None and p.step <= step:
-                        if ys is not None:
-                            rows.append(_insert_y_star(p.line, ys))
-                        ended = not p.advance() or ended
-                    if p.line is not None and (nxt is None or p.step < nxt):
-                        nxt = p.step
-                f.writelines(rows)
-                kept += len(rows)
-                if ended:
-                    live = [p for p in live if p.line is not None]
-                step = nxt if nxt is not None else cut + 1
+            kept = _write_steps(f, live, y_star, cut)
         finally:
             for p in live:
                 p.close()
