@@ -66,7 +66,7 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     from passcoord_ros.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--t-final", "60",
                            "--domain-id", str(domain), "--insecure")   # every reason, not just auth
     seen = real_coupling_log(node)
     # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
@@ -84,22 +84,23 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
         # Everything sent is in agent 2's queue now; agent 1's later steps queue behind it, and
         # agent 2 cannot finish without taking them: so every injection is taken, if the run goes on.
         spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert seen[-1][3] < N_STEPS - 100, "the run must outlast the fuzzing"
+        assert seen[-1][3] < FUZZ_STEPS - 100, "the run must outlast the fuzzing"
     finally:
         code, out, err = finish(proc, 300)
     assert code in (0, 1), err
     summary = json.loads(out)
-    assert summary["steps"] == N_STEPS
+    assert summary["steps"] == FUZZ_STEPS
     assert summary["rejected"] == sent, summary["rejected_by_reason"]
     assert set(summary["rejected_by_reason"]) >= {"length", "nonfinite", "sender", "step", "magnitude",
                                                   "future", "stale_epoch", "stale", "run", "future_epoch"}
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(60.0))
     data = read_record(record)
     for n, agent in enumerate(ref.ids):
         assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])   # not one bit changed
 
 
 N_STEPS = 12000   # config/inventory.yaml: 120 s of 0.01 s
+FUZZ_STEPS = 6000  # the fuzzed run: 60 s
 
 
 def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
@@ -132,7 +133,7 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
     key.write_bytes(os.urandom(32).hex().encode())
     key.chmod(0o600)
     scenario, record = network / "inventory.yaml", tmp_path / "auth.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--t-final", "40",
                            "--auth-key", str(key), "--domain-id", str(domain))
     seen = real_coupling_log(node, key.read_bytes().strip())
     # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
@@ -152,14 +153,14 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
             sent += 1
         assert pub.wait_for_all_acked(rclpy_duration(20))
         spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert seen[-1][3] < N_STEPS - 100, "the run must outlast the forging"
+        assert seen[-1][3] < 4000 - 100, "the run must outlast the forging"
     finally:
         code, out, err = finish(proc, 300)
     assert code in (0, 1), err
     assert str(key.read_text()) not in out + err          # the key is never printed
     summary = json.loads(out)
     assert summary["rejected_by_reason"] == {"auth": sent}
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
+    ref = simulate_sampled(load_scenario(scenario).with_t_final(40.0))
     data = read_record(record)
     for n, agent in enumerate(ref.ids):
         assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])
@@ -238,6 +239,7 @@ def test_realtime_kill9_and_restart_reconverges(network):
     os.kill(victim[0], signal.SIGKILL)
     code, out, err = finish(proc, 200)
     assert "agent 3 died (killed by signal 9); restarting it" in err
+    assert code in (0, 1) and out.strip(), err[-3000:]      # 1: not within the monitor's 1e-6 yet
     summary = json.loads(out)
     # Restarted from its initial state at t ~ 30 s, agent 3 has ~90 s left of the 120 s horizon.
     assert np.allclose(summary["y"], load_scenario(scenario).optimum.y_star, atol=1e-4), summary

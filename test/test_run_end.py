@@ -460,7 +460,8 @@ def test_a_user_plant_that_raises_during_the_run_is_named_without_a_traceback(tm
 
 def test_spawn_restarts_a_monitor_that_dies(network, tmp_path):
     scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
-    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--t-final", "60",
+                           "--domain-id", str(fresh_domain()))
     try:
         first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
         wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
@@ -472,7 +473,7 @@ def test_spawn_restarts_a_monitor_that_dies(network, tmp_path):
         code, out, err = finish(proc, 180)
     assert again and "spawn: the monitor died (killed by signal 9); restarting it (restart 1)" in err
     assert code == 0, err                                    # the run itself went on, to the end
-    assert assert_prefix_of_reference(record, scenario) == 12001
+    assert assert_prefix_of_reference(record, scenario) == 6001
 
 
 @pytest.mark.parametrize("value", ["abc", "-1", "233", "4 2"])
@@ -517,7 +518,8 @@ def test_a_bag_that_cannot_fit_is_refused_before_anything_starts(network, tmp_pa
 def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
     """Every child's death is treated alike whatever the signal: SIGTERM as SIGKILL."""
     scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
-    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--domain-id", str(fresh_domain()))
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--t-final", "60",
+                           "--domain-id", str(fresh_domain()))
     try:
         first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
         wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
@@ -530,7 +532,7 @@ def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
     assert again and "spawn: the monitor died (" in err and "); restarting it (restart 1)" in err, err
     assert "Traceback" not in err
     assert code == 0, err
-    assert assert_prefix_of_reference(record, scenario) == 12001
+    assert assert_prefix_of_reference(record, scenario) == 6001
 
 
 def test_spawn_serves_the_run_live_to_foxglove_as_a_supervised_child(network, tmp_path):

@@ -6,6 +6,7 @@ exit 0 and never a hang (every subprocess here has a timeout).
 """
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -79,17 +80,23 @@ def scenario(tmp_path: Path, mode: str, budget: float | None = 1.0) -> Path:
     return path
 
 
-def cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+def cli(*args: str, timeout: float = 60, sigint_ignored: bool = False) -> subprocess.CompletedProcess:
+    ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint_ignored else None
     return subprocess.run([sys.executable, "-m", "passcoord_ros.cli", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=timeout, preexec_fn=ignore)
 
 
-@pytest.mark.serial    # [interrupt] printed "interrupted" twice with two tests at a time: an open race
 @pytest.mark.parametrize("mode,what", [("exit", "raised SystemExit: 0"),
                                        ("interrupt", "raised KeyboardInterrupt"),
                                        ("spin", "did not return within 1 s (an endless loop?)")])
-def test_user_code_that_exits_interrupts_or_loops_mid_run_fails_simulate_in_one_line(tmp_path, mode, what):
-    proc = cli("simulate", str(scenario(tmp_path, mode)), "--t-final", "5", "--json")
+@pytest.mark.parametrize("sigint", ["handled", "ignored"])
+def test_user_code_that_exits_interrupts_or_loops_mid_run_fails_simulate_in_one_line(tmp_path, mode, what, sigint):
+    """Also where SIGINT is ignored, as in a job a shell starts in the background (CI runners do).
+
+    There no Ctrl-C can raise KeyboardInterrupt; it used to be taken for one ("interrupted").
+    """
+    proc = cli("simulate", str(scenario(tmp_path, mode)), "--t-final", "5", "--json",
+               sigint_ignored=sigint == "ignored")
     assert proc.returncode == 3 and proc.stdout == ""
     assert proc.stderr.splitlines() == [f"error: tricky.yaml: agent 1's plant at t = 0.02: dynamics() {what}"]
 

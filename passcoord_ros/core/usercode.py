@@ -118,7 +118,11 @@ def _real_interrupt(since: float) -> bool:
     """Whether a KeyboardInterrupt is a Ctrl-C (rather than raised by the user's code)."""
     if threading.current_thread() is not threading.main_thread():
         return False                       # signals interrupt the main thread only
-    return _last_sigint >= since if _own_sigint else True
+    if _own_sigint:
+        return _last_sigint >= since
+    # SIGINT ignored (a job started in the background inherits that) or not handled in Python:
+    # no Ctrl-C can raise KeyboardInterrupt, so the user's code did
+    return signal.getsignal(signal.SIGINT) not in (signal.SIG_IGN, signal.SIG_DFL, None)
 
 
 def call(method: str, budget: float, fn: Callable, *args: Any, label: str = "a python plant", **kwargs: Any):
