@@ -472,7 +472,8 @@ def test_spawn_restarts_a_monitor_that_dies(network, tmp_path):
     finally:
         code, out, err = finish(proc, 180)
     assert again and "spawn: the monitor died (killed by signal 9); restarting it (restart 1)" in err
-    assert code == 0, err                                    # the run itself went on, to the end
+    # the run itself went on, to the end, and the new monitor gave the verdict (60 s: not yet within 1e-6)
+    assert code in (0, 1) and "verdict: " in err, err
     assert assert_prefix_of_reference(record, scenario) == 6001
 
 
@@ -531,7 +532,7 @@ def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
         code, out, err = finish(proc, 180)
     assert again and "spawn: the monitor died (" in err and "); restarting it (restart 1)" in err, err
     assert "Traceback" not in err
-    assert code == 0, err
+    assert code in (0, 1) and "verdict: " in err, err
     assert assert_prefix_of_reference(record, scenario) == 6001
 
 
