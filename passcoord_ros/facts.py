@@ -26,6 +26,7 @@ class AgentFacts:
     empty_wakeups: int = 0           # of those, with no sample ready
     rejected: dict[str, int] = field(default_factory=dict)
     max_age_steps: int = 0
+    age_counts: list[int] = field(default_factory=list)   # realtime: timing.AgeHistogram's counts
     left: bool = False
     lost_injected: int = 0
     middleware_lost: int = 0         # samples the middleware reported lost before this agent took them

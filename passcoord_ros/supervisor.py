@@ -31,6 +31,7 @@ from pathlib import Path
 from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, last_complete_line, merge_records
 from .facts import AgentFacts
+from .timing import AGE_BINS, age_quantiles
 from .plan import NetworkPlan, NodePlan, prepare
 
 
@@ -305,6 +306,12 @@ def _process_figures(facts: list[AgentFacts], steps: int, n_agents: int) -> dict
     return out
 
 
+def _age_counts_ok(counts) -> bool:
+    """A facts file's ``age_counts``: AGE_BINS counts, each an int >= 0 (anything else is left out)."""
+    return (isinstance(counts, list) and len(counts) == AGE_BINS
+            and all(type(c) is int and c >= 0 for c in counts))
+
+
 def _counters(facts: list[AgentFacts], steps: int, n_agents: int) -> dict:
     """What the agents' facts add to the summary: rejections, lag, periods, wake-ups, CPU, intruders."""
     out: dict = {"rejected": sum(sum(f.rejected.values()) for f in facts),
@@ -313,6 +320,9 @@ def _counters(facts: list[AgentFacts], steps: int, n_agents: int) -> dict:
     periods = [f.step_period_ms for f in facts if f.step_period_ms]
     if periods:    # realtime: the worst agent's
         out["step_period_ms"] = {q: max(p[q] for p in periods) for q in ("p50", "p99", "max")}
+    ages = [f.age_counts for f in facts if _age_counts_ok(f.age_counts)]
+    if ages:       # realtime: every agent's steps pooled
+        out["age_steps"] = age_quantiles([sum(c) for c in zip(*ages)])
     out.update(_process_figures(facts, steps, n_agents))
     for name in ("other_runs", "impostors"):
         found = sorted({v for f in facts for v in getattr(f, name)})

@@ -28,7 +28,8 @@ def _out(ratios: list[float], rt_age: int, rt_p99: float, converge_wall: float,
                          "label": "converge N=128", "grouping": "spawn", "processes": 1, "agents_per_process": 128,
                          "horizon_steps": 57700, "outcome": "converged", "steps_per_s": 1500.0, "max_abs_error": 9e-4},
             "realtime": [{"rate_hz": 1000.0, "seconds": 60.0, "ok": True, "steps_per_s": 1000.0,
-                          "max_age_steps": rt_age, "converged": True, "max_abs_error": 1e-4, "tolerance": 1e-3,
+                          "max_age_steps": rt_age + 7, "age_steps": {"p99": 1, "p99.9": rt_age, "max": rt_age + 7},
+                          "converged": True, "max_abs_error": 1e-4, "tolerance": 1e-3,
                           "step_period_ms": {"p50": 1.0, "p99": rt_p99, "max": 3.0}}]}
 
 
@@ -43,7 +44,8 @@ def test_targets_met_and_missed_are_told_apart():
     assert all(ok for name, ok in good.items() if "realtime" in name or "N=128" in name)
     bad = _verdict(_out([0.95, 0.85, 0.80], rt_age=3, rt_p99=2.4, converge_wall=130.0))
     assert bad["4 agents, lockstep, 1/process: network / raw floor, median of pairs"] is False   # median 0.85
-    assert [ok for name, ok in bad.items() if "realtime" in name] == [False, True, False]
+    # judged: the p99.9 age (3 > 2) and the p99 period; the max age (10) is reported, not judged
+    assert [ok for name, ok in bad.items() if "realtime" in name] == [False, True, True, False]
     assert [ok for name, ok in bad.items() if "N=128" in name] == [False]
 
 

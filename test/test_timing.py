@@ -54,3 +54,16 @@ def test_a_late_agent_catches_up_on_the_grid_in_bounded_bursts():
     gone.done = True
     tick_due([gone], 1.0, period)
     assert gone.k == 0
+
+
+def test_age_quantiles_of_pooled_counts_are_the_ranked_ages():
+    from passcoord_ros.timing import AGE_BINS, AgeHistogram, age_quantiles
+    h = AgeHistogram()
+    for age in [0] * 990 + [1] * 9 + [5]:
+        h.add(age)
+    h.add(10 ** 6)                                         # older than the last bin: counted there
+    h.add(-3)                                              # a neighbour ahead: a fresh value, age 0
+    assert h.counts[AGE_BINS - 1] == 1 and h.counts[0] == 991 and sum(h.counts) == 1002
+    q = age_quantiles([h.counts[0] - 1] + h.counts[1:AGE_BINS - 1] + [0])   # the 1000 steps without the two
+    assert q == {"n": 1000, "p50": 0, "p99": 0, "p99.9": 1, "max": 5}
+    assert age_quantiles([0] * AGE_BINS) == {"n": 0, "p50": 0, "p99": 0, "p99.9": 0, "max": 0}

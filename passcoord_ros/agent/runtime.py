@@ -19,7 +19,7 @@ from ..core.record import agent_row
 from ..facts import AgentFacts
 from ..protocol import (MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
                         Sample, new_sample)
-from ..timing import PeriodHistogram
+from ..timing import AgeHistogram, PeriodHistogram
 from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S,
                         UNVERIFIED_AFTER_S, UNVERIFIED_SAMPLES)
 from .diagnostics import Report, input_report
@@ -121,6 +121,7 @@ class AgentRuntime:
         self.fault: Failure | None = None
         self.t_start = self.t_end = self.cpu_start = self.cpu_end = 0.0
         self.periods = PeriodHistogram()     # realtime: wall time between steps
+        self.ages = AgeHistogram()           # realtime: the oldest neighbour value of each step, in steps
         self.next_tick = 0.0                 # realtime, paced by the process's loop: when the next step is due
         self.group = None                    # the GroupStepper that steps this agent (group.py), if any
         self.watcher: ScenarioWatcher | None = None
@@ -370,7 +371,9 @@ class AgentRuntime:
         if self.external and self.plant_link.latest is None:
             return          # no output from the plant yet
         values, age = self.inbox.values(self.k)
-        self.max_age = max(self.max_age, age)
+        if age > self.max_age:
+            self.max_age = age
+        self.ages.add(age)
         self._step_with(values)
 
     def sample(self, k: int, t: float, lam: float, z: float) -> Sample:
@@ -564,7 +567,8 @@ class AgentRuntime:
             cpu_s=(self.cpu_end or self.clock.cpu()) - self.cpu_start if started else 0.0,
             pid=pid, step_period_ms=self.periods.summary_ms() if self.periods.n else {},
             wakeups=wakeups, empty_wakeups=empty_wakeups, rejected=dict(self.nb.rejected),
-            max_age_steps=self.max_age, left=self.left, lost_injected=self.lost_injected,
+            max_age_steps=self.max_age, age_counts=list(self.ages.counts) if self.periods.n else [],
+            left=self.left, lost_injected=self.lost_injected,
             middleware_lost=self.middleware_lost,
             foreign=sorted(self.foreign), impostors=sorted(self.nb.impostors),
             other_runs=sorted(self.nb.other_runs))

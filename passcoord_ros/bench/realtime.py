@@ -38,6 +38,7 @@ def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
             try:
                 s = spawn_network(plan)
                 row.update(ok=True, steps=s["steps"], steps_per_s=s["steps_per_s"], max_age_steps=s["max_age_steps"],
+                           age_steps=s.get("age_steps", {}),
                            converged=s["converged"], max_abs_error=s["max_abs_error"],
                            step_period_ms=s.get("step_period_ms", {}),
                            cpu_us_per_agent_step=s.get("cpu_us_per_agent_step"))
@@ -48,7 +49,8 @@ def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
         out.append(row)
         p = row.get("step_period_ms") or {}
         log(f"realtime {rate:g} Hz: " + (
-            f"{row['steps_per_s']:.0f} steps/s, max age {row['max_age_steps']} steps, "
+            f"{row['steps_per_s']:.0f} steps/s, age p99.9 {(row.get('age_steps') or {}).get('p99.9', '-')} "
+            f"max {row['max_age_steps']} steps, "
             f"p99 period {p.get('p99', 0):.2f} ms, converged {row['converged']}" if row["ok"] else
             "FAILED: " + row["error"]))
     return out

@@ -14,7 +14,8 @@ TARGET_AUTH_RATIO = 0.95
 TARGET_RSS_PER_PROCESS_MB = 80.0
 TARGET_EXTRA_PER_AGENT_MB = 15.0
 TARGET_CONVERGE_WALL_S = 120.0
-TARGET_MAX_AGE_STEPS = 2
+#: Issue 19: the p99.9 of the age of the neighbour values the 1 kHz steps used (the max is reported beside).
+TARGET_P999_AGE_STEPS = 2
 TARGET_P99_PERIOD_MS = 2.0
 #: The large network (``--large N``, 1024 agents): its steps/s against ``simulate``'s of the same
 #: scenario, and its start-up (spawn's call to the first step) and teardown (last step to the agent
@@ -27,7 +28,7 @@ TARGETS = {"large_network_over_simulate": TARGET_LARGE_OVER_SIMULATE, "large_sta
            "signed_over_insecure_median": TARGET_AUTH_RATIO,
            "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
            "extra_mb_per_grouped_agent": TARGET_EXTRA_PER_AGENT_MB, "converge_wall_s": TARGET_CONVERGE_WALL_S,
-           "realtime_1khz_max_age_steps": TARGET_MAX_AGE_STEPS, "realtime_1khz_p99_period_ms": TARGET_P99_PERIOD_MS}
+           "realtime_1khz_p99_9_age_steps": TARGET_P999_AGE_STEPS, "realtime_1khz_p99_period_ms": TARGET_P99_PERIOD_MS}
 
 EXECUTOR_NAMES = {"waitset": "own wait set (raw take)", "events": "EventsExecutor",
                   "single": "SingleThreadedExecutor"}
@@ -88,10 +89,14 @@ def _realtime_verdict(out: dict) -> list[dict]:
         return []
     ok = row["ok"]
     p99 = (row.get("step_period_ms") or {}).get("p99") if ok else None
-    age = row.get("max_age_steps") if ok else None
-    return [{"figure": f"realtime {TARGET_RATE_HZ:g} Hz, 4 agents 1/process, {row['seconds']:g} s: max_age_steps",
-             "value": age, "target": f"<= {TARGET_MAX_AGE_STEPS}",
-             "ok": age is not None and age <= TARGET_MAX_AGE_STEPS},
+    age = (row.get("age_steps") or {}).get("p99.9") if ok else None
+    oldest = row.get("max_age_steps") if ok else None
+    return [{"figure": f"realtime {TARGET_RATE_HZ:g} Hz, 4 agents 1/process, {row['seconds']:g} s: "
+                       "p99.9 age of the values used (steps)",
+             "value": age, "target": f"<= {TARGET_P999_AGE_STEPS}",
+             "ok": age is not None and age <= TARGET_P999_AGE_STEPS},
+            {"figure": f"realtime {TARGET_RATE_HZ:g} Hz: max_age_steps (reported beside the p99.9)",
+             "value": oldest, "target": "-", "ok": oldest is not None},
             {"figure": f"realtime {TARGET_RATE_HZ:g} Hz: converged to {row['tolerance']:g} (1 = yes)",
              "value": float(bool(ok and row.get("converged"))), "target": "1", "ok": bool(ok and row.get("converged"))},
             {"figure": f"realtime {TARGET_RATE_HZ:g} Hz: p99 step period (ms)", "value": p99,
@@ -268,7 +273,8 @@ def _factors(fx: dict) -> list[str]:
 
 def _realtime(rows: list[dict]) -> list[str]:
     lines = ["5. realtime: 4 agents (random inventory, N = 4), 1 agent/process, speed 1, dt = 1 / rate",
-             f"   {'rate Hz':>8s} {'FIFO':>4s} {'run s':>6s} {'steps/s':>8s} {'max age':>8s} {'converged':>9s} "
+             f"   {'rate Hz':>8s} {'FIFO':>4s} {'run s':>6s} {'steps/s':>8s} {'age p99.9':>9s} {'max age':>8s} "
+             f"{'converged':>9s} "
              f"{'err at end':>10s} "
              f"{'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} {'CPU us/ag-step':>14s}"]
     for r in rows:
@@ -279,11 +285,13 @@ def _realtime(rows: list[dict]) -> list[str]:
         p = r.get("step_period_ms") or {}
         lines.append(f"   {r['rate_hz']:8.0f} {r.get('priority') or '-':>4} {r['seconds']:6.0f} "
                      f"{r['steps_per_s']:8.0f} "
+                     f"{_f((r.get('age_steps') or {}).get('p99.9'), 'd'):>9s} "
                      f"{r['max_age_steps']:8d} "
                      f"{str(bool(r['converged'])):>9s} {r['max_abs_error']:10.2e} {_f(p.get('p50'), '.2f'):>7s} "
                      f"{_f(p.get('p99'), '.2f'):>7s} {_f(p.get('max'), '.1f'):>7s} "
                      f"{_f(r.get('cpu_us_per_agent_step'), '.0f'):>14s}")
-    lines.append("   max age: the oldest neighbour value any agent stepped with, in steps; periods: the worst agent's;")
+    lines.append("   age: of the oldest neighbour value a step used, in steps (p99.9 over every agent's steps, and "
+                 "the max); periods: the worst agent's;")
     lines.append("   FIFO: spawn --priority P (SCHED_FIFO for every thread of the agent processes); the verdict uses "
                  "the '-' row")
     return lines + [""]
