@@ -394,7 +394,8 @@ def test_realtime_agents_step_on_their_ticks_and_leave_when_told():
         assert net.ports[i].statuses[-1] == "leaving"
         assert rt.facts().max_age_steps <= 1 and rt.facts().left
         facts = rt.facts()       # every realtime step's oldest value counted once, in its age's bin
-        assert sum(facts.age_counts) == 50 and max(a for a, c in enumerate(facts.age_counts) if c) == facts.max_age_steps
+        oldest = max(a for a, c in enumerate(facts.age_counts) if c)
+        assert sum(facts.age_counts) == 50 and oldest == facts.max_age_steps
 
 
 class BlockingLoad:
