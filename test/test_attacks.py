@@ -98,7 +98,7 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
     scenario = network / "inventory.yaml"
     captured: list = []
     coupling_log(node, 2, captured)
-    first = start_passcoord("spawn", str(scenario), "--json", "--t-final", "2", "--auth-key", str(key),
+    first = start_passcoord("spawn", str(scenario), "--json", "--t-final", "20", "--auth-key", str(key),
                             "--domain-id", str(domain))
     try:
         spin_until(node, ctx, lambda: first.poll() is not None and len(captured) >= 8, 120, "the first run")
