@@ -166,8 +166,7 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     from passcoord_ros.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "flood.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--domain-id", str(domain),
-                           "--t-final", "40")
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--domain-id", str(domain))
     qos = coupling_reader_qos(True)
     qos.history = HistoryPolicy.KEEP_ALL      # the writer keeps every sample until it is acknowledged
     pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", qos)
@@ -191,7 +190,7 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     assert sent >= 10 and summary["rejected_by_reason"].get("oversized", 0) >= 5, (sent, summary)
     print(f"flood: {sent} samples of 10 MB, agent 2 peaked at {peak:.0f} MB")
     assert 0 < peak < FLOOD_RSS_BOUND_MB, f"agent 2 peaked at {peak:.0f} MB under {sent} samples of 10 MB"
-    assert_record_is_the_reference(record, scenario, 40.0)    # and not one bit of its trajectory changed
+    assert_record_is_the_reference(record, scenario, None)    # and not one bit of its trajectory changed
 
 
 @pytest.mark.serial
