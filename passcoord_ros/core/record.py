@@ -151,18 +151,18 @@ def _open_parts(paths: list[Path]) -> list[_Part]:
         for part in parts:
             part.close()
         raise
-    ranked = sorted(enumerate(parts), key=lambda np_: (np_[1].agent, np_[0]))
-    return [p for _, p in ranked if p.line is not None]
+    return sorted((p for p in parts if p.line is not None), key=lambda p: p.agent)   # stable: given order kept
 
 
 def _write_steps(f: TextIO, live: list[_Part], y_star: Mapping[int, float], cut: int) -> int:
     """Write the parts' rows up to step ``cut``, a step at a time in agent order (no heap, O(rows))."""
     kept = 0
+    tags = {p.agent: f",{float(y_star[p.agent])!r}" for p in live if p.agent in y_star}   # once, not per row
     step = min((p.step for p in live), default=cut + 1)
     while live and step <= cut:
         rows, nxt, ended = [], None, False
         for p in live:
-            ys = f",{float(y_star[p.agent])!r}" if p.agent in y_star else None
+            ys = tags.get(p.agent)
             while p.line is not None and p.step <= step:
                 if ys is not None:
                     rows.append(_insert_y_star(p.line, ys))
