@@ -484,3 +484,29 @@ def test_this_file_passes_where_rclpy_was_never_importable():
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
     collected = re.search(r"collected (\d+) items", done.stdout)
     assert collected and f" {int(collected[1]) - 1} passed, 1 skipped" in done.stdout, done.stdout[-2000:]
+
+
+class SlowLogPort(FakePort):
+    """A port whose log lines take ``delay`` seconds (the first /rosout line of a loaded process)."""
+
+    delay = 0.3
+
+    def log(self, level: str, text: str) -> None:
+        super().log(level, text)
+        self.net.clock.t += self.delay
+
+
+def test_a_late_start_stays_on_the_run_grid_however_long_the_start_takes():
+    # step k is due at start_time + k dt / speed for every agent; a start that spent 0.3 s in a
+    # log line once put that agent 0.3 s behind the others for the whole run (ages of 60+ steps)
+    net = Net(inventory(10.0), mode="realtime", speed=1.0, start_time=1.7e9 + 100.0 - 1.234)
+    for i in net.ports:
+        net.ports[i] = SlowLogPort(net, i)
+        net.rts[i].port = net.ports[i]
+    rt, period = net.rts[1], net.scn.dt
+    step0 = net.clock.t - 1.234                          # the grid's step 0, in monotonic time
+    assert rt.check_start()
+    assert rt.k >= math.ceil(1.234 / period)
+    assert any("after the run's start time" in text for _, text in net.ports[1].logs)
+    assert net.clock.t - step0 > rt.k * period            # the start took longer than the step it joined at
+    assert rt.next_tick == pytest.approx(step0 + (rt.k + 1) * period, abs=1e-6)   # wall floats: 0.2 us

@@ -168,8 +168,8 @@ class AgentRuntime:
         opts = self.opts
         period = self.dt / opts.speed
         latest = [c.step for c in self.inbox.latest.values()] if not self.lockstep else []
-        point = start_point(self.lockstep, opts.join, opts.start_time, latest, self.n_steps, period,
-                            self.clock.wall())
+        wall, now = self.clock.wall(), self.clock.monotonic()    # read together: the grid in monotonic time
+        point = start_point(self.lockstep, opts.join, opts.start_time, latest, self.n_steps, period, wall)
         self.k = point.k
         if point.late_s > 0:
             self.port.log("warn", f"started {point.late_s:.3f} s after the run's start time: joins at step {self.k}")
@@ -183,9 +183,12 @@ class AgentRuntime:
             self.advance()
             return
         self.emit()
-        self.next_tick = self.t_start + (self.k * period - point.late_s if point.grid else 0.0) + period
+        # on the grid, step k + 1 is due at step 0's time plus (k + 1) periods, however long the
+        # start itself took (a first log line through /rosout took 0.3 s on a loaded host)
+        step0 = now - point.late_s if point.grid else self.t_start - self.k * period
+        self.next_tick = step0 + (self.k + 1) * period
         if point.late_s < 0 and opts.self_served:
-            self.t_start -= point.late_s          # run_s counts from step 0, not from the wait for it
+            self.t_start = step0                   # run_s counts from step 0, not from the wait for it
 
     # -- incoming -------------------------------------------------------------
     def on_coupling(self, j: int, data, delayed: bool = False) -> None:
