@@ -95,6 +95,26 @@ def test_designed_gain_places_the_poles(freqs, poles):
     assert np.allclose(eig, np.sort(poles), atol=1e-8)
 
 
+@pytest.mark.parametrize("freqs", [(3.0,), (0.5, 2.0), (1.0, 2.0, 3.0), (0.3, 1.7, 5.0), (10.0, 20.0, 31.0)])
+def test_designed_gain_matches_the_characteristic_polynomial_of_the_poles(freqs):
+    dim = 2 * len(freqs) + 1
+    poles = -np.linspace(0.6, 9.0, dim)
+    s, d, _ = observer_matrices(freqs)
+    got = np.poly(s - np.outer(design_gain(freqs, poles), d))
+    want = np.poly(poles)
+    assert np.max(np.abs(got - want) / np.abs(want)) < 1e-8
+
+
+def test_loading_a_scenario_leaves_scipy_signal_unimported():
+    """An agent process designs its observer without scipy.signal (1.6 s of CPU and ~70 MB each)."""
+    code = ("import sys; from passcoord_ros.core.scenario import load_scenario; "
+            "[load_scenario(p) for p in sys.argv[1:]]; print('scipy.signal' in sys.modules)")
+    paths = [str(p) for p in sorted(CONFIG.glob("*.yaml"))]
+    out = subprocess.run([sys.executable, "-c", code, *paths], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
 def test_papers_gains_are_hurwitz_and_its_agent4_gain_is_not():
     for w, gain in ((3.0, (5.00, 6.72, 2.19)), (2.0, (5.00, 6.51, 2.75)), (1.0, (5.00, 6.07, 3.69))):
         assert np.max(check_gain((w,), np.array(gain)).real) < 0

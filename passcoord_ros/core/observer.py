@@ -51,7 +51,7 @@ def default_poles(dim: int) -> np.ndarray:
 
 
 def design_gain(frequencies: tuple[float, ...], poles: np.ndarray | None = None) -> np.ndarray:
-    """L with eig(S - L D) = poles, by pole placement on the dual pair (S^T, D^T)."""
+    """L with eig(S - L D) = poles (single output: the placement is unique)."""
     check_frequencies(frequencies)
     s, d, _ = observer_matrices(frequencies)
     dim = s.shape[0]
@@ -62,11 +62,28 @@ def design_gain(frequencies: tuple[float, ...], poles: np.ndarray | None = None)
         raise ModelError("poles", f"must all be < 0 (got {', '.join(f'{p:g}' for p in poles)})")
     if len(set(poles.tolist())) != dim:
         raise ModelError("poles", "must be distinct (a single-output observer cannot place a repeated pole)")
-    if dim == 1:
-        return np.array([-poles[0]])
-    from scipy.signal import place_poles  # lazy: scipy.signal alone costs an agent ~70 MB
-    result = place_poles(s.T, d.reshape(-1, 1), poles)
-    return np.asarray(result.gain_matrix).ravel()
+    return _interpolated_gain(tuple(float(w) for w in frequencies), poles)
+
+
+def _interpolated_gain(frequencies: tuple[float, ...], poles: np.ndarray) -> np.ndarray:
+    """The unique L of a single-output observer, in closed form (no scipy.signal: 1.6 s and ~70 MB per agent).
+
+    By the determinant lemma, det(sI - S + L D) = a(s) + L_0 prod_m (s^2 + w_m^2)
+    + sum_n (s L_2n+1 + w_n L_2n+2) s prod_{m != n} (s^2 + w_m^2), with a(s) = det(sI - S).
+    Matching p(s) = prod (s - pole) at s = 0 gives L_0; at s = i w_n, where every other
+    term vanishes, the pair (L_2n+1, L_2n+2).
+    """
+    def p(x: complex) -> complex:
+        return complex(np.prod([x - q for q in poles]))
+
+    w2 = [w * w for w in frequencies]
+    gain = np.empty(2 * len(frequencies) + 1)
+    gain[0] = p(0).real / float(np.prod(w2))
+    for n, w in enumerate(frequencies):
+        rest = float(np.prod([v - w2[n] for m, v in enumerate(w2) if m != n]))
+        c = p(1j * w) / (1j * w * rest)          # = i w L_2n+1 + w L_2n+2
+        gain[1 + 2 * n], gain[2 + 2 * n] = c.imag / w, c.real / w
+    return gain
 
 
 def check_gain(frequencies: tuple[float, ...], gain: np.ndarray) -> np.ndarray:
