@@ -44,6 +44,7 @@ from .agent.constants import RECORDED_DEPTH
 from .agent.diagnostics import encode_statuses
 from .agent.reload import ScenarioWatcher
 from .agent.runtime import record_path
+from .agent.start import StartGate
 from .core.errors import PasscoordError, UsageError
 from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
@@ -84,7 +85,8 @@ class AgentNode(Node):
 
     def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None,
                  declare: bool = True, group_ids: frozenset[int] = frozenset(), lean: bool = False,
-                 own_keeper: bool = True, checked: tuple[dict, dict] | None = None) -> None:
+                 own_keeper: bool = True, checked: tuple[dict, dict] | None = None,
+                 gate: StartGate | None = None) -> None:
         # lean (one of more than SERVICES_MAX_AGENTS in its process): no parameter or type description
         # services, no /diagnostics publisher of its own (the process node has them)
         super().__init__(f"agent_{agent_id}", namespace="/" + scn.name, start_parameter_services=not lean,
@@ -129,7 +131,7 @@ class AgentNode(Node):
             model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self, epoch=self.epoch,
             local=frozenset(bus.local) if bus is not None else group_ids, batched=group_ids,
             tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
-            where=f"{scn.name} in ROS domain {self.context.get_domain_id()}")
+            where=f"{scn.name} in ROS domain {self.context.get_domain_id()}", gate=gate)
         self.model, self.on_coupling = model, rt.on_coupling
         for j in rt.nbrs:
             self.follow(j)
@@ -406,8 +408,10 @@ def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOpti
     lean = len(ids) > SERVICES_MAX_AGENTS
     host = proc.host = ProcessNode(scn, ids) if lean else None
     nodes = proc.nodes
+    gate = (StartGate(opts.record_dir, opts.run_id, scn.ids)    # one per process: one look at the marks
+            if opts.start_together and not opts.lockstep and not opts.join and opts.record_dir else None)
     nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids, lean=lean, own_keeper=False,
-                        checked=host.checked if host else None) for agent_id in ids]
+                        checked=host.checked if host else None, gate=gate) for agent_id in ids]
     keeper = proc.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
                                        "/" + scn.name)
     for n in nodes:

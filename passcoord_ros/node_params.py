@@ -134,6 +134,8 @@ AGENT = SHARED[:1] + _process(T_FINAL) + SHARED[2:] + _process(
                          "needs CAP_SYS_NICE or ulimit -r)", 0, 99),
     Param("start_time", 0.0, "realtime: wall-clock time (s since the epoch) of step 0, shared by the run's agents; "
                              "an agent steps k at start_time + k dt / speed (0: at its own start)", 0.0, 1e11),
+    Param("start_together", False, "realtime, one host: step 0 once every agent of the scenario has marked "
+                                   "its start barrier in record_dir (spawn's default; overrides start_time)"),
 ) + (
     Param("extra_readers", 0, "start only once this many readers beyond the neighbours read the coupling "
           "topic (spawn --bag: the recorder)", 0, 64),

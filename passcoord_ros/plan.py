@@ -40,10 +40,6 @@ MAX_PROCESSES = 30
 #: Without --record, each agent's own part (read for the summary and a failure's last step) holds
 #: about this many rows: a row costs about 8 us of the step, so short runs must not write every step.
 SUMMARY_ROWS_PER_AGENT = 1000
-#: Realtime: step 0 is this long after the plan is made (plus this much per process), so every agent
-#: is usually at its start barrier by then and all step on one grid; a later one joins at the current step.
-START_ALLOWANCE_S = 3.0
-START_PER_PROCESS_S = 0.3
 #: Up to this many agents per core, one process each (the default); more only add DDS and
 #: scheduling cost, and larger networks get one process per core.
 PROCESSES_PER_CORE = 4
@@ -52,7 +48,7 @@ DROP_AFTER_S = 2.0
 #: The default port of the Foxglove bridge (``spawn --foxglove``).
 FOXGLOVE_PORT = 8765
 #: Parameters drawn afresh for each run: present in every plan, equal in none.
-PER_RUN = ("run_id", "start_time", "record_dir", "auth_key_file")
+PER_RUN = ("run_id", "record_dir", "auth_key_file")
 #: ROS domain ids a participant may take (the RTPS port formula's range).
 DOMAIN_RANGE = (0, 232)
 ON_DEATH = ("stop", "restart", "drop")
@@ -437,8 +433,7 @@ def prepare(plan: NetworkPlan) -> None:
             f.write(secrets.token_hex(32) + "\n")
 
 
-def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path, n_procs: int,
-                  now: float) -> list[tuple[str, Any]]:
+def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path) -> list[tuple[str, Any]]:
     realtime = opts.mode == "realtime"
     common: list[tuple[str, Any]] = [("scenario", str(scn.path)), ("mode", opts.mode),
                                      ("t_final", float(scn.t_final)), ("run_id", run_id),
@@ -451,8 +446,8 @@ def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path, n
         common.append(("auth_key_file", str(Path(opts.auth_key).resolve())))
     if realtime and opts.on_death == "drop":
         common.append(("drop_after", DROP_AFTER_S))
-    if realtime and not opts.only:   # one step grid for all: ages count lag, not start order
-        common.append(("start_time", round(now + START_ALLOWANCE_S + START_PER_PROCESS_S * n_procs, 6)))
+    if realtime and not opts.only:   # one step grid for all, set by the slowest start: ages count lag only
+        common.append(("start_together", True))
     if opts.bag:
         common.append(("extra_readers", 1))   # every agent waits for the recorder: the bag misses no step
     common += list(opts.extra_params)
@@ -533,7 +528,7 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     drop = DROP_AFTER_S if opts.mode == "realtime" and opts.on_death == "drop" else 0.0
     monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor else None
     domain, source = choose_domain(opts.domain_id, probe=probe_domain)
-    common = tuple(_agent_common(scn, opts, run_id, run_dir, len(groups), now))
+    common = tuple(_agent_common(scn, opts, run_id, run_dir))
     plants, side = _side_nodes(scn, opts, ids, run_id, monitor)
     agents = [NodePlan("agents", "agent_node", (("agent_ids", g),) + common, g) for g in groups]
     first = [n for n in side if n.role in ("recorder", "monitor")]   # up before the agents look for them

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from .core.errors import UsageError
 from .core.scenario import Scenario
-from .plan import (MAX_PROCESSES, PROCESSES_PER_CORE, START_ALLOWANCE_S, START_PER_PROCESS_S,  # noqa: F401
+from .plan import (MAX_PROCESSES, PROCESSES_PER_CORE,  # noqa: F401
                    SUMMARY_ROWS_PER_AGENT, NetworkPlan, RunOptions, agent_groups, choose_domain, choose_groups,
                    domain_in_use, network_plan)
 from .supervisor import (SHM_DIR, STOP_SIGNALS, TEARDOWN_GRACE_S, Interrupted, Outcome, Policy,  # noqa: F401

@@ -21,7 +21,7 @@ import pytest
 from passcoord_ros.agent import PLANT, AgentOptions, AgentRuntime, Matching
 from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
 from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
-from passcoord_ros.agent.start import START, WAIT, start_verdict
+from passcoord_ros.agent.start import START, START_MARGIN_S, WAIT, StartGate, start_verdict
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.group import GroupStepper
@@ -127,7 +127,7 @@ class Net:
     """The scenario's agents, each a runtime with a fake port; ``groups`` step as batches."""
 
     def __init__(self, scn, groups: tuple[tuple[int, ...], ...] = (), clock: FakeClock | None = None,
-                 **options) -> None:
+                 gate: StartGate | None = None, **options) -> None:
         self.scn, self.clock = scn, clock or FakeClock()
         self.queue: deque = deque()
         self.alive = set(scn.ids)
@@ -142,7 +142,7 @@ class Net:
             batched = group_of.get(i, frozenset())
             self.rts[i] = AgentRuntime(scn.agent(i), scn.initial[i].copy(), scn.dt, scn.steps, opts,
                                        self.ports[i], local=batched, batched=batched, recording=True,
-                                       clock=self.clock, epoch=1000 + i)
+                                       clock=self.clock, epoch=1000 + i, gate=gate)
         self.groups = [GroupStepper([self.rts[i] for i in g]) for g in groups]
 
     def status(self, agent: int, text: str) -> None:
@@ -510,3 +510,60 @@ def test_a_late_start_stays_on_the_run_grid_however_long_the_start_takes():
     assert any("after the run's start time" in text for _, text in net.ports[1].logs)
     assert net.clock.t - step0 > rt.k * period            # the start took longer than the step it joined at
     assert rt.next_tick == pytest.approx(step0 + (rt.k + 1) * period, abs=1e-6)   # wall floats: 0.2 us
+
+
+# -- realtime: started together (spawn's default on one host) ---------------------------------
+
+def gated(tmp_path, **options) -> Net:
+    scn = inventory(10.0)
+    return Net(scn, mode="realtime", speed=1.0, gate=StartGate(tmp_path, RUN, scn.ids), record_dir=tmp_path,
+               **options)
+
+
+def test_agents_started_together_take_step_0_at_one_time_set_by_the_slowest(tmp_path):
+    net = gated(tmp_path)
+    for _ in range(600):                   # 1, 2 and 3 at their barriers at once, 4 only after 5 s
+        for i, rt in net.rts.items():
+            if not rt.started and (i != 4 or net.clock.t >= 105.0):
+                rt.check_start()
+        net.clock.t += 0.01
+    rts = list(net.rts.values())
+    assert all(rt.started and rt.failure is None and rt.k == 0 for rt in rts)
+    step0 = 105.0 + START_MARGIN_S         # 4's mark, plus the margin: the same for all, in monotonic time
+    assert [rt.next_tick for rt in rts] == pytest.approx([step0 + net.scn.dt] * 4, abs=1e-5)
+    assert all(rt.start_time == rts[0].start_time for rt in rts)
+    assert not any("after the run's start time" in text for p in net.ports.values() for _, text in p.logs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"ready_{i}.json" for i in (1, 2, 3, 4)]
+
+
+def test_an_agent_that_never_reaches_its_barrier_is_named_by_the_others_after_the_start_timeout(tmp_path):
+    net = gated(tmp_path, start_timeout=3.0)
+    for _ in range(320):
+        for i, rt in net.rts.items():
+            if i != 4 and not (rt.started or rt.failure):
+                rt.check_start()
+        net.clock.t += 0.01
+    for i in (1, 2, 3):
+        rt = net.rts[i]
+        assert not rt.started and rt.fault.cause is Cause.MISSING and rt.fault.culprit == 4
+        assert "agents [4] did not reach their start barrier within 3 s" in rt.failure
+
+
+@pytest.mark.parametrize("mark", [
+    b'{"run": 1, "agent": 4, "wall": 1700000000.0}',          # another run's
+    b'{"run": 4242, "agent": 3, "wall": 1700000000.0}',       # another agent's, under 4's name
+    b'{"run": 4242, "agent": 4, "wall": NaN}',
+    b'{"run": 4242, "agent": 4, "wall": true}',
+    b'{"run": 4242, "agent": 4, "wall": "soon"}',
+    b'[4242, 4]',
+    b'{"run": 4242, "agent": 4, "wall": 1700000000.0, "pad": "' + b"x" * 300 + b'"}',   # too long
+    b'\xff\xfe',
+])
+def test_a_gate_opens_on_the_run_s_own_marks_only(tmp_path, mark):
+    gate = StartGate(tmp_path, RUN, [1, 4])
+    gate.mark(1, 1.7e9)
+    (tmp_path / "ready_4.json").write_bytes(mark)
+    assert gate.start_time(0.0) is None and gate.missing() == [4]
+    gate.mark(4, 1.7e9 + 2.0)
+    assert gate.start_time(0.005) is None               # looked 5 ms ago: not again yet
+    assert gate.start_time(0.02) == 1.7e9 + 2.0 + START_MARGIN_S

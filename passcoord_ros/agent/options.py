@@ -25,6 +25,7 @@ class AgentOptions:
     drop_after: float = 0.0               # realtime: drop a lost neighbour after this (0: never)
     join: bool = False                    # realtime: take the step from the neighbours (restart/join)
     start_time: float = 0.0               # realtime: wall-clock time of step 0 (0: this agent's own start)
+    start_together: bool = False          # realtime: step 0 once every agent has marked its barrier (StartGate)
     priority: int = 0                     # realtime: SCHED_FIFO priority of the process (0: normal)
     key: bytes | None = None
     drop_probability: float = 0.0         # test-only: discard this share of incoming coupling
@@ -50,11 +51,14 @@ def options_from(p: dict, scn) -> AgentOptions:
     if lead > MAX_START_LEAD_S:   # a step grid that far off would hold the agent without a word
         raise UsageError(f"parameter start_time: {lead:.0f} s ahead of this host's clock "
                          f"(at most {MAX_START_LEAD_S:g} s)")
+    if p["start_together"] and not p["record_dir"] and p["mode"] == "realtime":
+        raise UsageError("parameter start_together: needs record_dir (the agents' marks go there)")
     return AgentOptions(
         mode=p["mode"], record_dir=Path(p["record_dir"]) if p["record_dir"] else None,
         telemetry_every=p["telemetry_every"] or max(1, round(0.05 / scn.dt)), record_every=p["record_every"],
         speed=p["speed"], start_timeout=p["start_timeout"], stall_timeout=p["stall_timeout"],
         drop_after=p["drop_after"], join=p["join"], start_time=p["start_time"], priority=p["priority"],
+        start_together=p["start_together"],
         key=read_key(p["auth_key_file"]) if p["auth_key_file"] else None,
         drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
         watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],

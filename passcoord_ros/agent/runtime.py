@@ -25,7 +25,7 @@ from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S,
 from .diagnostics import Report, input_report
 from .options import AgentOptions
 from .port import AgentPort
-from .start import START, WAIT, start_point, start_verdict
+from .start import START, WAIT, StartGate, start_point, start_verdict
 
 if TYPE_CHECKING:
     from ..core.agent import AgentModel
@@ -94,7 +94,7 @@ class AgentRuntime:
     def __init__(self, model: "AgentModel", state: np.ndarray, dt: float, n_steps: int, opts: AgentOptions,
                  port: AgentPort, *, local: frozenset[int] = frozenset(), batched: frozenset[int] = frozenset(),
                  tel_period: float = 0.0, recording: bool = False, clock: Clock = Clock(),
-                 epoch: int | None = None, where: str = "this run") -> None:
+                 epoch: int | None = None, where: str = "this run", gate: StartGate | None = None) -> None:
         self.model, self.state, self.dt, self.n_steps = model, state, dt, n_steps
         self.opts, self.port, self.clock, self.where = opts, port, clock, where
         self.lockstep = opts.lockstep
@@ -125,6 +125,10 @@ class AgentRuntime:
         self.next_tick = 0.0                 # realtime, paced by the process's loop: when the next step is due
         self.group = None                    # the GroupStepper that steps this agent (group.py), if any
         self.watcher: ScenarioWatcher | None = None
+        # realtime, started together (spawn on one host): step 0 once the whole run is at its barriers
+        self.gate = gate if not (self.lockstep or opts.join) else None
+        self.start_time = opts.start_time        # step 0's wall time (0: this agent's own start)
+        self._marked = False
         self.foreign: set[str] = set()
         self._rng = np.random.default_rng(opts.seed + model.id)
         self._delayed: list[tuple[float, int, object]] = []
@@ -158,10 +162,28 @@ class AgentRuntime:
         if verdict != START:
             self.fail(verdict)
             return False
+        if self.gate is not None and not self._through_gate(now):
+            return False
         self.port.log("debug", f"start barrier passed: neighbours {self.nbrs} matched; run {self.run_id}, "
                                f"epoch {self.epoch}, {self.opts.mode}")
         self.start()
         return True
+
+    def _through_gate(self, now: float) -> bool:
+        """Mark this agent ready (once) and take step 0's time once every agent is; past the timeout, fail."""
+        if not self._marked:
+            self.gate.mark(self.model.id, self.clock.wall())
+            self._marked = True
+        opens = self.gate.start_time(now)
+        if opens is not None:
+            self.start_time = opens
+            return True
+        if now - self.t_created > self.opts.start_timeout:
+            missing = self.gate.missing()
+            self.fail(Failure(Cause.MISSING, missing[0] if len(missing) == 1 else None,
+                              f"agents {missing} did not reach their start barrier within "
+                              f"{self.opts.start_timeout:g} s"))
+        return False
 
     def start(self) -> None:
         """Take the first step's place and go: lockstep steps what it can, realtime sets its first tick."""
@@ -169,7 +191,7 @@ class AgentRuntime:
         period = self.dt / opts.speed
         latest = [c.step for c in self.inbox.latest.values()] if not self.lockstep else []
         wall, now = self.clock.wall(), self.clock.monotonic()    # read together: the grid in monotonic time
-        point = start_point(self.lockstep, opts.join, opts.start_time, latest, self.n_steps, period, wall)
+        point = start_point(self.lockstep, opts.join, self.start_time, latest, self.n_steps, period, wall)
         self.k = point.k
         if point.late_s > 0:
             self.port.log("warn", f"started {point.late_s:.3f} s after the run's start time: joins at step {self.k}")

@@ -1,7 +1,9 @@
 """The start rule: when an agent may take its first step, and which step that is (pure functions)."""
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 from typing import Collection, Iterable, NamedTuple
 
 from ..protocol import Cause, Failure
@@ -62,3 +64,66 @@ def start_point(lockstep: bool, join: bool, start_time: float, neighbour_steps: 
     if late > 0:
         k = min(n_steps, math.ceil(late / period_s))
     return StartPoint(k, late, grid)
+
+
+#: Step 0 of a run started together lies this long after the last agent reached its barrier:
+#: every agent's loop sees the gate open (it looks every :data:`GATE_POLL_S`) before it.
+START_MARGIN_S = 0.25
+GATE_POLL_S = 0.01
+#: A ready mark is a few dozen bytes; anything longer is not one.
+MARK_MAX_BYTES = 256
+
+
+class StartGate:
+    """Realtime on one host: step 0 once every agent of the run is at its start barrier.
+
+    Each agent at its barrier writes ``ready_<id>.json`` (run id, wall time) into the run's
+    private directory; once all of ``agents`` have, every agent reads the same marks and so
+    the same step 0: the latest mark plus :data:`START_MARGIN_S`. A run's grid is thus set by
+    its slowest start, not by a guess of how long start-up takes. One gate serves all the
+    agents of a process; it looks at the directory at most every :data:`GATE_POLL_S`.
+    """
+
+    def __init__(self, directory: Path, run_id: int, agents: Collection[int]) -> None:
+        self.directory, self.run_id = Path(directory), run_id
+        self.agents = frozenset(agents)
+        self._marks: dict[int, float] = {}
+        self._looked = -math.inf
+        self._opens: float | None = None
+
+    def mark(self, agent: int, wall_s: float) -> None:
+        """Say that ``agent`` is at its barrier (atomically: a reader never sees half a mark)."""
+        path = self.directory / f"ready_{agent}.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"run": self.run_id, "agent": agent, "wall": wall_s}))
+        tmp.replace(path)
+
+    def start_time(self, now: float) -> float | None:
+        """Step 0's wall time once every agent is ready, else None (``now``: monotonic seconds)."""
+        if self._opens is None and now - self._looked >= GATE_POLL_S:
+            self._looked = now
+            for agent in self.missing():
+                wall = self._read(agent)
+                if wall is not None:
+                    self._marks[agent] = wall
+            if not self.missing():
+                self._opens = max(self._marks.values()) + START_MARGIN_S
+        return self._opens
+
+    def missing(self) -> list[int]:
+        """The agents not (yet) known to be at their barrier."""
+        return sorted(self.agents - self._marks.keys())
+
+    def _read(self, agent: int) -> float | None:
+        """The wall time in ``agent``'s mark, or None (none yet, or not a mark of this run)."""
+        try:
+            with open(self.directory / f"ready_{agent}.json", "rb") as f:
+                data = f.read(MARK_MAX_BYTES + 1)
+            raw = json.loads(data) if len(data) <= MARK_MAX_BYTES else None
+        except (OSError, ValueError):
+            return None
+        if not isinstance(raw, dict) or raw.get("run") != self.run_id or raw.get("agent") != agent:
+            return None
+        wall = raw.get("wall")
+        ok = isinstance(wall, (int, float)) and not isinstance(wall, bool) and math.isfinite(wall) and wall > 0
+        return float(wall) if ok else None
