@@ -409,7 +409,7 @@ def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOpti
     host = proc.host = ProcessNode(scn, ids) if lean else None
     nodes = proc.nodes
     gate = (StartGate(opts.record_dir, opts.run_id, scn.ids)    # one per process: one look at the marks
-            if opts.start_together and not opts.lockstep and not opts.join and opts.record_dir else None)
+            if opts.start_together and not opts.lockstep and opts.record_dir else None)
     nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids, lean=lean, own_keeper=False,
                         checked=host.checked if host else None, gate=gate) for agent_id in ids]
     keeper = proc.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,

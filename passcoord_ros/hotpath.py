@@ -44,6 +44,8 @@ MAX_BURST = 8
 #: A wait may end this much before its deadline (timer rounding): the step is taken then, not after
 #: one more wake-up.
 EARLY_S = 5e-5
+#: Realtime: the subscriptions' liveliness and message-lost events are taken this often (leases are 1 s).
+EVENT_POLL_S = 0.01
 #: Lost neighbours and stalls are looked for this often (their timeouts are seconds).
 HOUSEKEEPING_PERIOD_S = 0.01
 
@@ -128,7 +130,8 @@ class CouplingLoop:
         self._events: list = []
         self._raw_events: list | None = None     # the events' rcl handles (None: through their handlers)
         self._entries: list = []
-        self._clock_ws = None
+        self._clock_ws = self._events_ws = None
+        self._next_events = 0.0
         self.wakeups = self.empty_wakeups = 0     # waits that returned, and those with no sample ready
         self._routes: dict[int, tuple[Subscription, CouplingReceiver, int]] = {}
 
@@ -142,7 +145,8 @@ class CouplingLoop:
         raw = [event_handle(h) for h in self._events]
         self._raw_events = None if None in raw else raw
         self._ws = wait_set(len(entries), 1, len(self._events), self.context)
-        self._clock_ws = wait_set(0, 1, len(self._events), self.context)
+        self._clock_ws = wait_set(0, 1, 0, self.context)
+        self._events_ws = wait_set(0, 0, len(self._events), self.context)
         self._entries = entries
         self._subs = [sub.handle for sub, _, _ in entries]
         self._routes = {sub.handle.pointer: (sub, n, j) for sub, n, j in entries}
@@ -208,13 +212,26 @@ class CouplingLoop:
                     handler.callback(data)
 
     def _run_on_clock(self, timeout_s: float) -> int:
+        """Sleep to the step on the signal guard alone, then take the samples (and now and then the events).
+
+        The subscriptions' events stay out of this wait: with them in it, rmw_fastrtps woke it
+        at every sample's arrival with nothing ready (measured at 100 Hz: 2.4 wake-ups per step,
+        each ~200 us of CPU on this VM, instead of 1); they are taken without waiting every
+        :data:`EVENT_POLL_S` instead.
+        """
         ws = self._clock_ws
         ws.clear_entities()
         ws.add_guard_condition(self._sigint.handle)
-        marks = self._add_events(ws)
         ws.wait(int(timeout_s * 1e9))
-        self._take_events(ws, marks)
         self.wakeups += 1
+        now = time.monotonic()
+        if self._events and now >= self._next_events:
+            self._next_events = now + EVENT_POLL_S
+            ws = self._events_ws
+            ws.clear_entities()
+            marks = self._add_events(ws)
+            ws.wait(0)
+            self._take_events(ws, marks)
         taken = 0
         for sub, node, j in self._entries:
             while (got := sub.handle.take_message(Float64MultiArray, True)) is not None:

@@ -564,6 +564,50 @@ def test_a_gate_opens_on_the_run_s_own_marks_only(tmp_path, mark):
     gate.mark(1, 1.7e9)
     (tmp_path / "ready_4.json").write_bytes(mark)
     assert gate.start_time(0.0) is None and gate.missing() == [4]
+    gate.mark(4, 1.7e9 + 2.0)                           # a mark is never written over
+    assert gate.start_time(0.02) is None and gate.missing() == [4]
+    (tmp_path / "ready_4.json").unlink()
     gate.mark(4, 1.7e9 + 2.0)
-    assert gate.start_time(0.005) is None               # looked 5 ms ago: not again yet
-    assert gate.start_time(0.02) == 1.7e9 + 2.0 + START_MARGIN_S
+    assert gate.start_time(0.025) is None               # looked 5 ms ago: not again yet
+    assert gate.start_time(0.04) == 1.7e9 + 2.0 + START_MARGIN_S
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ready_1.json", "ready_4.json"]   # no tmp left
+
+
+def test_a_restarted_agent_keeps_the_run_s_step_0_and_joins_its_grid_late(tmp_path):
+    net = gated(tmp_path)
+    for _ in range(100):
+        for rt in net.rts.values():
+            if not rt.started:
+                rt.check_start()
+        net.clock.t += 0.01
+    step0 = net.rts[1].start_time
+    mark = (tmp_path / "ready_3.json").read_bytes()
+    net.clock.t += 5.0                                     # 3 dies and is restarted (spawn: join) 5 s on
+    again = AgentRuntime(net.scn.agent(3), net.scn.initial[3].copy(), net.scn.dt, net.scn.steps,
+                         AgentOptions(run_id=RUN, mode="realtime", join=True, record_dir=tmp_path),
+                         net.ports[3], clock=net.clock, epoch=5003, gate=StartGate(tmp_path, RUN, net.scn.ids))
+    assert again.check_start()
+    assert again.start_time == step0 and (tmp_path / "ready_3.json").read_bytes() == mark
+    late = net.clock.wall() - step0
+    assert again.k == math.ceil(late / net.scn.dt) > 0     # on the grid, where the others are
+
+
+def test_an_agent_restarted_before_its_first_mark_opens_the_gate_for_the_others(tmp_path):
+    net = gated(tmp_path)
+    for _ in range(50):                                    # 3 died before its barrier: the others wait
+        for i, rt in net.rts.items():
+            if i != 3 and not rt.started:
+                rt.check_start()
+        net.clock.t += 0.01
+    assert not any(rt.started for rt in net.rts.values())
+    again = AgentRuntime(net.scn.agent(3), net.scn.initial[3].copy(), net.scn.dt, net.scn.steps,
+                         AgentOptions(run_id=RUN, mode="realtime", join=True, record_dir=tmp_path),
+                         net.ports[3], clock=net.clock, epoch=5003, gate=StartGate(tmp_path, RUN, net.scn.ids))
+    net.rts[3] = again
+    for _ in range(50):
+        for rt in net.rts.values():
+            if not rt.started:
+                rt.check_start()
+        net.clock.t += 0.01
+    assert all(rt.started and rt.failure is None and rt.k == 0 for rt in net.rts.values())
+    assert len({rt.start_time for rt in net.rts.values()}) == 1

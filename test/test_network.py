@@ -75,8 +75,11 @@ def test_realtime_converges_to_the_same_tolerance(network, name, per_process):
     assert summary["converged"], summary
     assert summary["max_abs_error"] <= scn.tolerance
     assert np.allclose(summary["y_star"], scn.optimum.y_star)
-    ages = summary["age_steps"]          # each step an agent took counted once (a late agent joins later)
-    assert 0 < ages["n"] <= len(scn.ids) * scn.steps, ages
+    ages = summary["age_steps"]          # each step an agent took counted once
+    # started together, every agent takes (nearly) every step: a fixed 4 s start lead had 46 % here
+    assert 0.9 * len(scn.ids) * scn.steps <= ages["n"] <= len(scn.ids) * scn.steps, ages
+    # one wake-up per step: with the events in the clock wait, every sample's arrival woke it (1.5)
+    assert summary["wakeups_per_step"] < 1.2, summary
     assert ages["p50"] <= ages["p99"] <= ages["p99.9"] <= ages["max"] == min(summary["max_age_steps"], 63)
 
 

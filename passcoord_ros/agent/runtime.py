@@ -126,7 +126,7 @@ class AgentRuntime:
         self.group = None                    # the GroupStepper that steps this agent (group.py), if any
         self.watcher: ScenarioWatcher | None = None
         # realtime, started together (spawn on one host): step 0 once the whole run is at its barriers
-        self.gate = gate if not (self.lockstep or opts.join) else None
+        self.gate = gate if not self.lockstep else None     # a restart too: it joins the same grid
         self.start_time = opts.start_time        # step 0's wall time (0: this agent's own start)
         self._marked = False
         self.foreign: set[str] = set()
@@ -153,7 +153,7 @@ class AgentRuntime:
             return self.started
         now = self.clock.monotonic()
         heard = () if self.lockstep else self.inbox.latest.keys()
-        joined = self.lockstep or not self.opts.join or all(j in heard for j in self.nbrs)
+        joined = self.lockstep or not self.opts.join or self.gate is not None or all(j in heard for j in self.nbrs)
         verdict = start_verdict(self.port.matching(), self.opts.extra_readers, joined, now - self.t_created,
                                 self.opts.start_timeout, self.model.id, self.nbrs, heard)
         if verdict == WAIT:
@@ -191,7 +191,8 @@ class AgentRuntime:
         period = self.dt / opts.speed
         latest = [c.step for c in self.inbox.latest.values()] if not self.lockstep else []
         wall, now = self.clock.wall(), self.clock.monotonic()    # read together: the grid in monotonic time
-        point = start_point(self.lockstep, opts.join, self.start_time, latest, self.n_steps, period, wall)
+        point = start_point(self.lockstep, opts.join and self.gate is None, self.start_time, latest, self.n_steps,
+                            period, wall)
         self.k = point.k
         if point.late_s > 0:
             self.port.log("warn", f"started {point.late_s:.3f} s after the run's start time: joins at step {self.k}")

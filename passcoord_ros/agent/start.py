@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Collection, Iterable, NamedTuple
 
@@ -92,11 +93,20 @@ class StartGate:
         self._opens: float | None = None
 
     def mark(self, agent: int, wall_s: float) -> None:
-        """Say that ``agent`` is at its barrier (atomically: a reader never sees half a mark)."""
+        """Say that ``agent`` is at its barrier: atomically, and only once per run.
+
+        A restarted agent finds its predecessor's mark and leaves it, so it reads the same
+        step 0 as everyone (and joins the grid late) instead of moving the run's start.
+        """
         path = self.directory / f"ready_{agent}.json"
-        tmp = path.with_suffix(".tmp")
+        tmp = self.directory / f"ready_{agent}.{os.getpid()}.tmp"
         tmp.write_text(json.dumps({"run": self.run_id, "agent": agent, "wall": wall_s}))
-        tmp.replace(path)
+        try:
+            os.link(tmp, path)          # never over an existing mark, never half a mark
+        except FileExistsError:
+            pass
+        finally:
+            tmp.unlink()
 
     def start_time(self, now: float) -> float | None:
         """Step 0's wall time once every agent is ready, else None (``now``: monotonic seconds)."""
