@@ -107,3 +107,22 @@ def test_the_large_run_has_its_own_section_and_verdicts():
     exit_row = "N=1024, 1000 steps, spawn's grouping: exit code (0 = finished)"
     assert "large N=1024" in out["failed_runs"] and not got[exit_row]
     assert "FAILED after" in report.format_table(out)
+
+
+def test_the_paced_raw_floor_is_printed_and_reported_beside_the_1khz_network_not_judged():
+    out = _out([0.95], rt_age=9, rt_p99=4.0, converge_wall=80.0)
+    row = out["realtime"][0]
+    row["floor"] = {"ok": True, "rounds_per_s": 1000.0, "age_steps": {"p99.9": 50, "max": 60},
+                    "step_period_ms": {"p50": 1.0, "p99": 1.86, "max": 13.7}, "cpu_us_per_agent_round": 404.0}
+    row["floor_model"] = {"ok": False, "error": "exits [0, 3, 0, 0]: floor agent 2: TimeoutError"}
+    report.summarize(out)
+    verdict = {v["figure"]: v for v in out["verdict"]}
+    beside = {name: v for name, v in verdict.items() if "beside" in name}
+    assert beside["realtime 1000 Hz, raw rclpy floor: p99.9 age (steps), beside"]["value"] == 50
+    assert beside["realtime 1000 Hz, raw rclpy floor: p99 period (ms), beside"]["value"] == 1.86
+    assert all(v["target"] == "-" for v in beside.values())
+    assert beside["realtime 1000 Hz, floor + model: p99 period (ms), beside"]["value"] is None
+    text = report.format_table(out)
+    floor_line = next(line for line in text.splitlines() if "raw rclpy floor" in line and "404" in line)
+    assert "50" in floor_line and "1.86" in floor_line
+    assert "floor + model: FAILED: exits [0, 3, 0, 0]" in text

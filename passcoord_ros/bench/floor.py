@@ -64,6 +64,7 @@ class _Exchange:
         from ..hotpath import LIVELINESS_CHANGED
         from ..qos import coupling_qos, coupling_reader_qos
         self.msg_type = Float64MultiArray
+        self.context = node.context
         self.pub = node.create_publisher(Float64MultiArray, f"agent_{agent}", coupling_qos(8))
         events = {}
         if "events" in extras:
@@ -124,8 +125,60 @@ def _rounds(ex: _Exchange, agent: int, rounds: int, deadline: float, model: _Mod
             "cpu_us_per_round": 1e6 * (cpu1 - cpu0) / rounds}
 
 
+def _paced(ex: _Exchange, agent: int, rounds: int, rate: float, start_wall: float, deadline: float,
+           model: _Model | None) -> dict:
+    """The realtime pattern: round k at ``start_wall`` + k / rate, with whatever samples are in.
+
+    One wait per round on a guard condition alone (as the agents' clock wait), then every
+    ready sample taken, the model stepped, the round published. Ages (rounds behind of the
+    oldest neighbour value used) and periods go into the agents' own histograms.
+    """
+    from rclpy.guard_condition import GuardCondition
+
+    from ..compat import wait_set
+    from ..timing import AgeHistogram, PeriodHistogram
+    period = 1.0 / rate
+    ws = wait_set(0, 1, 0, ex.context)
+    guard = GuardCondition(None, None, ex.context)
+    latest = [-1] * len(ex.subs)
+    ages, periods = AgeHistogram(), PeriodHistogram()
+    wall, now = time.time(), time.monotonic()
+    step0 = now + (start_wall - wall)                      # the grid in monotonic time
+    k = max(0, int((now - step0) / period) + 1) if now > step0 else 0
+    joined_at = k
+    t0 = cpu0 = None
+    while k < rounds:
+        due = step0 + k * period
+        wait_s = due - time.monotonic()
+        if wait_s > 0:
+            ws.clear_entities()
+            ws.add_guard_condition(guard.handle)
+            ws.wait(int(wait_s * 1e9))
+        if t0 is None:                                      # from round 0 (or the join), not the wait for it
+            t0, cpu0 = time.monotonic(), time.process_time()
+        periods.tick(time.monotonic())
+        for n, h in enumerate(ex.handles):
+            while (got := h.take_message(ex.msg_type, True)) is not None:
+                latest[n] = max(latest[n], int(_DATA.unpack_from(got[0], len(_HEAD))[3]))
+        if min(latest) >= 0:
+            ages.add(k - min(latest))
+        if model is not None:
+            model.step(k)
+        ex.pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25))
+        k += 1
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"past the deadline at round {k}")
+    t1, cpu1 = time.monotonic(), time.process_time()
+    done = rounds - joined_at
+    guard.destroy()
+    return {"agent": agent, "rounds": done, "joined_at": joined_at, "run_s": t1 - t0,
+            "cpu_us_per_round": 1e6 * (cpu1 - cpu0) / max(done, 1),
+            "step_period_ms": periods.summary_ms(), "age_counts": list(ages.counts)}
+
+
 def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str,
-           scenario: str | None = None, extras: frozenset[str] = frozenset()) -> int:
+           scenario: str | None = None, extras: frozenset[str] = frozenset(), rate: float = 0.0,
+           start_wall: float = 0.0) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
@@ -142,7 +195,9 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
         ex = _Exchange(node, agent, neighbours, extras)
         deadline = time.monotonic() + timeout
         ex.discover(deadline)
-        print(json.dumps(_rounds(ex, agent, rounds, deadline, model)), flush=True)
+        result = (_paced(ex, agent, rounds, rate, start_wall, deadline, model) if rate else
+                  _rounds(ex, agent, rounds, deadline, model))
+        print(json.dumps(result), flush=True)
         ex.pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
         time.sleep(0.2)
         return 0
@@ -157,9 +212,16 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
         rclpy.try_shutdown()
 
 
+#: Paced floor: round 0 this long after the children are started (they only import rclpy).
+PACED_LEAD_S = 6.0
+
+
 def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeout: float = 60.0,
-              env_extra: dict[str, str] | None = None, extras: tuple[str, ...] = ()) -> dict:
-    """One floor exchange on ``scn``'s graph, one process per agent; its rate, or ``ok: False`` and why."""
+              env_extra: dict[str, str] | None = None, extras: tuple[str, ...] = (), rate: float = 0.0) -> dict:
+    """One floor exchange on ``scn``'s graph, one process per agent; its rate, or ``ok: False`` and why.
+
+    ``rate`` > 0: the realtime pattern at that many rounds per second on one grid (:func:`_paced`).
+    """
     from ..spawn import _stop, child_env
     from .procs import popen
     domain = domains.take()
@@ -167,13 +229,15 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
     env.update(env_extra or {})
     err_path = work / f"floor_{domain}.err"
     procs = []
+    start_wall = time.time() + PACED_LEAD_S if rate else 0.0
     try:
         with open(err_path, "wb") as err:
             for i in scn.ids:
                 nbrs = ",".join(str(j) for j, _ in scn.agent(i).neighbours)
                 procs.append(popen([sys.executable, "-m", "passcoord_ros.bench.floor", "--agent", str(i),
                                     "--neighbours", nbrs, "--rounds", str(rounds), "--timeout", str(timeout),
-                                    "--tag", marker, "--scenario", str(scn.path), "--extras", ",".join(extras)],
+                                    "--tag", marker, "--scenario", str(scn.path), "--extras", ",".join(extras),
+                                    "--rate", str(rate), "--start-wall", str(start_wall)],
                                    env, stdout=subprocess.PIPE, stderr=err))
             outs = []
             for p in procs:
@@ -192,9 +256,16 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
         tail = err_path.read_text(errors="replace").strip().splitlines()[-3:]
         return {"ok": False, "domain": domain, "error": f"exits {codes}: " + " | ".join(tail)}
     run_s = max(r["run_s"] for r in results)
-    return {"ok": True, "domain": domain, "exit_codes": codes, "rounds": rounds, "run_s": run_s,
-            "rounds_per_s": rounds / run_s,
-            "cpu_us_per_round": sum(r["cpu_us_per_round"] for r in results), "agents": results}
+    out = {"ok": True, "domain": domain, "exit_codes": codes, "rounds": rounds, "run_s": run_s,
+           "rounds_per_s": rounds / run_s,
+           "cpu_us_per_round": sum(r["cpu_us_per_round"] for r in results), "agents": results}
+    if rate:
+        from ..timing import age_quantiles
+        out.update(rate_hz=rate, rounds_per_s=max(r["rounds"] / r["run_s"] for r in results),
+                   joined_at=max(r["joined_at"] for r in results),
+                   age_steps=age_quantiles([sum(c) for c in zip(*(r["age_counts"] for r in results))]),
+                   step_period_ms={q: max(r["step_period_ms"][q] for r in results) for q in ("p50", "p99", "max")})
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -208,12 +279,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tag", default="", help="the bench's marker, for its /proc scan")
     p.add_argument("--scenario", default=None, help="the scenario whose agent models --extras model steps")
     p.add_argument("--extras", default="", help="what to add to the floor, separated by commas: " + ", ".join(EXTRAS))
+    p.add_argument("--rate", type=float, default=0.0, help="paced (realtime) rounds per second; 0: lockstep")
+    p.add_argument("--start-wall", type=float, default=0.0, help="paced: wall-clock time of round 0")
     a = p.parse_args(argv)
     extras = frozenset(v for v in a.extras.split(",") if v)
     if extras - set(EXTRAS) or ("model" in extras and not a.scenario):
         p.error(f"--extras: choose from {', '.join(EXTRAS)} (model needs --scenario)")
     return _child(a.agent, [int(v) for v in a.neighbours.split(",") if v], a.rounds, a.timeout, a.namespace,
-                  a.scenario, extras)
+                  a.scenario, extras, a.rate, a.start_wall)
 
 
 def _median(values) -> float | None:

@@ -1,5 +1,10 @@
 """Realtime rates: 4 agents, one process each, at control rates up to the target's 1 kHz and past it.
 
+At the target's rate the raw rclpy floor of the same pattern (:func:`.floor._paced`: one
+wait per round on the grid, every sample taken, the round published), alone and with
+the model step, runs beside the network, so its ages and periods show what the middleware
+alone allows on the machine.
+
 Each rate runs the bench's 4-agent random inventory (the scale scenario, N = 4)
 at dt = 1 / rate and speed 1 through spawn, as a user would. What counts: the
 steps made per second against the rate, the oldest neighbour value used
@@ -20,6 +25,20 @@ RATES = ((100.0, 30.0, 0), (500.0, 30.0, 0), (1000.0, 60.0, 0), (1000.0, 60.0, 5
 TARGET_RATE_HZ = 1000.0
 
 
+def paced_floors(scn, domains: Domains, work: Path, rate: float, seconds: float) -> dict:
+    """The raw rclpy floor of the realtime pattern at ``rate``, alone and with the agents' model step."""
+    from .floor import run_floor
+    out = {}
+    for key, extras in (("floor", ()), ("floor_model", ("model",))):
+        log(f"realtime {rate:g} Hz: the raw rclpy floor" + (" + model" if extras else "") + " ...")
+        r = run_floor(scn, domains, work, str(work), rounds=scn.steps, timeout=seconds + 60.0, extras=extras,
+                      rate=rate)
+        out[key] = {k: r.get(k) for k in ("ok", "error", "rounds_per_s", "joined_at", "age_steps", "step_period_ms")}
+        if r.get("ok"):
+            out[key]["cpu_us_per_agent_round"] = r["cpu_us_per_round"] / len(scn.ids)
+    return out
+
+
 def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
     """One realtime run per ``(rate, seconds, priority)`` of ``rates``, signed as spawn's default."""
     from ..core.scenario import load_scenario
@@ -34,6 +53,8 @@ def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
         plan = SpawnPlan(scn, mode="realtime", per_process=1, domain_id=domains.take(), quiet=True,
                          timeout=seconds + 120.0, extra_params={"priority": priority} if priority else {})
         row["signed"] = plan.key is not None    # spawn's default: a fresh key
+        if rate == TARGET_RATE_HZ and not priority:   # the same pattern in raw rclpy, measured beside it
+            row.update(paced_floors(scn, domains, path.parent, rate, seconds))
         with ProcSampler(str(path.parent)) as sampler:
             try:
                 s = spawn_network(plan)

@@ -100,7 +100,25 @@ def _realtime_verdict(out: dict) -> list[dict]:
             {"figure": f"realtime {TARGET_RATE_HZ:g} Hz: converged to {row['tolerance']:g} (1 = yes)",
              "value": float(bool(ok and row.get("converged"))), "target": "1", "ok": bool(ok and row.get("converged"))},
             {"figure": f"realtime {TARGET_RATE_HZ:g} Hz: p99 step period (ms)", "value": p99,
-             "target": f"< {TARGET_P99_PERIOD_MS:g}", "ok": p99 is not None and p99 < TARGET_P99_PERIOD_MS}]
+             "target": f"< {TARGET_P99_PERIOD_MS:g}", "ok": p99 is not None and p99 < TARGET_P99_PERIOD_MS}
+            ] + _floor_beside(row)
+
+
+def _floor_beside(row: dict) -> list[dict]:
+    """The paced raw floor's p99.9 age and p99 period at the same rate: reported, not judged."""
+    out = []
+    for key, name in (("floor", "raw rclpy floor"), ("floor_model", "floor + model")):
+        f = row.get(key)
+        if f is None:
+            continue
+        ok = bool(f.get("ok"))
+        age = (f.get("age_steps") or {}).get("p99.9") if ok else None
+        p99 = (f.get("step_period_ms") or {}).get("p99") if ok else None
+        out += [{"figure": f"realtime {row['rate_hz']:g} Hz, {name}: p99.9 age (steps), beside", "value": age,
+                 "target": "-", "ok": ok},
+                {"figure": f"realtime {row['rate_hz']:g} Hz, {name}: p99 period (ms), beside", "value": p99,
+                 "target": "-", "ok": ok}]
+    return out
 
 
 def _large_verdicts(lg: dict | None) -> list[dict]:
@@ -290,8 +308,22 @@ def _realtime(rows: list[dict]) -> list[str]:
                      f"{str(bool(r['converged'])):>9s} {r['max_abs_error']:10.2e} {_f(p.get('p50'), '.2f'):>7s} "
                      f"{_f(p.get('p99'), '.2f'):>7s} {_f(p.get('max'), '.1f'):>7s} "
                      f"{_f(r.get('cpu_us_per_agent_step'), '.0f'):>14s}")
+        for key, name in (("floor", "raw rclpy floor"), ("floor_model", "floor + model")):
+            f = r.get(key)
+            if f is None:
+                continue
+            if not f.get("ok"):
+                lines.append(f"     {name}: FAILED: {(f.get('error') or '')[:120]}")
+                continue
+            fp, fa = f.get("step_period_ms") or {}, f.get("age_steps") or {}
+            lines.append(f"     {name:>13s} {f['rounds_per_s']:8.0f} {_f(fa.get('p99.9'), 'd'):>9s} "
+                         f"{_f(fa.get('max'), 'd'):>8s} {'':>9s} {'':>10s} {_f(fp.get('p50'), '.2f'):>7s} "
+                         f"{_f(fp.get('p99'), '.2f'):>7s} {_f(fp.get('max'), '.1f'):>7s} "
+                         f"{_f(f.get('cpu_us_per_agent_round'), '.0f'):>14s}")
     lines.append("   age: of the oldest neighbour value a step used, in steps (p99.9 over every agent's steps, and "
                  "the max); periods: the worst agent's;")
+    lines.append("   raw rclpy floor: the same pattern without the node (4 processes, one wait per round on the "
+                 "grid, 7 doubles, coupling QoS), its max age capped at 63;")
     lines.append("   FIFO: spawn --priority P (SCHED_FIFO for every thread of the agent processes); the verdict uses "
                  "the '-' row")
     return lines + [""]
