@@ -262,19 +262,25 @@ def serve_ready(executor) -> None:
         return
 
 
-def tick_due(agents, now: float, step_period: float) -> None:
+def tick_due(agents, now: float, step_period: float, bus: LocalBus | None = None) -> None:
     """Realtime: step every agent whose step is due, and catch up on late ones.
 
     The agents of a run share one grid (step k at start time + k period), so a late agent
     takes its missed steps back to back (at most :data:`MAX_BURST` per call, then the loop
     takes in new samples) instead of falling behind its neighbours for the rest of the run.
+    Late agents of one process catch up a step each in turn, the in-process queue delivered
+    between turns: one agent's eight steps in a row had its process neighbours use values up
+    to 7 steps old (measured, 4 agents in one process at 1 kHz).
     """
-    for n in agents:
-        burst = 0
-        while n.started and not (n.done or n.failure) and n.next_tick <= now + EARLY_S and burst < MAX_BURST:
+    for _ in range(MAX_BURST):
+        due = [n for n in agents if n.started and not (n.done or n.failure) and n.next_tick <= now + EARLY_S]
+        if not due:
+            return
+        for n in due:
             n.tick()
             n.next_tick += step_period
-            burst += 1
+        if bus is not None:
+            bus.drain()
 
 
 def _wait_for(nodes, group, paced: bool, period: float) -> float:
@@ -308,7 +314,7 @@ def spin(nodes, executor, loop: CouplingLoop | None, group=None) -> None:
                 group.advance()
             now = time.monotonic()
             if paced:
-                tick_due(nodes, now, step_period)
+                tick_due(nodes, now, step_period, loop.bus)
             if now >= next_service:
                 next_service = now + period
                 serve_ready(executor)

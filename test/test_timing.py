@@ -56,6 +56,35 @@ def test_a_late_agent_catches_up_on_the_grid_in_bounded_bursts():
     assert gone.k == 0
 
 
+class _Log(_Agent):
+    """An agent that notes, in a shared log, each step it takes."""
+
+    def __init__(self, name: str, log: list, next_tick: float) -> None:
+        super().__init__(next_tick)
+        self.name, self.log = name, log
+
+    def tick(self) -> None:
+        super().tick()
+        self.log.append((self.name, self.k))
+
+
+class _Bus:
+    def __init__(self, log: list) -> None:
+        self.log = log
+
+    def drain(self) -> int:
+        self.log.append(("bus", 0))
+        return 0
+
+
+def test_late_agents_of_one_process_catch_up_a_step_each_in_turn_the_queue_delivered_between():
+    # one agent's 8 steps in a row left its process neighbours 7 steps behind it (ages of 7)
+    period, log = 1e-3, []
+    a, b = _Log("a", log, 0.001), _Log("b", log, 0.001)
+    tick_due([a, b], 0.001 + 2 * period, period, _Bus(log))
+    assert log == [("a", 1), ("b", 1), ("bus", 0), ("a", 2), ("b", 2), ("bus", 0), ("a", 3), ("b", 3), ("bus", 0)]
+
+
 def test_age_quantiles_of_pooled_counts_are_the_ranked_ages():
     from passcoord_ros.timing import AGE_BINS, AgeHistogram, age_quantiles
     h = AgeHistogram()

@@ -19,9 +19,11 @@ from ..spawn import RunFailed, SpawnPlan, spawn_network
 from .procs import Domains, ProcSampler, kill_leftovers, log
 from .scenarios import scale_scenario
 
-#: (rate Hz, simulated = wall seconds, SCHED_FIFO priority or 0). The target's rate runs 60 s,
-#: with the normal scheduler and with ``spawn --priority 50``.
-RATES = ((100.0, 30.0, 0), (500.0, 30.0, 0), (1000.0, 60.0, 0), (1000.0, 60.0, 50), (2000.0, 30.0, 0))
+#: (rate Hz, simulated = wall seconds, SCHED_FIFO priority or 0, agents per process). The target's
+#: rate runs 60 s: with the normal scheduler, with ``spawn --priority 50``, and with the 4 agents in
+#: one process (their samples through the in-process queue, no middleware between them).
+RATES = ((100.0, 30.0, 0, 1), (500.0, 30.0, 0, 1), (1000.0, 60.0, 0, 1), (1000.0, 60.0, 50, 1),
+         (1000.0, 60.0, 0, 4), (2000.0, 30.0, 0, 1))
 TARGET_RATE_HZ = 1000.0
 
 
@@ -40,20 +42,21 @@ def paced_floors(scn, domains: Domains, work: Path, rate: float, seconds: float)
 
 
 def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
-    """One realtime run per ``(rate, seconds, priority)`` of ``rates``, signed as spawn's default."""
+    """One realtime run per ``(rate, seconds, priority, agents per process)`` of ``rates``, signed (spawn's way)."""
     from ..core.scenario import load_scenario
     out = []
-    for rate, seconds, priority in rates:
+    for rate, seconds, priority, per_process in rates:
         path = scale_scenario(4, seed=4, path=work / f"realtime_{rate:g}" / "bench_n4.yaml", t_final=seconds,
                               dt=1.0 / rate)
         scn = load_scenario(path)
         row = {"rate_hz": rate, "seconds": seconds, "steps_asked": scn.steps, "tolerance": scn.tolerance,
-               "priority": priority}
-        log(f"realtime {rate:g} Hz for {seconds:g} s" + (f", SCHED_FIFO {priority}" if priority else "") + " ...")
-        plan = SpawnPlan(scn, mode="realtime", per_process=1, domain_id=domains.take(), quiet=True,
+               "priority": priority, "agents_per_process": per_process}
+        log(f"realtime {rate:g} Hz for {seconds:g} s" + (f", SCHED_FIFO {priority}" if priority else "")
+            + (f", {per_process} agents per process" if per_process > 1 else "") + " ...")
+        plan = SpawnPlan(scn, mode="realtime", per_process=per_process, domain_id=domains.take(), quiet=True,
                          timeout=seconds + 120.0, extra_params={"priority": priority} if priority else {})
         row["signed"] = plan.key is not None    # spawn's default: a fresh key
-        if rate == TARGET_RATE_HZ and not priority:   # the same pattern in raw rclpy, measured beside it
+        if rate == TARGET_RATE_HZ and not priority and per_process == 1:   # the raw pattern, beside it
             row.update(paced_floors(scn, domains, path.parent, rate, seconds))
         with ProcSampler(str(path.parent)) as sampler:
             try:

@@ -83,8 +83,8 @@ def _spawn_grouping_verdict(out: dict) -> dict | None:
 
 def _realtime_verdict(out: dict) -> list[dict]:
     from .realtime import TARGET_RATE_HZ
-    row = next((r for r in out.get("realtime") or [] if r["rate_hz"] == TARGET_RATE_HZ and not r.get("priority")),
-               None)
+    row = next((r for r in out.get("realtime") or [] if r["rate_hz"] == TARGET_RATE_HZ and not r.get("priority")
+                and r.get("agents_per_process", 1) == 1), None)
     if row is None:
         return []
     ok = row["ok"]
@@ -290,19 +290,21 @@ def _factors(fx: dict) -> list[str]:
 
 
 def _realtime(rows: list[dict]) -> list[str]:
-    lines = ["5. realtime: 4 agents (random inventory, N = 4), 1 agent/process, speed 1, dt = 1 / rate",
-             f"   {'rate Hz':>8s} {'FIFO':>4s} {'run s':>6s} {'steps/s':>8s} {'age p99.9':>9s} {'max age':>8s} "
+    lines = ["5. realtime: 4 agents (random inventory, N = 4), K agents/process, speed 1, dt = 1 / rate",
+             f"   {'rate Hz':>8s} {'FIFO':>4s} {'K':>2s} {'run s':>6s} {'steps/s':>8s} {'age p99.9':>9s} "
+             f"{'max age':>8s} "
              f"{'converged':>9s} "
              f"{'err at end':>10s} "
              f"{'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} {'CPU us/ag-step':>14s}"]
     for r in rows:
         if not r["ok"]:
-            lines.append(f"   {r['rate_hz']:8.0f} {r.get('priority') or '-':>4} {r['seconds']:6.0f} FAILED: "
+            lines.append(f"   {r['rate_hz']:8.0f} {r.get('priority') or '-':>4} {r.get('agents_per_process', 1):2d} "
+                         f"{r['seconds']:6.0f} FAILED: "
                          f"{r['error'][:120]}")
             continue
         p = r.get("step_period_ms") or {}
-        lines.append(f"   {r['rate_hz']:8.0f} {r.get('priority') or '-':>4} {r['seconds']:6.0f} "
-                     f"{r['steps_per_s']:8.0f} "
+        lines.append(f"   {r['rate_hz']:8.0f} {r.get('priority') or '-':>4} {r.get('agents_per_process', 1):2d} "
+                     f"{r['seconds']:6.0f} {r['steps_per_s']:8.0f} "
                      f"{_f((r.get('age_steps') or {}).get('p99.9'), 'd'):>9s} "
                      f"{r['max_age_steps']:8d} "
                      f"{str(bool(r['converged'])):>9s} {r['max_abs_error']:10.2e} {_f(p.get('p50'), '.2f'):>7s} "
@@ -316,7 +318,7 @@ def _realtime(rows: list[dict]) -> list[str]:
                 lines.append(f"     {name}: FAILED: {(f.get('error') or '')[:120]}")
                 continue
             fp, fa = f.get("step_period_ms") or {}, f.get("age_steps") or {}
-            lines.append(f"     {name:>13s} {f['rounds_per_s']:8.0f} {_f(fa.get('p99.9'), 'd'):>9s} "
+            lines.append(f"     {name:>22s} {f['rounds_per_s']:8.0f} {_f(fa.get('p99.9'), 'd'):>9s} "
                          f"{_f(fa.get('max'), 'd'):>8s} {'':>9s} {'':>10s} {_f(fp.get('p50'), '.2f'):>7s} "
                          f"{_f(fp.get('p99'), '.2f'):>7s} {_f(fp.get('max'), '.1f'):>7s} "
                          f"{_f(f.get('cpu_us_per_agent_round'), '.0f'):>14s}")
@@ -324,8 +326,8 @@ def _realtime(rows: list[dict]) -> list[str]:
                  "the max); periods: the worst agent's;")
     lines.append("   raw rclpy floor: the same pattern without the node (4 processes, one wait per round on the "
                  "grid, 7 doubles, coupling QoS), its max age capped at 63;")
-    lines.append("   FIFO: spawn --priority P (SCHED_FIFO for every thread of the agent processes); the verdict uses "
-                 "the '-' row")
+    lines.append("   FIFO: spawn --priority P (SCHED_FIFO for every thread of the agent processes); K: agents per "
+                 "process (spawn's default 1 here); the verdict uses the '-', K = 1 row")
     return lines + [""]
 
 
