@@ -611,3 +611,16 @@ def test_an_agent_restarted_before_its_first_mark_opens_the_gate_for_the_others(
         net.clock.t += 0.01
     assert all(rt.started and rt.failure is None and rt.k == 0 for rt in net.rts.values())
     assert len({rt.start_time for rt in net.rts.values()}) == 1
+
+
+def test_a_large_gate_reads_only_the_marks_that_are_there_and_looks_less_often(tmp_path):
+    gate = StartGate(tmp_path, RUN, range(1, 1025))
+    gate.mark(7, 1.7e9)
+    gate.mark(900, 1.7e9 + 1.0)
+    reads = []
+    read = gate._read
+    gate._read = lambda agent: reads.append(agent) or read(agent)
+    assert gate.start_time(0.0) is None
+    assert sorted(reads) == [7, 900]                     # not an open per missing agent (1022 failed ones)
+    assert len(gate.missing()) == 1022
+    assert gate.start_time(0.04) is None and sorted(reads) == [7, 900]   # 1024 agents: every 50 ms

@@ -68,9 +68,16 @@ def start_point(lockstep: bool, join: bool, start_time: float, neighbour_steps: 
 
 
 #: Step 0 of a run started together lies this long after the last agent reached its barrier:
-#: every agent's loop sees the gate open (it looks every :data:`GATE_POLL_S`) before it.
+#: every agent's loop sees the gate open (it looks every :func:`gate_poll_s`) before it.
 START_MARGIN_S = 0.25
 GATE_POLL_S = 0.01
+
+
+def gate_poll_s(agents: int) -> float:
+    """How often a gate looks at the marks: 10 ms, up to 50 ms for 1024 agents (a listing of ~3000 files)."""
+    return min(0.05, GATE_POLL_S + 4e-5 * agents)
+
+
 #: A ready mark is a few dozen bytes; anything longer is not one.
 MARK_MAX_BYTES = 256
 
@@ -82,7 +89,8 @@ class StartGate:
     private directory; once all of ``agents`` have, every agent reads the same marks and so
     the same step 0: the latest mark plus :data:`START_MARGIN_S`. A run's grid is thus set by
     its slowest start, not by a guess of how long start-up takes. One gate serves all the
-    agents of a process; it looks at the directory at most every :data:`GATE_POLL_S`.
+    agents of a process; it lists the directory at most every :func:`gate_poll_s` and reads
+    only the marks there.
     """
 
     def __init__(self, directory: Path, run_id: int, agents: Collection[int]) -> None:
@@ -90,6 +98,7 @@ class StartGate:
         self.agents = frozenset(agents)
         self._marks: dict[int, float] = {}
         self._looked = -math.inf
+        self._poll_s = gate_poll_s(len(self.agents))
         self._opens: float | None = None
 
     def mark(self, agent: int, wall_s: float) -> None:
@@ -110,10 +119,14 @@ class StartGate:
 
     def start_time(self, now: float) -> float | None:
         """Step 0's wall time once every agent is ready, else None (``now``: monotonic seconds)."""
-        if self._opens is None and now - self._looked >= GATE_POLL_S:
+        if self._opens is None and now - self._looked >= self._poll_s:
             self._looked = now
+            try:
+                present = {e.name for e in os.scandir(self.directory)}   # one listing, not a failed open each
+            except OSError:
+                present = set()
             for agent in self.missing():
-                wall = self._read(agent)
+                wall = self._read(agent) if f"ready_{agent}.json" in present else None
                 if wall is not None:
                     self._marks[agent] = wall
             if not self.missing():
