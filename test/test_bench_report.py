@@ -126,3 +126,16 @@ def test_the_paced_raw_floor_is_printed_and_reported_beside_the_1khz_network_not
     floor_line = next(line for line in text.splitlines() if "raw rclpy floor" in line and "404" in line)
     assert "50" in floor_line and "1.86" in floor_line
     assert "floor + model: FAILED: exits [0, 3, 0, 0]" in text
+
+
+def test_a_paced_floor_pools_its_agents_ages_and_keeps_the_slowest_rate_and_worst_periods():
+    ages_a, ages_b = [0] * 64, [0] * 64
+    ages_a[1], ages_b[1], ages_b[5] = 990, 995, 5          # 1990 ages of 1, 5 of 5 (p99.9 -> 5)
+    lines = [{"rounds": 1000, "run_s": 1.0, "joined_at": 0, "age_counts": ages_a,
+              "step_period_ms": {"p50": 1.0, "p99": 1.5, "max": 3.0}},
+             {"rounds": 1000, "run_s": 1.25, "joined_at": 2, "age_counts": ages_b,
+              "step_period_ms": {"p50": 1.0, "p99": 2.5, "max": 9.0}}]
+    f = bench_floor.paced_figures(lines, 1000.0)
+    assert f["rounds_per_s"] == 800.0 and f["joined_at"] == 2
+    assert f["age_steps"] == {"n": 1990, "p50": 1, "p99": 1, "p99.9": 5, "max": 5}
+    assert f["step_period_ms"] == {"p50": 1.0, "p99": 2.5, "max": 9.0}

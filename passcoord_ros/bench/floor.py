@@ -260,12 +260,17 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
            "rounds_per_s": rounds / run_s,
            "cpu_us_per_round": sum(r["cpu_us_per_round"] for r in results), "agents": results}
     if rate:
-        from ..timing import age_quantiles
-        out.update(rate_hz=rate, rounds_per_s=max(r["rounds"] / r["run_s"] for r in results),
-                   joined_at=max(r["joined_at"] for r in results),
-                   age_steps=age_quantiles([sum(c) for c in zip(*(r["age_counts"] for r in results))]),
-                   step_period_ms={q: max(r["step_period_ms"][q] for r in results) for q in ("p50", "p99", "max")})
+        out.update(paced_figures(results, rate))
     return out
+
+
+def paced_figures(results: list[dict], rate: float) -> dict:
+    """A paced floor's figures from its agents' lines: the slowest rate, pooled ages, the worst periods."""
+    from ..timing import age_quantiles
+    return {"rate_hz": rate, "rounds_per_s": min(r["rounds"] / r["run_s"] for r in results),
+            "joined_at": max(r["joined_at"] for r in results),
+            "age_steps": age_quantiles([sum(c) for c in zip(*(r["age_counts"] for r in results))]),
+            "step_period_ms": {q: max(r["step_period_ms"][q] for r in results) for q in ("p50", "p99", "max")}}
 
 
 def main(argv: list[str] | None = None) -> int:
