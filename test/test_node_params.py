@@ -26,6 +26,8 @@ INV = str(ROOT / "config" / "inventory.yaml")
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=realtime", "start_time:=99999999999.0"],
      "parameter start_time: "),
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=realtime", "priority:=100"], "priority"),
+    ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=realtime", "start_together:=true"],
+     "parameter start_together: needs record_dir"),
     ("monitor_node", ["scenario:=nope.yaml"], "nope.yaml: no such file"),
 ], ids=lambda v: v if isinstance(v, str) and len(v) < 14 else None)
 def test_bad_node_parameter_is_one_line(node, params, fragment):
