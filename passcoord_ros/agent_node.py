@@ -49,6 +49,8 @@ from .core.errors import PasscoordError, UsageError
 from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
 from .core.scenario import Scenario
+from .agent.bundle import ProcessBundles, process_bundles
+from .bundling import BundleLink
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .housekeeping import Housekeeper
@@ -86,7 +88,7 @@ class AgentNode(Node):
     def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None,
                  declare: bool = True, group_ids: frozenset[int] = frozenset(), lean: bool = False,
                  own_keeper: bool = True, checked: tuple[dict, dict] | None = None,
-                 gate: StartGate | None = None) -> None:
+                 gate: StartGate | None = None, bundles: ProcessBundles | None = None) -> None:
         # lean (one of more than SERVICES_MAX_AGENTS in its process): no parameter or type description
         # services, no /diagnostics publisher of its own (the process node has them)
         super().__init__(f"agent_{agent_id}", namespace="/" + scn.name, start_parameter_services=not lean,
@@ -105,6 +107,7 @@ class AgentNode(Node):
                                  f"{opts.mode} (agents of one process share the mode)")
             opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process, batch=opts.batch)
         self.opts, self.bus, self.group_ids = opts, bus, group_ids
+        self.link: BundleLink | None = None      # the process's bundles (set by _build)
         self.model_id = agent_id
         self.subs: dict[int, object] = {}
         self.status_subs: dict[int, object] = {}
@@ -123,13 +126,14 @@ class AgentNode(Node):
         self.record = (RecordWriter(record_path(opts.record_dir, agent_id), AGENT_COLUMNS)
                        if opts.record_dir is not None else None)
         model = scn.agent(agent_id)
+        bundled = bundles.reached(agent_id, (j for j, _ in model.neighbours)) if bundles else frozenset()
         if model.plant.external:
             y_topic, u_topic = plant_topics(agent_id, model.plant)
             self.u_pub = self.create_publisher(Float64MultiArray, u_topic, coupling_qos(8))
         self.epoch = time.time_ns() // 1000     # this incarnation: its messages name it from the first
         self.rt = rt = AgentRuntime(
             model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self, epoch=self.epoch,
-            local=frozenset(bus.local) if bus is not None else group_ids, batched=group_ids,
+            local=frozenset(bus.local) if bus is not None else group_ids, batched=group_ids, bundled=bundled,
             tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
             where=f"{scn.name} in ROS domain {self.context.get_domain_id()}", gate=gate)
         self.model, self.on_coupling = model, rt.on_coupling
@@ -253,10 +257,18 @@ class AgentNode(Node):
         return list(values)
 
     def matching(self) -> Matching:
-        """Matched publishers per input, readers of the coupling topic and of the plant input."""
-        return Matching({j: sub.get_publisher_count() for j, sub in self.subs.items()},
-                        self.pub.get_subscription_count(),
-                        self.u_pub.get_subscription_count() if self.rt.external else None)
+        """Matched publishers per input, readers of the coupling topic and of the plant input.
+
+        A neighbour read through a bundle counts its bundle's publishers, and reads this agent
+        once the bundle of this process has every reader it needs.
+        """
+        publishers = {j: sub.get_publisher_count() for j, sub in self.subs.items()}
+        readers = self.pub.get_subscription_count()
+        bundled = self.rt.bundled
+        if bundled:
+            publishers.update((j, self.link.publishers(j)) for j in bundled)
+            readers += len(bundled) if self.link.read_by_all() else 0
+        return Matching(publishers, readers, self.u_pub.get_subscription_count() if self.rt.external else None)
 
     def reader_count(self) -> int:
         """Readers of the coupling topic now."""
@@ -273,6 +285,8 @@ class AgentNode(Node):
         if self.bus is not None and j in self.bus.local:
             self.bus.subscribe(j, self)   # same process: no middleware in between
             return
+        if j in rt.bundled:
+            return          # in the bundle of j's process (BundleLink)
         self.subs[j] = self.create_subscription(
             Float64MultiArray, coupling_topic(j), partial(rt.on_coupling, j), coupling_reader_qos(rt.lockstep),
             raw=True, callback_group=self._group, qos_overriding_options=self._overridable(coupling_topic(j)),
@@ -315,8 +329,8 @@ class AgentNode(Node):
         except Exception:  # noqa: BLE001 - the context may already be shut down
             pass
         if self.opts.record_dir is not None:
-            self.rt.facts(os.getpid(), loop.wakeups if loop else 0,
-                          loop.empty_wakeups if loop else 0).write(self.opts.record_dir)
+            self.rt.facts(os.getpid(), loop.wakeups if loop else 0, loop.empty_wakeups if loop else 0,
+                          self.link.sent if self.link else 0).write(self.opts.record_dir)
 
 
 def _given(node: Node) -> dict:
@@ -400,9 +414,28 @@ def _stop_on_sigint(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _bundles(scn: Scenario, ids: list[int], opts: AgentOptions, batched: bool,
+             executor_kind: str) -> ProcessBundles | None:
+    """What this process sends and reads as bundles (``bundle_layout``), or None; a listed unbatched one refused."""
+    bundles = process_bundles(opts.bundle_layout, ids, {i: [j for j, _ in scn.agent(i).neighbours] for i in ids})
+    if bundles is not None and not batched:
+        raise UsageError(f"parameter bundle_layout: lists this process (agents {ids}), whose agents do not "
+                         f"step as one batch (batch:=false, executor:={executor_kind}, or an external plant)")
+    return bundles
+
+
+def _link(nodes: list[AgentNode], bundles: ProcessBundles | None, key: bytes | None) -> BundleLink | None:
+    """The process's bundle publisher and readers, on its first node, known to every node; None without bundles."""
+    link = BundleLink(nodes[0], bundles, [n.rt for n in nodes], key, nodes[0]._group) if bundles else None
+    for n in nodes:
+        n.link = link
+    return link
+
+
 def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOptions, executor_kind: str):
     """The process's nodes (into ``proc``), its housekeeper, batch, executor and coupling loop."""
     batched, bus = _layout(scn, ids, opts)
+    bundles = _bundles(scn, ids, opts, batched, executor_kind)
     proc.record_dir = opts.record_dir
     group_ids = frozenset(ids) if batched else frozenset()
     lean = len(ids) > SERVICES_MAX_AGENTS
@@ -411,18 +444,20 @@ def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOpti
     gate = (StartGate(opts.record_dir, opts.run_id, scn.ids)    # one per process: one look at the marks
             if opts.start_together and not opts.lockstep and opts.record_dir else None)
     nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids, lean=lean, own_keeper=False,
-                        checked=host.checked if host else None, gate=gate) for agent_id in ids]
+                        checked=host.checked if host else None, gate=gate, bundles=bundles) for agent_id in ids]
     keeper = proc.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
                                        "/" + scn.name)
     for n in nodes:
         n.keeper = keeper
     if host is not None:
         host.declare_own(nodes)
-    group = GroupStepper([n.rt for n in nodes]) if batched else None
+    link = proc.link = _link(nodes, bundles, opts.key)
+    group = GroupStepper([n.rt for n in nodes], link) if batched else None
     executor = EventsExecutor() if executor_kind == "events" else SlicedExecutor()
     for n in nodes + ([host] if host else []):
         executor.add_node(n)
-    loop = proc.loop = CouplingLoop(nodes, executor.context, bus) if opts.self_served else None
+    loop = proc.loop = (CouplingLoop(nodes + ([link] if link else []), executor.context, bus)
+                        if opts.self_served else None)
     return executor, loop, group
 
 
@@ -460,7 +495,7 @@ def main(args: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop_on_sigterm)   # rclpy chains to it after shutting its context down
     signal.signal(signal.SIGINT, _stop_on_sigint)
     bound_reader_memory()
-    proc = SimpleNamespace(nodes=[], loop=None, host=None, keeper=None, record_dir=None,
+    proc = SimpleNamespace(nodes=[], loop=None, host=None, keeper=None, record_dir=None, link=None,
                            timing={"process_start": _process_start()})
     code = 0
     try:
@@ -519,6 +554,8 @@ def teardown(proc: SimpleNamespace, code: int, limit: float = TEARDOWN_LIMIT_S) 
     if proc.keeper is not None:
         proc.keeper.close()
     deadline = time.monotonic() + LINGER_S
+    if proc.link is not None and all(n.done for n in proc.nodes):
+        proc.link.close(linger=LINGER_S)     # the last bundles acknowledged, as each agent's samples are
     for n in proc.nodes:
         n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=proc.loop)
     _write_timing(proc, "results_on_disk")

@@ -344,6 +344,9 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--no-batch", action="store_true",
                    help="lockstep: agents sharing a process step one by one (through an in-process queue) "
                         "instead of as one vectorized batch; the same numbers, slower")
+    n.add_argument("--no-bundles", action="store_true",
+                   help="lockstep, several processes of grouped agents: a message per cut edge and step "
+                        "instead of one bundle per neighbouring process and step; the same numbers, slower")
     n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
                    help="ROS domain (default: a free one chosen for this run)")
     n.add_argument("--priority", type=_fifo_priority, default=None, metavar="P",

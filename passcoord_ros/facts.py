@@ -33,6 +33,8 @@ class AgentFacts:
     foreign: list[str] = field(default_factory=list)
     impostors: list[int] = field(default_factory=list)
     other_runs: list[int] = field(default_factory=list)
+    published: int = 0               # samples sent on its own coupling topic
+    bundles_sent: int = 0            # bundles its process sent (agents grouped in one share it)
 
     def __post_init__(self) -> None:
         """Take a cause's word as its :class:`~passcoord_ros.protocol.Cause` (an unknown word stays text)."""

@@ -28,6 +28,7 @@ from .protocol import MAX_MAGNITUDE, Cause, Failure
 
 if TYPE_CHECKING:
     from .agent.runtime import AgentRuntime
+    from .bundling import BundleLink
 
 #: One call steps at most this long, so the process still serves its executor (parameters,
 #: status, Ctrl-C) when nothing outside holds it back (all agents in one process).
@@ -37,8 +38,11 @@ BUDGET_S = 0.05
 class GroupStepper:
     """Steps ``agents`` (all lockstep, all of one process) together."""
 
-    def __init__(self, agents: list["AgentRuntime"]) -> None:
+    def __init__(self, agents: list["AgentRuntime"], bundle: "BundleLink | None" = None) -> None:
         self.agents = agents
+        self.bundle = bundle       # the samples neighbours in other processes read, as one message per step
+        if bundle is not None:
+            bundle.router.group = self
         self.batch = Batch([a.model for a in agents], {a.model.id: a.state for a in agents})
         self.k = 0
         self.dt, self.n_steps = agents[0].dt, agents[0].n_steps
@@ -58,6 +62,8 @@ class GroupStepper:
             self.all_started = all(a.started for a in agents)
             if not self.all_started:
                 return
+            if self.bundle is not None:
+                self.bundle.send(0, 0.0, *self.batch.lam_z())
         batch, dt = self.batch, self.dt
         self.more = False
         until = time.monotonic() + BUDGET_S
@@ -110,6 +116,8 @@ class GroupStepper:
     def _emit(self, lam: np.ndarray, z: np.ndarray) -> None:
         """Each agent's step-k sample, record row and telemetry."""
         k, t = self.k, self.k * self.dt
+        if self.bundle is not None:
+            self.bundle.send(k, t, lam, z)
         for c, a in enumerate(self.agents):
             a.publish_step(k, t, lam[c], z[c], turn=c)
             record, telemetry = a.record_due(k), a.telemetry_due(k)

@@ -31,7 +31,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from .core.wire import (COUPLING_FIELDS, INPUT_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS,  # noqa: F401 - re-exported
                         coupling_topic, status_topic, telemetry_topic)
 from .protocol import MAX_MAGNITUDE, Rejected, Sample, check_values  # noqa: F401 - re-exported
-from .signing import HMAC_PREFIX, RawLayout, Signer, kind_tag
+from .signing import _CDR_LE, _DIGEST_HEX, HMAC_PREFIX, RawLayout, Signer, _dim, kind_tag
 
 #: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
 #: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
@@ -291,3 +291,125 @@ def check_stamped(msg: Float64MultiArray, fields: tuple[str, ...], agent: int, r
     if values[3] != run:
         raise Rejected("plant_run")
     return values[:3], int(values[5])
+
+
+#: A bundle row is a whole coupling sample; the layout's first dimension counts the rows.
+BUNDLE_ROWS_LABEL = "agents"
+_BUNDLE_TAG = kind_tag("bundle")
+_ROW = len(COUPLING_FIELDS)
+
+
+def bundle_topic(first: int) -> str:
+    """The bundle topic of the process whose first agent is ``first``, relative to the run's namespace."""
+    return f"bundle_{first}"
+
+
+def bundle_max_bytes(rows: int) -> int:
+    """The largest bundle of ``rows`` samples accepted (headers, labels and a MAC, with room)."""
+    return 512 + 8 * _ROW * rows
+
+
+class _RawBundle:
+    """The CDR bytes of a bundle of ``rows`` samples, as rclpy's serializer writes them (built once per size)."""
+
+    def __init__(self, rows: int, signed: bool) -> None:
+        n = rows * _ROW
+        body = struct.pack("<I", 3 if signed else 2) + _dim(BUNDLE_ROWS_LABEL, rows, n) \
+            + _dim(",".join(COUPLING_FIELDS), _ROW, _ROW)
+        self.mac_at = 0
+        tail = b""
+        if signed:
+            body += struct.pack("<I", len(HMAC_PREFIX) + _DIGEST_HEX + 1) + HMAC_PREFIX.encode()
+            self.mac_at = len(_CDR_LE) + len(body)
+            tail = b"\0" + b"\0" * (-(len(HMAC_PREFIX) + _DIGEST_HEX + 1) % 4) + struct.pack("<II", 0, 0)
+        tail += struct.pack("<II", 0, n)
+        tail += b"\0" * (-(len(body) + (_DIGEST_HEX if signed else 0) + len(tail)) % 8)
+        self.head, self.tail = _CDR_LE + body, tail
+        self.data = struct.Struct(f"<{n}d")
+        self.size = len(self.head) + (_DIGEST_HEX if signed else 0) + len(tail) + self.data.size
+
+
+_BUNDLES: dict[tuple[int, bool], _RawBundle] = {}
+
+
+def _raw_bundle(rows: int, signed: bool) -> _RawBundle:
+    raw = _BUNDLES.get((rows, signed))
+    if raw is None:
+        if len(_BUNDLES) > 64:
+            _BUNDLES.clear()
+        raw = _BUNDLES[rows, signed] = _RawBundle(rows, signed)
+    return raw
+
+
+def encode_bundle(samples, key: bytes | None = None) -> bytes:
+    """The serialized ``Float64MultiArray`` of a bundle: ``samples`` (coupling samples) row after row.
+
+    ``layout.dim[0]`` counts the rows (``agents``), ``dim[1]`` names a row's fields, and with
+    ``key`` ``dim[2].label`` is the MAC (kind ``bundle``) over all the doubles. Written by
+    hand, byte for byte what rclpy's serializer writes (no message object).
+    """
+    raw = _raw_bundle(len(samples), key is not None)
+    packed = raw.data.pack(*[v for s in samples for v in s])
+    if key is None:
+        return raw.head + raw.tail + packed
+    return raw.head + signer(key).digest_packed(_BUNDLE_TAG, packed).encode() + raw.tail + packed
+
+
+def _bundle_values(buf: bytes, members: frozenset[int], key: bytes | None) -> tuple[float, ...]:
+    """A bundle's doubles, its shape and MAC checked: in place when the bytes are ours, else deserialized."""
+    signed = key is not None
+    fixed = _raw_bundle(0, signed).size
+    rows, extra = divmod(len(buf) - fixed, 8 * _ROW)
+    if 0 < rows <= len(members) and not extra:
+        raw = _raw_bundle(rows, signed)
+        at = raw.mac_at + _DIGEST_HEX if signed else len(raw.head)
+        if buf.startswith(raw.head) and buf[at:at + len(raw.tail)] == raw.tail:
+            packed = buf[at + len(raw.tail):]
+            if signed:
+                mac = buf[raw.mac_at:at]
+                if not hmac.compare_digest(mac, signer(key).digest_packed(_BUNDLE_TAG, packed).encode()):
+                    raise Rejected("auth")
+            return raw.data.unpack(packed)
+    try:
+        msg = deserialize_message(buf, Float64MultiArray)
+    except Exception:  # noqa: BLE001 - whatever the middleware says, the bytes are unusable
+        raise Rejected("malformed") from None
+    dims, data = msg.layout.dim, msg.data
+    n = len(data)
+    if len(dims) < 2 or dims[0].label != BUNDLE_ROWS_LABEL or dims[1].size != _ROW or n % _ROW or not n \
+            or dims[0].size * _ROW != n:
+        raise Rejected("length", f"{n} values")
+    values = tuple(data)
+    if signed:
+        label = dims[2].label if len(dims) > 2 else ""
+        mac = signer(key).digest_packed(_BUNDLE_TAG, struct.pack(f"<{n}d", *values))
+        if not label.startswith(HMAC_PREFIX) or not hmac.compare_digest(label[len(HMAC_PREFIX):], mac):
+            raise Rejected("auth")
+    return values
+
+
+def decode_bundle(buf: bytes, members: frozenset[int], run: int, key: bytes | None = None) -> list[Sample]:
+    """The samples of a bundle from the process of ``members``, each checked; raises :class:`Rejected`.
+
+    Refused whole: more bytes than :func:`bundle_max_bytes` of ``members`` (unread), an
+    unreadable message, a layout or length that is not a bundle's, a wrong or missing MAC
+    (with ``key``), more rows than ``members``, a row of an agent not in ``members`` or one
+    agent twice; each row then passes :func:`~.protocol.check_values` (its run, its numbers).
+    """
+    if len(buf) > bundle_max_bytes(len(members)):
+        raise Rejected("oversized", f"{len(buf)} bytes")
+    values = _bundle_values(buf, members, key)
+    n = len(values)
+    if n > _ROW * len(members):
+        raise Rejected("length", f"{n // _ROW} rows from {len(members)} agents")
+    if not math.isfinite(sum(values)):
+        raise Rejected("nonfinite")
+    samples, seen = [], set()
+    for at in range(0, n, _ROW):
+        row = values[at:at + _ROW]
+        agent = row[0]
+        if agent not in members or agent in seen:
+            raise Rejected("sender", f"agent {agent:g} in a bundle of agents {sorted(members)}")
+        seen.add(agent)
+        samples.append(check_values(row, int(agent), run))
+    return samples

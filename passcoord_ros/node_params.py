@@ -124,6 +124,9 @@ AGENT = SHARED[:1] + _process(T_FINAL) + SHARED[2:] + _process(
     Param("intra_process", True, "lockstep: neighbours in this process get samples without the middleware"),
     Param("batch", True, "lockstep, own wait set: the agents of this process step as one batch, "
                          "vectorized where their models allow"),
+    Param("bundle_layout", [0], "lockstep, batched: the run's processes, their agent ids with 0 between them "
+                                "(e.g. [1,2,0,3,4]); listed processes send each other one bundle per step "
+                                "([0]: none; spawn's default for grouped runs)", 0, INT32),
 ) + (
     Param("start_timeout", 30.0, "seconds for the neighbours to appear", 0.1, BIG),
     Param("stall_timeout", 30.0, "lockstep: the longest wait for a step, seconds", 0.1, BIG),

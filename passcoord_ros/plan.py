@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from . import node_params
+from .agent.bundle import flat_layout
 from .core.errors import UsageError
 from .core.files import read_key
 from .core.scenario import Scenario
@@ -178,6 +179,9 @@ class RunOptions:
         Run just these agents here (the rest on other hosts).
     foxglove : int, optional
         Serve the run's topics on this localhost port (Foxglove WebSocket).
+    bundles : bool
+        Lockstep, agents grouped into several processes: each process sends its neighbouring
+        processes one bundle per step instead of a message per cut edge (``bundle_layout``).
     """
 
     mode: str = "lockstep"
@@ -199,6 +203,7 @@ class RunOptions:
     run_id: int | None = None
     foxglove: int | None = None
     insecure: bool = False
+    bundles: bool = True
 
     def __post_init__(self) -> None:
         """Mappings become tuples of pairs, paths become Paths: the options are immutable."""
@@ -454,6 +459,20 @@ def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path) -
     return common
 
 
+def _bundle_layout(scn: Scenario, opts: RunOptions, groups) -> tuple[tuple[str, Any], ...]:
+    """``bundle_layout`` for a lockstep run of several processes, listing those that step as one batch.
+
+    Not with ``--bag`` (the recorder reads every agent's own topic at every step), nor where
+    the agents step one by one (``--no-batch``, another executor, external plants).
+    """
+    extra = dict(opts.extra_params)
+    if (not opts.bundles or opts.mode != "lockstep" or opts.bag or len(groups) < 2 or "bundle_layout" in extra
+            or extra.get("batch") is False or extra.get("executor", "waitset") != "waitset"):
+        return ()
+    batched = [g for g in groups if len(g) > 1 and not any(scn.agent(i).plant.external for i in g)]
+    return (("bundle_layout", flat_layout(batched)),) if len(batched) > 1 else ()
+
+
 def _side_nodes(scn: Scenario, opts: RunOptions, ids: tuple[int, ...], run_id: int,
                 monitor: MonitorSettings | None) -> tuple[list[NodePlan], list[NodePlan]]:
     """The plant nodes, and the recorder, monitor and bridge (in start order)."""
@@ -528,7 +547,7 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     drop = DROP_AFTER_S if opts.mode == "realtime" and opts.on_death == "drop" else 0.0
     monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor else None
     domain, source = choose_domain(opts.domain_id, probe=probe_domain)
-    common = tuple(_agent_common(scn, opts, run_id, run_dir))
+    common = tuple(_agent_common(scn, opts, run_id, run_dir)) + _bundle_layout(scn, opts, groups)
     plants, side = _side_nodes(scn, opts, ids, run_id, monitor)
     agents = [NodePlan("agents", "agent_node", (("agent_ids", g),) + common, g) for g in groups]
     first = [n for n in side if n.role in ("recorder", "monitor")]   # up before the agents look for them

@@ -160,7 +160,7 @@ def options_from_args(scn: Scenario, args) -> RunOptions:
                                                       ("noise", args.inject_plant_noise)) if v},
                       extra_params=extra, only=tuple(sorted(args.agents)) if args.agents else None,
                       run_id=args.run_id, monitor=not args.no_monitor, foxglove=getattr(args, "foxglove", None),
-                      insecure=getattr(args, "insecure", False))
+                      insecure=getattr(args, "insecure", False), bundles=not getattr(args, "no_bundles", False))
 
 
 def run_spawn(scn: Scenario, args) -> dict:

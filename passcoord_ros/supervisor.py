@@ -294,6 +294,13 @@ def final_rows(parts: list[Path]) -> dict[int, FinalRow]:
     return out
 
 
+def _messages_sent(facts: list[AgentFacts]) -> int:
+    """The coupling messages the processes sent: on the agents' own topics, and their bundles (once per process)."""
+    def count(v) -> int:
+        return v if type(v) is int and v >= 0 else 0
+    return sum(count(f.published) for f in facts) + sum({f.pid: count(f.bundles_sent) for f in facts}.values())
+
+
 def _process_figures(facts: list[AgentFacts], steps: int, n_agents: int) -> dict:
     """Wake-ups and CPU per step, one figure per process (agents grouped in one share it)."""
     out: dict = {}
@@ -301,6 +308,8 @@ def _process_figures(facts: list[AgentFacts], steps: int, n_agents: int) -> dict
     if steps and any(w for w, _ in wakes.values()):
         out["wakeups_per_step"] = sum(w for w, _ in wakes.values()) / (steps * len(wakes))
         out["empty_wakeups_per_step"] = sum(e for _, e in wakes.values()) / (steps * len(wakes))
+    if steps and facts:
+        out["coupling_messages_per_step"] = _messages_sent(facts) / steps
     if steps and n_agents and facts and all(f.pid for f in facts):
         out["cpu_us_per_agent_step"] = 1e6 * sum({f.pid: f.cpu_s for f in facts}.values()) / (steps * n_agents)
     return out

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from passcoord_ros.agent import PLANT, AgentOptions, AgentRuntime, Matching
+from passcoord_ros.agent.bundle import BundleRouter, process_bundles
 from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
 from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
 from passcoord_ros.agent.start import START, START_MARGIN_S, WAIT, StartGate, start_verdict
@@ -108,7 +109,7 @@ class FakePort:
         rt = self.net.rts[self.agent]
         remote = [j for j in rt.nbrs if j not in rt.batched]
         return Matching({j: int(j in self.net.alive) for j in remote},
-                        sum(1 for j in self.net.readers[self.agent] if j in self.net.alive))
+                        sum(1 for j in self.net.readers[self.agent] + list(rt.bundled) if j in self.net.alive))
 
     def reader_count(self) -> int:
         return 0
@@ -123,18 +124,38 @@ class FakePort:
         pass
 
 
+class FakeBundle:
+    """A process's bundle publisher: each step's rows go to every process that reads them."""
+
+    def __init__(self, net: "Net", router: BundleRouter) -> None:
+        self.net, self.router = net, router
+
+    def send(self, k: int, t: float, lam, z) -> None:
+        samples = self.router.samples(k, t, lam, z)
+        for other in self.net.routers:
+            if self.router.plan.first in other.plan.sources:
+                self.net.queue.append((other, self.router.plan.first, samples))
+
+
 class Net:
-    """The scenario's agents, each a runtime with a fake port; ``groups`` step as batches."""
+    """The scenario's agents, each a runtime with a fake port; ``groups`` step as batches.
+
+    ``bundles``: the groups send each other one bundle per step (:mod:`passcoord_ros.agent.bundle`).
+    """
 
     def __init__(self, scn, groups: tuple[tuple[int, ...], ...] = (), clock: FakeClock | None = None,
-                 gate: StartGate | None = None, **options) -> None:
+                 gate: StartGate | None = None, bundles: bool = False, **options) -> None:
         self.scn, self.clock = scn, clock or FakeClock()
         self.queue: deque = deque()
         self.alive = set(scn.ids)
         group_of = {i: frozenset(g) for g in groups for i in g}
         nbrs = {i: [j for j, _ in scn.agent(i).neighbours] for i in scn.ids}
-        # who reads i through the middleware: its neighbours outside its batch
-        self.readers = {i: [j for j in nbrs[i] if j not in group_of.get(i, ())] for i in scn.ids}
+        layout = tuple(g for g in groups if len(g) > 1) if bundles else ()    # as spawn lists them
+        plans = {g: process_bundles(layout, g, nbrs) if len(layout) > 1 and len(g) > 1 else None for g in groups}
+        via = {i: plans[g].reached(i, nbrs[i]) if plans[g] else frozenset() for g in groups for i in g}
+        # who reads i through the middleware: its neighbours outside its batch (and outside bundles)
+        self.readers = {i: [j for j in nbrs[i] if j not in group_of.get(i, ()) and j not in via.get(i, ())]
+                        for i in scn.ids}
         self.ports = {i: FakePort(self, i) for i in scn.ids}
         self.rts: dict[int, AgentRuntime] = {}
         opts = AgentOptions(run_id=RUN, **options)
@@ -142,8 +163,12 @@ class Net:
             batched = group_of.get(i, frozenset())
             self.rts[i] = AgentRuntime(scn.agent(i), scn.initial[i].copy(), scn.dt, scn.steps, opts,
                                        self.ports[i], local=batched, batched=batched, recording=True,
-                                       clock=self.clock, epoch=1000 + i, gate=gate)
-        self.groups = [GroupStepper([self.rts[i] for i in g]) for g in groups]
+                                       clock=self.clock, epoch=1000 + i, gate=gate,
+                                       bundled=via.get(i, frozenset()))
+        self.routers = [BundleRouter(plans[g], [self.rts[i] for i in g]) for g in groups if plans[g]]
+        by_first = {r.plan.first: r for r in self.routers}
+        self.groups = [GroupStepper([self.rts[i] for i in g], FakeBundle(self, by_first[g[0]]) if plans[g] else None)
+                       for g in groups]
 
     def status(self, agent: int, text: str) -> None:
         for j in self.readers[agent]:
@@ -157,10 +182,13 @@ class Net:
     def drain(self, limit: int = 10 ** 7) -> None:
         while self.queue and limit:
             dest, src, data = self.queue.popleft()
+            limit -= 1
+            if isinstance(dest, BundleRouter):
+                dest.deliver(src, data)
+                continue
             rt = self.rts[dest]
             if dest in self.alive and not (rt.done or rt.failure):
                 rt.on_coupling(src, data)
-            limit -= 1
 
     def run(self) -> None:
         self.start()
@@ -215,6 +243,25 @@ def test_a_batch_of_runtimes_equals_simulate_and_publishes_only_for_outside_read
     idle = net.ports[1].published
     assert idle == [0] + [k for k in range(1, scn.steps + 1) if k % IDLE_PUBLISH_EVERY == 0 or k == scn.steps]
     assert net.ports[3].published == list(range(scn.steps + 1))
+
+
+@pytest.mark.parametrize("groups", [((1, 2), (3, 4)), ((1, 3), (2, 4)), ((1, 2, 3), (4,))])
+def test_batches_that_send_each_other_bundles_equal_simulate_with_one_message_per_process_and_step(groups):
+    scn = inventory()
+    net = Net(scn, groups=groups, bundles=True)
+    net.run()
+    assert all(rt.done and not rt.failure for rt in net.rts.values())
+    assert_equals_simulate(net)
+    batched = [g for g in groups if len(g) > 1]
+    assert [r.sent for r in net.routers] == [scn.steps + 1] * (len(batched) if len(batched) > 1 else 0)
+    for g in groups:
+        for c, i in enumerate(g):
+            rt = net.rts[i]
+            if rt.bundled and not net.readers[i]:   # every neighbour outside reads it in a bundle: idle turns only
+                assert net.ports[i].published == [0] + [k for k in range(1, scn.steps + 1)
+                                                        if (k + c) % IDLE_PUBLISH_EVERY == 0 or k == scn.steps]
+            elif net.readers[i]:                    # a neighbour reads its own topic: every step
+                assert net.ports[i].published == list(range(scn.steps + 1))
 
 
 def test_hostile_samples_are_counted_once_per_reason_and_change_nothing():

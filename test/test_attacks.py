@@ -124,6 +124,40 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
     assert_record_is_the_reference(record, scenario, 20.0)
 
 
+def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(network, tmp_path, ros_node):
+    """An outsider's writer on a process's bundle topic: unsigned, signed with another key, a row too many."""
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.messages import encode_bundle
+    from passcoord_ros.plan import RunOptions, network_plan
+    from passcoord_ros.qos import coupling_qos
+    node, domain, ctx = ros_node
+    scenario, record = network / "inventory.yaml", tmp_path / "a.csv"
+    plan = network_plan(load_scenario(scenario), RunOptions(per_process=2, domain_id=domain), probe_domain=False)
+    first = min(plan.groups[0])
+    members = plan.groups[0]
+    readers = sum(1 for g in plan.groups[1:] for i in g
+                  if any(j in members for j, _ in plan.scenario.agent(i).neighbours))
+    forger = node.create_publisher(Float64MultiArray, f"/inventory/bundle_{first}", coupling_qos(8))
+    run = plan.run_id      # a forger that guessed the run id (it does not know the key spawn draws)
+    for k in range(6):     # the writer hands these to the run's readers as soon as they match
+        rows = [(i, run, 1, k, k * 0.01, 50.0, -50.0) for i in members]
+        forger.publish(encode_bundle(rows, None if k % 2 else b"x" * 32))
+    forger.publish(encode_bundle([(i, run, 1, 6, 0.06, 50.0, -50.0) for i in members + (99,)]))
+    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "20", "--agents-per-process", "2",
+                           "--record", str(record), "--domain-id", str(domain))
+    try:
+        spin_until(node, ctx, lambda: proc.poll() is not None, 120, "the run")
+    finally:
+        code, out, err = finish(proc, 30)
+    assert code in (0, 1), err
+    summary = json.loads(out)
+    assert summary["steps"] == 2000 and summary["coupling_messages_per_step"] < 2.2
+    by_reason = summary["rejected_by_reason"]
+    # each forgery that reached a reader was refused as such (a reader holds at most 4 of a writer's backlog)
+    assert set(by_reason) == {"auth"} and 1 <= by_reason["auth"] <= 7 * readers, by_reason
+    assert_record_is_the_reference(record, scenario, 20.0)
+
+
 @pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load
 def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path):
     from rosutil import fresh_domain

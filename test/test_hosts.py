@@ -7,6 +7,7 @@ Namespaces, links and processes are made here and removed here, also on failure.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -115,7 +116,6 @@ def test_agents_on_two_hosts_equal_the_reference(two_hosts, network, tmp_path, d
 
 def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
     """`passcoord spawn --agents 1,2` on one host, `--agents 3,4 --no-monitor` on the other."""
-    import json
     hosts, _ = two_hosts
     scenario = network / "inventory.yaml"
     domain = str(fresh_domain())
@@ -150,3 +150,42 @@ def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
         for agent in agents:
             assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, agent - 1])
         assert np.allclose(data["y_star"][data["agent"] == agents[0]], ref.y_star[agents[0] - 1])
+
+
+def test_bundles_between_processes_on_two_hosts_equal_the_reference(two_hosts, network, tmp_path):
+    """Agents 1, 2 in one process on one host, 3, 4 in one on the other: one signed bundle each per step."""
+    hosts, _ = two_hosts
+    scenario, rec = network / "inventory.yaml", tmp_path / "rec"
+    rec.mkdir()
+    key = tmp_path / "shared.key"
+    key.write_text(os.urandom(32).hex())
+    key.chmod(0o600)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(fresh_domain()), FASTDDS_BUILTIN_TRANSPORTS="UDPv4",
+               ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", ROS_LOG_DIR=str(tmp_path / "ros_log"), PYTHONPATH=str(ROOT))
+    procs = []
+    try:
+        for ids, host in (("[1,2]", hosts[0]), ("[3,4]", hosts[1])):
+            procs.append(_run_on(host, [sys.executable, "-m", "passcoord_ros.agent_node", "--ros-args",
+                                        "-p", f"scenario:={scenario}", "-p", f"agent_ids:={ids}",
+                                        "-p", "bundle_layout:=[1,2,0,3,4]", "-p", f"auth_key_file:={key}",
+                                        "-p", "t_final:=10.0", "-p", f"record_dir:={rec}",
+                                        "-p", "start_timeout:=60.0"], env, tmp_path / f"p{ids[1]}.log"))
+        for p in procs:
+            p.wait(180)
+        logs = "\n".join(f.read_text() for f in tmp_path.glob("p*.log"))
+        assert [p.returncode for p in procs] == [0, 0], logs[-3000:]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+    scn = load_scenario(scenario).with_t_final(10.0)
+    ref = simulate_sampled(scn)
+    for n, agent in enumerate(ref.ids):
+        data = read_record(rec / f"agent_{agent}.csv")
+        assert np.array_equal(data["y"], ref.y[:, n])
+    facts = {a: json.loads((rec / f"agent_{a}.json").read_text()) for a in ref.ids}
+    # the coupling crossed the veth as bundles: one per process and step, the own topics only every 64th step
+    assert [facts[a]["bundles_sent"] for a in (1, 3)] == [scn.steps + 1] * 2
+    assert all(facts[a]["published"] <= scn.steps // 64 + 2 for a in ref.ids)
+    assert all(facts[a]["rejected"] == {} for a in ref.ids)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY
 from passcoord_ros.core.record import COLUMNS, read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
@@ -164,12 +165,15 @@ def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, 
     runs = {"1 process": ["--agents-per-process", "10"], "groups of 3": ["--agents-per-process", "3"],
             "1 per process": ["--agents-per-process", "1"],
             "groups of 5, no batch": ["--agents-per-process", "5", "--no-batch"],
-            "groups of 3, signed": ["--agents-per-process", "3", "--auth-key", str(key)]}
-    texts = {}
+            "groups of 3, signed": ["--agents-per-process", "3", "--auth-key", str(key)],
+            "groups of 5": ["--agents-per-process", "5"], "groups of 5, no bundles": ["--agents-per-process", "5",
+                                                                                      "--no-bundles"]}
+    texts, messages = {}, {}
     for name, flags in runs.items():
         record = tmp_path / f"{len(texts)}.csv"
         summary, err = spawn_json(scenario, "--record", str(record), *flags)
         assert summary["steps"] == scn.steps, (name, err[-2000:])
+        messages[name] = summary["coupling_messages_per_step"]
         data = read_record(record)
         for n, agent in enumerate(scn.ids):
             sel = data["agent"] == agent
@@ -178,3 +182,10 @@ def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, 
                 assert np.array_equal(data[col][sel], want[:, n]), (name, agent, col)
         texts[name] = record.read_text()
     assert len(set(texts.values())) == 1
+    # two processes of 5: one bundle each per step, and each agent's own topic every 64th step (ros2 topic echo)
+    groups = [set(g) for g in scn.graph.groups(5)]
+    boundary = [i for g in groups for i in g if any(j not in g for j, _ in scn.agent(i).neighbours)]
+    idle = 10 * (1 / IDLE_PUBLISH_EVERY + 2 / scn.steps)
+    assert 2 <= messages["groups of 5"] <= 2 + idle
+    assert len(boundary) <= messages["groups of 5, no bundles"] <= len(boundary) + idle
+    assert messages["1 process"] <= idle

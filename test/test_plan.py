@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
+from passcoord_ros.agent.bundle import flat_layout
 from passcoord_ros.cli import build_parser
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
@@ -82,6 +83,19 @@ def test_the_groups_are_the_graphs_in_both(tmp_path):
     expected = [sorted(g) for g in scn.graph.groups(2)]
     for side in (spawn_side(path, "--agents-per-process", "2"), launch_side(path, agents_per_process="2")):
         assert [p["agent_ids"] for e, p in side if e == "agent_node"] == expected
+
+
+def test_grouped_lockstep_processes_share_one_layout_of_their_batches_in_both(tmp_path):
+    """Processes of several agents send each other bundles: each is told the same layout, listing them all."""
+    path = CONFIG / "chua_consensus.yaml"
+    for side in (spawn_side(path, "--agents-per-process", "2"), launch_side(path, agents_per_process="2")):
+        agents = [p for e, p in side if e == "agent_node"]
+        assert len(agents) > 1
+        assert [p["bundle_layout"] for p in agents] == [flat_layout(p["agent_ids"] for p in agents)] * len(agents)
+    for flags in (("--agents-per-process", "1"), ("--agents-per-process", "2", "--no-bundles"),
+                  ("--agents-per-process", "2", "--no-batch"), ("--agents-per-process", "2", "--mode", "realtime"),
+                  ("--agents-per-process", "2", "--bag", str(tmp_path / "bag"))):
+        assert all("bundle_layout" not in p for e, p in spawn_side(path, *flags) if e == "agent_node"), flags
 
 
 def test_topic_plants_the_key_and_the_recorder_are_in_both_plans(tmp_path):

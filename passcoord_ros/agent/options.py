@@ -8,6 +8,7 @@ from pathlib import Path
 from ..core.errors import UsageError
 from ..core.files import read_key
 from ..protocol import scenario_run_id
+from .bundle import parse_layout
 from .constants import MAX_START_LEAD_S
 
 
@@ -38,6 +39,7 @@ class AgentOptions:
     self_served: bool = False             # the process's own loop takes the coupling (hotpath.CouplingLoop)
     intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
     batch: bool = True                    # lockstep, self-served: the process's agents step as one batch
+    bundle_layout: tuple[tuple[int, ...], ...] = ()   # lockstep, batched: processes that send each other bundles
 
     @property
     def lockstep(self) -> bool:
@@ -53,6 +55,9 @@ def options_from(p: dict, scn) -> AgentOptions:
                          f"(at most {MAX_START_LEAD_S:g} s)")
     if p["start_together"] and not p["record_dir"] and p["mode"] == "realtime":
         raise UsageError("parameter start_together: needs record_dir (the agents' marks go there)")
+    layout = parse_layout(p["bundle_layout"], scn.ids)
+    if layout and p["mode"] != "lockstep":
+        raise UsageError("parameter bundle_layout: lockstep only (realtime agents step on their own clocks)")
     return AgentOptions(
         mode=p["mode"], record_dir=Path(p["record_dir"]) if p["record_dir"] else None,
         telemetry_every=p["telemetry_every"] or max(1, round(0.05 / scn.dt)), record_every=p["record_every"],
@@ -62,4 +67,5 @@ def options_from(p: dict, scn) -> AgentOptions:
         key=read_key(p["auth_key_file"]) if p["auth_key_file"] else None,
         drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
         watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],
-        run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name))
+        run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name),
+        bundle_layout=layout)

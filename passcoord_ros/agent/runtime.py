@@ -79,6 +79,9 @@ class AgentRuntime:
         Neighbours in the same process (read without the middleware).
     batched
         Those of them stepped in the same batch (:mod:`passcoord_ros.group`): not in the inbox.
+    bundled
+        Neighbours in other processes that read this agent's samples, and send theirs, in bundles
+        (:mod:`.bundle`): its own topic is then published every IDLE_PUBLISH_EVERY steps only.
     tel_period
         The shortest wall-clock time between two telemetry samples.
     recording
@@ -93,6 +96,7 @@ class AgentRuntime:
 
     def __init__(self, model: "AgentModel", state: np.ndarray, dt: float, n_steps: int, opts: AgentOptions,
                  port: AgentPort, *, local: frozenset[int] = frozenset(), batched: frozenset[int] = frozenset(),
+                 bundled: frozenset[int] = frozenset(),
                  tel_period: float = 0.0, recording: bool = False, clock: Clock = Clock(),
                  epoch: int | None = None, where: str = "this run", gate: StartGate | None = None) -> None:
         self.model, self.state, self.dt, self.n_steps = model, state, dt, n_steps
@@ -100,7 +104,7 @@ class AgentRuntime:
         self.lockstep = opts.lockstep
         self.k = 0
         self.nbrs = [j for j, _ in model.neighbours]
-        self.local, self.batched = local, batched
+        self.local, self.batched, self.bundled = local, batched, bundled
         self.epoch = clock.wall_ns() // 1000 if epoch is None else epoch
         self.run_id = opts.run_id
         now = clock.monotonic()
@@ -115,7 +119,7 @@ class AgentRuntime:
         self.recording = recording
         self.tel_period = tel_period
         self.last_tel = 0.0
-        self.lost_injected = self.max_age = self.middleware_lost = 0
+        self.lost_injected = self.max_age = self.middleware_lost = self.published = 0
         self.started = self.done = self.left = False
         self.failure: str | None = None
         self.fault: Failure | None = None
@@ -143,7 +147,8 @@ class AgentRuntime:
         port.send_status("waiting for neighbours")
 
     def _set_readers(self) -> None:
-        self.readers_outside = any(j not in self.local for j in self.nbrs) or self.opts.extra_readers > 0
+        self.readers_outside = (any(j not in self.local and j not in self.bundled for j in self.nbrs)
+                                or self.opts.extra_readers > 0)
         self.via_bus = any(j in self.local and j not in self.batched for j in self.nbrs)
 
     # -- start ----------------------------------------------------------------
@@ -221,18 +226,30 @@ class AgentRuntime:
             return
         if self._inject and not delayed and self._injected(j, data):
             return
-        clock = self.clock
         try:
             sample = self.port.decode(data, j)
+        except Rejected as r:
+            self.refused(j, r)
+            return
+        self.admit(j, sample)
+
+    def admit(self, j: int, sample: Sample, step: bool = True) -> None:
+        """One decoded sample of neighbour j (from its topic or a bundle) to the inbox; then steps if ``step``."""
+        clock = self.clock
+        try:
             if self.inbox.offer(j, sample, clock.monotonic(), clock.wall(), self.opts.key is not None):
                 self.port.log("info", f"neighbour {j} restarted (new epoch)")
         except Rejected as r:
-            self._rejected(j, r)
-            if self.lockstep and self.inbox.failure and not self.failure:
-                self.fail(self.inbox.failure)
+            self.refused(j, r)
             return
-        if self.lockstep and self.started:
+        if step and self.lockstep and self.started:
             self.advance()
+
+    def refused(self, j: int, r: Rejected, topic: str = "") -> None:
+        """A sample of j (or a bundle with j's, on ``topic``) refused: counted, said once, a failure applied."""
+        self._rejected(j, r, topic)
+        if self.lockstep and self.inbox.failure and not self.failure:
+            self.fail(self.inbox.failure)
 
     def _injected(self, j: int, data) -> bool:
         """Testing faults: drop the message (counted) or hold it back; True when it is not taken now."""
@@ -248,14 +265,15 @@ class AgentRuntime:
             return True
         return False
 
-    def _rejected(self, j: int, r: Rejected) -> None:
+    def _rejected(self, j: int, r: Rejected, topic: str = "") -> None:
         self.nb.reject(r.reason, r.run)
         if r.reason == "auth" and self.nb.links.get(j) is not None and self.nb.links[j].heard is None:
             seen = self._unverified.setdefault(j, [0, self.clock.monotonic()])
             seen[0] += 1
         if r.reason not in self._reported:      # each reason said once; all are counted
             self._reported.add(r.reason)
-            self.port.log("info", f"refused a sample on agent {j}'s topic: {r} (counted as {r.reason}; "
+            where = topic or f"agent {j}'s topic"
+            self.port.log("info", f"refused a sample on {where}: {r} (counted as {r.reason}; "
                                   f"further ones are counted without a word)")
         if r.run is not None and r.run not in self._warned_runs:
             self._warned_runs.add(r.run)
@@ -414,14 +432,16 @@ class AgentRuntime:
         """
         if self.readers_outside:     # the common case: a neighbour in another process
             self.port.publish(self.sample(k, t, lam, z), True)
+            self.published += 1
             return
         last = k >= self.n_steps
         idle_turn = last or (k + turn) % IDLE_PUBLISH_EVERY == 0
-        network = self.readers_outside or self._echo or idle_turn
+        network = (self._echo and not self.bundled) or idle_turn   # bundled: echoed on idle turns only
         if idle_turn and not self.readers_outside:
             self._echo = self.port.reader_count() > 0
         if network or self.via_bus:
             self.port.publish(self.sample(k, t, lam, z), network)
+            self.published += network
 
     def record_due(self, k: int) -> bool:
         """Whether step k goes to the record (every ``record_every`` steps, and the last)."""
@@ -583,7 +603,7 @@ class AgentRuntime:
             self.port.report_failure(failure)
             self.port.send_status("failed: " + self.failure)
 
-    def facts(self, pid: int = 0, wakeups: int = 0, empty_wakeups: int = 0) -> AgentFacts:
+    def facts(self, pid: int = 0, wakeups: int = 0, empty_wakeups: int = 0, bundles_sent: int = 0) -> AgentFacts:
         """What this agent tells spawn when it ends (``agent_<id>.json``)."""
         fault, started = self.fault, self.started
         return AgentFacts(
@@ -597,4 +617,4 @@ class AgentRuntime:
             left=self.left, lost_injected=self.lost_injected,
             middleware_lost=self.middleware_lost,
             foreign=sorted(self.foreign), impostors=sorted(self.nb.impostors),
-            other_runs=sorted(self.nb.other_runs))
+            other_runs=sorted(self.nb.other_runs), published=self.published, bundles_sent=bundles_sent)
