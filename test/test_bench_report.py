@@ -139,3 +139,24 @@ def test_a_paced_floor_pools_its_agents_ages_and_keeps_the_slowest_rate_and_wors
     assert f["rounds_per_s"] == 800.0 and f["joined_at"] == 2
     assert f["age_steps"] == {"n": 1990, "p50": 1, "p99": 1, "p99.9": 5, "max": 5}
     assert f["step_period_ms"] == {"p50": 1.0, "p99": 2.5, "max": 9.0}
+
+
+def _scale_row(grouping: str, processes: int, steps_per_s: float, messages: float) -> dict:
+    return {"agents": 128, "edges": 191, "grouping": grouping, "agents_per_process": 128 // processes,
+            "processes": processes, "ok": True, "steps": 2000, "steps_reduced": False, "steps_per_s": steps_per_s,
+            "agent_steps_per_s": 128 * steps_per_s, "wall_s": 10.0, "startup_and_teardown_s": 3.0,
+            "max_abs_error": 0.5, "procs": {}, "reference": {}, "coupling_messages_per_step": messages,
+            "label": f"N=128 ({grouping})"}
+
+
+@pytest.mark.parametrize("bundled,ok", [(600.0, True), (400.0, False)])
+def test_processes_that_send_bundles_are_judged_against_one_process(bundled, ok):
+    out = _out([0.9], rt_age=1, rt_p99=1.2, converge_wall=60.0)
+    out["scale"] = [_scale_row("spawn", 1, 1000.0, 0.2), _scale_row("4/core", 8, bundled, 56.0),
+                    _scale_row("4/core, no bundles", 8, 55.0, 180.0)]
+    report.summarize(out)
+    verdict = {v["figure"]: v for v in out["verdict"]}
+    row = verdict["N=128, 8 procs (bundles) / 1 proc, steps/s"]
+    assert row["value"] == pytest.approx(bundled / 1000.0) and row["ok"] is ok
+    text = report.format_table(out)
+    assert "4/core, no bundles" in text and "180.0" in text     # the messages per step, beside

@@ -28,6 +28,8 @@ from .procs import INTERRUPTS, Domains, ProcSampler, kill_leftovers, log
 from .scenarios import copy_scenario, reference_convergence, scale_scenario
 
 LOCKSTEP_K = (1, 2, 4)
+#: The scale table's name of a grouping run with ``--no-bundles``.
+UNBUNDLED = "4/core, no bundles"
 LOCKSTEP_EXECUTORS = ("waitset", "events", "single")
 LOCKSTEP_REPEATS = 3
 #: Seconds of stepping allowed to one scale run; larger N get fewer steps to fit.
@@ -42,7 +44,7 @@ CONVERGE_EXTRA_S = 1.0
 
 def run_network(scn, domains: Domains, label: str, per_process: int | None = None,
                 executor: str | None = None, timeout: float | None = None, attempts: int = 1,
-                monitor: bool = True, insecure: bool = False) -> dict:
+                monitor: bool = True, insecure: bool = False, bundles: bool = True) -> dict:
     """One lockstep run (retried ``attempts - 1`` times if it fails, e.g. under load).
 
     Signed with a fresh key as spawn's default, or unsigned with ``insecure`` (``--insecure``);
@@ -50,7 +52,7 @@ def run_network(scn, domains: Domains, label: str, per_process: int | None = Non
     """
     errors = []
     for attempt in range(attempts):
-        res = _run_once(scn, domains, label, per_process, executor, timeout, monitor, insecure)
+        res = _run_once(scn, domains, label, per_process, executor, timeout, monitor, insecure, bundles)
         if res["ok"]:
             break
         errors.append({k: res.get(k) for k in ("error", "steps_reached", "wall_s")})
@@ -64,12 +66,12 @@ def run_network(scn, domains: Domains, label: str, per_process: int | None = Non
 
 
 def _run_once(scn, domains: Domains, label: str, per_process: int | None, executor: str | None,
-              timeout: float | None, monitor: bool = True, insecure: bool = False) -> dict:
+              timeout: float | None, monitor: bool = True, insecure: bool = False, bundles: bool = True) -> dict:
     domain = domains.take()
     marker = str(scn.path.parent)
     plan = SpawnPlan(scn, mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
                      timeout=timeout, extra_params={"executor": executor} if executor else {}, monitor=monitor,
-                     insecure=insecure)
+                     insecure=insecure, bundles=bundles)
     k = choose_groups(len(scn.ids), per_process)
     res = {"label": label, "agents": len(scn.ids), "agents_per_process": k, "executor": executor or "default",
            "processes": math.ceil(len(scn.ids) / k), "steps_asked": scn.steps, "domain": domain,
@@ -101,7 +103,8 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
                startup_and_teardown_s=summary["wall_s"] - (run_s or 0.0),
                agent_steps_per_s=steps_per_s * len(scn.ids), converged=summary["converged"],
                max_abs_error=summary["max_abs_error"], tolerance=scn.tolerance, rejected=summary["rejected"],
-               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"))
+               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"),
+               coupling_messages_per_step=summary.get("coupling_messages_per_step"), bundles=bundles)
     res["procs"] = sampler.report(run_s, len(scn.ids), steps_per_s)
     return res
 
@@ -203,11 +206,16 @@ def _timeout_for(steps: int, n: int, prev: dict | None) -> float:
     return 120.0 + 0.05 * steps * max(1.0, n / 4)
 
 
+#: The grouping measured once more with a message per cut edge (``--no-bundles``), from this N on.
+UNBUNDLED_FROM_N = 128
+
+
 def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
     """Groupings to measure: spawn's, and what shows what the process count costs.
 
     From N = 16 one process per core too (the default before batching), from N = 64 also
-    4 per core, and a single process where spawn's is not that already.
+    4 per core (with bundles, spawn's default between processes of several agents, and from
+    :data:`UNBUNDLED_FROM_N` also without), and a single process where spawn's is not that already.
     """
     out: list[tuple[str, int | None]] = [("spawn", None)]
     spawn_k = choose_groups(n, None)
@@ -218,6 +226,8 @@ def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
     for name, k in candidates:
         if k != spawn_k and math.ceil(n / k) > 0 and all(k != kk for _, kk in out[1:]):
             out.append((name, k))
+            if name == "4/core" and n >= UNBUNDLED_FROM_N:
+                out.append((UNBUNDLED, k))
     return out
 
 
@@ -241,7 +251,7 @@ def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> lis
             log(f"scale: N={n}, {len(scn.graph.edges)} edges, {st} steps, {math.ceil(n / k)} processes x {k} "
                 f"({grouping}) ...")
             r = run_network(scn, domains, f"N={n} ({grouping})", per_process, timeout=_timeout_for(st, n, prev),
-                            attempts=2 if math.ceil(n / k) <= 16 else 1)
+                            attempts=2 if math.ceil(n / k) <= 16 else 1, bundles=grouping != UNBUNDLED)
             r.update(grouping=grouping, edges=len(scn.graph.edges), steps_reduced=st < steps, reference=ref,
                      algebraic_connectivity=scn.graph.algebraic_connectivity(), seed=n, scenario=str(scn0.path))
             if r["ok"] and ref.get("converged") and r["steps_per_s"]:

@@ -21,9 +21,12 @@ TARGET_P99_PERIOD_MS = 2.0
 #: scenario, and its start-up (spawn's call to the first step) and teardown (last step to the agent
 #: process's end), which must stay below the supervisor's teardown grace: a finished run never fails.
 TARGET_LARGE_OVER_SIMULATE = 0.5
+#: Issue 19: 128 agents in 8 processes (4 per core here; one bundle per process pair and step) against one process.
+TARGET_BUNDLED_OVER_ONE = 0.5
 TARGET_LARGE_STARTUP_S = 60.0
 TARGET_LARGE_TEARDOWN_S = 10.0
-TARGETS = {"large_network_over_simulate": TARGET_LARGE_OVER_SIMULATE, "large_startup_s": TARGET_LARGE_STARTUP_S,
+TARGETS = {"large_network_over_simulate": TARGET_LARGE_OVER_SIMULATE,
+           "bundled_over_one_process": TARGET_BUNDLED_OVER_ONE, "large_startup_s": TARGET_LARGE_STARTUP_S,
            "large_teardown_s": TARGET_LARGE_TEARDOWN_S, "network_over_floor_median": TARGET_FLOOR_RATIO,
            "signed_over_insecure_median": TARGET_AUTH_RATIO,
            "rss_per_process_mb": TARGET_RSS_PER_PROCESS_MB,
@@ -69,6 +72,23 @@ def _converge_verdict(out: dict) -> dict | None:
     return {"figure": f"N={n} projected wall to converge{how} (s)",
             "value": r["projected_wall_to_converge_s"] if r else None, "target": f"< {TARGET_CONVERGE_WALL_S:g}",
             "ok": bool(r and r["projected_wall_to_converge_s"] < TARGET_CONVERGE_WALL_S)}
+
+
+def _bundle_verdict(out: dict) -> dict | None:
+    """Issue 19: N agents in 4 processes per core (bundles between them) against one process, steps/s."""
+    scale = out.get("scale") or []
+    if not scale:
+        return None
+    n = max(r["agents"] for r in scale)
+    rows = {r["grouping"]: r for r in scale if r["agents"] == n and r["ok"]}
+    one = next((r for r in rows.values() if r["processes"] == 1), None)
+    many = rows.get("4/core")
+    if many is None and not any(r["agents"] == n and r["grouping"] == "4/core" for r in scale):
+        return None
+    x = many["steps_per_s"] / one["steps_per_s"] if many and one else None
+    return {"figure": f"N={n}, {many['processes'] if many else '?'} procs (bundles) / 1 proc, steps/s",
+            "value": x, "target": f">= {TARGET_BUNDLED_OVER_ONE:g}",
+            "ok": x is not None and x >= TARGET_BUNDLED_OVER_ONE}
 
 
 def _spawn_grouping_verdict(out: dict) -> dict | None:
@@ -197,7 +217,7 @@ def summarize(out: dict) -> None:
             r["steps_per_round_trip"] = r["steps_per_s"] / rt
     out["memory"] = mem = _memory(out)
     v = _floor_verdicts(out.get("floor") or {})
-    v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out)) if x]
+    v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out), _bundle_verdict(out)) if x]
     v += _realtime_verdict(out)
     v += _large_verdicts(out.get("large"))
     v += _memory_verdicts(mem)
@@ -396,11 +416,12 @@ def _scale(out: dict) -> list[str]:
     from .network import SCALE_BUDGET_S
     from .scenarios import TOLERANCE
     lines = ["4. scale: random connected graph (tree + N/2 chords) through spawn (default executor), lockstep",
-             f"   {'N':>4s} {'edges':>5s} {'grouping':8s} {'K':>3s} {'procs':>5s} {'steps':>6s} {'steps/s':>8s} "
+             f"   {'N':>4s} {'edges':>5s} {'grouping':18s} {'K':>3s} {'procs':>5s} {'msg/step':>8s} {'steps':>6s} "
+             f"{'steps/s':>8s} "
              f"{'agent-steps/s':>13s} {'wall s':>7s} {'start+stop':>10s} {'err at end':>10s} {'RSS MB/proc':>11s} "
              f"{'MB/agent':>8s} {'CPU us/ag-step':>14s} {'ref t_conv s':>12s} {'proj. wall s':>12s}"]
     for r in out["scale"]:
-        head = (f"   {r['agents']:4d} {r['edges']:5d} {r['grouping']:8s} {r['agents_per_process']:3d} "
+        head = (f"   {r['agents']:4d} {r['edges']:5d} {r['grouping']:18s} {r['agents_per_process']:3d} "
                 f"{r['processes']:5d}")
         if not r["ok"]:
             err = r["error"].replace("\n", " ")[:150]
@@ -409,7 +430,8 @@ def _scale(out: dict) -> list[str]:
         a = r["procs"].get("agent", {})
         ref = r.get("reference") or {}
         mb_agent = a["pss_peak_mb_total"] / r["agents"] if a.get("pss_peak_mb_total") else None
-        lines.append(f"{head} {r['steps']:6d}{'*' if r['steps_reduced'] else ' '}{r['steps_per_s']:7.1f} "
+        lines.append(f"{head} {_f(r.get('coupling_messages_per_step'), '.1f'):>8s} "
+                     f"{r['steps']:6d}{'*' if r['steps_reduced'] else ' '}{r['steps_per_s']:7.1f} "
                      f"{r['agent_steps_per_s']:13.0f} {r['wall_s']:7.1f} {r['startup_and_teardown_s']:10.1f} "
                      f"{_f(r.get('max_abs_error'), '10.2e'):>10s} {_f(a.get('rss_peak_mb_mean')):>11s} "
                      f"{_f(mb_agent):>8s} {_f(a.get('cpu_us_per_agent_step'), '.0f'):>14s} "
@@ -420,6 +442,8 @@ def _scale(out: dict) -> list[str]:
         lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
     lines += ["   grouping: spawn = spawn's default (1 agent per process up to 4 per core, else all in one process,",
               "   stepped as one batch); 1/core, 4/core, 1 proc = --agents-per-process K for that many processes",
+              "   (between processes of several agents one bundle per process pair and step; 'no bundles':",
+              "   --no-bundles, a message per cut edge).  msg/step: coupling messages all processes sent per step",
               "   MB/agent: total PSS of the agent processes (shared pages split) / N.  ref t_conv: simulated time the",
               f"   continuous closed loop needs to stay within {TOLERANCE:g} of y* (matrix exponential).  proj. wall: "
               "start+stop + ref steps / steps/s."]
