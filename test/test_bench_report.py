@@ -154,9 +154,24 @@ def test_processes_that_send_bundles_are_judged_against_one_process(bundled, ok)
     out = _out([0.9], rt_age=1, rt_p99=1.2, converge_wall=60.0)
     out["scale"] = [_scale_row("spawn", 1, 1000.0, 0.2), _scale_row("4/core", 8, bundled, 56.0),
                     _scale_row("4/core, no bundles", 8, 55.0, 180.0)]
+    out["scale"][2]["floor"] = {"ok": True, "rounds_per_s": 410.0, "cpu_us_per_round": 4700.0}
     report.summarize(out)
     verdict = {v["figure"]: v for v in out["verdict"]}
     row = verdict["N=128, 8 procs (bundles) / 1 proc, steps/s"]
     assert row["value"] == pytest.approx(bundled / 1000.0) and row["ok"] is ok
+    floor = verdict["  raw rclpy floor of those 8 procs / 1 proc's network"]
+    assert floor["value"] == pytest.approx(0.41) and floor["target"] == "-"      # reported, not judged
     text = report.format_table(out)
     assert "4/core, no bundles" in text and "180.0" in text     # the messages per step, beside
+    assert "raw rclpy floor of the bundled exchange, N=128, 8 processes" in text and "410 rounds/s" in text
+
+
+def test_the_bundled_floor_runs_one_process_per_group_with_a_bundle_sized_message():
+    from passcoord_ros.core.scenario import load_scenario
+    from pathlib import Path
+    scn = load_scenario(Path(__file__).resolve().parent.parent / "config" / "inventory.yaml")   # 1-2, 2-3, 2-4, 3-4
+    graph = bench_floor.ProcessGraph(scn, ((1, 2), (3, 4)))
+    assert graph.ids == (1, 3)
+    assert graph.agent(1).neighbours == [(3, 1.0)] and graph.agent(3).neighbours == [(1, 1.0)]
+    assert graph.rows == {1: 1, 3: 2}          # agent 2 is read outside its process; 3 and 4 both are
+    assert bench_floor._head(2)[-8:-4] == (14).to_bytes(4, "little")   # the CDR length: 2 rows of 7 doubles

@@ -22,6 +22,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 ROUNDS = 5000
 PAIRS = 5
@@ -30,6 +31,11 @@ PAIRS = 5
 #: 4 bytes of padding (the doubles are 8-aligned).
 _HEAD = bytes((0, 1, 0, 0)) + struct.pack("<IIII", 0, 0, 7, 0)
 _DATA = struct.Struct("<7d")
+
+
+def _head(rows: int) -> bytes:
+    """The CDR head of a message of ``rows`` samples of 7 doubles (a bundle's size; 1: a coupling sample's)."""
+    return bytes((0, 1, 0, 0)) + struct.pack("<IIII", 0, 0, 7 * rows, 0)
 
 
 #: What the network does beyond the floor, switched on one at a time by ``--extras`` (the factors):
@@ -57,7 +63,7 @@ class _Model:
 class _Exchange:
     """One floor agent's endpoints: its topic, its neighbours' readers and one wait set over them."""
 
-    def __init__(self, node, agent: int, neighbours: list[int], extras: frozenset[str]) -> None:
+    def __init__(self, node, agent: int, neighbours: list[int], extras: frozenset[str], rows: int = 1) -> None:
         from std_msgs.msg import Float64MultiArray
 
         from ..compat import wait_set
@@ -65,6 +71,7 @@ class _Exchange:
         from ..qos import coupling_qos, coupling_reader_qos
         self.msg_type = Float64MultiArray
         self.context = node.context
+        self.head, self.pad = _head(rows), bytes(8 * 7 * (rows - 1))   # a round's first row, then zeros
         self.pub = node.create_publisher(Float64MultiArray, f"agent_{agent}", coupling_qos(8))
         events = {}
         if "events" in extras:
@@ -113,14 +120,14 @@ def _rounds(ex: _Exchange, agent: int, rounds: int, deadline: float, model: _Mod
     for k in range(rounds):
         if model is not None:
             model.step(k)
-        ex.pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25))
+        ex.pub.publish(ex.head + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25) + ex.pad)
         while min(heard) <= k:
             empty += ex.wait(heard)
             waits += 1
             if time.monotonic() > deadline:
                 raise TimeoutError(f"stuck at round {k}: heard {heard}")
     t1, cpu1 = time.monotonic(), time.process_time()
-    ex.pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, rounds, 0.0, 0.0, 0.0))  # the neighbours' last wait
+    ex.pub.publish(ex.head + _DATA.pack(agent, 0.0, 1.0, rounds, 0.0, 0.0, 0.0) + ex.pad)  # the neighbours' last wait
     return {"agent": agent, "rounds": rounds, "run_s": t1 - t0, "waits": waits, "empty_waits": empty,
             "cpu_us_per_round": 1e6 * (cpu1 - cpu0) / rounds}
 
@@ -164,7 +171,7 @@ def _paced(ex: _Exchange, agent: int, rounds: int, rate: float, start_wall: floa
             ages.add(k - min(latest))
         if model is not None:
             model.step(k)
-        ex.pub.publish(_HEAD + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25))
+        ex.pub.publish(ex.head + _DATA.pack(agent, 0.0, 1.0, k, 0.01 * k, 0.5, 0.25) + ex.pad)
         k += 1
         if time.monotonic() > deadline:
             raise TimeoutError(f"past the deadline at round {k}")
@@ -178,7 +185,7 @@ def _paced(ex: _Exchange, agent: int, rounds: int, rate: float, start_wall: floa
 
 def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str,
            scenario: str | None = None, extras: frozenset[str] = frozenset(), rate: float = 0.0,
-           start_wall: float = 0.0) -> int:
+           start_wall: float = 0.0, rows: int = 1) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
@@ -192,7 +199,7 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
     node = None
     try:
         node = Node(f"floor_{agent}", namespace=namespace)
-        ex = _Exchange(node, agent, neighbours, extras)
+        ex = _Exchange(node, agent, neighbours, extras, rows)
         deadline = time.monotonic() + timeout
         ex.discover(deadline)
         result = (_paced(ex, agent, rounds, rate, start_wall, deadline, model) if rate else
@@ -212,15 +219,40 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
         rclpy.try_shutdown()
 
 
+class ProcessGraph:
+    """A grouped run's processes as the floor's agents, one per process (its first agent id).
+
+    Each one's neighbours are the processes its agents neighbour, and its message holds ``rows``
+    samples: its agents that someone outside reads. The floor on it is the raw exchange of a run
+    whose processes send each other bundles.
+    """
+
+    def __init__(self, scn, groups) -> None:
+        first = {i: min(g) for g in groups for i in g}
+        self.path = scn.path
+        self.ids = tuple(min(g) for g in groups)
+        outside = {min(g): [i for i in g if any(first[j] != min(g) for j, _ in scn.agent(i).neighbours)]
+                   for g in groups}
+        self._neighbours = {min(g): sorted({first[j] for i in g for j, _ in scn.agent(i).neighbours} - {min(g)})
+                            for g in groups}
+        self.rows = {p: max(1, len(agents)) for p, agents in outside.items()}
+
+    def agent(self, p: int) -> SimpleNamespace:
+        """Process ``p`` as a floor agent: its neighbouring processes."""
+        return SimpleNamespace(neighbours=[(q, 1.0) for q in self._neighbours[p]])
+
+
 #: Paced floor: round 0 this long after the children are started (they only import rclpy).
 PACED_LEAD_S = 6.0
 
 
 def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeout: float = 60.0,
-              env_extra: dict[str, str] | None = None, extras: tuple[str, ...] = (), rate: float = 0.0) -> dict:
+              env_extra: dict[str, str] | None = None, extras: tuple[str, ...] = (), rate: float = 0.0,
+              rows: dict[int, int] | None = None) -> dict:
     """One floor exchange on ``scn``'s graph, one process per agent; its rate, or ``ok: False`` and why.
 
     ``rate`` > 0: the realtime pattern at that many rounds per second on one grid (:func:`_paced`).
+    ``rows``: each agent's message holds that many samples (a bundle's, :class:`ProcessGraph`).
     """
     from ..spawn import _stop, child_env
     from .procs import popen
@@ -237,7 +269,8 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
                 procs.append(popen([sys.executable, "-m", "passcoord_ros.bench.floor", "--agent", str(i),
                                     "--neighbours", nbrs, "--rounds", str(rounds), "--timeout", str(timeout),
                                     "--tag", marker, "--scenario", str(scn.path), "--extras", ",".join(extras),
-                                    "--rate", str(rate), "--start-wall", str(start_wall)],
+                                    "--rate", str(rate), "--start-wall", str(start_wall),
+                                    "--rows", str((rows or {}).get(i, 1))],
                                    env, stdout=subprocess.PIPE, stderr=err))
             outs = []
             for p in procs:
@@ -286,12 +319,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--extras", default="", help="what to add to the floor, separated by commas: " + ", ".join(EXTRAS))
     p.add_argument("--rate", type=float, default=0.0, help="paced (realtime) rounds per second; 0: lockstep")
     p.add_argument("--start-wall", type=float, default=0.0, help="paced: wall-clock time of round 0")
+    p.add_argument("--rows", type=int, default=1, help="samples of 7 doubles per message (a bundle: its senders)")
     a = p.parse_args(argv)
     extras = frozenset(v for v in a.extras.split(",") if v)
     if extras - set(EXTRAS) or ("model" in extras and not a.scenario):
         p.error(f"--extras: choose from {', '.join(EXTRAS)} (model needs --scenario)")
     return _child(a.agent, [int(v) for v in a.neighbours.split(",") if v], a.rounds, a.timeout, a.namespace,
-                  a.scenario, extras, a.rate, a.start_wall)
+                  a.scenario, extras, a.rate, a.start_wall, max(1, a.rows))
 
 
 def _median(values) -> float | None:

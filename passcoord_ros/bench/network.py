@@ -231,6 +231,16 @@ def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
     return out
 
 
+def _bundle_floor(scn, k: int, domains: Domains, work: Path, rounds: int) -> dict:
+    """The raw floor of ``scn`` grouped by ``k``: one process each, one bundle-sized message per process and round."""
+    from ..plan import agent_groups
+    from .floor import ProcessGraph, run_floor
+    graph = ProcessGraph(scn, agent_groups(scn, tuple(scn.ids), k))
+    log(f"scale: raw floor of the bundled exchange, {len(graph.ids)} processes, rows {sorted(graph.rows.values())} ...")
+    f = run_floor(graph, domains, work, str(scn.path.parent), rounds, timeout=120.0, rows=graph.rows)
+    return {k: f.get(k) for k in ("ok", "rounds_per_s", "cpu_us_per_round", "error")}
+
+
 def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> list[dict]:
     """Run N agents on a random connected graph through spawn, for each grouping.
 
@@ -252,6 +262,8 @@ def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> lis
                 f"({grouping}) ...")
             r = run_network(scn, domains, f"N={n} ({grouping})", per_process, timeout=_timeout_for(st, n, prev),
                             attempts=2 if math.ceil(n / k) <= 16 else 1, bundles=grouping != UNBUNDLED)
+            if grouping == UNBUNDLED:   # the raw rclpy floor of the bundled exchange, same processes and sizes
+                r["floor"] = _bundle_floor(scn, k, domains, work, st)
             r.update(grouping=grouping, edges=len(scn.graph.edges), steps_reduced=st < steps, reference=ref,
                      algebraic_connectivity=scn.graph.algebraic_connectivity(), seed=n, scenario=str(scn0.path))
             if r["ok"] and ref.get("converged") and r["steps_per_s"]:

@@ -91,6 +91,19 @@ def _bundle_verdict(out: dict) -> dict | None:
             "ok": x is not None and x >= TARGET_BUNDLED_OVER_ONE}
 
 
+def _bundle_floor_row(out: dict) -> dict | None:
+    """Beside the bundle verdict: the raw floor of the same processes over one process's network (not judged)."""
+    scale = out.get("scale") or []
+    floors = [r for r in scale if (r.get("floor") or {}).get("ok")]
+    one = next((r for r in scale if floors and r["agents"] == floors[0]["agents"] and r["processes"] == 1
+                and r["ok"]), None)
+    if not floors or one is None:
+        return None
+    f = floors[0]
+    return {"figure": f"  raw rclpy floor of those {f['processes']} procs / 1 proc's network",
+            "value": f["floor"]["rounds_per_s"] / one["steps_per_s"], "target": "-", "ok": True}
+
+
 def _spawn_grouping_verdict(out: dict) -> dict | None:
     scale = out.get("scale") or []
     if not scale:
@@ -217,7 +230,8 @@ def summarize(out: dict) -> None:
             r["steps_per_round_trip"] = r["steps_per_s"] / rt
     out["memory"] = mem = _memory(out)
     v = _floor_verdicts(out.get("floor") or {})
-    v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out), _bundle_verdict(out)) if x]
+    v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out), _bundle_verdict(out),
+                      _bundle_floor_row(out)) if x]
     v += _realtime_verdict(out)
     v += _large_verdicts(out.get("large"))
     v += _memory_verdicts(mem)
@@ -437,6 +451,13 @@ def _scale(out: dict) -> list[str]:
                      f"{_f(mb_agent):>8s} {_f(a.get('cpu_us_per_agent_step'), '.0f'):>14s} "
                      f"{_f(ref.get('t_converge_s') if ref.get('converged') else None):>12s} "
                      f"{_f(r.get('projected_wall_to_converge_s'), '.0f'):>12s}")
+    for r in out["scale"]:
+        f = r.get("floor")
+        if f:
+            lines.append(f"   raw rclpy floor of the bundled exchange, N={r['agents']}, {r['processes']} processes "
+                         f"(one message of the bundle's size per process and round): " + (
+                             f"{f['rounds_per_s']:.0f} rounds/s, CPU {f['cpu_us_per_round']:.0f} us/round (all "
+                             f"processes)" if f.get("ok") else f"FAILED: {f.get('error')}"))
     lines += _retries(out["scale"])
     if any(r.get("steps_reduced") for r in out["scale"] if r["ok"]):
         lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
