@@ -202,3 +202,18 @@ def test_compat_refuses_an_rclpy_outside_the_checked_range_in_one_line():
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines()[-1].startswith(
         "passcoord_ros.compat.RclpyMismatch: rclpy 8.1.0 is not supported: passcoord_ros needs rclpy >= 7.1, < 8.0")
+
+
+@pytest.mark.parametrize("executor", ["waitset", "events"])
+def test_the_benchs_raw_ping_pong_completes_every_round_trip(tmp_path, executor):
+    """The bench's secondary baseline, as ``passcoord bench`` runs it.
+
+    The own wait set variant serves its subscription through the agents' CouplingLoop: a
+    receiver without ``on_coupling`` had it fail.
+    """
+    from types import SimpleNamespace
+
+    from passcoord_ros.bench.pingpong import ROUND_TRIPS, run_pingpong
+    res = run_pingpong(executor, SimpleNamespace(take=fresh_domain), tmp_path, str(tmp_path), timeout=60.0)
+    assert res["ok"], res.get("error")
+    assert res["round_trips"] == ROUND_TRIPS and res["seconds"] > 0

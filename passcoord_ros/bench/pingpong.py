@@ -150,7 +150,7 @@ class _OneSubscription:
         self.subs = {1: sub}
         self._callback = callback
 
-    def _on_coupling(self, j: int, msg: bytes) -> None:
+    def on_coupling(self, j: int, msg: bytes) -> None:
         self._callback(msg)
 
     def housekeeping(self) -> None:
