@@ -28,6 +28,16 @@ INV = str(ROOT / "config" / "inventory.yaml")
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=realtime", "priority:=100"], "priority"),
     ("agent_node", ["scenario:=" + INV, "agent_id:=1", "mode:=realtime", "start_together:=true"],
      "parameter start_together: needs record_dir"),
+    ("agent_node", ["scenario:=" + INV, "agent_ids:=[1,2]", "bundle_layout:=[1,2,0,3]"],
+     "parameter bundle_layout: process [3] has one agent"),
+    ("agent_node", ["scenario:=" + INV, "agent_ids:=[1,2]", "bundle_layout:=[1,2,3,0,4,5]"],
+     "parameter bundle_layout: agent 5 is not in the scenario"),
+    ("agent_node", ["scenario:=" + INV, "agent_ids:=[1,2]", "bundle_layout:=[1,3,0,2,4]"],
+     "this process runs agents [1, 2], the layout lists [[1, 3], [2, 4]]"),
+    ("agent_node", ["scenario:=" + INV, "agent_ids:=[1,2]", "bundle_layout:=[1,2,0,3,4]", "batch:=false"],
+     "whose agents do not step as one batch"),
+    ("agent_node", ["scenario:=" + INV, "agent_ids:=[1,2]", "bundle_layout:=[1,2,0,3,4]", "mode:=realtime"],
+     "parameter bundle_layout: lockstep only"),
     ("monitor_node", ["scenario:=nope.yaml"], "nope.yaml: no such file"),
 ], ids=lambda v: v if isinstance(v, str) and len(v) < 14 else None)
 def test_bad_node_parameter_is_one_line(node, params, fragment):
