@@ -425,7 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--large", type=int, default=None, metavar="N",
                    help="agents of the large run against simulate (default 1024, the scenario limit; 0 skips it)")
     b.add_argument("--large-steps", type=_positive_int, default=None, metavar="N",
-                   help="steps of the large run (default 1000)")
+                   help="steps of the large run (default: to t = 45 s, where it converges)")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .agent.constants import FULL_CHECK_EVERY
+from .agent.constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY
 from .agent.runtime import divergence_failure, model_failure
 from .core.batch import AgentRaised, Batch
 from .protocol import MAX_MAGNITUDE, Cause, Failure
@@ -50,8 +50,13 @@ class GroupStepper:
         self.stopped = False
         self.more = False        # stopped for the time budget, not for want of inputs
         self.all_started = False
-        for a in agents:
+        self._loud = self._publishing_each_step()
+        self._periodic: dict[int, set[int]] = {}     # a record or telemetry period -> agents on it
+        for c, a in enumerate(agents):
             a.group = self
+            for every in {a.opts.record_every if a.recording else 0, a.opts.telemetry_every}:
+                if every > 0:
+                    self._periodic.setdefault(every, set()).add(c)
 
     def advance(self) -> None:
         """Take every step whose inputs are all in; finish when the last is made and acknowledged."""
@@ -62,6 +67,7 @@ class GroupStepper:
             self.all_started = all(a.started for a in agents)
             if not self.all_started:
                 return
+            self._loud = self._publishing_each_step()     # as step 0 left them
             if self.bundle is not None:
                 self.bundle.send(0, 0.0, *self.batch.lam_z())
         batch, dt = self.batch, self.dt
@@ -101,6 +107,9 @@ class GroupStepper:
                 a.state = batch.state(a.model.id)
                 a.finish()
 
+    def _publishing_each_step(self) -> set[int]:
+        return {c for c, a in enumerate(self.agents) if a.publishes_each_step}
+
     def _diverged(self, lam: np.ndarray, z: np.ndarray) -> bool:
         if np.max(np.abs(lam)) <= MAX_MAGNITUDE and np.max(np.abs(z)) <= MAX_MAGNITUDE \
                 and self.k % FULL_CHECK_EVERY:
@@ -114,12 +123,34 @@ class GroupStepper:
         return False
 
     def _emit(self, lam: np.ndarray, z: np.ndarray) -> None:
-        """Each agent's step-k sample, record row and telemetry."""
+        """Each agent's step-k sample, record row and telemetry, as its own runtime would send them.
+
+        Only the agents with something to send at step k are visited (a thousand agents of
+        one process mostly have nothing): those that publish every step, those on their idle
+        turn, those whose record or telemetry period divides k; every agent at the last step.
+        """
         k, t = self.k, self.k * self.dt
         if self.bundle is not None:
             self.bundle.send(k, t, lam, z)
-        for c, a in enumerate(self.agents):
+        agents = self.agents
+        if k >= self.n_steps:
+            visit = range(len(agents))
+        else:
+            if k % IDLE_PUBLISH_EVERY == 0:
+                self._loud = self._publishing_each_step()
+            idle = range(-k % IDLE_PUBLISH_EVERY, len(agents), IDLE_PUBLISH_EVERY)
+            visit = self._loud.union(idle)
+            for every, members in self._periodic.items():
+                if k % every == 0:
+                    visit.update(members)
+            visit = sorted(visit)
+        for c in visit:
+            a = agents[c]
             a.publish_step(k, t, lam[c], z[c], turn=c)
+            if a.publishes_each_step:
+                self._loud.add(c)
+            else:
+                self._loud.discard(c)
             record, telemetry = a.record_due(k), a.telemetry_due(k)
             if record or telemetry:
                 a.state = self.batch.state(a.model.id)

@@ -39,8 +39,10 @@ from .protocol import RUN_ID_LIMIT, scenario_run_id
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
 MAX_PROCESSES = 30
 #: Without --record, each agent's own part (read for the summary and a failure's last step) holds
-#: about this many rows: a row costs about 8 us of the step, so short runs must not write every step.
+#: about this many rows, and the network about SUMMARY_ROWS in all: a row costs about 8 us of the
+#: step, so short runs must not write every step, nor a thousand agents a thousand rows each.
 SUMMARY_ROWS_PER_AGENT = 1000
+SUMMARY_ROWS = 250_000
 #: Up to this many agents per core, one process each (the default); more only add DDS and
 #: scheduling cost, and larger networks get one process per core.
 PROCESSES_PER_CORE = 4
@@ -444,7 +446,8 @@ def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path) -
                                      ("t_final", float(scn.t_final)), ("run_id", run_id),
                                      ("record_dir", str(run_dir)), ("speed", float(opts.speed))]
     if not opts.record:  # the parts are only for the summary and failures: keep them small
-        common.append(("record_every", max(1, math.ceil(scn.steps / SUMMARY_ROWS_PER_AGENT))))
+        rows = max(1, min(SUMMARY_ROWS_PER_AGENT, SUMMARY_ROWS // len(scn.ids)))
+        common.append(("record_every", max(1, math.ceil(scn.steps / rows))))
     if opts.telemetry_every is not None:
         common.append(("telemetry_every", opts.telemetry_every))
     if opts.auth_key:

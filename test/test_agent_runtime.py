@@ -193,6 +193,11 @@ class Net:
     def run(self) -> None:
         self.start()
         self.drain()
+        while any(g.more for g in self.groups):     # a batch stopped for its time budget: on, as the loop does
+            for g in self.groups:
+                if g.more:
+                    g.advance()
+            self.drain()
 
 
 def rows_of(port: FakePort) -> np.ndarray:
@@ -243,6 +248,31 @@ def test_a_batch_of_runtimes_equals_simulate_and_publishes_only_for_outside_read
     idle = net.ports[1].published
     assert idle == [0] + [k for k in range(1, scn.steps + 1) if k % IDLE_PUBLISH_EVERY == 0 or k == scn.steps]
     assert net.ports[3].published == list(range(scn.steps + 1))
+
+
+def test_a_large_batch_sends_each_agent_its_samples_rows_and_telemetry_on_exactly_its_own_steps(tmp_path):
+    # 150 agents in one process: each step visits only the agents with something to send;
+    # what each sends must be what it would send alone, by the closed form of its periods
+    from passcoord_ros.bench.scenarios import scale_scenario
+    scn = load_scenario(scale_scenario(150, seed=3, path=tmp_path / "n150.yaml", t_final=2.5))
+    echoed = 77                                     # someone outside echoes agent 77's topic
+    net = Net(scn, groups=(tuple(scn.ids),), record_every=3, telemetry_every=4)
+    net.ports[echoed].reader_count = lambda: 1
+    net.run()
+    assert all(rt.done and not rt.failure for rt in net.rts.values())
+    last = scn.steps
+    for c, i in enumerate(scn.ids):
+        port = net.ports[i]
+        idle = [k for k in range(1, last + 1) if (k + c) % IDLE_PUBLISH_EVERY == 0 or k == last]
+        if i == echoed:     # its reader is seen at step 0: every step
+            assert port.published == list(range(last + 1))
+        else:
+            assert port.published == [0] + idle, i
+        assert [int(r[0]) for r in port.rows] == [k for k in range(last + 1) if k % 3 == 0 or k == last], i
+        sent = [int(v[1]) for v in port.telemetry]    # (and once more from the finish)
+        assert sent == [k for k in range(last + 1) if k % 4 == 0 or k == last] + [last], i
+    ref = simulate(scn)
+    assert np.array_equal(np.array([net.rts[i].state for i in scn.ids]), np.array([ref.states[i][-1] for i in scn.ids]))
 
 
 @pytest.mark.parametrize("groups", [((1, 2), (3, 4)), ((1, 3), (2, 4)), ((1, 2, 3), (4,))])

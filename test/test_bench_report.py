@@ -78,8 +78,9 @@ def test_the_signed_network_is_judged_against_the_unsigned_one_of_its_pairs():
     assert "floor pair 4" in out["failed_runs"]
 
 
-def _large(ratio: float, startup: float, teardown: float, ok: bool = True) -> dict:
+def _large(ratio: float, startup: float, teardown: float, ok: bool = True, error: float = 4e-4) -> dict:
     net = {"ok": ok, "exit_code": 0 if ok else 3, "processes": 1, "startup_s": startup, "stepping_s": 100.0,
+           "converged": error <= 1e-3, "max_abs_error": error,
            "teardown_s": teardown, "wall_s": startup + 100.0 + teardown, "build_s": startup / 2,
            "results_on_disk_s": 0.5, "end_s": teardown + 2.0, "steps_per_s": 10.0 * ratio, "loadavg_before": 1.0,
            "procs": {"agent": {"rss_peak_mb_max": 600.0, "cpu_s_total": 130.0}}}
@@ -87,7 +88,8 @@ def _large(ratio: float, startup: float, teardown: float, ok: bool = True) -> di
         net.update(error="timeout: the run took longer than 900 s")
     sim = {"ok": True, "wall_s": 100.0, "process_wall_s": 103.0, "steps_per_s": 10.0, "rss_peak_mb": 400.0,
            "cpu_s": 100.0}
-    return {"agents": 1024, "edges": 1535, "seed": 2, "steps": 1000, "network": net, "simulate": sim,
+    return {"agents": 1024, "edges": 5119, "seed": 2, "steps": 4500, "t_final": 45.0, "tolerance": 1e-3,
+            "network": net, "simulate": sim,
             **({"ratio": ratio, "max_abs_y_difference": 0.0} if ok else {})}
 
 
@@ -96,15 +98,17 @@ def test_the_large_run_has_its_own_section_and_verdicts():
     out["large"] = _large(1.4, 20.0, 4.0)
     got = _verdict(out)
     large = {k: v for k, v in got.items() if k.startswith("N=1024")}
-    assert len(large) == 4 and all(large.values()), large
+    assert len(large) == 5 and all(large.values()), large
     table = report.format_table(out)
     assert "8. large: N=1024" in table and "network / simulate steps/s 1.40" in table
-    out["large"] = _large(0.3, 90.0, 40.0)
+    assert "network converged: max |y - y*| at the end 4.0e-04 (tolerance 0.001)" in table
+    out["large"] = _large(0.3, 90.0, 40.0, error=2e-3)
     large = {k: v for k, v in _verdict(out).items() if k.startswith("N=1024")}
-    assert sum(large.values()) == 1, large          # exit 0 only: ratio, start-up and teardown missed
+    assert sum(large.values()) == 1, large          # exit 0 only: convergence, ratio, start-up and teardown missed
+    assert "network NOT converged" in report.format_table(out)
     out["large"] = _large(1.0, 20.0, 4.0, ok=False)
     got = _verdict(out)
-    exit_row = "N=1024, 1000 steps, spawn's grouping: exit code (0 = finished)"
+    exit_row = "N=1024, 4500 steps, spawn's grouping: exit code (0 = finished)"
     assert "large N=1024" in out["failed_runs"] and not got[exit_row]
     assert "FAILED after" in report.format_table(out)
 

@@ -241,3 +241,16 @@ def test_a_launch_with_a_simulated_topic_plant_reaches_its_verdict(network, tmp_
     assert said == [f"inventory: t = 2 s, 200 steps: max |y_i - y_i*| = {ref.max_abs_error:.3g} "
                     f"(tolerance 1e-06): NOT converged"], (said, logs)
     assert np.isfinite(ref.max_abs_error) and not ref.converged
+
+
+@pytest.mark.parametrize("n, steps, every", [(4, 5000, 5), (4, 800, 1), (1024, 4500, 19), (1024, 200, 1)])
+def test_without_a_record_the_summary_parts_stay_small_in_all_whatever_the_size(tmp_path, n, steps, every):
+    # at most 1000 rows per agent, and about 250 000 for the whole network
+    from passcoord_ros.bench.scenarios import scale_scenario
+    scn = load_scenario(scale_scenario(n, seed=1, path=tmp_path / "s.yaml", t_final=steps * 0.01))
+    plan = network_plan(scn, RunOptions(mode="lockstep", domain_id=fresh_domain()), run_dir=tmp_path / "run",
+                        probe_domain=False)
+    assert {p.parameters["record_every"] for p in plan.agent_processes} == {every}
+    with_record = network_plan(scn, RunOptions(mode="lockstep", domain_id=fresh_domain(), record=tmp_path / "r.csv"),
+                               run_dir=tmp_path / "run2", probe_domain=False)
+    assert all("record_every" not in p.parameters for p in with_record.agent_processes)

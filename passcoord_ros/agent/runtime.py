@@ -443,6 +443,11 @@ class AgentRuntime:
             self.port.publish(self.sample(k, t, lam, z), network)
             self.published += network
 
+    @property
+    def publishes_each_step(self) -> bool:
+        """Whether :meth:`publish_step` sends at every step, not only on idle turns and the last."""
+        return self.readers_outside or self.via_bus or (self._echo and not self.bundled)
+
     def record_due(self, k: int) -> bool:
         """Whether step k goes to the record (every ``record_every`` steps, and the last)."""
         return self.recording and (k % self.opts.record_every == 0 or k >= self.n_steps)

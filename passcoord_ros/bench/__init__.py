@@ -14,9 +14,10 @@
 6. peak memory and CPU of every agent process, sampled from ``/proc``
    (:mod:`.procs`); where an agent process's memory goes and the per-step
    hot path (:mod:`.footprint`);
-8. large (``--large N``, default 1024, the scenario limit; 0 skips it): N agents, 1000
-   steps (``--large-steps``) through spawn in its default grouping, start-up, stepping
-   and teardown, peak memory and steps/s, against ``simulate`` of the same scenario.
+8. large (``--large N``, default 1024, the scenario limit; 0 skips it): N agents on a
+   random connected graph (average degree about 10) through spawn in its default grouping
+   to t = 45 s, where it converges (or ``--large-steps``): start-up, stepping and teardown,
+   peak memory, steps/s and convergence, against ``simulate`` of the same scenario.
 
 Prints a table on stdout (:mod:`.report`), progress on stderr, and writes
 everything as JSON. ``python -m passcoord_ros.bench`` and ``scripts/bench.py``
@@ -57,7 +58,7 @@ def run_bench(args) -> int:
     converge = not getattr(args, "no_converge", False)
     realtime = not getattr(args, "no_realtime", False)
     large = getattr(args, "large", None)
-    large_steps = int(getattr(args, "large_steps", None) or 1000)
+    large_steps = getattr(args, "large_steps", None)
     json_out = Path(getattr(args, "json_out", None) or DEFAULT_JSON)
     from . import report
     cap = float(getattr(args, "converge_cap", None) or 5 * report.TARGET_CONVERGE_WALL_S)

@@ -311,10 +311,14 @@ def run_converge(scale: list[dict], domains: Domains, cap_s: float) -> dict:
     return r
 
 
-#: The large network (the issue's: 1024 agents, spawn's default single process, 1000 steps, seed 2).
+#: The large network: 1024 agents (the scenario limit) in spawn's default single process, seed 2,
+#: on a random connected graph of average degree about 10 (a spanning tree plus 4 N chords), run
+#: to LARGE_T_FINAL: its continuous closed loop is within the tolerance of y* from 41.5 s on
+#: (matrix exponential, ``reference_convergence``; a tree plus N/2 chords would take 4211 s).
 LARGE_N = 1024
-LARGE_STEPS = 1000
 LARGE_SEED = 2
+LARGE_CHORDS_PER_AGENT = 4
+LARGE_T_FINAL = 45.0
 
 _SIMULATE_CHILD = """
 import json, resource, sys, time
@@ -418,25 +422,28 @@ def run_large_network(scn, domains: Domains, timeout: float) -> dict:
     return res
 
 
-def run_large(domains: Domains, work: Path, n: int = LARGE_N, steps: int = LARGE_STEPS,
+def run_large(domains: Domains, work: Path, n: int = LARGE_N, steps: int | None = None,
               seed: int = LARGE_SEED) -> dict:
     """N agents (the scenario limit) in spawn's default grouping against ``simulate`` of the same scenario.
 
-    Start-up, stepping and teardown wall times, peak RSS and steps/s of both; the network's
-    last y against simulate's (equal to the bit: they step the same floating-point operations).
+    To LARGE_T_FINAL (or ``steps``): start-up, stepping and teardown wall times, peak RSS and
+    steps/s of both, whether the network converged; its last y against simulate's (equal to the
+    bit: they step the same floating-point operations).
     """
     from ..core.scenario import load_scenario
-    path = scale_scenario(n, seed=seed, path=work / f"large_n{n}" / f"bench_n{n}.yaml")
+    path = scale_scenario(n, seed=seed, path=work / f"large_n{n}" / f"bench_n{n}.yaml", t_final=LARGE_T_FINAL,
+                          chords=LARGE_CHORDS_PER_AGENT * n)
     scn = load_scenario(path)
-    scn = scn.with_t_final(round(steps * scn.dt, 9))
+    if steps:
+        scn = scn.with_t_final(round(steps * scn.dt, 9))
     log(f"large: N={n}, {len(scn.graph.edges)} edges, {scn.steps} steps through spawn ...")
     net = run_large_network(scn, domains, timeout=900.0 + 2.0 * scn.steps)
     log("large: network " + (f"{net['steps_per_s']:.1f} steps/s, start-up {net['startup_s']:.1f} s, "
                              f"teardown {_fmt(net.get('teardown_s'))} s" if net["ok"] else "FAILED: " + net["error"]))
     log(f"large: simulate of the same scenario, {scn.steps} steps ...")
     sim = run_simulate(path, scn.t_final, timeout=1800.0)
-    out = {"agents": n, "edges": len(scn.graph.edges), "seed": seed, "steps": scn.steps, "network": net,
-           "simulate": sim}
+    out = {"agents": n, "edges": len(scn.graph.edges), "seed": seed, "steps": scn.steps, "t_final": scn.t_final,
+           "tolerance": scn.tolerance, "network": net, "simulate": sim}
     if net["ok"] and sim.get("ok"):
         out["ratio"] = net["steps_per_s"] / sim["steps_per_s"]
         out["max_abs_y_difference"] = max(abs(a - b) for a, b in zip(net["y"], sim["y"]))

@@ -163,6 +163,9 @@ def _large_verdicts(lg: dict | None) -> list[dict]:
     start, down = net.get("startup_s") if net["ok"] else None, net.get("teardown_s") if net["ok"] else None
     return [{"figure": f"N={n}, {lg['steps']} steps, spawn's grouping: exit code (0 = finished)",
              "value": float(net.get("exit_code", 3)), "target": "0", "ok": net.get("exit_code") == 0},
+            {"figure": f"N={n}: max |y - y*| at t = {lg.get('t_final', '?')} s (converged)",
+             "value": net.get("max_abs_error") if net["ok"] else None, "target": f"<= {lg.get('tolerance', '?')}",
+             "ok": bool(net.get("converged")) if net["ok"] else False},
             {"figure": f"N={n}: network / simulate steps/s", "value": ratio,
              "target": f">= {TARGET_LARGE_OVER_SIMULATE:g}",
              "ok": ratio is not None and ratio >= TARGET_LARGE_OVER_SIMULATE},
@@ -483,8 +486,8 @@ def _large(lg: dict) -> list[str]:
     a = (net.get("procs") or {}).get("agent", {})
     mon = (net.get("procs") or {}).get("monitor", {})
     lines = [f"8. large: N={lg['agents']} inventories, random connected graph (seed {lg['seed']}, "
-             f"{lg['edges']} edges), "
-             f"{lg['steps']} steps, lockstep, spawn's grouping ({net.get('processes', '?')} agent process(es)), signed",
+             f"{lg['edges']} edges), {lg['steps']} steps (t = {_f(lg.get('t_final'), 'g')} s), lockstep, "
+             f"spawn's grouping ({net.get('processes', '?')} agent process(es)), signed",
              f"   {'':10s} {'start-up s':>10s} {'stepping s':>10s} {'teardown s':>10s} {'wall s':>7s} "
              f"{'steps/s':>8s} {'peak RSS MB':>11s} {'CPU s':>7s}  exit"]
     if net["ok"]:
@@ -504,6 +507,9 @@ def _large(lg: dict) -> list[str]:
                  f"(target >= {TARGET_LARGE_OVER_SIMULATE:g}); "
                  f"max |y_network - y_simulate| at the end {_f(lg.get('max_abs_y_difference'), '.1e')}")
     if net["ok"]:
+        lines.append(f"   network {'converged' if net.get('converged') else 'NOT converged'}: max |y - y*| at the end "
+                     f"{_f(net.get('max_abs_error'), '.1e')} (tolerance {_f(lg.get('tolerance'), 'g')}); simulate "
+                     f"{_f(sim.get('max_abs_error'), '.1e')}")
         lines.append(f"   start-up: spawn's call to the first step (the agent process built its nodes in "
                      f"{_f(net.get('build_s'))} s); teardown: last step to the agent process's end (results on disk "
                      f"after {_f(net.get('results_on_disk_s'))} s); spawn returned {_f(net.get('end_s'))} s after "

@@ -39,15 +39,19 @@ def copy_scenario(src: Path, dst_dir: Path) -> Path:
     return dst
 
 
-def scale_scenario(n: int, seed: int, path: Path, t_final: float = T_FINAL, dt: float = 0.01) -> Path:
-    """An inventory network of ``n`` agents on a random connected graph, parameters from ``seed``."""
+def scale_scenario(n: int, seed: int, path: Path, t_final: float = T_FINAL, dt: float = 0.01,
+                   chords: int | None = None) -> Path:
+    """An inventory network of ``n`` agents on a random connected graph, parameters from ``seed``.
+
+    The graph is a random spanning tree plus ``chords`` random edges (default n/2).
+    """
     import numpy as np
     import yaml
 
     from ..core.graph import random_connected_graph
     rng = np.random.default_rng(seed)
     ids = list(range(1, n + 1))
-    graph = random_connected_graph(ids, extra_edges=n // 2, seed=seed)
+    graph = random_connected_graph(ids, extra_edges=n // 2 if chords is None else chords, seed=seed)
 
     def u(lo: float, hi: float) -> float:
         return round(float(rng.uniform(lo, hi)), 4)
@@ -58,7 +62,8 @@ def scale_scenario(n: int, seed: int, path: Path, t_final: float = T_FINAL, dt: 
                        "cost": {"type": "quadratic", "a": u(0.1, 0.4), "b": u(-0.2, 0.0), "c": 1.0},
                        "resource": u(1, 4)})
     doc = {"version": 1, "name": f"bench_n{n}",
-           "description": f"benchmark: {n} inventories on a random connected graph (seed {seed})",
+           "description": f"benchmark: {n} inventories on a random connected graph ({len(graph.edges)} edges, "
+                          f"seed {seed})",
            "graph": {"edges": [[a, b] for a, b in sorted(graph.edges)]},
            "time": {"dt": dt, "t_final": t_final},
            "controller": {"gamma": 1.0, "regulator": True},
