@@ -332,7 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="centralized reference run")
     _run_arguments(s)
-    s.add_argument("--scheme", choices=("sampled", "split", "exact"), default="sampled")
+    s.add_argument("--scheme", choices=("sampled", "split", "batched", "exact"), default="sampled",
+                   help="sampled: the network's own scheme, agent by agent (default); split: the same with "
+                        "external plants held as a plant node holds them; batched: sampled, vectorized over the "
+                        "agents (the same numbers, faster for large networks); exact: the continuous loop")
     s.set_defaults(func=cmd_simulate)
 
     n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")

@@ -102,3 +102,33 @@ def test_a_batch_refuses_nothing_silently_when_a_remote_value_is_missing():
     assert b.remote == sorted({j for i in (1, 2) for j, _ in scn.agent(i).neighbours} - {1, 2})
     with pytest.raises(KeyError):
         b.step(0.0, scn.dt, {})
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_the_batched_scheme_equals_the_sampled_reference_to_the_bit(name, tmp_path):
+    from passcoord_ros.core.simulate import simulate
+    scn = SCENARIOS[name]().with_t_final(2.0)
+    want, got = simulate(scn, record=tmp_path / "a.csv"), simulate(scn, "batched", record=tmp_path / "b.csv")
+    for field in ("t", "y", "lam", "z", "u", "d", "d0_hat"):
+        assert np.array_equal(getattr(got, field), getattr(want, field)), field
+    assert all(np.array_equal(got.states[i], want.states[i]) for i in scn.ids)
+    assert (tmp_path / "b.csv").read_bytes() == (tmp_path / "a.csv").read_bytes()
+    assert got.summary() == want.summary() and not np.array_equal(want.y[-1], want.y[0])
+
+
+def test_the_batched_scheme_stops_where_the_reference_does_and_names_the_same_agent():
+    from passcoord_ros.core.simulate import simulate
+    raw = _kind(_inventory_network(6, 8), {"type": "nonminimum_phase"})
+    raw["agents"][2]["initial"] = {"x": [0.0, 1000.0, 0.0]}     # cubic zero dynamics far out: it blows up
+    scn = scenario_from_dict(raw).with_t_final(1.0)
+    want, got = simulate(scn), simulate(scn, "batched")
+    assert want.diverged is not None and got.diverged == want.diverged
+    assert np.array_equal(got.y, want.y)
+
+
+def test_the_batched_scheme_refuses_external_plants_in_one_line():
+    from passcoord_ros.core.simulate import simulate
+    raw = _inventory_network(5, 9)
+    raw["agents"][0]["plant"] = {"type": "topic", "model": raw["agents"][0]["plant"]}
+    with pytest.raises(ValueError, match="no external plant"):
+        simulate(scenario_from_dict(raw), "batched")

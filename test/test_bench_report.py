@@ -88,8 +88,10 @@ def _large(ratio: float, startup: float, teardown: float, ok: bool = True, error
         net.update(error="timeout: the run took longer than 900 s")
     sim = {"ok": True, "wall_s": 100.0, "process_wall_s": 103.0, "steps_per_s": 10.0, "rss_peak_mb": 400.0,
            "cpu_s": 100.0}
+    batched = dict(sim, steps_per_s=40.0, wall_s=25.0)
     return {"agents": 1024, "edges": 5119, "seed": 2, "steps": 4500, "t_final": 45.0, "tolerance": 1e-3,
-            "network": net, "simulate": sim,
+            "network": net, "simulate": sim, "simulate_batched": batched, "ratio_batched": ratio / 4,
+            "max_abs_y_difference_batched": 0.0,
             **({"ratio": ratio, "max_abs_y_difference": 0.0} if ok else {})}
 
 
@@ -102,6 +104,7 @@ def test_the_large_run_has_its_own_section_and_verdicts():
     table = report.format_table(out)
     assert "8. large: N=1024" in table and "network / simulate steps/s 1.40" in table
     assert "network converged: max |y - y*| at the end 4.0e-04 (tolerance 0.001)" in table
+    assert "not judged) 0.35; max |y_network - y_batched| 0.0e+00" in table
     out["large"] = _large(0.3, 90.0, 40.0, error=2e-3)
     large = {k: v for k, v in _verdict(out).items() if k.startswith("N=1024")}
     assert sum(large.values()) == 1, large          # exit 0 only: convergence, ratio, start-up and teardown missed

@@ -326,7 +326,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 scn = load_scenario(sys.argv[1]).with_t_final(float(sys.argv[2]))
 t0 = time.monotonic()
-run = simulate(scn)
+run = simulate(scn, sys.argv[3])
 wall = time.monotonic() - t0
 use = resource.getrusage(resource.RUSAGE_SELF)
 print(json.dumps({"wall_s": wall, "steps": scn.steps, "y": [float(v) for v in run.y[-1]],
@@ -335,14 +335,14 @@ print(json.dumps({"wall_s": wall, "steps": scn.steps, "y": [float(v) for v in ru
 """
 
 
-def run_simulate(scenario: Path, t_final: float, timeout: float) -> dict:
+def run_simulate(scenario: Path, t_final: float, timeout: float, scheme: str = "sampled") -> dict:
     """``simulate`` of the scenario in a child process: wall time, steps/s, its peak RSS and CPU seconds."""
     import subprocess
     import sys
     from .procs import popen
     from ..supervisor import child_env
     env = child_env(0, scenario.parent)
-    proc = popen([sys.executable, "-c", _SIMULATE_CHILD, str(scenario), repr(t_final)], env,
+    proc = popen([sys.executable, "-c", _SIMULATE_CHILD, str(scenario), repr(t_final), scheme], env,
                  stdout=subprocess.PIPE)
     t0 = time.monotonic()
     try:
@@ -442,11 +442,16 @@ def run_large(domains: Domains, work: Path, n: int = LARGE_N, steps: int | None 
                              f"teardown {_fmt(net.get('teardown_s'))} s" if net["ok"] else "FAILED: " + net["error"]))
     log(f"large: simulate of the same scenario, {scn.steps} steps ...")
     sim = run_simulate(path, scn.t_final, timeout=1800.0)
+    log(f"large: simulate, batched (one vectorized batch, as the network's process steps), {scn.steps} steps ...")
+    batched = run_simulate(path, scn.t_final, timeout=1800.0, scheme="batched")
     out = {"agents": n, "edges": len(scn.graph.edges), "seed": seed, "steps": scn.steps, "t_final": scn.t_final,
-           "tolerance": scn.tolerance, "network": net, "simulate": sim}
+           "tolerance": scn.tolerance, "network": net, "simulate": sim, "simulate_batched": batched}
     if net["ok"] and sim.get("ok"):
         out["ratio"] = net["steps_per_s"] / sim["steps_per_s"]
         out["max_abs_y_difference"] = max(abs(a - b) for a, b in zip(net["y"], sim["y"]))
+    if net["ok"] and batched.get("ok"):
+        out["ratio_batched"] = net["steps_per_s"] / batched["steps_per_s"]
+        out["max_abs_y_difference_batched"] = max(abs(a - b) for a, b in zip(net["y"], batched["y"]))
     log(f"large: simulate {_fmt(sim.get('steps_per_s'))} steps/s; network / simulate {_fmt(out.get('ratio'))}")
     return out
 

@@ -503,9 +503,20 @@ def _large(lg: dict) -> list[str]:
                      f"{_f(sim['steps_per_s']):>8s} {_f(sim.get('rss_peak_mb')):>11s} {_f(sim.get('cpu_s')):>7s}  0")
     else:
         lines.append(f"   {'simulate':10s} FAILED: {sim.get('error', '')[:140]}")
+    bat = lg.get("simulate_batched")
+    if bat and bat.get("ok"):
+        lines.append(f"   {'batched':10s} {'-':>10s} {_f(bat['wall_s']):>10s} {'-':>10s} "
+                     f"{_f(bat['process_wall_s']):>7s} {_f(bat['steps_per_s']):>8s} "
+                     f"{_f(bat.get('rss_peak_mb')):>11s} {_f(bat.get('cpu_s')):>7s}  0")
+    elif bat:
+        lines.append(f"   {'batched':10s} FAILED: {bat.get('error', '')[:140]}")
     lines.append(f"   network / simulate steps/s {_f(lg.get('ratio'), '.2f')} "
                  f"(target >= {TARGET_LARGE_OVER_SIMULATE:g}); "
                  f"max |y_network - y_simulate| at the end {_f(lg.get('max_abs_y_difference'), '.1e')}")
+    if bat:
+        lines.append(f"   network / batched simulate (simulate --scheme batched: the computation alone, one batch; "
+                     f"not judged) {_f(lg.get('ratio_batched'), '.2f')}; max |y_network - y_batched| "
+                     f"{_f(lg.get('max_abs_y_difference_batched'), '.1e')}")
     if net["ok"]:
         lines.append(f"   network {'converged' if net.get('converged') else 'NOT converged'}: max |y - y*| at the end "
                      f"{_f(net.get('max_abs_error'), '.1e')} (tolerance {_f(lg.get('tolerance'), 'g')}); simulate "

@@ -146,6 +146,33 @@ class Batch:
         g, c = self._where[n]
         return g.state[:, c].copy()
 
+    def outputs(self) -> np.ndarray:
+        """The output y of every agent of the batch, in the order of :attr:`ids` (each plant's own)."""
+        y = np.empty(len(self.ids))
+        for g in self.groups:
+            y[g.columns] = g.plant.output(list(g.state[:g.nx]))
+        for n, s in self._single_state.items():
+            y[n] = self.models[n].plant.output(s[:self.nx[n]])
+        return y
+
+    def snapshot(self) -> list[np.ndarray]:
+        """Every state now, as arrays to keep: one per vectorized group, then one per single agent.
+
+        :meth:`unpack` turns a list of snapshots into each agent's history.
+        """
+        return [g.state.copy() for g in self.groups] + [self._single_state[n].copy() for n in self.singles]
+
+    def unpack(self, snapshots: list[list[np.ndarray]]) -> dict[int, np.ndarray]:
+        """Each agent's states over the snapshots, ``(len(snapshots), n_state)``, by id."""
+        out: dict[int, np.ndarray] = {}
+        for p, g in enumerate(self.groups):
+            stack = np.array([snap[p] for snap in snapshots])       # (K, n_state, columns)
+            for c, n in enumerate(g.columns.tolist()):
+                out[self.ids[n]] = np.ascontiguousarray(stack[:, :, c])
+        for q, n in enumerate(self.singles, start=len(self.groups)):
+            out[self.ids[n]] = np.array([snap[q] for snap in snapshots])
+        return out
+
     def states(self) -> dict[int, np.ndarray]:
         """Every agent's state, by id."""
         return {i: self.state(i) for i in self.ids}

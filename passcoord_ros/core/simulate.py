@@ -238,6 +238,61 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
                    {i: h[:k + 1] for i, h in history.items()})
 
 
+def simulate_batched(scn: Scenario, record: Path | None = None, progress: Progress | None = None) -> RunResult:
+    """The sampled scheme with every agent in one :class:`~.batch.Batch`, as a lockstep process steps.
+
+    :func:`simulate_sampled`'s numbers to the bit, in a fraction of its time for a large network.
+    """
+    from .batch import AgentRaised, Batch
+    agents = scn.agents
+    if any(a.plant.external for a in agents):
+        raise ValueError("the batched scheme steps no external plant (use sampled or split)")
+    n_steps, dt = scn.steps, scn.dt
+    batch = Batch(agents, {a.id: scn.initial[a.id] for a in agents})
+    y_star = dict(zip(scn.ids, scn.optimum.y_star))
+    ys = np.empty((n_steps + 1, len(agents)))
+    lams, zs = np.empty_like(ys), np.empty_like(ys)
+    snapshots = []
+    writer = RecordWriter(record, COLUMNS) if record else None
+    every = max(1, n_steps // 100)
+    k, diverged = 0, None
+    try:
+        for k in range(n_steps + 1):
+            t = k * dt
+            snapshots.append(batch.snapshot())
+            with np.errstate(all="ignore"):
+                ys[k] = batch.outputs()
+            lam, z = batch.lam_z()
+            lams[k], zs[k] = lam, z
+            if writer:
+                for a, s in zip(agents, batch.states().values()):
+                    writer.write(with_y_star(agent_row(a, k, t, s), y_star[a.id]))
+            if k % 64 == 0 or not (np.all(np.abs(lam) <= DIVERGENCE_BOUND)
+                                   and np.all(np.abs(ys[k]) <= DIVERGENCE_BOUND)):
+                diverged = _divergence(agents, k, t, batch.states(), ys[k])
+                if diverged:
+                    break
+            if k == n_steps:
+                break
+            try:
+                with np.errstate(all="ignore"):
+                    batch.step(t, dt, lam_z=(lam, z))
+            except AgentRaised as exc:
+                if isinstance(exc.error, UserCodeError):
+                    raise ModelFailure(f"agent {exc.agent}'s plant at t = {t:g}: {exc.error.message}") from None
+                raise ModelFailure(f"agent {exc.agent}'s model raised at t = {t:g}: {type(exc.error).__name__}: "
+                                   f"{' '.join(str(exc.error).split())}") from None
+            if progress and k % every == 0:
+                progress(k, n_steps)
+    finally:
+        if writer:
+            writer.close()
+    if progress:
+        progress(n_steps, n_steps)
+    return _result(scn, np.arange(k + 1) * dt, ys[:k + 1], lams[:k + 1], zs[:k + 1], diverged,
+                   batch.unpack(snapshots))
+
+
 def _breakpoints(scn: Scenario) -> list[float]:
     """Times where the closed loop switches: disturbances on, compensation on."""
     times = {0.0, scn.t_final}
@@ -307,13 +362,16 @@ def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
     ----------
     scn : Scenario
         From :func:`load_scenario` or :func:`scenario_from_dict`.
-    scheme : {"sampled", "split", "exact"}
+    scheme : {"sampled", "split", "batched", "exact"}
         ``sampled`` (default) is the network's own scheme: every agent holds its
         neighbours' values over a step and takes one RK4 step, the very function the
         agent nodes call (a lockstep ROS run equals it to the bit). ``split`` is the same
         for agents whose plant is external (``type: topic``) as they run with a plant
         node: the plant holds u_k over the step, the agent holds y_k. ``exact`` integrates
-        the continuous closed loop (solve_ivp, DOP853) on the same grid.
+        the continuous closed loop (solve_ivp, DOP853) on the same grid. ``batched`` is
+        ``sampled`` computed as one vectorized batch, as a lockstep process of many agents
+        steps them: the same numbers to the bit, many times faster for a large network (no
+        external plants).
     record : Path, optional
         Also write the run as CSV (the ``--record`` format).
     progress : callable, optional
@@ -338,4 +396,6 @@ def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
         return simulate_sampled(scn, record, progress, split=True)
     if scheme == "exact":
         return simulate_exact(scn, record, progress)
-    raise ValueError(f"unknown scheme {scheme!r} (expected sampled, split or exact)")
+    if scheme == "batched":
+        return simulate_batched(scn, record, progress)
+    raise ValueError(f"unknown scheme {scheme!r} (expected sampled, split, batched or exact)")
