@@ -39,6 +39,16 @@ STALE_AFTER_S = 2.0
 #: A last log line needs a moment on /rosout before its writer is destroyed.
 #: The monitor looks at its inputs this often (see main).
 POLL_S = 0.05
+#: A poll builds a wait set over two subscriptions per agent: with a thousand agents it takes tens
+#: of ms, so the monitor waits long enough between polls that they take at most this share of a
+#: core (no telemetry is lost: each agent sends at most every N / 200 s into a reader 20 deep).
+MAX_POLL_SHARE = 0.1
+MAX_POLL_WAIT_S = 1.0
+
+
+def poll_wait(spent_s: float, poll_s: float) -> float:
+    """How long to sleep after a poll that took ``spent_s``: ``poll_s``, or more for a slow poll."""
+    return min(max(poll_s, spent_s * (1.0 / MAX_POLL_SHARE - 1.0)), MAX_POLL_WAIT_S)
 ROSOUT_LINGER_S = 0.5
 
 
@@ -267,8 +277,9 @@ def main(args: list[str] | None = None) -> int:
         # lost, and each poll (about 0.5 ms) costs the agents' cores 1 % instead of 5 % at 100 Hz.
         poll_s = min(POLL_S, 0.5 / node.params["rate_hz"])
         while rclpy.ok():
+            began = time.monotonic()
             serve_ready(executor)
-            time.sleep(poll_s)
+            time.sleep(poll_wait(time.monotonic() - began, poll_s))
             if node.all_done() and not node.verdict_said:
                 node._report()
                 node.say_verdict()

@@ -237,3 +237,10 @@ def test_the_diagnostics_array_made_by_hand_is_the_message_rclpy_reads():
         arr.status.append(st)
     assert deserialize_message(encode_statuses(17, 5, statuses), DiagnosticArray) == arr
     assert deserialize_message(encode_statuses(0, 0, []), DiagnosticArray) == DiagnosticArray()
+
+
+def test_the_monitor_polls_less_often_when_a_poll_is_slow_so_polling_stays_a_tenth_of_a_core():
+    from passcoord_ros.monitor_node import poll_wait
+    assert poll_wait(0.001, 0.05) == 0.05                       # a small network: the usual 20 polls a second
+    assert abs(poll_wait(0.045, 0.05) - 0.405) < 1e-12           # 45 ms a poll (1024 agents): 45 / 450 ms
+    assert poll_wait(0.5, 0.05) == 1.0                           # never more than a second between polls
