@@ -49,6 +49,8 @@ MAX_POLL_WAIT_S = 1.0
 def poll_wait(spent_s: float, poll_s: float) -> float:
     """How long to sleep after a poll that took ``spent_s``: ``poll_s``, or more for a slow poll."""
     return min(max(poll_s, spent_s * (1.0 / MAX_POLL_SHARE - 1.0)), MAX_POLL_WAIT_S)
+
+
 ROSOUT_LINGER_S = 0.5
 
 
