@@ -425,8 +425,15 @@ def _bundles(scn: Scenario, ids: list[int], opts: AgentOptions, batched: bool,
 
 
 def _link(nodes: list[AgentNode], bundles: ProcessBundles | None, key: bytes | None) -> BundleLink | None:
-    """The process's bundle publisher and readers, on its first node, known to every node; None without bundles."""
-    link = BundleLink(nodes[0], bundles, [n.rt for n in nodes], key, nodes[0]._group) if bundles else None
+    """The process's bundle publisher and readers, known to every node; None without bundles.
+
+    They are node ``agent_<first>``'s (the graph scans of other processes take any other
+    publisher of ``bundle_<first>`` for a foreign one), whatever order ``agent_ids`` lists.
+    """
+    link = None
+    if bundles:
+        owner = next(n for n in nodes if n.model_id == bundles.first)
+        link = BundleLink(owner, bundles, [n.rt for n in nodes], key, owner._group)
     for n in nodes:
         n.link = link
     return link
@@ -446,7 +453,7 @@ def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOpti
     nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids, lean=lean, own_keeper=False,
                         checked=host.checked if host else None, gate=gate, bundles=bundles) for agent_id in ids]
     keeper = proc.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
-                                       "/" + scn.name)
+                                       "/" + scn.name, bundles=bundles)
     for n in nodes:
         n.keeper = keeper
     if host is not None:

@@ -6,7 +6,8 @@ agent, and the graph is read once per round for the whole process rather than on
 and neighbour.
 
 :class:`GraphScan` looks for *foreign publishers*: a publisher on the coupling topic of a
-neighbour j of one of the process's agents that is not node ``agent_j``. It lists the graph's
+neighbour j of one of the process's agents that is not node ``agent_j`` (or on the bundle
+topic of a process it reads, ``bundle_f``, that is not node ``agent_f``). It lists the graph's
 nodes once, leaves out the process's own (they publish their own topic only) and asks each
 remaining node what it publishes, at most :data:`QUERIES_PER_ROUND` nodes per round; a sweep
 starts every :data:`~.agent.constants.FOREIGN_CHECK_EVERY` rounds, and one full sweep is made
@@ -21,9 +22,10 @@ from collections import Counter, deque
 from typing import TYPE_CHECKING, Callable, Iterable, Protocol
 
 from .agent.constants import FOREIGN_CHECK_EVERY
-from .core.wire import coupling_topic
+from .core.wire import bundle_topic, coupling_topic
 
 if TYPE_CHECKING:
+    from .agent.bundle import ProcessBundles
     from .agent.runtime import AgentRuntime
 
 #: Nodes of the graph asked what they publish per diagnostics round (a sweep spans rounds).
@@ -46,13 +48,21 @@ class Graph(Protocol):
         """The ``(topic, types)`` a node publishes."""
 
 
-def watched_topics(runtimes: Iterable["AgentRuntime"], namespace: str) -> dict[str, list]:
-    """Each coupling topic the runtimes read, fully qualified: ``[(j, runtime), ...]`` watching it."""
+def watched_topics(runtimes: Iterable["AgentRuntime"], namespace: str,
+                   bundles: "ProcessBundles | None" = None) -> dict[str, list]:
+    """Each coupling topic the runtimes read, fully qualified: ``[(j, runtime), ...]`` watching it.
+
+    A neighbour j read through the bundle of the process whose first agent is f adds that
+    bundle's topic, ``(f, runtime)``: its one publisher is node ``agent_f``.
+    """
     ns = namespace.rstrip("/")
+    via = bundles.via if bundles is not None else {}
     watch: dict[str, list] = {}
     for rt in runtimes:
         for j in rt.nbrs:
             watch.setdefault(f"{ns}/{coupling_topic(j)}", []).append((j, rt))
+        for first in sorted({via[j] for j in rt.nbrs if j in via}):
+            watch.setdefault(f"{ns}/{bundle_topic(first)}", []).append((first, rt))
     return watch
 
 
@@ -64,8 +74,9 @@ class GraphScan:
     """
 
     def __init__(self, graph: Graph, runtimes: list["AgentRuntime"], namespace: str,
-                 local: Iterable[tuple[str, str]], per_round: int = QUERIES_PER_ROUND) -> None:
-        self.graph, self.runtimes, self.namespace = graph, runtimes, namespace
+                 local: Iterable[tuple[str, str]], per_round: int = QUERIES_PER_ROUND,
+                 bundles: "ProcessBundles | None" = None) -> None:
+        self.graph, self.runtimes, self.namespace, self.bundles = graph, runtimes, namespace, bundles
         self.local = Counter((name, _ns(ns)) for name, ns in local)
         self.per_round = per_round
         self.rounds = 0
@@ -75,7 +86,7 @@ class GraphScan:
 
     def start_sweep(self) -> None:
         """List the graph's nodes (one query) and queue every one that is not the process's own."""
-        self._watch = watched_topics(self.runtimes, self.namespace)
+        self._watch = watched_topics(self.runtimes, self.namespace, self.bundles)
         own = Counter(self.local)
         queue = []
         try:
@@ -132,11 +143,11 @@ class Housekeeper:
     """
 
     def __init__(self, host, nodes: list, publish: Callable[[list], None], namespace: str,
-                 per_round: int = QUERIES_PER_ROUND) -> None:
+                 per_round: int = QUERIES_PER_ROUND, bundles: "ProcessBundles | None" = None) -> None:
         self.host, self.nodes, self.publish = host, nodes, publish
         local = list(nodes) + ([host] if all(host is not n for n in nodes) else [])
         self.scan = GraphScan(host, [n.rt for n in nodes], namespace,
-                              [(n.get_name(), n.get_namespace()) for n in local], per_round)
+                              [(n.get_name(), n.get_namespace()) for n in local], per_round, bundles)
         self._waiting = list(nodes)
         self._final_done = False
         self._barrier = host.create_timer(BARRIER_PERIOD_S, self.check_start)

@@ -29,7 +29,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .core.wire import (COUPLING_FIELDS, INPUT_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS,  # noqa: F401 - re-exported
-                        coupling_topic, status_topic, telemetry_topic)
+                        bundle_topic, coupling_topic, status_topic, telemetry_topic)
 from .protocol import MAX_MAGNITUDE, Rejected, Sample, check_values  # noqa: F401 - re-exported
 from .signing import _CDR_LE, _DIGEST_HEX, HMAC_PREFIX, RawLayout, Signer, _dim, kind_tag
 
@@ -297,11 +297,6 @@ def check_stamped(msg: Float64MultiArray, fields: tuple[str, ...], agent: int, r
 BUNDLE_ROWS_LABEL = "agents"
 _BUNDLE_TAG = kind_tag("bundle")
 _ROW = len(COUPLING_FIELDS)
-
-
-def bundle_topic(first: int) -> str:
-    """The bundle topic of the process whose first agent is ``first``, relative to the run's namespace."""
-    return f"bundle_{first}"
 
 
 def bundle_max_bytes(rows: int) -> int:

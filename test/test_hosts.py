@@ -153,7 +153,11 @@ def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
 
 
 def test_bundles_between_processes_on_two_hosts_equal_the_reference(two_hosts, network, tmp_path):
-    """Agents 1, 2 in one process on one host, 3, 4 in one on the other: one signed bundle each per step."""
+    """Agents 1, 2 in one process on one host, 3, 4 in one on the other: one signed bundle each per step.
+
+    No foreign publisher on the bundle topics either (the second process lists its agents as
+    [4, 3]: its bundle is still node agent_3's).
+    """
     hosts, _ = two_hosts
     scenario, rec = network / "inventory.yaml", tmp_path / "rec"
     rec.mkdir()
@@ -164,7 +168,7 @@ def test_bundles_between_processes_on_two_hosts_equal_the_reference(two_hosts, n
                ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET", ROS_LOG_DIR=str(tmp_path / "ros_log"), PYTHONPATH=str(ROOT))
     procs = []
     try:
-        for ids, host in (("[1,2]", hosts[0]), ("[3,4]", hosts[1])):
+        for ids, host in (("[1,2]", hosts[0]), ("[4,3]", hosts[1])):    # listed in any order
             procs.append(_run_on(host, [sys.executable, "-m", "passcoord_ros.agent_node", "--ros-args",
                                         "-p", f"scenario:={scenario}", "-p", f"agent_ids:={ids}",
                                         "-p", "bundle_layout:=[1,2,0,3,4]", "-p", f"auth_key_file:={key}",
@@ -189,3 +193,5 @@ def test_bundles_between_processes_on_two_hosts_equal_the_reference(two_hosts, n
     assert [facts[a]["bundles_sent"] for a in (1, 3)] == [scn.steps + 1] * 2
     assert all(facts[a]["published"] <= scn.steps // 64 + 2 for a in ref.ids)
     assert all(facts[a]["rejected"] == {} for a in ref.ids)
+    # each process's graph scan watches the bundle topic it reads: its one publisher is agent_<first>
+    assert all(facts[a]["foreign"] == [] for a in ref.ids), {a: facts[a]["foreign"] for a in ref.ids}

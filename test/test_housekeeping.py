@@ -63,6 +63,24 @@ def test_one_sweep_for_the_process_finds_every_foreign_publisher_and_no_own_node
     assert len(graph.asked) == 4                         # one query per other node, not per agent and neighbour
 
 
+def test_a_foreign_publisher_on_a_bundle_topic_is_found_for_every_agent_that_reads_through_it():
+    from passcoord_ros.agent.bundle import process_bundles
+    # processes [1, 2] and [3, 4] on a ring 1-2-3-4-1: this process reads bundle_3 for 2 (its 3) and 1 (its 4)
+    nbrs = {1: [2, 4], 2: [1, 3], 3: [2, 4], 4: [3, 1]}
+    plan = process_bundles(((1, 2), (3, 4)), (1, 2), nbrs)
+    graph = FakeGraph({("agent_3", NS): own(3) + [f"{NS}/bundle_3"],               # the genuine bundle publisher
+                       ("agent_4", NS): own(4),
+                       ("rogue", "/"): [f"{NS}/bundle_3"]})                        # a second one
+    a1, a2 = rt(nbrs[1]), rt(nbrs[2])
+    scan = GraphScan(graph, [a1, a2], NS, [("agent_1", NS), ("agent_2", NS)], bundles=plan)
+    scan.final()
+    assert a1.foreign == a2.foreign == {"/rogue"}
+    clean = FakeGraph({("agent_3", NS): own(3) + [f"{NS}/bundle_3"]})
+    b1, b2 = rt(nbrs[1]), rt(nbrs[2])
+    GraphScan(clean, [b1, b2], NS, [("agent_1", NS), ("agent_2", NS)], bundles=plan).final()
+    assert b1.foreign == b2.foreign == set()
+
+
 def test_a_node_with_the_name_of_one_of_ours_elsewhere_is_still_asked():
     graph = FakeGraph({("agent_1", NS): own(1)})
     graph.extra = [("agent_1", NS)]                      # a second node of that name: listed twice

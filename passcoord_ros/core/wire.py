@@ -28,6 +28,11 @@ def coupling_topic(agent: int) -> str:
     return f"agent_{agent}/coupling"
 
 
+def bundle_topic(first: int) -> str:
+    """The bundle topic of the process whose first agent is ``first``, relative to the run's namespace."""
+    return f"bundle_{first}"
+
+
 def telemetry_topic(agent: int) -> str:
     """Agent ``agent``'s telemetry topic, relative to the run's namespace."""
     return f"agent_{agent}/telemetry"
