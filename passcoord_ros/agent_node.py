@@ -433,7 +433,7 @@ def _link(nodes: list[AgentNode], bundles: ProcessBundles | None, key: bytes | N
     link = None
     if bundles:
         owner = next(n for n in nodes if n.model_id == bundles.first)
-        link = BundleLink(owner, bundles, [n.rt for n in nodes], key, owner._group)
+        link = BundleLink(owner, bundles, [n.rt for n in nodes], key, owner._group, owner._overridable)
     for n in nodes:
         n.link = link
     return link

@@ -10,7 +10,7 @@ that reads it, under the reason, as a refused sample would be.
 from __future__ import annotations
 
 from functools import partial
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Callable
 
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -30,13 +30,17 @@ class BundleLink:
     """The bundles of the process whose agents are ``runtimes`` (batch order), over ``node``'s entities."""
 
     def __init__(self, node: "Node", plan: ProcessBundles, runtimes: list["AgentRuntime"], key: bytes | None,
-                 callback_group=None) -> None:
+                 callback_group=None, overridable: Callable[[str], Any] = lambda topic: None) -> None:
+        """``overridable(topic)``: the QoS overriding options of a bundle topic (``-p qos_overrides...``)."""
         self.plan, self.key = plan, key
         self.run_id = runtimes[0].run_id
         self.router = router = BundleRouter(plan, runtimes)
-        self.pub = node.create_publisher(Float64MultiArray, bundle_topic(plan.first), coupling_qos(8))
+        own = bundle_topic(plan.first)
+        self.pub = node.create_publisher(Float64MultiArray, own, coupling_qos(8),
+                                         qos_overriding_options=overridable(own))
         self.subs = {first: node.create_subscription(
             Float64MultiArray, bundle_topic(first), partial(self.on_coupling, first), coupling_reader_qos(True),
+            qos_overriding_options=overridable(bundle_topic(first)),
             raw=True, callback_group=callback_group, event_callbacks=SubscriptionEventCallbacks(
                 liveliness=partial(self._liveliness, first),
                 message_lost=lambda s, first=first: router.lost(first, s.total_count_change)))
