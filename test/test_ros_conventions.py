@@ -195,9 +195,10 @@ def test_qos_overrides_reach_the_bundle_topics(network, tmp_path, ros_node):
     node, domain, ctx = ros_node
     scenario = network / "inventory.yaml"
     topic = "/inventory/bundle_1"
+    overrides = {f"qos_overrides.{topic}.publisher.reliability": "best_effort",
+                 "qos_overrides./inventory/bundle_3.subscription.depth": "16"}
     proc = start_agent(scenario, 1, domain, tmp_path / "a12.log", start_timeout=30.0, agent_ids="[1,2]",
-                       bundle_layout="[1,2,0,3,4]", **{f"qos_overrides.{topic}.publisher.reliability": "best_effort",
-                                                      "qos_overrides./inventory/bundle_3.subscription.depth": "16"})
+                       bundle_layout="[1,2,0,3,4]", **overrides)
     try:
         spin_until(node, ctx, lambda: bool(node.get_publishers_info_by_topic(topic)), 30, "the bundle publisher")
         assert node.get_publishers_info_by_topic(topic)[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
