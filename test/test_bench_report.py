@@ -161,16 +161,20 @@ def test_processes_that_send_bundles_are_judged_against_one_process(bundled, ok)
     out = _out([0.9], rt_age=1, rt_p99=1.2, converge_wall=60.0)
     out["scale"] = [_scale_row("spawn", 1, 1000.0, 0.2), _scale_row("4/core", 8, bundled, 56.0),
                     _scale_row("4/core, no bundles", 8, 55.0, 180.0)]
-    out["scale"][2]["floor"] = {"ok": True, "rounds_per_s": 410.0, "cpu_us_per_round": 4700.0}
+    out["scale"][2]["floor"] = {"ok": True, "rounds_per_s": 410.0, "cpu_us_per_round": 4700.0,
+                                "with_model": {"ok": True, "rounds_per_s": 290.0, "cpu_us_per_round": 6900.0}}
     report.summarize(out)
     verdict = {v["figure"]: v for v in out["verdict"]}
     row = verdict["N=128, 8 procs (bundles) / 1 proc, steps/s"]
     assert row["value"] == pytest.approx(bundled / 1000.0) and row["ok"] is ok
     floor = verdict["  raw rclpy floor of those 8 procs / 1 proc's network"]
     assert floor["value"] == pytest.approx(0.41) and floor["target"] == "-"      # reported, not judged
+    with_model = verdict["  the same floor + each process's batch step / 1 proc's network"]
+    assert with_model["value"] == pytest.approx(0.29) and with_model["target"] == "-"
     text = report.format_table(out)
     assert "4/core, no bundles" in text and "180.0" in text     # the messages per step, beside
     assert "raw rclpy floor of the bundled exchange, N=128, 8 processes" in text and "410 rounds/s" in text
+    assert "(floor + model): 290 rounds/s, CPU 6900 us/round" in text
 
 
 def test_the_bundled_floor_runs_one_process_per_group_with_a_bundle_sized_message():
@@ -181,4 +185,7 @@ def test_the_bundled_floor_runs_one_process_per_group_with_a_bundle_sized_messag
     assert graph.ids == (1, 3)
     assert graph.agent(1).neighbours == [(3, 1.0)] and graph.agent(3).neighbours == [(1, 1.0)]
     assert graph.rows == {1: 1, 3: 2}          # agent 2 is read outside its process; 3 and 4 both are
+    assert graph.groups == {1: [1, 2], 3: [3, 4]}                  # with the model: each steps its own batch
+    m = bench_floor._BatchModel(str(scn.path), graph.groups[3])
+    assert m.batch.ids == [3, 4] and sorted(m.remote) == [2]
     assert bench_floor._head(2)[-8:-4] == (14).to_bytes(4, "little")   # the CDR length: 2 rows of 7 doubles

@@ -60,6 +60,22 @@ class _Model:
         self.state = self.model.step(k * self.dt, self.state, self.dt, self.held)
 
 
+class _BatchModel:
+    """A process's agents' step as one batch (a grouped run's computation), the others' values held."""
+
+    def __init__(self, scenario: str, group: list[int]) -> None:
+        from ..core.batch import Batch
+        from ..core.scenario import load_scenario
+        scn = load_scenario(scenario)
+        self.batch = Batch([scn.agent(i) for i in group], scn.initial)
+        self.remote = {j: (0.5, 0.25) for j in self.batch.remote}
+        self.dt = scn.dt
+
+    def step(self, k: int) -> None:
+        """Step every agent of the process once, at round ``k``."""
+        self.batch.step(k * self.dt, self.dt, self.remote)
+
+
 class _Exchange:
     """One floor agent's endpoints: its topic, its neighbours' readers and one wait set over them."""
 
@@ -112,7 +128,7 @@ class _Exchange:
         return not ready
 
 
-def _rounds(ex: _Exchange, agent: int, rounds: int, deadline: float, model: _Model | None) -> dict:
+def _rounds(ex: _Exchange, agent: int, rounds: int, deadline: float, model: _Model | _BatchModel | None) -> dict:
     """The exchange itself: ``rounds`` rounds, each after every neighbour's previous one is in."""
     heard = [0] * len(ex.subs)   # rounds received from each neighbour
     waits = empty = 0
@@ -185,7 +201,7 @@ def _paced(ex: _Exchange, agent: int, rounds: int, rate: float, start_wall: floa
 
 def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, namespace: str,
            scenario: str | None = None, extras: frozenset[str] = frozenset(), rate: float = 0.0,
-           start_wall: float = 0.0, rows: int = 1) -> int:
+           start_wall: float = 0.0, rows: int = 1, group: list[int] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
@@ -194,7 +210,9 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
         from ..middleware import bound_reader_memory
         bound_reader_memory()
     # the floor plus the one thing a step must compute: the agent's own model step
-    model = _Model(scenario, agent, neighbours) if "model" in extras else None
+    model = None
+    if "model" in extras:    # a process of a grouped run: its agents' batch step
+        model = _BatchModel(scenario, group) if group else _Model(scenario, agent, neighbours)
     rclpy.init()
     node = None
     try:
@@ -224,7 +242,8 @@ class ProcessGraph:
 
     Each one's neighbours are the processes its agents neighbour, and its message holds ``rows``
     samples: its agents that someone outside reads. The floor on it is the raw exchange of a run
-    whose processes send each other bundles.
+    whose processes send each other bundles; with the ``model`` extra, each process also steps
+    its ``groups`` agents as one batch every round (the floor plus the grouped run's computation).
     """
 
     def __init__(self, scn, groups) -> None:
@@ -236,6 +255,7 @@ class ProcessGraph:
         self._neighbours = {min(g): sorted({first[j] for i in g for j, _ in scn.agent(i).neighbours} - {min(g)})
                             for g in groups}
         self.rows = {p: max(1, len(agents)) for p, agents in outside.items()}
+        self.groups = {min(g): sorted(g) for g in groups}
 
     def agent(self, p: int) -> SimpleNamespace:
         """Process ``p`` as a floor agent: its neighbouring processes."""
@@ -248,11 +268,12 @@ PACED_LEAD_S = 6.0
 
 def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeout: float = 60.0,
               env_extra: dict[str, str] | None = None, extras: tuple[str, ...] = (), rate: float = 0.0,
-              rows: dict[int, int] | None = None) -> dict:
+              rows: dict[int, int] | None = None, groups: dict[int, list[int]] | None = None) -> dict:
     """One floor exchange on ``scn``'s graph, one process per agent; its rate, or ``ok: False`` and why.
 
     ``rate`` > 0: the realtime pattern at that many rounds per second on one grid (:func:`_paced`).
-    ``rows``: each agent's message holds that many samples (a bundle's, :class:`ProcessGraph`).
+    ``rows``: each agent's message holds that many samples (a bundle's, :class:`ProcessGraph`);
+    ``groups``: with the ``model`` extra, each steps those agents as one batch every round.
     """
     from ..spawn import _stop, child_env
     from .procs import popen
@@ -270,7 +291,8 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
                                     "--neighbours", nbrs, "--rounds", str(rounds), "--timeout", str(timeout),
                                     "--tag", marker, "--scenario", str(scn.path), "--extras", ",".join(extras),
                                     "--rate", str(rate), "--start-wall", str(start_wall),
-                                    "--rows", str((rows or {}).get(i, 1))],
+                                    "--rows", str((rows or {}).get(i, 1)),
+                                    "--group", ",".join(str(v) for v in (groups or {}).get(i, ()))],
                                    env, stdout=subprocess.PIPE, stderr=err))
             outs = []
             for p in procs:
@@ -320,12 +342,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=0.0, help="paced (realtime) rounds per second; 0: lockstep")
     p.add_argument("--start-wall", type=float, default=0.0, help="paced: wall-clock time of round 0")
     p.add_argument("--rows", type=int, default=1, help="samples of 7 doubles per message (a bundle: its senders)")
+    p.add_argument("--group", default="", help="--extras model: the ids of the process's agents, one batch step")
     a = p.parse_args(argv)
     extras = frozenset(v for v in a.extras.split(",") if v)
     if extras - set(EXTRAS) or ("model" in extras and not a.scenario):
         p.error(f"--extras: choose from {', '.join(EXTRAS)} (model needs --scenario)")
     return _child(a.agent, [int(v) for v in a.neighbours.split(",") if v], a.rounds, a.timeout, a.namespace,
-                  a.scenario, extras, a.rate, a.start_wall, max(1, a.rows))
+                  a.scenario, extras, a.rate, a.start_wall, max(1, a.rows),
+                  [int(v) for v in a.group.split(",") if v] or None)
 
 
 def _median(values) -> float | None:

@@ -238,7 +238,12 @@ def _bundle_floor(scn, k: int, domains: Domains, work: Path, rounds: int) -> dic
     graph = ProcessGraph(scn, agent_groups(scn, tuple(scn.ids), k))
     log(f"scale: raw floor of the bundled exchange, {len(graph.ids)} processes, rows {sorted(graph.rows.values())} ...")
     f = run_floor(graph, domains, work, str(scn.path.parent), rounds, timeout=120.0, rows=graph.rows)
-    return {k: f.get(k) for k in ("ok", "rounds_per_s", "cpu_us_per_round", "error")}
+    out = {k: f.get(k) for k in ("ok", "rounds_per_s", "cpu_us_per_round", "error")}
+    log("scale: the same floor, each process also stepping its agents' batch every round ...")
+    fm = run_floor(graph, domains, work, str(scn.path.parent), rounds, timeout=120.0, rows=graph.rows,
+                   extras=("model",), groups=graph.groups)
+    out["with_model"] = {k: fm.get(k) for k in ("ok", "rounds_per_s", "cpu_us_per_round", "error")}
+    return out
 
 
 def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> list[dict]:

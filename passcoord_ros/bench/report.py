@@ -91,17 +91,25 @@ def _bundle_verdict(out: dict) -> dict | None:
             "ok": x is not None and x >= TARGET_BUNDLED_OVER_ONE}
 
 
-def _bundle_floor_row(out: dict) -> dict | None:
-    """Beside the bundle verdict: the raw floor of the same processes over one process's network (not judged)."""
+def _bundle_floor_rows(out: dict) -> list[dict]:
+    """Beside the bundle verdict: the raw floor of the same processes (and with the model) over one process's network.
+
+    Reported, not judged.
+    """
     scale = out.get("scale") or []
     floors = [r for r in scale if (r.get("floor") or {}).get("ok")]
     one = next((r for r in scale if floors and r["agents"] == floors[0]["agents"] and r["processes"] == 1
                 and r["ok"]), None)
     if not floors or one is None:
-        return None
+        return []
     f = floors[0]
-    return {"figure": f"  raw rclpy floor of those {f['processes']} procs / 1 proc's network",
-            "value": f["floor"]["rounds_per_s"] / one["steps_per_s"], "target": "-", "ok": True}
+    rows = [{"figure": f"  raw rclpy floor of those {f['processes']} procs / 1 proc's network",
+             "value": f["floor"]["rounds_per_s"] / one["steps_per_s"], "target": "-", "ok": True}]
+    fm = f["floor"].get("with_model") or {}
+    if fm.get("ok"):
+        rows.append({"figure": "  the same floor + each process's batch step / 1 proc's network",
+                     "value": fm["rounds_per_s"] / one["steps_per_s"], "target": "-", "ok": True})
+    return rows
 
 
 def _spawn_grouping_verdict(out: dict) -> dict | None:
@@ -233,8 +241,8 @@ def summarize(out: dict) -> None:
             r["steps_per_round_trip"] = r["steps_per_s"] / rt
     out["memory"] = mem = _memory(out)
     v = _floor_verdicts(out.get("floor") or {})
-    v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out), _bundle_verdict(out),
-                      _bundle_floor_row(out)) if x]
+    v += [x for x in (_spawn_grouping_verdict(out), _converge_verdict(out), _bundle_verdict(out)) if x]
+    v += _bundle_floor_rows(out)
     v += _realtime_verdict(out)
     v += _large_verdicts(out.get("large"))
     v += _memory_verdicts(mem)
@@ -461,6 +469,12 @@ def _scale(out: dict) -> list[str]:
                          f"(one message of the bundle's size per process and round): " + (
                              f"{f['rounds_per_s']:.0f} rounds/s, CPU {f['cpu_us_per_round']:.0f} us/round (all "
                              f"processes)" if f.get("ok") else f"FAILED: {f.get('error')}"))
+            fm = f.get("with_model")
+            if fm:
+                lines.append("   the same floor, each process also stepping its agents as one batch every round "
+                             "(floor + model): " + (f"{fm['rounds_per_s']:.0f} rounds/s, CPU "
+                                                    f"{fm['cpu_us_per_round']:.0f} us/round" if fm.get("ok")
+                                                    else f"FAILED: {fm.get('error')}"))
     lines += _retries(out["scale"])
     if any(r.get("steps_reduced") for r in out["scale"] if r["ok"]):
         lines.append(f"   * fewer steps than --steps, so the run fits about {SCALE_BUDGET_S:g} s of stepping")
