@@ -381,7 +381,7 @@ def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
     scenario, domain = network / "inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
     rec.mkdir()
-    speed, t_final = 4.0, 240.0
+    speed, t_final = 4.0, 140.0       # 35 s of wall clock; the reload is done ~10 s after the start
     procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="realtime", speed=speed,
                          t_final=t_final, record_dir=str(rec), watch_scenario=i in (2, 3)) for i in (1, 2, 3, 4)]
     logs = [tmp_path / f"a{i}.log" for i in (2, 3)]
