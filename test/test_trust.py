@@ -163,7 +163,7 @@ def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_no
     status = {i: node.create_publisher(String, f"/inventory/agent_{i}/status", latched_qos()) for i in (1, 2, 3, 4)}
     tel = {i: node.create_publisher(Float64MultiArray, f"/inventory/agent_{i}/telemetry", telemetry_qos())
            for i in (1, 2, 3, 4)}
-    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4",
+    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--t-final", "90",
                            "--domain-id", str(domain))   # not --json: the monitor's lines come to stderr
     forger = Forger(node, ctx)
     try:
@@ -202,13 +202,14 @@ def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_no
 def test_two_realtime_runs_with_one_run_id_in_one_domain_have_separate_verdicts(network):
     from rosutil import fresh_domain
     scenario, domain = network / "inventory.yaml", fresh_domain()
-    procs = [start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
+    # 60 s of the 120: the reference is within 3e-4 of y* by then, the bound below is 0.01
+    procs = [start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4", "--t-final", "60",
                              "--run-id", "4242", "--domain-id", str(domain)) for _ in range(2)]
     results = [finish(p, 240) for p in procs]
     ref = simulate_sampled(load_scenario(scenario))
     for code, out, err in results:
         summary = summary_of(out, err)
-        assert summary["steps"] == 12000, summary
+        assert summary["steps"] == 6000, summary
         # each run's agents refused the other's samples (signed under another key)
         assert summary["rejected_by_reason"].get("auth", 0) > 0, summary
         # and each reaches y* of its own (two runs on 2 cores lag: realtime ages grow, so not to 1e-6)
