@@ -249,6 +249,7 @@ def test_a_frozen_agent_is_stale_in_realtime_and_the_culprit_in_lockstep(network
         spin_until(node, ctx, lambda: any(k.startswith("passcoord/") for k in stale), 10, "STALE from the monitor")
         seen_after = stale[next(k for k in stale if k.startswith("passcoord/"))] - frozen
         os.kill(victim, signal.SIGCONT)
+        proc.send_signal(signal.SIGINT)     # STALE was what this run was for: no need to wait out its horizon
     finally:
         code, out, err = finish(proc, 200)
     print(f"frozen agent 3: STALE from the monitor after {seen_after:.1f} s")
