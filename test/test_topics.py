@@ -28,7 +28,7 @@ def test_a_stock_client_reads_every_topic_and_sees_the_optimum(network):
     scenario = network / "inventory.yaml"
     scn = load_scenario(scenario)
     domain = fresh_domain()
-    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--t-final", "120",
+    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--t-final", "100",
                            "--domain-id", str(domain))
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=domain)
