@@ -251,7 +251,10 @@ def test_realtime_leave_reconverges_to_the_optimum_of_the_rest(network, tmp_path
     scenario, domain = network / "inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
     rec.mkdir()
-    common = dict(mode="realtime", speed=4.0, record_dir=str(rec), drop_after=2.0)
+    # after agent 1's leave at t = 30 the rest is within 1e-3 by t ~ 55: 95 s suffices; the lone agent 1 of
+    # the partition is the slowest (within 1e-3 only at t ~ 112), so that case keeps the full 120 s
+    common = dict(mode="realtime", speed=4.0, record_dir=str(rec), drop_after=2.0,
+                  t_final=95.0 if leaver == 1 else 120.0)
     procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log",
                          **(dict(common, leave_at=30.0) if i == leaver else common)) for i in (1, 2, 3, 4)]
     try:
@@ -264,7 +267,7 @@ def test_realtime_leave_reconverges_to_the_optimum_of_the_rest(network, tmp_path
     y_star, comps = load_scenario(scenario).optimum_of(remaining)
     if leaver == 2:
         assert sorted(map(sorted, comps)) == [[1], [3, 4]]   # partitioned: each part its own optimum
-    for i in remaining:   # 90 s after the leave; the lone agent 1 of the partition is the slowest
+    for i in remaining:   # 65 s (leave) or 90 s (partition) after it
         assert abs(y[i] - y_star[i]) < 1e-3, (i, y[i], y_star[i])
     assert f"neighbour {leaver} left the network" in (tmp_path / f"a{min(remaining - {leaver})}.log").read_text() \
         or leaver == 2
