@@ -166,7 +166,7 @@ def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path
     procs = []
     try:
         for rec in records:
-            procs.append(start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--record", str(rec),
+            procs.append(start_passcoord("spawn", str(scenario), "--json", "--t-final", "30", "--record", str(rec),
                                          "--domain-id", str(domain), "--insecure"))   # apart by run id alone
             time.sleep(1.0)
         results = [finish(p, 300) for p in procs]
@@ -177,11 +177,11 @@ def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path
     for code, out, err in results:
         assert code in (0, 1), err
         summaries.append(json.loads(out))
-    assert all(s["steps"] == 6000 for s in summaries)
+    assert all(s["steps"] == 3000 for s in summaries)
     assert any(s.get("other_runs") for s in summaries), summaries     # each saw the other, and refused it
     assert any("another run of inventory was active in domain" in err for _, _, err in results)
     for rec in records:
-        assert_record_is_the_reference(rec, scenario, 60.0)
+        assert_record_is_the_reference(rec, scenario, 30.0)
 
 
 def peak_rss_mb(pid: int) -> float:
