@@ -189,3 +189,13 @@ def test_the_bundled_floor_runs_one_process_per_group_with_a_bundle_sized_messag
     m = bench_floor._BatchModel(str(scn.path), graph.groups[3])
     assert m.batch.ids == [3, 4] and sorted(m.remote) == [2]
     assert bench_floor._head(2)[-8:-4] == (14).to_bytes(4, "little")   # the CDR length: 2 rows of 7 doubles
+
+
+def test_a_scale_runs_guard_allows_for_the_slowest_grouping_of_the_size_before():
+    from passcoord_ros.bench.network import _timeout_for
+    # N = 64 on the 2-core Xeon of 2026-12-19: 1 process 38482 agent-steps/s, 8 processes 1709.
+    n64 = [{"ok": True, "agent_steps_per_s": 38482.0}, {"ok": True, "agent_steps_per_s": 10121.0},
+           {"ok": True, "agent_steps_per_s": 1709.0}, {"ok": False, "agent_steps_per_s": 5.0}]
+    expected_8_procs = 2000 * 128 / 1709.0          # 150 s if N = 128 in 8 processes scales as N = 64 did
+    assert _timeout_for(2000, 128, n64) >= 2 * expected_8_procs
+    assert _timeout_for(2000, 128, []) == pytest.approx(120.0 + 0.05 * 2000 * 32)

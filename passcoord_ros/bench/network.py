@@ -200,9 +200,14 @@ def _scale_steps(n: int, steps: int, prev: dict | None) -> int:
     return max(MIN_STEPS, min(steps, fit))
 
 
-def _timeout_for(steps: int, n: int, prev: dict | None) -> float:
-    if prev and prev.get("agent_steps_per_s"):
-        return 90.0 + 4.0 * steps * n / prev["agent_steps_per_s"]
+def _timeout_for(steps: int, n: int, prev_runs: list[dict]) -> float:
+    """A run's guard: 4x what the slowest grouping of the previous size would take at this size.
+
+    The slowest, not the best: many processes of several agents run 20x slower than one.
+    """
+    rates = [r["agent_steps_per_s"] for r in prev_runs if r.get("ok") and r.get("agent_steps_per_s")]
+    if rates:
+        return 90.0 + 4.0 * steps * n / min(rates)
     return 120.0 + 0.05 * steps * max(1.0, n / 4)
 
 
@@ -254,7 +259,7 @@ def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> lis
     """
     from ..core.scenario import load_scenario
     cores = len(os.sched_getaffinity(0))
-    out, prev = [], None
+    out, prev, prev_runs = [], None, []
     for n in sizes:
         scn0 = load_scenario(scale_scenario(n, seed=n, path=work / f"scale_n{n}" / f"bench_n{n}.yaml"))
         ref = reference_convergence(scn0, scn0.tolerance, scn0.t_final)
@@ -265,7 +270,7 @@ def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> lis
             k = choose_groups(n, per_process)
             log(f"scale: N={n}, {len(scn.graph.edges)} edges, {st} steps, {math.ceil(n / k)} processes x {k} "
                 f"({grouping}) ...")
-            r = run_network(scn, domains, f"N={n} ({grouping})", per_process, timeout=_timeout_for(st, n, prev),
+            r = run_network(scn, domains, f"N={n} ({grouping})", per_process, timeout=_timeout_for(st, n, prev_runs),
                             attempts=2 if math.ceil(n / k) <= 16 else 1, bundles=grouping != UNBUNDLED)
             if grouping == UNBUNDLED:   # the raw rclpy floor of the bundled exchange, same processes and sizes
                 r["floor"] = _bundle_floor(scn, k, domains, work, st)
@@ -279,6 +284,7 @@ def run_scale(sizes: list[int], steps: int, domains: Domains, work: Path) -> lis
                 if r["ok"] else "FAILED: " + r["error"]))
         ok = [r for r in done if r["ok"]]
         prev = max(ok, key=lambda r: r["agent_steps_per_s"]) if ok else prev
+        prev_runs = ok or prev_runs
         out += done
     return out
 
