@@ -199,3 +199,13 @@ def test_a_scale_runs_guard_allows_for_the_slowest_grouping_of_the_size_before()
     expected_8_procs = 2000 * 128 / 1709.0          # 150 s if N = 128 in 8 processes scales as N = 64 did
     assert _timeout_for(2000, 128, n64) >= 2 * expected_8_procs
     assert _timeout_for(2000, 128, []) == pytest.approx(120.0 + 0.05 * 2000 * 32)
+
+
+def test_the_machine_line_gives_a_cpu_speed_to_compare_machines_by():
+    from passcoord_ros.bench.procs import python_loop_ns
+    ns = python_loop_ns(iterations=200_000)
+    assert 1.0 < ns < 10_000.0                       # CPU time per iteration, not wall, not zero
+    out = _out([0.5], 1, 1.0, 30.0)
+    out["machine"]["python_loop_ns"] = ns
+    report.summarize(out)
+    assert f"CPU speed: {ns:.1f} ns of CPU per iteration" in report.format_table(out)

@@ -253,6 +253,18 @@ class ProcSampler(threading.Thread):
         return out
 
 
+def python_loop_ns(iterations: int = 1_000_000, repeats: int = 3) -> float:
+    """CPU ns per iteration of a bare Python loop, best of ``repeats``: a machine's speed in one figure."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.thread_time()
+        total = 0
+        for i in range(iterations):
+            total += i
+        best = min(best, time.thread_time() - t0)
+    return 1e9 * best / iterations
+
+
 def machine_info() -> dict:
     """Cores, CPU model, RAM, versions and the load average when the bench starts."""
     from importlib import metadata
@@ -277,4 +289,4 @@ def machine_info() -> dict:
             "python": platform.python_version(), "kernel": platform.release(),
             "rclpy": versions.get("rclpy"), "versions": versions,
             "rmw": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)"),
-            "loadavg_at_start": list(os.getloadavg())}
+            "loadavg_at_start": list(os.getloadavg()), "python_loop_ns": round(python_loop_ns(), 1)}

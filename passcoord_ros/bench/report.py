@@ -274,6 +274,8 @@ def _machine(out: dict) -> list[str]:
     return ["", "passcoord bench", "=" * 15,
             f"machine: {m['nproc']} cores ({m['cpu_model']}), {m['mem_total_mb']} MB RAM, Python {m['python']}, "
             f"rclpy {m['rclpy']}, {m['rmw']}",
+            *([f"CPU speed: {m['python_loop_ns']:.1f} ns of CPU per iteration of a bare Python loop "
+               "(best of 3, to compare machines)"] if m.get("python_loop_ns") else []),
             f"load average (1/5/15 min): {start[0]:.2f} {start[1]:.2f} {start[2]:.2f} at start, "
             f"{end[0]:.2f} {end[1]:.2f} {end[2]:.2f} at end", ""]
 
