@@ -209,3 +209,15 @@ def test_the_machine_line_gives_a_cpu_speed_to_compare_machines_by():
     out["machine"]["python_loop_ns"] = ns
     report.summarize(out)
     assert f"CPU speed: {ns:.1f} ns of CPU per iteration" in report.format_table(out)
+
+
+def test_a_run_too_short_to_sample_takes_the_cpu_the_agents_counted():
+    from passcoord_ros.bench.network import fill_cpu_from_agents
+    # K = 4 in one process at 9943 steps/s: 2000 steps in 0.2 s, too short for the 0.1 s sampler.
+    procs = {"agent": {"cpu_cores_steady": None}}
+    fill_cpu_from_agents(procs, 25.0, 10000.0, 4)
+    assert procs["agent"]["cpu_us_per_agent_step"] == 25.0
+    assert procs["agent"]["cpu_cores_steady"] == pytest.approx(1.0)    # 25 us x 4 agents x 10^4 steps/s
+    sampled = {"agent": {"cpu_cores_steady": 1.6, "cpu_us_per_agent_step": 375.0}}
+    fill_cpu_from_agents(sampled, 25.0, 10000.0, 4)
+    assert sampled["agent"]["cpu_us_per_agent_step"] == 375.0           # a sampled figure stands

@@ -106,7 +106,17 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
                cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"),
                coupling_messages_per_step=summary.get("coupling_messages_per_step"), bundles=bundles)
     res["procs"] = sampler.report(run_s, len(scn.ids), steps_per_s)
+    fill_cpu_from_agents(res["procs"], res["cpu_us_per_agent_step"], steps_per_s, len(scn.ids))
     return res
+
+
+def fill_cpu_from_agents(procs: dict, cpu_us: float | None, steps_per_s: float | None, n_agents: int) -> None:
+    """A run too short for the 0.1 s sampler takes the CPU per agent-step the agents counted themselves."""
+    a = procs.get("agent")
+    if a is None or a.get("cpu_us_per_agent_step") is not None or not (cpu_us and steps_per_s and n_agents):
+        return
+    a.update(cpu_us_per_agent_step=cpu_us, cpu_cores_steady=cpu_us * steps_per_s * n_agents / 1e6,
+             cpu_source="agents")
 
 
 def _failure(record_dir: str | None, err: str | None, ids: tuple[int, ...]) -> dict:
