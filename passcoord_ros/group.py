@@ -16,6 +16,7 @@ run does.
 """
 from __future__ import annotations
 
+import heapq
 import time
 from typing import TYPE_CHECKING
 
@@ -51,12 +52,18 @@ class GroupStepper:
         self.more = False        # stopped for the time budget, not for want of inputs
         self.all_started = False
         self._loud = self._publishing_each_step()
-        self._periodic: dict[int, set[int]] = {}     # a record or telemetry period -> agents on it
+        self._periodic: dict[int, set[int]] = {}     # a record period -> agents on it
+        # a telemetry period (steps) -> (when due, agent) of each agent on it: telemetry is also
+        # rate-limited in wall time, so a step looks only at the agents whose time has come
+        self._telemetry: dict[int, list[tuple[float, int]]] = {}
         for c, a in enumerate(agents):
             a.group = self
-            for every in {a.opts.record_every if a.recording else 0, a.opts.telemetry_every}:
-                if every > 0:
-                    self._periodic.setdefault(every, set()).add(c)
+            if a.recording and a.opts.record_every > 0:
+                self._periodic.setdefault(a.opts.record_every, set()).add(c)
+            if a.opts.telemetry_every > 0:
+                self._telemetry.setdefault(a.opts.telemetry_every, []).append((a.last_tel + a.tel_period, c))
+        for queue in self._telemetry.values():
+            heapq.heapify(queue)
 
     def advance(self) -> None:
         """Take every step whose inputs are all in; finish when the last is made and acknowledged."""
@@ -133,6 +140,7 @@ class GroupStepper:
         if self.bundle is not None:
             self.bundle.send(k, t, lam, z)
         agents = self.agents
+        requeue: list[tuple[list, list[int]]] = []
         if k >= self.n_steps:
             visit = range(len(agents))
         else:
@@ -143,6 +151,11 @@ class GroupStepper:
             for every, members in self._periodic.items():
                 if k % every == 0:
                     visit.update(members)
+            for every, queue in self._telemetry.items():
+                if k % every == 0:
+                    due = self._telemetry_due(queue, k)
+                    visit.update(due)
+                    requeue.append((queue, due))
             visit = sorted(visit)
         for c in visit:
             a = agents[c]
@@ -158,6 +171,24 @@ class GroupStepper:
                     a.write_row(k, t)
                 if telemetry:
                     a.telemetry(t)
+        for queue, due in requeue:
+            for c in due:
+                heapq.heappush(queue, (agents[c].last_tel + agents[c].tel_period, c))
+
+    def _telemetry_due(self, queue: list[tuple[float, int]], k: int) -> list[int]:
+        """The agents of ``queue`` whose telemetry is due at step k, taken off it (they go back once sent)."""
+        agents, due = self.agents, []
+        while queue:
+            when, c = queue[0]
+            a = agents[c]
+            if a.last_tel + a.tel_period != when:     # it sent since (its last step, a restart): back in its place
+                heapq.heapreplace(queue, (a.last_tel + a.tel_period, c))
+                continue
+            if not a.telemetry_due(k):
+                break
+            heapq.heappop(queue)
+            due.append(c)
+        return due
 
     def stop(self, culprit: "AgentRuntime", failure: Failure) -> None:
         """One agent failed: it fails, and its process neighbours with it (they cannot step without it)."""

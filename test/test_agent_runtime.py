@@ -275,6 +275,39 @@ def test_a_large_batch_sends_each_agent_its_samples_rows_and_telemetry_on_exactl
     assert np.array_equal(np.array([net.rts[i].state for i in scn.ids]), np.array([ref.states[i][-1] for i in scn.ids]))
 
 
+def test_a_large_batch_looks_only_at_the_agents_whose_rate_limited_telemetry_is_due(tmp_path):
+    # 200 agents, telemetry every 2nd step but at most once per period (each agent its own):
+    # each sends exactly on the steps the rule gives, and a telemetry step no longer visits all
+    from passcoord_ros.bench.scenarios import scale_scenario
+    scn = load_scenario(scale_scenario(200, seed=5, path=tmp_path / "n200.yaml", t_final=3.0))
+    net = Net(scn, groups=(tuple(scn.ids),), record_every=10 ** 6, telemetry_every=2)
+    group = net.groups[0]
+    net.clock.monotonic = lambda: 100.0 + 0.01 * group.k          # wall time follows the steps
+    periods = {i: 0.05 * (1 + c % 7) for c, i in enumerate(scn.ids)}
+    checks = {i: 0 for i in scn.ids}
+    for i, rt in net.rts.items():
+        rt.tel_period = periods[i]
+        rt.telemetry_due = (lambda f, i: lambda k: (checks.__setitem__(i, checks[i] + 1), f(k))[1])(rt.telemetry_due, i)
+    net.run()
+    assert all(rt.done and not rt.failure for rt in net.rts.values())
+    last = scn.steps
+    sends = 0
+    for i in scn.ids:
+        expected, sent_at = [], 0.0
+        for k in range(last + 1):
+            now = 100.0 + 0.01 * k
+            if k == last or (k % 2 == 0 and now - sent_at >= periods[i]):
+                expected.append(k)
+                sent_at = now
+        assert [int(v[1]) for v in net.ports[i].telemetry] == expected + [last], i
+        sends += len(expected)
+    # visiting every agent at every 2nd step checks each 150 times (30,000 in all); now an agent is
+    # checked when it is due (twice: found, then sent), on its idle turns, and once per telemetry
+    # step as the first not yet due
+    idle = sum(1 for c in range(len(scn.ids)) for k in range(1, last + 1) if (k + c) % IDLE_PUBLISH_EVERY == 0)
+    assert sum(checks.values()) <= 2 * sends + idle + last // 2 + 2 * len(scn.ids)
+
+
 @pytest.mark.parametrize("groups", [((1, 2), (3, 4)), ((1, 3), (2, 4)), ((1, 2, 3), (4,))])
 def test_batches_that_send_each_other_bundles_equal_simulate_with_one_message_per_process_and_step(groups):
     scn = inventory()
