@@ -140,6 +140,9 @@ class Subscriptions:
         with self._lock:
             self._new.add(channel.topic)
 
+    def on_unsubscribe(self, client, channel) -> None:
+        """A client left ``channel`` (or disconnected): nothing to undo, the channel keeps logging."""
+
     def take(self) -> set[str]:
         """The topics subscribed to since the last call."""
         with self._lock:

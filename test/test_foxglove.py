@@ -92,6 +92,7 @@ def test_the_live_view_serves_every_topic_of_the_run_as_ros2_cdr(network, tmp_pa
     finally:
         stop_all(procs)
     assert bridge.returncode == 0, bridge_log.read_text()[-2000:]
+    assert "Callback failed" not in bridge_log.read_text()    # every server callback handled (unsubscribe too)
     by_topic = {c["topic"]: c for c in channels.values()}
     ns = "/inventory"
     expected = {"/rosout": "rcl_interfaces/msg/Log", "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
