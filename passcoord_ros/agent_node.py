@@ -45,7 +45,7 @@ from .agent.diagnostics import encode_statuses
 from .agent.reload import ScenarioWatcher
 from .agent.runtime import record_path
 from .agent.start import StartGate
-from .core.errors import PasscoordError, UsageError
+from .core.errors import PasscoordError, Stopped, UsageError, stop_by_signal
 from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
 from .core.scenario import Scenario
@@ -76,10 +76,6 @@ LINGER_S = 2.0
 #: in a participant republishes the participant's whole graph: with them, 1024 agents took minutes
 #: to start and to end; without, seconds.
 SERVICES_MAX_AGENTS = 128
-
-
-class Stopped(Exception):
-    """SIGTERM: stop as Ctrl-C does (records kept, exit 3), without a traceback."""
 
 
 class AgentNode(Node):
@@ -401,7 +397,7 @@ def _layout(scn: Scenario, ids: list[int], opts: AgentOptions) -> tuple[bool, Lo
 
 
 def _stop_on_sigterm(signum, frame) -> None:
-    raise Stopped()
+    stop_by_signal()
 
 
 #: Ctrl-C (SIGINT) is a stop asked for: the agent keeps its record and exits 0, as ROS nodes do,

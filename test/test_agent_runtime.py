@@ -237,6 +237,25 @@ def test_a_lockstep_run_in_memory_equals_simulate_to_the_bit(name):
         assert not [t for level, t in port.logs if level in ("warn", "error")]
 
 
+def test_a_sigterm_inside_a_models_step_stops_the_run_and_is_not_taken_for_the_models_failure(monkeypatch):
+    # the signal handler raises Stopped wherever the main thread is: here, in agent 2's step
+    from passcoord_ros.core.agent import AgentModel
+    from passcoord_ros.core.errors import Stopped
+    step = AgentModel.step
+
+    def interrupted(self, t, state, dt, coupling):
+        if self.id == 2 and t >= 0.5:
+            raise Stopped()
+        return step(self, t, state, dt, coupling)
+
+    monkeypatch.setattr(AgentModel, "step", interrupted)
+    net = Net(inventory())
+    with pytest.raises(Stopped):
+        net.run()
+    assert not any(rt.failure for rt in net.rts.values())
+    assert not net.ports[2].failures and not [t for level, t in net.ports[2].logs if level == "error"]
+
+
 def test_a_batch_of_runtimes_equals_simulate_and_publishes_only_for_outside_readers():
     scn = inventory()
     net = Net(scn, groups=((1, 2, 3),))     # agent 4 alone; 1-3 step as one batch

@@ -165,6 +165,18 @@ def test_the_budget_interrupts_user_code_on_any_thread():
     assert caught[0].who == "agent 7's plant"
 
 
+def test_a_sigterm_while_user_code_runs_is_a_stop_but_a_stopped_the_user_raises_is_the_users_error():
+    from passcoord_ros.core.errors import Stopped, stop_by_signal
+    with pytest.raises(Stopped):                     # the handler ran inside the user's call: a stop
+        call("dynamics()", 5.0, stop_by_signal, label="agent 3's plant")
+
+    def forged():
+        raise Stopped()
+    with pytest.raises(UserCodeError) as err:         # no signal since the call began: the user's own
+        call("dynamics()", 5.0, forged, label="agent 3's plant")
+    assert err.value.message == "dynamics() raised Stopped" and err.value.who == "agent 3's plant"
+
+
 def test_systemexit_in_an_agent_nodes_plant_fails_the_run_naming_agent_and_method(network, tmp_path):
     path = scenario(network, "exit")
     code, out, err = finish(start_passcoord("spawn", str(path), "--t-final", "5", "--json",

@@ -7,6 +7,8 @@ prefixes the path of that object in the file and turns it into a
 """
 from __future__ import annotations
 
+import time
+
 
 class PasscoordError(Exception):
     """Base class of every error this package raises on purpose."""
@@ -43,3 +45,22 @@ class ScenarioError(PasscoordError):
         self.message = message
         where = f"{file}: {field}" if field else file
         super().__init__(f"{where}: {message}")
+
+
+class Stopped(BaseException):
+    """SIGTERM: stop as Ctrl-C does (records kept, exit 3), without a traceback.
+
+    A ``BaseException``, as ``KeyboardInterrupt`` is: the signal can arrive while a user's
+    plant or cost runs, and the ``except Exception`` that names a failing model must not
+    take the stop for the model's failure.
+    """
+
+    #: ``time.monotonic()`` of the last SIGTERM (:func:`stop_by_signal`): user code that raises
+    #: a Stopped of its own, with no signal since it was called, is the user's error.
+    last_signal = float("-inf")
+
+
+def stop_by_signal() -> None:
+    """SIGTERM's handler: note when, then raise :class:`Stopped` wherever the main thread is."""
+    Stopped.last_signal = time.monotonic()
+    raise Stopped()

@@ -30,7 +30,7 @@ import threading
 import time
 from typing import Any, Callable
 
-from .errors import ModelError
+from .errors import ModelError, Stopped
 
 #: Seconds any one call of a user's plant code may take, unless its scenario says otherwise.
 DEFAULT_BUDGET_S = 5.0
@@ -167,6 +167,10 @@ def call(method: str, budget: float, fn: Callable, *args: Any, label: str = "a p
         if _real_interrupt(start):
             raise
         raise UserCodeError(method, "raised KeyboardInterrupt", label) from None
+    except Stopped:
+        if Stopped.last_signal >= start and threading.current_thread() is threading.main_thread():
+            raise                              # SIGTERM arrived while the user's code ran: a stop
+        raise UserCodeError(method, "raised Stopped", label) from None
     except BaseException as exc:  # noqa: BLE001 - SystemExit, GeneratorExit, anything: the user's, named
         raise UserCodeError(method, f"raised {_describe(exc)}", label) from None
 
