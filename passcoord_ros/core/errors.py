@@ -61,6 +61,6 @@ class Stopped(BaseException):
 
 
 def stop_by_signal() -> None:
-    """SIGTERM's handler: note when, then raise :class:`Stopped` wherever the main thread is."""
+    """Handle SIGTERM: note when, then raise :class:`Stopped` wherever the main thread is."""
     Stopped.last_signal = time.monotonic()
     raise Stopped()
