@@ -143,7 +143,9 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
         rows = [(i, run, 1, k, k * 0.01, 50.0, -50.0) for i in members]
         forger.publish(encode_bundle(rows, None if k % 2 else b"x" * 32))
     forger.publish(encode_bundle([(i, run, 1, 6, 0.06, 50.0, -50.0) for i in members + (99,)]))
-    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "20", "--agents-per-process", "2",
+    # 60 s of simulated time: long enough on a fast machine for the run's readers to match the
+    # forger before the run ends (20 s, 2000 steps, could end first: nothing reached, nothing refused)
+    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--agents-per-process", "2",
                            "--record", str(record), "--domain-id", str(domain))
     try:
         spin_until(node, ctx, lambda: proc.poll() is not None, 120, "the run")
@@ -151,11 +153,11 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
         code, out, err = finish(proc, 30)
     assert code in (0, 1), err
     summary = json.loads(out)
-    assert summary["steps"] == 2000 and summary["coupling_messages_per_step"] < 2.2
+    assert summary["steps"] == 6000 and summary["coupling_messages_per_step"] < 2.2
     by_reason = summary["rejected_by_reason"]
     # each forgery that reached a reader was refused as such (a reader holds at most 4 of a writer's backlog)
     assert set(by_reason) == {"auth"} and 1 <= by_reason["auth"] <= 7 * readers, by_reason
-    assert_record_is_the_reference(record, scenario, 20.0)
+    assert_record_is_the_reference(record, scenario, 60.0)
 
 
 @pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load

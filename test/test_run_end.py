@@ -519,7 +519,8 @@ def test_a_bag_that_cannot_fit_is_refused_before_anything_starts(network, tmp_pa
 def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
     """Every child's death is treated alike whatever the signal: SIGTERM as SIGKILL."""
     scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
-    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--t-final", "60",
+    # 120 s: the restarted monitor must be up before the run ends, also on a fast machine
+    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--t-final", "120",
                            "--domain-id", str(fresh_domain()))
     try:
         first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
@@ -533,7 +534,7 @@ def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
     assert again and "spawn: the monitor died (" in err and "); restarting it (restart 1)" in err, err
     assert "Traceback" not in err
     assert code in (0, 1) and "verdict: " in err, err
-    assert assert_prefix_of_reference(record, scenario) == 6001
+    assert assert_prefix_of_reference(record, scenario) == 12001
 
 
 def test_spawn_serves_the_run_live_to_foxglove_as_a_supervised_child(network, tmp_path):

@@ -119,7 +119,9 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
     scenario = network / "inventory.yaml"
     seen = coupling_watch(node, 2)
     record = tmp_path / "rec.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "30", "--record", str(record),
+    # 120 s (12,000 steps): the attack below needs the run alive for a second or more after the
+    # watcher has seen agent 2; at 30 s a fast machine could finish the run first
+    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "120", "--record", str(record),
                            "--domain-id", str(domain), *(["--insecure"] if insecure else []))
     forger = Forger(node, ctx)
     try:
@@ -143,13 +145,13 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
     assert forger.sent > 20
     assert code in (0, 1), err
     assert "agent 2 restarted" not in err and "run failed" not in err, err
-    assert summary["steps"] == 3000
+    assert summary["steps"] == 12000
     refused = summary["rejected_by_reason"]
     if insecure:
         assert refused.get("future_epoch", 0) > 0 and summary["impostors"] == [2], summary
     else:
         assert refused.get("auth", 0) > 0 and "future_epoch" not in refused, refused
-    assert_equals(record, simulate_sampled(load_scenario(scenario).with_t_final(30.0)))
+    assert_equals(record, simulate_sampled(load_scenario(scenario).with_t_final(120.0)))
 
 
 @pytest.mark.serial
