@@ -203,10 +203,10 @@ class AgentNode(Node):
         """Publish a telemetry sample."""
         self.tel_pub.publish(encode_telemetry_raw(values, self.opts.key))
 
-    def send_status(self, text: str) -> None:
-        """Publish the agent's status (latched)."""
+    def send_status(self, text: str, final: tuple[int, float] | None = None) -> None:
+        """Publish the agent's status (latched); ``done`` with its final (step, y)."""
         self.status_pub.publish(String(data=encode_status(text, self.model_id, self.opts.run_id, self.epoch,
-                                                          self.opts.key)))
+                                                          self.opts.key, final)))
 
     def send_input(self, step: int, t: float, u: float) -> None:
         """Publish the external plant's input of step k."""
@@ -320,7 +320,7 @@ class AgentNode(Node):
         if self.record:
             self.record.close()
         try:
-            for pub in (self.pub, self.status_pub):
+            for pub in (self.pub, self.status_pub, self.tel_pub):   # the final telemetry is the verdict's
                 pub.wait_for_all_acked(rclpy.duration.Duration(seconds=linger))
         except Exception:  # noqa: BLE001 - the context may already be shut down
             pass

@@ -24,6 +24,7 @@ import array
 import hmac
 import math
 import struct
+from dataclasses import dataclass
 
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -213,23 +214,52 @@ def check_telemetry(msg: Float64MultiArray, agent: int, run: int, key: bytes | N
     return tel
 
 
-#: A status message is ``<text>|run=<run>|agent=<id>|epoch=<epoch>``, signed: ``...|<mac>``.
+#: A status message is ``<text>|run=<run>|agent=<id>|epoch=<epoch>``, signed: ``...|<mac>``;
+#: ``done`` adds ``|final=<step>:<y>``, the agent's final output (the monitor's verdict rests on it).
 MAX_STATUS_CHARS = 512
 
 
-def encode_status(text: str, agent: int, run: int, epoch: int, key: bytes | None = None) -> str:
+@dataclass(frozen=True)
+class Status:
+    """A checked status: its text, the sender's incarnation, and (``done``) its final step and y."""
+
+    text: str
+    epoch: int
+    final: tuple[int, float] | None = None
+
+
+def encode_status(text: str, agent: int, run: int, epoch: int, key: bytes | None = None,
+                  final: tuple[int, float] | None = None) -> str:
     """The ``std_msgs/String`` data of agent ``agent``'s status ``text`` in run ``run``."""
     body = f"{text}|run={run}|agent={agent}|epoch={epoch}"
+    if final is not None:
+        body += f"|final={int(final[0])}:{float(final[1])!r}"
     return signer(key).sign_text("status", body) if key is not None else body
 
 
-def decode_status(data: str, agent: int, run: int, key: bytes | None = None) -> str:
-    """The text of agent ``agent``'s status in run ``run``, or raise :class:`Rejected`."""
+def _final_of(body: str) -> tuple[str, tuple[int, float] | None]:
+    """The body without its ``|final=`` field, and the field's (step, y); raises Rejected if malformed."""
+    head, sep, tail = body.rpartition("|final=")
+    if not sep or "|" in tail:
+        return body, None
+    step, colon, y = tail.partition(":")
+    try:
+        final = (int(step), float(y))
+    except ValueError:
+        raise Rejected("malformed") from None
+    if not colon or final[0] < 0 or not math.isfinite(final[1]):
+        raise Rejected("malformed")
+    return head, final
+
+
+def check_status(data: str, agent: int, run: int, key: bytes | None = None) -> Status:
+    """Agent ``agent``'s status in run ``run``, or raise :class:`Rejected` (a counter key)."""
     if len(data) > MAX_STATUS_CHARS:
         raise Rejected("oversized")
     body = data if key is None else signer(key).open_text("status", data)
     if body is None:
         raise Rejected("auth")
+    body, final = _final_of(body)
     parts = body.rsplit("|", 3)
     if len(parts) != 4 or not parts[1].startswith("run=") or not parts[2].startswith("agent="):
         raise Rejected("malformed")
@@ -237,7 +267,16 @@ def decode_status(data: str, agent: int, run: int, key: bytes | None = None) -> 
         raise Rejected("sender")
     if parts[1] != f"run={run}":
         raise Rejected("run")
-    return parts[0]
+    try:
+        epoch = int(parts[3].removeprefix("epoch="))
+    except ValueError:
+        raise Rejected("malformed") from None
+    return Status(parts[0], epoch, final)
+
+
+def decode_status(data: str, agent: int, run: int, key: bytes | None = None) -> str:
+    """The text of agent ``agent``'s status in run ``run``, or raise :class:`Rejected`."""
+    return check_status(data, agent, run, key).text
 
 
 def plant_topics(agent: int, plant) -> tuple[str, str]:

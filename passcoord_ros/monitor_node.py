@@ -13,6 +13,7 @@ with ``-p exit_when_done:=true``.
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections import Counter
@@ -31,9 +32,10 @@ from .hotpath import serve_ready
 from .middleware import bound_reader_memory
 from .node_params import MONITOR, validate
 from .ros_params import declare_all, process_values
-from .messages import Rejected, check_telemetry, decode_status, status_topic, telemetry_topic
+from .messages import TELEMETRY_FIELDS, Rejected, check_status, check_telemetry, status_topic, telemetry_topic
 from .protocol import scenario_run_id
-from .qos import latched_qos, overridable, telemetry_qos
+from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide
+from .qos import latched_qos, overridable, telemetry_reader_qos
 
 STALE_AFTER_S = 2.0
 #: A last log line needs a moment on /rosout before its writer is destroyed.
@@ -69,7 +71,8 @@ class MonitorNode(Node):
         self.run_id = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
         self.key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
         self.refused: Counter = Counter()
-        self.latest: dict[int, dict[str, float]] = {}
+        self.book = TelemetryBook(scn.steps)     # each agent's newest telemetry, in step order
+        self._ended_at: float | None = None       # when every agent had said it ended
         self.heard: dict[int, float] = {}
         self.status: dict[int, str] = {}
         self.active = set(scn.ids)
@@ -95,7 +98,7 @@ class MonitorNode(Node):
 
     def _subscribe(self, agent_id: int) -> None:
         self.create_subscription(Float64MultiArray, telemetry_topic(agent_id),
-                                 partial(self._on_telemetry, agent_id), telemetry_qos(),
+                                 partial(self._on_telemetry, agent_id), telemetry_reader_qos(),
                                  qos_overriding_options=overridable())
         self.create_subscription(String, status_topic(agent_id), partial(self._on_status, agent_id),
                                  latched_qos())
@@ -141,7 +144,9 @@ class MonitorNode(Node):
     def _refuse(self, agent_id: int, kind: str, reason: str) -> None:
         key = f"{kind}_{reason}"
         if not self.refused[key]:
-            self.get_logger().warn(f"refused {kind} on agent {agent_id}'s topic ({reason}): not this run's "
+            why = ("older than a sample already taken: a replay" if reason == "order"
+                   else "not this run's, or not its sender's")
+            self.get_logger().warn(f"refused {kind} on agent {agent_id}'s topic ({reason}): {why} "
                                    "(counted from now on, once per reason)")
         self.refused[key] += 1
 
@@ -151,7 +156,12 @@ class MonitorNode(Node):
         except Rejected as r:
             self._refuse(agent_id, "telemetry", r.reason)
             return
-        self.latest[agent_id] = tel
+        try:
+            if not self.book.offer(agent_id, tel):
+                return                             # the same sample again (the last step is sent twice)
+        except Rejected as r:
+            self._refuse(agent_id, "telemetry", r.reason)
+            return
         self.heard[agent_id] = time.monotonic()
         if agent_id not in self.active and self.status.get(agent_id) != "leaving":
             self.get_logger().info(f"agent {agent_id} is back")
@@ -159,14 +169,32 @@ class MonitorNode(Node):
 
     def _on_status(self, agent_id: int, msg: String) -> None:
         try:
-            text = decode_status(msg.data, agent_id, self.run_id, self.key)
+            status = check_status(msg.data, agent_id, self.run_id, self.key)
         except Rejected as r:
             self._refuse(agent_id, "status", r.reason)
             return
+        text = status.text
         self.status[agent_id] = text
+        if status.final is not None:
+            self._take_final(agent_id, status.epoch, *status.final)
         if text == "leaving" and agent_id in self.active and len(self.active) > 1:
             self.get_logger().info(f"agent {agent_id} announced it leaves")
             self.set_active(self.active - {agent_id})
+
+    def _take_final(self, agent_id: int, epoch: int, step: int, y: float) -> None:
+        """An agent's final (step, y) from its signed status: into the book as its sample of that step."""
+        held = self.book.get(agent_id)
+        tel = dict(held) if held is not None and held["epoch"] == epoch else dict.fromkeys(TELEMETRY_FIELDS, math.nan)
+        tel.update(agent=float(agent_id), step=float(step), t=step * self.scn.dt, y=y, epoch=float(epoch))
+        try:
+            self.book.offer(agent_id, tel)
+        except Rejected as r:
+            self._refuse(agent_id, "status", r.reason)
+
+    @property
+    def latest(self) -> dict[int, dict[str, float]]:
+        """Each agent's newest telemetry taken (by epoch and step)."""
+        return self.book.latest
 
     def errors(self) -> dict[int, float]:
         """|y_i - y_i*| of every active agent heard from."""
@@ -237,28 +265,34 @@ class MonitorNode(Node):
             sys.stderr.write("\r[monitor] " + line)
             sys.stderr.flush()
 
-    def all_done(self) -> bool:
-        """Whether every active agent is done: said by its status, or by its telemetry of the last step.
+    def ready(self, now: float) -> bool:
+        """Whether the verdict can be given: every active agent's final telemetry is in.
 
-        The telemetry counts too, so a flood of forged statuses that pushes the genuine ``done``
-        out of the reader's queue cannot keep the verdict back.
+        Or every active agent said it ended (``done``, ``failed: ...``) :data:`FINAL_GRACE_S`
+        ago and some final sample never came: the verdict then names those agents and is not
+        ``converged``. A flood of forged statuses cannot keep the verdict back (the final
+        telemetry alone decides), and no status can bring it forward.
         """
-        last = self.scn.steps
-        return all(self.status.get(i) == "done" or self.latest.get(i, {}).get("step", -1) >= last
-                   for i in self.active)
+        if not self.book.missing_final(self.active):
+            return True
+        ended = all(self.book.is_final(i) or self.status.get(i, "") == "done"
+                    or self.status.get(i, "").startswith("failed") for i in self.active)
+        if not ended:
+            self._ended_at = None
+            return False
+        if self._ended_at is None:
+            self._ended_at = now
+        return now - self._ended_at >= FINAL_GRACE_S
+
+    def verdict(self) -> Verdict:
+        """The verdict over the active agents from the telemetry taken."""
+        return decide(self.book, self.active, self.y_star, self.scn.tolerance)
 
     def say_verdict(self) -> None:
         """The run's result, once, through the node's logger (so on /rosout)."""
         self.verdict_said = True
-        errs = self.errors()
-        if not errs:
-            self.get_logger().warn("verdict: no telemetry received")
-            return
-        worst = max(errs.values())
-        ok = worst <= self.scn.tolerance
-        text = (f"verdict: {'converged' if ok else 'NOT converged'}: max |y - y*| = {worst:.3e} "
-                f"(tolerance {self.scn.tolerance:g}) over agents {sorted(errs)}")
-        (self.get_logger().info if ok else self.get_logger().warn)(text)
+        v = self.verdict()
+        (self.get_logger().info if v.converged else self.get_logger().warn)(v.line())
 
 
 def main(args: list[str] | None = None) -> int:
@@ -282,7 +316,7 @@ def main(args: list[str] | None = None) -> int:
             began = time.monotonic()
             serve_ready(executor)
             time.sleep(poll_wait(time.monotonic() - began, poll_s))
-            if node.all_done() and not node.verdict_said:
+            if not node.verdict_said and node.ready(time.monotonic()):
                 node._report()
                 node.say_verdict()
                 if exit_when_done:

@@ -46,6 +46,20 @@ def telemetry_qos() -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
+def telemetry_reader_qos() -> QoSProfile:
+    """The monitor's side: keep-all, so that no writer on the topic can evict a genuine sample.
+
+    A keep-last reader queue is shared by every writer on the topic: a replay of the run's
+    own telemetry at a few hundred hertz pushed the agent's final sample (the verdict's) out
+    before it was taken. Keep-all never evicts; the reader's resource limits
+    (``fastdds_profile.xml``) keep its memory bounded, and a reliable writer whose sample
+    found the queue full sends it again.
+    """
+    qos = telemetry_qos()
+    qos.history = HistoryPolicy.KEEP_ALL
+    return qos
+
+
 def latched_qos() -> QoSProfile:
     """Transient-local depth 1: a late `ros2 topic echo` still sees the value."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,

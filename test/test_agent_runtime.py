@@ -69,6 +69,7 @@ class FakePort:
         self.rows: list[list[float]] = []
         self.logs: list[tuple[str, str]] = []
         self.statuses: list[str] = []
+        self.finals: list = []
         self.telemetry: list[tuple] = []
         self.failures: list = []
         self.published: list[int] = []
@@ -86,8 +87,9 @@ class FakePort:
     def send_telemetry(self, values) -> None:
         self.telemetry.append(values)
 
-    def send_status(self, text: str) -> None:
+    def send_status(self, text: str, final=None) -> None:
         self.statuses.append(text)
+        self.finals.append(final)
         self.net.status(self.agent, text)
 
     def send_input(self, step, t, u) -> None:

@@ -32,8 +32,11 @@ class AgentPort(Protocol):
     def send_telemetry(self, values: tuple[float, ...]) -> None:
         """Publish one telemetry sample (``core.wire.TELEMETRY_FIELDS`` order)."""
 
-    def send_status(self, text: str) -> None:
-        """Publish the agent's status (``waiting for neighbours``, ``running``, ``done``, ``failed: ...``)."""
+    def send_status(self, text: str, final: tuple[int, float] | None = None) -> None:
+        """Publish the agent's status (``waiting for neighbours``, ``running``, ``done``, ``failed: ...``).
+
+        ``final``: with ``done`` (and ``leaving``), the agent's last step and its output y there.
+        """
 
     def send_input(self, step: int, t: float, u: float) -> None:
         """External plant: publish the input u_k of step k."""

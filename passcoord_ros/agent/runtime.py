@@ -473,10 +473,10 @@ class AgentRuntime:
         if self.telemetry_due(k):
             self.telemetry(t)
 
-    def telemetry(self, t: float) -> None:
-        """Send one telemetry sample of the current state (an external plant: once it has spoken)."""
+    def telemetry(self, t: float) -> float | None:
+        """Send one telemetry sample of the current state and return its y (an external plant: once it has spoken)."""
         if self.external and self.y_meas is None:
-            return
+            return None
         self.last_tel = self.clock.monotonic()
         tel = self.model.telemetry(t, self.state, self.y_meas if self.external else None)
         nx = self.model.plant.n_states
@@ -487,6 +487,7 @@ class AgentRuntime:
             float(self.model.id), float(self.k), t, tel.y, tel.u, tel.d, tel.d0_hat,
             float(self.state[nx]), float(self.state[nx + 1]), float(age),
             float(sum(self.nb.rejected.values())), float(live), float(self.run_id), float(self.epoch)))
+        return tel.y
 
     # -- housekeeping ---------------------------------------------------------
     def housekeeping(self) -> None:
@@ -593,8 +594,10 @@ class AgentRuntime:
         self.done = True
         self.t_end = self.clock.monotonic()
         self.cpu_end = self.clock.cpu()
-        self.telemetry(self.k * self.dt)
-        self.port.send_status(status)
+        y = self.telemetry(self.k * self.dt)
+        # the final state rides on the status too: a flood on the telemetry topic can push the final
+        # sample out of the monitor's queue before it is taken, not the latched status as well
+        self.port.send_status(status, None if y is None else (self.k, y))
         self.port.ended()
 
     def fail(self, failure: Failure) -> None:

@@ -1,0 +1,150 @@
+"""The monitor's verdict is the run's (issue 25): from every agent's final signed state, in step order.
+
+Its rules are ROS-free (``passcoord_ros.verdict``) and tested here on their own; then on real
+processes: in lockstep the monitor's figure equals spawn's summary (the agents' last record
+rows) to the bit, at two tolerances on either side of it, and a replay of the run's own
+genuine telemetry is refused as ``order`` and changes nothing.
+"""
+from __future__ import annotations
+
+import re
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from passcoord_ros.core.record import read_record
+from passcoord_ros.core.scenario import load_scenario
+from passcoord_ros.protocol import Rejected
+from passcoord_ros.verdict import TelemetryBook, decide
+
+from rosutil import finish, fresh_domain, passcoord, spin_until, start_passcoord
+
+NOW_S = 1.8e9
+EPOCH = 1.7e15
+
+
+def tel(step: int, y: float, epoch: float = EPOCH) -> dict[str, float]:
+    return {"step": float(step), "y": y, "epoch": epoch, "t": step * 0.01}
+
+
+def book(last: int = 100) -> TelemetryBook:
+    return TelemetryBook(last, wall_clock=lambda: NOW_S)
+
+
+def test_an_older_sample_never_replaces_a_newer_one():
+    b = book()
+    assert b.offer(1, tel(10, 1.0))
+    with pytest.raises(Rejected) as r:
+        b.offer(1, tel(5, 9.0))                       # a replay of an earlier step
+    assert r.value.reason == "order"
+    assert b.get(1)["y"] == 1.0
+    assert b.offer(1, tel(10, 1.0)) is False          # the same step again: not taken, not an offence
+    assert b.offer(1, tel(11, 2.0)) and b.get(1)["y"] == 2.0
+
+
+def test_a_later_incarnation_replaces_and_an_earlier_one_is_refused():
+    b = book()
+    b.offer(1, tel(80, 1.0))
+    assert b.offer(1, tel(3, 5.0, epoch=EPOCH + 1e6))            # restarted: its steps start again
+    with pytest.raises(Rejected):
+        b.offer(1, tel(90, 1.0))                                  # the old incarnation's later step
+    with pytest.raises(Rejected) as r:
+        b.offer(2, tel(1, 1.0, epoch=(NOW_S + 3600) * 1e6))       # an incarnation of the future
+    assert r.value.reason == "future_epoch"
+
+
+def test_the_verdict_is_converged_only_on_every_final_sample():
+    y_star = {1: 1.0, 2: 2.0}
+    b = book(100)
+    b.offer(1, tel(100, 1.001))
+    b.offer(2, tel(60, 2.0))
+    v = decide(b, {1, 2}, y_star, 0.01)
+    assert not v.converged and not v.final and v.missing == (2,)
+    assert v.line().startswith("verdict: undecided: no final telemetry from agents [2]")
+    b.offer(2, tel(100, 2.02))
+    v = decide(b, {1, 2}, y_star, 0.01)
+    assert v.final and not v.converged and v.max_error == pytest.approx(0.02)
+    assert decide(b, {1, 2}, y_star, 0.05).converged
+    assert decide(book(), {1}, y_star, 0.05).line() == "verdict: no telemetry received"
+
+
+# -- on real processes ------------------------------------------------------------------------------
+
+VERDICT = re.compile(r"verdict: (converged|NOT converged): max \|y - y\*\| = (\S+) ")
+
+
+def monitor_verdict(err: str) -> tuple[str, float]:
+    found = VERDICT.findall(err)
+    assert len(found) == 1, err[-3000:]
+    return found[0][0], float(found[0][1])
+
+
+def record_error(record: Path, scenario: Path) -> float:
+    """The max |y_i - y_i*| over every agent's last record row: spawn's summary, computed here."""
+    scn = load_scenario(scenario)
+    data = read_record(record)
+    last = data["step"].max()
+    rows = {int(a): y for a, s, y in zip(data["agent"], data["step"], data["y"]) if s == last}
+    return max(abs(rows[i] - y_star) for i, y_star in zip(scn.ids, scn.optimum.y_star))
+
+
+def with_tolerance(network: Path, tol: float) -> Path:
+    text = (network / "inventory.yaml").read_text()
+    path = network / f"inventory_tol{tol:g}.yaml"
+    path.write_text(re.sub(r"(?m)^  tolerance: .*$", f"  tolerance: {tol!r}", text))
+    return path
+
+
+@pytest.mark.parametrize("tol,word,code", [(0.03, "converged", 0), (0.015, "NOT converged", 1)])
+def test_the_lockstep_verdict_equals_spawns_summary_to_the_bit(network, tmp_path, tol, word, code):
+    """Inventory at t = 30: max error 0.0197, converged at 0.03, not at 0.015: monitor and spawn agree exactly."""
+    scenario, record = with_tolerance(network, tol), tmp_path / "r.csv"
+    res = passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "30", "--record", str(record),
+                    "--domain-id", str(fresh_domain()))
+    assert res.returncode == code, res.stderr[-3000:]
+    said, figure = monitor_verdict(res.stderr)
+    assert said == word
+    exact = record_error(record, scenario)
+    assert 0.015 < exact < 0.03                         # the case is where the issue saw the flip
+    assert figure == exact
+    assert f"max |y_i - y_i*| = {exact:.3g} (tolerance {tol:g}): {word}" in res.stdout
+
+
+def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, ros_node):
+    """Agent 2's first genuine telemetry samples, re-sent at 500 Hz for the whole run: refused as ``order``."""
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import telemetry_qos
+    node, domain, ctx = ros_node
+    scenario, record = network / "inventory.yaml", tmp_path / "r.csv"
+    captured: list = []
+    node.create_subscription(Float64MultiArray, "/inventory/agent_2/telemetry",
+                             lambda m: len(captured) < 3 and captured.append(m), telemetry_qos())
+    replay = node.create_publisher(Float64MultiArray, "/inventory/agent_2/telemetry", telemetry_qos())
+    proc = start_passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "120", "--record",
+                           str(record), "--domain-id", str(domain))
+    stop, sent = threading.Event(), [0]
+    try:
+        spin_until(node, ctx, lambda: len(captured) == 3, 120, "agent 2's first telemetry")
+
+        def loop():
+            while not stop.is_set():
+                try:
+                    replay.publish(captured[sent[0] % 3])
+                except Exception:  # noqa: BLE001 - the context may be going down
+                    return
+                sent[0] += 1
+                time.sleep(0.002)
+        thread = threading.Thread(target=loop, daemon=True)
+        thread.start()
+        code, out, err = finish(proc, 400)
+    finally:
+        stop.set()
+    assert code == 0, err[-3000:]
+    assert sent[0] > 100
+    assert "refused telemetry on agent 2's topic (order)" in err     # the replay reached the monitor
+    progress = [float(m) for m in re.findall(r"progress: t = (\S+) /", err)]
+    assert progress == sorted(progress), progress                   # never back in time
+    said, figure = monitor_verdict(err)
+    assert said == "converged" and figure == record_error(record, scenario)
