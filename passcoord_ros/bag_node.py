@@ -7,9 +7,19 @@ transient local where the run latches it), and its connection is added to the ba
 first message with the QoS profiles its publishers offered then (``offered_qos_profiles``
 in metadata.yaml, as rosbag2 writes it, so ``ros2 bag play`` re-offers latched topics).
 
+It keeps only what the run used: every sample passes the checks an agent or the monitor
+applies (:class:`.admission.RunAdmission`: size, run, sender, MAC; a ``/rosout`` line of the
+run's loggers), and what is refused is counted, never written; the plant topics of external
+plants are recorded too. It stays within a byte budget it states at start
+(:func:`.core.bag.bag_budget`, or ``-p max_bytes:=``): past it, samples are counted, not
+written. It starts its coupling readers (which the agents wait for before step 0) only once
+its other readers are matched with the run's publishers seen so far, /rosout included, so a
+bag never misses the start of a topic it records.
+
 What is written stays readable if the recorder dies: see :class:`.core.bag.BagWriter`
 (chunks closed every 256 KiB or 1 s). A bag that cannot be written (disk full) ends the
-recorder with one line naming the bag, exit 3.
+bag, not the run: the recorder says it in one line naming the bag and the error, goes on
+reading (and counting) until it is stopped, and then exits 4 (:data:`BAG_INCOMPLETE`).
 
     python -m passcoord_ros.bag_node --ros-args -p scenario:=FILE -p bag:=DIR
     python -m passcoord_ros.bag_node --help       # its parameters (node_params.BAG)
@@ -19,6 +29,7 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from collections import Counter
 from functools import partial
 from pathlib import Path
 
@@ -27,10 +38,13 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .core.bag import BagFailed, BagWriter
+from .admission import RunAdmission
+from .core.bag import BAG_INCOMPLETE, BagFailed, BagWriter, bag_budget
 from .core.errors import PasscoordError, UsageError
+from .core.files import read_key
 from .core.scenario import load_scenario
-from .core.wire import LATCHED_SUFFIXES, run_topics
+from .core.wire import LATCHED_SUFFIXES, TYPES, run_topics
+from .protocol import scenario_run_id
 from .hotpath import CouplingLoop, SelfServed, serve_ready
 from .node_params import BAG
 from .ros_params import declare_all, process_values
@@ -38,6 +52,8 @@ from .ros_params import declare_all, process_values
 
 #: How often the topics other than coupling are served; each round takes one message per topic.
 SERVICE_PERIOD_S = 0.01
+#: A message takes about this many bytes of the bag beyond its payload (MCAP record, index).
+MESSAGE_OVERHEAD_BYTES = 40
 
 
 def _qos(latched: bool) -> QoSProfile:
@@ -59,32 +75,76 @@ def offered_qos(profile: QoSProfile):
 
 
 class BagRecorder(Node):
-    """Subscribes to a run's topics and writes every sample, serialized, to an MCAP rosbag2."""
+    """Subscribes to a run's topics and writes every sample that is the run's, serialized, to an MCAP rosbag2.
 
-    def __init__(self, name: str, ids, bag: Path) -> None:
+    Parameters
+    ----------
+    name : str
+        The scenario's name (the namespace recorded).
+    admission : RunAdmission
+        The run's checks: only what passes is written.
+    bag : Path
+        The bag directory; it must not exist.
+    budget : int
+        The most bytes the bag may take; past it samples are counted, not written.
+    """
+
+    def __init__(self, name: str, admission: RunAdmission, bag: Path, budget: int) -> None:
         super().__init__("bag_recorder", namespace="/" + name)
         if bag.exists() or bag.is_symlink():
             raise UsageError(f"parameter bag: {bag} exists (rosbag2 writes a new directory)")
         self.writer = BagWriter(bag)
+        self.admission, self.budget = admission, budget
+        self.bytes = 0                    # what the written messages take, about
+        self.refused: Counter = Counter()
+        self.over_budget = 0
+        self.incomplete: str | None = None   # the write error that ended the bag (the run goes on)
         # what CouplingLoop needs: the coupling topics (many samples) are taken by its wait set,
         # the rest (a few per second) by the executor
         self.subs: dict[int, object] = {}
         self.started, self.done, self.failure, self.entities_version = True, False, None, 0
-        self._types = run_topics(name, ids)
+        self._types = dict(run_topics(name, admission.agents))
+        plant_topics = [t for t in admission.topics if t not in self._types]    # outputs and inputs: latched
+        self._types.update((t, TYPES["coupling"]) for t in plant_topics)
         self._conns: dict[str, object] = {}
-        self._others = []
+        self._others: dict[str, object] = {}
+        self._coupling_topic: dict[int, str] = {}
+        for topic, msgtype in self._types.items():
+            if not topic.endswith("/coupling"):
+                latched = topic.endswith(LATCHED_SUFFIXES) or topic == "/rosout" or topic in plant_topics
+                self._others[topic] = self.create_subscription(_message_class(msgtype), topic,
+                                                               partial(self._write, topic), _qos(latched), raw=True)
+
+    @property
+    def recording_coupling(self) -> bool:
+        """Whether the coupling readers exist (the agents wait for them before step 0)."""
+        return bool(self.subs)
+
+    def matched(self) -> bool:
+        """Whether the readers are matched with the run's publishers: every agent's, /rosout's included.
+
+        Each agent node (``agent_<i>``) must be seen publishing on ``/rosout`` and its status
+        topic, and every reader matched with as many publishers as the graph shows on its
+        topic; only then may the agents start, so that the bag has each topic from step 0.
+        """
+        ns = "/" + self.admission.name
+        loggers = {(i.node_namespace, i.node_name) for i in self.get_publishers_info_by_topic("/rosout")}
+        if any((ns, f"agent_{i}") not in loggers for i in self.admission.agents):
+            return False
+        return all(sub.get_publisher_count() >= max(1 if topic.endswith("/status") else 0,
+                                                    self.count_publishers(topic))
+                   for topic, sub in self._others.items())
+
+    def start_coupling(self) -> None:
+        """Create the coupling readers: from now on the agents may start (their start gate counts them)."""
         group = SelfServed()
         for topic, msgtype in self._types.items():
-            cls = _message_class(msgtype)
             if topic.endswith("/coupling"):
                 j = int(topic.rsplit("/", 2)[-2].split("_")[1])
-                self.subs[j] = self.create_subscription(cls, topic, partial(self.on_coupling, j), _qos(True),
-                                                        raw=True, callback_group=group)
-            else:
-                latched = topic.endswith(LATCHED_SUFFIXES) or topic == "/rosout"
-                self._others.append(self.create_subscription(cls, topic, partial(self._write, topic),
-                                                             _qos(latched), raw=True))
-        self._coupling_topic = {j: f"/{name}/agent_{j}/coupling" for j in self.subs}
+                self._coupling_topic[j] = topic
+                self.subs[j] = self.create_subscription(_message_class(msgtype), topic, partial(self.on_coupling, j),
+                                                        _qos(True), raw=True, callback_group=group)
+        self.entities_version += 1
 
     def on_coupling(self, j: int, data: bytes) -> None:
         """Write one coupling message as it came (hotpath.CouplingLoop calls this)."""
@@ -92,7 +152,11 @@ class BagRecorder(Node):
 
     def housekeeping(self) -> None:
         """Close a chunk that has been open too long (hotpath.CouplingLoop calls this now and then)."""
-        self.writer.tick()
+        if self.incomplete is None:
+            try:
+                self.writer.tick()
+            except BagFailed as exc:
+                self._end_bag(exc)
 
     @property
     def count(self) -> int:
@@ -112,11 +176,48 @@ class BagRecorder(Node):
         return conn
 
     def _write(self, topic: str, data: bytes) -> None:
-        self.writer.write(self._connection(topic), time.time_ns(), data)
+        reason = self.admission.check(topic, data)
+        if reason is not None:
+            self.refused[reason] += 1
+            return
+        if self.incomplete is not None:
+            return
+        size = len(data) + MESSAGE_OVERHEAD_BYTES
+        if self.bytes + size > self.budget:
+            if not self.over_budget:
+                print(f"bag: its budget of {self.budget / 1e6:.1f} MB is reached after {self.count} messages: "
+                      "the rest is counted, not written", file=sys.stderr)
+            self.over_budget += 1
+            return
+        try:
+            self.writer.write(self._connection(topic), time.time_ns(), data)
+        except BagFailed as exc:
+            self._end_bag(exc)
+            return
+        self.bytes += size
+
+    def _end_bag(self, exc: BagFailed) -> None:
+        """The bag cannot be written any more: say so once; the run goes on without it."""
+        self.incomplete = str(exc)
+        self.writer.abort()
+        print(f"error: {exc}; the run goes on, its bag is incomplete", file=sys.stderr)
+
+    def last_line(self) -> str:
+        """What the recorder kept and refused, one line: ``bag: N messages, M refused (reason n, ...)``."""
+        line = f"bag: {self.count} messages"
+        if self.refused:
+            reasons = ", ".join(f"{k} {v}" for k, v in self.refused.most_common())
+            line += f", {sum(self.refused.values())} refused ({reasons})"
+        if self.over_budget:
+            line += f", {self.over_budget} over its budget"
+        if self.incomplete is not None:
+            line += ", incomplete"
+        return line
 
     def close(self) -> None:
-        """Finish the bag (summary, footer, metadata.yaml)."""
-        self.writer.close()
+        """Finish the bag (summary, footer, metadata.yaml); after a write error, keep what is written."""
+        if self.incomplete is None:
+            self.writer.close()
 
 
 def _message_class(msgtype: str):
@@ -126,7 +227,7 @@ def _message_class(msgtype: str):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Record until SIGINT/SIGTERM, drain, close; exit 0, 2 (bad parameters) or 3 (the bag failed)."""
+    """Record until SIGINT/SIGTERM, drain, close; exit 0, 2 (bad parameters), 3 (the bag failed) or 4 (incomplete)."""
     # no bounded reader profile here: the recorder must hold what it has not written yet;
     # no rclpy signal handler: a stop must not shut the context before the drain below
     from rclpy.signals import SignalHandlerOptions
@@ -139,8 +240,15 @@ def main(args: list[str] | None = None) -> int:
     try:
         p = process_values(BAG, required=("scenario", "bag"))   # --help: usage, exit 0
         scn = load_scenario(p["scenario"])
-        node = BagRecorder(scn.name, scn.ids, Path(p["bag"]))
+        scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
+        run = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
+        key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
+        admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run, key)
+        budget = p["max_bytes"] if p["max_bytes"] > 0 else bag_budget(scn)
+        node = BagRecorder(scn.name, admission, Path(p["bag"]), budget)
         declare_all(node, BAG)   # ros2 param list/get/describe; its values are the process's (per_process)
+        print(f"bag: recording {len(node._types)} topics of /{scn.name} into {p['bag']}, at most "
+              f"{budget / 1e6:.1f} MB", file=sys.stderr)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         loop = CouplingLoop([node], executor.context)
@@ -151,6 +259,8 @@ def main(args: list[str] | None = None) -> int:
                 next_service = time.monotonic() + SERVICE_PERIOD_S
                 serve_ready(executor)
                 node.housekeeping()
+                if not node.recording_coupling and node.matched():
+                    node.start_coupling()
         # drain: what the readers hold when the run ends (the agents are gone by now) is written too
         idle, deadline = 0, time.monotonic() + 10.0
         while idle < 3 and time.monotonic() < deadline:
@@ -173,7 +283,7 @@ def main(args: list[str] | None = None) -> int:
 
 
 def _finish(node: BagRecorder, code: int) -> int:
-    """Close the bag (or, after a failure, keep what is written), say how many messages, destroy the node."""
+    """Close the bag (or, after a failure, keep what is written), say what it kept, destroy the node."""
     if code == 3:
         node.writer.abort()
     else:
@@ -182,7 +292,9 @@ def _finish(node: BagRecorder, code: int) -> int:
         except BagFailed as exc:
             print(f"error: {exc}", file=sys.stderr)
             code = 3
-    print(f"bag: {node.count} messages", file=sys.stderr)
+        if code == 0 and node.incomplete is not None:
+            code = BAG_INCOMPLETE
+    print(node.last_line(), file=sys.stderr)
     node.destroy_node()
     return code
 

@@ -105,18 +105,11 @@ def _plot(record: Path, png: str, title: str) -> None:
 
 #: A record row is about this many bytes (12 columns of round-trip floats).
 RECORD_ROW_BYTES = 170
-#: A bag holds about this many bytes per agent per step (its coupling sample and its share of
-#: telemetry, status and the monitor's topics, with MCAP's overhead): 195 measured (inventory, 10 s).
-BAG_BYTES_PER_AGENT_STEP = 200
-
-
-def bag_bytes(scn) -> int:
-    """About how much a bag of the run takes (checked free before the run starts)."""
-    return BAG_BYTES_PER_AGENT_STEP * (scn.steps + 1) * len(scn.ids)
 
 
 def _check_outputs(args, scn) -> None:
     """--record and --plot are writable (and the record fits) before anything starts."""
+    from .core.bag import bag_budget
     from .core.files import check_output
     if args.record:
         check_output(args.record, "--record", RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
@@ -128,7 +121,7 @@ def _check_outputs(args, scn) -> None:
             raise UsageError(f"--bag: {bag}: is a dangling symbolic link (a bag is a new directory)")
         if bag.exists() or bag.is_symlink():
             raise UsageError(f"--bag: {bag}: exists (a bag is a new directory)")
-        check_output(bag, "--bag", bag_bytes(scn))
+        check_output(bag, "--bag", bag_budget(scn))   # the most the recorder writes
 
 
 def cmd_simulate(args) -> int:

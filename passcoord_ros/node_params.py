@@ -166,9 +166,12 @@ PLANT = (
 )
 
 BAG = (
-    SCENARIO,
+    SCENARIO, T_FINAL,
     Param("bag", "", "the rosbag2 directory to write (required; must not exist)",
           text_range="a new directory", per_process=True),
+    Param("max_bytes", 0, "the most bytes the bag takes; past it samples are counted, not written "
+                          "(0: twice the run's estimate plus 8 MB)", 0, 2 ** 62),
+    AUTH_KEY_FILE, RUN_ID,
 )
 
 FOXGLOVE = (

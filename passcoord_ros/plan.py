@@ -488,7 +488,8 @@ def _side_nodes(scn: Scenario, opts: RunOptions, ids: tuple[int, ...], run_id: i
               for i in ids if scn.agent(i).plant.external and scn.agent(i).plant.simulated]
     side = []
     if opts.bag:
-        side.append(NodePlan("recorder", "bag_node", (("scenario", path), ("bag", str(Path(opts.bag).absolute())))))
+        side.append(NodePlan("recorder", "bag_node", (("scenario", path), ("t_final", float(scn.t_final)),
+                                                      ("bag", str(Path(opts.bag).absolute()))) + bound))
     if monitor is not None:
         params = [("scenario", path), ("t_final", float(scn.t_final)), ("exit_when_done", monitor.exit_when_done)]
         if monitor.drop_after:

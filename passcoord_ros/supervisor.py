@@ -28,6 +28,7 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+from .core.bag import BAG_INCOMPLETE
 from .core.errors import PasscoordError
 from .core.record import AGENT_COLUMNS, last_complete_line, merge_records
 from .facts import AgentFacts
@@ -405,6 +406,7 @@ class Supervisor:
         self.children = [Child.of(n, self.run_dir) for n in plan.nodes]
         self.restarts_of: Counter = Counter()
         self.failure: str | None = None
+        self.bag_incomplete: str | None = None    # the recorder's error when a full disk ended the bag
         self.t0 = 0.0
 
     # the children by role
@@ -544,14 +546,18 @@ class Supervisor:
             ended_before = rec.poll() is not None
             stop_processes([rec.proc], self.policy.recorder_grace_s)
             rc = rec.poll()
-            if not ended_before and rc not in (0, None) and not self.failure:
+            if rc == BAG_INCOMPLETE and not ended_before:    # a full disk ended the bag, not the run
+                self.bag_incomplete = _error_line(rec)
+                self.shout(f"spawn: bag: {self.plan.bag} is incomplete: {self.bag_incomplete} "
+                           f"({' '.join(rec.tail(1))})")
+            elif not ended_before and rc not in (0, None) and not self.failure:
                 self.failure = self._recorder_failure(f"could not close it ({how_it_ended(rc)})", rec)
             elif rc == 0 and not ended_before:
                 self.log(f"spawn: bag: {self.plan.bag} ({' '.join(rec.tail(1))})")
 
     def _recorder_failure(self, what: str, rec: Child) -> str:
-        last = rec.tail(1)
-        return f"the recorder of bag {self.plan.bag} {what}" + (f": {last[0]}" if last else "")
+        last = _error_line(rec)
+        return f"the recorder of bag {self.plan.bag} {what}" + (f": {last}" if last else "")
 
     def _reports(self) -> list[AgentFacts]:
         """The failed agents' facts, once one names a culprit (or after ``culprit_wait_s``)."""
@@ -612,6 +618,9 @@ class Supervisor:
                             interrupted=interrupted is not None)
         facts = [f for i in plan.ids if i not in gone and (f := AgentFacts.read(self.run_dir, i)) is not None]
         summary = summarize(plan, gone, final_rows(parts), facts, wall)
+        if plan.bag:
+            summary["bag"] = {"path": str(plan.bag), "complete": self.bag_incomplete is None,
+                              **({"error": self.bag_incomplete} if self.bag_incomplete else {})}
         return Outcome(summary, record if parts else None, self.run_dir, rows)
 
     def run(self) -> Outcome:
@@ -630,6 +639,13 @@ class Supervisor:
             wall = time.monotonic() - self.t0
             clean_shared_memory(shm_before)
             return self.collect(wall, guard.first)
+
+
+def _error_line(c: Child) -> str:
+    """The last ``error:`` line of a child's log (the recorder's own account), else its last line."""
+    lines = c.tail(20)
+    errors = [line for line in lines if line.startswith("error: ")]
+    return (errors or lines or [""])[-1]
 
 
 def _tail(c: Child) -> str:

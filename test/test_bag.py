@@ -1,7 +1,7 @@
 """The recorder's bag (``spawn --bag``), read back with the ``mcap`` package, not with the writer.
 
 What it wrote stays a readable MCAP when the writer is killed (everything up to the last complete
-chunk), a full disk is one line naming the bag and exit 3, ``plot`` reads any complete bag directory
+chunk), a full disk is one line naming the bag and ends the bag, not the run, ``plot`` reads any complete bag directory
 whatever its name (``x.bag`` included) and does so without rclpy, and the bag carries /rosout and
 the QoS each topic was offered with.
 """
@@ -168,40 +168,71 @@ def test_a_full_disk_leaves_the_complete_chunks_and_names_the_bag(tmp_path):
                                            f"(the MCAP is readable up to its last complete chunk, "), err
 
 
-def test_the_recorder_on_a_full_disk_says_one_line_and_exits_3(tmp_path, ros_node):
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+class Lines:
+    """A child's stderr lines, read as they come by a thread (a test waits for one of them)."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        import threading
+        self.lines: list[str] = []
+        self.thread = threading.Thread(target=lambda: self.lines.extend(line.rstrip("\n") for line in proc.stderr),
+                                       daemon=True)
+        self.thread.start()
+
+    def has(self, prefix: str) -> bool:
+        return any(line.startswith(prefix) for line in list(self.lines))
+
+
+def test_the_recorder_on_a_full_disk_ends_the_bag_not_itself_and_exits_4_when_stopped(tmp_path, ros_node):
+    """Signed telemetry of the run fills a 256 kB disk: one error line, the recorder goes on; forgeries are counted."""
     from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.messages import encode_telemetry
+    from passcoord_ros.qos import telemetry_qos
     node, domain, ctx = ros_node
-    scenario = ROOT / "config" / "inventory.yaml"
-    with small_disk(tmp_path) as disk:
+    scenario, key_file, run = ROOT / "config" / "inventory.yaml", tmp_path / "run.key", 4242
+    key_file.write_bytes(os.urandom(32).hex().encode())
+    key_file.chmod(0o600)
+    key = key_file.read_bytes().strip()
+    with small_disk(tmp_path, "256k") as disk:
         if disk is None:
             pytest.skip("needs root for a small tmpfs")
         bag = disk / "run.bag"
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                    PYTHONPATH=str(ROOT))
         rec = subprocess.Popen([sys.executable, "-m", "passcoord_ros.bag_node", "--ros-args", "-p",
-                                f"scenario:={scenario}", "-p", f"bag:={bag}"], env=env, stderr=subprocess.PIPE,
-                               text=True)
+                                f"scenario:={scenario}", "-p", f"bag:={bag}", "-p", f"run_id:={run}",
+                                "-p", f"auth_key_file:={key_file}"], env=env, stderr=subprocess.PIPE, text=True)
+        lines = Lines(rec)
         try:
-            qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", qos)
+            pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/telemetry", telemetry_qos())
             wait_for(lambda: pub.get_subscription_count() > 0, 30, "the recorder's subscription")
-            msg = Float64MultiArray(data=[0.5] * 1000)              # 8 kB: the 1 MB disk is full after ~130
-            deadline = time.monotonic() + 60
-            while rec.poll() is None and time.monotonic() < deadline:
-                pub.publish(msg)
-                time.sleep(0.002)
+            forged = [0.0] * len(TELEMETRY_FIELDS)
+            forged[0], forged[TELEMETRY_FIELDS.index("run")] = 1.0, float(run)
+            for _ in range(20):
+                pub.publish(encode_telemetry(tuple(forged)))                    # unsigned: refused
+            deadline, k = time.monotonic() + 120, 0
+            while not lines.has("error: bag") and rec.poll() is None and time.monotonic() < deadline:
+                values = [1.0, float(k), 0.01 * k, 3.0, 0.5, 0.0, 1.0, 0.25, 0.0, 0.0, 0.0, 2.0, float(run), 1.0]
+                pub.publish(encode_telemetry(tuple(values), key))
+                k += 1
+                time.sleep(0.0005)
+            assert lines.has("error: bag"), lines.lines
+            time.sleep(0.5)
+            assert rec.poll() is None, lines.lines                    # the bag ended, not the recorder
+            rec.send_signal(signal.SIGTERM)
             code = rec.wait(30)
-            err = rec.stderr.read()
+            lines.thread.join(10)
         finally:
             if rec.poll() is None:
                 rec.kill()
                 rec.wait(10)
-    assert code == 3, err
-    lines = err.splitlines()
-    assert "Traceback" not in err and lines[0].startswith(f"error: bag: {bag}: cannot write: No space left on device")
-    assert lines[1:] == [lines[1]] and lines[1].startswith("bag: ") and lines[1].endswith(" messages")
+    err = "\n".join(lines.lines)
+    assert code == 4, err
+    assert "Traceback" not in err
+    errors = [line for line in lines.lines if line.startswith("error: ")]
+    assert len(errors) == 1 and errors[0].startswith(f"error: bag: {bag}: cannot write: No space left on device")
+    assert errors[0].endswith("the run goes on, its bag is incomplete")
+    last = lines.lines[-1]
+    assert last.startswith("bag: ") and last.endswith(", incomplete") and "refused (auth 20)" in last, last
 
 
 def test_the_run_bag_has_rosout_the_offered_qos_and_plots_under_a_bag_name(network, tmp_path):
@@ -257,3 +288,87 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_mcap(network, tmp_path):
         agent, _, _, step, t, lam, z = doubles(m.data, 7)
         assert channels[m.channel_id] == f"/inventory/agent_{int(agent)}/coupling"
         assert t == pytest.approx(0.01 * step) and np.isfinite([lam, z]).all()
+
+
+def _rosout_lines(bag: Path) -> list[tuple[str, str]]:
+    """(logger name, text) of every /rosout message in a closed bag."""
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    mcap = next(bag.glob("*.mcap"))
+    with open(mcap, "rb") as f:
+        out = []
+        for _, channel, message in make_reader(f).iter_messages(topics=["/rosout"]):
+            log = store.deserialize_cdr(message.data, "rcl_interfaces/msg/Log")
+            out.append((log.name, log.msg))
+    return out
+
+
+def test_the_bag_of_a_short_run_has_rosout_and_the_verdict_beside_two_cpu_hogs(network, tmp_path):
+    """The recorder is matched on /rosout (and every topic it records) before the agents take step 0."""
+    scenario, bag = network / "inventory.yaml", tmp_path / "short"
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        code, out, err = finish(start_passcoord("spawn", str(scenario), "--t-final", "2", "--bag", str(bag),
+                                                "--domain-id", str(fresh_domain())), 300)
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait(10)
+    assert code in (0, 1), err
+    lines = _rosout_lines(bag)
+    assert any(name == "inventory.monitor" and text.startswith("verdict: ") for name, text in lines), lines
+
+
+def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(network, tmp_path, ros_node):
+    """100 kB samples at 200 Hz on a coupling topic during a --bag run on a 16 MB disk: refused, counted, not written.
+
+    The run's exit status is the reference's (lockstep is deterministic), the bag closes whole
+    with every genuine coupling sample of every step.
+    """
+    import threading
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.core.scenario import load_scenario
+    from passcoord_ros.core.simulate import simulate_sampled
+    from passcoord_ros.qos import coupling_qos
+    node, domain, ctx = ros_node
+    scenario = network / "inventory.yaml"
+    scn = load_scenario(scenario).with_t_final(20.0)
+    ref = simulate_sampled(scn)
+    expected = 0 if np.max(np.abs(ref.y[-1] - scn.optimum.y_star)) <= scn.tolerance else 1
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(4))
+    big = Float64MultiArray(data=[0.5] * 12_500)                         # 100 kB
+    stop, sent = threading.Event(), [0]
+
+    def flood():
+        while not stop.is_set():
+            try:
+                pub.publish(big)
+            except Exception:  # noqa: BLE001 - the context may be going down
+                return
+            sent[0] += 1
+            time.sleep(0.005)
+    with small_disk(tmp_path, "16m") as disk:
+        if disk is None:
+            pytest.skip("needs root for a small tmpfs")
+        bag = disk / "flooded"
+        thread = threading.Thread(target=flood, daemon=True)
+        thread.start()
+        try:
+            code, out, err = finish(start_passcoord("spawn", str(scenario), "--t-final", "20", "--bag", str(bag),
+                                                    "--domain-id", str(domain)), 300)
+        finally:
+            stop.set()
+            thread.join(10)
+        assert code == expected, err[-3000:]
+        assert sent[0] > 100
+        said = [line for line in err.splitlines() if line.startswith(f"spawn: bag: {bag} (bag: ")]
+        assert said and "refused (oversized" in said[0], err[-3000:]
+        with open(bag / "flooded.mcap", "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            topics = {c.id: c.topic for c in summary.channels.values()}
+            counts = {topics[k]: v for k, v in summary.statistics.channel_message_counts.items()}
+            biggest = max(len(m.data) for _, _, m in reader.iter_messages())
+    assert biggest < 20_000, biggest
+    for i in scn.ids:
+        assert counts[f"/inventory/agent_{i}/coupling"] == scn.steps + 1, counts

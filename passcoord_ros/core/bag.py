@@ -75,6 +75,24 @@ CHUNK_BYTES = 256 * 1024
 CHUNK_SECONDS = 1.0
 
 
+#: The exit status of a recorder whose bag could not be written to the end (the run went on).
+BAG_INCOMPLETE = 4
+#: A bag holds about this many bytes per agent per step (its coupling sample and its share of
+#: telemetry, status and the monitor's topics, with MCAP's overhead): 195 measured (inventory, 10 s).
+BAG_BYTES_PER_AGENT_STEP = 200
+#: The recorder's budget beyond twice that estimate (/rosout, /diagnostics, plant topics, a slow start).
+BAG_BUDGET_EXTRA_BYTES = 8_000_000
+
+
+def bag_budget(scn) -> int:
+    """The most bytes the recorder writes for run ``scn``: twice the estimate plus 8 MB.
+
+    ``spawn --bag`` checks that much is free before anything starts, and the recorder stops
+    writing there (what comes after is counted), so no flood it admits fills the disk.
+    """
+    return 2 * BAG_BYTES_PER_AGENT_STEP * (scn.steps + 1) * len(scn.ids) + BAG_BUDGET_EXTRA_BYTES
+
+
 class BagFailed(PasscoordError):
     """The bag cannot be written (disk full, I/O error); the text is the one line naming the bag."""
 

@@ -1,0 +1,130 @@
+"""What an observer of a run takes: the agents' own checks, applied to a topic's raw bytes.
+
+The recorder (and the live view) see every sample published on the run's topics, an
+outsider's included. :class:`RunAdmission` holds them to the agents' standard before
+they are kept: the size first (unread above it), then, for the signed kinds, the run, the
+sender and the MAC exactly as an agent or the monitor checks them (coupling, telemetry,
+status, plant outputs and inputs). The monitor's own topics and ``/rosout`` /
+``/diagnostics`` are not signed by ROS; they are taken when they are well formed and of
+the size such a message has (a ``/rosout`` line of the run's loggers only). A refusal is a
+reason (a counter key), never an exception.
+"""
+from __future__ import annotations
+
+from rclpy.serialization import deserialize_message
+from std_msgs.msg import Float64, Float64MultiArray, String
+
+from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, MAX_STATUS_CHARS, PLANT_FIELDS, Rejected, check_stamped,
+                       check_status, check_telemetry, decode_coupling_raw, plant_topics)
+
+#: The largest /rosout line kept (a failure's headline with its cause is well under it).
+MAX_LOG_BYTES = 8192
+#: /diagnostics: an array holds a status per agent; each is well under this many bytes.
+DIAGNOSTICS_BYTES_PER_AGENT = 2048
+
+
+class RunAdmission:
+    """Decides, per topic of run ``name``, whether a serialized sample is the run's.
+
+    Parameters
+    ----------
+    name : str
+        The scenario's name (the run's namespace, without the slash).
+    agents : dict[int, object]
+        Agent id -> its plant (``plant.external``: its output and input topics are checked too).
+    run : int
+        The run id every signed message must name.
+    key : bytes or None
+        The run's key (None: unsigned run, checked for run and sender only).
+    """
+
+    def __init__(self, name: str, agents: dict, run: int, key: bytes | None) -> None:
+        ns = "/" + name
+        self.name, self.run, self.key = name, run, key
+        self.agents = list(agents)
+        self.n_agents = len(agents)
+        self._rules: dict[str, tuple] = {}
+        for i, plant in agents.items():
+            self._rules[f"{ns}/agent_{i}/coupling"] = (self._coupling, i)
+            self._rules[f"{ns}/agent_{i}/telemetry"] = (self._telemetry, i)
+            self._rules[f"{ns}/agent_{i}/status"] = (self._status, i)
+            if getattr(plant, "external", False):
+                out, inp = plant_topics(i, plant)
+                self._rules[_absolute(ns, out)] = (self._plant, (i, PLANT_FIELDS))
+                self._rules[_absolute(ns, inp)] = (self._plant, (i, INPUT_FIELDS))
+        for kind in ("max_error", "residual"):
+            self._rules[f"{ns}/{kind}"] = (self._float, None)
+        self._rules[f"{ns}/y_star"] = (self._y_star, None)
+        self._rules["/rosout"] = (self._rosout, None)
+        self._rules["/diagnostics"] = (self._diagnostics, None)
+
+    @property
+    def topics(self) -> list[str]:
+        """Every topic this admission has a rule for (absolute names)."""
+        return list(self._rules)
+
+    def check(self, topic: str, data: bytes) -> str | None:
+        """None when ``data`` on ``topic`` is the run's, else the reason it is refused."""
+        rule = self._rules.get(topic)
+        if rule is None:
+            return "topic"
+        fn, arg = rule
+        try:
+            fn(data, arg)
+        except Rejected as r:
+            return r.reason
+        except Exception:  # noqa: BLE001 - bytes that do not deserialize
+            return "malformed"
+        return None
+
+    # -- the rules, one per kind -----------------------------------------------------------------
+    def _coupling(self, data: bytes, agent: int) -> None:
+        if len(data) > MAX_COUPLING_BYTES:
+            raise Rejected("oversized")
+        decode_coupling_raw(data, agent, self.run, self.key)
+
+    def _telemetry(self, data: bytes, agent: int) -> None:
+        if len(data) > MAX_COUPLING_BYTES:
+            raise Rejected("oversized")
+        check_telemetry(deserialize_message(data, Float64MultiArray), agent, self.run, self.key)
+
+    def _status(self, data: bytes, agent: int) -> None:
+        if len(data) > 4 * MAX_STATUS_CHARS:
+            raise Rejected("oversized")
+        check_status(deserialize_message(data, String).data, agent, self.run, self.key)
+
+    def _plant(self, data: bytes, arg) -> None:
+        agent, fields = arg
+        if len(data) > MAX_COUPLING_BYTES:
+            raise Rejected("oversized")
+        check_stamped(deserialize_message(data, Float64MultiArray), fields, agent, self.run, self.key)
+
+    def _float(self, data: bytes, _) -> None:
+        if len(data) > 64:
+            raise Rejected("oversized")
+        deserialize_message(data, Float64)
+
+    def _y_star(self, data: bytes, _) -> None:
+        if len(data) > MAX_COUPLING_BYTES + 8 * self.n_agents + 64 * self.n_agents:
+            raise Rejected("oversized")
+        msg = deserialize_message(data, Float64MultiArray)
+        if len(msg.data) > self.n_agents:
+            raise Rejected("length")
+
+    def _rosout(self, data: bytes, _) -> None:
+        if len(data) > MAX_LOG_BYTES:
+            raise Rejected("oversized")
+        from rcl_interfaces.msg import Log
+        msg = deserialize_message(data, Log)
+        if not (msg.name == self.name or msg.name.startswith(self.name + ".")):
+            raise Rejected("foreign")       # another run's (or anybody's) logger
+
+    def _diagnostics(self, data: bytes, _) -> None:
+        if len(data) > DIAGNOSTICS_BYTES_PER_AGENT * (self.n_agents + 2):
+            raise Rejected("oversized")
+        from diagnostic_msgs.msg import DiagnosticArray
+        deserialize_message(data, DiagnosticArray)
+
+
+def _absolute(ns: str, topic: str) -> str:
+    return topic if topic.startswith("/") else f"{ns}/{topic}"
