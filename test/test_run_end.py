@@ -509,10 +509,10 @@ def test_a_recorder_that_dies_ends_the_run_naming_the_bag(network, tmp_path, sig
 
 def test_a_bag_that_cannot_fit_is_refused_before_anything_starts(network, tmp_path):
     scenario = network / "inventory.yaml"
-    with tmpfs(tmp_path / "fs", "1m") as fs:     # the 120 s run's bag needs about 9.6 MB
+    with tmpfs(tmp_path / "fs", "1m") as fs:     # the 120 s run's bag: a budget of 27.2 MB (core.bag.bag_budget)
         code, out, err = finish(start_passcoord("spawn", str(scenario), "--bag", str(fs / "bag"),
                                                 "--domain-id", str(fresh_domain())), 30)
-        assert code == 2 and err.startswith(f"error: --bag: {fs / 'bag'}: needs about 9.6 MB"), err
+        assert code == 2 and err.startswith(f"error: --bag: {fs / 'bag'}: needs about 27.2 MB"), err
         assert len(err.splitlines()) == 1 and not agents_started(str(scenario)) and not (fs / "bag").exists()
 
 
