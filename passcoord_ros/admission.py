@@ -4,7 +4,7 @@ The recorder (and the live view) see every sample published on the run's topics,
 outsider's included. :class:`RunAdmission` holds them to the agents' standard before
 they are kept: the size first (unread above it), then, for the signed kinds, the run, the
 sender and the MAC exactly as an agent or the monitor checks them (coupling, telemetry,
-status, plant outputs and inputs). The monitor's own topics and ``/rosout`` /
+status, plant outputs and inputs, bundles, the monitor's signed verdict). The monitor's other topics and ``/rosout`` /
 ``/diagnostics`` are not signed by ROS; they are taken when they are well formed and of
 the size such a message has (a ``/rosout`` line of the run's loggers only). A refusal is a
 reason (a counter key), never an exception.
@@ -14,8 +14,9 @@ from __future__ import annotations
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, MAX_STATUS_CHARS, PLANT_FIELDS, Rejected, check_stamped,
-                       check_status, check_telemetry, decode_coupling_raw, plant_topics)
+from .core.wire import MONITOR_SENDER
+from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, MAX_STATUS_CHARS, PLANT_FIELDS, Rejected, bundle_max_bytes,
+                       check_stamped, check_status, check_telemetry, decode_bundle, decode_coupling_raw, plant_topics)
 
 #: The largest /rosout line kept (a failure's headline with its cause is well under it).
 MAX_LOG_BYTES = 8192
@@ -42,12 +43,14 @@ class RunAdmission:
         ns = "/" + name
         self.name, self.run, self.key = name, run, key
         self.agents = list(agents)
+        self._members = frozenset(self.agents)
         self.n_agents = len(agents)
         self._rules: dict[str, tuple] = {}
         for i, plant in agents.items():
             self._rules[f"{ns}/agent_{i}/coupling"] = (self._coupling, i)
             self._rules[f"{ns}/agent_{i}/telemetry"] = (self._telemetry, i)
             self._rules[f"{ns}/agent_{i}/status"] = (self._status, i)
+            self._rules[f"{ns}/bundle_{i}"] = (self._bundle, None)
             if getattr(plant, "external", False):
                 out, inp = plant_topics(i, plant)
                 self._rules[_absolute(ns, out)] = (self._plant, (i, PLANT_FIELDS))
@@ -55,6 +58,7 @@ class RunAdmission:
         for kind in ("max_error", "residual"):
             self._rules[f"{ns}/{kind}"] = (self._float, None)
         self._rules[f"{ns}/y_star"] = (self._y_star, None)
+        self._rules[f"{ns}/verdict"] = (self._status, MONITOR_SENDER)
         self._rules["/rosout"] = (self._rosout, None)
         self._rules["/diagnostics"] = (self._diagnostics, None)
 
@@ -92,6 +96,11 @@ class RunAdmission:
         if len(data) > 4 * MAX_STATUS_CHARS:
             raise Rejected("oversized")
         check_status(deserialize_message(data, String).data, agent, self.run, self.key)
+
+    def _bundle(self, data: bytes, _) -> None:
+        if len(data) > bundle_max_bytes(self.n_agents):
+            raise Rejected("oversized")
+        decode_bundle(data, self._members, self.run, self.key)
 
     def _plant(self, data: bytes, arg) -> None:
         agent, fields = arg

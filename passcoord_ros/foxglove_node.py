@@ -13,9 +13,14 @@ Parameters (``--help`` lists them with ranges, :data:`node_params.FOXGLOVE`):
 - ``scenario`` (required): the run's scenario file; its name is the namespace served.
 - ``port`` (default 8765): the TCP port; 0 picks a free one. The host is always 127.0.0.1.
 
-It prints ``foxglove: serving /<scenario> on ws://127.0.0.1:PORT`` on stderr once the server
-listens, and ends (exit 0) a moment after the monitor says its verdict on ``/rosout``, or on
-SIGTERM / Ctrl-C; a port in use is one ``error:`` line, exit 2. How spawn starts it (the
+- ``run_id``, ``auth_key_file``: the run's identity and key, as the monitor's.
+
+It serves only what the run used: every sample passes the checks an agent or the monitor
+applies (:class:`.admission.RunAdmission`: size, run, sender, MAC); an undecodable or forged
+sample is counted and dropped, never fatal. It prints ``foxglove: serving /<scenario> on
+ws://127.0.0.1:PORT`` on stderr once the server listens, and ends (exit 0) a moment after the
+monitor's signed verdict (``<ns>/verdict``; a ``verdict:`` line on ``/rosout`` is anybody's),
+or on SIGTERM / Ctrl-C, its last line what it refused; a port in use is one ``error:`` line, exit 2. How spawn starts it (the
 same domain as the run, next to the monitor; it needs no other part)::
 
     python -m passcoord_ros.foxglove_node --ros-args -p scenario:=FILE -p port:=8765
@@ -25,16 +30,19 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from collections import Counter
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 
+from .admission import RunAdmission
 from .core.errors import PasscoordError, UsageError
+from .core.files import read_key
 from .core.scenario import load_scenario
 from .node_params import FOXGLOVE
+from .protocol import scenario_run_id
 from .ros_params import declare_all, process_values
 
 HOST = "127.0.0.1"
@@ -58,12 +66,14 @@ def topic_qos(node: Node, topic: str) -> QoSProfile:
 class FoxgloveBridge(Node):
     """Subscribes to a run's topics (raw CDR) and logs every sample on a Foxglove channel."""
 
-    def __init__(self, scenario_name: str, context) -> None:
+    def __init__(self, scenario_name: str, context, admission: RunAdmission) -> None:
         super().__init__("foxglove_bridge", namespace="/" + scenario_name)
         from rosbags.typesys import Stores, get_typestore
         self.params = declare_all(self, FOXGLOVE)
         self.prefix = f"/{scenario_name}/"
-        self.monitor_logger = f"{scenario_name}.monitor"
+        self.verdict_topic = f"/{scenario_name}/verdict"
+        self.admission = admission
+        self.refused: Counter = Counter()
         self.context_fox = context
         self.store = get_typestore(Stores.ROS2_JAZZY)
         self.channels: dict[str, object] = {}
@@ -101,24 +111,33 @@ class FoxgloveBridge(Node):
         schema = foxglove.Schema(name=msgtype, encoding="ros2msg", data=definition.encode())
         channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.context_fox)
         self.channels[topic] = channel
-        is_rosout = topic == "/rosout"
         qos = topic_qos(self, topic)
-        latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and not is_rosout
+        latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and topic != "/rosout"
         self.subs.append(self.create_subscription(
-            cls, topic, lambda data: self.forward(channel, data, is_rosout, latched), qos, raw=True))
+            cls, topic, lambda data: self.forward(channel, data, latched, topic), qos, raw=True))
 
-    def forward(self, channel, data: bytes, is_rosout: bool = False, latched: bool = False) -> None:
-        """Log one sample as it came (CDR); the monitor's verdict on /rosout ends the view."""
+    def forward(self, channel, data: bytes, latched: bool = False, topic: str | None = None) -> None:
+        """Log one sample as it came (CDR) if it is the run's; the monitor's signed verdict ends the view."""
         data = bytes(data)
+        topic = topic or channel.topic()
+        reason = self.admission.check(topic, data)
+        if reason is not None:
+            self.refused[reason] += 1
+            return
         channel.log(data, log_time=time.time_ns())
         self.count += 1
         if latched:
-            self.latched[channel.topic()] = (channel, data)
-        if is_rosout and self.verdict_at is None:
-            from rcl_interfaces.msg import Log
-            msg = deserialize_message(bytes(data), Log)
-            if msg.name == self.monitor_logger and msg.msg.startswith("verdict: "):
-                self.verdict_at = time.monotonic()
+            self.latched[topic] = (channel, data)
+        if topic == self.verdict_topic and self.verdict_at is None:
+            self.verdict_at = time.monotonic()
+
+    def last_line(self) -> str:
+        """What the view served and refused, one line."""
+        line = f"foxglove: {self.count} samples served"
+        if self.refused:
+            reasons = ", ".join(f"{k} {v}" for k, v in self.refused.most_common())
+            line += f", {sum(self.refused.values())} refused ({reasons})"
+        return line
 
     def resend(self, topics: set[str]) -> None:
         """Log again the last sample of latched topics a client has just subscribed to (y*, status)."""
@@ -170,9 +189,12 @@ def main(args: list[str] | None = None) -> int:
     try:
         p = process_values(FOXGLOVE)
         scn = load_scenario(p["scenario"])
+        run = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
+        key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
+        admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run, key)
         listener = Subscriptions()
         server, context = start_server(p["port"], scn.name, listener)
-        node = FoxgloveBridge(scn.name, context)
+        node = FoxgloveBridge(scn.name, context, admission)
         print(f"foxglove: serving /{scn.name} on ws://{HOST}:{server.port}", file=sys.stderr, flush=True)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -194,6 +216,7 @@ def main(args: list[str] | None = None) -> int:
         if server is not None:
             server.stop()
         if node is not None:
+            print(node.last_line(), file=sys.stderr)
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -2,8 +2,9 @@
 
 Publishes ``/diagnostics`` (one status per agent: y, y*, error; OK / WARN /
 STALE), ``<ns>/max_error`` and ``<ns>/residual`` (sum y - sum d0) as
-``std_msgs/Float64``, and ``<ns>/y_star`` (latched ``Float64MultiArray``);
-prints a compact progress line on stderr.
+``std_msgs/Float64``, ``<ns>/y_star`` (latched ``Float64MultiArray``) and, once,
+``<ns>/verdict`` (latched ``std_msgs/String``, signed as a status of sender 0);
+prints a compact progress line on stderr. The verdict rules: :mod:`passcoord_ros.verdict`.
 
     python -m passcoord_ros.monitor_node --ros-args -p scenario:=config/inventory.yaml
     python -m passcoord_ros.monitor_node --help    # its parameters (node_params.MONITOR), with ranges
@@ -32,7 +33,9 @@ from .hotpath import serve_ready
 from .middleware import bound_reader_memory
 from .node_params import MONITOR, validate
 from .ros_params import declare_all, process_values
-from .messages import TELEMETRY_FIELDS, Rejected, check_status, check_telemetry, status_topic, telemetry_topic
+from .core.wire import MONITOR_SENDER
+from .messages import (TELEMETRY_FIELDS, Rejected, check_status, check_telemetry, encode_status, status_topic,
+                       telemetry_topic)
 from .protocol import scenario_run_id
 from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide
 from .qos import latched_qos, overridable, telemetry_reader_qos
@@ -86,6 +89,9 @@ class MonitorNode(Node):
         self.err_pub = self.create_publisher(Float64, "max_error", 10)
         self.res_pub = self.create_publisher(Float64, "residual", 10)
         self.star_pub = self.create_publisher(Float64MultiArray, "y_star", latched_qos())
+        # the verdict, signed as an agent's status is (sender 0): the live view ends on it, a script reads it
+        self.verdict_pub = self.create_publisher(String, "verdict", latched_qos())
+        self.epoch = time.time_ns() // 1000
         self._publish_y_star()
         self.components = [list(scn.ids)]
         self.drop_after = p["drop_after"]
@@ -293,6 +299,7 @@ class MonitorNode(Node):
         self.verdict_said = True
         v = self.verdict()
         (self.get_logger().info if v.converged else self.get_logger().warn)(v.line())
+        self.verdict_pub.publish(String(data=encode_status(v.line(), MONITOR_SENDER, self.run_id, self.epoch, self.key)))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -178,6 +178,7 @@ FOXGLOVE = (
     SCENARIO,
     Param("port", 8765, "TCP port of the Foxglove WebSocket server on 127.0.0.1 (0: any free port)",
           0, 65535, per_process=True),
+    AUTH_KEY_FILE, RUN_ID,
 )
 
 #: Not a node parameter: the ROS domain (ROS_DOMAIN_ID, the CLI's --domain-id); checked by :func:`check_value`.

@@ -497,7 +497,7 @@ def _side_nodes(scn: Scenario, opts: RunOptions, ids: tuple[int, ...], run_id: i
         params.append(("progress", monitor.progress))
         side.append(NodePlan("monitor", "monitor_node", tuple(params) + bound))
     if opts.foxglove is not None:
-        side.append(NodePlan("foxglove", "foxglove_node", (("scenario", path), ("port", opts.foxglove))))
+        side.append(NodePlan("foxglove", "foxglove_node", (("scenario", path), ("port", opts.foxglove)) + bound))
     return plants, side
 
 

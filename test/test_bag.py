@@ -184,8 +184,9 @@ class Lines:
 
 def test_the_recorder_on_a_full_disk_ends_the_bag_not_itself_and_exits_4_when_stopped(tmp_path, ros_node):
     """Signed telemetry of the run fills a 256 kB disk: one error line, the recorder goes on; forgeries are counted."""
+    from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.messages import encode_telemetry
+    from passcoord_ros.messages import check_telemetry, encode_telemetry
     from passcoord_ros.qos import telemetry_qos
     node, domain, ctx = ros_node
     scenario, key_file, run = ROOT / "config" / "inventory.yaml", tmp_path / "run.key", 4242
@@ -221,6 +222,8 @@ def test_the_recorder_on_a_full_disk_ends_the_bag_not_itself_and_exits_4_when_st
             rec.send_signal(signal.SIGTERM)
             code = rec.wait(30)
             lines.thread.join(10)
+            bag_copy = tmp_path / "kept.mcap"
+            bag_copy.write_bytes((bag / "run.bag.mcap").read_bytes())
         finally:
             if rec.poll() is None:
                 rec.kill()
@@ -232,7 +235,11 @@ def test_the_recorder_on_a_full_disk_ends_the_bag_not_itself_and_exits_4_when_st
     assert len(errors) == 1 and errors[0].startswith(f"error: bag: {bag}: cannot write: No space left on device")
     assert errors[0].endswith("the run goes on, its bag is incomplete")
     last = lines.lines[-1]
-    assert last.startswith("bag: ") and last.endswith(", incomplete") and "refused (auth 20)" in last, last
+    assert last.startswith("bag: ") and last.endswith(", incomplete") and " refused (auth " in last, last
+    channels, messages, cut = stream_messages(bag_copy)       # what the full disk kept: the run's samples only
+    assert cut and messages
+    for m in messages:
+        check_telemetry(deserialize_message(bytes(m.data), Float64MultiArray), 1, run, key)   # raises if forged
 
 
 def test_the_run_bag_has_rosout_the_offered_qos_and_plots_under_a_bag_name(network, tmp_path):

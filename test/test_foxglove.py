@@ -147,3 +147,41 @@ def test_a_port_in_use_is_one_line(tmp_path):
     lines = res.stderr.strip().splitlines()
     expected = f"error: parameter port: cannot serve on 127.0.0.1:{port}"
     assert res.returncode == 2 and len(lines) == 1 and lines[0].startswith(expected), res.stderr
+
+
+def test_the_bridge_survives_undecodable_and_forged_samples_and_ends_on_the_signed_verdict(tmp_path, ros_node):
+    """An undecodable /rosout sample, a forged ``verdict:`` line, an unsigned verdict: counted, never fatal."""
+    import os
+    from rcl_interfaces.msg import Log
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+    from passcoord_ros.core.wire import MONITOR_SENDER
+    from passcoord_ros.messages import encode_status
+    node, domain, ctx = ros_node
+    key_file, run = tmp_path / "run.key", 4242
+    key_file.write_bytes(os.urandom(32).hex().encode())
+    key_file.chmod(0o600)
+    key = key_file.read_bytes().strip()
+    latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    rosout = node.create_publisher(Log, "/rosout", latched)
+    verdict = node.create_publisher(String, "/inventory/verdict", latched)
+    rosout.publish(b"\x00\x01\x00\x00" + b"\xff" * 40)                       # not a Log: undecodable CDR
+    rosout.publish(Log(name="inventory.monitor", msg="verdict: converged: max |y - y*| = 0"))   # anybody's line
+    verdict.publish(String(data=encode_status("verdict: converged", MONITOR_SENDER, run, 1)))  # unsigned
+    log = tmp_path / "bridge.log"
+    bridge = start_node("foxglove_node", domain, log, f"scenario:={ROOT / 'config' / 'inventory.yaml'}", "port:=0",
+                        f"run_id:={run}", f"auth_key_file:={key_file}")
+    try:
+        wait_for(lambda: rosout.get_subscription_count() > 0 and verdict.get_subscription_count() > 0, 60,
+                 "the bridge's readers")
+        assert bridge.poll() is None, log.read_text()[-2000:]
+        verdict.publish(String(data=encode_status("verdict: converged", MONITOR_SENDER, run, 1, key)))
+        bridge.wait(60)                              # it ends by itself after the signed verdict
+    finally:
+        stop_all([bridge])
+    text = log.read_text()
+    assert bridge.returncode == 0 and "Traceback" not in text, text[-2000:]
+    last = text.strip().splitlines()[-1]
+    # served: the forged line (a run's logger name: served, but it ends nothing) and the signed verdict
+    assert last.startswith("foxglove: 2 samples served") and "malformed 1" in last, last
+    assert "auth 1" in last, last

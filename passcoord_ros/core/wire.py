@@ -20,7 +20,9 @@ TYPES = {"coupling": "std_msgs/msg/Float64MultiArray", "telemetry": "std_msgs/ms
          "y_star": "std_msgs/msg/Float64MultiArray", "diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
          "rosout": "rcl_interfaces/msg/Log"}
 #: Topics whose publishers keep their last sample for late joiners (transient local).
-LATCHED_SUFFIXES = ("/coupling", "/status", "/y_star")
+LATCHED_SUFFIXES = ("/coupling", "/status", "/y_star", "/verdict")
+#: The sender id the monitor signs its verdict with (agents' ids start at 1).
+MONITOR_SENDER = 0
 
 
 def coupling_topic(agent: int) -> str:
@@ -49,6 +51,7 @@ def run_topics(name: str, ids: Iterable[int]) -> dict[str, str]:
     topics = {"/diagnostics": TYPES["diagnostics"], "/rosout": TYPES["rosout"]}
     for kind in ("max_error", "residual", "y_star"):
         topics[f"{ns}/{kind}"] = TYPES[kind]
+    topics[f"{ns}/verdict"] = TYPES["status"]
     for i in ids:
         topics[f"{ns}/{coupling_topic(i)}"] = TYPES["coupling"]
         topics[f"{ns}/{telemetry_topic(i)}"] = TYPES["telemetry"]
