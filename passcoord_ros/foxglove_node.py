@@ -20,8 +20,9 @@ applies (:class:`.admission.RunAdmission`: size, run, sender, MAC); an undecodab
 sample is counted and dropped, never fatal. It prints ``foxglove: serving /<scenario> on
 ws://127.0.0.1:PORT`` on stderr once the server listens, and ends (exit 0) a moment after the
 monitor's signed verdict (``<ns>/verdict``; a ``verdict:`` line on ``/rosout`` is anybody's),
-or on SIGTERM / Ctrl-C, its last line what it refused; a port in use is one ``error:`` line, exit 2. How spawn starts it (the
-same domain as the run, next to the monitor; it needs no other part)::
+or on SIGTERM / Ctrl-C, its last line what it refused; a port in use is one ``error:`` line,
+exit 2. How spawn starts it (the same domain as the run, next to the monitor; it needs no other
+part)::
 
     python -m passcoord_ros.foxglove_node --ros-args -p scenario:=FILE -p port:=8765
 """

@@ -299,7 +299,8 @@ class MonitorNode(Node):
         self.verdict_said = True
         v = self.verdict()
         (self.get_logger().info if v.converged else self.get_logger().warn)(v.line())
-        self.verdict_pub.publish(String(data=encode_status(v.line(), MONITOR_SENDER, self.run_id, self.epoch, self.key)))
+        signed = encode_status(v.line(), MONITOR_SENDER, self.run_id, self.epoch, self.key)
+        self.verdict_pub.publish(String(data=signed))
 
 
 def main(args: list[str] | None = None) -> int:
