@@ -88,17 +88,25 @@ class Verdict:
         return not self.missing and self.max_error is not None
 
     def line(self) -> str:
-        """The verdict as the monitor logs it (``verdict: ...``), one line."""
+        """The verdict as the monitor logs it (``verdict: ...``), one line (under 400 characters)."""
         if self.max_error is None:
             return "verdict: no telemetry received"
-        agents = list(self.agents)
         if self.missing:
-            return (f"verdict: undecided: no final telemetry from agents {list(self.missing)}; "
-                    f"max |y - y*| = {self.max_error!r} at their last steps {list(self.steps)} "
-                    f"(tolerance {self.tolerance:g}) over agents {agents}")
+            return (f"verdict: undecided: no final telemetry from agents {_few(self.missing)}; "
+                    f"max |y - y*| = {self.max_error!r} at their last steps {_few(self.steps)} "
+                    f"(tolerance {self.tolerance:g}) over agents {_few(self.agents)}")
         word = "converged" if self.converged else "NOT converged"
         return (f"verdict: {word}: max |y - y*| = {self.max_error!r} (tolerance {self.tolerance:g}) "
-                f"over agents {agents} at their final step")
+                f"over agents {_few(self.agents)} at their final step")
+
+
+def _few(values, most: int = 12) -> str:
+    """A list as Python prints it, or its first and last few and how many (a line stays short)."""
+    values = list(values)
+    if len(values) <= most:
+        return str(values)
+    head, tail = ", ".join(map(str, values[:4])), ", ".join(map(str, values[-2:]))
+    return f"[{head}, ..., {tail}] ({len(values)})"
 
 
 def decide(book: TelemetryBook, active, y_star: dict[int, float], tolerance: float) -> Verdict:

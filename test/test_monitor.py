@@ -148,3 +148,17 @@ def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, r
     assert progress == sorted(progress), progress                   # never back in time
     said, figure = monitor_verdict(err)
     assert said == "converged" and figure == record_error(record, scenario)
+
+
+def test_the_verdict_line_of_a_large_network_stays_short_enough_to_be_signed():
+    from passcoord_ros.core.wire import MONITOR_SENDER
+    from passcoord_ros.messages import MAX_STATUS_CHARS, check_status, encode_status
+    ids = range(1, 1025)
+    b = book(10)
+    for i in ids:
+        b.offer(i, tel(10 if i % 2 else 4, 1.0))
+    v = decide(b, set(ids), dict.fromkeys(ids, 1.0), 0.1)
+    line = v.line()
+    assert "(1024)" in line and "(512)" in line and len(line) < 400
+    signed = encode_status(line, MONITOR_SENDER, 7, 1, b"k" * 32)
+    assert len(signed) <= MAX_STATUS_CHARS and check_status(signed, MONITOR_SENDER, 7, b"k" * 32).text == line
