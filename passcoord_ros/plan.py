@@ -16,7 +16,6 @@ Examples
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import random
@@ -385,30 +384,19 @@ def _check_options(opts: RunOptions, scn: Scenario) -> None:
         unknown = sorted(set(opts.only) - set(scn.ids))
         if unknown:
             raise UsageError(f"--agents: {unknown} not in {scn.path.name} (agents: {list(scn.ids)})")
+        if opts.auth_key and opts.run_id is None:
+            # an identity derived from the key alone would be the next run's too: its signed
+            # messages, replayed, would count there
+            raise UsageError(f"--agents: a run split across hosts needs one fresh --run-id N given to every part "
+                             f"(e.g. --run-id {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse one with "
+                             "the same key)")
     if opts.foxglove is not None and not 1 <= opts.foxglove <= 65535:
         raise UsageError(f"--foxglove: must be a TCP port in [1, 65535] (got {opts.foxglove})")
 
 
-#: The parts of a run split across hosts agree on its identity when started within one window.
-SPLIT_WINDOW_S = 600.0
-
-
-def split_run_id(key: bytes, name: str, now: float) -> int:
-    """The run id of a split run: from the shared key and the start (a new one every window, never repeating).
-
-    Parts started in the same :data:`SPLIT_WINDOW_S` window (UTC) agree without being told; an
-    earlier run's samples carry an earlier id and are refused as another run's.
-    """
-    window = int(now // SPLIT_WINDOW_S)
-    digest = hashlib.sha256(b"passcoord-split-run\0" + key + b"\0" + name.encode() + b"\0" + str(window).encode())
-    return int.from_bytes(digest.digest()[:6], "big") % RUN_ID_LIMIT
-
-
-def _run_id(opts: RunOptions, scn: Scenario, now: float) -> int:
+def _run_id(opts: RunOptions, scn: Scenario) -> int:
     if opts.run_id is not None:
         return opts.run_id
-    if opts.only and opts.auth_key:   # a run split across hosts: every part agrees without being told
-        return split_run_id(read_key(opts.auth_key), scn.name, now)
     if opts.only:                     # --insecure: the scenario's name is all the parts share
         return scenario_run_id(scn.name)
     return secrets.randbelow(RUN_ID_LIMIT)
@@ -547,7 +535,7 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     run_dir = run_dir if run_dir is not None else new_run_dir(scn.name)
     now = time.time() if now is None else now
     opts, fresh_key = _keyed(opts, run_dir)
-    run_id = _run_id(opts, scn, now)
+    run_id = _run_id(opts, scn)
     drop = DROP_AFTER_S if opts.mode == "realtime" and opts.on_death == "drop" else 0.0
     monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor else None
     domain, source = choose_domain(opts.domain_id, probe=probe_domain)

@@ -125,7 +125,7 @@ def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
     key.write_text(os.urandom(32).hex())
     key.chmod(0o600)
     cmd = [sys.executable, "-m", "passcoord_ros.cli", "spawn", str(scenario), "--t-final", "10", "--json",
-           "--domain-id", domain, "--auth-key", str(key)]
+           "--domain-id", domain, "--auth-key", str(key), "--run-id", str(int.from_bytes(os.urandom(5), "big"))]
     runs = [subprocess.Popen([IP, "netns", "exec", hosts[0], *cmd, "--agents", "1,2",
                               "--record", str(tmp_path / "a.csv")], cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True),

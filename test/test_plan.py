@@ -254,3 +254,22 @@ def test_without_a_record_the_summary_parts_stay_small_in_all_whatever_the_size(
     with_record = network_plan(scn, RunOptions(mode="lockstep", domain_id=fresh_domain(), record=tmp_path / "r.csv"),
                                run_dir=tmp_path / "run2", probe_domain=False)
     assert all("record_every" not in p.parameters for p in with_record.agent_processes)
+
+
+def test_a_signed_run_split_across_hosts_needs_a_fresh_run_id_given_to_every_part(tmp_path):
+    """A run id derived from the shared key is the next run's too: its replayed signed messages would count."""
+    key = tmp_path / "k.key"
+    key.write_text("ab" * 32)
+    key.chmod(0o600)
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    with pytest.raises(UsageError) as exc:
+        network_plan(scn, RunOptions(only=(1, 2), auth_key=str(key), domain_id=5), run_dir=tmp_path / "r")
+    line = str(exc.value)
+    assert line.startswith("--agents: a run split across hosts needs one fresh --run-id N") and "\n" not in line
+    drawn = {int(str(e.value).split("--run-id ")[2].split(",")[0])
+             for e in [pytest.raises(UsageError, network_plan, scn, RunOptions(only=(1,), auth_key=str(key),
+                                                                               domain_id=5)) for _ in range(3)]}
+    assert len(drawn) == 3                                      # a fresh suggestion each time
+    plans = [network_plan(scn, RunOptions(only=ids, auth_key=str(key), run_id=99, domain_id=5),
+                          run_dir=tmp_path / f"r{ids[0]}") for ids in ((1, 2), (3, 4))]
+    assert {p.run_id for p in plans} == {99}

@@ -238,9 +238,9 @@ def test_two_hosts_with_mismatched_keys_fail_at_once_in_one_line(network, tmp_pa
         assert code == 0, err
         keys.append(tmp_path / name)
     procs = [start_passcoord("spawn", str(scenario), "--agents", "1,2", "--auth-key", str(keys[0]),
-                             "--domain-id", str(domain)),
+                             "--domain-id", str(domain), "--run-id", "777"),
              start_passcoord("spawn", str(scenario), "--agents", "3,4", "--auth-key", str(keys[1]), "--no-monitor",
-                             "--domain-id", str(domain))]
+                             "--domain-id", str(domain), "--run-id", "777")]
     results = [finish(p, 120) for p in procs]
     for code, out, err in results:     # named as the key mismatch, not a neighbour missing or a stall
         assert code == 3, err
