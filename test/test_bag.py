@@ -379,3 +379,33 @@ def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(ne
     assert biggest < 20_000, biggest
     for i in scn.ids:
         assert counts[f"/inventory/agent_{i}/coupling"] == scn.steps + 1, counts
+
+
+def test_telemetry_record_and_bag_agree_on_every_step_with_topic_plants(network, tmp_path):
+    """Agents 2 and 4 behind simulated topic plants, lockstep: each telemetry y and plant output in the bag is the record's."""
+    from passcoord_ros.core.record import read_record
+    from passcoord_ros.core.scenario import load_scenario
+    from passcoord_ros.messages import plant_topics
+    from test_plants import external
+    path = external(network, t_final=3.0)
+    scn = load_scenario(path)
+    bag, record = tmp_path / "plants", tmp_path / "r.csv"
+    code, out, err = finish(start_passcoord("spawn", str(path), "--bag", str(bag), "--record", str(record),
+                                            "--telemetry-every", "1", "--domain-id", str(fresh_domain())), 300)
+    assert code in (0, 1), err[-3000:]
+    data = read_record(record)
+    y = {(int(a), int(k)): v for a, k, v in zip(data["agent"], data["step"], data["y"])}
+    outputs = {f"/inventory/{plant_topics(i, scn.agent(i).plant)[0]}": i for i in (2, 4)}
+    y_i, step_i, agent_i = (TELEMETRY_FIELDS.index(f) for f in ("y", "step", "agent"))
+    pairs = {"telemetry": 0, "plant": 0}
+    with open(bag / "plants.mcap", "rb") as f:
+        for _, channel, m in make_reader(f).iter_messages():
+            if channel.topic.endswith("/telemetry"):
+                values = doubles(m.data, len(TELEMETRY_FIELDS))
+                assert values[y_i] == y[int(values[agent_i]), int(values[step_i])], (channel.topic, values)
+                pairs["telemetry"] += 1
+            elif channel.topic in outputs:
+                step, t, out_y = doubles(m.data, 6)[:3]
+                assert out_y == y[outputs[channel.topic], int(step)], (channel.topic, step)
+                pairs["plant"] += 1
+    assert pairs["telemetry"] > 4 * 10 and pairs["plant"] >= 2 * (scn.steps + 1), pairs

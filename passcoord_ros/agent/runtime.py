@@ -346,8 +346,11 @@ class AgentRuntime:
                 y = self.plant_link.take(k) if self.lockstep else self.plant_link.latest
                 self.y_meas = y
                 self.port.send_input(k, t, model.control(y, float(self.state[self._nx])))
+                # y_k is known only now: step k's row and telemetry go out with it, before the step
                 if self.recording and k % self.opts.record_every == 0:
                     self.port.write_row(agent_row(model, k, t, self.state, y))
+                if self.telemetry_due(k):
+                    self.telemetry(t)
                 self.state = state = model.controller_step(t, self.state, self.dt, c, y)
             else:
                 self.state = state = model.step(t, self.state, self.dt, c)
@@ -468,7 +471,9 @@ class AgentRuntime:
 
     def _emit(self, k: int, t: float, lam: float, z: float) -> None:
         self.publish_step(k, t, lam, z)
-        if not self.external and self.record_due(k):
+        if self.external:
+            return    # its row and telemetry of step k go out when y_k comes (_step_with, the end)
+        if self.record_due(k):
             self.write_row(k, t)
         if self.telemetry_due(k):
             self.telemetry(t)
@@ -589,8 +594,10 @@ class AgentRuntime:
     # -- end ------------------------------------------------------------------
     def finish(self, status: str = "done") -> None:
         """The agent is done (or leaves): last row and telemetry, status, diagnostics."""
-        if self.external and not self.lockstep and self.recording and self.plant_link.latest is not None:
-            self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, self.plant_link.latest))
+        if self.external and not self.lockstep and self.plant_link.latest is not None:
+            self.y_meas = self.plant_link.latest       # the row and the final telemetry: the same y
+            if self.recording:
+                self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, self.y_meas))
         self.done = True
         self.t_end = self.clock.monotonic()
         self.cpu_end = self.clock.cpu()
