@@ -31,7 +31,6 @@ from typing import Any, Mapping
 from . import node_params
 from .agent.bundle import flat_layout
 from .core.errors import UsageError
-from .core.files import read_key
 from .core.scenario import Scenario
 from .protocol import RUN_ID_LIMIT, scenario_run_id
 

@@ -162,6 +162,8 @@ class Link:
     behind: int = 0               # realtime: samples refused as stale in a row, each newer than the last
     behind_step: int = -1
     anchor: int = -1              # realtime: the newest step of the stream without a jump ahead
+    passed: int = 0               # realtime: samples at or behind the anchor in a row, each just after the last
+    passed_step: int = -1
     in_sequence: int = 0          # realtime: samples in a row, each at most RACE_JUMP after the last
 
 
@@ -431,14 +433,24 @@ class RealtimeInbox:
             silent = now - link.heard if link.heard is not None else 0.0
             if self.steps_per_s and s.step - prev.step > self.steps_per_s * (MAX_LEAD_S + 2.0 * silent):
                 raise Rejected("future", f"step {s.step} leads step {prev.step} by more than it can")
-            link.behind = 0
+            # the streak behind (link.behind) is not reset here: a forger that leads each genuine
+            # sample is taken between them, and the genuine stream behind still goes on in order
             link.in_sequence = link.in_sequence + 1 if s.step - prev.step <= RACE_JUMP else 0
             if s.step - link.anchor <= RACE_JUMP or link.in_sequence >= RACE_STREAK:
                 link.anchor = s.step      # the stream goes on (or a jump was confirmed by its successors)
             return
         if s.step == prev.step:
-            raise Rejected("duplicate")
-        if s.step <= link.anchor:       # a replay of what was already passed
+            if (s.t, s.lam, s.z) == (prev.t, prev.lam, prev.z):
+                raise Rejected("duplicate")
+            # two different samples of one step: one of them is forged
+            self.nb.impostors.add(j)
+        if s.step <= link.anchor:
+            # behind what the taken stream has passed: a replay, or a second stream on the topic,
+            # which an unbroken streak of such samples shows (one of the two streams is forged)
+            link.passed = link.passed + 1 if 0 < s.step - link.passed_step <= RACE_JUMP else 1
+            link.passed_step = s.step
+            if link.passed >= RACE_STREAK:
+                self.nb.impostors.add(j)
             raise Rejected("stale")
         in_order = 0 < s.step - link.behind_step <= RACE_JUMP    # the stream behind goes on step by step
         link.behind = link.behind + 1 if in_order else 1
@@ -497,12 +509,14 @@ class PlantLink:
     A sample is ``[step, t, y]`` (a simulated plant node, lockstep or realtime) or ``[y]``
     (a hardware driver; realtime only). Refused: wrong length (``plant_length``), not finite
     (``plant_nonfinite``), beyond 1e9 (``plant_magnitude``), a bad step (``plant_step``).
-    Lockstep holds steps k and k + 1 only; realtime keeps the newest good value.
+    Lockstep holds steps k and k + 1 only; realtime keeps the newest good value, and refuses
+    one more than ``max_lead`` steps ahead of the agent (``plant_future``).
     """
 
-    def __init__(self, agent: int, timeout: float, now: float) -> None:
+    def __init__(self, agent: int, timeout: float, now: float, max_lead: int = 0) -> None:
         self.agent = agent
         self.timeout = timeout
+        self.max_lead = max_lead       # realtime: the most steps an output may lead the agent (0: any)
         self.by_step: dict[int, float] = {}
         self.latest: float | None = None
         self.latest_step = -1
@@ -532,6 +546,10 @@ class PlantLink:
             self.by_step[step] = y
         elif step >= 0 and step < self.latest_step:
             raise Rejected("plant_stale")
+        elif self.max_lead and step > k + self.max_lead:
+            # an output far ahead of the agent would make every genuine one after it stale, and the
+            # innocent plant silent: refused, as a neighbour's ``future`` sample is
+            raise Rejected("plant_future", f"step {step} while at {k}")
         self.latest, self.latest_step = y, step
         self.heard, self.lost_since = now, None
 

@@ -31,11 +31,18 @@ def SpawnPlan(scn: Scenario, **options) -> NetworkPlan:  # noqa: N802 - the form
     return network_plan(scn, RunOptions(**options))
 
 
+def insecure_line(plan: NetworkPlan, who: str = "spawn") -> str | None:
+    """The first line of an unsigned run (spawn's, or a launch's with ``who="launch"``); None if it is signed."""
+    if plan.key is not None:
+        return None
+    return (f"{who}: INSECURE: no key, nothing is signed: anyone in ROS domain {plan.domain} can forge this "
+            "run's messages (takeovers are flagged, not prevented)")
+
+
 def _announce(plan: NetworkPlan, log) -> None:
     scn = plan.scenario
     if plan.key is None:   # said even with --json: the first line of every insecure run
-        print(f"spawn: INSECURE: no key, nothing is signed: anyone in ROS domain {plan.domain} can forge this "
-              "run's messages (takeovers are flagged, not prevented)", file=sys.stderr)
+        print(insecure_line(plan), file=sys.stderr)
     if plan.asked_per_process and plan.per_process != plan.asked_per_process:
         log(f"spawn: {len(plan.ids)} agents need {plan.per_process} agents per process to stay within "
             f"{MAX_PROCESSES} processes (LOCALHOST discovery)")
@@ -56,8 +63,10 @@ def _warn_intruders(plan: NetworkPlan, summary: dict) -> None:
               f"{', '.join(map(str, summary['other_runs']))}); its samples were refused, the runs kept apart",
               file=sys.stderr)
     if summary.get("impostors"):
-        print(f"spawn: new epochs from someone other than agents {summary['impostors']} were refused "
-              f"while they lived (see rejected_by_reason: future_epoch)", file=sys.stderr)
+        print(f"spawn: someone other than agents {summary['impostors']} wrote on their topics (an impostor: "
+              "a new epoch while they lived, two samples of one step, or a second stream behind; see "
+              "rejected_by_reason)" + ("" if plan.key is not None else
+                                       ": unsigned, the values used may be its; run with a key"), file=sys.stderr)
 
 
 def spawn_network(plan: NetworkPlan | Scenario, policy: Policy = Policy(), signals: bool = True, **options):
@@ -125,25 +134,25 @@ def _extra_params(args) -> dict[str, object]:
     return extra
 
 
-def _check_port(port: int) -> None:
-    """The Foxglove bridge's port is free on 127.0.0.1 (else one line, before anything starts)."""
+def check_port(port: int, flag: str = "--foxglove") -> None:
+    """The Foxglove bridge's port is free on 127.0.0.1 (else one line naming ``flag``, before anything starts)."""
     import importlib.util
     import socket
     if importlib.util.find_spec("passcoord_ros.foxglove_node") is None:
-        raise UsageError("--foxglove: this installation has no Foxglove bridge (passcoord_ros.foxglove_node)")
+        raise UsageError(f"{flag}: this installation has no Foxglove bridge (passcoord_ros.foxglove_node)")
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(("127.0.0.1", port))
         except OSError as exc:
-            raise UsageError(f"--foxglove: port {port} on 127.0.0.1: {exc.strerror or exc}") from None
+            raise UsageError(f"{flag}: port {port} on 127.0.0.1: {exc.strerror or exc}") from None
 
 
 def options_from_args(scn: Scenario, args) -> RunOptions:
     """``passcoord spawn``'s flags as :class:`RunOptions` (cross-flag rules checked here)."""
     extra = _extra_params(args)
     if getattr(args, "foxglove", None) is not None:
-        _check_port(args.foxglove)
+        check_port(args.foxglove)
     if args.auth_key and getattr(args, "insecure", False):
         raise UsageError("--insecure: a run with --auth-key is signed; give one or the other")
     if args.auth_key:

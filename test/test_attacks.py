@@ -24,7 +24,8 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import encode_coupling
 
-from rosutil import finish, pids_matching, rclpy_duration, spin_until, start_passcoord, wait_for
+from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, pids_matching, rclpy_duration,
+                     refusals, spin_until, start_passcoord, wait_for, wait_while_running)
 
 #: The bound the README promises for an agent process under a flood of 10 MB samples.
 FLOOD_RSS_BOUND_MB = 200.0
@@ -85,7 +86,7 @@ def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(netw
     refused = summary["rejected_by_reason"].get("future_epoch", 0)
     # realtime readers keep the newest sample only, so a forgery can be overwritten before it is read
     assert 0.8 * 3 * sent <= refused <= 3 * sent, summary["rejected_by_reason"]
-    assert "new epochs from someone other than agents [2]" in err
+    assert "spawn: someone other than agents [2] wrote on their topics (an impostor" in err
 
 
 def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network, tmp_path, ros_node):
@@ -130,34 +131,40 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
     from passcoord_ros.messages import encode_bundle
     from passcoord_ros.plan import RunOptions, network_plan
     from passcoord_ros.qos import coupling_qos
+    from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "a.csv"
     plan = network_plan(load_scenario(scenario), RunOptions(per_process=2, domain_id=domain), probe_domain=False)
     first = min(plan.groups[0])
     members = plan.groups[0]
-    readers = sum(1 for g in plan.groups[1:] for i in g
-                  if any(j in members for j, _ in plan.scenario.agent(i).neighbours))
+    readers = [i for g in plan.groups[1:] for i in g if any(j in members for j, _ in plan.scenario.agent(i).neighbours)]
     forger = node.create_publisher(Float64MultiArray, f"/inventory/bundle_{first}", coupling_qos(8))
     run = plan.run_id      # a forger that guessed the run id (it does not know the key spawn draws)
     for k in range(6):     # the writer hands these to the run's readers as soon as they match
         rows = [(i, run, 1, k, k * 0.01, 50.0, -50.0) for i in members]
         forger.publish(encode_bundle(rows, None if k % 2 else b"x" * 32))
     forger.publish(encode_bundle([(i, run, 1, 6, 0.06, 50.0, -50.0) for i in members + (99,)]))
-    # 60 s of simulated time: long enough on a fast machine for the run's readers to match the
-    # forger before the run ends (20 s, 2000 steps, could end first: nothing reached, nothing refused)
-    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "60", "--agents-per-process", "2",
+    forged = 7
+    diag = diagnostics_watch(node)
+    # the scenario's horizon only bounds the wait: the run is ended once every reader refused every forgery
+    proc = start_passcoord("spawn", str(scenario), "--json", "--agents-per-process", "2",
                            "--record", str(record), "--domain-id", str(domain))
+    spin = Spinner(node, ctx)
+
+    def refused() -> dict[int, dict[str, int]]:
+        return {i: refusals(diag.get(f"inventory/agent_{i}/inputs")) for i in plan.ids}
     try:
-        spin_until(node, ctx, lambda: proc.poll() is not None, 120, "the run")
+        # A reliable writer hands its whole history to each reader; what found the reader full (it
+        # holds at most 4 samples) comes again at the writer's next heartbeat: each reader gets all 7.
+        wait_while_running(spin, proc, lambda: all(refused()[i].get("auth") == forged for i in readers), 120,
+                           f"agents {readers} refused the {forged} forged bundles")
+        by_agent = refused()
     finally:
-        code, out, err = finish(proc, 30)
-    assert code in (0, 1), err
-    summary = json.loads(out)
-    assert summary["steps"] == 6000 and summary["coupling_messages_per_step"] < 2.2
-    by_reason = summary["rejected_by_reason"]
-    # each forgery that reached a reader was refused as such (a reader holds at most 4 of a writer's backlog)
-    assert set(by_reason) == {"auth"} and 1 <= by_reason["auth"] <= 7 * readers, by_reason
-    assert_record_is_the_reference(record, scenario, 60.0)
+        spin.close()
+        code, out, err = interrupt(proc)
+    assert_interrupted(code, err)
+    assert by_agent == {i: {"auth": forged} if i in readers else {} for i in plan.ids}, by_agent
+    assert assert_prefix_of_reference(record, scenario) > 1
 
 
 @pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load

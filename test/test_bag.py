@@ -382,7 +382,10 @@ def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(ne
 
 
 def test_telemetry_record_and_bag_agree_on_every_step_with_topic_plants(network, tmp_path):
-    """Agents 2 and 4 behind simulated topic plants, lockstep: each telemetry y and plant output in the bag is the record's."""
+    """Agents 2 and 4 behind topic plants, lockstep: each telemetry y and plant output in the bag is the record's.
+
+    Telemetry every step (rate-limited in wall-clock time), the plant topics recorded.
+    """
     from passcoord_ros.core.record import read_record
     from passcoord_ros.core.scenario import load_scenario
     from passcoord_ros.messages import plant_topics

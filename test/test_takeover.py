@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from passcoord_ros.protocol import LOST_GRACE_S, RACE_STREAK, LockstepInbox, RealtimeInbox, Rejected, Sample
 
 RUN, NOW_WALL = 987_654_321, 1.8e9
@@ -89,6 +91,42 @@ def test_realtime_race_ahead_does_not_lock_the_genuine_stream_out():
     assert refused <= 3                     # the genuine stream is back within a few samples
     assert ib.values(69)[0][1] == (genuine(69).lam, genuine(69).z)
     assert ib.nb.impostors == {1}
+
+
+@pytest.mark.parametrize("forged_first", [False, True], ids=["genuine-first", "forged-first"])
+@pytest.mark.parametrize("lead", [1, 2, 3, 4, 7])
+def test_a_forger_leading_every_genuine_sample_by_a_few_steps_is_flagged(lead, forged_first):
+    """After each genuine step k the forger sends step k + lead: flagged whatever the lead.
+
+    Lead 3 used to pass silently: the genuine sample of the step the forger had sent was a
+    mere ``duplicate``, which broke the streak behind that flags it.
+    """
+    ib = RealtimeInbox([1], steps_per_s=RATE)
+    for k in range(50):
+        offer(ib, genuine(k), k / RATE)
+    used_forged = 0
+    for k in range(50, 450):
+        now = k / RATE
+        pair = [forged(k + lead, EPOCH), genuine(k)]
+        for n, s in enumerate(pair if forged_first else pair[::-1]):
+            offer(ib, s, now + 0.001 * n)
+        used_forged += ib.values(k)[0][1] == (60.0, -60.0)
+    assert ib.nb.impostors == {1}
+    print(lead, forged_first, used_forged)
+
+
+def test_a_realtime_plant_output_far_ahead_is_refused_and_the_plant_stays_heard():
+    from passcoord_ros.protocol import PlantLink
+    link = PlantLink(2, timeout=1.0, now=0.0, max_lead=500)
+    for k in range(10):
+        link.offer([k, k / RATE, 1.0 + k], k, k / RATE, False)
+    try:
+        link.offer([2.0 ** 40, 0.0, 99.0], 10, 0.1, False)
+        raise AssertionError("taken")
+    except Rejected as r:
+        assert r.reason == "plant_future"
+    link.offer([10, 0.1, 11.0], 10, 0.1, False)          # the genuine output after it is no stale one
+    assert link.latest == 11.0 and link.tick(0.5, False, 10) is None
 
 
 def test_lockstep_lapse_takeover_neither_fails_nor_blames_the_genuine_agent():

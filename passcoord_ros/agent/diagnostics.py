@@ -48,7 +48,7 @@ def input_report(nb, step: int, max_age: int, stale: list[int], plant_silent_s: 
     if dropped:
         parts.append(f"dropped {dropped}")
     if impostors:
-        parts.append(f"new epochs refused on {impostors}")
+        parts.append(f"impostors on the topics of {impostors}")
     if nb.other_runs:
         parts.append(f"another run active ({len(nb.other_runs)})")
     if foreign:

@@ -17,7 +17,7 @@ import numpy as np
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
-from ..protocol import (MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
+from ..protocol import (MAX_LEAD_S, MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
                         Sample, new_sample)
 from ..timing import AgeHistogram, PeriodHistogram
 from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S,
@@ -114,7 +114,8 @@ class AgentRuntime:
                       else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
         self.nb = self.inbox.nb
         self.external = bool(model.plant.external)
-        self.plant_link = PlantLink(model.id, model.plant.timeout, now) if self.external else None
+        lead = 0 if self.lockstep else max(1, int(opts.speed / dt * MAX_LEAD_S))
+        self.plant_link = PlantLink(model.id, model.plant.timeout, now, lead) if self.external else None
         self.y_meas: float | None = None
         self.recording = recording
         self.tel_period = tel_period
@@ -139,6 +140,7 @@ class AgentRuntime:
         self._warned_runs: set[int] = set()
         self._reported: set[str] = set()
         self._lost_warned: set[int] = set()
+        self._impostors_warned: set[int] = set()
         self._unverified: dict[int, list] = {}   # neighbour -> [samples refused as auth, first at]
         self._echo = False                   # someone outside reads a topic no neighbour outside reads
         self._nx = model.plant.n_states      # lambda and z are state[nx], state[nx + 1]
@@ -505,6 +507,7 @@ class AgentRuntime:
                 self.apply_update(update)
         now = self.clock.monotonic()
         self._warn_lost(now)
+        self._warn_impostors()
         if self._check_keys(now):
             return
         if self.external:
@@ -542,6 +545,15 @@ class AgentRuntime:
                                                        "split across hosts needs the same --auth-key FILE"))
                 return True
         return False
+
+    def _warn_impostors(self) -> None:
+        """Warn once per neighbour whose topic another writer speaks on (an impostor, caught by the protocol)."""
+        for j in sorted(self.nb.impostors - self._impostors_warned):
+            self._impostors_warned.add(j)
+            self.port.log("warn", f"neighbour {j}'s topic has a second writer (an impostor: a new epoch while "
+                                  "it lives, two samples of one step, or a second stream behind); "
+                                  + ("refused" if self.opts.key is not None else
+                                     "without a key the values used may be its: run with a key"))
 
     def _warn_lost(self, now: float) -> None:
         """Warn once per loss of a neighbour that did not end cleanly (after LOST_WARN_AFTER_S)."""
