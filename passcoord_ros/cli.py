@@ -367,8 +367,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start only these agents here; the others run on other hosts (same domain)")
     n.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
                    default=None, metavar="N",
-                   help="the run's identity (default: a random one; with --agents, one derived from the "
-                        "scenario's name, so every host agrees)")
+                   help="the run's identity (default: a random one; with --agents and a key: required, one fresh N "
+                        "given to every part; --insecure: derived from the scenario's name)")
     n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
     n.add_argument("--foxglove", type=_checked(int, lambda v: 1 <= v <= 65535, "a TCP port in [1, 65535]"),
                    nargs="?", const=8765, default=None, metavar="PORT",

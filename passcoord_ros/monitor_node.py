@@ -15,6 +15,7 @@ with ``-p exit_when_done:=true``.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections import Counter
@@ -24,7 +25,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from std_msgs.msg import Float64, Float64MultiArray, String
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
 from .core.errors import PasscoordError
 from .core.files import read_key
@@ -37,7 +38,7 @@ from .core.wire import MONITOR_SENDER
 from .messages import (TELEMETRY_FIELDS, Rejected, check_status, check_telemetry, encode_status, status_topic,
                        telemetry_topic)
 from .protocol import scenario_run_id
-from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide
+from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide, few
 from .qos import latched_qos, overridable, telemetry_reader_qos
 
 STALE_AFTER_S = 2.0
@@ -57,6 +58,8 @@ def poll_wait(spent_s: float, poll_s: float) -> float:
 
 
 ROSOUT_LINGER_S = 0.5
+#: While some agent has sent nothing, the monitor says which, this often.
+WAIT_SAY_S = 5.0
 
 
 class MonitorNode(Node):
@@ -83,6 +86,7 @@ class MonitorNode(Node):
         self._last_print = 0.0
         self._stale: list[int] = []
         self._last_logged = 0.0
+        self._last_wait_said = time.monotonic()    # the first "waiting for" line after WAIT_SAY_S
         self.verdict_said = False
         self.y_star = dict(zip(scn.ids, scn.optimum.y_star))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -111,7 +115,9 @@ class MonitorNode(Node):
 
     def _publish_y_star(self) -> None:
         ids = sorted(self.active)
-        self.star_pub.publish(Float64MultiArray(data=[float(self.y_star[i]) for i in ids]))
+        layout = MultiArrayLayout(dim=[MultiArrayDimension(label="agents:" + ",".join(map(str, ids)),
+                                                           size=len(ids), stride=len(ids))])
+        self.star_pub.publish(Float64MultiArray(layout=layout, data=[float(self.y_star[i]) for i in ids]))
 
     def set_active(self, ids: set[int]) -> None:
         """Recompute y* for the agents that remain (or joined), per connected component."""
@@ -254,10 +260,15 @@ class MonitorNode(Node):
                       and now - self.heard[i] > STALE_AFTER_S)
 
     def _print(self, errs: dict[int, float]) -> None:
-        if not errs:
-            return
         tty = sys.stderr.isatty()
         now = time.monotonic()
+        unheard = sorted(i for i in self.active if i not in self.book)
+        if unheard and now - self._last_wait_said >= WAIT_SAY_S:   # a monitor never waits silently
+            self._last_wait_said = now
+            self.get_logger().info(f"waiting for agents {few(unheard)}: no telemetry of run {self.run_id} yet "
+                                   f"(domain {os.environ.get('ROS_DOMAIN_ID', '0')})")
+        if not errs:
+            return
         if not tty and now - self._last_print < 5.0:
             return
         self._last_print = now
@@ -281,9 +292,13 @@ class MonitorNode(Node):
         """
         if not self.book.missing_final(self.active):
             return True
-        ended = all(self.book.is_final(i) or self.status.get(i, "") == "done"
-                    or self.status.get(i, "").startswith("failed") for i in self.active)
-        if not ended:
+        waiting = [i for i in self.active if not (self.book.is_final(i) or self.status.get(i, "") == "done"
+                                                  or self.status.get(i, "").startswith("failed"))]
+        # agents the monitor waits for that never spoke (added to a watched scenario, never started)
+        # do not hold the verdict back once the others have ended
+        silent = waiting and all(i not in self.heard for i in waiting) and any(
+            self.book.is_final(i) for i in self.active)
+        if waiting and not silent:
             self._ended_at = None
             return False
         if self._ended_at is None:

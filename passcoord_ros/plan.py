@@ -16,6 +16,7 @@ Examples
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import random
@@ -421,10 +422,21 @@ def prepare(plan: NetworkPlan) -> None:
     The key never appears on a command line, in a parameter dump or in a log: the nodes get its path.
     """
     plan.run_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-    if plan.fresh_key and plan.key is not None and not plan.key.exists():
-        fd = os.open(plan.key, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    if plan.fresh_key and plan.key is not None:
+        try:     # a key already there is an earlier run's (or planted): a fresh key is never reused
+            fd = os.open(plan.key, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            raise UsageError(f"{plan.key}: a key is already there; a run's fresh key is never reused "
+                             "(give another run directory)") from None
         with os.fdopen(fd, "w") as f:
             f.write(secrets.token_hex(32) + "\n")
+
+
+def forget_key(plan: NetworkPlan) -> None:
+    """Remove the run's fresh key from its directory (a failed run keeps its logs there, not its key)."""
+    if plan.fresh_key and plan.key is not None:
+        with contextlib.suppress(OSError):
+            plan.key.unlink()
 
 
 def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path) -> list[tuple[str, Any]]:

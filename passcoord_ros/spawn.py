@@ -15,7 +15,7 @@ from .core.errors import UsageError
 from .core.scenario import Scenario
 from .plan import (MAX_PROCESSES, PROCESSES_PER_CORE,  # noqa: F401
                    SUMMARY_ROWS_PER_AGENT, NetworkPlan, RunOptions, agent_groups, choose_domain, choose_groups,
-                   domain_in_use, network_plan)
+                   domain_in_use, forget_key, network_plan)
 from .supervisor import (SHM_DIR, STOP_SIGNALS, TEARDOWN_GRACE_S, Interrupted, Outcome, Policy,  # noqa: F401
                          RunFailed, Supervisor, child_env, clean_shared_memory, shm_files)
 from .supervisor import Child as Group  # noqa: F401 - the name tests and the bench know
@@ -110,7 +110,11 @@ def spawn_network(plan: NetworkPlan | Scenario, policy: Policy = Policy(), signa
     elif options:
         raise UsageError(f"spawn_network: options {sorted(options)} are for a scenario; a plan has its own")
     _announce(plan, (lambda *a: None) if plan.quiet else (lambda *a: print(*a, file=sys.stderr)))
-    outcome = Supervisor(plan, policy).run()
+    try:
+        outcome = Supervisor(plan, policy).run()
+    except RunFailed:
+        forget_key(plan)     # the logs stay for the user to read; the run's key goes with the run
+        raise
     _warn_intruders(plan, outcome.summary)
     result = network_result(outcome.summary, outcome.record if signals else None, plan.scenario.tolerance)
     if not plan.keep_dir:

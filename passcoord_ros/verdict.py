@@ -92,15 +92,15 @@ class Verdict:
         if self.max_error is None:
             return "verdict: no telemetry received"
         if self.missing:
-            return (f"verdict: undecided: no final telemetry from agents {_few(self.missing)}; "
-                    f"max |y - y*| = {self.max_error!r} at their last steps {_few(self.steps)} "
-                    f"(tolerance {self.tolerance:g}) over agents {_few(self.agents)}")
+            return (f"verdict: undecided: no final telemetry from agents {few(self.missing)}; "
+                    f"max |y - y*| = {self.max_error!r} at their last steps {few(self.steps)} "
+                    f"(tolerance {self.tolerance:g}) over agents {few(self.agents)}")
         word = "converged" if self.converged else "NOT converged"
         return (f"verdict: {word}: max |y - y*| = {self.max_error!r} (tolerance {self.tolerance:g}) "
-                f"over agents {_few(self.agents)} at their final step")
+                f"over agents {few(self.agents)} at their final step")
 
 
-def _few(values, most: int = 12) -> str:
+def few(values, most: int = 12) -> str:
     """A list as Python prints it, or its first and last few and how many (a line stays short)."""
     values = list(values)
     if len(values) <= most:

@@ -162,3 +162,31 @@ def test_the_verdict_line_of_a_large_network_stays_short_enough_to_be_signed():
     assert "(1024)" in line and "(512)" in line and len(line) < 400
     signed = encode_status(line, MONITOR_SENDER, 7, 1, b"k" * 32)
     assert len(signed) <= MAX_STATUS_CHARS and check_status(signed, MONITOR_SENDER, 7, b"k" * 32).text == line
+
+
+def test_a_monitor_whose_agents_never_appear_says_whom_it_waits_for_and_labels_y_star(tmp_path, ros_node):
+    """A hand-started monitor alone: every few seconds one line naming the agents; y_star says whose entries."""
+    import os
+    import subprocess
+    import sys
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import latched_qos
+    from rosutil import ROOT, ros_env
+    node, domain, ctx = ros_node
+    got = []
+    node.create_subscription(Float64MultiArray, "/inventory/y_star", got.append, latched_qos())
+    env = ros_env()
+    env["ROS_DOMAIN_ID"] = str(domain)
+    log = tmp_path / "monitor.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.monitor_node", "--ros-args", "-p",
+                                 f"scenario:={ROOT / 'config' / 'inventory.yaml'}"], cwd=ROOT, env=env,
+                                stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        spin_until(node, ctx, lambda: got and "waiting for agents [1, 2, 3, 4]" in log.read_text(), 60,
+                   "the monitor's waiting line and y_star")
+    finally:
+        os.killpg(proc.pid, 15)
+        proc.wait(30)
+    assert [d.label for d in got[-1].layout.dim] == ["agents:1,2,3,4"] and got[-1].layout.dim[0].size == 4
+    assert proc.returncode == 0 and "Traceback" not in log.read_text()

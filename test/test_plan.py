@@ -24,6 +24,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, node_specs, prepare
 from passcoord_ros.plan import PER_RUN, NetworkPlan, RunOptions, network_plan
+from passcoord_ros.plan import prepare as prepare_run
 from passcoord_ros.spawn import options_from_args
 
 from conftest import CONFIG
@@ -273,3 +274,18 @@ def test_a_signed_run_split_across_hosts_needs_a_fresh_run_id_given_to_every_par
     plans = [network_plan(scn, RunOptions(only=ids, auth_key=str(key), run_id=99, domain_id=5),
                           run_dir=tmp_path / f"r{ids[0]}") for ids in ((1, 2), (3, 4))]
     assert {p.run_id for p in plans} == {99}
+
+
+def test_a_key_already_in_the_run_directory_is_never_reused_and_a_failed_run_keeps_no_key(tmp_path):
+    from passcoord_ros.plan import forget_key
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    plan = network_plan(scn, RunOptions(domain_id=5), run_dir=tmp_path / "run")
+    (tmp_path / "run").mkdir(mode=0o700)
+    plan.key.write_text("planted" * 8)
+    with pytest.raises(UsageError, match="a key is already there; a run's fresh key is never reused"):
+        prepare_run(plan)
+    plan.key.unlink()
+    prepare_run(plan)
+    assert plan.key.stat().st_mode & 0o777 == 0o600 and len(plan.key.read_text().strip()) == 64
+    forget_key(plan)
+    assert not plan.key.exists() and (tmp_path / "run").is_dir()
