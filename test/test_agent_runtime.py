@@ -594,7 +594,8 @@ def test_middleware_losses_are_counted_apart_from_refusals_and_said_once():
     net.rts[1].on_lost_messages(2, 3)
     facts = net.rts[1].facts()
     assert facts.middleware_lost == 10 and facts.rejected == {}
-    assert len([t for _, t in net.ports[1].logs if "middleware" in t]) == 1
+    said = [(level, t) for level, t in net.ports[1].logs if "middleware" in t]
+    assert len(said) == 1 and said[0][0] == "debug"        # realtime: superseded samples mean nothing
     assert ("middleware_lost", "10") in net.rts[1].report().values
 
 

@@ -292,9 +292,12 @@ class AgentRuntime:
         if count <= 0:
             return
         if not self.middleware_lost:
-            self.port.log("info" if not self.lockstep else "warn",
+            # realtime: a newer sample superseded them, which is the design (the newest is used):
+            # nothing for the user; lockstep: a reader was full, a flood, which is
+            self.port.log("debug" if not self.lockstep else "warn",
                           f"the middleware lost {count} samples on agent {j}'s topic before they reached "
-                          f"this agent (counted as middleware_lost)")
+                          f"this agent (counted as middleware_lost)"
+                          + ("" if self.lockstep else ": superseded by newer ones, as realtime keeps the newest"))
         self.middleware_lost += count
 
     def on_plant(self, data) -> None:
