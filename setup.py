@@ -27,11 +27,11 @@ setup(
     entry_points={
         "console_scripts": [
             "passcoord = passcoord_ros.cli:main",
-            "agent_node = passcoord_ros.agent_node:main",
-            "monitor_node = passcoord_ros.monitor_node:main",
-            "plant_node = passcoord_ros.plant_node:main",
-            "bag_node = passcoord_ros.bag_node:main",
-            "foxglove_node = passcoord_ros.foxglove_node:main",
+            "agent_node = passcoord_ros.entry:agent_node",
+            "monitor_node = passcoord_ros.entry:monitor_node",
+            "plant_node = passcoord_ros.entry:plant_node",
+            "bag_node = passcoord_ros.entry:bag_node",
+            "foxglove_node = passcoord_ros.entry:foxglove_node",
         ],
     },
 )

@@ -6,22 +6,28 @@ layer (agent and monitor nodes, spawn) lives beside it. The public Python API::
     from passcoord_ros import load_scenario, scenario_from_dict, simulate
     from passcoord_ros import RunOptions, network_plan, spawn_network   # the ROS 2 network
 """
-from .core.errors import ModelError, PasscoordError, ScenarioError, UsageError
-from .core.scenario import Scenario, load_scenario, scenario_from_dict
-
 __version__ = "0.1.0"
 __all__ = ["ModelError", "NetworkPlan", "NetworkResult", "PasscoordError", "RunFailed", "RunOptions", "RunResult",
            "Scenario", "ScenarioError", "UsageError", "load_scenario", "network_plan", "scenario_from_dict",
            "simulate", "spawn_network"]
 
-_LAZY = {"simulate": ".core.simulate", "RunResult": ".core.simulate", "NetworkPlan": ".plan",
-         "RunOptions": ".plan", "network_plan": ".plan", "spawn_network": ".spawn", "RunFailed": ".supervisor",
-         "NetworkResult": ".network_result"}
+#: Every public name is imported on first use, so ``import passcoord_ros`` costs nothing: an executable
+#: (:mod:`.entry`) takes a stop signal quietly from its first line on, before numpy and rclpy load.
+_LAZY = {"ModelError": ".core.errors", "PasscoordError": ".core.errors", "ScenarioError": ".core.errors",
+         "UsageError": ".core.errors", "Scenario": ".core.scenario", "load_scenario": ".core.scenario",
+         "scenario_from_dict": ".core.scenario", "simulate": ".core.simulate", "RunResult": ".core.simulate",
+         "NetworkPlan": ".plan", "RunOptions": ".plan", "network_plan": ".plan", "spawn_network": ".spawn",
+         "RunFailed": ".supervisor", "NetworkResult": ".network_result"}
 
 
 def __getattr__(name: str):
-    """``simulate``, the network API and their results on first use (scipy, subprocesses: not for nodes)."""
+    """The public names on first use (numpy, scipy, subprocesses: nothing a bare import needs)."""
     if name in _LAZY:
         import importlib
         return getattr(importlib.import_module(_LAZY[name], __name__), name)
     raise AttributeError(f"module 'passcoord_ros' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    """The public names (:data:`__all__`) beside the module's own."""
+    return sorted(set(globals()) | set(__all__))

@@ -60,7 +60,7 @@ from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, PLANT_FIELDS, Rejected,
 from .middleware import bound_reader_memory
 from .node_params import AGENT, RCLPY_OWN
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
-from .ros_params import declare_all, descriptor, process_parameters
+from .ros_params import answer_help, declare_all, descriptor, process_parameters
 from .sched import use_fifo
 
 #: A teardown (participant destruction) longer than this is a middleware hang: the stacks are dumped
@@ -495,6 +495,7 @@ def _run(proc: SimpleNamespace) -> int:
 
 def main(args: list[str] | None = None) -> int:
     """The ``agent_node`` executable: exit 0 done or stopped by Ctrl-C, 2 bad parameters, 3 failed or SIGTERM."""
+    answer_help("agent_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
     signal.signal(signal.SIGTERM, _stop_on_sigterm)   # rclpy chains to it after shutting its context down
     signal.signal(signal.SIGINT, _stop_on_sigint)
     bound_reader_memory()

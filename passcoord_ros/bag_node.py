@@ -47,7 +47,7 @@ from .core.wire import LATCHED_SUFFIXES, TYPES, run_topics
 from .protocol import scenario_run_id
 from .hotpath import CouplingLoop, SelfServed, serve_ready
 from .node_params import BAG
-from .ros_params import declare_all, process_values
+from .ros_params import answer_help, declare_all, process_values
 
 
 #: How often the topics other than coupling are served; each round takes one message per topic.
@@ -228,6 +228,7 @@ def _message_class(msgtype: str):
 
 def main(args: list[str] | None = None) -> int:
     """Record until SIGINT/SIGTERM, drain, close; exit 0, 2 (bad parameters), 3 (the bag failed) or 4 (incomplete)."""
+    answer_help("bag_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
     # no bounded reader profile here: the recorder must hold what it has not written yet;
     # no rclpy signal handler: a stop must not shut the context before the drain below
     from rclpy.signals import SignalHandlerOptions

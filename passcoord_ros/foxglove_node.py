@@ -44,7 +44,7 @@ from .core.files import read_key
 from .core.scenario import load_scenario
 from .node_params import FOXGLOVE
 from .protocol import scenario_run_id
-from .ros_params import declare_all, process_values
+from .ros_params import answer_help, declare_all, process_values
 
 HOST = "127.0.0.1"
 #: How often the graph is looked at for new topics, and how long the view stays after the verdict.
@@ -184,6 +184,7 @@ def start_server(port: int, name: str, listener: Subscriptions | None = None):
 
 def main(args: list[str] | None = None) -> int:
     """Serve the run live until its verdict or a signal (``--help``: its parameters)."""
+    answer_help("foxglove_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
     rclpy.init(args=args)
     node = server = None
     code = 0

@@ -13,6 +13,8 @@ by name against it (the CLI checks its flags with it, before anything starts).
 """
 from __future__ import annotations
 
+import os
+import sys
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -285,6 +287,32 @@ def usage(executable: str) -> str:
         lines.append(f"  {p.name:<{width}}  {p.kind:<13} default {_default(p)}; {p.range_text}{where}")
         lines.append(f"  {'':<{width}}  {p.description}")
     return "\n".join(lines)
+
+
+#: What asks an executable for its usage, outside ``--ros-args`` or inside it.
+HELP_FLAGS = ("-h", "--help")
+
+
+def wants_help(argv: list[str] | None = None) -> bool:
+    """Whether ``-h``/``--help`` is among the arguments, outside ``--ros-args`` or inside it.
+
+    ``--ros-args --help`` is what a ROS user types; rcl has no such flag and would refuse
+    it (``UnknownROSArgsError``), so it is answered before rclpy starts. A ROS argument
+    never is a bare ``-h``: every flag that takes a value takes one ``NAME:=VALUE`` token.
+    """
+    argv = sys.argv[1:] if argv is None else argv
+    return any(arg in HELP_FLAGS for arg in argv)
+
+
+def answer_help(executable: str, argv: list[str] | None = None) -> None:
+    """On ``--help``, ``-h`` or ``--ros-args --help``: print the executable's usage and parameters, exit 0."""
+    if wants_help(argv):
+        try:
+            sys.stdout.write(usage(executable) + "\n")
+            sys.stdout.flush()
+        except BrokenPipeError:   # --help | head
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        raise SystemExit(0)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from .messages import INPUT_FIELDS, PLANT_FIELDS, Rejected, check_stamped, encod
 from .protocol import scenario_run_id
 from .middleware import bound_reader_memory
 from .node_params import PLANT, validate
-from .ros_params import declare_all, process_values
+from .ros_params import answer_help, declare_all, process_values
 from .qos import coupling_qos, coupling_reader_qos
 
 
@@ -150,6 +150,7 @@ class PlantNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run one plant (``--help``: its parameters); exit 0, 2 on a bad parameter, 3 when its model fails."""
+    answer_help("plant_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
     bound_reader_memory()
     rclpy.init(args=args)
     node = None

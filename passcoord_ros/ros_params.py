@@ -19,7 +19,6 @@ Checked against rclpy 7.1 (Jazzy): which overrides apply to a node is read from
 """
 from __future__ import annotations
 
-import os
 import sys
 import weakref
 from functools import partial
@@ -33,7 +32,8 @@ from rclpy.parameter import Parameter
 
 from .compat import parameter_overrides
 from .core.errors import UsageError
-from .node_params import NODES, RCLPY_OWN, Param, usage, validate
+# answer_help, wants_help: the nodes' --help (and --ros-args --help), answered before rclpy starts
+from .node_params import NODES, RCLPY_OWN, Param, answer_help, validate, wants_help  # noqa: F401
 
 _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "integer": ParameterType.PARAMETER_INTEGER,
           "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING,
@@ -84,29 +84,6 @@ def command_line_names(argv: list[str] | None = None) -> set[str]:
             if flag in ("-p", "--param") and ":=" in rule:
                 names.add(rule.split(":=", 1)[0].rsplit(":", 1)[-1])
     return names
-
-
-def wants_help(argv: list[str] | None = None) -> bool:
-    """Whether ``-h``/``--help`` is among the arguments outside ``--ros-args``."""
-    argv = sys.argv[1:] if argv is None else argv
-    inside = False
-    for arg in argv:
-        if arg in ("--ros-args", "--"):
-            inside = arg == "--ros-args"
-        elif not inside and arg in ("-h", "--help"):
-            return True
-    return False
-
-
-def answer_help(executable: str, argv: list[str] | None = None) -> None:
-    """On ``--help``: print the executable's usage and parameters, and exit 0."""
-    if wants_help(argv):
-        try:
-            sys.stdout.write(usage(executable) + "\n")
-            sys.stdout.flush()
-        except BrokenPipeError:   # --help | head
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        raise SystemExit(0)
 
 
 def overrides(node: Node) -> dict[str, Any]:

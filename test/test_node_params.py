@@ -110,3 +110,68 @@ def test_check_value_refuses_out_of_range_in_one_line(name, value, fragment):
 def test_check_value_takes_values_in_range(name, value):
     from passcoord_ros.node_params import check_value
     assert check_value(name, value) is None
+
+
+def _console_scripts() -> dict[str, str]:
+    """setup.py's console scripts of the nodes (what ``ros2 run`` and ``ros2 launch`` start): exe -> module:function."""
+    import re
+    return dict(re.findall(r'"(\w+_node) = (passcoord_ros\.\w+:\w+)"', (ROOT / "setup.py").read_text()))
+
+
+def _as_console_script(exe: str) -> list[str]:
+    module, function = _console_scripts()[exe].split(":")
+    return [sys.executable, "-c", f"import sys; from {module} import {function}; sys.exit({function}())"]
+
+
+HELP_FLAGS = {"ros-args--help": ["--ros-args", "--help"], "ros-args-h": ["--ros-args", "-h"], "h": ["-h"],
+              "after-a-param": ["--ros-args", "-p", "scenario:=x.yaml", "--help"]}
+
+
+@pytest.mark.parametrize("exe", EXECUTABLES)
+@pytest.mark.parametrize("flags", HELP_FLAGS.values(), ids=HELP_FLAGS.keys())
+def test_every_executable_as_ros2_run_starts_it_answers_ros_args_help(exe, flags):
+    """``ros2 run passcoord_ros EXE --ros-args --help``: the usage, exit 0 (rcl would refuse --help: a traceback)."""
+    from passcoord_ros.node_params import NODES
+    assert set(_console_scripts()) == set(EXECUTABLES)
+    env = dict(ros_env(), ROS_DOMAIN_ID=str(fresh_domain()))
+    res = subprocess.run([*_as_console_script(exe), *flags], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert res.stdout.startswith(f"usage: ros2 run passcoord_ros {exe} --ros-args -p scenario:=FILE")
+    assert all(f"  {p.name} " in res.stdout for p in NODES[exe][0])
+
+
+@pytest.mark.parametrize("exe", ["agent_node", "monitor_node", "plant_node", "bag_node", "foxglove_node"])
+def test_every_node_module_answers_ros_args_help_too(exe):
+    env = dict(ros_env(), ROS_DOMAIN_ID=str(fresh_domain()))
+    res = subprocess.run([sys.executable, "-m", f"passcoord_ros.{exe}", "--ros-args", "--help"], cwd=ROOT,
+                         env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    assert res.stdout.startswith(f"usage: ros2 run passcoord_ros {exe}")
+
+
+def test_help_is_asked_outside_or_inside_the_ros_arguments():
+    from passcoord_ros.node_params import wants_help
+    assert wants_help(["--help"]) and wants_help(["--ros-args", "--help"])
+    assert wants_help(["--ros-args", "-p", "a:=1", "-h"])
+    assert not wants_help(["--ros-args", "-p", "scenario:=help.yaml"]) and not wants_help([])
+
+
+@pytest.mark.parametrize("exe", ["monitor_node", "agent_node"])
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_a_stop_while_the_interpreter_starts_is_one_line_and_exit_0(exe, signame):
+    """A stop that reaches a node before it could handle one is one line and exit 0.
+
+    It waits, blocked, as a launch starts its nodes, and the entry point takes it quietly
+    (a Ctrl-C was a KeyboardInterrupt traceback).
+    """
+    import signal
+    stops = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    env = dict(ros_env(), ROS_DOMAIN_ID=str(fresh_domain()))
+    proc = subprocess.Popen([*_as_console_script(exe), "--ros-args", "-p", f"scenario:={INV}", "-p", "agent_id:=1"],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.pthread_sigmask(signal.SIG_BLOCK, stops))
+    proc.send_signal(getattr(signal, signame))      # pending until the entry point takes it
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert err == f"stopped by {signame} while starting\n" and out == ""

@@ -8,6 +8,9 @@ params file, as launch_ros passes them) to its verdict.
 """
 from __future__ import annotations
 
+import dataclasses
+import json
+import shutil
 import subprocess
 import sys
 import time
@@ -22,10 +25,13 @@ from passcoord_ros.cli import build_parser
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
-from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, node_specs, prepare
+from passcoord_ros.core.record import AGENT_COLUMNS
+from passcoord_ros.facts import AgentFacts
+from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, live_children, node_specs, prepare
 from passcoord_ros.plan import PER_RUN, NetworkPlan, RunOptions, network_plan
 from passcoord_ros.plan import prepare as prepare_run
 from passcoord_ros.spawn import options_from_args
+from passcoord_ros.supervisor import Policy
 
 from conftest import CONFIG
 from rosutil import fresh_domain, ros_env
@@ -137,58 +143,191 @@ def test_a_bad_launch_argument_ends_the_start_in_one_line(arguments, line):
 
 # -- the launch's shutdown rules ---------------------------------------------------------------------
 
+#: Spawn's policy, without its wait for a culprit's facts that these tests never write.
+FAST = Policy(culprit_wait_s=0.05)
+
+
 def _plan(tmp_path, path=CONFIG / "inventory.yaml", **arguments):
     plan = launch_plan({"scenario": str(path), **arguments})
-    return plan
+    return dataclasses.replace(plan, run_dir=tmp_path / "run") if tmp_path is not None else plan
 
 
-def test_the_launch_ends_when_the_agents_and_the_monitor_have_ended():
-    end = LaunchEnd(_plan(None))
+def _end(tmp_path, **arguments) -> LaunchEnd:
+    return LaunchEnd(_plan(tmp_path, **arguments), FAST)
+
+
+def _parts(plan, step: int, off: float = 0.0) -> None:
+    """Each agent's part as it leaves it: its last row at ``step``, y = y* + ``off``."""
+    plan.run_dir.mkdir(parents=True, exist_ok=True)
+    for i, y_star in zip(plan.ids, plan.scenario.optimum.y_star):
+        rows = [dict(step=k, t=k * plan.scenario.dt, agent=i, y=y_star + off, **{"lambda": 0.0}, z=0.0, u=0.0, d=0.0,
+                     d0_hat=0.0, disturbed=0, compensating=0) for k in (0, step)]
+        (plan.run_dir / f"agent_{i}.csv").write_text(
+            ",".join(AGENT_COLUMNS) + "\n" + "".join(",".join(str(r[c]) for c in AGENT_COLUMNS) + "\n" for r in rows))
+        AgentFacts(agent=i, steps=step, done=True, run_s=1.0).write(plan.run_dir)
+
+
+def _exits_cleanly(end: LaunchEnd) -> list:
+    for label in ("agent 1", "agent 2", "agent 3", "agent 4"):
+        out = end.exited(label, 0)
+    return out + end.exited("monitor", 0)
+
+
+def test_the_launch_ends_when_the_agents_and_the_monitor_have_ended(tmp_path):
+    end = _end(tmp_path)
     for label in ("agent 1", "agent 2", "agent 3"):
         assert end.exited(label, 0) == []
     assert end.exited("monitor", 0) == []                     # agent 4 still runs
     actions = end.exited("agent 4", 0)
     assert actions[0] == ("shutdown", "the run ended")
-    assert actions[1][0] == "say"                             # nothing else alive: the last line now
+    assert [k for k, _ in actions[1:]] == ["say", "exit"]     # nothing else alive: the last line now
 
 
-def test_a_monitor_that_missed_the_end_gets_a_grace_then_the_launch_ends():
-    end = LaunchEnd(_plan(None))
+@pytest.mark.parametrize("off, code, status", [(0.0, 0, "converged"), (1.0, 1, "not converged")])
+def test_the_exit_status_and_the_summary_file_follow_the_run(tmp_path, off, code, status):
+    """0 converged, 1 not: the exit action, the last line naming summary.json and the status, as spawn's."""
+    record = tmp_path / "run.csv"
+    end = _end(tmp_path, record=str(record))
+    _parts(end.plan, 12000, off)
+    actions = _exits_cleanly(end)
+    said = [v for k, v in actions if k == "say"]
+    summary = end.plan.run_dir / "summary.json"
+    verdict = "converged" if code == 0 else "NOT converged"
+    assert said == [f"inventory: t = 120 s, 12000 steps: max |y_i - y_i*| = {off:.3g} (tolerance 1e-06): {verdict}; "
+                    f"summary: {summary} (exit {code})"]
+    assert actions[-1] == ("exit", code) and end.code == code
+    facts = json.loads(summary.read_text())
+    assert (facts["status"], facts["exit_code"], facts["converged"], facts["steps"]) == (status, code, not off, 12000)
+    assert facts["y_star"] == list(end.plan.scenario.optimum.y_star) and facts["record"] == str(record)
+    assert [p.name for p in end.plan.run_dir.iterdir()] == ["summary.json"]   # parts, facts and the key gone
+    assert len(record.read_text().splitlines()) == 1 + 2 * 4                 # merged as spawn merges
+
+
+def test_a_monitor_that_missed_the_end_gets_a_grace_then_the_launch_ends(tmp_path):
+    end = _end(tmp_path)
     for label in ("agent 1", "agent 2", "agent 3"):
         assert end.exited(label, 0) == []
     assert end.exited("agent 4", 0) == [("shutdown_in", MONITOR_GRACE_S)]
     assert end.timer_fired() == [("shutdown", "the run ended")]
-    assert [k for k, _ in end.exited("monitor", -2)] == ["say"]     # stopped by the shutdown: no failure
+    assert [k for k, _ in end.exited("monitor", -2)] == ["say", "exit"]     # stopped by the shutdown: no failure
     assert end.timer_fired() == []
 
 
 def test_the_verdict_waits_for_the_last_process(tmp_path):
-    end = LaunchEnd(_plan(tmp_path, external(tmp_path), bag=str(tmp_path / "bag")))
+    end = _end(tmp_path, path=external(tmp_path), bag=str(tmp_path / "bag"))
     for label in ("agent 1", "agent 2", "agent 3"):
         assert end.exited(label, 0) == []
     assert end.exited("agent 4", 0) == [("shutdown_in", MONITOR_GRACE_S)]
     assert end.exited("monitor", 0) == [("shutdown", "the run ended")]
     assert end.exited("plant of agent 2", 0) == [] and end.exited("plant of agent 4", -2) == []
-    assert [kind for kind, _ in end.exited("recorder", 0)] == ["say"]
+    assert [kind for kind, _ in end.exited("recorder", 0)] == ["say", "exit"]
 
 
-def test_a_failed_start_ends_the_whole_launch_at_once():
-    end = LaunchEnd(_plan(None))
+def test_a_failed_start_ends_the_whole_launch_at_once(tmp_path):
+    end = _end(tmp_path)
     actions = end.exited("agent 3", 2)
-    assert actions == [("shutdown", "agent 3 failed (exit code 2)")]
+    assert actions == [("shutdown", "agent 3 died (exit code 2)")]     # spawn's words for it
     for label in ("agent 1", "agent 2", "agent 4"):    # stopped by the shutdown: no second failure
         assert end.exited(label, -2) == []
-    assert end.exited("monitor", 0) == [("say", end.final_line())]
-    assert end.final_line().startswith("run failed: agent 3 failed (exit code 2); logs and parts in ")
+    assert end.exited("monitor", 0) == [("say", end.final_line()), ("exit", 3)]
+    assert end.final_line().startswith(f"run failed: agent 3 died (exit code 2); logs and parts in {end.plan.run_dir}")
+    assert end.final_line().endswith(f"; summary: {end.plan.run_dir / 'summary.json'} (exit 3)")
+    facts = json.loads((end.plan.run_dir / "summary.json").read_text())
+    assert (facts["status"], facts["exit_code"], facts["reason"]) == ("failed", 3, "agent 3 died (exit code 2)")
 
 
-def test_ctrl_c_is_no_failure_of_the_nodes_it_stops():
-    end = LaunchEnd(_plan(None))
-    end.interrupted()
+def test_the_culprit_is_spawns(tmp_path):
+    """A process killed by a signal is the culprit; else the agent the failed agents' facts blame, as spawn says."""
+    end = _end(tmp_path)
+    assert end.exited("agent 2", -9) == [("shutdown", "agent 2 died (killed by signal 9)")]
+    end = _end(tmp_path / "b")
+    end.plan.run_dir.mkdir(parents=True)
+    for i in (1, 3):
+        AgentFacts(agent=i, failure="agent 2 lost: liveliness lease expired at step 40",
+                   culprit=2).write(end.plan.run_dir)
+    assert end.exited("agent 3", 3) == [("shutdown", "agent 2 lost: liveliness lease expired at step 40 "
+                                                     "(reported by agents 1, 3)")]
+
+
+def test_the_watchers_only_watch_the_run_goes_on_without_them(tmp_path):
+    """The monitor (or the bridge) dying is no failure of the run, as in spawn once its restarts are spent."""
+    end = _end(tmp_path)
+    _parts(end.plan, 12000)
+    assert [k for k, _ in end.exited("monitor", -9)] == ["log"]
+    for label in ("agent 1", "agent 2", "agent 3"):
+        assert end.exited(label, 0) == []
+    assert [k for k, _ in end.exited("agent 4", 0)] == ["shutdown", "say", "exit"]
+    assert end.code == 0
+
+
+def test_ctrl_c_is_no_failure_of_the_nodes_it_stops(tmp_path):
+    end = _end(tmp_path)
+    assert end.interrupted() == []
     for label in ("agent 1", "agent 2", "agent 3", "agent 4"):
         assert end.exited(label, 3 if label == "agent 2" else -2) == []
-    assert end.exited("monitor", 0) == [("say", end.final_line())]
+    assert end.exited("monitor", 0) == [("say", end.final_line()), ("exit", 3)]
     assert end.final_line().startswith("interrupted")
+
+
+@pytest.mark.parametrize("how, reason", [("SIGTERM", "stopped by SIGTERM"), ("SIGINT", "interrupted (Ctrl-C)"),
+                                         ("SIGHUP", "stopped by SIGHUP")])
+def test_a_stop_signal_says_interrupted_where_the_parts_are_exit_3(tmp_path, how, reason):
+    end = _end(tmp_path)
+    _parts(end.plan, 412)
+    assert end.exited("agent 1", 0) == []
+    assert end.interrupted(how) == []                       # the others still run: they get their SIGINT
+    assert end.exited("agent 2", 0) == [] and end.exited("agent 3", 0) == [] and end.exited("monitor", 0) == []
+    assert end.exited("agent 4", 0) == [("say", end.final_line()), ("exit", 3)]
+    summary = end.plan.run_dir / "summary.json"
+    assert end.final_line() == (f"interrupted by {how}; every agent reached step 412; the agents' parts are in "
+                                f"{end.plan.run_dir}; summary: {summary} (exit 3)")
+    facts = json.loads(summary.read_text())
+    assert (facts["status"], facts["exit_code"], facts["reason"], facts["steps"]) == ("interrupted", 3, reason, 412)
+    assert (end.plan.run_dir / "agent_1.csv").exists() and (end.plan.run_dir / "run.csv").exists()   # kept
+
+
+def test_a_stop_before_the_nodes_start_ends_the_launch_with_its_last_line(tmp_path):
+    end = _end(tmp_path)
+    end.interrupted("SIGTERM")
+    labels = [n.label for n in end.plan.nodes]
+    for label in labels[:-1]:
+        assert end.launched(label, will_start=False) == []
+    assert end.launched(labels[-1], will_start=False) == [("say", end.final_line()), ("exit", 3)]
+    assert end.final_line().startswith("interrupted by SIGTERM before the nodes started; summary: ")
+
+
+def test_the_launch_arguments_of_spawns_options(tmp_path):
+    """foxglove, record, bag and insecure as spawn's --foxglove, --record, --bag, --insecure; bad ones in one line."""
+    import socket
+    from passcoord_ros.launch_plan import _foxglove
+    from passcoord_ros.spawn import insecure_line
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    plan = _plan(None, record=str(tmp_path / "r.csv"), foxglove=str(port), insecure="true", bag=str(tmp_path / "b"))
+    assert plan.record == tmp_path / "r.csv" and plan.foxglove == port and plan.key is None
+    assert _foxglove({"foxglove": "true"}) == 8765 and _foxglove({"foxglove": "false"}) is None
+    assert plan.bag == tmp_path / "b" and [n.executable for n in plan.nodes].count("foxglove_node") == 1
+    assert insecure_line(plan, "launch") == insecure_line(plan).replace("spawn: ", "launch: ", 1)
+    assert insecure_line(plan, "launch").startswith(
+        f"launch: INSECURE: no key, nothing is signed: anyone in ROS domain {plan.domain} can forge this run's")
+    assert _plan(None).foxglove is None
+    for arguments, line in [({"foxglove": "70000"}, "foxglove:=70000: must be a TCP port"),
+                            ({"record": str(tmp_path / "no" / "r.csv")}, "launch argument record: "),
+                            ({"insecure": "maybe"}, "insecure:=maybe: must be true or false")]:
+        with pytest.raises(UsageError) as err:
+            _plan(None, **arguments)
+        assert str(err.value).startswith(line) and "\n" not in str(err.value), err.value
+
+
+def test_live_children_sees_a_running_child_and_not_a_finished_one():
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert child.pid in live_children()
+    finally:
+        child.kill()
+        child.wait()
+    assert child.pid not in live_children()
 
 
 # -- a launched topic plant reaches its verdict, launch-free -------------------------------------------
@@ -240,7 +379,8 @@ def test_a_launch_with_a_simulated_topic_plant_reaches_its_verdict(network, tmp_
     assert not procs, f"the launch did not end: {logs}"
     ref = simulate(load_scenario(path), "split")             # the split scheme: a plant node's run, to the bit
     assert said == [f"inventory: t = 2 s, 200 steps: max |y_i - y_i*| = {ref.max_abs_error:.3g} "
-                    f"(tolerance 1e-06): NOT converged"], (said, logs)
+                    f"(tolerance 1e-06): NOT converged; summary: {end.summary_path} (exit 1)"], (said, logs)
+    shutil.rmtree(plan.run_dir, ignore_errors=True)
     assert np.isfinite(ref.max_abs_error) and not ref.converged
 
 
