@@ -1,4 +1,4 @@
-"""``passcoord``: check, optimum, simulate, spawn, plot, bench (see SCENARIO.md / README).
+"""``passcoord``: check, optimum, simulate, margin, spawn, plot, bench (see SCENARIO.md / README).
 
 Exit status: 0 done and converged; 1 done, not converged; 2 invalid input;
 3 the run failed. Bad input is one ``error: ...`` line on stderr, never a traceback.
@@ -59,7 +59,17 @@ def cmd_check(args) -> int:
     _warn(scn)
     print(f"{scn.path.name}: {scn.name}: valid" + (f" ({scn.description})" if scn.description else ""))
     print(describe_checks(scn))
+    print(_margin_line(scn))
     return EXIT_OK
+
+
+def _margin_line(scn) -> str:
+    """``check``'s delay-margin line, or why there is none (never an error: the scenario is valid)."""
+    from .core.margin import delay_margin
+    try:
+        return delay_margin(scn).describe()
+    except PasscoordError as exc:       # the loop cannot be linearized, or the network is too large
+        return f"delay margin: not computed: {exc}"
 
 
 def cmd_optimum(args) -> int:
@@ -127,6 +137,9 @@ def _check_outputs(args, scn) -> None:
 def cmd_simulate(args) -> int:
     """``passcoord simulate``: the centralized reference run."""
     from .core.simulate import ModelFailure, simulate
+    if args.delay_steps and args.scheme == "exact":
+        raise UsageError("--delay-steps: the exact scheme integrates the continuous loop, which has no steps to "
+                         "delay (use --scheme sampled, split or batched)")
     scn = _load(args.scenario, args.t_final)
     _check_outputs(args, scn)
     if not args.json:
@@ -138,7 +151,8 @@ def cmd_simulate(args) -> int:
         tmp = Path(tempfile.mkdtemp(prefix="passcoord-")) / "run.csv"
         record = tmp
     try:
-        result = simulate(scn, args.scheme, record, None if args.json else _progress_printer(args.scheme))
+        result = simulate(scn, args.scheme, record, None if args.json else _progress_printer(args.scheme),
+                          delay_steps=args.delay_steps)
     except ModelFailure as exc:
         print(f"error: {scn.path.name}: {exc}" + (f"; record so far in {record}" if args.record else ""),
               file=sys.stderr)
@@ -151,7 +165,90 @@ def cmd_simulate(args) -> int:
     if tmp:
         import shutil
         shutil.rmtree(tmp.parent, ignore_errors=True)
-    return _report(result.summary(), scn, args.json, f", scheme {args.scheme}")
+    delayed = f", neighbours' values {args.delay_steps} steps old" if args.delay_steps else ""
+    return _report(result.summary(), scn, args.json, f", scheme {args.scheme}{delayed}")
+
+
+def _margin_runs(scn, lin_margin, as_json: bool):
+    """The simulate bisection around the linear margin (its half and double), or None and why not."""
+    from .core.margin import simulated_margin
+    if lin_margin.steps is None:
+        return None, f"no bounded margin to confirm ({lin_margin.status})"
+
+    def show(run) -> None:
+        verdict = "settles" if run.settled else "does not settle"
+        sys.stderr.write(f"margin: K = {run.delay_steps}: {verdict} ({run.horizon_s:g} s simulated)\n")
+    m = lin_margin.steps
+    return simulated_margin(scn, m // 2, max(2 * m, 1), show if not as_json and sys.stderr.isatty() else None), ""
+
+
+def _margin_plot(scn, lin_margin, sim, png: str) -> None:
+    """Error at t_final against K: the bisection's runs and a grid from 0 to twice the margin."""
+    from .core.margin import delayed_run
+    from .core.plot import plot_margin
+    m = lin_margin.steps or lin_margin.searched
+    runs = {r.delay_steps: r for r in (sim.runs if sim else ())}
+    for k in sorted({round(m * f / 4) for f in range(9)} | {m, m + 1}):
+        if k not in runs:
+            runs[k] = delayed_run(scn, k, longest=1.0)
+    points = [(k, r.final_error, r.settled) for k, r in runs.items()]
+    plot_margin(points, lin_margin.steps, png, f"{scn.name}: error at t = {scn.t_final:g} s against the delay",
+                scn.dt, sim.steps if sim else None)
+    print(f"plot: {png}", file=sys.stderr)
+
+
+def _margin_report(scn, lin_margin, sim, agrees, why: str) -> None:
+    """``passcoord margin``'s text: the linearization's line, each run of the bisection, its result."""
+    print(f"{scn.path.name}: {scn.name}: {lin_margin.describe()}")
+    if sim is None:
+        print(f"simulate bisection: not run ({why})")
+        return
+    for r in sorted(sim.runs, key=lambda r: r.delay_steps):
+        verdict = "settles" if r.settled else ("diverges" if r.diverged else "does not settle")
+        print(f"  K = {r.delay_steps}: {verdict}; error {r.final_error:.3g} at t = {scn.t_final:g} s"
+              + ("" if r.decided else " (undecided: the last ratio decides)")
+              + (f" (simulated {r.horizon_s:g} s)" if r.horizon_s > scn.t_final else ""))
+    found = "none" if sim.steps is None else f"{sim.steps} steps ({sim.steps * scn.dt:.4g} s)"
+    print(f"simulate bisection: {found}" + (f" ({sim.note})" if sim.note else "")
+          + ("" if agrees is None else (": agrees within one step" if agrees else ": DISAGREES")))
+
+
+def _margin_json(scn, lin_margin, sim, agrees, why: str) -> dict:
+    """``passcoord margin --json``: the linearization's figures, the bisection's, and whether they agree."""
+    found = sim.steps if sim else None
+    return dict(lin_margin.as_dict(), simulated_margin_steps=found,
+                simulated_margin_s=None if found is None else float(f"{found * scn.dt:.12g}"), agrees=agrees,
+                simulated=sim.as_dict() if sim else {"margin_steps": None, "note": why, "runs": []})
+
+
+def cmd_margin(args) -> int:
+    """``passcoord margin``: the delay margin, from the linearization and from delayed simulate runs.
+
+    Exit 0 when the margin is bounded and (unless --no-simulate) the bisection agrees within
+    one step; 1 when there is no bounded margin or they disagree.
+    """
+    from .core.files import check_output
+    from .core.linearize import LinearizationError
+    from .core.margin import MAX_ORDER, delay_margin
+    scn = _load(args.scenario, args.t_final)
+    if args.plot:
+        check_output(args.plot, "--plot")
+    if not args.json:
+        _warn(scn)
+    try:
+        lin_margin = delay_margin(scn, args.max_order or MAX_ORDER)
+    except LinearizationError as exc:
+        raise PasscoordError(f"{scn.path.name}: delay margin: {exc}") from None
+    sim, why = (None, "--no-simulate") if args.no_simulate else _margin_runs(scn, lin_margin, args.json)
+    agrees = None if sim is None or sim.steps is None else abs(sim.steps - lin_margin.steps) <= 1
+    if args.plot:
+        _margin_plot(scn, lin_margin, sim, args.plot)
+    if args.json:
+        print(json.dumps(_margin_json(scn, lin_margin, sim, agrees, why), allow_nan=False))
+    else:
+        _margin_report(scn, lin_margin, sim, agrees, why)
+    confirmed = agrees is True or (args.no_simulate and agrees is None)
+    return EXIT_OK if lin_margin.status == "bounded" and confirmed else EXIT_NOT_CONVERGED
 
 
 def cmd_spawn(args) -> int:
@@ -285,6 +382,7 @@ _positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive fi
 _nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
 _probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
 _positive_int = _checked(int, lambda v: v > 0, "a positive integer")
+_nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
 _fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
 _domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in [0, 232]")
 
@@ -314,7 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
                 "(Tang & Yi) on ROS 2.")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    c = sub.add_parser("check", help="validate a scenario; print M_i, h_i, gain condition, observer eigenvalues")
+    c = sub.add_parser("check", help="validate a scenario; print M_i, h_i, gain condition, observer "
+                       "eigenvalues, delay margin")
     c.add_argument("scenario")
     c.set_defaults(func=cmd_check)
 
@@ -329,7 +428,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sampled: the network's own scheme, agent by agent (default); split: the same with "
                         "external plants held as a plant node holds them; batched: sampled, vectorized over the "
                         "agents (the same numbers, faster for large networks); exact: the continuous loop")
+    s.add_argument("--delay-steps", type=_nonnegative_int, default=0, metavar="K",
+                   help="the delayed reference: every agent steps at k with its neighbours' lambda, z of step "
+                        "k - K (their initial values before), as a realtime agent with stale values (default 0)")
     s.set_defaults(func=cmd_simulate)
+
+    mg = sub.add_parser("margin", help="the delay margin: how many steps old the neighbours' values may be")
+    mg.add_argument("scenario")
+    mg.add_argument("--json", action="store_true", help="one JSON object on stdout (margin_steps, margin_s, ...)")
+    mg.add_argument("--plot", metavar="PNG", help="draw the error at t_final against the delay, the margin marked")
+    mg.add_argument("--no-simulate", action="store_true",
+                    help="only the linearization (no bisection on delayed simulate runs)")
+    mg.add_argument("--t-final", type=_positive_float, metavar="T",
+                    help="horizon of the simulate runs instead of the scenario's (undecided runs go on longer)")
+    mg.add_argument("--max-order", type=_positive_int, default=None, metavar="N",
+                    help="the largest augmented matrix the search forms (default 2048; its eig costs N^3)")
+    mg.set_defaults(func=cmd_margin)
 
     n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")
     _run_arguments(n)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import threading
 import time
 from collections import Counter
 from functools import partial
@@ -28,12 +29,14 @@ from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
 from .core.errors import PasscoordError
+from .core.margin import margin_of_file
+from .delay_watch import DelayWatch
 from .core.files import read_key
 from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
 from .middleware import bound_reader_memory
 from .node_params import MONITOR, validate
-from .ros_params import declare_all, process_values
+from .ros_params import answer_help, declare_all, process_values
 from .core.wire import MONITOR_SENDER
 from .messages import (TELEMETRY_FIELDS, Rejected, check_status, check_telemetry, encode_status, status_topic,
                        telemetry_topic)
@@ -58,6 +61,8 @@ def poll_wait(spent_s: float, poll_s: float) -> float:
 
 
 ROSOUT_LINGER_S = 0.5
+#: The delay margin (a few seconds of eigenvalues for 4 agents) is computed for networks up to this size.
+MARGIN_MAX_AGENTS = 64
 #: While some agent has sent nothing, the monitor says which, this often.
 WAIT_SAY_S = 5.0
 
@@ -78,6 +83,7 @@ class MonitorNode(Node):
         self.key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
         self.refused: Counter = Counter()
         self.book = TelemetryBook(scn.steps)     # each agent's newest telemetry, in step order
+        self.delay = DelayWatch()                 # the measured ages against the delay margin
         self._ended_at: float | None = None       # when every agent had said it ended
         self.heard: dict[int, float] = {}
         self.status: dict[int, str] = {}
@@ -103,8 +109,23 @@ class MonitorNode(Node):
         self._mtime = scn.path.stat().st_mtime
         for agent_id in scn.ids:
             self._subscribe(agent_id)
+        if len(scn.ids) <= MARGIN_MAX_AGENTS:
+            threading.Thread(target=self._compute_margin, name="delay-margin", daemon=True).start()
         self.create_timer(1.0 / p["rate_hz"], self._report)
         self.create_timer(0.5, self._housekeeping)
+
+    def _compute_margin(self) -> None:
+        """The scenario's delay margin, off the monitor's thread (numpy's eigenvalues release the GIL).
+
+        It runs while the agents start (their imports take seconds), once per scenario file.
+        """
+        try:
+            margin = margin_of_file(self.scn.path)
+        except Exception as exc:  # noqa: BLE001 - the watch is an aid: a scenario it cannot analyse runs on
+            self.get_logger().info(f"delay margin not computed: {exc}")
+            return
+        self.delay.margin = margin
+        self.get_logger().info(margin.describe())
 
     def _subscribe(self, agent_id: int) -> None:
         self.create_subscription(Float64MultiArray, telemetry_topic(agent_id),
@@ -175,6 +196,7 @@ class MonitorNode(Node):
             self._refuse(agent_id, "telemetry", r.reason)
             return
         self.heard[agent_id] = time.monotonic()
+        self.delay.add(tel["age_steps"])
         if agent_id not in self.active and self.status.get(agent_id) != "leaving":
             self.get_logger().info(f"agent {agent_id} is back")
             self.set_active(self.active | {agent_id})
@@ -239,7 +261,11 @@ class MonitorNode(Node):
                     ("rejected", tel["rejected"]), ("neighbours", tel["neighbours"]))]
                 st.values.append(KeyValue(key="status", value=self.status.get(i, "")))
             arr.status.append(st)
+        arr.status.append(self._delay_status())
         self.diag_pub.publish(arr)
+        news = self.delay.news()
+        if news:
+            self.get_logger().warn(news)
         errs = self.errors()
         if errs:
             self.err_pub.publish(Float64(data=max(errs.values())))
@@ -253,6 +279,15 @@ class MonitorNode(Node):
             self._stale = stale
             self._last_print = 0.0     # say it now
         self._print(errs)
+
+    def _delay_status(self) -> DiagnosticStatus:
+        """The network's measured age of neighbour values beside the delay margin."""
+        grade = self.delay.grade()
+        level = {"ok": DiagnosticStatus.OK, "past_half": DiagnosticStatus.WARN}.get(grade, DiagnosticStatus.ERROR)
+        text = {"ok": "neighbour values within half the delay margin", "past_half": "past half the delay margin",
+                "past_margin": "past the delay margin"}[grade]
+        return DiagnosticStatus(name=f"passcoord/{self.scn.name}/delay", hardware_id="network", level=level,
+                                message=text, values=[KeyValue(key=k, value=v) for k, v in self.delay.values()])
 
     def stale(self, now: float) -> list[int]:
         """Active agents that have sent telemetry, have not finished, and are silent past STALE_AFTER_S."""
@@ -313,13 +348,15 @@ class MonitorNode(Node):
         """The run's result, once, through the node's logger (so on /rosout)."""
         self.verdict_said = True
         v = self.verdict()
-        (self.get_logger().info if v.converged else self.get_logger().warn)(v.line())
-        signed = encode_status(v.line(), MONITOR_SENDER, self.run_id, self.epoch, self.key)
+        line = v.line() + self.delay.verdict_note()
+        (self.get_logger().info if v.converged else self.get_logger().warn)(line)
+        signed = encode_status(line, MONITOR_SENDER, self.run_id, self.epoch, self.key)
         self.verdict_pub.publish(String(data=signed))
 
 
 def main(args: list[str] | None = None) -> int:
     """Run the monitor (``--help``: its parameters); exit 0, or 2 on a bad parameter."""
+    answer_help("monitor_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
     bound_reader_memory()
     rclpy.init(args=args)
     node = None

@@ -88,7 +88,7 @@ class Verdict:
         return not self.missing and self.max_error is not None
 
     def line(self) -> str:
-        """Say the verdict as the monitor logs it, one line (under 400 characters)."""
+        """Say the verdict as the monitor logs it: one line, under 400 characters."""
         if self.max_error is None:
             return "verdict: no telemetry received"
         if self.missing:

@@ -19,7 +19,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.protocol import Rejected
 from passcoord_ros.verdict import TelemetryBook, decide
 
-from rosutil import finish, fresh_domain, passcoord, spin_until, start_passcoord
+from rosutil import finish, fresh_domain, kill_group, passcoord, spin_until, start_passcoord
 
 NOW_S = 1.8e9
 EPOCH = 1.7e15
@@ -190,3 +190,54 @@ def test_a_monitor_whose_agents_never_appear_says_whom_it_waits_for_and_labels_y
         proc.wait(30)
     assert [d.label for d in got[-1].layout.dim] == ["agents:1,2,3,4"] and got[-1].layout.dim[0].size == 4
     assert proc.returncode == 0 and "Traceback" not in log.read_text()
+
+
+@pytest.mark.serial     # realtime: the ages measured depend on the machine having its cores
+def test_a_realtime_run_with_injected_delay_past_half_the_margin_gets_the_monitors_warning(network):
+    """0.18 s of injected latency at 4x: about 72 steps of age, past half the inventory's 113-step margin."""
+    import signal
+    from passcoord_ros.core.margin import margin_of_file
+    scenario = network / "inventory.yaml"
+    margin = margin_of_file(scenario)
+    assert margin.steps == 113                            # the linearization's (test_margin.py checks it)
+    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--inject-delay", "0.18",
+                           "--domain-id", str(fresh_domain()))
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None and not any(
+                "the delay margin of 113 steps" in line for line in list(lines)):
+            time.sleep(0.1)
+    finally:
+        proc.send_signal(signal.SIGINT)       # the event is in: the run need not go on
+        try:
+            proc.wait(60)
+        finally:
+            kill_group(proc)
+        reader.join(10)
+    warned = [line for line in lines if "the delay margin of 113 steps" in line]
+    assert warned and "[WARN]" in warned[0] and "[inventory.monitor]" in warned[0], "".join(lines)[-3000:]
+    assert "past half the delay margin" in warned[0] or "PAST the delay margin" in warned[0]
+
+
+def test_the_delay_watch_grades_the_windows_p99_and_says_each_grade_once():
+    from types import SimpleNamespace
+    from passcoord_ros.delay_watch import DelayWatch
+    w = DelayWatch(window=100)
+    assert w.news() is None and w.grade() == "ok"                 # no margin yet: nothing to compare
+    w.margin = SimpleNamespace(steps=100, seconds=1.0, status="bounded")
+    for age in range(100):
+        w.add(age % 10)
+    assert w.quantiles() == {"n": 100, "p50": 4.0, "p99": 9.0, "max": 9.0} and w.news() is None
+    for _ in range(100):
+        w.add(60.0)
+    assert "past half the delay margin of 100 steps" in w.news() and w.news() is None
+    w.add(float("nan"))
+    for _ in range(100):
+        w.add(150.0)
+    assert "PAST the delay margin of 100 steps" in w.news() and w.news() is None
+    for _ in range(100):
+        w.add(0.0)
+    assert w.grade() == "ok" and "passed the delay margin (100 steps)" in w.verdict_note()   # it did, once

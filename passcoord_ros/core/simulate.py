@@ -4,6 +4,11 @@
 lambda_j(t_k), z_j(t_k) over the step and integrates with RK4, through the very
 :meth:`AgentModel.step` the ROS agent node calls. ``exact`` integrates the
 continuous closed loop with scipy's solve_ivp, to measure the sampling error.
+
+``delay_steps`` K makes it the delayed reference: agent i steps at k with its
+neighbours' lambda_j, z_j of step k - K (their initial values while k - K < 0), as
+a realtime agent steps with values K steps old; its own state is never delayed.
+K = 0 is the undelayed scheme, the same operations on the same numbers.
 """
 from __future__ import annotations
 
@@ -16,7 +21,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from .divergence import DIVERGENCE_BOUND, Divergence, first_divergence, strict  # noqa: F401 - re-exported
-from .errors import PasscoordError
+from .errors import PasscoordError, UsageError
 from .record import COLUMNS, RecordWriter, agent_row, with_y_star
 from .scenario import Scenario
 from .usercode import UserCodeError
@@ -69,6 +74,7 @@ class RunResult:
     diverged: Divergence | None = None
     states: dict[int, np.ndarray] = field(default_factory=dict, repr=False)   # (K+1, n_state) per agent
     models: tuple = field(default=(), repr=False)
+    delay_steps: int = 0       # the neighbours' values were this many steps old (0: undelayed)
 
     @property
     def x(self) -> dict[int, np.ndarray]:
@@ -175,24 +181,37 @@ class RunResult:
                "y": [float(v) for v in self.y[-1]], "y_star": [float(v) for v in self.y_star],
                "max_abs_error": self.max_abs_error, "converged": self.converged,
                "diverged": self.diverged is not None}
+        if self.delay_steps:
+            out["delay_steps"] = self.delay_steps
         if self.diverged is not None:
             out["divergence"] = self.diverged.as_dict()
         return strict(out)
 
 
 def _result(scn: Scenario, t: np.ndarray, y, lam, z, diverged: Divergence | None = None,
-            states: dict[int, np.ndarray] | None = None) -> RunResult:
+            states: dict[int, np.ndarray] | None = None, delay_steps: int = 0) -> RunResult:
     return RunResult(scn.ids, t, np.asarray(y), np.asarray(lam), np.asarray(z),
-                     scn.optimum.y_star.copy(), scn.tolerance, diverged, states or {}, tuple(scn.agents))
+                     scn.optimum.y_star.copy(), scn.tolerance, diverged, states or {}, tuple(scn.agents),
+                     delay_steps)
+
+
+def check_delay_steps(delay_steps) -> int:
+    """``delay_steps`` as an int >= 0, or one :class:`UsageError` line saying what it must be."""
+    if isinstance(delay_steps, bool) or not isinstance(delay_steps, (int, np.integer)) or delay_steps < 0:
+        raise UsageError(f"delay_steps: must be an integer >= 0 (got {delay_steps!r})")
+    return int(delay_steps)
 
 
 def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progress | None = None,
-                     split: bool = False) -> RunResult:
+                     split: bool = False, delay_steps: int = 0) -> RunResult:
     """The network's sampled-data scheme, step by step; rows go to ``record`` as they come.
 
     ``split``: agents whose plant is external (``type: topic``) take split steps, as they do
     over ROS with a plant node: u held over the step for the plant, y held for the agent.
+    ``delay_steps`` K: every agent steps at k with its neighbours' lambda, z of step
+    max(k - K, 0) (the module's docstring).
     """
+    delay = check_delay_steps(delay_steps)
     agents = scn.agents
     n_steps, dt = scn.steps, scn.dt
     states = {a.id: scn.initial[a.id].copy() for a in agents}
@@ -223,7 +242,8 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
                     break
             if k == n_steps:
                 break
-            values = {a.id: (lams[k, n], zs[k, n]) for n, a in enumerate(agents)}
+            src = max(k - delay, 0)
+            values = {a.id: (lams[src, n], zs[src, n]) for n, a in enumerate(agents)}
             with np.errstate(all="ignore"):
                 states = {a.id: _guarded_step(a, t, states[a.id], dt, a.coupling(values), split) for a in agents}
             if progress and k % every == 0:
@@ -235,15 +255,18 @@ def simulate_sampled(scn: Scenario, record: Path | None = None, progress: Progre
         progress(n_steps, n_steps)
     t = np.arange(k + 1) * dt
     return _result(scn, t, ys[:k + 1], lams[:k + 1], zs[:k + 1], diverged,
-                   {i: h[:k + 1] for i, h in history.items()})
+                   {i: h[:k + 1] for i, h in history.items()}, delay)
 
 
-def simulate_batched(scn: Scenario, record: Path | None = None, progress: Progress | None = None) -> RunResult:
+def simulate_batched(scn: Scenario, record: Path | None = None, progress: Progress | None = None,
+                     delay_steps: int = 0) -> RunResult:
     """The sampled scheme with every agent in one :class:`~.batch.Batch`, as a lockstep process steps.
 
-    :func:`simulate_sampled`'s numbers to the bit, in a fraction of its time for a large network.
+    :func:`simulate_sampled`'s numbers to the bit, in a fraction of its time for a large network
+    (``delay_steps`` too: the batch takes the neighbours' values of step max(k - K, 0)).
     """
     from .batch import AgentRaised, Batch
+    delay = check_delay_steps(delay_steps)
     agents = scn.agents
     if any(a.plant.external for a in agents):
         raise ValueError("the batched scheme steps no external plant (use sampled or split)")
@@ -275,8 +298,9 @@ def simulate_batched(scn: Scenario, record: Path | None = None, progress: Progre
             if k == n_steps:
                 break
             try:
+                src = max(k - delay, 0)             # k itself undelayed: lams[k], zs[k] are lam, z
                 with np.errstate(all="ignore"):
-                    batch.step(t, dt, lam_z=(lam, z))
+                    batch.step(t, dt, lam_z=(lams[src], zs[src]))
             except AgentRaised as exc:
                 if isinstance(exc.error, UserCodeError):
                     raise ModelFailure(f"agent {exc.agent}'s plant at t = {t:g}: {exc.error.message}") from None
@@ -290,7 +314,7 @@ def simulate_batched(scn: Scenario, record: Path | None = None, progress: Progre
     if progress:
         progress(n_steps, n_steps)
     return _result(scn, np.arange(k + 1) * dt, ys[:k + 1], lams[:k + 1], zs[:k + 1], diverged,
-                   batch.unpack(snapshots))
+                   batch.unpack(snapshots), delay)
 
 
 def _breakpoints(scn: Scenario) -> list[float]:
@@ -355,7 +379,7 @@ def simulate_exact(scn: Scenario, record: Path | None = None, progress: Progress
 
 
 def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
-             progress: Progress | None = None) -> RunResult:
+             progress: Progress | None = None, delay_steps: int = 0) -> RunResult:
     """The centralized reference run of a scenario.
 
     Parameters
@@ -376,6 +400,11 @@ def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
         Also write the run as CSV (the ``--record`` format).
     progress : callable, optional
         Called as ``progress(k, K)`` now and then.
+    delay_steps : int, optional
+        The delayed reference (default 0: none): every agent steps at k with its
+        neighbours' lambda_j, z_j of step k - delay_steps (their initial values before
+        that), as a realtime agent steps with stale values; its own state is current.
+        0 is the undelayed scheme to the bit. Not for ``exact`` (a continuous loop).
 
     Returns
     -------
@@ -390,12 +419,16 @@ def simulate(scn: Scenario, scheme: str = "sampled", record: Path | None = None,
     >>> run.converged, run.max_abs_error < 1e-6
     (True, True)
     """
+    delay = check_delay_steps(delay_steps)
     if scheme == "sampled":
-        return simulate_sampled(scn, record, progress)
+        return simulate_sampled(scn, record, progress, delay_steps=delay)
     if scheme == "split":
-        return simulate_sampled(scn, record, progress, split=True)
+        return simulate_sampled(scn, record, progress, split=True, delay_steps=delay)
     if scheme == "exact":
+        if delay:
+            raise UsageError("delay_steps: the exact scheme integrates the continuous loop, which has no "
+                             "steps to delay (use sampled, split or batched)")
         return simulate_exact(scn, record, progress)
     if scheme == "batched":
-        return simulate_batched(scn, record, progress)
+        return simulate_batched(scn, record, progress, delay_steps=delay)
     raise ValueError(f"unknown scheme {scheme!r} (expected sampled, split, batched or exact)")
