@@ -123,3 +123,70 @@ def spin_until(node, ctx, predicate, timeout: float, what: str) -> None:
 def rclpy_duration(seconds: float):
     from rclpy.duration import Duration
     return Duration(seconds=seconds)
+
+
+class Spinner:
+    """One executor for the test's node, for many short waits in a row (:func:`spin_until` makes one per wait)."""
+
+    def __init__(self, node, ctx) -> None:
+        from rclpy.executors import SingleThreadedExecutor
+        self.node = node
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(node)
+
+    def until(self, predicate, timeout: float, what: str):
+        """Spin until ``predicate()`` is true (its value), at most ``timeout`` seconds, else fail naming ``what``."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            value = predicate()
+            if value:
+                return value
+            self.executor.spin_once(timeout_sec=0.05)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def close(self) -> None:
+        self.executor.remove_node(self.node)
+
+
+def diagnostics_watch(node) -> dict[str, dict[str, str]]:
+    """The latest ``/diagnostics`` values of every status, by its name (``inventory/agent_2/inputs``).
+
+    An agent's ``inputs`` status counts what it refused (``rejected``, ``rejected.<reason>``) at its
+    ``step``: the event a test of refusals waits for, while the run goes on.
+    """
+    from diagnostic_msgs.msg import DiagnosticArray
+    latest: dict[str, dict[str, str]] = {}
+
+    def keep(msg) -> None:
+        for status in msg.status:
+            latest[status.name] = {kv.key: kv.value for kv in status.values}
+    node.create_subscription(DiagnosticArray, "/diagnostics", keep, 50)
+    return latest
+
+
+def refusals(values: dict[str, str] | None) -> dict[str, int]:
+    """An agent's refusals by reason, from its ``/diagnostics`` values (``{}``: none yet)."""
+    return {k.split(".", 1)[1]: int(v) for k, v in (values or {}).items() if k.startswith("rejected.")}
+
+
+def wait_while_running(spin: Spinner, proc: subprocess.Popen, predicate, timeout: float, what: str) -> None:
+    """Spin until ``predicate()``, the event the test needs, while the run ``proc`` goes on.
+
+    The run's horizon is then only an upper bound: the test ends the run itself (:func:`interrupt`)
+    once it has what it needs; a run that ended first fails the test, naming ``what``.
+    """
+    spin.until(lambda: predicate() or proc.poll() is not None, timeout, what)
+    assert proc.poll() is None and predicate(), f"the run ended before {what}"
+
+
+def interrupt(proc: subprocess.Popen, timeout: float = 120) -> tuple[int, str, str]:
+    """End a run with Ctrl-C, as a user would (it stops with the record of every step all agents reached)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    return finish(proc, timeout)
+
+
+def assert_interrupted(code: int, err: str) -> None:
+    """The run ended as Ctrl-C ends it (exit 3, one reason), and for no other reason."""
+    failed = [line for line in err.splitlines() if "run failed" in line]
+    assert code == 3 and failed == ["spawn: run failed: interrupted (Ctrl-C)"], err[-3000:]

@@ -159,12 +159,13 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
         wait_while_running(spin, proc, lambda: all(refused()[i].get("auth") == forged for i in readers), 120,
                            f"agents {readers} refused the {forged} forged bundles")
         by_agent = refused()
+        stepped = max(int(diag[f"inventory/agent_{i}/inputs"]["step"]) for i in readers)
     finally:
         spin.close()
         code, out, err = interrupt(proc)
     assert_interrupted(code, err)
     assert by_agent == {i: {"auth": forged} if i in readers else {} for i in plan.ids}, by_agent
-    assert assert_prefix_of_reference(record, scenario) > 1
+    assert assert_prefix_of_reference(record, scenario) > stepped   # every step, beyond the last refusal
 
 
 @pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load

@@ -201,10 +201,14 @@ def test_a_scale_runs_guard_allows_for_the_slowest_grouping_of_the_size_before()
     assert _timeout_for(2000, 128, []) == pytest.approx(120.0 + 0.05 * 2000 * 32)
 
 
-def test_the_machine_line_gives_a_cpu_speed_to_compare_machines_by():
-    from passcoord_ros.bench.procs import python_loop_ns
-    ns = python_loop_ns(iterations=200_000)
-    assert 1.0 < ns < 10_000.0                       # CPU time per iteration, not wall, not zero
+def test_the_machine_line_gives_a_cpu_speed_to_compare_machines_by(monkeypatch):
+    from types import SimpleNamespace
+    from passcoord_ros.bench import procs
+    # the thread's CPU clock (not the wall's) around each of 3 rounds: 5, 2 and 3 ms for 1000 iterations
+    cpu = iter([10.0, 10.005, 20.0, 20.002, 30.0, 30.003])
+    monkeypatch.setattr(procs, "time", SimpleNamespace(thread_time=lambda: next(cpu)))
+    ns = procs.python_loop_ns(iterations=1000, repeats=3)
+    assert ns == pytest.approx(2000.0)               # the best round's CPU time per iteration
     out = _out([0.5], 1, 1.0, 30.0)
     out["machine"]["python_loop_ns"] = ns
     report.summarize(out)

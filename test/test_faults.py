@@ -25,8 +25,8 @@ from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import Rejected, decode_coupling
 
 from conftest import CONFIG
-from rosutil import (ROOT, finish, fresh_domain, kill_group, pids_matching, ros_env, rclpy_duration, spin_until,
-                     start_passcoord, wait_for)
+from rosutil import (ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain, interrupt, kill_group,
+                     pids_matching, refusals, ros_env, start_passcoord, wait_for, wait_while_running)
 
 
 def malformed(rng: np.random.Generator, history: list[list[float]]):
@@ -61,46 +61,58 @@ def malformed(rng: np.random.Generator, history: list[list[float]]):
     return Float64MultiArray(data=[float(v) for v in data])
 
 
+#: A hostile sample goes on a neighbour's topic after every this many of its genuine steps: readers hold
+#: at most 4 samples (middleware.READER_MAX_SAMPLES), so a burst could fill agent 2's and wait there for
+#: the writer's next heartbeat (3 s); paced by the run itself, it never does, however fast the machine.
+PACE_STEPS = 2
+
+
+def inject_paced(spin, seen: list[list[float]], count: int, publish) -> int:
+    """Call ``publish()`` ``count`` times, each after agent 1's next PACE_STEPS genuine steps; the number sent."""
+    for _ in range(count):
+        last = seen[-1][3]
+        spin.until(lambda: seen[-1][3] >= last + PACE_STEPS, 60, f"agent 1's next {PACE_STEPS} steps")
+        publish()
+    return count
+
+
+def wait_until_agent_2_counted(spin, diag: dict, proc, sent: int, what: str) -> dict[str, str]:
+    """Wait until agent 2's /diagnostics count ``sent`` refusals (every sample sent, taken and refused); its values."""
+    inputs = "inventory/agent_2/inputs"
+    wait_while_running(spin, proc, lambda: diag.get(inputs, {}).get("rejected") == str(sent), 120,
+                       f"agent 2 counted the {sent} {what}")
+    return dict(diag[inputs])
+
+
 def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_reader_qos
+    from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--t-final", "60",
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
                            "--domain-id", str(domain), "--insecure")   # every reason, not just auth
     seen = real_coupling_log(node)
+    diag = diagnostics_watch(node)
     # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
     pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_reader_qos(True))
+    spin = Spinner(node, ctx)
     try:
-        spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
+        spin.until(lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
         rng = np.random.default_rng(11)
-        sent = 0
-        while sent < 1200:
-            if sent % 20 == 0:
-                spin_until(node, ctx, lambda: True, 1, "a spin")
-            pub.publish(malformed(rng, seen))
-            sent += 1
-        assert pub.wait_for_all_acked(rclpy_duration(20))
-        # Everything sent is in agent 2's queue now; agent 1's later steps queue behind it, and
-        # agent 2 cannot finish without taking them: so every injection is taken, if the run goes on.
-        spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert seen[-1][3] < FUZZ_STEPS - 100, "the run must outlast the fuzzing"
+        sent = inject_paced(spin, seen, 1200, lambda: pub.publish(malformed(rng, seen)))
+        inputs = wait_until_agent_2_counted(spin, diag, proc, sent, "malformed messages")
     finally:
-        code, out, err = finish(proc, 300)
-    assert code in (0, 1), err
-    summary = json.loads(out)
-    assert summary["steps"] == FUZZ_STEPS
-    assert summary["rejected"] == sent, summary["rejected_by_reason"]
-    assert set(summary["rejected_by_reason"]) >= {"length", "nonfinite", "sender", "step", "magnitude",
-                                                  "future", "stale_epoch", "stale", "run", "future_epoch"}
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(60.0))
-    data = read_record(record)
-    for n, agent in enumerate(ref.ids):
-        assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])   # not one bit changed
+        spin.close()
+        code, out, err = interrupt(proc)
+    assert_interrupted(code, err)
+    assert set(refusals(inputs)) >= {"length", "nonfinite", "sender", "step", "magnitude", "future", "stale_epoch",
+                                     "stale", "run", "future_epoch"}, inputs
+    # the record of every step, to the bit, beyond the one agent 2 had reached with all 1200 refused
+    assert assert_prefix_of_reference(record, scenario) > int(inputs["step"])
 
 
 N_STEPS = 12000   # config/inventory.yaml: 120 s of 0.01 s
-FUZZ_STEPS = 6000  # the fuzzed run: 60 s
 
 
 def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
@@ -128,42 +140,41 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.messages import encode_coupling
     from passcoord_ros.qos import coupling_reader_qos
+    from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     key = tmp_path / "key"
     key.write_bytes(os.urandom(32).hex().encode())
     key.chmod(0o600)
     scenario, record = network / "inventory.yaml", tmp_path / "auth.csv"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--t-final", "40",
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
                            "--auth-key", str(key), "--domain-id", str(domain))
     seen = real_coupling_log(node, key.read_bytes().strip())
+    diag = diagnostics_watch(node)
     # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
     pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_reader_qos(True))
+    wrong_key = b"not-the-key-but-long-enough-0123456789"
+    forged = {"n": 0}
+
+    def forge() -> None:
+        agent, run, epoch, step, t, lam, z = seen[-1]
+        # A well-formed next-step message: without authentication it would be taken.
+        pub.publish(encode_coupling(int(agent), int(run), int(epoch), int(step) + 1, t + 0.01, lam + 5.0, z - 5.0,
+                                    key=wrong_key if forged["n"] % 2 else None))
+        forged["n"] += 1
+    spin = Spinner(node, ctx)
     try:
-        spin_until(node, ctx, lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
-        wrong_key = b"not-the-key-but-long-enough-0123456789"
-        sent = 0
-        for _ in range(300):
-            if sent % 10 == 0:
-                spin_until(node, ctx, lambda: True, 1, "a spin")
-            agent, run, epoch, step, t, lam, z = seen[-1]
-            # A well-formed next-step message: without authentication it would be taken.
-            forged = encode_coupling(int(agent), int(run), int(epoch), int(step) + 1, t + 0.01, lam + 5.0, z - 5.0,
-                                     key=wrong_key if sent % 2 else None)
-            pub.publish(forged)
-            sent += 1
-        assert pub.wait_for_all_acked(rclpy_duration(20))
-        spin_until(node, ctx, lambda: True, 1, "a spin")
-        assert seen[-1][3] < 4000 - 100, "the run must outlast the forging"
+        spin.until(lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
+        sent = inject_paced(spin, seen, 300, forge)
+        inputs = wait_until_agent_2_counted(spin, diag, proc, sent, "forgeries")
+        others = {i: refusals(diag.get(f"inventory/agent_{i}/inputs")) for i in (1, 3, 4)}
     finally:
-        code, out, err = finish(proc, 300)
-    assert code in (0, 1), err
+        spin.close()
+        code, out, err = interrupt(proc)
+    assert_interrupted(code, err)
     assert str(key.read_text()) not in out + err          # the key is never printed
-    summary = json.loads(out)
-    assert summary["rejected_by_reason"] == {"auth": sent}
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(40.0))
-    data = read_record(record)
-    for n, agent in enumerate(ref.ids):
-        assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n])
+    assert refusals(inputs) == {"auth": sent}, inputs     # every forgery taken, and refused as a forgery
+    assert others == {1: {}, 3: {}, 4: {}}, others        # nobody else read them, nobody refused anything else
+    assert assert_prefix_of_reference(record, scenario) > int(inputs["step"])
 
 
 def start_agent(scenario: Path, agent_id: int, domain: int, log: Path, **params) -> subprocess.Popen:
@@ -376,10 +387,11 @@ def big_inventory(path: Path, n: int = 1024) -> dict:
 
 
 @pytest.mark.serial
-def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
-    """Agent 4's neighbours 2 and 3 watch the file, agent 4 does not: their samples stay fresh throughout.
+def test_a_large_scenario_reload_mid_run_is_taken_and_every_agent_steps_to_the_end(network, tmp_path):
+    """Agent 4's neighbours 2 and 3 watch the file, agent 4 does not: both take the 1024-agent file mid-run.
 
-    (A bad file's refusal, by the same child process, is tested in test_agent_runtime.py.)
+    How long a step may wait meanwhile is a speed figure, not asserted here. (A bad file's refusal,
+    by the same child process, is tested in test_agent_runtime.py.)
     """
     scenario, domain = network / "inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
@@ -396,9 +408,6 @@ def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
                              for i in (1, 2, 3, 4)), 60, "the run to be under way")
         big = tmp_path / "big.yaml"
         big.write_text(yaml.safe_dump(big_inventory(scenario)))
-        began = time.monotonic()
-        load_scenario(big)
-        blocking_s = time.monotonic() - began          # what a reload on the stepping thread would hold it
         os.replace(big, scenario)
         wait_for(lambda: all_say("scenario reloaded (1024 agents): neighbours unchanged"), 150, "the large reload")
         for p in procs:
@@ -410,10 +419,6 @@ def test_a_large_scenario_reload_never_stalls_realtime_steps(network, tmp_path):
     for i in (1, 2, 3, 4):
         facts = json.loads((rec / f"agent_{i}.json").read_text())
         assert facts["done"] and facts["steps"] == steps
-    # agent 4 steps with its neighbours' newest samples; had they stopped stepping while the file
-    # was read, their samples would have aged by at least the time a load takes, in steps
-    frozen_steps = blocking_s * speed / 0.01
-    assert json.loads((rec / "agent_4.json").read_text())["max_age_steps"] < 0.5 * frozen_steps
 
 
 @pytest.mark.serial

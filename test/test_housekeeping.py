@@ -15,7 +15,7 @@ from types import SimpleNamespace
 from passcoord_ros.agent.constants import FOREIGN_CHECK_EVERY
 from passcoord_ros.housekeeping import MAX_FOREIGN, GraphScan, Housekeeper
 
-from rosutil import ROOT, ros_env
+from rosutil import ROOT, fresh_domain, ros_env
 
 NS = "/inv"
 
@@ -226,7 +226,7 @@ OVERRUN = textwrap.dedent("""
 def test_a_teardown_that_overruns_after_every_step_keeps_exit_0_and_the_record(tmp_path):
     """All four agents in one process (no neighbour outside): done, then destroy_node hangs."""
     env = ros_env()
-    env["ROS_DOMAIN_ID"] = "197"
+    env["ROS_DOMAIN_ID"] = str(fresh_domain())    # 1..99: its ports stay below the ephemeral range
     scenario = ROOT / "config" / "inventory.yaml"
     cmd = [sys.executable, "-c", OVERRUN, "--ros-args", "-p", f"scenario:={scenario}", "-p", "agent_ids:=[1,2,3,4]",
            "-p", "t_final:=0.5", "-p", f"record_dir:={tmp_path}", "-p", "mode:=lockstep"]

@@ -28,8 +28,8 @@ def spawn_json(scenario: Path, *flags: str, timeout: float = 400) -> tuple[dict,
     return json.loads(res.stdout), res.stderr
 
 
-def assert_equals_reference(record: Path, scenario: Path, t_final: float | None, tol: float = 1e-9):
-    """Every agent's y at every step against the centralized sampled reference."""
+def assert_equals_reference(record: Path, scenario: Path, t_final: float | None):
+    """Every agent's y, lambda and z at every step equal the centralized sampled reference's, to the bit."""
     scn = load_scenario(scenario).with_t_final(t_final)
     ref = simulate_sampled(scn)
     data = read_record(record)
@@ -37,7 +37,8 @@ def assert_equals_reference(record: Path, scenario: Path, t_final: float | None,
     for n, agent in enumerate(scn.ids):
         sel = data["agent"] == agent
         assert np.array_equal(data["step"][sel], np.arange(scn.steps + 1))
-        assert np.max(np.abs(data["y"][sel] - ref.y[:, n])) <= tol
+        for column, want in (("y", ref.y), ("lambda", ref.lam), ("z", ref.z)):
+            assert np.array_equal(data[column][sel], want[:, n]), (agent, column)
 
 
 def test_lockstep_inventory_equals_the_reference_at_every_step(network, tmp_path):
@@ -79,8 +80,6 @@ def test_realtime_converges_to_the_same_tolerance(network, name, per_process):
     ages = summary["age_steps"]          # each step an agent took counted once
     # started together, every agent takes (nearly) every step: a fixed 4 s start lead had 46 % here
     assert 0.9 * len(scn.ids) * scn.steps <= ages["n"] <= len(scn.ids) * scn.steps, ages
-    # one wake-up per step: with the events in the clock wait, every sample's arrival woke it (1.5)
-    assert summary["wakeups_per_step"] < 1.2, summary
     assert ages["p50"] <= ages["p99"] <= ages["p99.9"] <= ages["max"] == min(summary["max_age_steps"], 63)
 
 

@@ -36,16 +36,21 @@ def strict_json(text: str) -> dict:
 
 
 def assert_prefix_of_reference(record: Path, scenario: Path) -> int:
-    """Every agent's rows are the reference's first rows, bit for bit; returns the row count."""
-    ref = simulate_sampled(load_scenario(scenario))
+    """Every agent's rows (y, lambda, z) are the reference's first rows, bit for bit; returns the row count.
+
+    The reference is simulated as far as the record goes (its first steps are the same to the bit).
+    """
+    scn = load_scenario(scenario)
     data = read_record(record)
-    counts = set()
-    for n, agent in enumerate(ref.ids):
-        y = data["y"][data["agent"] == agent]
-        assert np.array_equal(y, ref.y[:len(y), n]), agent
-        counts.add(len(y))
+    counts = {int(np.count_nonzero(data["agent"] == agent)) for agent in scn.ids}
     assert len(counts) == 1, counts            # rectangular: the steps every agent reached
-    return counts.pop()
+    rows = counts.pop()
+    ref = simulate_sampled(scn.with_t_final(min(max(rows - 1, 1), scn.steps) * scn.dt))
+    for n, agent in enumerate(ref.ids):
+        mine = data["agent"] == agent
+        for column, want in (("y", ref.y), ("lambda", ref.lam), ("z", ref.z)):
+            assert rows <= len(want) and np.array_equal(data[column][mine], want[:rows, n]), (agent, column)
+    return rows
 
 
 def agents_started(marker: str) -> list[int]:
@@ -140,16 +145,15 @@ def tmpfs(path: Path, size: str, read_only: bool = False):
         subprocess.run(["umount", "-l", str(path)], check=False)
 
 
-@pytest.mark.parametrize("case", ["missing-dir", "is-dir", "parent-is-file", "read-only", "too-small"])
-@pytest.mark.parametrize("flag", ["--record", "--plot"])
+@pytest.mark.parametrize("case,flag", [(case, flag) for flag in ("--record", "--plot")
+                                       for case in ("missing-dir", "is-dir", "parent-is-file", "read-only", "too-small")
+                                       if (case, flag) != ("too-small", "--plot")])   # a plot's size is unknown before
 def test_a_bad_output_path_is_refused_before_anything_starts(network, tmp_path, case, flag):
     scenario = network / "inventory.yaml"
     (tmp_path / "file").write_text("x")
     with tmpfs(tmp_path / "fs", "64k", read_only=case == "read-only") as fs:
         target = {"missing-dir": tmp_path / "nope" / "out", "is-dir": tmp_path, "parent-is-file":
                   tmp_path / "file" / "out", "read-only": fs / "out", "too-small": fs / "out.csv"}[case]
-        if case == "too-small" and flag == "--plot":
-            pytest.skip("a plot's size is not known before the run")
         for cmd in ("simulate", "spawn"):
             proc = start_passcoord(cmd, str(scenario), flag, str(target), "--domain-id", str(fresh_domain())) \
                 if cmd == "spawn" else start_passcoord(cmd, str(scenario), flag, str(target))
@@ -464,8 +468,7 @@ def test_spawn_restarts_a_monitor_that_dies(network, tmp_path):
                            "--domain-id", str(fresh_domain()))
     try:
         first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
-        wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
-        time.sleep(1.0)
+        wait_until_stepping(str(scenario))          # the monitor dies while the run goes on
         os.kill(first, signal.SIGKILL)
         again = wait_for(lambda: [p for p in pids_matching(str(scenario), "passcoord_ros.monitor_node")
                                   if p != first], 30, "a new monitor")
@@ -524,8 +527,7 @@ def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
                            "--domain-id", str(fresh_domain()))
     try:
         first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
-        wait_for(lambda: len(agents_started(str(scenario))) == 4, 60, "the agents")
-        time.sleep(1.0)
+        wait_until_stepping(str(scenario))          # the monitor is stopped while the run goes on
         os.kill(first, signal.SIGTERM)
         again = wait_for(lambda: [p for p in pids_matching(str(scenario), "passcoord_ros.monitor_node")
                                   if p != first], 30, "a new monitor")
@@ -535,6 +537,16 @@ def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
     assert "Traceback" not in err
     assert code in (0, 1) and "verdict: " in err, err
     assert assert_prefix_of_reference(record, scenario) == 12001
+
+
+def listening(port: int) -> bool:
+    """Whether a TCP server accepts connections on localhost ``port``."""
+    import socket
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+            return True
+    except OSError:
+        return False
 
 
 def test_spawn_serves_the_run_live_to_foxglove_as_a_supervised_child(network, tmp_path):
@@ -552,7 +564,9 @@ def test_spawn_serves_the_run_live_to_foxglove_as_a_supervised_child(network, tm
     try:
         wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.foxglove_node", f"port:={port}"), 60,
                  "the bridge")
-        wait_until_stepping(str(scenario))
+        # a viewer that connects as soon as the bridge listens (the agents start meanwhile) subscribes to
+        # each channel as it is offered, and the session ends with the run
+        wait_for(lambda: listening(port), 60, f"the bridge to listen on port {port}")
         channels, received = asyncio.run(watch(port, lambda: None, time.monotonic() + 15))
     finally:
         code, out, err = finish(proc, 240)

@@ -249,6 +249,7 @@ CASES = [
     Case("unknown-agent-field", "agents[1].sensr", ("unknown field", "sensor"), put("agents[1].sensr", {})),
     Case("unknown-field-with-newline", "'foo\\nbar'", ("unknown field",), put("foo\nbar", 1)),
     Case("name-uppercase", "name", ("[a-z][a-z0-9_]*", "'Inventory'"), put("name", "Inventory")),
+    Case("description-not-text", "description", ("must be text",), put("description", 5)),
     Case("version-2", "version", ("unsupported version 2",), put("version", 2)),
     Case("agents-empty", "agents", ("non-empty list",), put("agents", [])),
     # -- initial states
@@ -326,9 +327,17 @@ def test_the_base_scenario_is_valid(tmp_path, capsys):
     assert "valid" in out
 
 
-def test_there_are_enough_cases():
-    assert len(CASES) >= 30
-    assert len({c.id for c in CASES}) == len(CASES)
+def test_every_field_of_the_base_scenario_has_a_bad_case_of_its_own():
+    """Each top-level field, each section's fields and each field of an agent is broken by some case."""
+    assert len({c.id for c in CASES}) == len(CASES)          # pytest would make a repeated id unique
+    broken = {c.field for c in CASES if c.field}
+    base = base_scenario()
+    wanted = set(base)
+    wanted |= {f"{name}.{key}" for name, section in base.items() if isinstance(section, dict) for key in section}
+    wanted |= {f"agents[].{key}" for agent in base["agents"] for key in agent}
+    found = {re.sub(r"\[\d+\]", "[]", f) for f in broken}
+    covered = {w for w in wanted if any(f == w or f.startswith((w + ".", w + "[")) for f in found)}
+    assert covered == wanted, sorted(wanted - covered)
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])

@@ -32,6 +32,32 @@ def test_signed_text_opens_only_with_its_kind_and_key():
     assert s.open_text("status", signed.replace("done", "leaving")) is None
 
 
+def cdr_padding(buf: bytes) -> set[int]:
+    """The positions of a serialized ``Float64MultiArray``'s alignment padding (CDR, little endian)."""
+    pos, pads = 4, set()                   # after the encapsulation header; CDR aligns from there
+
+    def align(n: int) -> None:
+        nonlocal pos
+        while (pos - 4) % n:
+            pads.add(pos)
+            pos += 1
+
+    def u32() -> int:
+        nonlocal pos
+        align(4)
+        pos += 4
+        return struct.unpack_from("<I", buf, pos - 4)[0]
+    for _ in range(u32()):                 # layout.dim: label (with its NUL), size, stride
+        length = u32()
+        pos += length
+        u32()
+        u32()
+    u32()                                  # layout.data_offset
+    if u32():                              # data: its doubles align to 8
+        align(8)
+    return pads
+
+
 @pytest.mark.parametrize("signed", [False, True])
 def test_raw_layout_is_what_rclpy_reads_and_writes(signed):
     from rclpy.serialization import deserialize_message, serialize_message
@@ -47,7 +73,13 @@ def test_raw_layout_is_what_rclpy_reads_and_writes(signed):
         assert msg.layout.dim[0].label == ",".join(FIELDS)
         assert (msg.layout.dim[-1].label == "blake2b-256:" + mac) if signed else len(msg.layout.dim) == 1
         assert layout.decode(buf) == (values, mac)
-        assert layout.decode(bytes(serialize_message(msg))) in (None, (values, mac))
+        # rclpy's own bytes of that message: ours to the byte but in CDR's alignment padding, which
+        # rclpy leaves as its buffer had it (ours is zeroed); such bytes go to the general path (None)
+        written = bytes(serialize_message(msg))
+        pads = cdr_padding(buf)
+        assert len(written) == len(buf) and not any(buf[i] for i in pads)
+        assert {i for i in range(len(buf)) if written[i] != buf[i]} <= pads
+        assert layout.decode(written) == ((values, mac) if written == buf else None)
 
 
 def test_raw_layout_refuses_other_shapes():

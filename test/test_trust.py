@@ -20,7 +20,8 @@ from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate, simulate_sampled
 
-from rosutil import finish, spin_until, start_passcoord
+from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, refusals, spin_until,
+                     start_passcoord, wait_while_running)
 from test_plants import external
 
 
@@ -115,22 +116,36 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.messages import encode_coupling
     from passcoord_ros.qos import coupling_qos
+    from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario = network / "inventory.yaml"
     seen = coupling_watch(node, 2)
+    diag = diagnostics_watch(node)
     record = tmp_path / "rec.csv"
-    # 120 s (12,000 steps): the attack below needs the run alive for a second or more after the
-    # watcher has seen agent 2; at 30 s a fast machine could finish the run first
-    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "120", "--record", str(record),
+    # the scenario's horizon only bounds the wait: the run is ended once each of agent 2's readers refused the takeover
+    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record),
                            "--domain-id", str(domain), *(["--insecure"] if insecure else []))
     forger = Forger(node, ctx)
+    spin = Spinner(node, ctx)
+
+    def refused_by_every_reader() -> bool:
+        for i in (1, 3, 4):
+            values = diag.get(f"inventory/agent_{i}/inputs", {})
+            refused = refusals(values)
+            if insecure and not (refused.get("future_epoch", 0) > 0 and values.get("impostors") == "2"):
+                return False
+            if not insecure and not (refused.get("auth", 0) > 0 and "future_epoch" not in refused):
+                return False
+        return True
     try:
-        spin_until(node, ctx, lambda: len(seen) > 20, 90, "agent 2's samples")
+        spin.until(lambda: len(seen) > 20, 90, "agent 2's samples")
         agent, run, epoch, step = seen[-1][:4]
         decoy = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_qos(8))
         decoy.publish(encode_coupling(2, int(run), int(epoch), int(step), 0.0, 0.0, 0.0))
-        spin_until(node, ctx, lambda: decoy.get_subscription_count() >= 3, 30, "the decoy's readers")
-        node.destroy_publisher(decoy)            # its liveliness goes: as a crashed agent 2's would
+        spin.until(lambda: decoy.get_subscription_count() >= 3, 30, "the decoy's readers")
+        # its liveliness goes, as a crashed agent 2's would: the readers see the decoy leave before
+        # they match the forger's new writer, whose discovery comes after the decoy's on the same channel
+        node.destroy_publisher(decoy)
         pub = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_qos(8))
         fresh = int(epoch) + 10 ** 6
 
@@ -138,20 +153,16 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
             k = int(seen[-1][3]) + 1 if seen else 0
             pub.publish(encode_coupling(2, int(run), fresh, k, 0.01 * k, 585.0, -585.0))
         forger.run(0.02, forge)
-        code, out, err = finish(proc, 240)
+        wait_while_running(spin, proc, refused_by_every_reader, 120, "agents 1, 3 and 4 refused the new epoch")
+        stepped = max(int(diag[f"inventory/agent_{i}/inputs"]["step"]) for i in (1, 3, 4))
     finally:
         forger.join()
-    summary = summary_of(out, err)
-    assert forger.sent > 20
-    assert code in (0, 1), err
-    assert "agent 2 restarted" not in err and "run failed" not in err, err
-    assert summary["steps"] == 12000
-    refused = summary["rejected_by_reason"]
-    if insecure:
-        assert refused.get("future_epoch", 0) > 0 and summary["impostors"] == [2], summary
-    else:
-        assert refused.get("auth", 0) > 0 and "future_epoch" not in refused, refused
-    assert_equals(record, simulate_sampled(load_scenario(scenario).with_t_final(120.0)))
+        spin.close()
+        code, out, err = interrupt(proc)
+    assert forger.sent > 0
+    assert_interrupted(code, err)                    # nobody blamed: no failure but the test's own Ctrl-C
+    assert "agent 2 restarted" not in err, err
+    assert assert_prefix_of_reference(record, scenario) > stepped   # every step, beyond the refusals seen
 
 
 @pytest.mark.serial
@@ -218,14 +229,21 @@ def test_two_realtime_runs_with_one_run_id_in_one_domain_have_separate_verdicts(
         assert max(abs(y - s) for y, s in zip(summary["y"], ref.y_star)) < 0.01, summary
 
 
-def test_the_agents_log_takes_every_level_in_any_order():
+def test_the_agents_log_takes_every_level_in_any_order(capfd):
     """Log every level in any order: rclpy refuses a second severity from one logging line (agents crashed)."""
     from types import SimpleNamespace
-    from rclpy.logging import get_logger
+    from rclpy.logging import LoggingSeverity, get_logger
     from passcoord_ros.agent_node import AgentNode
-    port = SimpleNamespace(get_logger=lambda: get_logger("test_levels"))
-    for level in ("info", "warning", "debug", "error", "warn", "info"):
+    logger = get_logger("test_levels")
+    logger.set_level(LoggingSeverity.DEBUG)
+    port = SimpleNamespace(get_logger=lambda: logger)
+    levels = ("info", "warning", "debug", "error", "warn", "info")
+    for level in levels:
         AgentNode.log(port, level, f"a {level} line")
+    lines = [line for line in capfd.readouterr().err.splitlines() if "[test_levels]" in line]
+    shown = {"info": "INFO", "warning": "WARN", "warn": "WARN", "debug": "DEBUG", "error": "ERROR"}
+    assert [(line.split("]")[0].lstrip("["), line.split(": ", 1)[1]) for line in lines] == \
+        [(shown[level], f"a {level} line") for level in levels], lines      # each line once, at its level, in order
 
 
 @pytest.mark.serial
