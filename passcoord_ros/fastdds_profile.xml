@@ -15,5 +15,17 @@
         </resourceLimitsQos>
       </topic>
     </data_reader>
+    <!-- every DataWriter: a reliable sample that found a reader full (a flood, or a slow reader) is
+         announced again within 100 ms, not at Fast DDS's default heartbeat of 3 s (a lockstep
+         neighbour would wait that long for it) -->
+    <data_writer profile_name="passcoord_writer" is_default_profile="true">
+      <historyMemoryPolicy>DYNAMIC</historyMemoryPolicy>
+      <times>
+        <heartbeatPeriod>
+          <sec>0</sec>
+          <nanosec>100000000</nanosec>
+        </heartbeatPeriod>
+      </times>
+    </data_writer>
   </profiles>
 </dds>
