@@ -111,9 +111,7 @@ class AgentNode(Node):
         self._group = SelfServed() if opts.self_served else None
         self._ticker = None
         self._plant_incarnation = 0
-        # a recorder (spawn --bag) must not lose a sample to a full keep-last history while it catches up
-        depth = RECORDED_DEPTH if opts.extra_readers else 8 if opts.lockstep else 1
-        self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(depth),
+        self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(writer_depth(opts)),
                                          qos_overriding_options=self._overridable(coupling_topic(agent_id)))
         self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos(),
                                              qos_overriding_options=self._overridable(telemetry_topic(agent_id)))
@@ -329,6 +327,18 @@ class AgentNode(Node):
                           self.link.sent if self.link else 0).write(self.opts.record_dir)
 
 
+def writer_depth(opts: AgentOptions) -> int:
+    """How many samples an agent's coupling writer keeps for readers that have not acknowledged them.
+
+    A recorder (spawn --bag) must not lose a sample to a full keep-last history while it catches
+    up; with a delay K a neighbour may be K + 1 steps behind, and a sample its full reader
+    refused is sent again only if still held (acks come at heartbeats: K + 8 lost 6 at K = 20).
+    """
+    if opts.extra_readers or opts.delay_steps:
+        return RECORDED_DEPTH
+    return 8 if opts.lockstep else 1
+
+
 def _given(node: Node) -> dict:
     """The values given to ``node`` (``-p``, ``/**``, its own section), rclpy's own left out."""
     return {name: p.value for name, p in parameter_overrides(node).items() if name not in RCLPY_OWN}
@@ -391,7 +401,7 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
 def _layout(scn: Scenario, ids: list[int], opts: AgentOptions) -> tuple[bool, LocalBus | None]:
     """Whether the process's agents step as one batch, and the in-process bus if they step one by one."""
     several = opts.self_served and len(ids) > 1
-    batched = (several and opts.lockstep and opts.batch
+    batched = (several and opts.lockstep and opts.batch and not opts.delay_steps   # a delay: one by one
                and not any(scn.agent(i).plant.external for i in ids))   # realtime agents keep their clocks
     return batched, LocalBus(ids) if several and opts.intra_process and not batched else None
 

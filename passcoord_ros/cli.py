@@ -489,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT (default 8765)")
     n.add_argument("--bag", metavar="DIR", default=None,
                    help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
+    n.add_argument("--delay-steps", type=_in_schema("neighbour_delay_steps", int), default=0, metavar="K",
+                   help="lockstep: every agent steps k with its neighbours' values of step k - K, the delayed "
+                        "reference (equal to simulate --delay-steps K to the bit)" + _range("neighbour_delay_steps"))
     n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
                    help="testing: each agent discards this share of incoming coupling messages")
     n.add_argument("--inject-delay", type=_in_schema("delay_s", float), default=0.0, metavar="S",

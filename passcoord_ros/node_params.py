@@ -142,6 +142,8 @@ AGENT = SHARED[:1] + _process(T_FINAL) + SHARED[2:] + _process(
     Param("start_together", False, "realtime, one host: step 0 once every agent of the scenario has marked "
                                    "its start barrier in record_dir (spawn's default; overrides start_time)"),
 ) + (
+    Param("neighbour_delay_steps", 0, "lockstep: step k with the neighbours' values of step k - K (the delayed "
+          "reference of simulate --delay-steps K; one agent stepped at a time, no batch)", 0, 100_000),
     Param("extra_readers", 0, "start only once this many readers beyond the neighbours read the coupling "
           "topic (spawn --bag: the recorder)", 0, 64),
     Param("leave_at", 0.0, "realtime: announce leaving and stop at this simulated time (0: never)", 0.0, BIG),

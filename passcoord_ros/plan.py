@@ -59,7 +59,8 @@ ON_DEATH = ("stop", "restart", "drop")
 SPAWN_FLAGS = {"t_final": "--t-final", "speed": "--speed", "telemetry_every": "--telemetry-every",
                "run_id": "--run-id", "priority": "--priority", "drop_probability": "--inject-loss",
                "delay_s": "--inject-delay", "nan_every": "--inject-plant-nan", "noise": "--inject-plant-noise",
-               "auth_key_file": "--auth-key", "mode": "--mode", "port": "--foxglove", "bag": "--bag"}
+               "auth_key_file": "--auth-key", "mode": "--mode", "port": "--foxglove", "bag": "--bag",
+               "neighbour_delay_steps": "--delay-steps"}
 
 
 def _frozen(value: Any) -> Any:

@@ -282,13 +282,18 @@ class LockstepInbox:
     """Lockstep: step k is made from every neighbour's step-k sample, exactly once each.
 
     Only steps k and k + 1 are held (a neighbour is at most one step ahead), so
-    memory is bounded whatever arrives.
+    memory is bounded whatever arrives. With ``delay`` K (the delayed reference,
+    ``simulate --delay-steps K``) step k is made from the neighbours' samples of step
+    max(k - K, 0): steps max(k - K, 0) to k + K + 1 are held (a neighbour is then at
+    most K + 1 steps ahead), each slot until the last step that uses it.
     """
 
-    def __init__(self, neighbours: list[int], n_steps: int, stall_timeout: float, now: float) -> None:
+    def __init__(self, neighbours: list[int], n_steps: int, stall_timeout: float, now: float,
+                 delay: int = 0) -> None:
         self.nb = Neighbours(list(neighbours))
         self.n_steps = n_steps
         self.stall_timeout = stall_timeout
+        self.delay = delay
         self.k = 0
         self.slots: dict[int, dict[int, tuple[float, float]]] = {}
         self.last_progress = now
@@ -311,9 +316,9 @@ class LockstepInbox:
             self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
             raise Rejected("restarted")
         step = s.step
-        if step < self.k:
+        if step < self.needed():
             raise Rejected("stale")
-        if step > self.k + 1:
+        if step > self.k + 1 + self.delay:
             raise Rejected("future")
         slot = self.slots.get(step)
         if slot is None:
@@ -332,19 +337,25 @@ class LockstepInbox:
         if link.lost_since is not None or link.dropped:
             self.nb.heard_from(j, now)
 
+    def needed(self) -> int:
+        """The step whose samples step k is made from: k, or max(k - K, 0) with a delay K."""
+        return max(self.k - self.delay, 0)
+
     def ready(self) -> dict[int, tuple[float, float]] | None:
         """The neighbour values of step k when all are in (and the step is still to make), else None."""
         if self.failure or self.k >= self.n_steps:
             return None
-        slot = self.slots.get(self.k)
+        slot = self.slots.get(self.needed())
         if slot is None:
             return None if self.nb.ids else {}
         return slot if len(slot) == len(self.nb.ids) else None
 
     def stepped(self, now: float) -> None:
-        """Step k was made at ``now``: its slot goes, k + 1 is next."""
-        self.slots.pop(self.k, None)
+        """Step k was made at ``now``: k + 1 is next, and a slot no later step uses goes."""
+        used = self.needed()
         self.k += 1
+        if self.needed() > used:
+            self.slots.pop(used, None)
         self.last_progress = now
 
     def finished(self) -> bool:
@@ -380,8 +391,8 @@ class LockstepInbox:
             slot.pop(j, None)
 
     def waiting(self) -> list[int]:
-        """Neighbours whose step-k sample has not come yet."""
-        slot = self.slots.get(self.k, {})
+        """Neighbours whose sample for step k (of step k - K with a delay) has not come yet."""
+        slot = self.slots.get(self.needed(), {})
         return [j for j in self.nb.ids if j not in slot]
 
     def _fail(self, failure: Failure) -> Failure:

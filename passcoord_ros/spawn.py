@@ -128,6 +128,12 @@ def _extra_params(args) -> dict[str, object]:
                                                   ("delay_s", args.inject_delay)) if v}
     if getattr(args, "no_batch", False):
         extra["batch"] = False
+    if getattr(args, "delay_steps", 0):
+        if args.mode != "lockstep":
+            raise UsageError("--delay-steps: lockstep only (a realtime network's values are as old as they come; "
+                             "watch their age against the margin: passcoord margin)")
+        extra["neighbour_delay_steps"] = args.delay_steps
+        extra["batch"] = False     # the delayed inbox steps one agent at a time
     if getattr(args, "priority", None):
         if args.mode != "realtime":
             raise UsageError("--priority: realtime only (lockstep waits for its neighbours, not for the clock)")

@@ -40,6 +40,7 @@ class AgentOptions:
     intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
     batch: bool = True                    # lockstep, self-served: the process's agents step as one batch
     bundle_layout: tuple[tuple[int, ...], ...] = ()   # lockstep, batched: processes that send each other bundles
+    delay_steps: int = 0                  # lockstep: step k with the neighbours' values of step k - K
 
     @property
     def lockstep(self) -> bool:
@@ -58,6 +59,9 @@ def options_from(p: dict, scn) -> AgentOptions:
     layout = parse_layout(p["bundle_layout"], scn.ids)
     if layout and p["mode"] != "lockstep":
         raise UsageError("parameter bundle_layout: lockstep only (realtime agents step on their own clocks)")
+    if p["neighbour_delay_steps"] and (p["mode"] != "lockstep" or layout):
+        raise UsageError("parameter neighbour_delay_steps: lockstep without bundle_layout only (a realtime agent's "
+                         "values are as old as they come; bundles carry one step)")
     return AgentOptions(
         mode=p["mode"], record_dir=Path(p["record_dir"]) if p["record_dir"] else None,
         telemetry_every=p["telemetry_every"] or max(1, round(0.05 / scn.dt)), record_every=p["record_every"],
@@ -68,4 +72,4 @@ def options_from(p: dict, scn) -> AgentOptions:
         drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
         watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],
         run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name),
-        bundle_layout=layout)
+        bundle_layout=layout, delay_steps=p["neighbour_delay_steps"])
