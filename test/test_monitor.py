@@ -241,3 +241,54 @@ def test_the_delay_watch_grades_the_windows_p99_and_says_each_grade_once():
     for _ in range(100):
         w.add(0.0)
     assert w.grade() == "ok" and "passed the delay margin (100 steps)" in w.verdict_note()   # it did, once
+
+
+def test_an_earlier_runs_signed_statuses_and_telemetry_count_for_nothing_in_the_next(tmp_path, ros_node):
+    """Split runs share a key, not a run id (each is given a fresh one): run 1's signed done, replayed, is run 1's."""
+    import os
+    import subprocess
+    import sys
+    from std_msgs.msg import Float64MultiArray, String
+    from passcoord_ros.messages import TELEMETRY_FIELDS, encode_status, encode_telemetry
+    from passcoord_ros.qos import latched_qos, telemetry_qos
+    from rosutil import ROOT, ros_env
+    node, domain, ctx = ros_node
+    key_file = tmp_path / "shared.key"
+    key_file.write_bytes(os.urandom(32).hex().encode())
+    key_file.chmod(0o600)
+    key = key_file.read_bytes().strip()
+    earlier, this = 1111, 2222
+    status = {i: node.create_publisher(String, f"/inventory/agent_{i}/status", latched_qos()) for i in (1, 2, 3, 4)}
+    tel = {i: node.create_publisher(Float64MultiArray, f"/inventory/agent_{i}/telemetry", telemetry_qos())
+           for i in (1, 2, 3, 4)}
+    env = ros_env()
+    env["ROS_DOMAIN_ID"] = str(domain)
+    log = tmp_path / "monitor.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.monitor_node", "--ros-args", "-p",
+                                 f"scenario:={ROOT / 'config' / 'inventory.yaml'}", "-p", f"run_id:={this}",
+                                 "-p", f"auth_key_file:={key_file}", "-p", "exit_when_done:=true"],
+                                cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        spin_until(node, ctx, lambda: all(p.get_subscription_count() for p in (*status.values(), *tel.values())),
+                   60, "the monitor's readers")
+        epoch = 1_700_000_000_000_000
+        for i in (1, 2, 3, 4):          # run 1's genuine end: its final states and its done, signed
+            values = [0.0] * len(TELEMETRY_FIELDS)
+            for name, v in (("agent", i), ("step", 12000), ("y", 4.0), ("run", earlier), ("epoch", epoch)):
+                values[TELEMETRY_FIELDS.index(name)] = float(v)
+            tel[i].publish(encode_telemetry(tuple(values), key))
+            status[i].publish(String(data=encode_status("done", i, earlier, epoch, key, final=(12000, 4.0))))
+        said = lambda kind: re.search(rf"refused {kind} on agent \d's topic \(run\)", log.read_text())  # noqa: E731
+        spin_until(node, ctx, lambda: said("status") and said("telemetry"), 60, "the refusals (once per reason)")
+        y_star = load_scenario(ROOT / "config" / "inventory.yaml").optimum.y_star
+        for n, i in enumerate((1, 2, 3, 4)):      # this run's own end: every agent exactly at y*
+            status[i].publish(String(data=encode_status("done", i, this, epoch + 10**9, key,
+                                                        final=(12000, float(y_star[n])))))
+        proc.wait(60)                             # exit_when_done: it ends after its verdict
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, 15)
+            proc.wait(30)
+    verdicts = VERDICT.findall(log.read_text())
+    assert verdicts == [("converged", "0.0")], log.read_text()[-2000:]   # run 1's y = 4.0 counted nowhere
