@@ -10,8 +10,10 @@ once at each grade, and says in its verdict when the ages passed the margin.
 """
 from __future__ import annotations
 
+import json
 import math
 from collections import deque
+from dataclasses import dataclass
 
 from .core.margin import AGE_OK, AGE_PAST_HALF, AGE_PAST_MARGIN, age_watch
 
@@ -19,11 +21,37 @@ from .core.margin import AGE_OK, AGE_PAST_HALF, AGE_PAST_MARGIN, age_watch
 WINDOW = 512
 
 
+@dataclass(frozen=True)
+class MarginFigures:
+    """What a watcher needs of a delay margin: its steps and seconds (None if not bounded), its status."""
+
+    steps: int | None
+    seconds: float | None
+    status: str
+    line: str
+
+
+def margin_figures(text: str | None) -> MarginFigures:
+    """The figures of ``passcoord margin --json`` output (None: not computed); ValueError if unreadable."""
+    if text is None:
+        return MarginFigures(None, None, "not computed", "delay margin: not computed")
+    try:
+        out = json.loads(text)
+        steps, seconds, status = out["margin_steps"], out["margin_s"], str(out["status"])
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"the margin's output is unreadable ({exc})") from None
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 0):
+        raise ValueError(f"the margin's output has margin_steps {steps!r}")
+    line = (f"delay margin: {steps} steps ({seconds:g} s): values older than that on every edge make the "
+            "linearized loop unstable" if steps is not None else f"delay margin: {status}")
+    return MarginFigures(steps, seconds, status, line)
+
+
 class DelayWatch:
     """A sliding window of the network's measured ages, graded against the delay margin.
 
-    ``margin`` is a :class:`~.core.margin.DelayMargin` once known (it is computed off the
-    monitor's thread), or None.
+    ``margin`` is a :class:`MarginFigures` (or a :class:`~.core.margin.DelayMargin`) once
+    known, or None.
     """
 
     def __init__(self, window: int = WINDOW) -> None:

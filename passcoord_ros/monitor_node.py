@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from functools import partial
@@ -29,8 +29,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
 from .core.errors import PasscoordError
-from .core.margin import margin_of_file
-from .delay_watch import DelayWatch
+from .delay_watch import DelayWatch, margin_figures
 from .core.files import read_key
 from .core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
@@ -109,23 +108,43 @@ class MonitorNode(Node):
         self._mtime = scn.path.stat().st_mtime
         for agent_id in scn.ids:
             self._subscribe(agent_id)
-        if len(scn.ids) <= MARGIN_MAX_AGENTS:
-            threading.Thread(target=self._compute_margin, name="delay-margin", daemon=True).start()
+        self.margin_child: subprocess.Popen | None = None   # computes the delay margin (see _watch_age)
         self.create_timer(1.0 / p["rate_hz"], self._report)
         self.create_timer(0.5, self._housekeeping)
 
-    def _compute_margin(self) -> None:
-        """The scenario's delay margin, off the monitor's thread (numpy's eigenvalues release the GIL).
+    def _watch_age(self, age: float) -> None:
+        """Take one measured age; at the first stale value (realtime), start computing the delay margin.
 
-        It runs while the agents start (their imports take seconds), once per scenario file.
+        The margin (seconds of eigenvalues) is computed by ``passcoord margin --no-simulate`` in a
+        child at nice 19 with one BLAS thread, so that neither this node nor the agents wait for it;
+        lockstep runs, whose values are never stale, never start it.
         """
+        self.delay.add(age)
+        if age > 0 and self.margin_child is None and len(self.scn.ids) <= MARGIN_MAX_AGENTS:
+            env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+            self.margin_child = subprocess.Popen(
+                [sys.executable, "-m", "passcoord_ros.cli", "margin", str(self.scn.path), "--json", "--no-simulate"],
+                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, env=env,
+                preexec_fn=lambda: os.nice(19))
+
+    def _take_margin(self) -> None:
+        """The margin child's answer, once it is there (housekeeping)."""
+        child = self.margin_child
+        if child is None or self.delay.margin is not None or child.poll() is None:
+            return
         try:
-            margin = margin_of_file(self.scn.path)
-        except Exception as exc:  # noqa: BLE001 - the watch is an aid: a scenario it cannot analyse runs on
+            self.delay.margin = margin_figures(child.stdout.read())
+        except ValueError as exc:
+            self.delay.margin = margin_figures(None)
             self.get_logger().info(f"delay margin not computed: {exc}")
             return
-        self.delay.margin = margin
-        self.get_logger().info(margin.describe())
+        self.get_logger().info(self.delay.margin.line)
+
+    def stop_margin_child(self) -> None:
+        """End the margin child if it still runs (the monitor is going)."""
+        if self.margin_child is not None and self.margin_child.poll() is None:
+            self.margin_child.kill()
+            self.margin_child.wait(5)
 
     def _subscribe(self, agent_id: int) -> None:
         self.create_subscription(Float64MultiArray, telemetry_topic(agent_id),
@@ -152,7 +171,8 @@ class MonitorNode(Node):
         self.get_logger().info(f"optimum recomputed for agents {sorted(self.active)}")
 
     def _housekeeping(self) -> None:
-        """Agents silent past drop_after leave; a changed scenario file may add agents."""
+        """Agents silent past drop_after leave; a changed scenario file may add agents; the margin comes."""
+        self._take_margin()
         now = time.monotonic()
         if self.drop_after > 0:
             gone = {i for i in self.active if i in self.heard and now - self.heard[i] > self.drop_after
@@ -196,7 +216,7 @@ class MonitorNode(Node):
             self._refuse(agent_id, "telemetry", r.reason)
             return
         self.heard[agent_id] = time.monotonic()
-        self.delay.add(tel["age_steps"])
+        self._watch_age(tel["age_steps"])
         if agent_id not in self.active and self.status.get(agent_id) != "leaving":
             self.get_logger().info(f"agent {agent_id} is back")
             self.set_active(self.active | {agent_id})
@@ -394,6 +414,7 @@ def main(args: list[str] | None = None) -> int:
         if sys.stderr.isatty() and node is not None and node._last_print:
             sys.stderr.write("\n")
         if node is not None:
+            node.stop_margin_child()
             node.destroy_node()
         rclpy.try_shutdown()
     return code

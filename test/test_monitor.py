@@ -122,7 +122,7 @@ def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, r
     node.create_subscription(Float64MultiArray, "/inventory/agent_2/telemetry",
                              lambda m: len(captured) < 3 and captured.append(m), telemetry_qos())
     replay = node.create_publisher(Float64MultiArray, "/inventory/agent_2/telemetry", telemetry_qos())
-    proc = start_passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "120", "--record",
+    proc = start_passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "60", "--record",
                            str(record), "--domain-id", str(domain))
     stop, sent = threading.Event(), [0]
     try:
