@@ -61,7 +61,10 @@ def test_a_stock_client_reads_every_topic_and_sees_the_optimum(network):
     assert abs(got["res"][-1].data) < 1e-5                                   # sum y = sum d0
     monitor = [s for arr in got["diag"] for s in arr.status if s.name.startswith("passcoord/inventory/")]
     last = {s.name: s for s in monitor}
-    assert sorted(last) == [f"passcoord/inventory/agent_{i}" for i in scn.ids]
+    assert sorted(last) == [f"passcoord/inventory/agent_{i}" for i in scn.ids] + ["passcoord/inventory/delay"]
+    delay = {kv.key: kv.value for kv in last["passcoord/inventory/delay"].values}
+    assert {"age_p99", "margin_steps", "grade"} <= set(delay) and delay["grade"] == "ok"    # the age beside the margin
+    assert [d.label for d in got["star"][-1].layout.dim] == ["agents:1,2,3,4"]
     for i, y_star in zip(scn.ids, scn.optimum.y_star):
         st = last[f"passcoord/inventory/agent_{i}"]
         values = {kv.key: kv.value for kv in st.values}
