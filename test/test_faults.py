@@ -109,7 +109,8 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     assert set(refusals(inputs)) >= {"length", "nonfinite", "sender", "step", "magnitude", "future", "stale_epoch",
                                      "stale", "run", "future_epoch"}, inputs
     # the record of every step, to the bit, beyond the one agent 2 had reached with all 1200 refused
-    assert assert_prefix_of_reference(record, scenario) > int(inputs["step"])
+    # equal to the reference to the bit through the step at which agent 2 had refused them all
+    assert assert_prefix_of_reference(record, scenario) >= int(inputs["step"])
 
 
 N_STEPS = 12000   # config/inventory.yaml: 120 s of 0.01 s

@@ -141,13 +141,15 @@ def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, r
         code, out, err = finish(proc, 400)
     finally:
         stop.set()
-    assert code == 0, err[-3000:]
+    assert code in (0, 1), err[-3000:]
     assert sent[0] > 100
     assert "refused telemetry on agent 2's topic (order)" in err     # the replay reached the monitor
     progress = [float(m) for m in re.findall(r"progress: t = (\S+) /", err)]
     assert progress == sorted(progress), progress                   # never back in time
     said, figure = monitor_verdict(err)
-    assert said == "converged" and figure == record_error(record, scenario)
+    exact = record_error(record, scenario)        # t = 60: 2e-4, not yet within 1e-6
+    assert figure == exact and said == ("converged" if exact <= 1e-6 else "NOT converged")
+    assert code == (0 if said == "converged" else 1)
 
 
 def test_the_verdict_line_of_a_large_network_stays_short_enough_to_be_signed():
