@@ -208,12 +208,12 @@ def test_the_recorder_on_a_full_disk_ends_the_bag_not_itself_and_exits_4_when_st
             wait_for(lambda: pub.get_subscription_count() > 0, 30, "the recorder's subscription")
             forged = [0.0] * len(TELEMETRY_FIELDS)
             forged[0], forged[TELEMETRY_FIELDS.index("run")] = 1.0, float(run)
-            for _ in range(20):
-                pub.publish(encode_telemetry(tuple(forged)))                    # unsigned: refused
             deadline, k = time.monotonic() + 120, 0
             while not lines.has("error: bag") and rec.poll() is None and time.monotonic() < deadline:
                 values = [1.0, float(k), 0.01 * k, 3.0, 0.5, 0.0, 1.0, 0.25, 0.0, 0.0, 0.0, 2.0, float(run), 1.0]
                 pub.publish(encode_telemetry(tuple(values), key))
+                if k % 20 == 0:
+                    pub.publish(encode_telemetry(tuple(forged)))                # unsigned: refused
                 k += 1
                 time.sleep(0.0005)
             assert lines.has("error: bag"), lines.lines
