@@ -89,13 +89,12 @@ class BagRecorder(Node):
         The most bytes the bag may take; past it samples are counted, not written.
     """
 
-    def __init__(self, name: str, admission: RunAdmission, bag: Path, budget: int,
-                 expect_monitor: bool = False) -> None:
+    def __init__(self, name: str, admission: RunAdmission, bag: Path, budget: int) -> None:
         super().__init__("bag_recorder", namespace="/" + name)
         if bag.exists() or bag.is_symlink():
             raise UsageError(f"parameter bag: {bag} exists (rosbag2 writes a new directory)")
         self.writer = BagWriter(bag)
-        self.admission, self.budget, self.expect_monitor = admission, budget, expect_monitor
+        self.admission, self.budget = admission, budget
         self.bytes = 0                    # what the written messages take, about
         self.refused: Counter = Counter()
         self.over_budget = 0
@@ -132,8 +131,6 @@ class BagRecorder(Node):
         loggers = {(i.node_namespace, i.node_name) for i in self.get_publishers_info_by_topic("/rosout")}
         if any((ns, f"agent_{i}") not in loggers for i in self.admission.agents):
             return False
-        if self.expect_monitor and (ns, "monitor") not in loggers:
-            return False     # y* is latched once: a monitor matched late, after a short run, is a bag without it
         return all(sub.get_publisher_count() >= max(1 if topic.endswith("/status") else 0,
                                                     self.count_publishers(topic))
                    for topic, sub in self._others.items())
@@ -249,7 +246,7 @@ def main(args: list[str] | None = None) -> int:
         key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
         admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run, key)
         budget = p["max_bytes"] if p["max_bytes"] > 0 else bag_budget(scn)
-        node = BagRecorder(scn.name, admission, Path(p["bag"]), budget, p["expect_monitor"])
+        node = BagRecorder(scn.name, admission, Path(p["bag"]), budget)
         declare_all(node, BAG)   # ros2 param list/get/describe; its values are the process's (per_process)
         print(f"bag: recording {len(node._types)} topics of /{scn.name} into {p['bag']}, at most "
               f"{budget / 1e6:.1f} MB", file=sys.stderr)
