@@ -6,6 +6,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
+QUICK = Path(__file__).resolve().parent / "scenarios"   # test variants made to converge in seconds
 
 
 @pytest.fixture(scope="session")
@@ -15,13 +16,15 @@ def config_dir() -> Path:
 
 @pytest.fixture
 def network(tmp_path):
-    """Give a private copy of config/ whose path marks every process a test starts.
+    """Give a private copy of config/ (and of test/scenarios/) whose path marks every process a test starts.
 
     Whatever still carries it at the end is killed, and the test fails.
     """
     from rosutil import reap
     work = tmp_path / "cfg"
     shutil.copytree(CONFIG, work)
+    for quick in QUICK.glob("*.yaml"):
+        shutil.copy(quick, work / quick.name)
     yield work
     left = reap(str(work))
     assert not left, f"processes left running: {left}"
