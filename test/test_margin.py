@@ -11,8 +11,6 @@ import doctest
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -20,11 +18,11 @@ import pytest
 from passcoord_ros.cli import main
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.linearize import linearize, root_near, spectral_radius
-from passcoord_ros.core.margin import KNIFE_EDGE, age_watch, delay_margin, judge, margin_of_file
+from passcoord_ros.core.margin import KNIFE_EDGE, age_watch, delay_margin, judge, margin_of_file, simulated_margin
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate, simulate_sampled
 
-from conftest import CONFIG, ROOT
+from conftest import CONFIG
 
 INVENTORY = CONFIG / "inventory.yaml"
 #: The margins of the paper's examples at their dt = 0.01 (README, "Delay margin").
@@ -201,25 +199,78 @@ def test_half_the_margin_converges_and_twice_the_margin_diverges(margins):
 
 
 @pytest.fixture(scope="module")
-def margin_json(tmp_path_factory):
-    """``passcoord margin --json --plot`` on the inventory example, run once for the tests below."""
-    png = tmp_path_factory.mktemp("margin") / "margin.png"
-    proc = subprocess.run([sys.executable, "-m", "passcoord_ros.cli", "margin", str(INVENTORY), "--json",
-                           "--plot", str(png)], cwd=ROOT, capture_output=True, text=True, timeout=1800)
-    return proc, png
+def at_the_margin():
+    """The simulate bisection's last bracket on the inventory example, run for real: K = 113 and 114.
+
+    ``simulated_margin(scn, 113, 114)`` settles the bracket's ends first: if 113 did not settle it
+    would widen the bracket down (and find a smaller margin), if 114 did it would widen it up.
+    """
+    return simulated_margin(load_scenario(INVENTORY), 113, 114)
 
 
-def test_margin_json_and_the_simulate_bisection_agree_within_one_step(margin_json):
-    proc, png = margin_json
-    assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
+def test_the_delayed_runs_settle_at_the_margin_and_grow_one_step_past_it(at_the_margin):
+    """The largest K whose delayed simulate run settles is the linearization's margin, 113 (README's table).
+
+    With half the margin settling and twice it growing (the test above), these two runs are the
+    bisection's verdict: K = 113 settles, K = 114 grows by 1.125 per window of 30 s, seen over 240 s.
+    """
+    assert at_the_margin.steps == MARGINS["inventory"]
+    at, past = at_the_margin.run(113), at_the_margin.run(114)
+    assert at.decided and at.settled and not at.diverged and max(at.ratios[-3:]) < 1
+    assert past.decided and not past.settled and not past.diverged and min(past.ratios[-3:]) > 1
+    assert past.horizon_s == 240.0 and past.ratios[-1] == pytest.approx(1.125, abs=5e-3)
+    assert past.end_error > past.final_error                         # its error grows past t_final
+
+
+def test_margin_json_and_the_simulate_bisection_agree_within_one_step(at_the_margin, monkeypatch, capsys,
+                                                                      tmp_path):
+    """``passcoord margin --json --plot``: the linearization's margin, a bisection between half and twice it.
+
+    The linearization is the command's (``delay_margin``, computed once for both calls here). The
+    delayed runs the command makes are those of ``delayed_run``: K = 113 and 114 are the real runs
+    above, every other K stands in for its real run by the verdict the real runs give at half and
+    twice the margin and at 113 and 114 (K settles exactly when K <= 113). The bisection, its
+    bracket, the agreement, the exit status, the JSON and the plot are the command's own.
+    """
+    from passcoord_ros.core import margin as module
+    real = {r.delay_steps: r for r in at_the_margin.runs}
+    calls = []
+
+    def delayed_run(scn, k, longest=module.LONGEST_HORIZON):
+        calls.append((k, longest))
+        if k in real and longest == module.LONGEST_HORIZON:
+            return real[k]
+        settles = k <= MARGINS["inventory"]
+        ratio = 0.9 if settles else 1.1
+        return module.DelayedRun(k, scn.t_final, 1e-3 * ratio ** 8, 1e-3 * ratio ** 8, (ratio,) * 7,
+                                 False, True, settles)
+    monkeypatch.setattr(module, "delayed_run", delayed_run)
+    linear = []                                                          # the linearization, computed once
+    real_margin = module.delay_margin
+    monkeypatch.setattr(module, "delay_margin",
+                        lambda scn, max_order: linear[0] if linear else linear.append(real_margin(scn, max_order))
+                        or linear[0])
+    png = tmp_path / "margin.png"
+    assert main(["margin", str(INVENTORY), "--json", "--plot", str(png)]) == 0
+    out = json.loads(capsys.readouterr().out)
     assert out["margin_steps"] == 113 and out["margin_s"] == pytest.approx(1.13, abs=1e-12)
     assert out["status"] == "bounded" and out["knife_edge"] is False
     assert abs(out["simulated_margin_steps"] - out["margin_steps"]) <= 1 and out["agrees"] is True
+    assert out["simulated_margin_steps"] == 113 and out["simulated"]["margin_steps"] == 113
     runs = {r["delay_steps"]: r for r in out["simulated"]["runs"]}
-    assert runs[56]["settled"] and not runs[226]["settled"]             # the bracket: half and twice the margin
-    assert runs[out["simulated_margin_steps"]]["settled"] and not runs[out["simulated_margin_steps"] + 1]["settled"]
-    assert png.is_file() and png.stat().st_size > 10_000
+    bisection = [k for k, longest in calls if longest == module.LONGEST_HORIZON]
+    assert bisection[:2] == [56, 226] and sorted(runs) == sorted(bisection)       # half and twice the margin
+    assert len(bisection) == 9                                                  # README: 9 or 10 runs
+    assert runs[56]["settled"] and not runs[226]["settled"]
+    assert runs[113]["settled"] and not runs[114]["settled"] and runs[114]["horizon_s"] == 240.0
+    grid = {k for k, longest in calls if longest == 1.0}                    # the plot's own runs, at t_final
+    assert grid == {0, 28, 85, 170, 198} and png.is_file() and png.stat().st_size > 10_000
+
+    monkeypatch.setattr(module, "delayed_run", lambda scn, k, longest=module.LONGEST_HORIZON: dataclasses.replace(
+        delayed_run(scn, k, longest), settled=k <= 110))                  # a bisection that disagrees: exit 1
+    assert main(["margin", str(INVENTORY), "--json"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["simulated_margin_steps"] == 110 and out["agrees"] is False
 
 
 def test_margin_refuses_bad_input_in_one_line(capsys, tmp_path):
