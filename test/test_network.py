@@ -16,7 +16,7 @@ import pytest
 from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY
 from passcoord_ros.core.record import COLUMNS, read_record
 from passcoord_ros.core.scenario import load_scenario
-from passcoord_ros.core.simulate import simulate_sampled
+from passcoord_ros.core.simulate import simulate, simulate_sampled
 
 from rosutil import fresh_domain, kill_group, passcoord, pids_matching, ros_env, start_passcoord, wait_for
 
@@ -29,9 +29,14 @@ def spawn_json(scenario: Path, *flags: str, timeout: float = 400) -> tuple[dict,
 
 
 def assert_equals_reference(record: Path, scenario: Path, t_final: float | None):
-    """Every agent's y, lambda and z at every step equal the centralized sampled reference's, to the bit."""
+    """Every agent's y, lambda and z at every step equal the centralized sampled reference's, to the bit.
+
+    And the whole record (every column: u, d, d0_hat, the flags) is, byte for byte, the record
+    ``simulate`` writes of the same scenario and horizon. Returns the reference.
+    """
     scn = load_scenario(scenario).with_t_final(t_final)
-    ref = simulate_sampled(scn)
+    reference = record.with_name(record.stem + ".reference.csv")
+    ref = simulate(scn, "sampled", reference)
     data = read_record(record)
     assert list(data) == list(COLUMNS)
     for n, agent in enumerate(scn.ids):
@@ -39,39 +44,58 @@ def assert_equals_reference(record: Path, scenario: Path, t_final: float | None)
         assert np.array_equal(data["step"][sel], np.arange(scn.steps + 1))
         for column, want in (("y", ref.y), ("lambda", ref.lam), ("z", ref.z)):
             assert np.array_equal(data[column][sel], want[:, n]), (agent, column)
+    assert record.read_bytes() == reference.read_bytes()
+    return ref
+
+
+#: The lockstep network over ROS is compared with the reference over the first INVENTORY_T_FINAL s
+#: (2000 steps, no disturbance in this scenario); that the reference reaches the paper's y* within
+#: 1e-6 by t = 120 s is test_core.py's (the reference in process, its full horizon).
+INVENTORY_T_FINAL = 20.0
 
 
 def test_lockstep_inventory_equals_the_reference_at_every_step(network, tmp_path):
     record = tmp_path / "a.csv"
-    summary, _ = spawn_json(network / "inventory.yaml", "--mode", "lockstep", "--record", str(record))
-    assert summary["mode"] == "lockstep" and summary["steps"] == 12000
-    assert summary["converged"] and summary["max_abs_error"] < 1e-6
-    assert np.round(summary["y"], 2).tolist() == [4.57, 2.41, 1.69, 1.33]
-    assert_equals_reference(record, network / "inventory.yaml", None)
+    summary, _ = spawn_json(network / "inventory.yaml", "--mode", "lockstep", "--t-final", str(INVENTORY_T_FINAL),
+                            "--record", str(record))
+    assert summary["mode"] == "lockstep" and summary["steps"] == 2000
+    ref = assert_equals_reference(record, network / "inventory.yaml", INVENTORY_T_FINAL)
+    assert summary["y"] == [float(v) for v in ref.y[-1]] and summary["y_star"] == ref.y_star.tolist()
+    assert summary["max_abs_error"] == ref.max_abs_error and summary["converged"] is False
 
 
 @pytest.mark.parametrize("name,t_final", [("chua_consensus", 35.0), ("nonminimum_phase", 20.0)])
 def test_lockstep_paper_scenarios_equal_the_reference(network, tmp_path, name, t_final):
+    """chua_consensus past its disturbance's start at 30 s; nonminimum_phase over its first 20 s."""
     record = tmp_path / "a.csv"
     spawn_json(network / f"{name}.yaml", "--t-final", str(t_final), "--record", str(record))
     assert_equals_reference(record, network / f"{name}.yaml", t_final)
 
 
 def test_grouped_processes_equal_one_process_per_agent(network, tmp_path):
-    a, b = tmp_path / "k1.csv", tmp_path / "k2.csv"
-    spawn_json(network / "chua_consensus.yaml", "--t-final", "5", "--record", str(a))
-    spawn_json(network / "chua_consensus.yaml", "--t-final", "5", "--record", str(b), "--agents-per-process", "2")
-    assert a.read_text() == b.read_text()
-    assert_equals_reference(b, network / "chua_consensus.yaml", 5.0)
+    """Two chua agents per process (one batch each): the record is simulate's byte for byte, as one per process's.
+
+    (One agent per process: test_lockstep_paper_scenarios_equal_the_reference.)
+    """
+    record = tmp_path / "k2.csv"
+    spawn_json(network / "chua_consensus.yaml", "--t-final", "5", "--record", str(record),
+               "--agents-per-process", "2")
+    assert_equals_reference(record, network / "chua_consensus.yaml", 5.0)
 
 
 @pytest.mark.serial
-@pytest.mark.parametrize("name,per_process", [("inventory", "1"), ("chua_consensus", "1"), ("nonminimum_phase", "1"),
+@pytest.mark.parametrize("name,per_process", [("inventory", "1"), ("chua", "1"), ("nonminimum_phase", "1"),
                                               ("inventory", "2")])
 def test_realtime_converges_to_the_same_tolerance(network, name, per_process):
-    """One agent per process, and two (co-located neighbours through the in-process queue)."""
-    scn = load_scenario(network / f"{name}.yaml")
-    summary, _ = spawn_json(network / f"{name}.yaml", "--mode", "realtime", "--speed", "4",
+    """One agent per process, and two (co-located neighbours through the in-process queue).
+
+    On test/scenarios/quick_*.yaml: the paper's three plants, costs and y*, made to converge within
+    their own tolerance in seconds (the paper's horizons are 90 to 200 s); the sampled reference of
+    each converges too (checked here, in process), so the realtime run reaches what lockstep does.
+    """
+    scn = load_scenario(network / f"quick_{name}.yaml")
+    assert simulate_sampled(scn).converged
+    summary, _ = spawn_json(network / f"quick_{name}.yaml", "--mode", "realtime", "--speed", "4",
                             "--agents-per-process", per_process, timeout=60 + 2 * scn.t_final / 4 + 120)
     assert summary["mode"] == "realtime"
     assert summary["converged"], summary
