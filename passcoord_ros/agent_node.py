@@ -420,6 +420,19 @@ def _stop_on_sigint(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _context_alive() -> bool:
+    """Whether rclpy's context still lives, after a call failed: False, the failure was a signal's stop.
+
+    rclpy's handler shuts the context down from its own thread, and this process's Ctrl-C handler runs
+    only at the next Python call: here, if the failed call was the first to see the dead context. Its
+    KeyboardInterrupt is then that same stop, not a second failure (it came out as a traceback, exit -2).
+    """
+    try:
+        return rclpy.ok()
+    except KeyboardInterrupt:
+        return False
+
+
 def _bundles(scn: Scenario, ids: list[int], opts: AgentOptions, batched: bool,
              executor_kind: str) -> ProcessBundles | None:
     """What this process sends and reads as bundles (``bundle_layout``), or None; a listed unbatched one refused."""
@@ -526,7 +539,7 @@ def main(args: list[str] | None = None) -> int:
             print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
         code = 0 if _INTERRUPTED else 3
     except Exception:  # noqa: BLE001 - a signal shut the context down under a wait: that is a stop, not a crash
-        if rclpy.ok():
+        if _context_alive():
             raise
         print("stopped by SIGINT (Ctrl-C)" if _INTERRUPTED else "error: stopped by a signal", file=sys.stderr)
         code = 0 if _INTERRUPTED else 3

@@ -439,3 +439,33 @@ def test_ctrl_c_stops_agents_as_asked_exit_0_without_a_traceback(network, tmp_pa
     logs = [(tmp_path / f"a{i}.log").read_text() for i in (1, 2, 3, 4)]
     assert codes == [0, 0, 0, 0], logs
     assert all("Traceback" not in log and "stopped by SIGINT" in log for log in logs), logs
+
+
+def test_ctrl_c_whose_handler_runs_after_the_context_failed_a_call_is_still_a_stop(monkeypatch, capsys):
+    """rclpy's own handler shuts the context down (from its thread) before Python runs the agent's.
+
+    A call of the loop then fails on the dead context, and the agent's handler (KeyboardInterrupt) runs
+    only in main's handling of that failure: it is the same Ctrl-C, a stop (exit 0), not a crash (a
+    traceback, exit -2: seen on one agent of four stopped together).
+    """
+    import rclpy
+    from passcoord_ros import agent_node
+
+    def run(proc):                  # the loop's publish on the context rclpy's handler has shut down
+        raise RuntimeError("Failed to publish: publisher's context is invalid")
+
+    def ok(**_):                    # the first bytecode run after it: the agent's pending handler
+        agent_node._stop_on_sigint(signal.SIGINT, None)
+    monkeypatch.setattr(agent_node, "_INTERRUPTED", [])
+    monkeypatch.setattr(agent_node, "_run", run)
+    monkeypatch.setattr(agent_node, "teardown", lambda *a: None)
+    monkeypatch.setattr(rclpy, "init", lambda **_: None)
+    monkeypatch.setattr(rclpy, "ok", ok)
+    monkeypatch.setattr(agent_node, "bound_reader_memory", lambda: None)   # the test's environment stays
+    monkeypatch.setattr(signal, "signal", lambda *a: None)       # the test's own process keeps its handlers
+    try:
+        code = agent_node.main([])
+    except KeyboardInterrupt:
+        pytest.fail("the Ctrl-C came out of the agent's main as a KeyboardInterrupt (exit -2, a traceback)")
+    assert code == 0
+    assert "stopped by SIGINT" in capsys.readouterr().err

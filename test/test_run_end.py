@@ -287,8 +287,8 @@ def test_huge_files_are_refused_at_once_in_little_memory(tmp_path):
     raw["graph"] = "graphs/big.yaml"
     agent = raw["agents"][0]
     raw["agents"] = [dict(agent, id=i + 1) for i in range(100_000)]
-    big = tmp_path / "many.yaml"
-    big.write_text(yaml.safe_dump(raw, default_flow_style=True, width=10**9))
+    big = tmp_path / "many.yaml"                # 15.6 MB of JSON (YAML too), written at once
+    big.write_text(json.dumps(raw, separators=(", ", ": ")))
     (tmp_path / "graphs").mkdir()
     with open(tmp_path / "graphs" / "big.yaml", "wb") as f:   # 1 GB, sparse: no disk is used
         f.truncate(1 << 30)
