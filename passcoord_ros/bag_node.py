@@ -52,6 +52,8 @@ from .ros_params import answer_help, declare_all, process_values
 
 #: How often the topics other than coupling are served; each round takes one message per topic.
 SERVICE_PERIOD_S = 0.01
+#: The monitor's topics (under the run's namespace), published from its start on.
+MONITOR_TOPICS = ("max_error", "residual", "y_star", "verdict")
 #: A message takes about this many bytes of the bag beyond its payload (MCAP record, index).
 MESSAGE_OVERHEAD_BYTES = 40
 
@@ -89,12 +91,13 @@ class BagRecorder(Node):
         The most bytes the bag may take; past it samples are counted, not written.
     """
 
-    def __init__(self, name: str, admission: RunAdmission, bag: Path, budget: int) -> None:
+    def __init__(self, name: str, admission: RunAdmission, bag: Path, budget: int,
+                 expect_monitor: bool = False) -> None:
         super().__init__("bag_recorder", namespace="/" + name)
         if bag.exists() or bag.is_symlink():
             raise UsageError(f"parameter bag: {bag} exists (rosbag2 writes a new directory)")
         self.writer = BagWriter(bag)
-        self.admission, self.budget = admission, budget
+        self.admission, self.budget, self.expect_monitor = admission, budget, expect_monitor
         self.bytes = 0                    # what the written messages take, about
         self.refused: Counter = Counter()
         self.over_budget = 0
@@ -126,14 +129,25 @@ class BagRecorder(Node):
         Each agent node (``agent_<i>``) must be seen publishing on ``/rosout`` and its status
         topic, and every reader matched with as many publishers as the graph shows on its
         topic; only then may the agents start, so that the bag has each topic from step 0.
+        With ``expect_monitor``, the monitor too, on /rosout and each of its topics: it latches y*
+        once at its start, and it waits at its end for the readers matched with its verdict only.
         """
         ns = "/" + self.admission.name
         loggers = {(i.node_namespace, i.node_name) for i in self.get_publishers_info_by_topic("/rosout")}
         if any((ns, f"agent_{i}") not in loggers for i in self.admission.agents):
             return False
-        return all(sub.get_publisher_count() >= max(1 if topic.endswith("/status") else 0,
-                                                    self.count_publishers(topic))
+        if self.expect_monitor and (ns, "monitor") not in loggers:
+            return False
+        return all(sub.get_publisher_count() >= max(self._least_publishers(topic), self.count_publishers(topic))
                    for topic, sub in self._others.items())
+
+    def _least_publishers(self, topic: str) -> int:
+        """How many publishers ``topic`` has at least once the run's nodes are up (before anybody's step 0)."""
+        if topic.endswith("/status"):
+            return 1
+        if self.expect_monitor and topic.rsplit("/", 1)[-1] in MONITOR_TOPICS:
+            return 1
+        return 0
 
     def start_coupling(self) -> None:
         """Create the coupling readers: from now on the agents may start (their start gate counts them)."""
@@ -246,7 +260,7 @@ def main(args: list[str] | None = None) -> int:
         key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
         admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run, key)
         budget = p["max_bytes"] if p["max_bytes"] > 0 else bag_budget(scn)
-        node = BagRecorder(scn.name, admission, Path(p["bag"]), budget)
+        node = BagRecorder(scn.name, admission, Path(p["bag"]), budget, p["expect_monitor"])
         declare_all(node, BAG)   # ros2 param list/get/describe; its values are the process's (per_process)
         print(f"bag: recording {len(node._types)} topics of /{scn.name} into {p['bag']}, at most "
               f"{budget / 1e6:.1f} MB", file=sys.stderr)

@@ -23,6 +23,7 @@ from collections import Counter
 from functools import partial
 
 import rclpy
+import rclpy.duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -44,7 +45,6 @@ from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide, few
 from .qos import latched_qos, overridable, telemetry_reader_qos
 
 STALE_AFTER_S = 2.0
-#: A last log line needs a moment on /rosout before its writer is destroyed.
 #: The monitor looks at its inputs this often (see main).
 POLL_S = 0.05
 #: A poll builds a wait set over two subscriptions per agent: with a thousand agents it takes tens
@@ -59,7 +59,11 @@ def poll_wait(spent_s: float, poll_s: float) -> float:
     return min(max(poll_s, spent_s * (1.0 / MAX_POLL_SHARE - 1.0)), MAX_POLL_WAIT_S)
 
 
-ROSOUT_LINGER_S = 0.5
+#: How long the monitor, its verdict given, waits at most for every reader of the run (the recorder,
+#: the bridge, spawn) to acknowledge it before it goes: a reader that died unseen costs this much.
+VERDICT_ACK_S = 5.0
+#: Three heartbeats of the writers (fastdds_profile.xml): time for rcl's /rosout writer to resend.
+ROSOUT_RESEND_S = 0.3
 #: The delay margin (a few seconds of eigenvalues for 4 agents) is computed for networks up to this size.
 MARGIN_MAX_AGENTS = 64
 #: While some agent has sent nothing, the monitor says which, this often.
@@ -373,6 +377,27 @@ class MonitorNode(Node):
         signed = encode_status(line, MONITOR_SENDER, self.run_id, self.epoch, self.key)
         self.verdict_pub.publish(String(data=signed))
 
+    def wait_for_readers(self, timeout_s: float = VERDICT_ACK_S) -> bool:
+        """Before the node goes: whether every matched reader acknowledged the verdict and y* within ``timeout_s``.
+
+        A fixed linger lost them (and the /rosout line said just before) when a reader was slow,
+        e.g. a recorder on a loaded machine: the samples went with the writer. Each reader's
+        samples of this process come in order through one port, so a reader that has the verdict
+        has the /rosout line logged before it too.
+        """
+        deadline = time.monotonic() + timeout_s
+        acked = True
+        for pub in (self.star_pub, self.verdict_pub):
+            left = max(0.0, deadline - time.monotonic())
+            acked = pub.wait_for_all_acked(rclpy.duration.Duration(seconds=left)) and acked
+        # the /rosout line said before the verdict: its writer (rcl's, out of reach) resends what a
+        # reader missed when its next heartbeats (every 100 ms, fastdds_profile.xml) find it missing
+        time.sleep(ROSOUT_RESEND_S)
+        if not acked:
+            self.get_logger().warn(f"verdict: not acknowledged by every reader within {timeout_s:g} s "
+                                   "(a reader gone, or too slow): it may lack the verdict")
+        return acked
+
 
 def main(args: list[str] | None = None) -> int:
     """Run the monitor (``--help``: its parameters); exit 0, or 2 on a bad parameter."""
@@ -400,7 +425,7 @@ def main(args: list[str] | None = None) -> int:
                 node._report()
                 node.say_verdict()
                 if exit_when_done:
-                    time.sleep(ROSOUT_LINGER_S)   # let /rosout deliver the verdict before the node goes
+                    node.wait_for_readers()
                     break
     except PasscoordError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -175,6 +175,8 @@ BAG = (
           text_range="a new directory", per_process=True),
     Param("max_bytes", 0, "the most bytes the bag takes; past it samples are counted, not written "
                           "(0: twice the run's estimate plus 8 MB)", 0, 2 ** 62),
+    Param("expect_monitor", False, "let the agents start only once the monitor's topics are matched too "
+                                   "(spawn: when the run has a monitor)", per_process=True),
     AUTH_KEY_FILE, RUN_ID,
 )
 

@@ -489,7 +489,8 @@ def _side_nodes(scn: Scenario, opts: RunOptions, ids: tuple[int, ...], run_id: i
     side = []
     if opts.bag:
         side.append(NodePlan("recorder", "bag_node", (("scenario", path), ("t_final", float(scn.t_final)),
-                                                      ("bag", str(Path(opts.bag).absolute()))) + bound))
+                                                      ("bag", str(Path(opts.bag).absolute())),
+                                                      ("expect_monitor", monitor is not None)) + bound))
     if monitor is not None:
         params = [("scenario", path), ("t_final", float(scn.t_final)), ("exit_when_done", monitor.exit_when_done)]
         if monitor.drop_after:

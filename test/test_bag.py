@@ -326,6 +326,37 @@ def test_the_bag_of_a_short_run_has_rosout_and_the_verdict_beside_two_cpu_hogs(n
     assert any(name == "inventory.monitor" and text.startswith("verdict: ") for name, text in lines), lines
 
 
+def test_a_recorder_stalled_when_the_verdict_is_given_still_gets_it_its_rosout_line_and_y_star(network, tmp_path):
+    """The recorder stopped (SIGSTOP) from the agents' end until 4 s later: the monitor waits for it.
+
+    With a fixed linger the monitor went before the stalled reader had taken its last samples,
+    and the bag lacked /rosout and the verdict (4 runs in 4 of this test); a recorder matched
+    with the monitor's topics only after the agents' start lacked y*.
+    """
+    scenario, bag = network / "inventory.yaml", tmp_path / "stalled"
+    env = dict(os.environ, TMPDIR=str(tmp_path))                       # the run's directory lands here
+    proc = start_passcoord("spawn", str(scenario), "--t-final", "2", "--bag", str(bag),
+                           "--domain-id", str(fresh_domain()), env=env)
+    try:
+        recorder = wait_for(lambda: pids_matching(str(scenario), "bag_node"), 60, "the recorder")[0]
+        wait_for(lambda: len(list(tmp_path.glob("passcoord-*/agent_*.json"))) == 4, 120, "the agents' ends", 0.005)
+        os.kill(recorder, signal.SIGSTOP)
+        try:
+            time.sleep(4.0)       # the fault: a reader stalled while the monitor decides and goes
+        finally:
+            os.kill(recorder, signal.SIGCONT)
+        code, out, err = finish(proc, 120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code in (0, 1), err
+    assert any(name == "inventory.monitor" and text.startswith("verdict: ") for name, text in _rosout_lines(bag)), err
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        latched = ["/inventory/verdict", "/inventory/y_star"]
+        topics = [c.topic for _, c, _ in make_reader(f).iter_messages(topics=latched)]
+    assert sorted(topics) == latched, err
+
+
 def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(network, tmp_path, ros_node):
     """100 kB samples at 200 Hz on a coupling topic during a --bag run on a 16 MB disk: refused, counted, not written.
 
