@@ -97,8 +97,8 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
     seen: list[tuple[str, str]] = []
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     node.create_subscription(Log, "/rosout", lambda m: seen.append((m.name, m.msg)), qos)
-    scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
+    quick = network / "quick_inventory.yaml"        # converges within its 1e-4 in 500 lockstep steps
+    proc = start_passcoord("spawn", str(quick), "--json", "--domain-id", str(domain))
     try:
         spin_until(node, ctx, lambda: proc.poll() is not None, 120, "the run")
         spin_until(node, ctx, lambda: any("verdict" in m for _, m in seen), 10, "the verdict on /rosout")
@@ -106,9 +106,10 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
         finish(proc, 30)
     verdict = next(m for n, m in seen if "verdict" in m)
     assert verdict.startswith("verdict: converged: max |y - y*| = ")
-    assert any(n == "inventory.monitor" and m.startswith("progress: t = ") for n, m in seen)
+    assert any(n == "quick_inventory.monitor" and m.startswith("progress: t = ") for n, m in seen)
 
     seen.clear()
+    scenario = network / "inventory.yaml"
     from std_msgs.msg import Float64MultiArray
     samples3: list = []
     node.create_subscription(Float64MultiArray, "/inventory/agent_3/coupling", samples3.append, 10)
