@@ -178,17 +178,19 @@ def _ten_inventories(path: Path) -> Path:
 
 
 def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, tmp_path):
-    """One batch of 10, batches of 3 across processes (also signed), one per process, unbatched groups."""
+    """One batch of 10, batches of 3 across processes, one per process, unbatched groups, with and without bundles.
+
+    Every run is signed: with a fresh key (spawn's default), one per process with a key file of the user's.
+    """
     scenario = _ten_inventories(network / "ten.yaml")
     key = tmp_path / "key"
     key.write_bytes(bytes(range(32)))
     key.chmod(0o600)
     scn = load_scenario(scenario)
-    ref = simulate_sampled(scn)
+    ref = simulate(scn, "sampled", tmp_path / "reference.csv")
     runs = {"1 process": ["--agents-per-process", "10"], "groups of 3": ["--agents-per-process", "3"],
-            "1 per process": ["--agents-per-process", "1"],
+            "1 per process, key file": ["--agents-per-process", "1", "--auth-key", str(key)],
             "groups of 5, no batch": ["--agents-per-process", "5", "--no-batch"],
-            "groups of 3, signed": ["--agents-per-process", "3", "--auth-key", str(key)],
             "groups of 5": ["--agents-per-process", "5"], "groups of 5, no bundles": ["--agents-per-process", "5",
                                                                                       "--no-bundles"]}
     texts, messages = {}, {}
@@ -204,7 +206,7 @@ def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, 
             for col, want in (("y", ref.y), ("lambda", ref.lam), ("z", ref.z)):
                 assert np.array_equal(data[col][sel], want[:, n]), (name, agent, col)
         texts[name] = record.read_text()
-    assert len(set(texts.values())) == 1
+    assert set(texts.values()) == {(tmp_path / "reference.csv").read_text()}      # simulate's record, every column
     # two processes of 5: one bundle each per step, and each agent's own topic every 64th step (ros2 topic echo)
     groups = [set(g) for g in scn.graph.groups(5)]
     boundary = [i for g in groups for i in g if any(j not in g for j, _ in scn.agent(i).neighbours)]
