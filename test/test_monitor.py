@@ -122,7 +122,7 @@ def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, r
     node.create_subscription(Float64MultiArray, "/inventory/agent_2/telemetry",
                              lambda m: len(captured) < 3 and captured.append(m), telemetry_qos())
     replay = node.create_publisher(Float64MultiArray, "/inventory/agent_2/telemetry", telemetry_qos())
-    proc = start_passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "60", "--record",
+    proc = start_passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "30", "--record",
                            str(record), "--domain-id", str(domain))
     stop, sent = threading.Event(), [0]
     try:
@@ -147,7 +147,7 @@ def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, r
     progress = [float(m) for m in re.findall(r"progress: t = (\S+) /", err)]
     assert progress == sorted(progress), progress                   # never back in time
     said, figure = monitor_verdict(err)
-    exact = record_error(record, scenario)        # t = 60: 2e-4, not yet within 1e-6
+    exact = record_error(record, scenario)        # t = 30: 0.0197, not yet within 1e-6
     assert figure == exact and said == ("converged" if exact <= 1e-6 else "NOT converged")
     assert code == (0 if said == "converged" else 1)
 
