@@ -37,10 +37,27 @@ def _parse(version: str) -> tuple[int, ...]:
     return tuple(parts)
 
 
+def _provides_rclpy(dist: importlib.metadata.Distribution) -> bool:
+    """Whether ``dist`` installs the ``rclpy`` package (its top_level.txt, else its file list, says so)."""
+    top = dist.read_text("top_level.txt")
+    if top is not None:
+        return "rclpy" in top.split()
+    return any(f.parts[:1] == ("rclpy",) for f in dist.files or ())
+
+
 def installed_versions() -> list[str]:
-    """Versions of the installed distributions that provide the ``rclpy`` package (highest first)."""
-    names = importlib.metadata.packages_distributions().get("rclpy", [])
-    found = {importlib.metadata.version(n) for n in names}
+    """Versions of the installed distributions that provide the ``rclpy`` package (highest first).
+
+    The distributions named like it (``rclpy``, ``ros-rclpy``, ``ros-jazzy-rclpy``) are read first:
+    reading every distribution's file list (``packages_distributions``) cost each agent and monitor
+    process 0.15 to 0.45 s of CPU at start-up. Only when none of them provides it is every one read.
+    """
+    named = [d for d in importlib.metadata.distributions()
+             if (d.metadata["Name"] or "").lower().replace("_", "-").endswith("rclpy")]
+    found = {d.version for d in named if _provides_rclpy(d)}
+    if not found:
+        names = importlib.metadata.packages_distributions().get("rclpy", [])
+        found = {importlib.metadata.version(n) for n in names}
     return sorted(found, key=_parse, reverse=True)
 
 

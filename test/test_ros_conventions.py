@@ -263,3 +263,21 @@ def test_sigterm_ends_the_monitor_and_a_plant_node_without_a_traceback(network, 
             proc.kill()
             proc.wait(10)
     assert proc.returncode == 0 and "Traceback" not in out and "error" not in out.lower(), out[-3000:]
+
+
+def test_the_rclpy_check_at_import_reads_only_the_distributions_named_like_rclpy(monkeypatch):
+    """compat's version check (every agent and monitor process makes it at start-up) finds what a full scan finds.
+
+    Without reading every installed distribution's file list: ``packages_distributions`` cost each
+    process 0.15 to 0.45 s of CPU, in every run of the suite.
+    """
+    import importlib.metadata
+    from passcoord_ros import compat
+    names = importlib.metadata.packages_distributions().get("rclpy", [])
+    everything = sorted({importlib.metadata.version(n) for n in names}, key=compat._parse, reverse=True)
+    assert everything                                       # the wheels here provide rclpy
+
+    def scan():
+        raise AssertionError("read every distribution's file list")
+    monkeypatch.setattr(importlib.metadata, "packages_distributions", scan)
+    assert compat.installed_versions() == everything
