@@ -52,9 +52,9 @@ def installed_versions() -> list[str]:
     reading every distribution's file list (``packages_distributions``) cost each agent and monitor
     process 0.15 to 0.45 s of CPU at start-up. Only when none of them provides it is every one read.
     """
-    named = [d for d in importlib.metadata.distributions()
-             if (d.metadata["Name"] or "").lower().replace("_", "-").endswith("rclpy")]
-    found = {d.version for d in named if _provides_rclpy(d)}
+    named = {d.metadata["Name"]: d for d in importlib.metadata.distributions()
+             if (d.metadata["Name"] or "").lower().replace("_", "-").endswith("rclpy")}
+    found = {importlib.metadata.version(n) for n, d in named.items() if _provides_rclpy(d)}
     if not found:
         names = importlib.metadata.packages_distributions().get("rclpy", [])
         found = {importlib.metadata.version(n) for n in names}
