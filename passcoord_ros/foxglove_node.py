@@ -1,8 +1,9 @@
 """The live view: every topic of a run, served over the Foxglove WebSocket protocol on localhost.
 
-A node that finds the run's topics by graph discovery (every topic under ``/<scenario>/``,
-``/diagnostics`` and ``/rosout``), takes their samples as raw CDR bytes and logs them
-unchanged on Foxglove channels named as the ROS topics, with the ROS 2 message definitions
+A node that serves the run's topics, known from its scenario (every topic of its agents, plants
+and monitor under ``/<scenario>/``, ``/diagnostics`` and ``/rosout``; each channel is there before
+any viewer connects, and read once a publisher appears), takes their samples as raw CDR bytes and logs
+them unchanged on Foxglove channels named as the ROS topics, with the ROS 2 message definitions
 as ``ros2msg`` schemas (``std_msgs/msg/Float64MultiArray``, ``std_msgs/msg/String``,
 ``diagnostic_msgs/msg/DiagnosticArray``, ``rcl_interfaces/msg/Log`` ...). No ROS install is
 needed on either side: the server is the ``foxglove-sdk`` package, the viewer the Foxglove app
@@ -42,6 +43,7 @@ from .admission import RunAdmission
 from .core.errors import PasscoordError, UsageError
 from .core.files import read_key
 from .core.scenario import load_scenario
+from .core.wire import TYPES, run_topics
 from .node_params import FOXGLOVE
 from .protocol import scenario_run_id
 from .ros_params import answer_help, declare_all, process_values
@@ -71,51 +73,41 @@ class FoxgloveBridge(Node):
         super().__init__("foxglove_bridge", namespace="/" + scenario_name)
         from rosbags.typesys import Stores, get_typestore
         self.params = declare_all(self, FOXGLOVE)
-        self.prefix = f"/{scenario_name}/"
         self.verdict_topic = f"/{scenario_name}/verdict"
         self.admission = admission
         self.refused: Counter = Counter()
         self.context_fox = context
         self.store = get_typestore(Stores.ROS2_JAZZY)
-        self.channels: dict[str, object] = {}
-        self.subs = []
+        self.subs: dict[str, object] = {}
         self.verdict_at: float | None = None
         self.count = 0
         self.latched: dict[str, tuple[object, bytes]] = {}   # the last sample of each latched topic
+        known = run_topics(scenario_name, admission.agents)     # the rest (plant topics, bundles): arrays
+        self.types = {topic: known.get(topic, TYPES["coupling"]) for topic in admission.topics}
+        self.channels = {topic: self._channel(topic, msgtype) for topic, msgtype in self.types.items()}
         self.create_timer(DISCOVERY_S, self.discover)
 
-    def wanted(self, topic: str) -> bool:
-        """The run's topics: its namespace, /diagnostics and /rosout (not this node's own)."""
-        return (topic.startswith(self.prefix) or topic in ("/diagnostics", "/rosout")) and \
-            not topic.startswith(self.prefix + "foxglove_bridge/")
+    def _channel(self, topic: str, msgtype: str):
+        """The Foxglove channel of ``topic``: made before any viewer connects (see :func:`main`)."""
+        import foxglove
+        definition, _ = self.store.generate_msgdef(msgtype, ros_version=2)
+        schema = foxglove.Schema(name=msgtype, encoding="ros2msg", data=definition.encode())
+        return foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.context_fox)
 
     def discover(self) -> None:
-        """Serve every new topic of the run that has a publisher and a standard type."""
-        for topic, types in self.get_topic_names_and_types():
-            if topic in self.channels or not self.wanted(topic) or len(types) != 1:
-                continue
-            if not self.get_publishers_info_by_topic(topic):
-                continue
-            self.serve(topic, types[0])
+        """Read every topic of the run that has a publisher now (with a QoS matching it)."""
+        for topic, channel in self.channels.items():
+            if topic not in self.subs and self.get_publishers_info_by_topic(topic):
+                self.serve(topic, channel)
 
-    def serve(self, topic: str, msgtype: str) -> None:
-        """One Foxglove channel for ``topic``, fed by a raw subscription."""
-        import foxglove
-        try:
-            definition, _ = self.store.generate_msgdef(msgtype, ros_version=2)
-            package, _, name = msgtype.split("/")
-            cls = getattr(__import__(f"{package}.msg", fromlist=[name]), name)
-        except (KeyError, ImportError, AttributeError, ValueError):
-            self.get_logger().warn(f"{topic}: type {msgtype} unknown here, not served")
-            self.channels[topic] = None
-            return
-        schema = foxglove.Schema(name=msgtype, encoding="ros2msg", data=definition.encode())
-        channel = foxglove.Channel(topic, schema=schema, message_encoding="cdr", context=self.context_fox)
-        self.channels[topic] = channel
+    def serve(self, topic: str, channel) -> None:
+        """Feed ``channel`` from a raw subscription to ``topic``."""
+        package, _, name = self.types[topic].split("/")
+        cls = getattr(__import__(f"{package}.msg", fromlist=[name]), name)
         qos = topic_qos(self, topic)
         latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and topic != "/rosout"
-        self.subs.append(self.create_subscription(
-            cls, topic, lambda data: self.forward(channel, data, latched, topic), qos, raw=True))
+        self.subs[topic] = self.create_subscription(
+            cls, topic, lambda data: self.forward(channel, data, latched, topic), qos, raw=True)
 
     def forward(self, channel, data: bytes, latched: bool = False, topic: str | None = None) -> None:
         """Log one sample as it came (CDR) if it is the run's; the monitor's signed verdict ends the view."""
@@ -170,10 +162,10 @@ class Subscriptions:
         return new
 
 
-def start_server(port: int, name: str, listener: Subscriptions | None = None):
+def start_server(port: int, name: str, listener: Subscriptions | None = None, context=None):
     """The Foxglove WebSocket server on 127.0.0.1 and its logging context; a busy port is a UsageError."""
     import foxglove
-    context = foxglove.Context()
+    context = context if context is not None else foxglove.Context()
     try:
         server = foxglove.start_server(name=f"passcoord {name}", host=HOST, port=port, context=context,
                                        server_listener=listener)
@@ -195,8 +187,12 @@ def main(args: list[str] | None = None) -> int:
         key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
         admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run, key)
         listener = Subscriptions()
-        server, context = start_server(p["port"], scn.name, listener)
-        node = FoxgloveBridge(scn.name, context, admission)
+        import foxglove
+        # every channel before the server: foxglove-sdk 0.30.3 took a viewer's subscription to a channel
+        # advertised while it was connected before it knew the channel ("unknown channel", 2 of 18 here);
+        # the channels there when a viewer connects are all known before its messages are read
+        node = FoxgloveBridge(scn.name, foxglove.Context(), admission)
+        server, _ = start_server(p["port"], scn.name, listener, node.context_fox)
         print(f"foxglove: serving /{scn.name} on ws://{HOST}:{server.port}", file=sys.stderr, flush=True)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -218,7 +214,8 @@ def main(args: list[str] | None = None) -> int:
         if server is not None:
             server.stop()
         if node is not None:
-            print(node.last_line(), file=sys.stderr)
+            if server is not None:      # a port in use is one line
+                print(node.last_line(), file=sys.stderr)
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -40,8 +40,12 @@ def start_node(module: str, domain: int, log: Path, *params: str) -> subprocess.
                             start_new_session=True)
 
 
-async def watch(port: int, start_run, deadline: float) -> tuple[dict[int, dict], list[tuple[int, bytes]]]:
-    """Connect, start the run, subscribe to every channel offered; until the server ends the session."""
+async def watch(port: int, start_run, deadline: float, statuses: list | None = None
+                ) -> tuple[dict[int, dict], list[tuple[int, bytes]]]:
+    """Connect, start the run, subscribe to every channel offered; until the server ends the session.
+
+    The server's status messages (an error for a refused subscription) go to ``statuses``.
+    """
     channels: dict[int, dict] = {}
     received: list[tuple[int, bytes]] = []
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS) as ws:
@@ -60,6 +64,8 @@ async def watch(port: int, start_run, deadline: float) -> tuple[dict[int, dict],
                         channels.update({c["id"]: c for c in new})
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                             {"id": c["id"], "channelId": c["id"]} for c in new]}))
+                    elif op["op"] == "status" and statuses is not None:
+                        statuses.append(op)
                 elif frame[0] == MESSAGE_DATA:
                     sub_id, _ = struct.unpack_from("<IQ", frame, 1)
                     received.append((sub_id, frame[13:]))
@@ -87,12 +93,16 @@ def test_the_live_view_serves_every_topic_of_the_run_as_ros2_cdr(network, tmp_pa
     try:
         line = wait_for(lambda: re.search(r"foxglove: serving /inventory on ws://127\.0\.0\.1:(\d+)",
                                           bridge_log.read_text()), 60, "the bridge's server")
-        channels, received = asyncio.run(watch(int(line.group(1)), start_run, time.monotonic() + 150))
+        statuses: list[dict] = []
+        channels, received = asyncio.run(watch(int(line.group(1)), start_run, time.monotonic() + 150, statuses))
         bridge.wait(30)       # it ends by itself after the monitor's verdict
     finally:
         stop_all(procs)
     assert bridge.returncode == 0, bridge_log.read_text()[-2000:]
     assert "Callback failed" not in bridge_log.read_text()    # every server callback handled (unsubscribe too)
+    # every subscription taken: channels advertised while the viewer was connected were refused now and
+    # then ("Unknown channel ID"), and the view lacked a topic
+    assert statuses == [], statuses
     by_topic = {c["topic"]: c for c in channels.values()}
     ns = "/inventory"
     expected = {"/rosout": "rcl_interfaces/msg/Log", "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
