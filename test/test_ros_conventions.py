@@ -266,7 +266,7 @@ def test_sigterm_ends_the_monitor_and_a_plant_node_without_a_traceback(network, 
 
 
 def test_the_rclpy_check_at_import_reads_only_the_distributions_named_like_rclpy(monkeypatch):
-    """compat's version check (every agent and monitor process makes it at start-up) finds what a full scan finds.
+    """The rclpy version check (every agent and monitor process makes it at start-up) finds what a full scan finds.
 
     Without reading every installed distribution's file list: ``packages_distributions`` cost each
     process 0.15 to 0.45 s of CPU, in every run of the suite.
