@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,6 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import Rejected, decode_coupling
 
-from conftest import CONFIG
 from rosutil import (ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain, interrupt, kill_group,
                      pids_matching, refusals, ros_env, start_passcoord, wait_for, wait_while_running)
 
@@ -111,9 +109,6 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     # the record of every step, to the bit, beyond the one agent 2 had reached with all 1200 refused
     # equal to the reference to the bit through the step at which agent 2 had refused them all
     assert assert_prefix_of_reference(record, scenario) >= int(inputs["step"])
-
-
-N_STEPS = 12000   # config/inventory.yaml: 120 s of 0.01 s
 
 
 def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
@@ -214,116 +209,219 @@ def final_outputs(record_dir: Path) -> dict[int, float]:
     return {k: v[1] for k, v in out.items()}
 
 
+#: A lockstep horizon no test run reaches (20000 steps of the quick inventory): the test ends the run itself.
+LONG_T_FINAL = 1000.0
+
+
+def records_under_way(rec: Path, agents, rows: int = 1) -> bool:
+    """Whether each of ``agents`` has flushed ``rows`` rows (steps made) to its record in ``rec``, beyond the header."""
+    def rows_of(path: Path) -> int:
+        try:
+            return path.read_bytes().count(b"\n") - 1
+        except OSError:
+            return 0
+    return all(rows_of(rec / f"agent_{i}.csv") >= rows for i in agents)
+
+
 @pytest.mark.serial
 def test_lockstep_neighbours_detect_a_killed_agent_within_the_lease(network, tmp_path):
-    scenario, domain = network / "inventory.yaml", fresh_domain()
+    """Agent 3 killed mid-run: its neighbours 2 and 4 fail at once, naming it lost by its liveliness lease.
+
+    Their stall timeout (15 s, on each agent's own clock) is below the DDS participant lease (20 s): had
+    the 1 s liveliness lease not told them, they would have failed ``stalled``, or only ever learnt of
+    it from the participant lease. That they fail ``lost``, naming agent 3 at the step they waited on,
+    is what the lease guarantees.
+    """
+    scenario, domain = network / "quick_inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
     rec.mkdir()
-    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", record_dir=str(rec))
-             for i in (1, 2, 3, 4)]
+    n_steps = round(LONG_T_FINAL / load_scenario(scenario).dt)
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", record_dir=str(rec),
+                         t_final=LONG_T_FINAL, stall_timeout=15.0) for i in (1, 2, 3, 4)]
     try:
-        wait_for(lambda: all((rec / f"agent_{i}.csv").exists() and (rec / f"agent_{i}.csv").stat().st_size
-                             > 50_000 for i in (2, 3, 4)), 60, "the run to be under way")
+        wait_for(lambda: records_under_way(rec, (2, 3, 4)), 60, "the run to be under way")
+        assert procs[2].poll() is None, "agent 3 ended before it was killed"
         procs[2].send_signal(signal.SIGKILL)
-        killed = time.monotonic()
         for i in (2, 4):   # agent 3's neighbours
-            procs[i - 1].wait(15)
-        detection = time.monotonic() - killed
+            procs[i - 1].wait(60)
     finally:
         stop_all(procs)
+    assert procs[2].returncode == -signal.SIGKILL
+    killed_at = read_record(rec / "agent_3.csv")["step"][-1]     # a step agent 3 made (flushed before the kill)
     for i in (2, 4):
-        assert procs[i - 1].returncode == 3
-        assert "neighbour 3 lost" in (tmp_path / f"a{i}.log").read_text()
-    assert detection < 5.0      # lease 1 s + grace 0.5 s; never the 20 s participant lease
+        log = (tmp_path / f"a{i}.log").read_text()
+        assert procs[i - 1].returncode == 3, log[-2000:]
+        assert "neighbour 3 lost" in log, log[-2000:]
+        facts = json.loads((rec / f"agent_{i}.json").read_text())
+        assert (facts["cause"], facts["culprit"], facts["done"]) == ("lost", 3, False), facts
+        prefix = "agent 3 lost: liveliness lease expired at step "
+        assert facts["failure"].startswith(prefix), facts
+        step = int(facts["failure"][len(prefix):])
+        # the step it waited on for agent 3's sample: past the steps agent 3 was seen to make, long before the end
+        assert killed_at < step == facts["steps"] < n_steps, (killed_at, facts)
 
 
-def realtime_scenario(network: Path, t_final: float = 120.0) -> Path:
-    return network / "inventory.yaml"
+def coupling_steps(node, agent: int) -> list[tuple[int, int]]:
+    """(epoch, step) of each of ``agent``'s samples on its coupling topic, as the test's own reader takes them."""
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_reader_qos
+    seen: list[tuple[int, int]] = []
+
+    def keep(msg) -> None:
+        if len(msg.data) >= 7 and msg.data[0] == agent:
+            seen.append((int(msg.data[2]), int(msg.data[3])))
+    node.create_subscription(Float64MultiArray, f"/quick_inventory/agent_{agent}/coupling", keep,
+                             coupling_reader_qos(False))
+    return seen
+
+
+#: Simulated seconds the quick inventory takes from its initial state to within its tolerance (1e-4 by
+#: t = 19.6 s centrally), with a margin: what a restarted agent is given to reconverge.
+SETTLE_S = 30.0
 
 
 @pytest.mark.serial
-def test_realtime_kill9_and_restart_reconverges(network):
-    scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
-                           "--on-death", "restart", "--domain-id", str(fresh_domain()))
-    victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")
-    time.sleep(8.0)
-    os.kill(victim[0], signal.SIGKILL)
-    code, out, err = finish(proc, 200)
+def test_realtime_kill9_and_restart_reconverges(network, tmp_path, ros_node):
+    """Agent 3 killed (-9) and restarted from its initial state: all four are within the tolerance 30 s after.
+
+    The horizon only bounds the run: it is ended (Ctrl-C) once every agent has stepped 30 s past the
+    restart, however long the new agent 3 took to start and be discovered.
+    """
+    node, domain, ctx = ros_node
+    scenario, record = network / "quick_inventory.yaml", tmp_path / "rec.csv"
+    scn = load_scenario(scenario)
+    seen = {i: coupling_steps(node, i) for i in scn.ids}
+    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "8",
+                           "--t-final", str(LONG_T_FINAL), "--record", str(record), "--on-death", "restart",
+                           "--domain-id", str(domain))
+    spin = Spinner(node, ctx)
+    three = seen[3]
+    try:
+        victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")
+        wait_while_running(spin, proc, lambda: three and three[-1][1] >= 40, 60, "agent 3 stepping")
+        os.kill(victim[0], signal.SIGKILL)
+        # its successor speaks with a new epoch, from its initial state, at the network's current step
+        wait_while_running(spin, proc, lambda: any(e != three[0][0] for e, _ in three), 60, "agent 3 restarted")
+        until = next(k for e, k in three if e != three[0][0]) + round(SETTLE_S / scn.dt)
+        wait_while_running(spin, proc, lambda: all(seen[i][-1][1] >= until for i in scn.ids), 90,
+                           f"every agent at step {until}")
+    finally:
+        spin.close()
+        code, out, err = interrupt(proc)
     assert "agent 3 died (killed by signal 9); restarting it" in err
-    assert code in (0, 1) and out.strip(), err[-3000:]      # 1: not within the monitor's 1e-6 yet
-    summary = json.loads(out)
-    # Restarted from its initial state at t ~ 30 s, agent 3 has ~90 s left of the 120 s horizon.
-    assert np.allclose(summary["y"], load_scenario(scenario).optimum.y_star, atol=1e-4), summary
+    assert_interrupted(code, err)
+    data = read_record(record)
+    y = [float(data["y"][(data["agent"] == i) & (data["step"] == until)][0]) for i in scn.ids]
+    assert np.allclose(y, scn.optimum.y_star, rtol=0, atol=scn.tolerance), (until, y)
 
 
 @pytest.mark.serial
 @pytest.mark.parametrize("leaver,remaining", [(1, {2, 3, 4}), (2, {1, 3, 4})], ids=["leave", "partition"])
 def test_realtime_leave_reconverges_to_the_optimum_of_the_rest(network, tmp_path, leaver, remaining):
-    scenario, domain = network / "inventory.yaml", fresh_domain()
+    scenario, domain = network / "quick_inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
     rec.mkdir()
-    # after agent 1's leave at t = 30 the rest is within 1e-3 by t ~ 55: 95 s suffices; the lone agent 1 of
-    # the partition is the slowest (within 1e-3 only at t ~ 112), so that case keeps the full 120 s
-    common = dict(mode="realtime", speed=4.0, record_dir=str(rec), drop_after=2.0,
-                  t_final=95.0 if leaver == 1 else 120.0)
+    # centrally, from the initial state, the rest 2, 3, 4 are within 1e-4 of their optimum by t = 14 s, the lone
+    # agent 1 of the partition by t = 35 s: the leave at t = 5 s has 25 and 45 s to it
+    # one grid (step 0 once all four are at their start barrier): agents started one by one would
+    # otherwise each step on from its own start, seconds apart on a loaded host, a good part of such a run
+    common = dict(mode="realtime", speed=8.0, record_dir=str(rec), drop_after=2.0, start_together=True,
+                  t_final=30.0 if leaver == 1 else 50.0)
     procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log",
-                         **(dict(common, leave_at=30.0) if i == leaver else common)) for i in (1, 2, 3, 4)]
+                         **(dict(common, leave_at=5.0) if i == leaver else common)) for i in (1, 2, 3, 4)]
     try:
         for p in procs:
-            p.wait(200)
+            p.wait(120)
     finally:
         stop_all(procs)
     assert [p.returncode for p in procs] == [0, 0, 0, 0]
     y = final_outputs(rec)
-    y_star, comps = load_scenario(scenario).optimum_of(remaining)
+    scn = load_scenario(scenario)
+    y_star, comps = scn.optimum_of(remaining)
     if leaver == 2:
         assert sorted(map(sorted, comps)) == [[1], [3, 4]]   # partitioned: each part its own optimum
-    for i in remaining:   # 65 s (leave) or 90 s (partition) after it
-        assert abs(y[i] - y_star[i]) < 1e-3, (i, y[i], y_star[i])
-    assert f"neighbour {leaver} left the network" in (tmp_path / f"a{min(remaining - {leaver})}.log").read_text() \
-        or leaver == 2
+    for i in remaining:   # within the scenario's tolerance, 25 s (leave) or 45 s (partition) after it
+        assert abs(y[i] - y_star[i]) <= scn.tolerance, (i, y[i], y_star[i])
+    for j, _ in scn.agent(leaver).neighbours:   # each of its neighbours was told, and went on without it
+        assert f"neighbour {leaver} left the network" in (tmp_path / f"a{j}.log").read_text(), j
+
+
+def last_step(path: Path) -> int:
+    """The step of the last whole row flushed to a record so far (-1: none yet)."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return -1
+    rows = data[:data.rfind(b"\n")].split(b"\n")[1:]     # a row being written has no newline yet
+    return int(rows[-1].split(b",", 1)[0]) if rows else -1
+
+
+def outputs_at(rec: Path, agents, step: int) -> dict[int, float]:
+    """Each agent's y at ``step``, from its record in ``rec``."""
+    out = {}
+    for i in agents:
+        data = read_record(rec / f"agent_{i}.csv")
+        out[i] = float(data["y"][data["step"] == step][0])
+    return out
 
 
 @pytest.mark.serial
 def test_realtime_join_at_runtime_converges_to_the_enlarged_optimum(network, tmp_path):
-    scenario, domain = network / "inventory.yaml", fresh_domain()
+    """Agent 5 joins the running four; all five are within the tolerance of the enlarged optimum 45 s after.
+
+    The horizon only bounds the run: it is ended (Ctrl-C) once every agent has stepped 45 s past the join,
+    however long agent 5 took to start and be discovered.
+    """
+    scenario, domain = network / "quick_inventory.yaml", fresh_domain()
     raw = yaml.safe_load(scenario.read_text())
+    before = load_scenario(scenario).optimum.y_star
     rec = tmp_path / "rec"
     rec.mkdir()
-    common = dict(mode="realtime", speed=4.0, record_dir=str(rec), watch_scenario=True)
-    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", **common) for i in (1, 2, 3, 4)]
-    try:   # join once all four step (their records flush every 256 rows), early enough to settle before t_final
-        wait_for(lambda: len([f for f in rec.glob("agent_*.csv") if f.stat().st_size > 4096]) == 4, 60, "steps")
+    settle = 45.0    # centrally, the enlarged network is within 1e-4 by t = 37 s from its initial state
+    common = dict(mode="realtime", speed=8.0, record_dir=str(rec), watch_scenario=True, t_final=LONG_T_FINAL)
+    # agents 1-4 on one grid (step 0 once all four are at their start barrier); agent 5 takes its step from them
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", start_together=True, **common)
+             for i in (1, 2, 3, 4)]
+    logs = [tmp_path / f"a{i}.log" for i in (1, 2, 3, 4)]
+    try:   # join once all four step, once each of them has taken the enlarged file (agent 4 gains neighbour 5)
+        wait_for(lambda: records_under_way(rec, (1, 2, 3, 4)), 60, "steps")
         raw["graph"] = {"edges": [[1, 2], [2, 3], [2, 4], [3, 4], [4, 5]]}
         raw["agents"].append({"id": 5, "plant": {"type": "inventory", "theta": 2.0, "demand": 1.0},
                               "cost": {"type": "quadratic", "a": 0.25, "b": 0.1, "c": 0.0}, "resource": 3.0})
-        scenario.write_text(yaml.safe_dump(raw))
-        time.sleep(1.0)
+        grown = tmp_path / "grown.yaml"
+        grown.write_text(yaml.safe_dump(raw))
+        os.replace(grown, scenario)
+        wait_for(lambda: all("scenario reloaded (5 agents)" in log.read_text() for log in logs[:3])
+                 and "scenario updated: neighbours [2, 3] -> [2, 3, 5]" in logs[3].read_text(), 60, "the reload")
         procs.append(start_agent(scenario, 5, domain, tmp_path / "a5.log", join=True, **common))
-        for p in procs:
-            p.wait(220)
+        joined = wait_for(lambda: last_step(rec / "agent_5.csv") >= 0 and read_record(rec / "agent_5.csv")["step"][0],
+                          90, "agent 5 stepping")
+        enlarged = load_scenario(scenario)
+        until = int(joined) + round(settle / enlarged.dt)
+        wait_for(lambda: all(last_step(rec / f"agent_{i}.csv") >= until for i in enlarged.ids), 90,
+                 f"every agent at step {until}")
+        assert all(p.poll() is None for p in procs), "an agent ended before the test's end of the run"
     finally:
         stop_all(procs)
-    assert [p.returncode for p in procs] == [0] * 5
-    enlarged = load_scenario(scenario)
-    y = final_outputs(rec)
-    before = load_scenario(CONFIG / "inventory.yaml").optimum.y_star
-    for i, ys in zip(enlarged.ids, enlarged.optimum.y_star):   # ~100 s after the join
-        assert abs(y[i] - ys) < 5e-3, (i, y[i], ys)
+    assert [p.returncode for p in procs] == [0] * 5        # each stopped as asked (Ctrl-C), nothing failed
+    y = outputs_at(rec, enlarged.ids, until)
+    for i, ys in zip(enlarged.ids, enlarged.optimum.y_star):   # within the scenario's tolerance
+        assert abs(y[i] - ys) <= enlarged.tolerance, (i, y[i], ys)
     assert abs(y[1] - enlarged.optimum.y_star[0]) < 0.01 * abs(enlarged.optimum.y_star[0] - before[0])
-    assert abs(sum(y.values()) - 13.0) < 5e-3
+    assert abs(sum(y.values()) - 13.0) < enlarged.tolerance
 
 
 @pytest.mark.serial
 def test_realtime_converges_under_10_percent_message_loss(network):
-    scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
+    scenario = network / "quick_inventory.yaml"
+    scn = load_scenario(scenario)
+    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "8",
                            "--inject-loss", "0.1", "--domain-id", str(fresh_domain()))
-    code, out, err = finish(proc, 200)
+    code, out, err = finish(proc, 120)
+    assert code == 0 and out.strip(), err[-3000:]
     summary = json.loads(out)
-    assert summary["converged"], summary
-    assert np.allclose(summary["y"], load_scenario(scenario).optimum.y_star, atol=1e-6)
+    assert summary["converged"] and summary["steps"] == scn.steps, summary
+    assert np.allclose(summary["y"], scn.optimum.y_star, rtol=0, atol=scn.tolerance)
 
 
 # -- ends, signals and reloads (issues 18 and 20) ------------------------------------------------
@@ -352,14 +450,14 @@ def test_a_clean_end_warns_of_no_lost_neighbour(network, tmp_path, mode):
 
 @pytest.mark.serial
 def test_sigterm_ends_an_agent_with_exit_3_no_traceback_and_its_record_kept(network, tmp_path):
-    scenario, domain = network / "inventory.yaml", fresh_domain()
+    scenario, domain = network / "quick_inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
     rec.mkdir()
-    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", record_dir=str(rec))
-             for i in (1, 2, 3, 4)]
-    try:
-        wait_for(lambda: (rec / "agent_1.csv").exists() and (rec / "agent_1.csv").stat().st_size > 50_000, 60,
-                 "the run to be under way")
+    n_steps = round(LONG_T_FINAL / load_scenario(scenario).dt)
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="lockstep", record_dir=str(rec),
+                         t_final=LONG_T_FINAL) for i in (1, 2, 3, 4)]
+    try:   # a few flushes of its record (every 256 rows) in: the run is under way, far from its end
+        wait_for(lambda: records_under_way(rec, (1,), rows=600), 60, "the run to be under way")
         procs[0].send_signal(signal.SIGTERM)
         procs[0].wait(30)
     finally:
@@ -369,9 +467,10 @@ def test_sigterm_ends_an_agent_with_exit_3_no_traceback_and_its_record_kept(netw
     assert "Traceback" not in text and "error: stopped by SIGTERM" in text, text[-2000:]
     facts = json.loads((rec / "agent_1.json").read_text())
     data = read_record(rec / "agent_1.csv")
-    assert not facts["done"] and 0 < facts["steps"] < N_STEPS
+    assert not facts["done"] and 600 <= facts["steps"] < n_steps
     assert np.array_equal(data["step"], np.arange(data["step"].size)) and data["step"][-1] >= facts["steps"] - 1
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(None))
+    scn = load_scenario(scenario)
+    ref = simulate_sampled(scn.with_t_final(data["step"].size * scn.dt))   # the steps kept, and one more
     assert np.array_equal(data["y"], ref.y[:data["step"].size, 0])      # what it kept is the run, to the bit
 
 
@@ -392,31 +491,38 @@ def test_a_large_scenario_reload_mid_run_is_taken_and_every_agent_steps_to_the_e
     """Agent 4's neighbours 2 and 3 watch the file, agent 4 does not: both take the 1024-agent file mid-run.
 
     How long a step may wait meanwhile is a speed figure, not asserted here. (A bad file's refusal,
-    by the same child process, is tested in test_agent_runtime.py.)
+    by the same child process, is tested in test_agent_runtime.py.) The reload is checked to be taken
+    while every agent still steps (else the test fails, saying so), and the run then goes to its end.
     """
-    scenario, domain = network / "inventory.yaml", fresh_domain()
+    scenario, domain = network / "quick_inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
     rec.mkdir()
-    speed, t_final = 4.0, 140.0       # 35 s of wall clock; the reload is done ~10 s after the start
+    # 25 s of wall clock; the reload is taken a few seconds after the start (its child runs at nice 19: later
+    # on a loaded host, hence the margin; it is checked to be taken before the end)
+    speed, t_final = 8.0, 200.0
+    dt = load_scenario(scenario).dt
     procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="realtime", speed=speed,
-                         t_final=t_final, record_dir=str(rec), watch_scenario=i in (2, 3)) for i in (1, 2, 3, 4)]
+                         t_final=t_final, record_dir=str(rec), start_together=True, watch_scenario=i in (2, 3))
+             for i in (1, 2, 3, 4)]
     logs = [tmp_path / f"a{i}.log" for i in (2, 3)]
 
     def all_say(text: str) -> bool:
         return all(text in log.read_text() for log in logs)
     try:
-        wait_for(lambda: all((rec / f"agent_{i}.csv").exists() and (rec / f"agent_{i}.csv").stat().st_size > 20_000
-                             for i in (1, 2, 3, 4)), 60, "the run to be under way")
+        wait_for(lambda: records_under_way(rec, (1, 2, 3, 4)), 60, "the run to be under way")
         big = tmp_path / "big.yaml"
-        big.write_text(yaml.safe_dump(big_inventory(scenario)))
+        big.write_text(json.dumps(big_inventory(scenario)))     # YAML is a superset of JSON, written in no time
         os.replace(big, scenario)
-        wait_for(lambda: all_say("scenario reloaded (1024 agents): neighbours unchanged"), 150, "the large reload")
+        wait_for(lambda: all_say("scenario reloaded (1024 agents): neighbours unchanged")
+                 or any(p.poll() is not None for p in procs), 150, "the large reload")
+        assert all(p.poll() is None for p in procs), "an agent ended before the large reload was taken"
+        assert all_say("scenario reloaded (1024 agents): neighbours unchanged")
         for p in procs:
-            p.wait(180)
+            p.wait(120)
     finally:
         stop_all(procs)
     assert [p.returncode for p in procs] == [0, 0, 0, 0]
-    steps = round(t_final / 0.01)
+    steps = round(t_final / dt)
     for i in (1, 2, 3, 4):
         facts = json.loads((rec / f"agent_{i}.json").read_text())
         assert facts["done"] and facts["steps"] == steps
@@ -442,7 +548,7 @@ def test_ctrl_c_stops_agents_as_asked_exit_0_without_a_traceback(network, tmp_pa
 
 
 def test_ctrl_c_whose_handler_runs_after_the_context_failed_a_call_is_still_a_stop(monkeypatch, capsys):
-    """rclpy's own handler shuts the context down (from its thread) before Python runs the agent's.
+    """The handler of rclpy shuts the context down (from its thread) before Python runs the agent's.
 
     A call of the loop then fails on the dead context, and the agent's handler (KeyboardInterrupt) runs
     only in main's handling of that failure: it is the same Ctrl-C, a stop (exit 0), not a crash (a
