@@ -97,8 +97,8 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
     seen: list[tuple[str, str]] = []
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     node.create_subscription(Log, "/rosout", lambda m: seen.append((m.name, m.msg)), qos)
-    quick = network / "quick_inventory.yaml"        # converges within its 1e-4 in 500 lockstep steps
-    proc = start_passcoord("spawn", str(quick), "--json", "--domain-id", str(domain))
+    scenario = network / "inventory.yaml"
+    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
     try:
         spin_until(node, ctx, lambda: proc.poll() is not None, 120, "the run")
         spin_until(node, ctx, lambda: any("verdict" in m for _, m in seen), 10, "the verdict on /rosout")
@@ -106,10 +106,9 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
         finish(proc, 30)
     verdict = next(m for n, m in seen if "verdict" in m)
     assert verdict.startswith("verdict: converged: max |y - y*| = ")
-    assert any(n == "quick_inventory.monitor" and m.startswith("progress: t = ") for n, m in seen)
+    assert any(n == "inventory.monitor" and m.startswith("progress: t = ") for n, m in seen)
 
     seen.clear()
-    scenario = network / "inventory.yaml"
     from std_msgs.msg import Float64MultiArray
     samples3: list = []
     node.create_subscription(Float64MultiArray, "/inventory/agent_3/coupling", samples3.append, 10)
@@ -183,7 +182,8 @@ def test_qos_overrides_reach_the_coupling_and_telemetry_topics(network, tmp_path
     try:
         def infos():
             return node.get_publishers_info_by_topic("/inventory/agent_1/telemetry")
-        spin_until(node, ctx, lambda: bool(infos()), 30, "agent 1's telemetry publisher")
+        spin_until(node, ctx, lambda: bool(infos()) and bool(node.get_publishers_info_by_topic(
+            "/inventory/agent_1/coupling")), 30, "agent 1's telemetry and coupling publishers")   # each its own time
         assert infos()[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
         coupling = node.get_publishers_info_by_topic("/inventory/agent_1/coupling")
         assert coupling[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE   # the rest as documented
@@ -201,7 +201,10 @@ def test_qos_overrides_reach_the_bundle_topics(network, tmp_path, ros_node):
     proc = start_agent(scenario, 1, domain, tmp_path / "a12.log", start_timeout=30.0, agent_ids="[1,2]",
                        bundle_layout="[1,2,0,3,4]", **overrides)
     try:
-        spin_until(node, ctx, lambda: bool(node.get_publishers_info_by_topic(topic)), 30, "the bundle publisher")
+        # both endpoints discovered: the reader may be seen after the writer (a race at load)
+        spin_until(node, ctx, lambda: bool(node.get_publishers_info_by_topic(topic))
+                   and bool(node.get_subscriptions_info_by_topic("/inventory/bundle_3")), 30,
+                   "the bundle publisher and reader")
         assert node.get_publishers_info_by_topic(topic)[0].qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
         readers = node.get_subscriptions_info_by_topic("/inventory/bundle_3")
         assert readers and readers[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE    # as documented
