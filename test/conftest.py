@@ -14,6 +14,20 @@ def config_dir() -> Path:
     return CONFIG
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _run_dirs_in_the_tests_tmp(tmp_path_factory):
+    """The run directories a failed run keeps (spawn's, under $TMPDIR) land in pytest's temp tree, not /tmp."""
+    import os
+    runs = tmp_path_factory.mktemp("runs")
+    old = os.environ.get("TMPDIR")
+    os.environ["TMPDIR"] = str(runs)
+    yield
+    if old is None:
+        os.environ.pop("TMPDIR", None)
+    else:
+        os.environ["TMPDIR"] = old
+
+
 @pytest.fixture
 def network(tmp_path):
     """Give a private copy of config/ (and of test/scenarios/) whose path marks every process a test starts.
