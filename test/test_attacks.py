@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
@@ -31,7 +32,7 @@ from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, int
 FLOOD_RSS_BOUND_MB = 200.0
 
 
-def coupling_log(node, agent: int, keep_raw: list | None = None) -> list[list[float]]:
+def coupling_log(node, agent: int, keep_raw: list | None = None, ns: str = "/inventory") -> list[list[float]]:
     """Agent ``agent``'s samples as the test sees them on its topic (its first run and epoch only)."""
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_reader_qos
@@ -45,9 +46,21 @@ def coupling_log(node, agent: int, keep_raw: list | None = None) -> list[list[fl
             seen.append(d)
             if keep_raw is not None:
                 keep_raw.append(msg)
-    node.create_subscription(Float64MultiArray, f"/inventory/agent_{agent}/coupling", keep,
-                             coupling_reader_qos(True))
+    node.create_subscription(Float64MultiArray, f"{ns}/agent_{agent}/coupling", keep, coupling_reader_qos(True))
     return seen
+
+
+#: A horizon the quick inventory's runs here never reach: the test ends them (Ctrl-C) once it has its event.
+LONG_T_FINAL = 1000.0
+
+
+def long_quick(network: Path) -> Path:
+    """The quick inventory (same name, same topics) with the horizon LONG_T_FINAL, beside it in ``network``."""
+    raw = yaml.safe_load((network / "quick_inventory.yaml").read_text())
+    raw["time"]["t_final"] = LONG_T_FINAL
+    path = network / "quick_inventory_long.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
 
 
 def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float | None) -> None:
@@ -62,30 +75,42 @@ def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(netw
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_reader_qos
     node, domain, ctx = ros_node
-    scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
+    scenario = network / "quick_inventory.yaml"
+    scn = load_scenario(scenario).with_t_final(60.0)
+    # 7.5 s of wall clock: the forgeries go in the first second, and their refusals are awaited while it runs
+    proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "8", "--t-final", "60",
                            "--domain-id", str(domain), "--insecure")     # the epoch rules without a key
-    seen = coupling_log(node, 2)
-    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_reader_qos(True))
+    seen = coupling_log(node, 2, ns="/quick_inventory")
+    diag = diagnostics_watch(node)
+    pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_2/coupling", coupling_reader_qos(True))
+    spin = Spinner(node, ctx)
     sent = 0
+
+    def refused() -> int:
+        return sum(refusals(diag.get(f"quick_inventory/agent_{i}/inputs")).get("future_epoch", 0) for i in (1, 3, 4))
     try:   # agent 2's neighbours 1, 3, 4 and this test's own reader
-        spin_until(node, ctx, lambda: len(seen) > 20 and pub.get_subscription_count() >= 4, 60, "the start")
+        spin.until(lambda: len(seen) > 20 and pub.get_subscription_count() >= 4, 60, "the start")
         for n in range(40):
             agent, run, epoch, step, t, lam, z = seen[-1]
             ahead = 10**6 * (1 + n) if n % 2 else 10**12     # 1..20 s ahead (a "restart"), or years
             pub.publish(encode_coupling(2, int(run), int(epoch) + ahead, int(step) + 1, t, lam + 100, z - 100))
             sent += 1
-            spin_until(node, ctx, lambda: True, 1, "a spin")
-            time.sleep(0.02)
+            # paced by agent 2's own steps: two genuine samples after each forgery
+            spin.until(lambda: seen[-1][3] >= step + 2, 30, "agent 2's next two steps")
         assert pub.wait_for_all_acked(rclpy_duration(10))
+        # realtime readers keep the newest sample only, so a forgery can be overwritten before it is read
+        wait_while_running(spin, proc, lambda: refused() >= 0.8 * 3 * sent, 60,
+                           f"agents 1, 3, 4 refused {0.8 * 3 * sent:g} of the {3 * sent} forgeries they were sent")
     finally:
-        code, out, err = finish(proc, 200)
+        spin.close()
+        code, out, err = finish(proc, 120)
+    assert code == 0 and out.strip(), err[-3000:]
     summary = json.loads(out)
-    assert summary["converged"], summary
+    assert summary["converged"] and summary["steps"] == scn.steps, summary
+    assert np.allclose(summary["y"], scn.optimum.y_star, rtol=0, atol=scn.tolerance), summary
     assert summary["impostors"] == [2]
-    refused = summary["rejected_by_reason"].get("future_epoch", 0)
-    # realtime readers keep the newest sample only, so a forgery can be overwritten before it is read
-    assert 0.8 * 3 * sent <= refused <= 3 * sent, summary["rejected_by_reason"]
+    refused_all = summary["rejected_by_reason"].get("future_epoch", 0)
+    assert 0.8 * 3 * sent <= refused_all <= 3 * sent, summary["rejected_by_reason"]
     assert "spawn: someone other than agents [2] wrote on their topics (an impostor" in err
 
 
@@ -169,29 +194,37 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
 
 
 @pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load
-def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path):
-    from rosutil import fresh_domain
-    scenario, domain = network / "inventory.yaml", fresh_domain()
+def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path, ros_node):
+    """A second run starts while the first steps, and ends before it: each refuses the other's samples.
+
+    The first run's horizon is never reached: it is ended (Ctrl-C) once the second is over, so the two
+    overlap by construction; its record is the reference through every step it made, the second's all of it.
+    """
+    from test_run_end import assert_prefix_of_reference
+    node, domain, ctx = ros_node
+    first_scenario, scenario = long_quick(network), network / "quick_inventory.yaml"
     records = [tmp_path / "a.csv", tmp_path / "b.csv"]
-    procs = []
+    seen = coupling_log(node, 1, ns="/quick_inventory")
+    first = start_passcoord("spawn", str(first_scenario), "--json", "--record", str(records[0]),
+                            "--domain-id", str(domain), "--insecure")   # apart by run id alone
+    spin = Spinner(node, ctx)
     try:
-        for rec in records:
-            procs.append(start_passcoord("spawn", str(scenario), "--json", "--t-final", "30", "--record", str(rec),
-                                         "--domain-id", str(domain), "--insecure"))   # apart by run id alone
-            time.sleep(1.0)
-        results = [finish(p, 300) for p in procs]
+        wait_while_running(spin, first, lambda: len(seen) > 20, 60, "the first run stepping")
+        second = start_passcoord("spawn", str(scenario), "--json", "--t-final", "10", "--record", str(records[1]),
+                                 "--domain-id", str(domain), "--insecure")
+        code, out, err = finish(second, 120)
+        assert first.poll() is None, "the first run ended before the second"
     finally:
-        for p in procs:
-            finish(p, 1) if p.poll() is None else None
-    summaries = []
-    for code, out, err in results:
-        assert code in (0, 1), err
-        summaries.append(json.loads(out))
-    assert all(s["steps"] == 3000 for s in summaries)
-    assert any(s.get("other_runs") for s in summaries), summaries     # each saw the other, and refused it
-    assert any("another run of inventory was active in domain" in err for _, _, err in results)
-    for rec in records:
-        assert_record_is_the_reference(rec, scenario, 30.0)
+        spin.close()
+        first_code, _, first_err = interrupt(first)
+    assert_interrupted(first_code, first_err)
+    assert code in (0, 1), err
+    summary = json.loads(out)
+    assert summary["steps"] == 200, summary
+    assert summary.get("other_runs"), summary          # it saw the first, and refused it
+    assert "another run of quick_inventory was active in domain" in err
+    assert_record_is_the_reference(records[1], scenario, 10.0)
+    assert assert_prefix_of_reference(records[0], first_scenario) > 20
 
 
 def peak_rss_mb(pid: int) -> float:
@@ -241,40 +274,69 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
 def test_a_frozen_agent_is_stale_in_realtime_and_the_culprit_in_lockstep(network, ros_node):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     node, domain, ctx = ros_node
-    scenario = network / "inventory.yaml"
-    stale: dict[str, float] = {}
+    scenario = long_quick(network)      # both runs are ended by the test (Ctrl-C) or by the frozen agent
+    latest: dict[str, tuple[int, str]] = {}     # the monitor's newest word on each agent: (level, message)
+    silent: dict[str, str] = {}                 # who it said was silent, once agent 3 was frozen
+    seen3 = coupling_log(node, 3, ns="/quick_inventory")
 
     def on_diag(msg) -> None:
         for st in msg.status:
-            if st.level == DiagnosticStatus.STALE and st.hardware_id == "agent_3":
-                stale.setdefault(st.name, time.monotonic())
+            if st.name.startswith("passcoord/") and st.hardware_id.startswith("agent_"):
+                latest[st.hardware_id] = (st.level, st.message)
+                if frozen and st.level == DiagnosticStatus.STALE:
+                    silent.setdefault(st.hardware_id, st.message)
+    frozen: list[bool] = []
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
     proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4",
-                           "--t-final", "60", "--domain-id", str(domain))
+                           "--domain-id", str(domain))
+    spin = Spinner(node, ctx)
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
-        time.sleep(6.0)
+        # the monitor has heard all four: none STALE (no telemetry yet) any more
+        wait_while_running(spin, proc, lambda: len(latest) == 4 and all(
+            level != DiagnosticStatus.STALE for level, _ in latest.values()), 60, "the monitor hearing every agent")
         os.kill(victim, signal.SIGSTOP)
-        frozen = time.monotonic()
-        spin_until(node, ctx, lambda: any(k.startswith("passcoord/") for k in stale), 10, "STALE from the monitor")
-        seen_after = stale[next(k for k in stale if k.startswith("passcoord/"))] - frozen
+        frozen.append(True)
+        wait_while_running(spin, proc, lambda: silent, 30, "STALE from the monitor")
         os.kill(victim, signal.SIGCONT)
-        proc.send_signal(signal.SIGINT)     # STALE was what this run was for: no need to wait out its horizon
     finally:
-        code, out, err = finish(proc, 200)
-    print(f"frozen agent 3: STALE from the monitor after {seen_after:.1f} s")
-    assert seen_after < 5.0
+        spin.close()
+        code, out, err = interrupt(proc)     # STALE was what this run was for: no need to wait out its horizon
+    assert_interrupted(code, err)
+    # the frozen agent alone, and for having been silent longer than the monitor's 2 s
+    assert list(silent) == ["agent_3"] and silent["agent_3"].startswith("silent for "), silent
+    assert float(silent["agent_3"].split()[2]) >= 2.0, silent
 
-    seen3 = coupling_log(node, 3)
+    # a reader of its own: samples of the first run still queued in the old one go there
+    seen3 = coupling_log(node, 3, ns="/quick_inventory")
+    failed = neighbour_failures(node)
     proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
+    spin = Spinner(node, ctx)
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
-        spin_until(node, ctx, lambda: len(seen3) > 20, 90, "agent 3 stepping")   # not a fixed start-up time
-        os.kill(victim, signal.SIGSTOP)
-        code, out, err = finish(proc, 60)
+        wait_while_running(spin, proc, lambda: len(seen3) > 20, 90, "agent 3 stepping")   # not a fixed start-up time
+        os.kill(victim, signal.SIGSTOP)      # lockstep: its neighbours wait for it, the run cannot end without it
+        # once a neighbour has failed over it, agent 3 may go on: spawn's end need not wait out a frozen process
+        spin.until(lambda: failed or proc.poll() is not None, 60, "a neighbour of agent 3 failing")
+        os.kill(victim, signal.SIGCONT)
     finally:
+        spin.close()
         for pid in pids_matching(str(scenario)):
             os.kill(pid, signal.SIGCONT)
+        code, out, err = finish(proc, 60)
     assert code == 3
+    assert failed and all("agent 3 lost" in text for text in failed.values()), failed
     headline = next(line for line in err.splitlines() if "run failed" in line)
     assert "agent 3 lost" in headline, err
+
+
+def neighbour_failures(node) -> dict[int, str]:
+    """The ``failed: ...`` statuses of agent 3's neighbours 2 and 4 (quick inventory), by agent, as they come."""
+    from std_msgs.msg import String
+    from passcoord_ros.qos import latched_qos
+    failed: dict[int, str] = {}
+    for i in (2, 4):
+        node.create_subscription(String, f"/quick_inventory/agent_{i}/status",
+                                 lambda msg, i=i: failed.setdefault(i, msg.data) if msg.data.startswith("failed")
+                                 else None, latched_qos())
+    return failed
