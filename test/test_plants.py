@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +21,13 @@ from passcoord_ros.core.scenario import load_scenario, scenario_from_dict
 from passcoord_ros.core.simulate import simulate
 
 from conftest import CONFIG
-from rosutil import finish, fresh_domain, pids_matching, start_passcoord, wait_for
+from rosutil import finish, fresh_domain, pids_matching, spin_until, start_passcoord, wait_for
 
 
-def external(directory: Path, agents=(2, 4), simulated: bool = True, t_final: float | None = None) -> Path:
-    raw = yaml.safe_load((CONFIG / "inventory.yaml").read_text())
+def external(directory: Path, agents=(2, 4), simulated: bool = True, t_final: float | None = None,
+             source: Path = CONFIG / "inventory.yaml") -> Path:
+    """``source`` (the paper's inventory) with agents ``agents`` on plants of their own (topic plants)."""
+    raw = yaml.safe_load(source.read_text())
     raw["graph"] = {"edges": yaml.safe_load((CONFIG / "graphs" / "fig1.yaml").read_text())["edges"]}
     if t_final:
         raw["time"]["t_final"] = t_final
@@ -98,25 +99,37 @@ def test_lockstep_with_external_plants_equals_the_split_reference_to_the_bit(net
 
 @pytest.mark.serial
 def test_realtime_with_external_plants_converges_and_nan_outputs_are_refused(network):
-    path = external(network, t_final=160.0)    # six processes at 4x on 2 cores: 1e-6 needs the extra 40 s
-    code, out, err = finish(start_passcoord("spawn", str(path), "--json", "--mode", "realtime", "--speed", "4",
-                                            "--inject-plant-nan", "50", "--domain-id", str(fresh_domain())), 240)
+    path = external(network, source=network / "quick_inventory.yaml")    # six processes at 8x on 2 cores
+    scn = load_scenario(path).with_t_final(40.0)
+    code, out, err = finish(start_passcoord("spawn", str(path), "--json", "--mode", "realtime", "--speed", "8",
+                                            "--t-final", "40", "--inject-plant-nan", "50",
+                                            "--domain-id", str(fresh_domain())), 120)
+    assert code == 0 and out.strip(), err[-3000:]
     summary = json.loads(out)
-    assert summary["converged"], summary
-    assert summary["rejected_by_reason"].get("plant_nonfinite", 0) > 100    # 2 plants, every 50th of ~12000
+    assert summary["converged"] and summary["steps"] == scn.steps, summary
+    assert np.allclose(summary["y"], scn.optimum.y_star, rtol=0, atol=scn.tolerance), summary
+    sent = 2 * scn.steps / 50                  # 2 plants, every 50th of their outputs NaN
+    # realtime readers keep the newest output only: a NaN can be superseded before it is read
+    assert summary["rejected_by_reason"].get("plant_nonfinite", 0) >= 0.5 * sent, (sent, summary)
     assert set(summary["rejected_by_reason"]) == {"plant_nonfinite"}
 
 
 @pytest.mark.serial
-def test_a_killed_plant_node_is_the_culprit(network):
+def test_a_killed_plant_node_is_the_culprit(network, ros_node):
+    from std_msgs.msg import Float64MultiArray
+    from passcoord_ros.qos import coupling_reader_qos
+    node, domain, ctx = ros_node
     path = external(network)
-    proc = start_passcoord("spawn", str(path), "--json", "--domain-id", str(fresh_domain()))
+    steps: list[float] = []       # agent 2's coupling samples: it steps only with its plant's outputs
+    node.create_subscription(Float64MultiArray, "/inventory/agent_2/coupling", lambda m: steps.append(m.data[3]),
+                             coupling_reader_qos(False))
+    proc = start_passcoord("spawn", str(path), "--json", "--domain-id", str(domain))
     try:
         victim = wait_for(lambda: pids_matching(str(path), "passcoord_ros.plant_node", "agent_id:=2"), 60,
                           "agent 2's plant")[0]
-        wait_for(lambda: len(pids_matching(str(path), "passcoord_ros.agent_node")) == 4, 60, "the agents")
-        time.sleep(2.0)
-        os.kill(victim, signal.SIGKILL)
+        spin_until(node, ctx, lambda: len(steps) > 20 or proc.poll() is not None, 90, "agent 2 stepping")
+        assert proc.poll() is None, "the run ended before the plant was killed"   # 12000 lockstep steps
+        os.kill(victim, signal.SIGKILL)      # agent 2 cannot step on without it: the run cannot end well
     finally:
         code, out, err = finish(proc, 120)
     assert code == 3

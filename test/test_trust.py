@@ -18,7 +18,7 @@ import pytest
 
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
-from passcoord_ros.core.simulate import simulate, simulate_sampled
+from passcoord_ros.core.simulate import simulate
 
 from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, refusals, spin_until,
                      start_passcoord, wait_while_running)
@@ -66,6 +66,7 @@ class Forger:
 
 
 def coupling_watch(node, agent: int, ns: str = "/inventory") -> list[list[float]]:
+    """Every sample on agent ``agent``'s coupling topic in namespace ``ns``, as it comes."""
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_reader_qos
     seen: list[list[float]] = []
@@ -167,20 +168,26 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
 
 @pytest.mark.serial
 def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_node):
-    from std_msgs.msg import Float64MultiArray, String
+    from std_msgs.msg import Float64, Float64MultiArray, String
     from passcoord_ros.messages import TELEMETRY_FIELDS, encode_status, encode_telemetry
     from passcoord_ros.qos import latched_qos, telemetry_qos
     node, domain, ctx = ros_node
-    scenario = network / "inventory.yaml"
-    seen = coupling_watch(node, 1)
-    status = {i: node.create_publisher(String, f"/inventory/agent_{i}/status", latched_qos()) for i in (1, 2, 3, 4)}
-    tel = {i: node.create_publisher(Float64MultiArray, f"/inventory/agent_{i}/telemetry", telemetry_qos())
+    scenario = network / "quick_inventory.yaml"
+    scn = load_scenario(scenario)
+    seen = coupling_watch(node, 1, ns="/quick_inventory")
+    errors: list[float] = []        # the monitor's max |y - y*|, 4 times a second
+    node.create_subscription(Float64, "/quick_inventory/max_error", lambda m: errors.append(m.data), 50)
+    status = {i: node.create_publisher(String, f"/quick_inventory/agent_{i}/status", latched_qos())
+              for i in (1, 2, 3, 4)}
+    tel = {i: node.create_publisher(Float64MultiArray, f"/quick_inventory/agent_{i}/telemetry", telemetry_qos())
            for i in (1, 2, 3, 4)}
-    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--t-final", "90",
+    # 7.5 s of wall clock: the monitor's progress lines (one at once, then every 5 s), its max_error 30 times
+    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--t-final", "30",
                            "--domain-id", str(domain))   # not --json: the monitor's lines come to stderr
     forger = Forger(node, ctx)
+    spin = Spinner(node, ctx)
     try:
-        spin_until(node, ctx, lambda: len(seen) > 5, 90, "the start")
+        spin.until(lambda: len(seen) > 5, 90, "the start")
         run, epoch = int(seen[-1][1]), int(seen[-1][2])
 
         def forge():
@@ -192,16 +199,20 @@ def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_no
                 values[TELEMETRY_FIELDS.index("run")] = float(run)
                 tel[i].publish(encode_telemetry(tuple(values)))
         forger.run(0.05, forge)
-        code, out, err = finish(proc, 240)
+        spin.until(lambda: proc.poll() is not None, 120, "the run's end")    # this node takes max_error meanwhile
+        code, out, err = finish(proc, 30)
     finally:
+        spin.close()
         forger.join()
     assert forger.sent > 20
-    assert code in (0, 1), err
+    assert code == 0, err
     final = float(out.split("max |y_i - y_i*| = ")[1].split()[0])
-    assert final < 1e-4, out                       # the agents' own result: near y* (realtime, a loaded host)
+    assert final <= scn.tolerance, out             # the agents' own result: within the tolerance of y*
+    # forged y = 100 would show as an error near 98, at any report while the forgeries went on
+    assert len(errors) > 10 and max(errors) < 10, errors
     progress = [float(line.split("max |y - y*| = ")[1].split()[0]) for line in err.splitlines()
                 if "progress:" in line and "max |y - y*| = " in line]
-    # forged y = 100 would show as an error near 98; a forged done or leaving as an early verdict or a partition
+    # a forged done or leaving would show as an early verdict or a partition
     assert progress and max(progress[len(progress) // 2:]) < 0.1, progress
     assert "partitioned" not in err and "announced it leaves" not in err, err
     lines = err.splitlines()
@@ -214,19 +225,20 @@ def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_no
 @pytest.mark.serial
 def test_two_realtime_runs_with_one_run_id_in_one_domain_have_separate_verdicts(network):
     from rosutil import fresh_domain
-    scenario, domain = network / "inventory.yaml", fresh_domain()
-    # 60 s of the 120: the reference is within 3e-4 of y* by then, the bound below is 0.01
-    procs = [start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4", "--t-final", "60",
+    scenario, domain = network / "quick_inventory.yaml", fresh_domain()
+    scn = load_scenario(scenario).with_t_final(40.0)
+    # started together, 5 s of wall clock each: they overlap for far longer than a start-up's skew
+    procs = [start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "8", "--t-final", "40",
                              "--run-id", "4242", "--domain-id", str(domain)) for _ in range(2)]
-    results = [finish(p, 240) for p in procs]
-    ref = simulate_sampled(load_scenario(scenario))
+    results = [finish(p, 120) for p in procs]
     for code, out, err in results:
         summary = summary_of(out, err)
-        assert summary["steps"] == 6000, summary
+        assert summary["steps"] == scn.steps, summary
         # each run's agents refused the other's samples (signed under another key)
         assert summary["rejected_by_reason"].get("auth", 0) > 0, summary
-        # and each reaches y* of its own (two runs on 2 cores lag: realtime ages grow, so not to 1e-6)
-        assert max(abs(y - s) for y, s in zip(summary["y"], ref.y_star)) < 0.01, summary
+        # and each reaches y* of its own, within the scenario's tolerance
+        assert code == 0 and summary["converged"], summary
+        assert np.allclose(summary["y"], scn.optimum.y_star, rtol=0, atol=scn.tolerance), summary
 
 
 def test_the_agents_log_takes_every_level_in_any_order(capfd):
