@@ -35,7 +35,10 @@ def test_a_realtime_run_split_across_two_hosts_converges_to_its_tolerance(two_ho
     scn = load_scenario(scenario)
     env = dict(os.environ, FASTDDS_BUILTIN_TRANSPORTS="UDPv4", ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
                PYTHONPATH=str(ROOT))
+    # to t = 40 s: the reference is within 1e-4 from t = 20 s, and values a step or two old over the veth
+    # slow it down (one run in CI ended NOT converged at the quick scenario's 25 s)
     cmd = [sys.executable, "-m", "passcoord_ros.cli", "spawn", str(scenario), "--mode", "realtime", "--speed", "4",
+           "--t-final", "40",
            "--json", "--domain-id", str(fresh_domain()), "--auth-key", str(_key(tmp_path)),
            "--run-id", str(int.from_bytes(os.urandom(5), "big"))]
     runs = [subprocess.Popen([IP, "netns", "exec", host, *cmd, *part], cwd=ROOT, env=env,
