@@ -210,7 +210,9 @@ def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path
     spin = Spinner(node, ctx)
     try:
         wait_while_running(spin, first, lambda: len(seen) > 20, 60, "the first run stepping")
-        second = start_passcoord("spawn", str(scenario), "--json", "--t-final", "10", "--record", str(records[1]),
+        # 1000 lockstep steps: its agents meet the first run's writers (and refuse their latched samples) when
+        # discovery matches them, which 200 steps (10 s) outran once in CI; a horizon, not an event (noted)
+        second = start_passcoord("spawn", str(scenario), "--json", "--t-final", "50", "--record", str(records[1]),
                                  "--domain-id", str(domain), "--insecure")
         code, out, err = finish(second, 120)
         assert first.poll() is None, "the first run ended before the second"
@@ -220,10 +222,10 @@ def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path
     assert_interrupted(first_code, first_err)
     assert code in (0, 1), err
     summary = json.loads(out)
-    assert summary["steps"] == 200, summary
+    assert summary["steps"] == 1000, summary
     assert summary.get("other_runs"), summary          # it saw the first, and refused it
     assert "another run of quick_inventory was active in domain" in err
-    assert_record_is_the_reference(records[1], scenario, 10.0)
+    assert_record_is_the_reference(records[1], scenario, 50.0)
     assert assert_prefix_of_reference(records[0], first_scenario) > 20
 
 
