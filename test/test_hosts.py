@@ -77,6 +77,22 @@ def _run_on(host: str, args: list[str], env: dict, log: Path) -> subprocess.Pope
                             stdout=open(log, "w"), stderr=subprocess.STDOUT)
 
 
+def summaries_of(runs: list[subprocess.Popen], codes: tuple[int, ...]) -> list[dict]:
+    """Each part's ``--json`` summary, its exit status one of ``codes``; every part killed if one is not."""
+    outs = []
+    try:
+        for r in runs:
+            out, err = r.communicate(timeout=180)
+            assert r.returncode in codes, err[-3000:]
+            outs.append(json.loads(out))
+    finally:
+        for r in runs:
+            if r.poll() is None:
+                r.kill()
+                r.wait(10)
+    return outs
+
+
 @pytest.mark.parametrize("discovery", ["multicast", "server"])
 def test_agents_on_two_hosts_equal_the_reference(two_hosts, network, tmp_path, discovery):
     hosts, addrs = two_hosts
@@ -132,17 +148,7 @@ def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
             subprocess.Popen([IP, "netns", "exec", hosts[1], *cmd, "--agents", "3,4", "--no-monitor",
                               "--record", str(tmp_path / "b.csv")], cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
-    outs = []
-    try:
-        for r in runs:
-            out, err = r.communicate(timeout=180)
-            assert r.returncode in (0, 1), err[-3000:]
-            outs.append(json.loads(out))
-    finally:
-        for r in runs:
-            if r.poll() is None:
-                r.kill()
-                r.wait(10)
+    outs = summaries_of(runs, (0, 1))
     assert outs[0]["ids"] == [1, 2] and outs[1]["ids"] == [3, 4]
     ref = simulate_sampled(load_scenario(scenario).with_t_final(10.0))
     for path, agents in ((tmp_path / "a.csv", (1, 2)), (tmp_path / "b.csv", (3, 4))):

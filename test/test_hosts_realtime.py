@@ -6,7 +6,6 @@ converge in seconds of realtime.
 """
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -16,7 +15,7 @@ import pytest
 from passcoord_ros.core.scenario import load_scenario
 
 from rosutil import ROOT, fresh_domain
-from test_hosts import IP, two_hosts  # noqa: F401 - the fixture, found by its name
+from test_hosts import IP, summaries_of, two_hosts  # noqa: F401 - the fixture, found by its name
 
 pytestmark = pytest.mark.serial   # realtime: wall-clock timing
 
@@ -44,17 +43,7 @@ def test_a_realtime_run_split_across_two_hosts_converges_to_its_tolerance(two_ho
     runs = [subprocess.Popen([IP, "netns", "exec", host, *cmd, *part], cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             for host, part in ((hosts[0], ["--agents", "1,2"]), (hosts[1], ["--agents", "3,4", "--no-monitor"]))]
-    outs = []
-    try:
-        for r in runs:
-            out, err = r.communicate(timeout=180)
-            assert r.returncode == 0, err[-3000:]
-            outs.append(json.loads(out))
-    finally:
-        for r in runs:
-            if r.poll() is None:
-                r.kill()
-                r.wait(10)
+    outs = summaries_of(runs, (0,))
     assert [o["ids"] for o in outs] == [[1, 2], [3, 4]] and all(o["mode"] == "realtime" for o in outs)
     for out in outs:
         for agent, y in zip(out["ids"], out["y"]):
