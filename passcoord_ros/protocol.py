@@ -376,8 +376,14 @@ class LockstepInbox:
             waiting = self.waiting()
             culprit = waiting[0] if len(waiting) == 1 else None
             return self._fail(Failure("stalled", culprit, f"no step {self.k} from {waiting} for "
-                                                          f"{self.stall_timeout:g} s"))
+                                                          f"{self.stall_timeout:g} s" + self._heard_of(waiting)))
         return None
+
+    def _heard_of(self, waiting: list[int]) -> str:
+        """What a stall's line adds: the awaited neighbours never heard at all, and what was refused."""
+        never = [j for j in waiting if self.nb.links[j].heard is None]
+        refused = dict(sorted(self.nb.rejected.items()))
+        return (f"; never heard from {never}" if never else "") + (f"; refused {refused}" if refused else "")
 
     def forget(self, j: int) -> None:
         """Neighbour j is no longer one (a scenario edit): its samples and its rules go."""

@@ -117,6 +117,15 @@ def test_lockstep_stall_names_the_one_neighbour_it_waits_for():
     assert ib.tick(29.0) is None
     f = ib.tick(30.5)
     assert (f.cause, f.culprit) == ("stalled", 3) and ib.waiting() == [3]
+    assert f.detail.endswith("no step 0 from [3] for 30 s; never heard from [3]"), f.detail    # the stall's facts
+
+
+def test_a_stall_says_what_was_refused_meanwhile():
+    ib = lockstep()
+    ib.offer(1, genuine(1, 0), 0.0, NOW_WALL)
+    ib.nb.reject("auth", count=2)
+    f = ib.tick(30.5)
+    assert f.detail.endswith("never heard from [3]; refused {'auth': 2}"), f.detail
 
 
 def test_lockstep_finishes_with_every_final_sample():
