@@ -190,3 +190,17 @@ def assert_interrupted(code: int, err: str) -> None:
     """The run ended as Ctrl-C ends it (exit 3, one reason), and for no other reason."""
     failed = [line for line in err.splitlines() if "run failed" in line]
     assert code == 3 and failed == ["spawn: run failed: interrupted (Ctrl-C)"], err[-3000:]
+
+
+def split_run_flags(tmp_path: Path, domain: int) -> tuple[str, ...]:
+    """The flags every part of one run split in two spawns shares (as across hosts): domain, key, run id.
+
+    A lockstep run split so (``--agents 1,2,3`` with the monitor, then ``--agents 4 --no-monitor``)
+    takes no step until the test starts the second part: what must happen before the run's end
+    (a reader discovering the monitor, a monitor's restart) is then awaited as an event, never
+    raced against the run's horizon.
+    """
+    key = tmp_path / "split_run.key"
+    key.write_text(os.urandom(32).hex())
+    key.chmod(0o600)
+    return ("--domain-id", str(domain), "--auth-key", str(key), "--run-id", str(int.from_bytes(os.urandom(5), "big")))

@@ -5,6 +5,7 @@ keyed by node name and by ``/**``, the verdict on /rosout, QoS overrides, bags.
 """
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -14,7 +15,7 @@ import pytest
 
 from passcoord_ros.node_params import AGENT, MONITOR
 
-from rosutil import ROOT, finish, ros_env, spin_until, start_passcoord
+from rosutil import ROOT, finish, ros_env, spin_until, split_run_flags, start_passcoord
 from test_faults import start_agent, stop_all
 
 
@@ -90,33 +91,40 @@ def test_unknown_and_bad_parameters_are_refused_by_name(network, module, args, e
     assert len(lines) == 1 and lines[0].startswith(expected), proc.stderr
 
 
-def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_node):
+def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_node, tmp_path):
     from rcl_interfaces.msg import Log
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     node, domain, ctx = ros_node
     seen: list[tuple[str, str]] = []
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     node.create_subscription(Log, "/rosout", lambda m: seen.append((m.name, m.msg)), qos)
-    scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
+    scenario = network / "quick_inventory.yaml"   # converges in 500 steps: its verdict in seconds
+    # A run of 500 steps may end before a reader that joins it discovers the monitor (nobody can wait for a
+    # reader it does not know): agent 4, without which nobody steps, starts once this reader heard the monitor.
+    common = ("--json", *split_run_flags(tmp_path, domain))
+    first = start_passcoord("spawn", str(scenario), "--agents", "1,2,3", *common)
+    procs = [first]
     try:
-        spin_until(node, ctx, lambda: proc.poll() is not None, 120, "the run")
+        spin_until(node, ctx, lambda: any(n == "quick_inventory.monitor" for n, _ in seen) or first.poll() is not None,
+                   60, "the monitor's first line on /rosout")
+        procs.append(start_passcoord("spawn", str(scenario), "--agents", "4", "--no-monitor", *common))
+        spin_until(node, ctx, lambda: all(p.poll() is not None for p in procs), 120, "the run")
         spin_until(node, ctx, lambda: any("verdict" in m for _, m in seen), 10, "the verdict on /rosout")
     finally:
-        finish(proc, 30)
+        for p in procs:
+            finish(p, 30)
     verdict = next(m for n, m in seen if "verdict" in m)
     assert verdict.startswith("verdict: converged: max |y - y*| = ")
-    assert any(n == "inventory.monitor" and m.startswith("progress: t = ") for n, m in seen)
+    assert any(n == "quick_inventory.monitor" and m.startswith("progress: t = ") for n, m in seen)
 
     seen.clear()
     from std_msgs.msg import Float64MultiArray
     samples3: list = []
-    node.create_subscription(Float64MultiArray, "/inventory/agent_3/coupling", samples3.append, 10)
-    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
+    node.create_subscription(Float64MultiArray, "/quick_inventory/agent_3/coupling", samples3.append, 10)
+    # a horizon no run reaches: it ends by agent 3's failure, whenever the test gets to freeze it
+    proc = start_passcoord("spawn", str(scenario), "--json", "--t-final", "1000", "--domain-id", str(domain))
     try:
         from rosutil import pids_matching, wait_for
-        import os
-        import signal
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3")[0]
         spin_until(node, ctx, lambda: len(samples3) > 20, 90, "agent 3 stepping")   # not a fixed start-up time
         os.kill(victim, signal.SIGSTOP)     # frozen: its neighbours find out, and say so
@@ -125,7 +133,8 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
         for pid in pids_matching(str(scenario)):
             os.kill(pid, signal.SIGCONT)
         finish(proc, 60)
-    assert any(n in ("inventory.agent_2", "inventory.agent_4") and "agent 3 lost" in m for n, m in seen), seen[-5:]
+    neighbours = ("quick_inventory.agent_2", "quick_inventory.agent_4")
+    assert any(n in neighbours and "agent 3 lost" in m for n, m in seen), seen[-5:]
 
 
 def test_a_bag_of_the_run_equals_its_record_to_the_bit(network, tmp_path):

@@ -26,7 +26,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 
 from conftest import CONFIG
-from rosutil import ROOT, finish, fresh_domain, pids_matching, start_passcoord, wait_for
+from rosutil import ROOT, finish, fresh_domain, pids_matching, split_run_flags, start_passcoord, wait_for
 
 
 def strict_json(text: str) -> dict:
@@ -462,24 +462,6 @@ def test_a_user_plant_that_raises_during_the_run_is_named_without_a_traceback(tm
     assert "ZeroDivisionError: the user's model broke" in proc.stderr
 
 
-def test_spawn_restarts_a_monitor_that_dies(network, tmp_path):
-    scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
-    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--t-final", "60",
-                           "--domain-id", str(fresh_domain()))
-    try:
-        first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
-        wait_until_stepping(str(scenario))          # the monitor dies while the run goes on
-        os.kill(first, signal.SIGKILL)
-        again = wait_for(lambda: [p for p in pids_matching(str(scenario), "passcoord_ros.monitor_node")
-                                  if p != first], 30, "a new monitor")
-    finally:
-        code, out, err = finish(proc, 180)
-    assert again and "spawn: the monitor died (killed by signal 9); restarting it (restart 1)" in err
-    # the run itself went on, to the end, and the new monitor gave the verdict (60 s: not yet within 1e-6)
-    assert code in (0, 1) and "verdict: " in err, err
-    assert assert_prefix_of_reference(record, scenario) == 6001
-
-
 @pytest.mark.parametrize("value", ["abc", "-1", "233", "4 2"])
 def test_a_bad_ros_domain_id_in_the_environment_is_refused(network, value):
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=value, PYTHONPATH=str(ROOT))
@@ -519,24 +501,40 @@ def test_a_bag_that_cannot_fit_is_refused_before_anything_starts(network, tmp_pa
         assert len(err.splitlines()) == 1 and not agents_started(str(scenario)) and not (fs / "bag").exists()
 
 
-def test_spawn_restarts_a_monitor_stopped_by_sigterm(network, tmp_path):
-    """Every child's death is treated alike whatever the signal: SIGTERM as SIGKILL."""
-    scenario, record = network / "inventory.yaml", tmp_path / "run.csv"
-    # 120 s: the restarted monitor must be up before the run ends, also on a fast machine
-    proc = start_passcoord("spawn", str(scenario), "--record", str(record), "--t-final", "120",
-                           "--domain-id", str(fresh_domain()))
+def test_spawn_restarts_a_monitor_killed_or_stopped_and_the_last_one_gives_the_verdict(network, tmp_path):
+    """The monitor killed (SIGKILL), its successor stopped (SIGTERM): every death alike, each restarted.
+
+    The run is split as across hosts (agents 1-3 with the monitor, then agent 4 alone), so that
+    nobody steps until agent 4 starts, once the third monitor is up: the restarts are awaited, not
+    raced against the run's end. That monitor, which saw none of its predecessors, gives the verdict.
+    """
+    scenario, rec = network / "quick_inventory.yaml", tmp_path
+    common = split_run_flags(tmp_path, fresh_domain())
+
+    def monitors() -> list[int]:
+        return pids_matching(str(scenario), "passcoord_ros.monitor_node")
+    procs = [start_passcoord("spawn", str(scenario), "--agents", "1,2,3", "--record", str(rec / "a.csv"), *common)]
+    seen: list[int] = []
     try:
-        first = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.monitor_node"), 60, "the monitor")[0]
-        wait_until_stepping(str(scenario))          # the monitor is stopped while the run goes on
-        os.kill(first, signal.SIGTERM)
-        again = wait_for(lambda: [p for p in pids_matching(str(scenario), "passcoord_ros.monitor_node")
-                                  if p != first], 30, "a new monitor")
+        for sig in (signal.SIGKILL, signal.SIGTERM):
+            monitor = wait_for(lambda: [p for p in monitors() if p not in seen], 60, f"monitor {len(seen) + 1}")[0]
+            seen.append(monitor)
+            os.kill(monitor, sig)
+        wait_for(lambda: [p for p in monitors() if p not in seen], 60, "the third monitor")
+        procs.append(start_passcoord("spawn", str(scenario), "--agents", "4", "--no-monitor",
+                                     "--record", str(rec / "b.csv"), *common))
     finally:
-        code, out, err = finish(proc, 180)
-    assert again and "spawn: the monitor died (" in err and "); restarting it (restart 1)" in err, err
+        ended = [finish(p, 120) for p in procs]
+    (code, _, err), (code4, _, err4) = ended
+    assert "spawn: the monitor died (killed by signal 9); restarting it (restart 1)" in err, err
+    assert "spawn: the monitor died (" in err and "); restarting it (restart 2)" in err, err
     assert "Traceback" not in err
-    assert code in (0, 1) and "verdict: " in err, err
-    assert assert_prefix_of_reference(record, scenario) == 12001
+    assert (code, code4) == (0, 0) and "verdict: converged" in err, (err, err4)
+    ref = simulate_sampled(load_scenario(scenario))
+    for path, agents in ((rec / "a.csv", (1, 2, 3)), (rec / "b.csv", (4,))):
+        data = read_record(path)
+        for agent in agents:          # the whole run, to the bit
+            assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, agent - 1]), agent
 
 
 def listening(port: int) -> bool:
