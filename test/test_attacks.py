@@ -13,7 +13,6 @@ import array
 import json
 import os
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,8 @@ from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, int
 
 #: The bound the README promises for an agent process under a flood of 10 MB samples.
 FLOOD_RSS_BOUND_MB = 200.0
+#: How many 10 MB samples the flood sends at once: 200 MB, beyond that bound if they were kept.
+FLOOD_SAMPLES = 20
 
 
 def coupling_log(node, agent: int, keep_raw: list | None = None, ns: str = "/inventory") -> list[list[float]]:
@@ -63,11 +64,21 @@ def long_quick(network: Path) -> Path:
     return path
 
 
-def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float | None) -> None:
-    ref = simulate_sampled(load_scenario(scenario).with_t_final(t_final))
+def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float | None, whole: bool = True) -> None:
+    """Check that each agent's ``y`` in ``record`` equals the reference's at every step.
+
+    The steps are those of the horizon ``t_final`` (None: the scenario's), or, not ``whole`` (a run the test
+    ended), as many as the run made (at least one).
+    """
     data = read_record(record)
+    scn = load_scenario(scenario)
+    if not whole:
+        t_final = int(data["step"].max()) * scn.dt
+    ref = simulate_sampled(scn.with_t_final(t_final))
     for n, agent in enumerate(ref.ids):
-        assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n]), agent
+        y = data["y"][data["agent"] == agent]
+        assert y.size > 1 and (y.size == ref.y.shape[0] or not whole), (agent, y.size, ref.y.shape)
+        assert np.array_equal(y, ref.y[:y.size, n]), agent
 
 
 @pytest.mark.serial
@@ -240,36 +251,39 @@ def peak_rss_mb(pid: int) -> float:
 
 
 def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, tmp_path, ros_node):
+    """Agent 2 is sent 20 samples of 10 MB at once on agent 1's topic; once it refused them all, Ctrl-C."""
     from rclpy.qos import HistoryPolicy
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_reader_qos
     node, domain, ctx = ros_node
-    scenario, record = network / "inventory.yaml", tmp_path / "flood.csv"
+    scenario, record = long_quick(network), tmp_path / "flood.csv"     # a horizon no run reaches: the test ends it
     proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--domain-id", str(domain))
+    diag = diagnostics_watch(node)
     qos = coupling_reader_qos(True)
     qos.history = HistoryPolicy.KEEP_ALL      # the writer keeps every sample until it is acknowledged
-    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", qos)
+    pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_1/coupling", qos)
     big = Float64MultiArray(data=array.array("d", bytes(10_000_000)))
-    peak, sent = 0.0, 0
+    spin = Spinner(node, ctx)
+    sent = 0
+
+    def oversized() -> int:
+        return refusals(diag.get("quick_inventory/agent_2/inputs")).get("oversized", 0)
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[2]"), 60, "agent 2")[0]
-        spin_until(node, ctx, lambda: pub.get_subscription_count() >= 1, 60, "agent 2's reader")
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 6.0 and proc.poll() is None:
+        spin.until(lambda: pub.get_subscription_count() >= 1, 60, "agent 2's reader")
+        for _ in range(FLOOD_SAMPLES):    # at once: agent 2 holding them would pass the bound
             pub.publish(big)
             sent += 1
-            peak = max(peak, peak_rss_mb(victim))
-        while proc.poll() is None:
-            peak = max(peak, peak_rss_mb(victim))
-            time.sleep(0.05)
+        # its lockstep reader keeps all (a flood cannot push a genuine sample out): each one taken is refused
+        wait_while_running(spin, proc, lambda: oversized() >= sent, 120, f"agent 2 refusing all {sent} samples")
+        assert oversized() == sent
+        peak = peak_rss_mb(victim)        # VmHWM: the peak since the process began
     finally:
-        code, out, err = finish(proc, 300)
-    assert code in (0, 1), err
-    summary = json.loads(out)
-    assert sent >= 10 and summary["rejected_by_reason"].get("oversized", 0) >= 5, (sent, summary)
+        code, out, err = interrupt(proc)
+    assert_interrupted(code, err)
     print(f"flood: {sent} samples of 10 MB, agent 2 peaked at {peak:.0f} MB")
     assert 0 < peak < FLOOD_RSS_BOUND_MB, f"agent 2 peaked at {peak:.0f} MB under {sent} samples of 10 MB"
-    assert_record_is_the_reference(record, scenario, None)    # and not one bit of its trajectory changed
+    assert_record_is_the_reference(record, scenario, None, whole=False)    # not one bit of its trajectory changed
 
 
 @pytest.mark.serial

@@ -77,6 +77,15 @@ def stream_messages(path: Path) -> tuple[dict[int, str], list[Message], bool]:
     return channels, messages, False
 
 
+def coupling_on_disk(path: Path) -> bool:
+    """Whether the (growing) MCAP file holds a coupling sample in a closed chunk already."""
+    try:
+        channels, messages, _ = stream_messages(path)
+    except Exception:           # noqa: BLE001 - a record being written: nothing readable yet
+        return False
+    return any(channels.get(m.channel_id, "").endswith("/coupling") for m in messages)
+
+
 def writer(bag: Path, *args: str, **kw) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.Popen([sys.executable, "-c", WRITER, str(bag), *args], stdout=subprocess.PIPE, text=True,
@@ -271,7 +280,7 @@ def test_the_run_bag_has_rosout_the_offered_qos_and_plots_under_a_bag_name(netwo
 
 
 def test_a_recorder_killed_mid_run_leaves_a_readable_mcap(network, tmp_path):
-    """Kill the recorder a few seconds into a realtime run: its complete chunks decode.
+    """Kill the recorder once a chunk of coupling samples is on disk in a realtime run: its complete chunks decode.
 
     Realtime writes about 60 kB/s: chunks close every second, channels first; rosbags' own
     1 MiB chunk, with the schemas inside, would still be open.
@@ -282,9 +291,8 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_mcap(network, tmp_path):
     try:
         rec = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.bag_node"), 60, "the recorder")[0]
         mcap = bag / "killed_bag.mcap"
-        wait_for(lambda: mcap.exists(), 90, "the recorder's bag")
-        time.sleep(5.0)                                 # a few seconds of recording, then the fault
-        os.kill(rec, signal.SIGKILL)
+        wait_for(lambda: mcap.exists() and coupling_on_disk(mcap), 90, "a closed chunk of coupling samples")
+        os.kill(rec, signal.SIGKILL)                    # the fault, once there is something to keep
     finally:
         finish(proc, 180)
     channels, messages, cut = stream_messages(mcap)
