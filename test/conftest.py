@@ -57,3 +57,26 @@ def ros_node():
     yield node, domain, ctx
     node.destroy_node()
     rclpy.try_shutdown(context=ctx)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With PASSCOORD_TEST_CPU_LOG set: each test's CPU seconds (its own and its waited-for processes') appended there.
+
+    The suite is CPU-bound on small machines: this is where its time goes, whatever else the machine runs.
+    """
+    import os
+    log = os.environ.get("PASSCOORD_TEST_CPU_LOG")
+    if not log:
+        yield
+        return
+    import resource
+    import time
+
+    def cpu() -> float:
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    c0, t0 = cpu(), time.monotonic()
+    yield
+    with open(log, "a") as f:
+        f.write(f"{cpu() - c0:.2f} {time.monotonic() - t0:.2f} {item.nodeid}\n")
