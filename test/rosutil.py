@@ -10,6 +10,8 @@ import time
 import zlib
 from pathlib import Path
 
+import yaml
+
 ROOT = Path(__file__).resolve().parent.parent
 _counter = itertools.count()
 
@@ -204,3 +206,16 @@ def split_run_flags(tmp_path: Path, domain: int) -> tuple[str, ...]:
     key.write_text(os.urandom(32).hex())
     key.chmod(0o600)
     return ("--domain-id", str(domain), "--auth-key", str(key), "--run-id", str(int.from_bytes(os.urandom(5), "big")))
+
+
+#: A lockstep horizon no test run reaches (20000 steps of the quick inventory): the test ends the run itself.
+LONG_T_FINAL = 1000.0
+
+
+def long_quick(network: Path) -> Path:
+    """The quick inventory (same name, same topics) with the horizon LONG_T_FINAL, beside it in ``network``."""
+    raw = yaml.safe_load((network / "quick_inventory.yaml").read_text())
+    raw["time"]["t_final"] = LONG_T_FINAL
+    path = network / "quick_inventory_long.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path

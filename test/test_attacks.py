@@ -17,15 +17,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import encode_coupling
 
-from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, pids_matching, rclpy_duration,
-                     refusals, spin_until, start_passcoord, wait_for, wait_while_running)
+from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, long_quick, pids_matching,
+                     rclpy_duration, refusals, spin_until, split_run_flags, start_passcoord, wait_for,
+                     wait_while_running)
 
 #: The bound the README promises for an agent process under a flood of 10 MB samples.
 FLOOD_RSS_BOUND_MB = 200.0
@@ -51,24 +51,12 @@ def coupling_log(node, agent: int, keep_raw: list | None = None, ns: str = "/inv
     return seen
 
 
-#: A horizon the quick inventory's runs here never reach: the test ends them (Ctrl-C) once it has its event.
-LONG_T_FINAL = 1000.0
-
-
-def long_quick(network: Path) -> Path:
-    """The quick inventory (same name, same topics) with the horizon LONG_T_FINAL, beside it in ``network``."""
-    raw = yaml.safe_load((network / "quick_inventory.yaml").read_text())
-    raw["time"]["t_final"] = LONG_T_FINAL
-    path = network / "quick_inventory_long.yaml"
-    path.write_text(yaml.safe_dump(raw, sort_keys=False))
-    return path
-
-
-def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float | None, whole: bool = True) -> None:
+def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float | None, whole: bool = True,
+                                   agents: tuple[int, ...] | None = None) -> None:
     """Check that each agent's ``y`` in ``record`` equals the reference's at every step.
 
     The steps are those of the horizon ``t_final`` (None: the scenario's), or, not ``whole`` (a run the test
-    ended), as many as the run made (at least one).
+    ended), as many as the run made (at least one). The agents are ``agents`` (a part of a split run), or all.
     """
     data = read_record(record)
     scn = load_scenario(scenario)
@@ -76,6 +64,8 @@ def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float 
         t_final = int(data["step"].max()) * scn.dt
     ref = simulate_sampled(scn.with_t_final(t_final))
     for n, agent in enumerate(ref.ids):
+        if agents is not None and agent not in agents:
+            continue
         y = data["y"][data["agent"] == agent]
         assert y.size > 1 and (y.size == ref.y.shape[0] or not whole), (agent, y.size, ref.y.shape)
         assert np.array_equal(y, ref.y[:y.size, n]), agent
@@ -126,39 +116,53 @@ def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(netw
 
 
 def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network, tmp_path, ros_node):
+    """Eight signed samples of agent 2 from a first run, replayed to the second run's agents before agent 2 starts.
+
+    The second run is split (agents 1, 3, 4 with the monitor, then agent 2 alone, as across hosts): agent
+    2's neighbours take no step until it starts, which the test does once each has refused the replay
+    (its ``/diagnostics`` counts): the refusals are awaited, not raced against the run's end.
+    """
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_qos
     node, domain, ctx = ros_node
-    key = tmp_path / "key"
-    key.write_bytes(os.urandom(32).hex().encode())
-    key.chmod(0o600)
-    scenario = network / "inventory.yaml"
+    common = split_run_flags(tmp_path, domain)          # the key both runs are signed with; the second's run id
+    key = common[common.index("--auth-key") + 1]
+    scenario = network / "quick_inventory.yaml"         # 500 lockstep steps a run
     captured: list = []
-    coupling_log(node, 2, captured)
-    first = start_passcoord("spawn", str(scenario), "--json", "--t-final", "20", "--auth-key", str(key),
-                            "--domain-id", str(domain))
+    coupling_log(node, 2, captured, ns="/quick_inventory")
+    first = start_passcoord("spawn", str(scenario), "--json", "--auth-key", key, "--domain-id", str(domain))
     try:
         spin_until(node, ctx, lambda: first.poll() is not None and len(captured) >= 8, 120, "the first run")
     finally:
         finish(first, 30)
     # The attacker's writer holds eight signed samples of the first run and hands them to every
     # reader that matches it: the new run's agents get them before agent 2's first genuine sample.
-    replay = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_qos(8))
+    replay = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_2/coupling", coupling_qos(8))
     for msg in captured[:8]:
         replay.publish(msg)
-    record = tmp_path / "second.csv"
-    second = start_passcoord("spawn", str(scenario), "--json", "--t-final", "20", "--auth-key", str(key),
-                             "--record", str(record), "--domain-id", str(domain))
+    diag = diagnostics_watch(node)                      # the second run's statuses only: the first one is over
+    records = [tmp_path / "a.csv", tmp_path / "b.csv"]
+    procs = [start_passcoord("spawn", str(scenario), "--json", "--agents", "1,3,4", "--record", str(records[0]),
+                             *common)]
+    spin = Spinner(node, ctx)
     try:
-        spin_until(node, ctx, lambda: second.poll() is not None, 120, "the second run")
+        wait_while_running(spin, procs[0], lambda: all(
+            refusals(diag.get(f"quick_inventory/agent_{i}/inputs")).get("run", 0) > 0 for i in (1, 3, 4)),
+            120, "agents 1, 3 and 4 refusing the replay")
+        procs.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "2", "--no-monitor",
+                                     "--record", str(records[1]), *common))
+        spin.until(lambda: all(p.poll() is not None for p in procs), 120, "the second run's end")
     finally:
-        code, out, err = finish(second, 30)
-    assert code in (0, 1), err
-    summary = json.loads(out)
-    assert summary["steps"] == 2000
+        spin.close()
+        ended = [finish(p, 30) for p in procs]
+    (code, out, err), (code2, out2, err2) = ended
+    assert (code, code2) == (0, 0), (err[-2000:], err2[-2000:])
+    summary, summary2 = json.loads(out), json.loads(out2)
+    assert summary["steps"] == summary2["steps"] == load_scenario(scenario).steps
     assert summary["rejected_by_reason"].get("run", 0) >= 3, summary["rejected_by_reason"]
-    assert set(summary["rejected_by_reason"]) == {"run"}
-    assert_record_is_the_reference(record, scenario, 20.0)
+    assert set(summary["rejected_by_reason"]) == {"run"} and set(summary2["rejected_by_reason"]) <= {"run"}
+    assert_record_is_the_reference(records[0], scenario, None, agents=(1, 3, 4))
+    assert_record_is_the_reference(records[1], scenario, None, agents=(2,))
 
 
 def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(network, tmp_path, ros_node):

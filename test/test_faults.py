@@ -23,8 +23,9 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.messages import Rejected, decode_coupling
 
-from rosutil import (ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain, interrupt, kill_group,
-                     pids_matching, refusals, ros_env, start_passcoord, wait_for, wait_while_running)
+from rosutil import (LONG_T_FINAL, ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain,
+                     interrupt, kill_group, pids_matching, refusals, ros_env, start_passcoord, wait_for,
+                     wait_while_running)
 
 
 def malformed(rng: np.random.Generator, history: list[list[float]]):
@@ -207,10 +208,6 @@ def final_outputs(record_dir: Path) -> dict[int, float]:
             if agent not in out or step > out[agent][0]:
                 out[agent] = (step, float(data["y"][-1]))
     return {k: v[1] for k, v in out.items()}
-
-
-#: A lockstep horizon no test run reaches (20000 steps of the quick inventory): the test ends the run itself.
-LONG_T_FINAL = 1000.0
 
 
 def records_under_way(rec: Path, agents, rows: int = 1) -> bool:

@@ -196,21 +196,26 @@ def test_a_monitor_whose_agents_never_appear_says_whom_it_waits_for_and_labels_y
 
 @pytest.mark.serial     # realtime: the ages measured depend on the machine having its cores
 def test_a_realtime_run_with_injected_delay_past_half_the_margin_gets_the_monitors_warning(network):
-    """0.18 s of injected latency at 4x: about 72 steps of age, past half the inventory's 113-step margin."""
+    """0.18 s of injected latency at 4x (80 steps/s): about 14 steps of age, past half the quick inventory's margin.
+
+    The run's horizon is one no run reaches: the warning is the event awaited, then Ctrl-C.
+    """
     import signal
     from passcoord_ros.core.margin import margin_of_file
-    scenario = network / "inventory.yaml"
-    margin = margin_of_file(scenario)
-    assert margin.steps == 113                            # the linearization's (test_margin.py checks it)
-    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--inject-delay", "0.18",
-                           "--domain-id", str(fresh_domain()))
+    from rosutil import long_quick
+    scenario = long_quick(network)
+    margin, speed, delay = margin_of_file(scenario), 4.0, 0.18
+    age = delay * speed / load_scenario(scenario).dt              # steps of age the delay alone makes
+    assert margin.steps / 2 < age < margin.steps, (margin.steps, age)   # past half, short of the margin
+    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", str(speed),
+                           "--inject-delay", str(delay), "--domain-id", str(fresh_domain()))
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
     reader.start()
+    said = f"the delay margin of {margin.steps} steps"
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None and not any(
-                "the delay margin of 113 steps" in line for line in list(lines)):
+        while time.monotonic() < deadline and proc.poll() is None and not any(said in line for line in list(lines)):
             time.sleep(0.1)
     finally:
         proc.send_signal(signal.SIGINT)       # the event is in: the run need not go on
@@ -219,8 +224,8 @@ def test_a_realtime_run_with_injected_delay_past_half_the_margin_gets_the_monito
         finally:
             kill_group(proc)
         reader.join(10)
-    warned = [line for line in lines if "the delay margin of 113 steps" in line]
-    assert warned and "[WARN]" in warned[0] and "[inventory.monitor]" in warned[0], "".join(lines)[-3000:]
+    warned = [line for line in lines if said in line]
+    assert warned and "[WARN]" in warned[0] and "[quick_inventory.monitor]" in warned[0], "".join(lines)[-3000:]
     assert "past half the delay margin" in warned[0] or "PAST the delay margin" in warned[0]
 
 

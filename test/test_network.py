@@ -18,7 +18,7 @@ from passcoord_ros.core.record import COLUMNS, read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate, simulate_sampled
 
-from rosutil import fresh_domain, kill_group, passcoord, pids_matching, ros_env, start_passcoord, wait_for
+from rosutil import fresh_domain, kill_group, long_quick, passcoord, pids_matching, ros_env, start_passcoord, wait_for
 
 
 def spawn_json(scenario: Path, *flags: str, timeout: float = 400) -> tuple[dict, str]:
@@ -109,10 +109,12 @@ def test_realtime_converges_to_the_same_tolerance(network, name, per_process):
 
 @pytest.mark.serial
 def test_killed_agent_makes_spawn_exit_3_naming_it(network, tmp_path):
-    scenario = network / "inventory.yaml"
+    scenario = long_quick(network)              # a horizon no run reaches: the kill ends it
     env = ros_env()
     env["TMPDIR"] = str(tmp_path)
-    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()), env=env)
+    # --record: every step in the parts (without it, a 20000-step run records every 10th)
+    proc = start_passcoord("spawn", str(scenario), "--record", str(tmp_path / "run.csv"),
+                           "--domain-id", str(fresh_domain()), env=env)
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[3]"), 60, "agent 3 to start")
         wait_for(lambda: any(p.stat().st_size > 50_000 for p in tmp_path.glob("passcoord-*/agent_3.csv")),
@@ -178,9 +180,10 @@ def _ten_inventories(path: Path) -> Path:
 
 
 def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, tmp_path):
-    """One batch of 10, batches of 3 across processes, one per process, unbatched groups, with and without bundles.
+    """One batch of 10, batches of 3 across processes, unbatched groups, with and without bundles.
 
-    Every run is signed: with a fresh key (spawn's default), one per process with a key file of the user's.
+    Every run is signed: with a fresh key (spawn's default), groups of 3 with a key file of the user's.
+    (One agent per process: test_lockstep_paper_scenarios_equal_the_reference.)
     """
     scenario = _ten_inventories(network / "ten.yaml")
     key = tmp_path / "key"
@@ -188,8 +191,8 @@ def test_every_grouping_and_batch_path_equals_the_reference_to_the_bit(network, 
     key.chmod(0o600)
     scn = load_scenario(scenario)
     ref = simulate(scn, "sampled", tmp_path / "reference.csv")
-    runs = {"1 process": ["--agents-per-process", "10"], "groups of 3": ["--agents-per-process", "3"],
-            "1 per process, key file": ["--agents-per-process", "1", "--auth-key", str(key)],
+    runs = {"1 process": ["--agents-per-process", "10"],
+            "groups of 3, key file": ["--agents-per-process", "3", "--auth-key", str(key)],
             "groups of 5, no batch": ["--agents-per-process", "5", "--no-batch"],
             "groups of 5": ["--agents-per-process", "5"], "groups of 5, no bundles": ["--agents-per-process", "5",
                                                                                       "--no-bundles"]}
