@@ -13,7 +13,9 @@ their events itself and takes the serialized messages; in realtime it sleeps to 
 step of the run's grid. A ``SingleThreadedExecutor`` serves the rest between waits
 (``-p executor:=events|single`` hands everything to one). Lockstep agents that share a
 process step as one batch (:mod:`.group`; ``-p batch:=false`` one by one through an
-in-process queue, ``-p intra_process:=false`` through the middleware too).
+in-process queue, ``-p intra_process:=false`` through the middleware too): the process's
+:class:`~.agent.process.ProcessPlan` decides, and :class:`AgentProcess` builds, runs and
+closes the process from it.
 """
 from __future__ import annotations
 
@@ -27,7 +29,6 @@ import threading
 import time
 from dataclasses import replace
 from functools import partial
-from types import SimpleNamespace
 
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -44,12 +45,12 @@ from .agent.constants import RECORDED_DEPTH
 from .agent.diagnostics import encode_statuses
 from .agent.reload import ScenarioWatcher
 from .agent.runtime import record_path
-from .agent.start import StartGate
+from .agent.process import ProcessPlan, plan_process
 from .core.errors import PasscoordError, Stopped, UsageError, stop_by_signal
 from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
 from .core.scenario import Scenario
-from .agent.bundle import ProcessBundles, process_bundles
+from .agent.bundle import ProcessBundles
 from .bundling import BundleLink
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
@@ -81,10 +82,10 @@ SERVICES_MAX_AGENTS = 128
 class AgentNode(Node):
     """One agent of the network: its ROS entities, and the port of its :class:`AgentRuntime`."""
 
-    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None,
-                 declare: bool = True, group_ids: frozenset[int] = frozenset(), lean: bool = False,
-                 own_keeper: bool = True, checked: tuple[dict, dict] | None = None,
-                 gate: StartGate | None = None, bundles: ProcessBundles | None = None) -> None:
+    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, plan: ProcessPlan | None = None,
+                 bus: LocalBus | None = None, declare: bool = True, lean: bool = False,
+                 own_keeper: bool = True, checked: tuple[dict, dict] | None = None) -> None:
+        """Agent ``agent_id`` of ``scn``, wired as ``plan`` says (default: alone in its process) over ``bus``."""
         # lean (one of more than SERVICES_MAX_AGENTS in its process): no parameter or type description
         # services, no /diagnostics publisher of its own (the process node has them)
         super().__init__(f"agent_{agent_id}", namespace="/" + scn.name, start_parameter_services=not lean,
@@ -102,8 +103,11 @@ class AgentNode(Node):
                 raise UsageError(f"parameter mode: agent_{agent_id} asks for {mine.mode}, its process runs "
                                  f"{opts.mode} (agents of one process share the mode)")
             opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process, batch=opts.batch)
-        self.opts, self.bus, self.group_ids = opts, bus, group_ids
-        self.link: BundleLink | None = None      # the process's bundles (set by _build)
+        model = scn.agent(agent_id)
+        plan = plan or ProcessPlan((agent_id,), False, frozenset(), None)
+        wiring = plan.wiring(agent_id, (j for j, _ in model.neighbours))
+        self.opts, self.bus, self.group_ids = opts, bus, wiring.batched
+        self.link: BundleLink | None = None      # the process's bundles (set by AgentProcess)
         self.model_id = agent_id
         self.subs: dict[int, object] = {}
         self.status_subs: dict[int, object] = {}
@@ -119,17 +123,15 @@ class AgentNode(Node):
         self.diag_pub = None if lean else self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.record = (RecordWriter(record_path(opts.record_dir, agent_id), AGENT_COLUMNS)
                        if opts.record_dir is not None else None)
-        model = scn.agent(agent_id)
-        bundled = bundles.reached(agent_id, (j for j, _ in model.neighbours)) if bundles else frozenset()
         if model.plant.external:
             y_topic, u_topic = plant_topics(agent_id, model.plant)
             self.u_pub = self.create_publisher(Float64MultiArray, u_topic, coupling_qos(8))
         self.epoch = time.time_ns() // 1000     # this incarnation: its messages name it from the first
         self.rt = rt = AgentRuntime(
             model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self, epoch=self.epoch,
-            local=frozenset(bus.local) if bus is not None else group_ids, batched=group_ids, bundled=bundled,
+            local=wiring.local, batched=wiring.batched, bundled=wiring.bundled,
             tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
-            where=f"{scn.name} in ROS domain {self.context.get_domain_id()}", gate=gate)
+            where=f"{scn.name} in ROS domain {self.context.get_domain_id()}", gate=plan.gate)
         self.model, self.on_coupling = model, rt.on_coupling
         for j in rt.nbrs:
             self.follow(j)
@@ -398,14 +400,6 @@ def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     return scn, ids, opts, executor
 
 
-def _layout(scn: Scenario, ids: list[int], opts: AgentOptions) -> tuple[bool, LocalBus | None]:
-    """Whether the process's agents step as one batch, and the in-process bus if they step one by one."""
-    several = opts.self_served and len(ids) > 1
-    batched = (several and opts.lockstep and opts.batch and not opts.delay_steps   # a delay: one by one
-               and not any(scn.agent(i).plant.external for i in ids))   # realtime agents keep their clocks
-    return batched, LocalBus(ids) if several and opts.intra_process and not batched else None
-
-
 def _stop_on_sigterm(signum, frame) -> None:
     stop_by_signal()
 
@@ -433,87 +427,160 @@ def _context_alive() -> bool:
         return False
 
 
-def _bundles(scn: Scenario, ids: list[int], opts: AgentOptions, batched: bool,
-             executor_kind: str) -> ProcessBundles | None:
-    """What this process sends and reads as bundles (``bundle_layout``), or None; a listed unbatched one refused."""
-    bundles = process_bundles(opts.bundle_layout, ids, {i: [j for j, _ in scn.agent(i).neighbours] for i in ids})
-    if bundles is not None and not batched:
-        raise UsageError(f"parameter bundle_layout: lists this process (agents {ids}), whose agents do not "
-                         f"step as one batch (batch:=false, executor:={executor_kind}, or an external plant)")
-    return bundles
+class AgentProcess:
+    """The agents of one ``agent_node`` process on ROS 2: built from its :class:`ProcessPlan`, run, closed.
 
-
-def _link(nodes: list[AgentNode], bundles: ProcessBundles | None, key: bytes | None) -> BundleLink | None:
-    """The process's bundle publisher and readers, known to every node; None without bundles.
-
-    They are node ``agent_<first>``'s (the graph scans of other processes take any other
-    publisher of ``bundle_<first>`` for a foreign one), whatever order ``agent_ids`` lists.
+    :meth:`build` makes the nodes (and, for more than :data:`SERVICES_MAX_AGENTS`, the
+    :class:`ProcessNode` that serves them), their housekeeper, bus, bundles, batch stepper,
+    executor and coupling loop; :meth:`run` steps them to the end and gives the exit code;
+    :meth:`close` ends them, bounded, every result on disk first.
     """
-    link = None
-    if bundles:
-        owner = next(n for n in nodes if n.model_id == bundles.first)
-        link = BundleLink(owner, bundles, [n.rt for n in nodes], key, owner._group, owner._overridable)
-    for n in nodes:
-        n.link = link
-    return link
 
+    def __init__(self) -> None:
+        self.nodes: list[AgentNode] = []
+        self.host: ProcessNode | None = None
+        self.keeper: Housekeeper | None = None
+        self.link: BundleLink | None = None
+        self.loop: CouplingLoop | None = None
+        self.group: GroupStepper | None = None
+        self.executor = None
+        self.record_dir = None
+        #: when the process started, built, stepped, ended (:meth:`_write_timing`)
+        self.timing: dict = {"process_start": _process_start()}
 
-def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOptions, executor_kind: str):
-    """The process's nodes (into ``proc``), its housekeeper, batch, executor and coupling loop."""
-    batched, bus = _layout(scn, ids, opts)
-    bundles = _bundles(scn, ids, opts, batched, executor_kind)
-    proc.record_dir = opts.record_dir
-    group_ids = frozenset(ids) if batched else frozenset()
-    lean = len(ids) > SERVICES_MAX_AGENTS
-    host = proc.host = ProcessNode(scn, ids) if lean else None
-    nodes = proc.nodes
-    gate = (StartGate(opts.record_dir, opts.run_id, scn.ids)    # one per process: one look at the marks
-            if opts.start_together and not opts.lockstep and opts.record_dir else None)
-    nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids, lean=lean, own_keeper=False,
-                        checked=host.checked if host else None, gate=gate, bundles=bundles) for agent_id in ids]
-    keeper = proc.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
-                                       "/" + scn.name, bundles=bundles)
-    for n in nodes:
-        n.keeper = keeper
-    if host is not None:
-        host.declare_own(nodes)
-    link = proc.link = _link(nodes, bundles, opts.key)
-    group = GroupStepper([n.rt for n in nodes], link) if batched else None
-    executor = EventsExecutor() if executor_kind == "events" else SlicedExecutor()
-    for n in nodes + ([host] if host else []):
-        executor.add_node(n)
-    loop = proc.loop = (CouplingLoop(nodes + ([link] if link else []), executor.context, bus)
-                        if opts.self_served else None)
-    return executor, loop, group
+    def build(self, scn: Scenario, ids: list[int], opts: AgentOptions, executor_kind: str) -> None:
+        """The nodes of agents ``ids``, wired as :func:`plan_process` says, and what serves and steps them."""
+        _scheduler(opts)
+        plan = plan_process(scn, ids, opts, executor_kind)
+        self.record_dir = opts.record_dir
+        lean = len(ids) > SERVICES_MAX_AGENTS
+        host = self.host = ProcessNode(scn, ids) if lean else None
+        bus = LocalBus(ids) if plan.bus else None
+        nodes = self.nodes
+        nodes += [AgentNode(scn, agent_id, opts, plan, bus, lean=lean, own_keeper=False,
+                            checked=host.checked if host else None) for agent_id in ids]
+        keeper = self.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
+                                           "/" + scn.name, bundles=plan.bundles)
+        for n in nodes:
+            n.keeper = keeper
+        if host is not None:
+            host.declare_own(nodes)
+        link = self.link = self._link(plan.bundles, opts.key)
+        self.group = GroupStepper([n.rt for n in nodes], link) if plan.batched else None
+        executor = self.executor = EventsExecutor() if executor_kind == "events" else SlicedExecutor()
+        for n in nodes + ([host] if host else []):
+            executor.add_node(n)
+        self.loop = (CouplingLoop(nodes + ([link] if link else []), executor.context, bus)
+                     if opts.self_served else None)
 
+    def _link(self, bundles: ProcessBundles | None, key: bytes | None) -> BundleLink | None:
+        """The process's bundle publisher and readers, known to every node; None without bundles.
 
-def _run(proc: SimpleNamespace) -> int:
-    """Build the process's agents (into ``proc``), step them to the end; 0, or 3 for a failure or a stop."""
-    scn, ids, opts, executor_kind = _read_parameters()
-    if opts.priority and opts.mode == "realtime":
-        why = use_fifo(opts.priority)
-        if why:
-            print(f"warning: {why}; running with the normal scheduler", file=sys.stderr)
-    executor, loop, group = _build(proc, scn, ids, opts, executor_kind)
-    nodes, keeper = proc.nodes, proc.keeper
-    runtimes = [n.rt for n in nodes]
-    gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
-    proc.timing.update(built=time.time(), cpu_built=time.process_time())
-    spin(runtimes, executor, loop, group)
-    proc.timing.update(_stepping_span(runtimes), cpu_stepped=time.process_time())
-    if not all(rt.done or rt.failure for rt in runtimes):
-        if _INTERRUPTED:
-            print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
-            return 0
-        print("error: stopped by a signal", file=sys.stderr)    # the context was shut down under the loop
-        return 3
-    keeper.finish()    # the last graph sweep (the facts name what it finds) and every agent's last status
-    failed = [n for n in nodes if n.failure]
-    for n in failed:
-        print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)
-    if failed:
-        time.sleep(0.5)   # the failure is on /rosout too: let it get there before the node goes
-    return 3 if failed else 0
+        They are node ``agent_<first>``'s (the graph scans of other processes take any other
+        publisher of ``bundle_<first>`` for a foreign one), whatever order ``agent_ids`` lists.
+        """
+        link = None
+        if bundles:
+            owner = next(n for n in self.nodes if n.model_id == bundles.first)
+            link = BundleLink(owner, bundles, [n.rt for n in self.nodes], key, owner._group, owner._overridable)
+        for n in self.nodes:
+            n.link = link
+        return link
+
+    def run(self) -> int:
+        """Step the agents to the end; 0, or 3 for a failure or a stop."""
+        nodes = self.nodes
+        runtimes = [n.rt for n in nodes]
+        gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
+        self.timing.update(built=time.time(), cpu_built=time.process_time())
+        spin(runtimes, self.executor, self.loop, self.group)
+        self.timing.update(_stepping_span(runtimes), cpu_stepped=time.process_time())
+        if not all(rt.done or rt.failure for rt in runtimes):
+            if _INTERRUPTED:
+                print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
+                return 0
+            print("error: stopped by a signal", file=sys.stderr)    # the context was shut down under the loop
+            return 3
+        self.keeper.finish()    # the last graph sweep (the facts name what it finds) and every agent's last status
+        failed = [n for n in nodes if n.failure]
+        for n in failed:
+            print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)
+        if failed:
+            time.sleep(0.5)   # the failure is on /rosout too: let it get there before the node goes
+        return 3 if failed else 0
+
+    def close(self, code: int, limit: float = TEARDOWN_LIMIT_S) -> None:
+        """End the process's agents: every result on disk first, then the middleware, bounded.
+
+        Each agent's record is closed and its facts written (reliable samples get
+        :data:`LINGER_S` in all to be acknowledged) before any node is destroyed; then the
+        context is shut down and the nodes go. A teardown longer than ``limit`` is a middleware
+        hang (Fast DDS can livelock in ``destroy_participant``): the stacks are dumped and the
+        process exits with ``code``, so a finished run stays finished. A hang that holds the GIL
+        is ended by faulthandler at :data:`TEARDOWN_BACKSTOP_S` (exit 1).
+
+        A process of more than :data:`SERVICES_MAX_AGENTS` agents destroys no node: each entity
+        destroyed republishes the participant's whole graph (minutes for 1024 agents, measured),
+        so once the results are on disk it exits at once (:meth:`_leave`).
+        """
+        if self.loop is not None:
+            self.loop.close()
+        faulthandler.dump_traceback_later(TEARDOWN_BACKSTOP_S - TEARDOWN_LIMIT_S + limit, exit=True)
+        watchdog = threading.Timer(limit, _overrun, args=(code, limit))
+        watchdog.daemon = True
+        watchdog.start()
+        if self.keeper is not None:
+            self.keeper.close()
+        deadline = time.monotonic() + LINGER_S
+        if self.link is not None and all(n.done for n in self.nodes):
+            self.link.close(linger=LINGER_S)     # the last bundles acknowledged, as each agent's samples are
+        for n in self.nodes:
+            n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=self.loop)
+        self._write_timing("results_on_disk")
+        if self.host is not None:
+            self._leave(code)
+        rclpy.try_shutdown()    # the participant goes with the context: no graph update per entity destroyed
+        for n in self.nodes + ([self.host] if self.host is not None else []):
+            try:
+                n.destroy_node()
+            except Exception:  # noqa: BLE001 - the context is shut down: what is left goes with the process
+                pass
+        watchdog.cancel()
+        self._write_timing("torn_down")
+        faulthandler.cancel_dump_traceback_later()
+
+    def _leave(self, code: int) -> None:
+        """Exit with ``code`` now, the nodes' DDS entities ending with the process.
+
+        Peers drop the participant when its lease runs out (they are done, as its agents are);
+        spawn removes the shared-memory files it leaves (``supervisor.clean_shared_memory``).
+        """
+        self._write_timing("torn_down")
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+
+    def _write_timing(self, stage: str) -> None:
+        """``timing_<first id>.json`` in the record directory: when the process started, built, stepped, ended.
+
+        Wall-clock times, and the process's CPU seconds at each (``cpu_<stage>``).
+
+        Read by ``passcoord bench`` (start-up, stepping and teardown of a large process); spawn ignores it.
+        """
+        if self.record_dir is None or not self.nodes:
+            return
+        self.timing.update({stage: time.time(), f"cpu_{stage}": time.process_time()}, pid=os.getpid(),
+                           agents=len(self.nodes))
+        path = self.record_dir / f"timing_{min(n.model_id for n in self.nodes)}.json"
+        try:
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.timing))
+            tmp.replace(path)
+        except OSError:
+            pass
 
 
 def main(args: list[str] | None = None) -> int:
@@ -522,12 +589,12 @@ def main(args: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop_on_sigterm)   # rclpy chains to it after shutting its context down
     signal.signal(signal.SIGINT, _stop_on_sigint)
     bound_reader_memory()
-    proc = SimpleNamespace(nodes=[], loop=None, host=None, keeper=None, record_dir=None, link=None,
-                           timing={"process_start": _process_start()})
+    proc = AgentProcess()
     code = 0
     try:
         rclpy.init(args=args)
-        code = _run(proc)
+        proc.build(*_read_parameters())
+        code = proc.run()
     except (PasscoordError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2
@@ -546,8 +613,16 @@ def main(args: list[str] | None = None) -> int:
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)  # a second signal must not abort the teardown
-        teardown(proc, 1 if sys.exc_info()[0] is not None else code, TEARDOWN_LIMIT_S)
+        proc.close(1 if sys.exc_info()[0] is not None else code, TEARDOWN_LIMIT_S)
     return code
+
+
+def _scheduler(opts: AgentOptions) -> None:
+    """A realtime process with a priority runs under SCHED_FIFO, or says why it cannot."""
+    if opts.priority and opts.mode == "realtime":
+        why = use_fifo(opts.priority)
+        if why:
+            print(f"warning: {why}; running with the normal scheduler", file=sys.stderr)
 
 
 def _overrun(code: int, limit: float) -> None:
@@ -555,62 +630,6 @@ def _overrun(code: int, limit: float) -> None:
     print(f"warning: the middleware teardown took longer than {limit:g} s; the results are on disk, "
           f"exiting ({code}) without it", file=sys.stderr, flush=True)
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
-    os._exit(code)
-
-
-def teardown(proc: SimpleNamespace, code: int, limit: float = TEARDOWN_LIMIT_S) -> None:
-    """End the process's agents: every result on disk first, then the middleware, bounded.
-
-    Each agent's record is closed and its facts written (reliable samples get
-    :data:`LINGER_S` in all to be acknowledged) before any node is destroyed; then the
-    context is shut down and the nodes go. A teardown longer than ``limit`` is a middleware
-    hang (Fast DDS can livelock in ``destroy_participant``): the stacks are dumped and the
-    process exits with ``code``, so a finished run stays finished. A hang that holds the GIL
-    is ended by faulthandler at :data:`TEARDOWN_BACKSTOP_S` (exit 1).
-
-    A process of more than :data:`SERVICES_MAX_AGENTS` agents destroys no node: each entity
-    destroyed republishes the participant's whole graph (minutes for 1024 agents, measured),
-    so once the results are on disk it exits at once (:func:`_leave`).
-    """
-    if proc.loop is not None:
-        proc.loop.close()
-    faulthandler.dump_traceback_later(TEARDOWN_BACKSTOP_S - TEARDOWN_LIMIT_S + limit, exit=True)
-    watchdog = threading.Timer(limit, _overrun, args=(code, limit))
-    watchdog.daemon = True
-    watchdog.start()
-    if proc.keeper is not None:
-        proc.keeper.close()
-    deadline = time.monotonic() + LINGER_S
-    if proc.link is not None and all(n.done for n in proc.nodes):
-        proc.link.close(linger=LINGER_S)     # the last bundles acknowledged, as each agent's samples are
-    for n in proc.nodes:
-        n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=proc.loop)
-    _write_timing(proc, "results_on_disk")
-    if proc.host is not None:
-        _leave(proc, code)
-    rclpy.try_shutdown()    # the participant goes with the context: no graph update per entity destroyed
-    for n in proc.nodes + ([proc.host] if proc.host is not None else []):
-        try:
-            n.destroy_node()
-        except Exception:  # noqa: BLE001 - the context is shut down: what is left goes with the process
-            pass
-    watchdog.cancel()
-    _write_timing(proc, "torn_down")
-    faulthandler.cancel_dump_traceback_later()
-
-
-def _leave(proc: SimpleNamespace, code: int) -> None:
-    """Exit with ``code`` now, the nodes' DDS entities ending with the process.
-
-    Peers drop the participant when its lease runs out (they are done, as its agents are);
-    spawn removes the shared-memory files it leaves (``supervisor.clean_shared_memory``).
-    """
-    _write_timing(proc, "torn_down")
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
     os._exit(code)
 
 
@@ -631,26 +650,6 @@ def _stepping_span(runtimes: list[AgentRuntime]) -> dict:
     ended = [rt.t_end for rt in runtimes if rt.t_end]
     return {"stepping_from": offset + min(started) if started else None,
             "stepping_to": offset + max(ended) if ended else None}
-
-
-def _write_timing(proc: SimpleNamespace, stage: str) -> None:
-    """``timing_<first id>.json`` in the record directory: when the process started, built, stepped, ended.
-
-    Wall-clock times, and the process's CPU seconds at each (``cpu_<stage>``).
-
-    Read by ``passcoord bench`` (start-up, stepping and teardown of a large process); spawn ignores it.
-    """
-    if proc.record_dir is None or not proc.nodes:
-        return
-    proc.timing.update({stage: time.time(), f"cpu_{stage}": time.process_time()}, pid=os.getpid(),
-                       agents=len(proc.nodes))
-    path = proc.record_dir / f"timing_{min(n.model_id for n in proc.nodes)}.json"
-    try:
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(proc.timing))
-        tmp.replace(path)
-    except OSError:
-        pass
 
 
 if __name__ == "__main__":

@@ -19,10 +19,12 @@ import numpy as np
 import pytest
 
 from passcoord_ros.agent import PLANT, AgentOptions, AgentRuntime, Matching
-from passcoord_ros.agent.bundle import BundleRouter, process_bundles
+from passcoord_ros.agent.bundle import BundleRouter
 from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
+from passcoord_ros.agent.process import Wiring, plan_process
 from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
 from passcoord_ros.agent.start import START, START_MARGIN_S, WAIT, StartGate, start_verdict
+from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.group import GroupStepper
@@ -140,37 +142,46 @@ class FakeBundle:
 
 
 class Net:
-    """The scenario's agents, each a runtime with a fake port; ``groups`` step as batches.
+    """The scenario's agents, each a runtime with a fake port; ``groups`` are processes (the rest one each).
 
-    ``bundles``: the groups send each other one bundle per step (:mod:`passcoord_ros.agent.bundle`).
+    Each process is wired as :func:`~passcoord_ros.agent.process.plan_process` says (a group of
+    several steps as one batch); ``bundles``: the batches send each other one bundle per step
+    (:mod:`passcoord_ros.agent.bundle`).
     """
 
     def __init__(self, scn, groups: tuple[tuple[int, ...], ...] = (), clock: FakeClock | None = None,
-                 gate: StartGate | None = None, bundles: bool = False, **options) -> None:
+                 bundles: bool = False, **options) -> None:
         self.scn, self.clock = scn, clock or FakeClock()
         self.queue: deque = deque()
         self.alive = set(scn.ids)
-        group_of = {i: frozenset(g) for g in groups for i in g}
-        nbrs = {i: [j for j, _ in scn.agent(i).neighbours] for i in scn.ids}
         layout = tuple(g for g in groups if len(g) > 1) if bundles else ()    # as spawn lists them
-        plans = {g: process_bundles(layout, g, nbrs) if len(layout) > 1 and len(g) > 1 else None for g in groups}
-        via = {i: plans[g].reached(i, nbrs[i]) if plans[g] else frozenset() for g in groups for i in g}
-        # who reads i through the middleware: its neighbours outside its batch (and outside bundles)
-        self.readers = {i: [j for j in nbrs[i] if j not in group_of.get(i, ()) and j not in via.get(i, ())]
-                        for i in scn.ids}
+        opts = AgentOptions(run_id=RUN, self_served=bool(groups), bundle_layout=layout if len(layout) > 1 else (),
+                            **options)
+        grouped = {i for g in groups for i in g}
         self.ports = {i: FakePort(self, i) for i in scn.ids}
+        self.readers: dict[int, list[int]] = {}     # who reads i through the middleware
         self.rts: dict[int, AgentRuntime] = {}
-        opts = AgentOptions(run_id=RUN, **options)
-        for i in scn.ids:
-            batched = group_of.get(i, frozenset())
-            self.rts[i] = AgentRuntime(scn.agent(i), scn.initial[i].copy(), scn.dt, scn.steps, opts,
-                                       self.ports[i], local=batched, batched=batched, recording=True,
-                                       clock=self.clock, epoch=1000 + i, gate=gate,
-                                       bundled=via.get(i, frozenset()))
-        self.routers = [BundleRouter(plans[g], [self.rts[i] for i in g]) for g in groups if plans[g]]
-        by_first = {r.plan.first: r for r in self.routers}
-        self.groups = [GroupStepper([self.rts[i] for i in g], FakeBundle(self, by_first[g[0]]) if plans[g] else None)
-                       for g in groups]
+        self.routers: list[BundleRouter] = []
+        self.groups: list[GroupStepper] = []
+        for ids in list(groups) + [(i,) for i in scn.ids if i not in grouped]:
+            self._process(plan_process(scn, ids, opts), opts)
+        self.rts = {i: self.rts[i] for i in scn.ids}
+
+    def _process(self, plan, opts: AgentOptions) -> None:
+        """The runtimes of one process, wired as its ``plan`` says, and its batch and bundles."""
+        scn = self.scn
+        for i in plan.ids:
+            nbrs = [j for j, _ in scn.agent(i).neighbours]
+            wiring = plan.wiring(i, nbrs)
+            self.readers[i] = [j for j in nbrs if j not in wiring.local and j not in wiring.bundled]
+            self.rts[i] = AgentRuntime(scn.agent(i), scn.initial[i].copy(), scn.dt, scn.steps, opts, self.ports[i],
+                                       local=wiring.local, batched=wiring.batched, bundled=wiring.bundled,
+                                       recording=True, clock=self.clock, epoch=1000 + i, gate=plan.gate)
+        if plan.batched:
+            rts = [self.rts[i] for i in plan.ids]
+            router = BundleRouter(plan.bundles, rts) if plan.bundles else None
+            self.routers += [router] if router else []
+            self.groups.append(GroupStepper(rts, FakeBundle(self, router) if router else None))
 
     def status(self, agent: int, text: str) -> None:
         for j in self.readers[agent]:
@@ -221,6 +232,31 @@ def assert_equals_simulate(net: Net) -> None:
         assert np.array_equal(rows[:, 5], ref.z[:, n]), i
         assert np.array_equal(net.rts[i].state, ref.states[i][-1]), i
     assert not np.array_equal(ref.states[1][-1], net.scn.initial[1])    # and it moved
+
+
+# -- one process's wiring ----------------------------------------------------------------------
+
+def test_a_process_plan_batches_lockstep_agents_else_shares_a_bus_and_bundles_only_batches(tmp_path):
+    scn = inventory()
+    plan = plan_process(scn, [1, 2, 3], AgentOptions(self_served=True))
+    assert plan.batched and plan.batch == {1, 2, 3} and not plan.bus and plan.bundles is None and plan.gate is None
+    assert plan.wiring(3, [1, 2, 4]) == Wiring(frozenset({1, 2, 3}), frozenset({1, 2, 3}), frozenset())
+    for opts in (AgentOptions(self_served=True, batch=False), AgentOptions(self_served=True, delay_steps=2)):
+        one_by_one = plan_process(scn, [1, 2], opts)
+        assert not one_by_one.batched and one_by_one.bus == {1, 2}
+        assert one_by_one.wiring(1, [2, 3]) == Wiring(frozenset({1, 2}), frozenset(), frozenset())
+    for plan in (plan_process(scn, [1], AgentOptions(self_served=True)),      # alone
+                 plan_process(scn, [1, 2], AgentOptions()),                    # an executor takes the samples
+                 plan_process(scn, [1, 2], AgentOptions(self_served=True, intra_process=False, batch=False))):
+        assert not plan.batched and not plan.bus and plan.wiring(1, [2, 3]).local == frozenset()
+    layout = ((1, 2), (3, 4))
+    bundled = plan_process(scn, [1, 2], AgentOptions(self_served=True, bundle_layout=layout))
+    assert bundled.batched and bundled.bundles.first == 1 and bundled.wiring(1, [2, 3]).bundled == {3}
+    with pytest.raises(UsageError, match=r"agents \[1, 2\]\), whose agents do not step as one batch .*events"):
+        plan_process(scn, [1, 2], AgentOptions(bundle_layout=layout), "events")
+    gated = plan_process(scn, [1, 2], AgentOptions(mode="realtime", start_together=True, record_dir=tmp_path))
+    assert gated.gate.agents == set(scn.ids) and gated.gate.directory == tmp_path and not gated.batched
+    assert plan_process(scn, [1], AgentOptions(start_together=True, record_dir=tmp_path)).gate is None  # lockstep
 
 
 # -- lockstep equals the reference ---------------------------------------------------------------
@@ -648,8 +684,7 @@ def test_a_late_start_stays_on_the_run_grid_however_long_the_start_takes():
 
 def gated(tmp_path, **options) -> Net:
     scn = inventory(10.0)
-    return Net(scn, mode="realtime", speed=1.0, gate=StartGate(tmp_path, RUN, scn.ids), record_dir=tmp_path,
-               **options)
+    return Net(scn, mode="realtime", speed=1.0, start_together=True, record_dir=tmp_path, **options)
 
 
 def test_agents_started_together_take_step_0_at_one_time_set_by_the_slowest(tmp_path):

@@ -563,8 +563,10 @@ def test_ctrl_c_whose_handler_runs_after_the_context_failed_a_call_is_still_a_st
     def ok(**_):                    # the first bytecode run after it: the agent's pending handler
         agent_node._stop_on_sigint(signal.SIGINT, None)
     monkeypatch.setattr(agent_node, "_INTERRUPTED", [])
-    monkeypatch.setattr(agent_node, "_run", run)
-    monkeypatch.setattr(agent_node, "teardown", lambda *a: None)
+    monkeypatch.setattr(agent_node, "_read_parameters", lambda: ())
+    monkeypatch.setattr(agent_node.AgentProcess, "build", lambda proc: None)
+    monkeypatch.setattr(agent_node.AgentProcess, "run", run)
+    monkeypatch.setattr(agent_node.AgentProcess, "close", lambda *a: None)
     monkeypatch.setattr(rclpy, "init", lambda **_: None)
     monkeypatch.setattr(rclpy, "ok", ok)
     monkeypatch.setattr(agent_node, "bound_reader_memory", lambda: None)   # the test's environment stays
