@@ -55,9 +55,10 @@ from .bundling import BundleLink
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .housekeeping import Housekeeper
-from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, PLANT_FIELDS, Rejected, check_stamped, coupling_topic,
-                       decode_coupling_raw, decode_status, encode_coupling_raw, encode_stamped, encode_status,
-                       encode_telemetry_raw, plant_topics, status_topic, telemetry_period, telemetry_topic)
+from .codec import MAX_COUPLING_BYTES, encode_coupling_raw, encode_telemetry_raw
+from .core.wire import INPUT_FIELDS, PLANT_FIELDS, coupling_topic, status_topic, telemetry_topic
+from .messages import check_stamped, decode_status, encode_stamped, encode_status, plant_topics, telemetry_period
+from .protocol import Rejected
 from .middleware import bound_reader_memory
 from .node_params import AGENT, RCLPY_OWN
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
@@ -232,10 +233,6 @@ class AgentNode(Node):
             logger.warning(text)
         else:
             logger.error(text)
-
-    def decode(self, data, sender: int):
-        """A neighbour's serialized coupling message, checked (raises Rejected)."""
-        return decode_coupling_raw(data, sender, self.rt.run_id, self.opts.key)
 
     def decode_plant(self, data) -> list[float]:
         """The plant's serialized output message as its values (raises Rejected)."""

@@ -2,7 +2,7 @@
 
 :class:`BundleLink` is a :class:`~passcoord_ros.hotpath.CouplingReceiver`: the process's
 :class:`~passcoord_ros.hotpath.CouplingLoop` takes the bundles' serialized bytes with the
-agents' own samples; the link decodes and checks each bundle (:func:`~.messages.decode_bundle`)
+agents' own samples; the link decodes and checks each bundle (:func:`~.codec.decode_bundle`)
 and its :class:`~.agent.bundle.BundleRouter` hands the rows to the agents. A bundle refused
 whole (its MAC, its shape, a row of an agent of another process) is counted by each agent
 that reads it, under the reason, as a refused sample would be.
@@ -17,7 +17,9 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from std_msgs.msg import Float64MultiArray
 
 from .agent.bundle import BundleRouter, ProcessBundles
-from .messages import Rejected, bundle_topic, decode_bundle, encode_bundle
+from .codec import decode_bundle, encode_bundle
+from .core.wire import bundle_topic
+from .protocol import Rejected
 from .qos import coupling_qos, coupling_reader_qos
 
 if TYPE_CHECKING:

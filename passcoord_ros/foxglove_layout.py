@@ -1,6 +1,6 @@
 """A Foxglove layout for a run: each agent's y against y*, lambda, the max error, the log.
 
-The message paths follow the topics' layouts (:data:`messages.TELEMETRY_FIELDS` for
+The message paths follow the topics' layouts (:data:`core.wire.TELEMETRY_FIELDS` for
 ``<ns>/agent_<i>/telemetry``, ``<ns>/y_star`` in the order of the agent ids, ``<ns>/max_error``).
 ``config/foxglove/passcoord.json`` is this layout for ``config/inventory.yaml``; for another
 scenario::
@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .messages import TELEMETRY_FIELDS
+from .core.wire import TELEMETRY_FIELDS
 
 
 def _plot(title: str, paths: list[tuple[str, str]]) -> dict:

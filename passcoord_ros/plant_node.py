@@ -29,8 +29,9 @@ from .core.errors import PasscoordError, UsageError
 from .core.files import read_key
 from .core.scenario import Scenario, load_scenario
 from .core.usercode import UserCodeError
-from .messages import INPUT_FIELDS, PLANT_FIELDS, Rejected, check_stamped, encode_stamped, plant_topics
-from .protocol import scenario_run_id
+from .core.wire import INPUT_FIELDS, PLANT_FIELDS
+from .messages import check_stamped, encode_stamped, plant_topics
+from .protocol import Rejected, scenario_run_id
 from .middleware import bound_reader_memory
 from .node_params import PLANT, validate
 from .ros_params import answer_help, declare_all, process_values

@@ -29,8 +29,10 @@ import struct
 
 #: Keyed BLAKE2b is a MAC by design and, in CPython, a third of HMAC-SHA256's cost per sample.
 HMAC_PREFIX = "blake2b-256:"
-_DIGEST_HEX = 64
-_CDR_LE = b"\x00\x01\x00\x00"     # encapsulation: plain CDR, little endian
+#: The hex digits of a MAC.
+DIGEST_HEX = 64
+#: The encapsulation of a serialized message: plain CDR, little endian.
+CDR_LE = b"\x00\x01\x00\x00"
 
 
 def kind_tag(kind: str) -> bytes:
@@ -73,7 +75,7 @@ class Signer:
     def open_text(self, kind: str, signed: str) -> str | None:
         """The text of a message signed by :meth:`sign_text`, or None when the MAC is wrong or absent."""
         text, sep, mac = signed.rpartition("|")
-        if not sep or len(mac) != _DIGEST_HEX:
+        if not sep or len(mac) != DIGEST_HEX:
             return None
         return text if hmac.compare_digest(mac, self.text_digest(kind, text)) else None
 
@@ -83,7 +85,8 @@ def _string(text: str) -> bytes:
     return struct.pack("<I", len(raw)) + raw + b"\0" * (-len(raw) % 4)
 
 
-def _dim(label: str, size: int, stride: int) -> bytes:
+def cdr_dim(label: str, size: int, stride: int) -> bytes:
+    """The CDR bytes (little endian, aligned) of a ``std_msgs/MultiArrayDimension``."""
     return _string(label) + struct.pack("<II", size, stride)
 
 
@@ -99,21 +102,21 @@ class RawLayout:
         self.n = len(fields)
         self.signed = signed
         label = ",".join(fields)
-        body = struct.pack("<I", 2 if signed else 1) + _dim(label, self.n, self.n)
+        body = struct.pack("<I", 2 if signed else 1) + cdr_dim(label, self.n, self.n)
         if signed:
-            body += struct.pack("<I", len(HMAC_PREFIX) + _DIGEST_HEX + 1) + HMAC_PREFIX.encode()
-            self._mac_at = len(_CDR_LE) + len(body)
-            tail = b"\0" + b"\0" * (-(len(HMAC_PREFIX) + _DIGEST_HEX + 1) % 4) + struct.pack("<II", 0, 0)
+            body += struct.pack("<I", len(HMAC_PREFIX) + DIGEST_HEX + 1) + HMAC_PREFIX.encode()
+            self._mac_at = len(CDR_LE) + len(body)
+            tail = b"\0" + b"\0" * (-(len(HMAC_PREFIX) + DIGEST_HEX + 1) % 4) + struct.pack("<II", 0, 0)
         else:
             self._mac_at = 0
             tail = b""
         tail += struct.pack("<II", 0, self.n)        # data_offset, data length
-        size_so_far = len(body) + (_DIGEST_HEX if signed else 0) + len(tail)
+        size_so_far = len(body) + (DIGEST_HEX if signed else 0) + len(tail)
         tail += b"\0" * (-size_so_far % 8)           # doubles align to 8 (after the encapsulation)
-        self._head = _CDR_LE + body
+        self._head = CDR_LE + body
         self._tail = tail
         self._data = struct.Struct(f"<{self.n}d")
-        self.size = len(self._head) + (_DIGEST_HEX if signed else 0) + len(tail) + self._data.size
+        self.size = len(self._head) + (DIGEST_HEX if signed else 0) + len(tail) + self._data.size
 
     def encode(self, values, mac: str = "") -> bytes:
         """The serialized message: ``values`` and (signed) the hex ``mac``."""
@@ -129,7 +132,7 @@ class RawLayout:
         """``(values, mac, packed values)`` of signed bytes of exactly this layout, else None."""
         if len(buf) != self.size or not buf.startswith(self._head):
             return None
-        at = self._mac_at + _DIGEST_HEX
+        at = self._mac_at + DIGEST_HEX
         end = at + len(self._tail)
         mac = buf[self._mac_at:at]
         if buf[at:end] != self._tail or not mac.isascii():
@@ -142,7 +145,7 @@ class RawLayout:
         if len(buf) != self.size or not buf.startswith(self._head):
             return None
         if self.signed:
-            at = self._mac_at + _DIGEST_HEX
+            at = self._mac_at + DIGEST_HEX
             if buf[at:at + len(self._tail)] != self._tail:
                 return None
             try:

@@ -24,11 +24,12 @@ from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
 from passcoord_ros.agent.process import Wiring, plan_process
 from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
 from passcoord_ros.agent.start import START, START_MARGIN_S, WAIT, StartGate, start_verdict
+from passcoord_ros.codec import encode_coupling_raw
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.group import GroupStepper
-from passcoord_ros.protocol import LOST_GRACE_S, Cause, Sample, check_values
+from passcoord_ros.protocol import LOST_GRACE_S, Cause, Sample
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
@@ -81,7 +82,7 @@ class FakePort:
         self.published.append(sample.step)
         if network:
             for j in self.net.readers[self.agent]:
-                self.net.queue.append((j, self.agent, tuple(sample)))
+                self.net.queue.append((j, self.agent, encode_coupling_raw(*sample)))
 
     def write_row(self, line: str) -> None:
         self.rows.append([float(v) for v in line.split(",")])
@@ -102,9 +103,6 @@ class FakePort:
 
     def log(self, level: str, text: str) -> None:
         self.logs.append((level, text))
-
-    def decode(self, data, sender: int) -> Sample:
-        return check_values(data, sender, RUN)
 
     def decode_plant(self, data):
         raise AssertionError("no external plant here")
@@ -393,7 +391,7 @@ def test_hostile_samples_are_counted_once_per_reason_and_change_nothing():
                (2, 1, (1.0, RUN + 1, 1001.0, 2.0, 0.01, 0.5, 0.0)),
                (2, 1, (1.0, RUN, 1001.0, 1.0, 0.01, 1e12, 0.0))]            # absurd magnitude
     for _ in range(3):
-        net.queue.extendleft(reversed(hostile))
+        net.queue.extendleft(reversed([(dest, src, encode_coupling_raw(*values)) for dest, src, values in hostile]))
         net.drain(limit=len(hostile) + 4)
     net.drain()
     assert all(rt.done for rt in net.rts.values())

@@ -153,7 +153,7 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
 def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(network, tmp_path, ros_node):
     """An outsider's writer on a process's bundle topic: unsigned, signed with another key, a row too many."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.messages import encode_bundle
+    from passcoord_ros.codec import encode_bundle
     from passcoord_ros.plan import RunOptions, network_plan
     from passcoord_ros.qos import coupling_qos
     from test_run_end import assert_prefix_of_reference

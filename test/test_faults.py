@@ -21,7 +21,8 @@ import yaml
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
-from passcoord_ros.messages import Rejected, decode_coupling
+from passcoord_ros.messages import decode_coupling
+from passcoord_ros.protocol import Rejected
 
 from rosutil import (ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain, interrupt, kill_group,
                      pids_matching, refusals, ros_env, start_passcoord, wait_for, wait_while_running)

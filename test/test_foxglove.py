@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from passcoord_ros.core.scenario import load_scenario
-from passcoord_ros.messages import TELEMETRY_FIELDS
+from passcoord_ros.core.wire import TELEMETRY_FIELDS
 
 from rosutil import ROOT, fresh_domain, ros_env, wait_for
 from test_faults import start_agent, stop_all

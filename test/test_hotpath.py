@@ -17,8 +17,9 @@ from std_msgs.msg import Float64MultiArray
 from passcoord_ros.core.graph import Graph, random_connected_graph
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.hotpath import LocalBus
-from passcoord_ros.messages import (Rejected, decode_coupling, decode_coupling_raw, encode_coupling,
-                                    encode_coupling_raw)
+from passcoord_ros.codec import decode_coupling_raw, encode_coupling_raw
+from passcoord_ros.messages import decode_coupling, encode_coupling
+from passcoord_ros.protocol import Rejected
 from passcoord_ros.spawn import SpawnPlan, agent_groups, choose_groups, spawn_network
 
 from rosutil import fresh_domain

@@ -251,7 +251,8 @@ def test_an_earlier_runs_signed_statuses_and_telemetry_count_for_nothing_in_the_
     import subprocess
     import sys
     from std_msgs.msg import Float64MultiArray, String
-    from passcoord_ros.messages import TELEMETRY_FIELDS, encode_status, encode_telemetry
+    from passcoord_ros.core.wire import TELEMETRY_FIELDS
+    from passcoord_ros.messages import encode_status, encode_telemetry
     from passcoord_ros.qos import latched_qos, telemetry_qos
     from rosutil import ROOT, ros_env
     node, domain, ctx = ros_node

@@ -133,7 +133,7 @@ def test_a_bag_of_the_run_equals_its_record_to_the_bit(network, tmp_path):
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
     from passcoord_ros.core.record import read_record
-    from passcoord_ros.messages import COUPLING_FIELDS, TELEMETRY_FIELDS
+    from passcoord_ros.core.wire import COUPLING_FIELDS, TELEMETRY_FIELDS
     from rosutil import fresh_domain
     scenario, bag, record = network / "inventory.yaml", tmp_path / "run_bag", tmp_path / "run.csv"
     code, out, err = finish(start_passcoord("spawn", str(scenario), "--t-final", "5", "--bag", str(bag), "--record",

@@ -116,7 +116,8 @@ def test_status_is_bound_to_its_run_sender_and_key():
 
 
 def test_plant_samples_are_bound_to_run_agent_and_key():
-    from passcoord_ros.messages import PLANT_FIELDS, check_stamped, encode_stamped
+    from passcoord_ros.core.wire import PLANT_FIELDS
+    from passcoord_ros.messages import check_stamped, encode_stamped
     from passcoord_ros.protocol import Rejected
 
     def reason(msg, agent=2, run=77, key=KEY):

@@ -47,9 +47,6 @@ class AgentPort(Protocol):
     def log(self, level: str, text: str) -> None:
         """One line at ``level`` (``debug``, ``info``, ``warn``, ``error``)."""
 
-    def decode(self, data, sender: int) -> Sample:
-        """A neighbour's coupling message as a checked :class:`Sample`; raises ``protocol.Rejected``."""
-
     def decode_plant(self, data) -> list[float]:
         """An external plant's output message as its values; raises ``protocol.Rejected``."""
 

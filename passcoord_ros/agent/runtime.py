@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from ..codec import decode_coupling_raw
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
@@ -229,7 +230,7 @@ class AgentRuntime:
         if self._inject and not delayed and self._injected(j, data):
             return
         try:
-            sample = self.port.decode(data, j)
+            sample = decode_coupling_raw(data, j, self.run_id, self.opts.key)
         except Rejected as r:
             self.refused(j, r)
             return

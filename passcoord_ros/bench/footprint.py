@@ -71,7 +71,8 @@ def import_footprint(scenario: Path, domains: Domains, work: Path) -> list | Non
 def hot_path_costs(scn, repeats: int = 3000) -> dict:
     """Microseconds per call of the agent node's per-step work (best of 5 batches each)."""
     from ..core.record import agent_row
-    from ..messages import decode_coupling, decode_coupling_raw, encode_coupling, encode_coupling_raw, encode_telemetry
+    from ..codec import decode_coupling_raw, encode_coupling_raw
+    from ..messages import decode_coupling, encode_coupling, encode_telemetry
     a = scn.agents[1] if len(scn.agents) > 1 else scn.agents[0]
     s = scn.initial[a.id].copy()
     values = {j: (0.5, 0.25) for j, _ in a.neighbours}

@@ -36,7 +36,7 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
     from std_msgs.msg import Float64MultiArray
 
     from ..hotpath import CouplingLoop, SelfServed
-    from ..messages import decode_coupling_raw, encode_coupling_raw
+    from ..codec import decode_coupling_raw, encode_coupling_raw
     from ..qos import coupling_qos
 
     rclpy.init()
