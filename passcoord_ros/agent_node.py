@@ -27,7 +27,6 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import replace
 from functools import partial
 
 import rclpy
@@ -40,13 +39,14 @@ from rclpy.serialization import deserialize_message
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, String
 
-from .agent import PLANT, AgentOptions, AgentRuntime, Matching, options_from  # noqa: F401 - AgentOptions: API
+from .agent import PLANT, AgentOptions, AgentRuntime, Matching  # noqa: F401 - AgentOptions: API
 from .agent.constants import RECORDED_DEPTH
 from .agent.diagnostics import encode_statuses
+from .agent.options import agent_options, process_options
 from .agent.reload import ScenarioWatcher
 from .agent.runtime import record_path
 from .agent.process import ProcessPlan, plan_process
-from .core.errors import PasscoordError, Stopped, UsageError, stop_by_signal
+from .core.errors import PasscoordError, Stopped, stop_by_signal
 from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
 from .core.scenario import Scenario
@@ -99,11 +99,7 @@ class AgentNode(Node):
             # a lean agent given what its process node was given has its values, checked once
             self.param_values = (dict(checked[1]) if checked and given == checked[0] else
                                  declare_all(self, AGENT, declare=not lean))
-            mine = options_from(self.param_values, scn)
-            if mine.mode != opts.mode:
-                raise UsageError(f"parameter mode: agent_{agent_id} asks for {mine.mode}, its process runs "
-                                 f"{opts.mode} (agents of one process share the mode)")
-            opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process, batch=opts.batch)
+            opts = agent_options(self.param_values, scn, agent_id, opts)
         model = scn.agent(agent_id)
         plan = plan or ProcessPlan((agent_id,), False, frozenset(), None)
         wiring = plan.wiring(agent_id, (j for j, _ in model.neighbours))
@@ -115,7 +111,6 @@ class AgentNode(Node):
         self.entities_version = 0
         self._group = SelfServed() if opts.self_served else None
         self._ticker = None
-        self._plant_incarnation = 0
         self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(writer_depth(opts)),
                                          qos_overriding_options=self._overridable(coupling_topic(agent_id)))
         self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos(),
@@ -234,8 +229,8 @@ class AgentNode(Node):
         else:
             logger.error(text)
 
-    def decode_plant(self, data) -> list[float]:
-        """The plant's serialized output message as its values (raises Rejected)."""
+    def decode_plant(self, data) -> tuple[list[float], int | None]:
+        """The plant's serialized output message as its values and incarnation (raises Rejected)."""
         if len(data) > MAX_COUPLING_BYTES:
             raise Rejected("plant_oversized")
         try:
@@ -243,11 +238,7 @@ class AgentNode(Node):
         except Exception:  # noqa: BLE001 - unusable bytes
             raise Rejected("plant_malformed") from None
         values, incarnation = check_stamped(msg, PLANT_FIELDS, self.model.id, self.rt.run_id, self.opts.key)
-        if incarnation is not None:     # a plant node's start time: an older one's outputs are a replay
-            if incarnation < self._plant_incarnation:
-                raise Rejected("plant_stale_epoch")
-            self._plant_incarnation = incarnation
-        return list(values)
+        return list(values), incarnation
 
     def matching(self) -> Matching:
         """Matched publishers per input, readers of the coupling topic and of the plant input.
@@ -381,20 +372,7 @@ class ProcessNode(Node):
 def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     """The process's parameters (``-p`` and ``/**`` sections): which agents, which scenario."""
     p, scn = process_parameters("passcoord_agent_process", AGENT)
-    ids = [v for v in p["agent_ids"] if v] or ([p["agent_id"]] if p["agent_id"] else [])
-    if not ids:
-        raise PasscoordError("parameter agent_id (or agent_ids) is required")
-    known = set(scn.ids)
-    for agent_id in ids:
-        if agent_id not in known:
-            raise PasscoordError(f"parameter agent_id: {agent_id} is not in {scn.path.name} "
-                                 f"(agents: {list(scn.ids)})")
-    opts = options_from(p, scn)
-    executor = p["executor"]
-    opts.self_served = executor == "waitset"
-    opts.intra_process = p["intra_process"]
-    opts.batch = p["batch"]
-    return scn, ids, opts, executor
+    return (scn, *process_options(p, scn))
 
 
 def _stop_on_sigterm(signum, frame) -> None:

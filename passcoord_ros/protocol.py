@@ -522,6 +522,10 @@ class PlantLink:
     (``plant_nonfinite``), beyond 1e9 (``plant_magnitude``), a bad step (``plant_step``).
     Lockstep holds steps k and k + 1 only; realtime keeps the newest good value, and refuses
     one more than ``max_lead`` steps ahead of the agent (``plant_future``).
+
+    A plant node names its incarnation (its start time) in each bound sample: once one is
+    seen, a sample of an older one is a replay (``plant_stale_epoch``); a newer one is
+    taken from its first sample on, even a sample refused for another reason.
     """
 
     def __init__(self, agent: int, timeout: float, now: float, max_lead: int = 0) -> None:
@@ -534,9 +538,17 @@ class PlantLink:
         self.heard: float | None = None
         self.lost_since: float | None = None
         self.created = now
+        self.incarnation = 0           # the newest plant incarnation seen (0: none yet)
 
-    def offer(self, values, k: int, now: float, lockstep: bool) -> None:
-        """Admit one sample while the agent is at step k, or raise :class:`Rejected`."""
+    def offer(self, values, k: int, now: float, lockstep: bool, incarnation: int | None = None) -> None:
+        """Admit one sample while the agent is at step k, or raise :class:`Rejected`.
+
+        ``incarnation``: the plant's, from a bound sample (None: a bare one, which names none).
+        """
+        if incarnation is not None:
+            if incarnation < self.incarnation:
+                raise Rejected("plant_stale_epoch")
+            self.incarnation = incarnation
         if len(values) not in (1, 3):
             raise Rejected("plant_length", f"{len(values)} values, expected [step, t, y] or [y]")
         if not all(math.isfinite(v) for v in values):

@@ -257,6 +257,24 @@ def test_a_process_plan_batches_lockstep_agents_else_shares_a_bus_and_bundles_on
     assert plan_process(scn, [1], AgentOptions(start_together=True, record_dir=tmp_path)).gate is None  # lockstep
 
 
+def test_a_process_s_options_name_its_agents_and_an_agent_s_own_values_keep_the_process_s_mode(tmp_path):
+    from passcoord_ros.agent.options import agent_options, process_options
+    from passcoord_ros.core.errors import PasscoordError
+    from passcoord_ros.node_params import AGENT
+    scn = inventory()
+    given = {p.name: p.default for p in AGENT}
+    ids, opts, executor = process_options({**given, "agent_ids": [2, 3], "executor": "events", "batch": False}, scn)
+    assert ids == [2, 3] and executor == "events" and not opts.self_served and not opts.batch and opts.intra_process
+    assert process_options({**given, "agent_id": 4}, scn)[0] == [4]
+    for values, said in (({}, "agent_id (or agent_ids) is required"), ({"agent_ids": [1, 9]}, "9 is not in")):
+        with pytest.raises(PasscoordError, match=re.escape(said)):
+            process_options({**given, **values}, scn)
+    own = agent_options({**given, "telemetry_every": 7}, scn, 3, opts)
+    assert own.telemetry_every == 7 and (own.self_served, own.intra_process, own.batch) == (False, True, False)
+    with pytest.raises(UsageError, match=r"agent_3 asks for realtime, its process runs lockstep"):
+        agent_options({**given, "mode": "realtime"}, scn, 3, opts)
+
+
 # -- lockstep equals the reference ---------------------------------------------------------------
 
 @pytest.mark.parametrize("name", ["inventory", "chua_consensus"])

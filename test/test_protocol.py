@@ -343,3 +343,20 @@ def test_a_plants_outputs_are_checked_and_held():
     assert rt.tick(5.2, False, 10, lockstep=True) is None               # lockstep: silence is waiting
     rt.liveliness(0, -1, 6.0)
     assert rt.tick(6.0 + LOST_GRACE_S, False, 10, lockstep=True).headline().startswith("plant of agent 2 lost")
+
+
+def test_a_plant_nodes_older_incarnation_is_a_replay_and_a_newer_one_is_taken_from_its_first_sample():
+    from passcoord_ros.protocol import PlantLink
+    link = PlantLink(2, timeout=5.0, now=0.0, max_lead=100)
+    link.offer([0.0, 0.0, 1.5], 0, 0.1, lockstep=False, incarnation=1_000)
+    link.offer([1.0, 0.01, 1.6], 1, 0.2, lockstep=False)                # a bare sample names none: taken
+    assert reason_of(lambda: link.offer([2.0, 0.02, 9.9], 1, 0.3, lockstep=False, incarnation=999)) == \
+        "plant_stale_epoch"
+    assert link.latest == 1.6 and link.incarnation == 1_000
+    # a restarted plant node (a later start): its first sample moves the incarnation on, even refused
+    assert reason_of(lambda: link.offer([0.0, 0.0, 7.0], 1, 0.4, lockstep=False, incarnation=2_000)) == "plant_stale"
+    assert link.incarnation == 2_000
+    assert reason_of(lambda: link.offer([3.0, 0.03, 9.9], 1, 0.5, lockstep=False, incarnation=1_000)) == \
+        "plant_stale_epoch"
+    link.offer([2.0, 0.02, 1.7], 1, 0.6, lockstep=False, incarnation=2_000)
+    assert link.latest == 1.7

@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from ..core.errors import UsageError
+from ..core.errors import PasscoordError, UsageError
 from ..core.files import read_key
 from ..protocol import scenario_run_id
 from .bundle import parse_layout
@@ -73,3 +73,38 @@ def options_from(p: dict, scn) -> AgentOptions:
         watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],
         run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name),
         bundle_layout=layout, delay_steps=p["neighbour_delay_steps"])
+
+
+def process_options(p: dict, scn) -> tuple[list[int], AgentOptions, str]:
+    """A process's agent ids, their options and its executor, from its checked values; ids checked.
+
+    ``agent_ids`` (``[0]``: none) or else ``agent_id``; each must be an agent of ``scn``
+    (:class:`PasscoordError` otherwise).
+    """
+    ids = [v for v in p["agent_ids"] if v] or ([p["agent_id"]] if p["agent_id"] else [])
+    if not ids:
+        raise PasscoordError("parameter agent_id (or agent_ids) is required")
+    known = set(scn.ids)
+    for agent_id in ids:
+        if agent_id not in known:
+            raise PasscoordError(f"parameter agent_id: {agent_id} is not in {scn.path.name} "
+                                 f"(agents: {list(scn.ids)})")
+    opts = options_from(p, scn)
+    executor = p["executor"]
+    opts.self_served = executor == "waitset"
+    opts.intra_process = p["intra_process"]
+    opts.batch = p["batch"]
+    return ids, opts, executor
+
+
+def agent_options(p: dict, scn, agent_id: int, process: AgentOptions) -> AgentOptions:
+    """Agent ``agent_id``'s options from values of its own (a params-file section), within its process's.
+
+    The agents of one process share its mode (:class:`UsageError` otherwise) and how the
+    process serves them (``self_served``, ``intra_process``, ``batch``: the process's).
+    """
+    mine = options_from(p, scn)
+    if mine.mode != process.mode:
+        raise UsageError(f"parameter mode: agent_{agent_id} asks for {mine.mode}, its process runs "
+                         f"{process.mode} (agents of one process share the mode)")
+    return replace(mine, self_served=process.self_served, intra_process=process.intra_process, batch=process.batch)

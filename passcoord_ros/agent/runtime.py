@@ -304,8 +304,8 @@ class AgentRuntime:
     def on_plant(self, data) -> None:
         """One message on the external plant's output topic."""
         try:
-            values = self.port.decode_plant(data)
-            self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep)
+            values, incarnation = self.port.decode_plant(data)
+            self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep, incarnation)
         except Rejected as r:
             self._rejected(PLANT, r)
             return
