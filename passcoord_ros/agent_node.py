@@ -51,7 +51,7 @@ from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
 from .core.scenario import Scenario
 from .agent.bundle import ProcessBundles
-from .bundling import BundleLink
+from .bundle_link import BundleLink
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .housekeeping import Housekeeper

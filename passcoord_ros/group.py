@@ -29,7 +29,7 @@ from .protocol import MAX_MAGNITUDE, Cause, Failure
 
 if TYPE_CHECKING:
     from .agent.runtime import AgentRuntime
-    from .bundling import BundleLink
+    from .bundle_link import BundleLink
 
 #: One call steps at most this long, so the process still serves its executor (parameters,
 #: status, Ctrl-C) when nothing outside holds it back (all agents in one process).

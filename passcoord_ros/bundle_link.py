@@ -1,4 +1,7 @@
-"""A batched process's bundles on ROS 2: one publisher, one reader per neighbouring process (see :mod:`.agent.bundle`).
+"""The link of a batched process's bundles on ROS 2: one publisher, one reader per neighbouring process.
+
+:mod:`.agent.bundle` plans the bundles and routes their rows (ROS-free); this module is their
+rclpy entities.
 
 :class:`BundleLink` is a :class:`~passcoord_ros.hotpath.CouplingReceiver`: the process's
 :class:`~passcoord_ros.hotpath.CouplingLoop` takes the bundles' serialized bytes with the
