@@ -22,7 +22,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
+from typing import NamedTuple
 
 ROUNDS = 5000
 PAIRS = 5
@@ -237,6 +237,12 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
         rclpy.try_shutdown()
 
 
+class FloorAgent(NamedTuple):
+    """A process as the floor's agent: its neighbouring processes, each as ``(id, weight)``."""
+
+    neighbours: list[tuple[int, float]]
+
+
 class ProcessGraph:
     """A grouped run's processes as the floor's agents, one per process (its first agent id).
 
@@ -257,9 +263,9 @@ class ProcessGraph:
         self.rows = {p: max(1, len(agents)) for p, agents in outside.items()}
         self.groups = {min(g): sorted(g) for g in groups}
 
-    def agent(self, p: int) -> SimpleNamespace:
+    def agent(self, p: int) -> "FloorAgent":
         """Process ``p`` as a floor agent: its neighbouring processes."""
-        return SimpleNamespace(neighbours=[(q, 1.0) for q in self._neighbours[p]])
+        return FloorAgent([(q, 1.0) for q in self._neighbours[p]])
 
 
 #: Paced floor: round 0 this long after the children are started (they only import rclpy).

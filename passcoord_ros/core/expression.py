@@ -26,7 +26,6 @@ import ast
 import math
 import re
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Callable, Union
 
 import numpy as np
@@ -399,19 +398,38 @@ def _s_logaddexp(a: float, b: float) -> float:
     return max(a, b) + math.log1p(math.exp(-abs(a - b)))
 
 
+@dataclass(frozen=True)
+class _Backend:
+    """The functions a compiled expression calls: on Python floats or on numpy arrays."""
+
+    exp: Callable
+    log: Callable
+    log1p: Callable
+    sqrt: Callable
+    sin: Callable
+    cos: Callable
+    tanh: Callable
+    abs: Callable
+    sign: Callable
+    pow: Callable
+    expit: Callable
+    logaddexp: Callable
+    const: Callable
+
+
 #: Scalar backend: math functions on Python floats (may raise; caller falls back).
-_MATH = SimpleNamespace(
+_MATH = _Backend(
     exp=math.exp, log=math.log, log1p=math.log1p, sqrt=math.sqrt, sin=math.sin,
     cos=math.cos, tanh=math.tanh, abs=abs, sign=_s_sign, pow=math.pow,
     expit=_s_expit, logaddexp=_s_logaddexp, const=float)
 #: Array backend: numpy ufuncs; call under ``np.errstate(all="ignore")``.
-_NUMPY = SimpleNamespace(
+_NUMPY = _Backend(
     exp=np.exp, log=np.log, log1p=np.log1p, sqrt=np.sqrt, sin=np.sin, cos=np.cos,
     tanh=np.tanh, abs=np.abs, sign=np.sign, pow=np.power, expit=_np_expit,
     logaddexp=np.logaddexp, const=np.float64)
 
 
-def _phi(name: str, o: SimpleNamespace) -> Callable:
+def _phi(name: str, o: _Backend) -> Callable:
     """``u -> (phi(u), phi'(u), phi''(u))`` for a unary function, in backend ``o``."""
     if name == "exp":
         def phi(u):
@@ -465,7 +483,7 @@ def _affine(node: Node) -> bool:
     return False
 
 
-def _compile(node: Node, o: SimpleNamespace) -> Callable:
+def _compile(node: Node, o: _Backend) -> Callable:
     """Nested closures ``y -> (f, f', f'')`` for ``node`` in backend ``o``.
 
     Constant operands get specialised closures so the common ``k*u``, ``u + c``
@@ -558,7 +576,7 @@ def _compile(node: Node, o: SimpleNamespace) -> Callable:
     raise AssertionError(type(node))  # pragma: no cover
 
 
-def _compile_pow(node: Pow, o: SimpleNamespace) -> Callable:
+def _compile_pow(node: Pow, o: _Backend) -> Callable:
     base, expo = node.left, node.right
     if not isinstance(expo, Const):
         # u**v = exp(v log u); defined for u > 0 only (nan otherwise).
@@ -584,7 +602,7 @@ def _compile_pow(node: Pow, o: SimpleNamespace) -> Callable:
     return power
 
 
-def _compile_logaddexp(node: Func, o: SimpleNamespace) -> Callable:
+def _compile_logaddexp(node: Func, o: _Backend) -> Callable:
     """log(e^a + e^b) with weights s = expit(a-b), 1-s = expit(b-a): stable for huge a, b."""
     fa, fb = _compile(node.args[0], o), _compile(node.args[1], o)
     lae, expit = o.logaddexp, o.expit
