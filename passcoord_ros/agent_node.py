@@ -35,12 +35,11 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.serialization import deserialize_message
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, String
 
 from .agent import PLANT, AgentOptions, AgentRuntime, Matching  # noqa: F401 - AgentOptions: API
-from .agent.constants import RECORDED_DEPTH
+from .agent.constants import RECORDED_DEPTH, telemetry_period
 from .agent.diagnostics import encode_statuses
 from .agent.options import agent_options, process_options
 from .agent.reload import ScenarioWatcher
@@ -55,9 +54,9 @@ from .bundle_link import BundleLink
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .housekeeping import Housekeeper
-from .codec import MAX_COUPLING_BYTES, encode_coupling_raw, encode_telemetry_raw
-from .core.wire import INPUT_FIELDS, PLANT_FIELDS, coupling_topic, status_topic, telemetry_topic
-from .messages import check_stamped, decode_status, encode_stamped, encode_status, plant_topics, telemetry_period
+from .codec import decode_status, encode_coupling_raw, encode_status, encode_telemetry_raw
+from .core.wire import INPUT_FIELDS, coupling_topic, plant_topics, status_topic, telemetry_topic
+from .messages import encode_stamped
 from .protocol import Rejected
 from .middleware import bound_reader_memory
 from .node_params import AGENT, RCLPY_OWN
@@ -228,17 +227,6 @@ class AgentNode(Node):
             logger.warning(text)
         else:
             logger.error(text)
-
-    def decode_plant(self, data) -> tuple[list[float], int | None]:
-        """The plant's serialized output message as its values and incarnation (raises Rejected)."""
-        if len(data) > MAX_COUPLING_BYTES:
-            raise Rejected("plant_oversized")
-        try:
-            msg = deserialize_message(data, Float64MultiArray)
-        except Exception:  # noqa: BLE001 - unusable bytes
-            raise Rejected("plant_malformed") from None
-        values, incarnation = check_stamped(msg, PLANT_FIELDS, self.model.id, self.rt.run_id, self.opts.key)
-        return list(values), incarnation
 
     def matching(self) -> Matching:
         """Matched publishers per input, readers of the coupling topic and of the plant input.

@@ -1,24 +1,26 @@
-"""The raw codec, ROS-free: the serialized bytes of the agents' coupling, telemetry and bundle messages.
+"""The codec, ROS-free: the serialized bytes of coupling, telemetry, bundle and plant messages, status texts.
 
 Each of these messages is a ``std_msgs/Float64MultiArray`` on the wire (the layouts of
 :mod:`.core.wire`, the MAC of :mod:`.signing`). The agents write and read their CDR bytes
 directly: :func:`encode_coupling_raw` and :func:`decode_coupling_raw`, :func:`encode_bundle`
-and :func:`decode_bundle`, :func:`encode_telemetry_raw`, with no message object and no
-rclpy. Bytes of our own layout are read in place; any other valid serialization (a stock
-publisher's, one with an HMAC label, big endian) is read by :func:`read_multiarray`, a
-plain-CDR reader of that one type, and checked by the same rules. What a sample's ``run``
-and ``epoch`` mean and which samples an agent takes is :mod:`.protocol`'s business.
-:mod:`.messages` builds and reads the message objects, for what takes them (the monitor,
-plant nodes, tests).
+and :func:`decode_bundle`, :func:`encode_telemetry_raw`, :func:`decode_plant` (an external
+plant's output), with no message object and no rclpy. Bytes of our own layout are read in
+place; any other valid serialization (a stock publisher's, one with an HMAC label, big
+endian) is read by :func:`read_multiarray`, a plain-CDR reader of that one type, and checked
+by the same rules. What a sample's ``run`` and ``epoch`` mean and which samples an agent
+takes is :mod:`.protocol`'s business. A status (``std_msgs/String``) is a text:
+:func:`encode_status` writes its ``data``, :func:`check_status` reads it. :mod:`.messages`
+builds and reads the message objects, for what takes them (the monitor, plant nodes, tests).
 """
 from __future__ import annotations
 
 import hmac
 import math
 import struct
+from dataclasses import dataclass
 from typing import NamedTuple
 
-from .core.wire import COUPLING_FIELDS, TELEMETRY_FIELDS
+from .core.wire import COUPLING_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS
 from .protocol import Rejected, Sample, check_values
 from .signing import CDR_LE, DIGEST_HEX, HMAC_PREFIX, RawLayout, Signer, cdr_dim, kind_tag
 
@@ -301,3 +303,116 @@ def decode_bundle(buf: bytes, members: frozenset[int], run: int, key: bytes | No
         seen.add(agent)
         samples.append(check_values(row, int(agent), run))
     return samples
+
+
+# -- plant outputs and inputs -------------------------------------------------------------------
+
+#: A plant output or input bound to its run: ``[step, t, value, run, agent, incarnation]``.
+BOUND_FIELDS = ("run", "agent", "incarnation")
+
+
+def check_stamped_values(values: tuple[float, ...], mac: str, fields: tuple[str, ...], agent: int, run: int,
+                         key: bytes | None = None) -> tuple[tuple[float, ...], int | None]:
+    """``([step, t, value] or [value], incarnation)`` of a plant message's ``values`` for ``agent`` in ``run``.
+
+    ``mac`` is what the message's last label (of two or more) carries, or ''. With a key
+    only the bound, signed form is taken; without one the bare forms of a hand-written
+    driver (``[step, t, value]``, ``[value]``) too (incarnation None). Raises
+    :class:`Rejected` with a ``plant_`` reason.
+    """
+    if len(values) != 6:
+        if key is not None:
+            raise Rejected("plant_auth", f"{len(values)} values, unsigned")
+        return values, None
+    if not all(math.isfinite(v) for v in values):
+        raise Rejected("plant_nonfinite")
+    if key is not None and not signer(key).verify("plant:" + fields[2], values, mac):
+        raise Rejected("plant_auth")
+    if values[4] != agent:
+        raise Rejected("plant_sender", f"agent {values[4]:g}")
+    if values[3] != run:
+        raise Rejected("plant_run")
+    return values[:3], int(values[5])
+
+
+def decode_plant(buf: bytes, agent: int, run: int, key: bytes | None = None) -> tuple[list[float], int | None]:
+    """Agent ``agent``'s serialized plant output as its values and the plant's incarnation (None: not named).
+
+    Raises :class:`Rejected`; which incarnation is taken is :class:`~.protocol.PlantLink`'s rule.
+    """
+    if len(buf) > MAX_COUPLING_BYTES:
+        raise Rejected("plant_oversized")
+    read = read_multiarray(buf)
+    if read is None:
+        raise Rejected("plant_malformed")
+    dims, values = read
+    mac = _label_mac(dims, len(dims) - 1) if len(dims) > 1 else ""
+    values, incarnation = check_stamped_values(values, mac, PLANT_FIELDS, agent, run, key)
+    return list(values), incarnation
+
+
+# -- status (std_msgs/String) ------------------------------------------------------------------
+
+#: A status message is ``<text>|run=<run>|agent=<id>|epoch=<epoch>``, signed: ``...|<mac>``;
+#: ``done`` adds ``|final=<step>:<y>``, the agent's final output (the monitor's verdict rests on it).
+MAX_STATUS_CHARS = 512
+
+
+@dataclass(frozen=True)
+class Status:
+    """A checked status: its text, the sender's incarnation, and (``done``) its final step and y."""
+
+    text: str
+    epoch: int
+    final: tuple[int, float] | None = None
+
+
+def encode_status(text: str, agent: int, run: int, epoch: int, key: bytes | None = None,
+                  final: tuple[int, float] | None = None) -> str:
+    """The ``std_msgs/String`` data of agent ``agent``'s status ``text`` in run ``run``."""
+    body = f"{text}|run={run}|agent={agent}|epoch={epoch}"
+    if final is not None:
+        body += f"|final={int(final[0])}:{float(final[1])!r}"
+    return signer(key).sign_text("status", body) if key is not None else body
+
+
+def _final_of(body: str) -> tuple[str, tuple[int, float] | None]:
+    """The body without its ``|final=`` field, and the field's (step, y); raises Rejected if malformed."""
+    head, sep, tail = body.rpartition("|final=")
+    if not sep or "|" in tail:
+        return body, None
+    step, colon, y = tail.partition(":")
+    try:
+        final = (int(step), float(y))
+    except ValueError:
+        raise Rejected("malformed") from None
+    if not colon or final[0] < 0 or not math.isfinite(final[1]):
+        raise Rejected("malformed")
+    return head, final
+
+
+def check_status(data: str, agent: int, run: int, key: bytes | None = None) -> Status:
+    """Agent ``agent``'s status in run ``run``, or raise :class:`Rejected` (a counter key)."""
+    if len(data) > MAX_STATUS_CHARS:
+        raise Rejected("oversized")
+    body = data if key is None else signer(key).open_text("status", data)
+    if body is None:
+        raise Rejected("auth")
+    body, final = _final_of(body)
+    parts = body.rsplit("|", 3)
+    if len(parts) != 4 or not parts[1].startswith("run=") or not parts[2].startswith("agent="):
+        raise Rejected("malformed")
+    if parts[2] != f"agent={agent}":
+        raise Rejected("sender")
+    if parts[1] != f"run={run}":
+        raise Rejected("run")
+    try:
+        epoch = int(parts[3].removeprefix("epoch="))
+    except ValueError:
+        raise Rejected("malformed") from None
+    return Status(parts[0], epoch, final)
+
+
+def decode_status(data: str, agent: int, run: int, key: bytes | None = None) -> str:
+    """The text of agent ``agent``'s status in run ``run``, or raise :class:`Rejected`."""
+    return check_status(data, agent, run, key).text

@@ -38,7 +38,8 @@ from .middleware import bound_reader_memory
 from .node_params import MONITOR, validate
 from .ros_params import answer_help, declare_all, process_values
 from .core.wire import MONITOR_SENDER, TELEMETRY_FIELDS, status_topic, telemetry_topic
-from .messages import check_status, check_telemetry, encode_status
+from .codec import check_status, encode_status
+from .messages import check_telemetry
 from .protocol import Rejected, scenario_run_id
 from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide, few
 from .qos import latched_qos, overridable, telemetry_reader_qos

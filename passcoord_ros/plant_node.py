@@ -29,8 +29,8 @@ from .core.errors import PasscoordError, UsageError
 from .core.files import read_key
 from .core.scenario import Scenario, load_scenario
 from .core.usercode import UserCodeError
-from .core.wire import INPUT_FIELDS, PLANT_FIELDS
-from .messages import check_stamped, encode_stamped, plant_topics
+from .core.wire import INPUT_FIELDS, PLANT_FIELDS, plant_topics
+from .messages import check_stamped, encode_stamped
 from .protocol import Rejected, scenario_run_id
 from .middleware import bound_reader_memory
 from .node_params import PLANT, validate

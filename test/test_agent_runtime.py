@@ -104,9 +104,6 @@ class FakePort:
     def log(self, level: str, text: str) -> None:
         self.logs.append((level, text))
 
-    def decode_plant(self, data):
-        raise AssertionError("no external plant here")
-
     def matching(self) -> Matching:
         rt = self.net.rts[self.agent]
         remote = [j for j in rt.nbrs if j not in rt.batched]

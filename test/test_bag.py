@@ -419,7 +419,7 @@ def test_telemetry_record_and_bag_agree_on_every_step_with_topic_plants(network,
     """
     from passcoord_ros.core.record import read_record
     from passcoord_ros.core.scenario import load_scenario
-    from passcoord_ros.messages import plant_topics
+    from passcoord_ros.core.wire import plant_topics
     from test_plants import external
     path = external(network, t_final=3.0)
     scn = load_scenario(path)

@@ -166,7 +166,7 @@ def test_the_bridge_survives_undecodable_and_forged_samples_and_ends_on_the_sign
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
     from passcoord_ros.core.wire import MONITOR_SENDER
-    from passcoord_ros.messages import encode_status
+    from passcoord_ros.codec import encode_status
     node, domain, ctx = ros_node
     key_file, run = tmp_path / "run.key", 4242
     key_file.write_bytes(os.urandom(32).hex().encode())

@@ -154,7 +154,7 @@ def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, r
 
 def test_the_verdict_line_of_a_large_network_stays_short_enough_to_be_signed():
     from passcoord_ros.core.wire import MONITOR_SENDER
-    from passcoord_ros.messages import MAX_STATUS_CHARS, check_status, encode_status
+    from passcoord_ros.codec import MAX_STATUS_CHARS, check_status, encode_status
     ids = range(1, 1025)
     b = book(10)
     for i in ids:
@@ -252,7 +252,8 @@ def test_an_earlier_runs_signed_statuses_and_telemetry_count_for_nothing_in_the_
     import sys
     from std_msgs.msg import Float64MultiArray, String
     from passcoord_ros.core.wire import TELEMETRY_FIELDS
-    from passcoord_ros.messages import encode_status, encode_telemetry
+    from passcoord_ros.codec import encode_status
+    from passcoord_ros.messages import encode_telemetry
     from passcoord_ros.qos import latched_qos, telemetry_qos
     from rosutil import ROOT, ros_env
     node, domain, ctx = ros_node

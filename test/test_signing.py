@@ -95,7 +95,7 @@ def test_raw_layout_refuses_other_shapes():
 
 
 def test_status_is_bound_to_its_run_sender_and_key():
-    from passcoord_ros.messages import decode_status, encode_status
+    from passcoord_ros.codec import decode_status, encode_status
     from passcoord_ros.protocol import Rejected
 
     def reason(data, agent=2, run=77, key=KEY):
@@ -116,15 +116,24 @@ def test_status_is_bound_to_its_run_sender_and_key():
 
 
 def test_plant_samples_are_bound_to_run_agent_and_key():
+    """The message objects' check and the agents' raw one (ROS-free, on rclpy's bytes) agree on each."""
+    from rclpy.serialization import serialize_message
+    from passcoord_ros.codec import decode_plant
     from passcoord_ros.core.wire import PLANT_FIELDS
     from passcoord_ros.messages import check_stamped, encode_stamped
     from passcoord_ros.protocol import Rejected
 
-    def reason(msg, agent=2, run=77, key=KEY):
+    def checked(check):
         try:
-            return check_stamped(msg, PLANT_FIELDS, agent, run, key)
+            return check()
         except Rejected as r:
             return r.reason
+
+    def reason(msg, agent=2, run=77, key=KEY):
+        got = checked(lambda: check_stamped(msg, PLANT_FIELDS, agent, run, key))
+        raw = checked(lambda: decode_plant(serialize_message(msg), agent, run, key))
+        assert raw == (got if isinstance(got, str) else (list(got[0]), got[1]))
+        return got
     good = encode_stamped(PLANT_FIELDS, 5, 0.05, 1.25, run=77, agent=2, incarnation=99, key=KEY)
     assert reason(good) == ((5.0, 0.05, 1.25), 99)
     assert reason(good, run=78) == "plant_run" and reason(good, agent=3) == "plant_sender"
@@ -135,3 +144,5 @@ def test_plant_samples_are_bound_to_run_agent_and_key():
     forged.data[2] = 50.0
     assert reason(forged) == "plant_auth"
     assert reason(encode_stamped(PLANT_FIELDS, 5, 0.05, 1.25), key=None) == ((5.0, 0.05, 1.25), None)
+    assert checked(lambda: decode_plant(b"\1\0\0\0", 2, 77)) == "plant_malformed"       # not plain CDR
+    assert checked(lambda: decode_plant(b"\0\1\0\0" + bytes(2048), 2, 77)) == "plant_oversized"

@@ -78,7 +78,8 @@ def coupling_watch(node, agent: int, ns: str = "/inventory") -> list[list[float]
 def test_forged_plant_outputs_and_inputs_change_nothing_under_the_default_key(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.core.wire import INPUT_FIELDS, PLANT_FIELDS
-    from passcoord_ros.messages import encode_stamped, plant_topics
+    from passcoord_ros.core.wire import plant_topics
+    from passcoord_ros.messages import encode_stamped
     from passcoord_ros.qos import coupling_qos
     node, domain, ctx = ros_node
     path = external(network, t_final=10.0)
@@ -171,7 +172,8 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
 def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_node):
     from std_msgs.msg import Float64, Float64MultiArray, String
     from passcoord_ros.core.wire import TELEMETRY_FIELDS
-    from passcoord_ros.messages import encode_status, encode_telemetry
+    from passcoord_ros.codec import encode_status
+    from passcoord_ros.messages import encode_telemetry
     from passcoord_ros.qos import latched_qos, telemetry_qos
     node, domain, ctx = ros_node
     scenario = network / "quick_inventory.yaml"

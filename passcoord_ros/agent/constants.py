@@ -25,3 +25,13 @@ MAX_DELAYED = 10_000
 #: A lockstep neighbour sends its step 0 and waits, so one sample is all there is to see.
 UNVERIFIED_AFTER_S = 5.0
 UNVERIFIED_SAMPLES = 1
+
+#: Telemetry is for people and the monitor, so it never throttles the coupling: an agent sends
+#: at most every TELEMETRY_MIN_PERIOD_S, and the whole network at most TELEMETRY_BUDGET_HZ.
+TELEMETRY_MIN_PERIOD_S = 0.02
+TELEMETRY_BUDGET_HZ = 200.0
+
+
+def telemetry_period(n_agents: int) -> float:
+    """Shortest wall-clock time between two telemetry messages of one agent in a network of n."""
+    return max(TELEMETRY_MIN_PERIOD_S, n_agents / TELEMETRY_BUDGET_HZ)

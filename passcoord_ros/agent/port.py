@@ -47,12 +47,6 @@ class AgentPort(Protocol):
     def log(self, level: str, text: str) -> None:
         """One line at ``level`` (``debug``, ``info``, ``warn``, ``error``)."""
 
-    def decode_plant(self, data) -> tuple[list[float], int | None]:
-        """An external plant's output message as its values and the plant's incarnation (None: not named).
-
-        Raises ``protocol.Rejected``; which incarnation is taken is ``protocol.PlantLink``'s rule.
-        """
-
     def matching(self) -> Matching:
         """What the middleware has matched (start rule)."""
 

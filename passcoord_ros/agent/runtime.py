@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ..codec import decode_coupling_raw
+from ..codec import decode_coupling_raw, decode_plant
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
@@ -304,7 +304,7 @@ class AgentRuntime:
     def on_plant(self, data) -> None:
         """One message on the external plant's output topic."""
         try:
-            values, incarnation = self.port.decode_plant(data)
+            values, incarnation = decode_plant(data, self.model.id, self.run_id, self.opts.key)
             self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep, incarnation)
         except Rejected as r:
             self._rejected(PLANT, r)

@@ -1,4 +1,4 @@
-"""The network's topic names and message layouts, known without ROS.
+"""The network's topic names (an external plant's too) and message layouts, known without ROS.
 
 The ROS layer (:mod:`passcoord_ros.messages`) encodes and decodes these in
 std_msgs types; the bag reader (:mod:`.bag`) decodes them from a recording
@@ -57,3 +57,10 @@ def run_topics(name: str, ids: Iterable[int]) -> dict[str, str]:
         topics[f"{ns}/{telemetry_topic(i)}"] = TYPES["telemetry"]
         topics[f"{ns}/{status_topic(i)}"] = TYPES["status"]
     return topics
+
+
+def plant_topics(agent: int, plant) -> tuple[str, str]:
+    """The output and input topics of agent ``agent``'s external plant (relative: under agent_<id>/)."""
+    def resolve(name: str) -> str:
+        return name if name.startswith("/") else f"agent_{agent}/{name}"
+    return resolve(plant.output_topic), resolve(plant.input_topic)
