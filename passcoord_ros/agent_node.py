@@ -54,10 +54,9 @@ from .bundle_link import BundleLink
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .housekeeping import Housekeeper
-from .codec import decode_status, encode_coupling_raw, encode_status, encode_telemetry_raw
+from .codec import encode_coupling_raw, encode_status, encode_telemetry_raw
 from .core.wire import INPUT_FIELDS, coupling_topic, plant_topics, status_topic, telemetry_topic
 from .messages import encode_stamped
-from .protocol import Rejected
 from .middleware import bound_reader_memory
 from .node_params import AGENT, RCLPY_OWN
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
@@ -267,13 +266,8 @@ class AgentNode(Node):
                 message_lost=lambda s: rt.on_lost_messages(j, s.total_count_change)))
 
     def _on_status(self, j: int, msg: String) -> None:
-        """A neighbour's status, taken only when it is that neighbour's, of this run (and signed)."""
-        try:
-            text = decode_status(msg.data, j, self.rt.run_id, self.opts.key)
-        except Rejected as r:
-            self.rt.nb.reject("status_" + r.reason)
-            return
-        self.rt.on_status(j, text)
+        """A neighbour's status message: the runtime checks and takes it."""
+        self.rt.on_status_data(j, msg.data)
 
     def unfollow(self, j: int) -> None:
         """Destroy neighbour j's subscriptions."""

@@ -24,7 +24,7 @@ from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
 from passcoord_ros.agent.process import Wiring, plan_process
 from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
 from passcoord_ros.agent.start import START, START_MARGIN_S, WAIT, StartGate, start_verdict
-from passcoord_ros.codec import encode_coupling_raw
+from passcoord_ros.codec import encode_coupling_raw, encode_status
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
@@ -559,6 +559,22 @@ def realtime(t_final: float = 2.0, **options) -> Net:
     net = Net(inventory(t_final), mode="realtime", speed=1.0, **options)
     net.start()
     return net
+
+
+def test_a_neighbours_status_is_taken_only_when_its_own_of_this_run_and_signed():
+    """The runtime reads a status message's data itself (the codec is ROS-free); what it refuses is counted."""
+    key = b"k" * 32
+    net = Net(inventory(), key=key)
+    rt = net.rts[2]
+    for data in (encode_status("done", 1, RUN + 1, 5, key),     # another run
+                 encode_status("done", 3, RUN, 5, key),         # another sender
+                 encode_status("done", 1, RUN, 5),              # unsigned
+                 "x" * 600):                                    # oversized
+        rt.on_status_data(1, data)
+    assert rt.nb.links[1].status != "done"
+    assert rt.facts().rejected == {"status_run": 1, "status_sender": 1, "status_auth": 1, "status_oversized": 1}
+    rt.on_status_data(1, encode_status("done", 1, RUN, 5, key))
+    assert rt.nb.links[1].status == "done" and rt.ended_cleanly(1)
 
 
 def test_realtime_agents_step_on_their_ticks_and_leave_when_told():

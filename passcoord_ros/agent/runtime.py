@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ..codec import decode_coupling_raw, decode_plant
+from ..codec import decode_coupling_raw, decode_plant, decode_status
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
@@ -323,6 +323,15 @@ class AgentRuntime:
         if link is not None and link.lost_since is None and j in self._lost_warned:
             self._lost_warned.discard(j)
             self.port.log("info", f"neighbour {j} alive again")
+
+    def on_status_data(self, j: int, data: str) -> None:
+        """Neighbour j's status message (its ``data``), taken only when j's, of this run (and signed)."""
+        try:
+            text = decode_status(data, j, self.run_id, self.opts.key)
+        except Rejected as r:
+            self.nb.reject("status_" + r.reason)
+            return
+        self.on_status(j, text)
 
     def on_status(self, j: int, text: str) -> None:
         """Neighbour j's status; a realtime ``leaving`` drops it."""

@@ -1,8 +1,9 @@
 """The network's topic names (an external plant's too) and message layouts, known without ROS.
 
-The ROS layer (:mod:`passcoord_ros.messages`) encodes and decodes these in
-std_msgs types; the bag reader (:mod:`.bag`) decodes them from a recording
-with ``rosbags`` alone. Both take the names and field orders from here.
+The codec (:mod:`passcoord_ros.codec`, ROS-free) writes and reads these as the
+bytes of std_msgs types, and :mod:`passcoord_ros.messages` as their message
+objects; the bag reader (:mod:`.bag`) decodes them from a recording with
+``rosbags`` alone. All take the names and field orders from here.
 """
 from __future__ import annotations
 
