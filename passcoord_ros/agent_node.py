@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import faulthandler
 import gc
-import json
 import os
 import signal
 import sys
@@ -45,6 +44,7 @@ from .agent.options import agent_options, process_options
 from .agent.reload import ScenarioWatcher
 from .agent.runtime import record_path
 from .agent.process import ProcessPlan, plan_process
+from .agent.process_timing import ProcessTiming
 from .core.errors import PasscoordError, Stopped, stop_by_signal
 from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
@@ -390,7 +390,8 @@ class AgentProcess:
     :meth:`build` makes the nodes (and, for more than :data:`SERVICES_MAX_AGENTS`, the
     :class:`ProcessNode` that serves them), their housekeeper, bus, bundles, batch stepper,
     executor and coupling loop; :meth:`run` steps them to the end and gives the exit code;
-    :meth:`close` ends them, bounded, every result on disk first.
+    :meth:`close` ends them, bounded, every result on disk first. When it started, was built,
+    stepped and ended goes to ``timing_<first id>.json`` (:class:`~.agent.process_timing.ProcessTiming`).
     """
 
     def __init__(self) -> None:
@@ -401,21 +402,20 @@ class AgentProcess:
         self.loop: CouplingLoop | None = None
         self.group: GroupStepper | None = None
         self.executor = None
-        self.record_dir = None
-        #: when the process started, built, stepped, ended (:meth:`_write_timing`)
-        self.timing: dict = {"process_start": _process_start()}
+        #: when the process started, was built, stepped, ended (``timing_<first id>.json``)
+        self.timing = ProcessTiming()
 
     def build(self, scn: Scenario, ids: list[int], opts: AgentOptions, executor_kind: str) -> None:
         """The nodes of agents ``ids``, wired as :func:`plan_process` says, and what serves and steps them."""
         _scheduler(opts)
         plan = plan_process(scn, ids, opts, executor_kind)
-        self.record_dir = opts.record_dir
         lean = len(ids) > SERVICES_MAX_AGENTS
         host = self.host = ProcessNode(scn, ids) if lean else None
         bus = LocalBus(ids) if plan.bus else None
         nodes = self.nodes
         nodes += [AgentNode(scn, agent_id, opts, plan, bus, lean=lean, own_keeper=False,
                             checked=host.checked if host else None) for agent_id in ids]
+        self.timing.record_dir, self.timing.ids = opts.record_dir, tuple(ids)
         keeper = self.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
                                            "/" + scn.name, bundles=plan.bundles)
         for n in nodes:
@@ -449,9 +449,9 @@ class AgentProcess:
         nodes = self.nodes
         runtimes = [n.rt for n in nodes]
         gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
-        self.timing.update(built=time.time(), cpu_built=time.process_time())
+        self.timing.built()
         spin(runtimes, self.executor, self.loop, self.group)
-        self.timing.update(_stepping_span(runtimes), cpu_stepped=time.process_time())
+        self.timing.stepped(runtimes)
         if not all(rt.done or rt.failure for rt in runtimes):
             if _INTERRUPTED:
                 print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
@@ -493,7 +493,7 @@ class AgentProcess:
             self.link.close(linger=LINGER_S)     # the last bundles acknowledged, as each agent's samples are
         for n in self.nodes:
             n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=self.loop)
-        self._write_timing("results_on_disk")
+        self.timing.write("results_on_disk")
         if self.host is not None:
             self._leave(code)
         rclpy.try_shutdown()    # the participant goes with the context: no graph update per entity destroyed
@@ -503,7 +503,7 @@ class AgentProcess:
             except Exception:  # noqa: BLE001 - the context is shut down: what is left goes with the process
                 pass
         watchdog.cancel()
-        self._write_timing("torn_down")
+        self.timing.write("torn_down")
         faulthandler.cancel_dump_traceback_later()
 
     def _leave(self, code: int) -> None:
@@ -512,32 +512,13 @@ class AgentProcess:
         Peers drop the participant when its lease runs out (they are done, as its agents are);
         spawn removes the shared-memory files it leaves (``supervisor.clean_shared_memory``).
         """
-        self._write_timing("torn_down")
+        self.timing.write("torn_down")
         for stream in (sys.stdout, sys.stderr):
             try:
                 stream.flush()
             except (OSError, ValueError):
                 pass
         os._exit(code)
-
-    def _write_timing(self, stage: str) -> None:
-        """``timing_<first id>.json`` in the record directory: when the process started, built, stepped, ended.
-
-        Wall-clock times, and the process's CPU seconds at each (``cpu_<stage>``).
-
-        Read by ``passcoord bench`` (start-up, stepping and teardown of a large process); spawn ignores it.
-        """
-        if self.record_dir is None or not self.nodes:
-            return
-        self.timing.update({stage: time.time(), f"cpu_{stage}": time.process_time()}, pid=os.getpid(),
-                           agents=len(self.nodes))
-        path = self.record_dir / f"timing_{min(n.model_id for n in self.nodes)}.json"
-        try:
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self.timing))
-            tmp.replace(path)
-        except OSError:
-            pass
 
 
 def main(args: list[str] | None = None) -> int:
@@ -588,25 +569,6 @@ def _overrun(code: int, limit: float) -> None:
           f"exiting ({code}) without it", file=sys.stderr, flush=True)
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     os._exit(code)
-
-
-def _process_start() -> float:
-    """When this process started (wall clock, from /proc), or now where /proc cannot say."""
-    try:
-        ticks = int(open("/proc/self/stat").read().rsplit(")", 1)[1].split()[19])
-        boot = next(float(line.split()[1]) for line in open("/proc/stat") if line.startswith("btime"))
-        return boot + ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, StopIteration):
-        return time.time()
-
-
-def _stepping_span(runtimes: list[AgentRuntime]) -> dict:
-    """Wall-clock times of the first agent's start barrier and of the last agent's last step."""
-    offset = time.time() - time.monotonic()
-    started = [rt.t_start for rt in runtimes if rt.started]
-    ended = [rt.t_end for rt in runtimes if rt.t_end]
-    return {"stepping_from": offset + min(started) if started else None,
-            "stepping_to": offset + max(ended) if ended else None}
 
 
 if __name__ == "__main__":

@@ -96,3 +96,16 @@ def test_age_quantiles_of_pooled_counts_are_the_ranked_ages():
     q = age_quantiles([h.counts[0] - 1] + h.counts[1:AGE_BINS - 1] + [0])   # the 1000 steps without the two
     assert q == {"n": 1000, "p50": 0, "p99": 0, "p99.9": 1, "max": 5}
     assert age_quantiles([0] * AGE_BINS) == {"n": 0, "p50": 0, "p99": 0, "p99.9": 0, "max": 0}
+
+
+def test_a_process_timing_file_names_each_stage_once_written_and_nothing_without_a_directory(tmp_path):
+    import json
+    from passcoord_ros.agent.process_timing import ProcessTiming
+    ProcessTiming(None, (3, 4)).write("torn_down")          # no record directory: nothing, no error
+    timing = ProcessTiming(tmp_path, (4, 3))
+    timing.built()
+    timing.write("results_on_disk")
+    got = json.loads((tmp_path / "timing_3.json").read_text())
+    assert got["process_start"] <= got["built"] <= got["results_on_disk"]
+    assert got["agents"] == 2 and got["pid"] > 0 and "cpu_results_on_disk" in got
+    assert [p.name for p in tmp_path.iterdir()] == ["timing_3.json"]
