@@ -37,7 +37,7 @@ from rclpy.parameter import Parameter
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, String
 
-from .agent import PLANT, AgentOptions, AgentRuntime, Matching  # noqa: F401 - AgentOptions: API
+from .agent import PLANT, AgentOptions, Matching  # noqa: F401 - AgentOptions: API
 from .agent.constants import RECORDED_DEPTH, telemetry_period
 from .agent.diagnostics import encode_statuses
 from .agent.options import agent_options, process_options
@@ -100,8 +100,7 @@ class AgentNode(Node):
             opts = agent_options(self.param_values, scn, agent_id, opts)
         model = scn.agent(agent_id)
         plan = plan or ProcessPlan((agent_id,), False, frozenset(), None)
-        wiring = plan.wiring(agent_id, (j for j, _ in model.neighbours))
-        self.opts, self.bus, self.group_ids = opts, bus, wiring.batched
+        self.opts, self.bus = opts, bus
         self.link: BundleLink | None = None      # the process's bundles (set by AgentProcess)
         self.model_id = agent_id
         self.subs: dict[int, object] = {}
@@ -121,12 +120,10 @@ class AgentNode(Node):
             y_topic, u_topic = plant_topics(agent_id, model.plant)
             self.u_pub = self.create_publisher(Float64MultiArray, u_topic, coupling_qos(8))
         self.epoch = time.time_ns() // 1000     # this incarnation: its messages name it from the first
-        self.rt = rt = AgentRuntime(
-            model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self, epoch=self.epoch,
-            local=wiring.local, batched=wiring.batched, bundled=wiring.bundled,
-            tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
-            where=f"{scn.name} in ROS domain {self.context.get_domain_id()}", gate=plan.gate)
-        self.model, self.on_coupling = model, rt.on_coupling
+        self.rt = rt = plan.runtime(scn, agent_id, opts, self, epoch=self.epoch,
+                                    tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
+                                    where=f"{scn.name} in ROS domain {self.context.get_domain_id()}")
+        self.model, self.on_coupling, self.group_ids = model, rt.on_coupling, rt.batched
         for j in rt.nbrs:
             self.follow(j)
         if rt.external:   # the plant's output joins the coupling samples in the wait set (key PLANT)

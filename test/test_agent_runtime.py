@@ -169,9 +169,7 @@ class Net:
             nbrs = [j for j, _ in scn.agent(i).neighbours]
             wiring = plan.wiring(i, nbrs)
             self.readers[i] = [j for j in nbrs if j not in wiring.local and j not in wiring.bundled]
-            self.rts[i] = AgentRuntime(scn.agent(i), scn.initial[i].copy(), scn.dt, scn.steps, opts, self.ports[i],
-                                       local=wiring.local, batched=wiring.batched, bundled=wiring.bundled,
-                                       recording=True, clock=self.clock, epoch=1000 + i, gate=plan.gate)
+            self.rts[i] = plan.runtime(scn, i, opts, self.ports[i], recording=True, clock=self.clock, epoch=1000 + i)
         if plan.batched:
             rts = [self.rts[i] for i in plan.ids]
             router = BundleRouter(plan.bundles, rts) if plan.bundles else None

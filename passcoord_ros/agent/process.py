@@ -11,8 +11,8 @@ from the scenario, the process's agent ids and their options:
 - what the process sends and reads as bundles (:mod:`.bundle`; batched processes only);
 - whether its agents share a :class:`~.start.StartGate` (realtime, started together).
 
-The ROS adapter (``agent_node.AgentProcess``) and the test harness build their runtimes,
-bus and batch stepper from the one :class:`ProcessPlan`.
+The ROS adapter (``agent_node.AgentProcess``) and the test harness build their runtimes
+(:meth:`ProcessPlan.runtime`), bus and batch stepper from the one :class:`ProcessPlan`.
 """
 from __future__ import annotations
 
@@ -22,6 +22,8 @@ from typing import Iterable, Sequence
 from ..core.errors import UsageError
 from .bundle import ProcessBundles, process_bundles
 from .options import AgentOptions
+from .port import AgentPort
+from .runtime import AgentRuntime
 from .start import StartGate
 
 
@@ -59,6 +61,17 @@ class ProcessPlan:
         batch = self.batch
         bundled = self.bundles.reached(agent, neighbours) if self.bundles else frozenset()
         return Wiring(self.bus or batch, batch, bundled)
+
+    def runtime(self, scn, agent: int, opts: AgentOptions, port: AgentPort, **kwargs) -> AgentRuntime:
+        """Agent ``agent``'s runtime, from the initial state of scenario ``scn``, wired as this plan says.
+
+        ``port``: its side effects; ``kwargs``: the rest of :class:`~.runtime.AgentRuntime`'s
+        (telemetry period, recording, clock, epoch, where).
+        """
+        model = scn.agent(agent)
+        wiring = self.wiring(agent, (j for j, _ in model.neighbours))
+        return AgentRuntime(model, scn.initial[agent].copy(), scn.dt, scn.steps, opts, port, local=wiring.local,
+                            batched=wiring.batched, bundled=wiring.bundled, gate=self.gate, **kwargs)
 
 
 def plan_process(scn, ids: Sequence[int], opts: AgentOptions, executor: str = "waitset") -> ProcessPlan:
