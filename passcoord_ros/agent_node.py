@@ -13,21 +13,20 @@ their events itself and takes the serialized messages; in realtime it sleeps to 
 step of the run's grid. A ``SingleThreadedExecutor`` serves the rest between waits
 (``-p executor:=events|single`` hands everything to one). Lockstep agents that share a
 process step as one batch (:mod:`.group`; ``-p batch:=false`` one by one through an
-in-process queue, ``-p intra_process:=false`` through the middleware too).
+in-process queue, ``-p intra_process:=false`` through the middleware too): the process's
+:class:`~.agent.process.ProcessPlan` decides, and :class:`AgentProcess` builds, runs and
+closes the process from it.
 """
 from __future__ import annotations
 
 import faulthandler
 import gc
-import json
 import os
 import signal
 import sys
 import threading
 import time
-from dataclasses import replace
 from functools import partial
-from types import SimpleNamespace
 
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -35,28 +34,29 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.serialization import deserialize_message
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, String
 
-from .agent import PLANT, AgentOptions, AgentRuntime, Matching, options_from  # noqa: F401 - AgentOptions: API
-from .agent.constants import RECORDED_DEPTH
+from .agent import PLANT, AgentOptions, Matching  # noqa: F401 - AgentOptions: API
+from .agent.constants import RECORDED_DEPTH, telemetry_period
 from .agent.diagnostics import encode_statuses
+from .agent.options import agent_options, process_options
 from .agent.reload import ScenarioWatcher
 from .agent.runtime import record_path
-from .agent.start import StartGate
-from .core.errors import PasscoordError, Stopped, UsageError, stop_by_signal
+from .agent.process import ProcessPlan, plan_process
+from .agent.process_timing import ProcessTiming
+from .core.errors import PasscoordError, Stopped, stop_by_signal
 from .core.record import AGENT_COLUMNS, RecordWriter
 from .compat import SlicedExecutor, parameter_overrides
 from .core.scenario import Scenario
-from .agent.bundle import ProcessBundles, process_bundles
-from .bundling import BundleLink
+from .agent.bundle import ProcessBundles
+from .bundle_link import BundleLink
 from .group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
 from .housekeeping import Housekeeper
-from .messages import (INPUT_FIELDS, MAX_COUPLING_BYTES, PLANT_FIELDS, Rejected, check_stamped, coupling_topic,
-                       decode_coupling_raw, decode_status, encode_coupling_raw, encode_stamped, encode_status,
-                       encode_telemetry_raw, plant_topics, status_topic, telemetry_period, telemetry_topic)
+from .codec import encode_coupling_raw, encode_status, encode_telemetry_raw
+from .core.wire import INPUT_FIELDS, coupling_topic, plant_topics, status_topic, telemetry_topic
+from .messages import encode_stamped
 from .middleware import bound_reader_memory
 from .node_params import AGENT, RCLPY_OWN
 from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
@@ -81,10 +81,10 @@ SERVICES_MAX_AGENTS = 128
 class AgentNode(Node):
     """One agent of the network: its ROS entities, and the port of its :class:`AgentRuntime`."""
 
-    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, bus: LocalBus | None = None,
-                 declare: bool = True, group_ids: frozenset[int] = frozenset(), lean: bool = False,
-                 own_keeper: bool = True, checked: tuple[dict, dict] | None = None,
-                 gate: StartGate | None = None, bundles: ProcessBundles | None = None) -> None:
+    def __init__(self, scn: Scenario, agent_id: int, opts: AgentOptions, plan: ProcessPlan | None = None,
+                 bus: LocalBus | None = None, declare: bool = True, lean: bool = False,
+                 own_keeper: bool = True, checked: tuple[dict, dict] | None = None) -> None:
+        """Agent ``agent_id`` of ``scn``, wired as ``plan`` says (default: alone in its process) over ``bus``."""
         # lean (one of more than SERVICES_MAX_AGENTS in its process): no parameter or type description
         # services, no /diagnostics publisher of its own (the process node has them)
         super().__init__(f"agent_{agent_id}", namespace="/" + scn.name, start_parameter_services=not lean,
@@ -97,20 +97,17 @@ class AgentNode(Node):
             # a lean agent given what its process node was given has its values, checked once
             self.param_values = (dict(checked[1]) if checked and given == checked[0] else
                                  declare_all(self, AGENT, declare=not lean))
-            mine = options_from(self.param_values, scn)
-            if mine.mode != opts.mode:
-                raise UsageError(f"parameter mode: agent_{agent_id} asks for {mine.mode}, its process runs "
-                                 f"{opts.mode} (agents of one process share the mode)")
-            opts = replace(mine, self_served=opts.self_served, intra_process=opts.intra_process, batch=opts.batch)
-        self.opts, self.bus, self.group_ids = opts, bus, group_ids
-        self.link: BundleLink | None = None      # the process's bundles (set by _build)
+            opts = agent_options(self.param_values, scn, agent_id, opts)
+        model = scn.agent(agent_id)
+        plan = plan or ProcessPlan((agent_id,), False, frozenset(), None)
+        self.opts, self.bus = opts, bus
+        self.link: BundleLink | None = None      # the process's bundles (set by AgentProcess)
         self.model_id = agent_id
         self.subs: dict[int, object] = {}
         self.status_subs: dict[int, object] = {}
         self.entities_version = 0
         self._group = SelfServed() if opts.self_served else None
         self._ticker = None
-        self._plant_incarnation = 0
         self.pub = self.create_publisher(Float64MultiArray, coupling_topic(agent_id), coupling_qos(writer_depth(opts)),
                                          qos_overriding_options=self._overridable(coupling_topic(agent_id)))
         self.tel_pub = self.create_publisher(Float64MultiArray, telemetry_topic(agent_id), telemetry_qos(),
@@ -119,18 +116,14 @@ class AgentNode(Node):
         self.diag_pub = None if lean else self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.record = (RecordWriter(record_path(opts.record_dir, agent_id), AGENT_COLUMNS)
                        if opts.record_dir is not None else None)
-        model = scn.agent(agent_id)
-        bundled = bundles.reached(agent_id, (j for j, _ in model.neighbours)) if bundles else frozenset()
         if model.plant.external:
             y_topic, u_topic = plant_topics(agent_id, model.plant)
             self.u_pub = self.create_publisher(Float64MultiArray, u_topic, coupling_qos(8))
         self.epoch = time.time_ns() // 1000     # this incarnation: its messages name it from the first
-        self.rt = rt = AgentRuntime(
-            model, scn.initial[agent_id].copy(), scn.dt, scn.steps, opts, self, epoch=self.epoch,
-            local=frozenset(bus.local) if bus is not None else group_ids, batched=group_ids, bundled=bundled,
-            tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
-            where=f"{scn.name} in ROS domain {self.context.get_domain_id()}", gate=gate)
-        self.model, self.on_coupling = model, rt.on_coupling
+        self.rt = rt = plan.runtime(scn, agent_id, opts, self, epoch=self.epoch,
+                                    tel_period=telemetry_period(len(scn.agents)), recording=self.record is not None,
+                                    where=f"{scn.name} in ROS domain {self.context.get_domain_id()}")
+        self.model, self.on_coupling, self.group_ids = model, rt.on_coupling, rt.batched
         for j in rt.nbrs:
             self.follow(j)
         if rt.external:   # the plant's output joins the coupling samples in the wait set (key PLANT)
@@ -231,25 +224,6 @@ class AgentNode(Node):
         else:
             logger.error(text)
 
-    def decode(self, data, sender: int):
-        """A neighbour's serialized coupling message, checked (raises Rejected)."""
-        return decode_coupling_raw(data, sender, self.rt.run_id, self.opts.key)
-
-    def decode_plant(self, data) -> list[float]:
-        """The plant's serialized output message as its values (raises Rejected)."""
-        if len(data) > MAX_COUPLING_BYTES:
-            raise Rejected("plant_oversized")
-        try:
-            msg = deserialize_message(data, Float64MultiArray)
-        except Exception:  # noqa: BLE001 - unusable bytes
-            raise Rejected("plant_malformed") from None
-        values, incarnation = check_stamped(msg, PLANT_FIELDS, self.model.id, self.rt.run_id, self.opts.key)
-        if incarnation is not None:     # a plant node's start time: an older one's outputs are a replay
-            if incarnation < self._plant_incarnation:
-                raise Rejected("plant_stale_epoch")
-            self._plant_incarnation = incarnation
-        return list(values)
-
     def matching(self) -> Matching:
         """Matched publishers per input, readers of the coupling topic and of the plant input.
 
@@ -289,13 +263,8 @@ class AgentNode(Node):
                 message_lost=lambda s: rt.on_lost_messages(j, s.total_count_change)))
 
     def _on_status(self, j: int, msg: String) -> None:
-        """A neighbour's status, taken only when it is that neighbour's, of this run (and signed)."""
-        try:
-            text = decode_status(msg.data, j, self.rt.run_id, self.opts.key)
-        except Rejected as r:
-            self.rt.nb.reject("status_" + r.reason)
-            return
-        self.rt.on_status(j, text)
+        """A neighbour's status message: the runtime checks and takes it."""
+        self.rt.on_status_data(j, msg.data)
 
     def unfollow(self, j: int) -> None:
         """Destroy neighbour j's subscriptions."""
@@ -382,28 +351,7 @@ class ProcessNode(Node):
 def _read_parameters() -> tuple[Scenario, list[int], AgentOptions, str]:
     """The process's parameters (``-p`` and ``/**`` sections): which agents, which scenario."""
     p, scn = process_parameters("passcoord_agent_process", AGENT)
-    ids = [v for v in p["agent_ids"] if v] or ([p["agent_id"]] if p["agent_id"] else [])
-    if not ids:
-        raise PasscoordError("parameter agent_id (or agent_ids) is required")
-    known = set(scn.ids)
-    for agent_id in ids:
-        if agent_id not in known:
-            raise PasscoordError(f"parameter agent_id: {agent_id} is not in {scn.path.name} "
-                                 f"(agents: {list(scn.ids)})")
-    opts = options_from(p, scn)
-    executor = p["executor"]
-    opts.self_served = executor == "waitset"
-    opts.intra_process = p["intra_process"]
-    opts.batch = p["batch"]
-    return scn, ids, opts, executor
-
-
-def _layout(scn: Scenario, ids: list[int], opts: AgentOptions) -> tuple[bool, LocalBus | None]:
-    """Whether the process's agents step as one batch, and the in-process bus if they step one by one."""
-    several = opts.self_served and len(ids) > 1
-    batched = (several and opts.lockstep and opts.batch and not opts.delay_steps   # a delay: one by one
-               and not any(scn.agent(i).plant.external for i in ids))   # realtime agents keep their clocks
-    return batched, LocalBus(ids) if several and opts.intra_process and not batched else None
+    return (scn, *process_options(p, scn))
 
 
 def _stop_on_sigterm(signum, frame) -> None:
@@ -433,87 +381,141 @@ def _context_alive() -> bool:
         return False
 
 
-def _bundles(scn: Scenario, ids: list[int], opts: AgentOptions, batched: bool,
-             executor_kind: str) -> ProcessBundles | None:
-    """What this process sends and reads as bundles (``bundle_layout``), or None; a listed unbatched one refused."""
-    bundles = process_bundles(opts.bundle_layout, ids, {i: [j for j, _ in scn.agent(i).neighbours] for i in ids})
-    if bundles is not None and not batched:
-        raise UsageError(f"parameter bundle_layout: lists this process (agents {ids}), whose agents do not "
-                         f"step as one batch (batch:=false, executor:={executor_kind}, or an external plant)")
-    return bundles
+class AgentProcess:
+    """The agents of one ``agent_node`` process on ROS 2: built from its :class:`ProcessPlan`, run, closed.
 
-
-def _link(nodes: list[AgentNode], bundles: ProcessBundles | None, key: bytes | None) -> BundleLink | None:
-    """The process's bundle publisher and readers, known to every node; None without bundles.
-
-    They are node ``agent_<first>``'s (the graph scans of other processes take any other
-    publisher of ``bundle_<first>`` for a foreign one), whatever order ``agent_ids`` lists.
+    :meth:`build` makes the nodes (and, for more than :data:`SERVICES_MAX_AGENTS`, the
+    :class:`ProcessNode` that serves them), their housekeeper, bus, bundles, batch stepper,
+    executor and coupling loop; :meth:`run` steps them to the end and gives the exit code;
+    :meth:`close` ends them, bounded, every result on disk first. When it started, was built,
+    stepped and ended goes to ``timing_<first id>.json`` (:class:`~.agent.process_timing.ProcessTiming`).
     """
-    link = None
-    if bundles:
-        owner = next(n for n in nodes if n.model_id == bundles.first)
-        link = BundleLink(owner, bundles, [n.rt for n in nodes], key, owner._group, owner._overridable)
-    for n in nodes:
-        n.link = link
-    return link
 
+    def __init__(self) -> None:
+        self.nodes: list[AgentNode] = []
+        self.host: ProcessNode | None = None
+        self.keeper: Housekeeper | None = None
+        self.link: BundleLink | None = None
+        self.loop: CouplingLoop | None = None
+        self.group: GroupStepper | None = None
+        self.executor = None
+        #: when the process started, was built, stepped, ended (``timing_<first id>.json``)
+        self.timing = ProcessTiming()
 
-def _build(proc: SimpleNamespace, scn: Scenario, ids: list[int], opts: AgentOptions, executor_kind: str):
-    """The process's nodes (into ``proc``), its housekeeper, batch, executor and coupling loop."""
-    batched, bus = _layout(scn, ids, opts)
-    bundles = _bundles(scn, ids, opts, batched, executor_kind)
-    proc.record_dir = opts.record_dir
-    group_ids = frozenset(ids) if batched else frozenset()
-    lean = len(ids) > SERVICES_MAX_AGENTS
-    host = proc.host = ProcessNode(scn, ids) if lean else None
-    nodes = proc.nodes
-    gate = (StartGate(opts.record_dir, opts.run_id, scn.ids)    # one per process: one look at the marks
-            if opts.start_together and not opts.lockstep and opts.record_dir else None)
-    nodes += [AgentNode(scn, agent_id, opts, bus, group_ids=group_ids, lean=lean, own_keeper=False,
-                        checked=host.checked if host else None, gate=gate, bundles=bundles) for agent_id in ids]
-    keeper = proc.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
-                                       "/" + scn.name, bundles=bundles)
-    for n in nodes:
-        n.keeper = keeper
-    if host is not None:
-        host.declare_own(nodes)
-    link = proc.link = _link(nodes, bundles, opts.key)
-    group = GroupStepper([n.rt for n in nodes], link) if batched else None
-    executor = EventsExecutor() if executor_kind == "events" else SlicedExecutor()
-    for n in nodes + ([host] if host else []):
-        executor.add_node(n)
-    loop = proc.loop = (CouplingLoop(nodes + ([link] if link else []), executor.context, bus)
-                        if opts.self_served else None)
-    return executor, loop, group
+    def build(self, scn: Scenario, ids: list[int], opts: AgentOptions, executor_kind: str) -> None:
+        """The nodes of agents ``ids``, wired as :func:`plan_process` says, and what serves and steps them."""
+        _scheduler(opts)
+        plan = plan_process(scn, ids, opts, executor_kind)
+        lean = len(ids) > SERVICES_MAX_AGENTS
+        host = self.host = ProcessNode(scn, ids) if lean else None
+        bus = LocalBus(ids) if plan.bus else None
+        nodes = self.nodes
+        nodes += [AgentNode(scn, agent_id, opts, plan, bus, lean=lean, own_keeper=False,
+                            checked=host.checked if host else None) for agent_id in ids]
+        self.timing.record_dir, self.timing.ids = opts.record_dir, tuple(ids)
+        keeper = self.keeper = Housekeeper(host or nodes[0], nodes, host.publish if host else publish_each,
+                                           "/" + scn.name, bundles=plan.bundles)
+        for n in nodes:
+            n.keeper = keeper
+        if host is not None:
+            host.declare_own(nodes)
+        link = self.link = self._link(plan.bundles, opts.key)
+        self.group = GroupStepper([n.rt for n in nodes], link) if plan.batched else None
+        executor = self.executor = EventsExecutor() if executor_kind == "events" else SlicedExecutor()
+        for n in nodes + ([host] if host else []):
+            executor.add_node(n)
+        self.loop = (CouplingLoop(nodes + ([link] if link else []), executor.context, bus)
+                     if opts.self_served else None)
 
+    def _link(self, bundles: ProcessBundles | None, key: bytes | None) -> BundleLink | None:
+        """The process's bundle publisher and readers, known to every node; None without bundles.
 
-def _run(proc: SimpleNamespace) -> int:
-    """Build the process's agents (into ``proc``), step them to the end; 0, or 3 for a failure or a stop."""
-    scn, ids, opts, executor_kind = _read_parameters()
-    if opts.priority and opts.mode == "realtime":
-        why = use_fifo(opts.priority)
-        if why:
-            print(f"warning: {why}; running with the normal scheduler", file=sys.stderr)
-    executor, loop, group = _build(proc, scn, ids, opts, executor_kind)
-    nodes, keeper = proc.nodes, proc.keeper
-    runtimes = [n.rt for n in nodes]
-    gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
-    proc.timing.update(built=time.time(), cpu_built=time.process_time())
-    spin(runtimes, executor, loop, group)
-    proc.timing.update(_stepping_span(runtimes), cpu_stepped=time.process_time())
-    if not all(rt.done or rt.failure for rt in runtimes):
-        if _INTERRUPTED:
-            print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
-            return 0
-        print("error: stopped by a signal", file=sys.stderr)    # the context was shut down under the loop
-        return 3
-    keeper.finish()    # the last graph sweep (the facts name what it finds) and every agent's last status
-    failed = [n for n in nodes if n.failure]
-    for n in failed:
-        print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)
-    if failed:
-        time.sleep(0.5)   # the failure is on /rosout too: let it get there before the node goes
-    return 3 if failed else 0
+        They are node ``agent_<first>``'s (the graph scans of other processes take any other
+        publisher of ``bundle_<first>`` for a foreign one), whatever order ``agent_ids`` lists.
+        """
+        link = None
+        if bundles:
+            owner = next(n for n in self.nodes if n.model_id == bundles.first)
+            link = BundleLink(owner, bundles, [n.rt for n in self.nodes], key, owner._group, owner._overridable)
+        for n in self.nodes:
+            n.link = link
+        return link
+
+    def run(self) -> int:
+        """Step the agents to the end; 0, or 3 for a failure or a stop."""
+        nodes = self.nodes
+        runtimes = [n.rt for n in nodes]
+        gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
+        self.timing.built()
+        spin(runtimes, self.executor, self.loop, self.group)
+        self.timing.stepped(runtimes)
+        if not all(rt.done or rt.failure for rt in runtimes):
+            if _INTERRUPTED:
+                print("stopped by SIGINT (Ctrl-C); the record is kept", file=sys.stderr)
+                return 0
+            print("error: stopped by a signal", file=sys.stderr)    # the context was shut down under the loop
+            return 3
+        self.keeper.finish()    # the last graph sweep (the facts name what it finds) and every agent's last status
+        failed = [n for n in nodes if n.failure]
+        for n in failed:
+            print(f"error: agent {n.model.id}: {n.failure}", file=sys.stderr)
+        if failed:
+            time.sleep(0.5)   # the failure is on /rosout too: let it get there before the node goes
+        return 3 if failed else 0
+
+    def close(self, code: int, limit: float = TEARDOWN_LIMIT_S) -> None:
+        """End the process's agents: every result on disk first, then the middleware, bounded.
+
+        Each agent's record is closed and its facts written (reliable samples get
+        :data:`LINGER_S` in all to be acknowledged) before any node is destroyed; then the
+        context is shut down and the nodes go. A teardown longer than ``limit`` is a middleware
+        hang (Fast DDS can livelock in ``destroy_participant``): the stacks are dumped and the
+        process exits with ``code``, so a finished run stays finished. A hang that holds the GIL
+        is ended by faulthandler at :data:`TEARDOWN_BACKSTOP_S` (exit 1).
+
+        A process of more than :data:`SERVICES_MAX_AGENTS` agents destroys no node: each entity
+        destroyed republishes the participant's whole graph (minutes for 1024 agents, measured),
+        so once the results are on disk it exits at once (:meth:`_leave`).
+        """
+        if self.loop is not None:
+            self.loop.close()
+        faulthandler.dump_traceback_later(TEARDOWN_BACKSTOP_S - TEARDOWN_LIMIT_S + limit, exit=True)
+        watchdog = threading.Timer(limit, _overrun, args=(code, limit))
+        watchdog.daemon = True
+        watchdog.start()
+        if self.keeper is not None:
+            self.keeper.close()
+        deadline = time.monotonic() + LINGER_S
+        if self.link is not None and all(n.done for n in self.nodes):
+            self.link.close(linger=LINGER_S)     # the last bundles acknowledged, as each agent's samples are
+        for n in self.nodes:
+            n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=self.loop)
+        self.timing.write("results_on_disk")
+        if self.host is not None:
+            self._leave(code)
+        rclpy.try_shutdown()    # the participant goes with the context: no graph update per entity destroyed
+        for n in self.nodes + ([self.host] if self.host is not None else []):
+            try:
+                n.destroy_node()
+            except Exception:  # noqa: BLE001 - the context is shut down: what is left goes with the process
+                pass
+        watchdog.cancel()
+        self.timing.write("torn_down")
+        faulthandler.cancel_dump_traceback_later()
+
+    def _leave(self, code: int) -> None:
+        """Exit with ``code`` now, the nodes' DDS entities ending with the process.
+
+        Peers drop the participant when its lease runs out (they are done, as its agents are);
+        spawn removes the shared-memory files it leaves (``supervisor.clean_shared_memory``).
+        """
+        self.timing.write("torn_down")
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
 
 
 def main(args: list[str] | None = None) -> int:
@@ -522,12 +524,12 @@ def main(args: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop_on_sigterm)   # rclpy chains to it after shutting its context down
     signal.signal(signal.SIGINT, _stop_on_sigint)
     bound_reader_memory()
-    proc = SimpleNamespace(nodes=[], loop=None, host=None, keeper=None, record_dir=None, link=None,
-                           timing={"process_start": _process_start()})
+    proc = AgentProcess()
     code = 0
     try:
         rclpy.init(args=args)
-        code = _run(proc)
+        proc.build(*_read_parameters())
+        code = proc.run()
     except (PasscoordError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2
@@ -546,8 +548,16 @@ def main(args: list[str] | None = None) -> int:
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)  # a second signal must not abort the teardown
-        teardown(proc, 1 if sys.exc_info()[0] is not None else code, TEARDOWN_LIMIT_S)
+        proc.close(1 if sys.exc_info()[0] is not None else code, TEARDOWN_LIMIT_S)
     return code
+
+
+def _scheduler(opts: AgentOptions) -> None:
+    """A realtime process with a priority runs under SCHED_FIFO, or says why it cannot."""
+    if opts.priority and opts.mode == "realtime":
+        why = use_fifo(opts.priority)
+        if why:
+            print(f"warning: {why}; running with the normal scheduler", file=sys.stderr)
 
 
 def _overrun(code: int, limit: float) -> None:
@@ -556,101 +566,6 @@ def _overrun(code: int, limit: float) -> None:
           f"exiting ({code}) without it", file=sys.stderr, flush=True)
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     os._exit(code)
-
-
-def teardown(proc: SimpleNamespace, code: int, limit: float = TEARDOWN_LIMIT_S) -> None:
-    """End the process's agents: every result on disk first, then the middleware, bounded.
-
-    Each agent's record is closed and its facts written (reliable samples get
-    :data:`LINGER_S` in all to be acknowledged) before any node is destroyed; then the
-    context is shut down and the nodes go. A teardown longer than ``limit`` is a middleware
-    hang (Fast DDS can livelock in ``destroy_participant``): the stacks are dumped and the
-    process exits with ``code``, so a finished run stays finished. A hang that holds the GIL
-    is ended by faulthandler at :data:`TEARDOWN_BACKSTOP_S` (exit 1).
-
-    A process of more than :data:`SERVICES_MAX_AGENTS` agents destroys no node: each entity
-    destroyed republishes the participant's whole graph (minutes for 1024 agents, measured),
-    so once the results are on disk it exits at once (:func:`_leave`).
-    """
-    if proc.loop is not None:
-        proc.loop.close()
-    faulthandler.dump_traceback_later(TEARDOWN_BACKSTOP_S - TEARDOWN_LIMIT_S + limit, exit=True)
-    watchdog = threading.Timer(limit, _overrun, args=(code, limit))
-    watchdog.daemon = True
-    watchdog.start()
-    if proc.keeper is not None:
-        proc.keeper.close()
-    deadline = time.monotonic() + LINGER_S
-    if proc.link is not None and all(n.done for n in proc.nodes):
-        proc.link.close(linger=LINGER_S)     # the last bundles acknowledged, as each agent's samples are
-    for n in proc.nodes:
-        n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=proc.loop)
-    _write_timing(proc, "results_on_disk")
-    if proc.host is not None:
-        _leave(proc, code)
-    rclpy.try_shutdown()    # the participant goes with the context: no graph update per entity destroyed
-    for n in proc.nodes + ([proc.host] if proc.host is not None else []):
-        try:
-            n.destroy_node()
-        except Exception:  # noqa: BLE001 - the context is shut down: what is left goes with the process
-            pass
-    watchdog.cancel()
-    _write_timing(proc, "torn_down")
-    faulthandler.cancel_dump_traceback_later()
-
-
-def _leave(proc: SimpleNamespace, code: int) -> None:
-    """Exit with ``code`` now, the nodes' DDS entities ending with the process.
-
-    Peers drop the participant when its lease runs out (they are done, as its agents are);
-    spawn removes the shared-memory files it leaves (``supervisor.clean_shared_memory``).
-    """
-    _write_timing(proc, "torn_down")
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(code)
-
-
-def _process_start() -> float:
-    """When this process started (wall clock, from /proc), or now where /proc cannot say."""
-    try:
-        ticks = int(open("/proc/self/stat").read().rsplit(")", 1)[1].split()[19])
-        boot = next(float(line.split()[1]) for line in open("/proc/stat") if line.startswith("btime"))
-        return boot + ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, StopIteration):
-        return time.time()
-
-
-def _stepping_span(runtimes: list[AgentRuntime]) -> dict:
-    """Wall-clock times of the first agent's start barrier and of the last agent's last step."""
-    offset = time.time() - time.monotonic()
-    started = [rt.t_start for rt in runtimes if rt.started]
-    ended = [rt.t_end for rt in runtimes if rt.t_end]
-    return {"stepping_from": offset + min(started) if started else None,
-            "stepping_to": offset + max(ended) if ended else None}
-
-
-def _write_timing(proc: SimpleNamespace, stage: str) -> None:
-    """``timing_<first id>.json`` in the record directory: when the process started, built, stepped, ended.
-
-    Wall-clock times, and the process's CPU seconds at each (``cpu_<stage>``).
-
-    Read by ``passcoord bench`` (start-up, stepping and teardown of a large process); spawn ignores it.
-    """
-    if proc.record_dir is None or not proc.nodes:
-        return
-    proc.timing.update({stage: time.time(), f"cpu_{stage}": time.process_time()}, pid=os.getpid(),
-                       agents=len(proc.nodes))
-    path = proc.record_dir / f"timing_{min(n.model_id for n in proc.nodes)}.json"
-    try:
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(proc.timing))
-        tmp.replace(path)
-    except OSError:
-        pass
 
 
 if __name__ == "__main__":

@@ -19,14 +19,17 @@ import numpy as np
 import pytest
 
 from passcoord_ros.agent import PLANT, AgentOptions, AgentRuntime, Matching
-from passcoord_ros.agent.bundle import BundleRouter, process_bundles
+from passcoord_ros.agent.bundle import BundleRouter
 from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
+from passcoord_ros.agent.process import Wiring, plan_process
 from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
 from passcoord_ros.agent.start import START, START_MARGIN_S, WAIT, StartGate, start_verdict
+from passcoord_ros.codec import encode_coupling_raw, encode_status
+from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.group import GroupStepper
-from passcoord_ros.protocol import LOST_GRACE_S, Cause, Sample, check_values
+from passcoord_ros.protocol import LOST_GRACE_S, Cause, Sample
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
@@ -79,7 +82,7 @@ class FakePort:
         self.published.append(sample.step)
         if network:
             for j in self.net.readers[self.agent]:
-                self.net.queue.append((j, self.agent, tuple(sample)))
+                self.net.queue.append((j, self.agent, encode_coupling_raw(*sample)))
 
     def write_row(self, line: str) -> None:
         self.rows.append([float(v) for v in line.split(",")])
@@ -100,12 +103,6 @@ class FakePort:
 
     def log(self, level: str, text: str) -> None:
         self.logs.append((level, text))
-
-    def decode(self, data, sender: int) -> Sample:
-        return check_values(data, sender, RUN)
-
-    def decode_plant(self, data):
-        raise AssertionError("no external plant here")
 
     def matching(self) -> Matching:
         rt = self.net.rts[self.agent]
@@ -140,37 +137,44 @@ class FakeBundle:
 
 
 class Net:
-    """The scenario's agents, each a runtime with a fake port; ``groups`` step as batches.
+    """The scenario's agents, each a runtime with a fake port; ``groups`` are processes (the rest one each).
 
-    ``bundles``: the groups send each other one bundle per step (:mod:`passcoord_ros.agent.bundle`).
+    Each process is wired as :func:`~passcoord_ros.agent.process.plan_process` says (a group of
+    several steps as one batch); ``bundles``: the batches send each other one bundle per step
+    (:mod:`passcoord_ros.agent.bundle`).
     """
 
     def __init__(self, scn, groups: tuple[tuple[int, ...], ...] = (), clock: FakeClock | None = None,
-                 gate: StartGate | None = None, bundles: bool = False, **options) -> None:
+                 bundles: bool = False, **options) -> None:
         self.scn, self.clock = scn, clock or FakeClock()
         self.queue: deque = deque()
         self.alive = set(scn.ids)
-        group_of = {i: frozenset(g) for g in groups for i in g}
-        nbrs = {i: [j for j, _ in scn.agent(i).neighbours] for i in scn.ids}
         layout = tuple(g for g in groups if len(g) > 1) if bundles else ()    # as spawn lists them
-        plans = {g: process_bundles(layout, g, nbrs) if len(layout) > 1 and len(g) > 1 else None for g in groups}
-        via = {i: plans[g].reached(i, nbrs[i]) if plans[g] else frozenset() for g in groups for i in g}
-        # who reads i through the middleware: its neighbours outside its batch (and outside bundles)
-        self.readers = {i: [j for j in nbrs[i] if j not in group_of.get(i, ()) and j not in via.get(i, ())]
-                        for i in scn.ids}
+        opts = AgentOptions(run_id=RUN, self_served=bool(groups), bundle_layout=layout if len(layout) > 1 else (),
+                            **options)
+        grouped = {i for g in groups for i in g}
         self.ports = {i: FakePort(self, i) for i in scn.ids}
+        self.readers: dict[int, list[int]] = {}     # who reads i through the middleware
         self.rts: dict[int, AgentRuntime] = {}
-        opts = AgentOptions(run_id=RUN, **options)
-        for i in scn.ids:
-            batched = group_of.get(i, frozenset())
-            self.rts[i] = AgentRuntime(scn.agent(i), scn.initial[i].copy(), scn.dt, scn.steps, opts,
-                                       self.ports[i], local=batched, batched=batched, recording=True,
-                                       clock=self.clock, epoch=1000 + i, gate=gate,
-                                       bundled=via.get(i, frozenset()))
-        self.routers = [BundleRouter(plans[g], [self.rts[i] for i in g]) for g in groups if plans[g]]
-        by_first = {r.plan.first: r for r in self.routers}
-        self.groups = [GroupStepper([self.rts[i] for i in g], FakeBundle(self, by_first[g[0]]) if plans[g] else None)
-                       for g in groups]
+        self.routers: list[BundleRouter] = []
+        self.groups: list[GroupStepper] = []
+        for ids in list(groups) + [(i,) for i in scn.ids if i not in grouped]:
+            self._process(plan_process(scn, ids, opts), opts)
+        self.rts = {i: self.rts[i] for i in scn.ids}
+
+    def _process(self, plan, opts: AgentOptions) -> None:
+        """The runtimes of one process, wired as its ``plan`` says, and its batch and bundles."""
+        scn = self.scn
+        for i in plan.ids:
+            nbrs = [j for j, _ in scn.agent(i).neighbours]
+            wiring = plan.wiring(i, nbrs)
+            self.readers[i] = [j for j in nbrs if j not in wiring.local and j not in wiring.bundled]
+            self.rts[i] = plan.runtime(scn, i, opts, self.ports[i], recording=True, clock=self.clock, epoch=1000 + i)
+        if plan.batched:
+            rts = [self.rts[i] for i in plan.ids]
+            router = BundleRouter(plan.bundles, rts) if plan.bundles else None
+            self.routers += [router] if router else []
+            self.groups.append(GroupStepper(rts, FakeBundle(self, router) if router else None))
 
     def status(self, agent: int, text: str) -> None:
         for j in self.readers[agent]:
@@ -221,6 +225,49 @@ def assert_equals_simulate(net: Net) -> None:
         assert np.array_equal(rows[:, 5], ref.z[:, n]), i
         assert np.array_equal(net.rts[i].state, ref.states[i][-1]), i
     assert not np.array_equal(ref.states[1][-1], net.scn.initial[1])    # and it moved
+
+
+# -- one process's wiring ----------------------------------------------------------------------
+
+def test_a_process_plan_batches_lockstep_agents_else_shares_a_bus_and_bundles_only_batches(tmp_path):
+    scn = inventory()
+    plan = plan_process(scn, [1, 2, 3], AgentOptions(self_served=True))
+    assert plan.batched and plan.batch == {1, 2, 3} and not plan.bus and plan.bundles is None and plan.gate is None
+    assert plan.wiring(3, [1, 2, 4]) == Wiring(frozenset({1, 2, 3}), frozenset({1, 2, 3}), frozenset())
+    for opts in (AgentOptions(self_served=True, batch=False), AgentOptions(self_served=True, delay_steps=2)):
+        one_by_one = plan_process(scn, [1, 2], opts)
+        assert not one_by_one.batched and one_by_one.bus == {1, 2}
+        assert one_by_one.wiring(1, [2, 3]) == Wiring(frozenset({1, 2}), frozenset(), frozenset())
+    for plan in (plan_process(scn, [1], AgentOptions(self_served=True)),      # alone
+                 plan_process(scn, [1, 2], AgentOptions()),                    # an executor takes the samples
+                 plan_process(scn, [1, 2], AgentOptions(self_served=True, intra_process=False, batch=False))):
+        assert not plan.batched and not plan.bus and plan.wiring(1, [2, 3]).local == frozenset()
+    layout = ((1, 2), (3, 4))
+    bundled = plan_process(scn, [1, 2], AgentOptions(self_served=True, bundle_layout=layout))
+    assert bundled.batched and bundled.bundles.first == 1 and bundled.wiring(1, [2, 3]).bundled == {3}
+    with pytest.raises(UsageError, match=r"agents \[1, 2\]\), whose agents do not step as one batch .*events"):
+        plan_process(scn, [1, 2], AgentOptions(bundle_layout=layout), "events")
+    gated = plan_process(scn, [1, 2], AgentOptions(mode="realtime", start_together=True, record_dir=tmp_path))
+    assert gated.gate.agents == set(scn.ids) and gated.gate.directory == tmp_path and not gated.batched
+    assert plan_process(scn, [1], AgentOptions(start_together=True, record_dir=tmp_path)).gate is None  # lockstep
+
+
+def test_a_process_s_options_name_its_agents_and_an_agent_s_own_values_keep_the_process_s_mode(tmp_path):
+    from passcoord_ros.agent.options import agent_options, process_options
+    from passcoord_ros.core.errors import PasscoordError
+    from passcoord_ros.node_params import AGENT
+    scn = inventory()
+    given = {p.name: p.default for p in AGENT}
+    ids, opts, executor = process_options({**given, "agent_ids": [2, 3], "executor": "events", "batch": False}, scn)
+    assert ids == [2, 3] and executor == "events" and not opts.self_served and not opts.batch and opts.intra_process
+    assert process_options({**given, "agent_id": 4}, scn)[0] == [4]
+    for values, said in (({}, "agent_id (or agent_ids) is required"), ({"agent_ids": [1, 9]}, "9 is not in")):
+        with pytest.raises(PasscoordError, match=re.escape(said)):
+            process_options({**given, **values}, scn)
+    own = agent_options({**given, "telemetry_every": 7}, scn, 3, opts)
+    assert own.telemetry_every == 7 and (own.self_served, own.intra_process, own.batch) == (False, True, False)
+    with pytest.raises(UsageError, match=r"agent_3 asks for realtime, its process runs lockstep"):
+        agent_options({**given, "mode": "realtime"}, scn, 3, opts)
 
 
 # -- lockstep equals the reference ---------------------------------------------------------------
@@ -357,7 +404,7 @@ def test_hostile_samples_are_counted_once_per_reason_and_change_nothing():
                (2, 1, (1.0, RUN + 1, 1001.0, 2.0, 0.01, 0.5, 0.0)),
                (2, 1, (1.0, RUN, 1001.0, 1.0, 0.01, 1e12, 0.0))]            # absurd magnitude
     for _ in range(3):
-        net.queue.extendleft(reversed(hostile))
+        net.queue.extendleft(reversed([(dest, src, encode_coupling_raw(*values)) for dest, src, values in hostile]))
         net.drain(limit=len(hostile) + 4)
     net.drain()
     assert all(rt.done for rt in net.rts.values())
@@ -512,6 +559,22 @@ def realtime(t_final: float = 2.0, **options) -> Net:
     return net
 
 
+def test_a_neighbours_status_is_taken_only_when_its_own_of_this_run_and_signed():
+    """The runtime reads a status message's data itself (the codec is ROS-free); what it refuses is counted."""
+    key = b"k" * 32
+    net = Net(inventory(), key=key)
+    rt = net.rts[2]
+    for data in (encode_status("done", 1, RUN + 1, 5, key),     # another run
+                 encode_status("done", 3, RUN, 5, key),         # another sender
+                 encode_status("done", 1, RUN, 5),              # unsigned
+                 "x" * 600):                                    # oversized
+        rt.on_status_data(1, data)
+    assert rt.nb.links[1].status != "done"
+    assert rt.facts().rejected == {"status_run": 1, "status_sender": 1, "status_auth": 1, "status_oversized": 1}
+    rt.on_status_data(1, encode_status("done", 1, RUN, 5, key))
+    assert rt.nb.links[1].status == "done" and rt.ended_cleanly(1)
+
+
 def test_realtime_agents_step_on_their_ticks_and_leave_when_told():
     net = realtime(leave_at=0.5)
     for _ in range(80):
@@ -648,8 +711,7 @@ def test_a_late_start_stays_on_the_run_grid_however_long_the_start_takes():
 
 def gated(tmp_path, **options) -> Net:
     scn = inventory(10.0)
-    return Net(scn, mode="realtime", speed=1.0, gate=StartGate(tmp_path, RUN, scn.ids), record_dir=tmp_path,
-               **options)
+    return Net(scn, mode="realtime", speed=1.0, start_together=True, record_dir=tmp_path, **options)
 
 
 def test_agents_started_together_take_step_0_at_one_time_set_by_the_slowest(tmp_path):

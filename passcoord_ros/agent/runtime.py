@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
+from ..codec import decode_coupling_raw, decode_plant, decode_status
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
@@ -229,7 +230,7 @@ class AgentRuntime:
         if self._inject and not delayed and self._injected(j, data):
             return
         try:
-            sample = self.port.decode(data, j)
+            sample = decode_coupling_raw(data, j, self.run_id, self.opts.key)
         except Rejected as r:
             self.refused(j, r)
             return
@@ -303,8 +304,8 @@ class AgentRuntime:
     def on_plant(self, data) -> None:
         """One message on the external plant's output topic."""
         try:
-            values = self.port.decode_plant(data)
-            self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep)
+            values, incarnation = decode_plant(data, self.model.id, self.run_id, self.opts.key)
+            self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep, incarnation)
         except Rejected as r:
             self._rejected(PLANT, r)
             return
@@ -322,6 +323,15 @@ class AgentRuntime:
         if link is not None and link.lost_since is None and j in self._lost_warned:
             self._lost_warned.discard(j)
             self.port.log("info", f"neighbour {j} alive again")
+
+    def on_status_data(self, j: int, data: str) -> None:
+        """Neighbour j's status message (its ``data``), taken only when j's, of this run (and signed)."""
+        try:
+            text = decode_status(data, j, self.run_id, self.opts.key)
+        except Rejected as r:
+            self.nb.reject("status_" + r.reason)
+            return
+        self.on_status(j, text)
 
     def on_status(self, j: int, text: str) -> None:
         """Neighbour j's status; a realtime ``leaving`` drops it."""
