@@ -8,7 +8,10 @@ processes: neighbours in the process are read from the
 taken for every agent at once when every inbox holds step k; then each agent publishes its
 sample where someone outside reads it (every :data:`~passcoord_ros.agent.IDLE_PUBLISH_EVERY`
 steps where nobody does, for a late reader), writes its record and sends its telemetry at
-the usual rates, all through the runtime's public methods.
+the usual rates (:mod:`.agent.cadence`, the rules an agent stepping alone follows), all through
+the runtime's public methods: the stepper never writes a runtime's fields. A failure flows one
+way: the runtime that fails tells its stepper (:meth:`GroupStepper.failed`), which stops the
+batch and fails the others.
 
 The batch does per agent what :meth:`AgentModel.step` does, to the bit
 (:mod:`.core.batch`), so a grouped run equals ``simulate`` as a one-agent-per-process
@@ -16,12 +19,12 @@ run does.
 """
 from __future__ import annotations
 
-import heapq
 import time
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .agent.cadence import TelemetryQueue
 from .agent.constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY
 from .agent.runtime import divergence_failure, model_failure
 from .core.batch import AgentRaised, Batch
@@ -51,19 +54,15 @@ class GroupStepper:
         self.stopped = False
         self.more = False        # stopped for the time budget, not for want of inputs
         self.all_started = False
+        self._state_of = self.batch.state
         self._loud = self._publishing_each_step()
         self._periodic: dict[int, set[int]] = {}     # a record period -> agents on it
-        # a telemetry period (steps) -> (when due, agent) of each agent on it: telemetry is also
-        # rate-limited in wall time, so a step looks only at the agents whose time has come
-        self._telemetry: dict[int, list[tuple[float, int]]] = {}
         for c, a in enumerate(agents):
-            a.group = self
-            if a.recording and a.opts.record_every > 0:
-                self._periodic.setdefault(a.opts.record_every, set()).add(c)
-            if a.opts.telemetry_every > 0:
-                self._telemetry.setdefault(a.opts.telemetry_every, []).append((a.last_tel + a.tel_period, c))
-        for queue in self._telemetry.values():
-            heapq.heapify(queue)
+            a.batched_by(self)
+            rec = a.record_cadence
+            if rec.on and rec.every > 0:
+                self._periodic.setdefault(rec.every, set()).add(c)
+        self._telemetry = TelemetryQueue([a.telemetry_cadence for a in agents])
 
     def advance(self) -> None:
         """Take every step whose inputs are all in; finish when the last is made and acknowledged."""
@@ -86,7 +85,7 @@ class GroupStepper:
                 values = a.inbox.ready()
                 if values is None:
                     if a.inbox.failure:
-                        self.stop(a, a.inbox.failure)
+                        a.fail(a.inbox.failure)
                     return
                 remote.update(values)
             t = self.k * dt
@@ -94,13 +93,12 @@ class GroupStepper:
                 batch.step(t, dt, remote)
             except AgentRaised as exc:
                 culprit = next(a for a in agents if a.model.id == exc.agent)
-                self.stop(culprit, model_failure(exc.agent, t, exc.error))
+                culprit.fail(model_failure(exc.agent, t, exc.error))
                 return
-            self.k += 1
+            self.k = k = self.k + 1
             now = time.monotonic()
             for a in agents:
-                a.k = self.k
-                a.inbox.stepped(now)
+                a.advance_to(k, now)
             lam_z = batch.lam_z()
             if self._diverged(*lam_z):
                 return
@@ -111,11 +109,11 @@ class GroupStepper:
         if all(a.inbox.finished() for a in self.boundary) and not self.stopped:
             self.stopped = True
             for a in agents:
-                a.state = batch.state(a.model.id)
+                a.take_state(batch.state(a.model.id))
                 a.finish()
 
     def _publishing_each_step(self) -> set[int]:
-        return {c for c, a in enumerate(self.agents) if a.publishes_each_step}
+        return {c for c, a in enumerate(self.agents) if a.publication.every_step}
 
     def _diverged(self, lam: np.ndarray, z: np.ndarray) -> bool:
         if np.max(np.abs(lam)) <= MAX_MAGNITUDE and np.max(np.abs(z)) <= MAX_MAGNITUDE \
@@ -125,7 +123,7 @@ class GroupStepper:
         for a in self.agents:
             failure = divergence_failure(a.model, self.k, t, self.batch.state(a.model.id))
             if failure is not None:
-                self.stop(a, failure)
+                a.fail(failure)
                 return True
         return False
 
@@ -141,6 +139,7 @@ class GroupStepper:
             self.bundle.send(k, t, lam, z)
         agents = self.agents
         requeue: list[tuple[list, list[int]]] = []
+        telemetry = self._telemetry
         if k >= self.n_steps:
             visit = range(len(agents))
         else:
@@ -151,51 +150,29 @@ class GroupStepper:
             for every, members in self._periodic.items():
                 if k % every == 0:
                     visit.update(members)
-            for every, queue in self._telemetry.items():
-                if k % every == 0:
-                    due = self._telemetry_due(queue, k)
-                    visit.update(due)
-                    requeue.append((queue, due))
+            requeue = telemetry.due(k)
+            for _, due in requeue:
+                visit.update(due)
             visit = sorted(visit)
+        loud, state_of = self._loud, self._state_of
         for c in visit:
-            a = agents[c]
-            a.publish_step(k, t, lam[c], z[c], turn=c)
-            if a.publishes_each_step:
-                self._loud.add(c)
+            if agents[c].emit_batched(k, t, lam[c], z[c], c, state_of):
+                loud.add(c)
             else:
-                self._loud.discard(c)
-            record, telemetry = a.record_due(k), a.telemetry_due(k)
-            if record or telemetry:
-                a.state = self.batch.state(a.model.id)
-                if record:
-                    a.write_row(k, t)
-                if telemetry:
-                    a.telemetry(t)
-        for queue, due in requeue:
-            for c in due:
-                heapq.heappush(queue, (agents[c].last_tel + agents[c].tel_period, c))
+                loud.discard(c)
+        if requeue:
+            telemetry.requeue(requeue)
 
-    def _telemetry_due(self, queue: list[tuple[float, int]], k: int) -> list[int]:
-        """The agents of ``queue`` whose telemetry is due at step k, taken off it (they go back once sent)."""
-        agents, due = self.agents, []
-        while queue:
-            when, c = queue[0]
-            a = agents[c]
-            if a.last_tel + a.tel_period != when:     # it sent since (its last step, a restart): back in its place
-                heapq.heapreplace(queue, (a.last_tel + a.tel_period, c))
-                continue
-            if not a.telemetry_due(k):
-                break
-            heapq.heappop(queue)
-            due.append(c)
-        return due
+    def failed(self, culprit: "AgentRuntime", failure: Failure) -> None:
+        """An agent of the batch has failed, as its :meth:`AgentRuntime.fail` says: the batch stops, the others fail.
 
-    def stop(self, culprit: "AgentRuntime", failure: Failure) -> None:
-        """One agent failed: it fails, and its process neighbours with it (they cannot step without it)."""
+        The one place that decides what a failure in a batch does: they cannot step without it.
+        """
+        if self.stopped:
+            return
         self.stopped = True
         for a in self.agents:
-            a.state = self.batch.state(a.model.id)
-        culprit.fail(failure)
+            a.take_state(self.batch.state(a.model.id))
         for a in self.agents:
             if a is not culprit and not a.failure:
                 a.fail(Failure(Cause.STALLED, failure.culprit, f"at step {self.k}: agent {culprit.model.id} of "

@@ -173,9 +173,8 @@ class Housekeeper:
 
     def ended(self, node) -> None:
         """``node``'s agent finished: its last status now (a batch's: all at once, from :meth:`finish`)."""
-        group = node.rt.group
-        if group is not None and group.stopped and not all(n.rt.done or n.rt.failure for n in self.nodes):
-            return
+        if node.rt.batched and not all(n.rt.done or n.rt.failure for n in self.nodes):
+            return      # a batch ends its agents one after the other, in one call: the last one says it
         if all(n.rt.done or n.rt.failure for n in self.nodes):
             self.finish()
             return

@@ -307,8 +307,9 @@ def test_a_large_batch_looks_only_at_the_agents_whose_rate_limited_telemetry_is_
     periods = {i: 0.05 * (1 + c % 7) for c, i in enumerate(scn.ids)}
     checks = {i: 0 for i in scn.ids}
     for i, rt in net.rts.items():
-        rt.tel_period = periods[i]
-        rt.telemetry_due = (lambda f, i: lambda k: (checks.__setitem__(i, checks[i] + 1), f(k))[1])(rt.telemetry_due, i)
+        cadence = rt.telemetry_cadence
+        cadence.period = periods[i]
+        cadence.due = (lambda f, i: lambda k: (checks.__setitem__(i, checks[i] + 1), f(k))[1])(cadence.due, i)
     net.run()
     assert all(rt.done and not rt.failure for rt in net.rts.values())
     last = scn.steps

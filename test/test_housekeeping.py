@@ -41,7 +41,7 @@ class FakeGraph:
 
 
 def rt(nbrs):
-    return SimpleNamespace(nbrs=list(nbrs), foreign=set(), done=False, failure=None, group=None)
+    return SimpleNamespace(nbrs=list(nbrs), foreign=set(), done=False, failure=None, batched=frozenset())
 
 
 def own(i):
@@ -187,9 +187,8 @@ def test_two_timers_for_the_whole_process_and_a_batch_reports_its_end_once():
     assert barrier.cancelled                              # every agent passed its barrier
     diagnostics.callback()
     assert published == [[1, 2, 3]]                       # one round: every agent's status
-    group = SimpleNamespace(stopped=True)
     for n in nodes:
-        n.rt.group = group
+        n.rt.batched = frozenset({1, 2, 3})
     for n in nodes:                                       # a batch finishes its agents one after the other
         n.rt.done = True
         keeper.ended(n)

@@ -130,7 +130,7 @@ class BundleRouter:
     def samples(self, k: int, t: float, lam, z) -> list:
         """The step-k rows: each sender's sample, ``lam[c]``, ``z[c]`` by batch index."""
         self.sent += 1
-        return [rt.sample(k, t, lam[c], z[c]) for c, rt in self.rows]
+        return [rt.publication.sample(k, t, lam[c], z[c]) for c, rt in self.rows]
 
     def deliver(self, first: int, samples) -> None:
         """A bundle's rows from the process of ``first`` to their readers; then the batch steps."""

@@ -18,10 +18,11 @@ from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
 from ..protocol import (MAX_LEAD_S, MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
-                        Sample, new_sample)
+                        Sample)
 from ..timing import AgeHistogram, PeriodHistogram
-from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S,
-                        UNVERIFIED_AFTER_S, UNVERIFIED_SAMPLES)
+from .cadence import Publication, RecordCadence, TelemetryCadence
+from .constants import (FULL_CHECK_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S, UNVERIFIED_AFTER_S,
+                        UNVERIFIED_SAMPLES)
 from .diagnostics import Report, input_report
 from .options import AgentOptions
 from .port import AgentPort
@@ -118,9 +119,10 @@ class AgentRuntime:
         self.plant_link = PlantLink(model.id, model.plant.timeout, now, lead) if self.external else None
         self.y_meas: float | None = None
         self.recording = recording
-        self.tel_period = tel_period
-        self.last_tel = 0.0
-        self.lost_injected = self.max_age = self.middleware_lost = self.published = 0
+        self.publication = Publication(port, model.id, self.run_id, self.epoch, n_steps, bundled)
+        self.record_cadence = RecordCadence(recording, opts.record_every, n_steps)
+        self.telemetry_cadence = TelemetryCadence(opts.telemetry_every, tel_period, n_steps, clock)
+        self.lost_injected = self.max_age = self.middleware_lost = 0
         self.started = self.done = self.left = False
         self.failure: str | None = None
         self.fault: Failure | None = None
@@ -128,7 +130,7 @@ class AgentRuntime:
         self.periods = PeriodHistogram()     # realtime: wall time between steps
         self.ages = AgeHistogram()           # realtime: the oldest neighbour value of each step, in steps
         self.next_tick = 0.0                 # realtime, paced by the process's loop: when the next step is due
-        self.group = None                    # the GroupStepper that steps this agent (group.py), if any
+        self._stepper = None                 # the GroupStepper that steps this agent (group.py), if any
         self.watcher: ScenarioWatcher | None = None
         # realtime, started together (spawn on one host): step 0 once the whole run is at its barriers
         self.gate = gate if not self.lockstep else None     # a restart too: it joins the same grid
@@ -142,16 +144,13 @@ class AgentRuntime:
         self._lost_warned: set[int] = set()
         self._impostors_warned: set[int] = set()
         self._unverified: dict[int, list] = {}   # neighbour -> [samples refused as auth, first at]
-        self._echo = False                   # someone outside reads a topic no neighbour outside reads
         self._nx = model.plant.n_states      # lambda and z are state[nx], state[nx + 1]
         self._inject = bool(opts.drop_probability) or opts.delay_s > 0
         self._set_readers()
         port.send_status("waiting for neighbours")
 
     def _set_readers(self) -> None:
-        self.readers_outside = (any(j not in self.local and j not in self.bundled for j in self.nbrs)
-                                or self.opts.extra_readers > 0)
-        self.via_bus = any(j in self.local and j not in self.batched for j in self.nbrs)
+        self.publication.set_readers(self.nbrs, self.local, self.batched, self.opts.extra_readers)
 
     # -- start ----------------------------------------------------------------
     def check_start(self) -> bool:
@@ -354,7 +353,7 @@ class AgentRuntime:
                 # y_k is known only now: step k's row and telemetry go out with it, before the step
                 if self.recording and k % self.opts.record_every == 0:
                     self.port.write_row(agent_row(model, k, t, self.state, y))
-                if self.telemetry_due(k):
+                if self.telemetry_cadence.due(k):
                     self.telemetry(t)
                 self.state = state = model.controller_step(t, self.state, self.dt, c, y)
             else:
@@ -382,8 +381,8 @@ class AgentRuntime:
 
     def advance(self) -> None:
         """Lockstep: take every step whose neighbour data is complete; finish after the last."""
-        if self.group is not None:
-            self.group.advance()
+        if self._stepper is not None:
+            self._stepper.advance()
             return
         inbox = self.inbox
         while (values := inbox.ready()) is not None:
@@ -428,66 +427,63 @@ class AgentRuntime:
         self.ages.add(age)
         self._step_with(values)
 
-    def sample(self, k: int, t: float, lam: float, z: float) -> Sample:
-        """This agent's step-k coupling sample."""
-        return new_sample(Sample, (self.model.id, self.run_id, self.epoch, k, t, float(lam), float(z)))
+    # -- stepped in a batch (group.py) ------------------------------------------
+    def batched_by(self, stepper) -> None:
+        """From now on ``stepper`` (a :class:`~passcoord_ros.group.GroupStepper`) takes this agent's steps.
 
-    def publish_step(self, k: int, t: float, lam: float, z: float, turn: int = 0) -> None:
-        """Send the step-k sample where someone reads it; nobody outside: every IDLE_PUBLISH_EVERY steps.
-
-        ``turn`` staggers the idle steps of a batch's agents; a reader outside (``ros2 topic
-        echo``) is looked for on those steps.
+        :meth:`advance` is then the stepper's, and :meth:`fail` tells it
+        (``stepper.failed(runtime, failure)``): the failure of one agent of a batch stops the batch.
         """
-        if self.readers_outside:     # the common case: a neighbour in another process
-            self.port.publish(self.sample(k, t, lam, z), True)
-            self.published += 1
-            return
-        last = k >= self.n_steps
-        idle_turn = last or (k + turn) % IDLE_PUBLISH_EVERY == 0
-        network = (self._echo and not self.bundled) or idle_turn   # bundled: echoed on idle turns only
-        if idle_turn and not self.readers_outside:
-            self._echo = self.port.reader_count() > 0
-        if network or self.via_bus:
-            self.port.publish(self.sample(k, t, lam, z), network)
-            self.published += network
+        self._stepper = stepper
 
-    @property
-    def publishes_each_step(self) -> bool:
-        """Whether :meth:`publish_step` sends at every step, not only on idle turns and the last."""
-        return self.readers_outside or self.via_bus or (self._echo and not self.bundled)
+    def advance_to(self, k: int, now: float) -> None:
+        """Batched: the batch made this agent's step k - 1 at ``now``; it is at step k."""
+        self.k = k
+        self.inbox.stepped(now)
 
-    def record_due(self, k: int) -> bool:
-        """Whether step k goes to the record (every ``record_every`` steps, and the last)."""
-        return self.recording and (k % self.opts.record_every == 0 or k >= self.n_steps)
+    def take_state(self, state: np.ndarray) -> None:
+        """Batched: ``state`` (the batch's) is this agent's from now (its end, its failure)."""
+        self.state = state
 
-    def telemetry_due(self, k: int) -> bool:
-        """Whether step k sends telemetry (every ``telemetry_every`` steps, rate-limited; and the last)."""
-        return k >= self.n_steps or (k % self.opts.telemetry_every == 0
-                                     and self.clock.monotonic() - self.last_tel >= self.tel_period)
+    def emit_batched(self, k: int, t: float, lam: float, z: float, turn: int, state_of) -> bool:
+        """Batched: step k's sample, row and telemetry, as :meth:`emit` sends them; whether it now publishes each step.
 
-    def write_row(self, k: int, t: float) -> None:
-        """Write the current state as step k's record row."""
-        self.port.write_row(agent_row(self.model, k, t, self.state))
+        ``turn`` staggers a batch's idle steps (:meth:`.cadence.Publication.send`);
+        ``state_of(agent)`` is the agent's state in the batch, read when a row or telemetry needs it.
+        """
+        publication, rec = self.publication, self.record_cadence
+        publication.send(k, t, lam, z, turn)
+        record = rec.on and (k % rec.every == 0 or k >= rec.n_steps)
+        telemetry = self.telemetry_cadence.due(k)
+        if record or telemetry:
+            self.state = state_of(self.model.id)
+            if record:
+                self.port.write_row(agent_row(self.model, k, t, self.state))
+            if telemetry:
+                self.telemetry(t)
+        return publication.every_step
 
+    # -- what a step sends -------------------------------------------------------
     def emit(self) -> None:
         """The current step's sample, record row and telemetry."""
         nx = self._nx
         self._emit(self.k, self.k * self.dt, self.state.item(nx), self.state.item(nx + 1))
 
     def _emit(self, k: int, t: float, lam: float, z: float) -> None:
-        self.publish_step(k, t, lam, z)
+        self.publication.send(k, t, lam, z)
         if self.external:
             return    # its row and telemetry of step k go out when y_k comes (_step_with, the end)
-        if self.record_due(k):
-            self.write_row(k, t)
-        if self.telemetry_due(k):
+        rec = self.record_cadence
+        if rec.on and (k % rec.every == 0 or k >= rec.n_steps):
+            self.port.write_row(agent_row(self.model, k, t, self.state))
+        if self.telemetry_cadence.due(k):
             self.telemetry(t)
 
     def telemetry(self, t: float) -> float | None:
         """Send one telemetry sample of the current state and return its y (an external plant: once it has spoken)."""
         if self.external and self.y_meas is None:
             return None
-        self.last_tel = self.clock.monotonic()
+        self.telemetry_cadence.sent()
         tel = self.model.telemetry(t, self.state, self.y_meas if self.external else None)
         nx = self.model.plant.n_states
         dropped, lost = self.nb.dropped(), self.nb.lost()
@@ -623,15 +619,15 @@ class AgentRuntime:
         self.port.ended()
 
     def fail(self, failure: Failure) -> None:
-        """The run cannot go on here: fail, once, and the batch with it."""
-        if self.group is not None and not self.group.stopped:
-            self.group.stop(self, failure)    # its process neighbours cannot step without it
+        """The run cannot go on here: fail, once; a batch's stepper is told (its others cannot step without it)."""
+        if self.failure is not None:
             return
-        if self.failure is None:
-            self.fault = failure
-            self.failure = failure.headline()
-            self.port.report_failure(failure)
-            self.port.send_status("failed: " + self.failure)
+        self.fault = failure
+        self.failure = failure.headline()
+        self.port.report_failure(failure)
+        self.port.send_status("failed: " + self.failure)
+        if self._stepper is not None:
+            self._stepper.failed(self, failure)
 
     def facts(self, pid: int = 0, wakeups: int = 0, empty_wakeups: int = 0, bundles_sent: int = 0) -> AgentFacts:
         """What this agent tells spawn when it ends (``agent_<id>.json``)."""
@@ -647,4 +643,4 @@ class AgentRuntime:
             left=self.left, lost_injected=self.lost_injected,
             middleware_lost=self.middleware_lost,
             foreign=sorted(self.foreign), impostors=sorted(self.nb.impostors),
-            other_runs=sorted(self.nb.other_runs), published=self.published, bundles_sent=bundles_sent)
+            other_runs=sorted(self.nb.other_runs), published=self.publication.published, bundles_sent=bundles_sent)
