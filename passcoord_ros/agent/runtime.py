@@ -17,14 +17,14 @@ import numpy as np
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
-from ..protocol import (MAX_LEAD_S, MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
-                        Sample)
+from ..protocol import MAX_MAGNITUDE, Cause, Failure, LockstepInbox, RealtimeInbox, Rejected, Sample
 from ..timing import AgeHistogram, PeriodHistogram
 from .cadence import Publication, RecordCadence, TelemetryCadence
 from .constants import (FULL_CHECK_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S, UNVERIFIED_AFTER_S,
                         UNVERIFIED_SAMPLES)
 from .diagnostics import Report, input_report
 from .options import AgentOptions
+from .plant import ExternalPlant
 from .port import AgentPort
 from .start import START, WAIT, StartGate, start_point, start_verdict
 
@@ -115,10 +115,8 @@ class AgentRuntime:
                       else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
         self.nb = self.inbox.nb
         self.external = bool(model.plant.external)
-        lead = 0 if self.lockstep else max(1, int(opts.speed / dt * MAX_LEAD_S))
-        self.plant_link = PlantLink(model.id, model.plant.timeout, now, lead) if self.external else None
-        self.y_meas: float | None = None
-        self.recording = recording
+        self.plant = (ExternalPlant(model.id, model.plant.timeout, now, self.lockstep, opts.speed / dt)
+                      if self.external else None)
         self.publication = Publication(port, model.id, self.run_id, self.epoch, n_steps, bundled)
         self.record_cadence = RecordCadence(recording, opts.record_every, n_steps)
         self.telemetry_cadence = TelemetryCadence(opts.telemetry_every, tel_period, n_steps, clock)
@@ -303,7 +301,7 @@ class AgentRuntime:
         """One message on the external plant's output topic."""
         try:
             values = self.port.decode_plant(data)
-            self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep)
+            self.plant.offer(values, self.k, self.clock.monotonic())
         except Rejected as r:
             self._rejected(PLANT, r)
             return
@@ -312,7 +310,7 @@ class AgentRuntime:
 
     def on_plant_liveliness(self, alive_count: int, alive_change: int) -> None:
         """A liveliness change of the plant's writer."""
-        self.plant_link.liveliness(alive_count, alive_change, self.clock.monotonic())
+        self.plant.liveliness(alive_count, alive_change, self.clock.monotonic())
 
     def on_liveliness(self, j: int, alive_count: int, alive_change: int) -> None:
         """A liveliness change on j's coupling topic (the warning, if any, comes from :meth:`housekeeping`)."""
@@ -347,11 +345,11 @@ class AgentRuntime:
         t = k * self.dt
         try:
             if self.external:
-                y = self.plant_link.take(k) if self.lockstep else self.plant_link.latest
-                self.y_meas = y
+                y = self.plant.take(k)
                 self.port.send_input(k, t, model.control(y, float(self.state[self._nx])))
                 # y_k is known only now: step k's row and telemetry go out with it, before the step
-                if self.recording and k % self.opts.record_every == 0:
+                rec = self.record_cadence
+                if rec.on and k % rec.every == 0:
                     self.port.write_row(agent_row(model, k, t, self.state, y))
                 if self.telemetry_cadence.due(k):
                     self.telemetry(t)
@@ -386,7 +384,7 @@ class AgentRuntime:
             return
         inbox = self.inbox
         while (values := inbox.ready()) is not None:
-            if self.external and self.plant_link.peek(self.k) is None:
+            if self.external and not self.plant.ready(self.k):
                 return      # y_k not in yet: its arrival calls this again
             if not self._step_with(values):
                 return
@@ -395,11 +393,10 @@ class AgentRuntime:
             self.fail(inbox.failure)
         if inbox.k >= self.n_steps and not self.done and not self.failure and inbox.finished():
             if self.external:
-                y = self.plant_link.peek(self.k)
+                y = self.plant.last(self.k)
                 if y is None:
                     return  # the plant's last output, for the last row
-                self.y_meas = y
-                if self.recording:
+                if self.record_cadence.on:
                     self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, y))
             self.finish()
 
@@ -419,7 +416,7 @@ class AgentRuntime:
         if self.k >= self.n_steps:
             self.finish()
             return
-        if self.external and self.plant_link.latest is None:
+        if self.external and not self.plant.ready(self.k):
             return          # no output from the plant yet
         values, age = self.inbox.values(self.k)
         if age > self.max_age:
@@ -481,10 +478,11 @@ class AgentRuntime:
 
     def telemetry(self, t: float) -> float | None:
         """Send one telemetry sample of the current state and return its y (an external plant: once it has spoken)."""
-        if self.external and self.y_meas is None:
+        y = self.plant.y if self.external else None
+        if self.external and y is None:
             return None
         self.telemetry_cadence.sent()
-        tel = self.model.telemetry(t, self.state, self.y_meas if self.external else None)
+        tel = self.model.telemetry(t, self.state, y)
         nx = self.model.plant.n_states
         dropped, lost = self.nb.dropped(), self.nb.lost()
         live = len([j for j in self.nbrs if j not in dropped and j not in lost])
@@ -510,12 +508,9 @@ class AgentRuntime:
         if self._check_keys(now):
             return
         if self.external:
-            failure = self.plant_link.tick(now, self.done, self.k, self.lockstep)
-            if (failure is None and self.lockstep and self.inbox.ready() is not None
-                    and self.plant_link.peek(self.k) is None
-                    and now - self.inbox.last_progress > self.opts.stall_timeout):
-                failure = Failure(Cause.STALLED, self.model.id, f"no output for step {self.k} for "
-                                  f"{self.opts.stall_timeout:g} s", part="plant")
+            waiting = self.lockstep and self.inbox.ready() is not None    # for the plant alone
+            failure = self.plant.failure(now, self.done, self.k, self.inbox.last_progress if waiting else None,
+                                         self.opts.stall_timeout)
             if failure:
                 self.fail(failure)
                 return
@@ -595,20 +590,17 @@ class AgentRuntime:
 
     def report(self) -> Report:
         """The /diagnostics fields of this agent's inputs now."""
-        link = self.plant_link
         running = not self.done and not self.failure
-        silent = (self.clock.monotonic() - link.heard if not self.lockstep and link is not None and running
-                  and link.heard is not None else 0.0)
+        silent = self.plant.silent_s(self.clock.monotonic()) if self.external and running else 0.0
         return input_report(self.nb, self.k, self.max_age, self.stale() if running else [],
                             silent if silent > STALE_AFTER_S else None, self.foreign, self.middleware_lost)
 
     # -- end ------------------------------------------------------------------
     def finish(self, status: str = "done") -> None:
         """The agent is done (or leaves): last row and telemetry, status, diagnostics."""
-        if self.external and not self.lockstep and self.plant_link.latest is not None:
-            self.y_meas = self.plant_link.latest       # the row and the final telemetry: the same y
-            if self.recording:
-                self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, self.y_meas))
+        if self.external and not self.lockstep and self.plant.last(self.k) is not None:
+            if self.record_cadence.on:     # the row and the final telemetry: the same y
+                self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, self.plant.y))
         self.done = True
         self.t_end = self.clock.monotonic()
         self.cpu_end = self.clock.cpu()
