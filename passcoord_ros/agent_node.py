@@ -139,7 +139,7 @@ class AgentNode(Node):
                 raw=True, callback_group=self._group, event_callbacks=SubscriptionEventCallbacks(
                     liveliness=lambda s: rt.on_plant_liveliness(s.alive_count, s.alive_count_change)))
         if opts.watch_scenario:   # read and checked off the stepping thread, taken at a step boundary
-            rt.watcher = ScenarioWatcher(scn.path, agent_id)
+            rt.watch(ScenarioWatcher(scn.path, agent_id))
         # the start barrier and the 1 Hz diagnostics: the process's Housekeeper drives them for all its agents
         self.keeper = (Housekeeper(self, [self], publish_each, self.get_namespace()) if own_keeper else None)
 
@@ -293,7 +293,7 @@ class AgentNode(Node):
         try:
             text = decode_status(msg.data, j, self.rt.run_id, self.opts.key)
         except Rejected as r:
-            self.rt.nb.reject("status_" + r.reason)
+            self.rt.status_refused(r)
             return
         self.rt.on_status(j, text)
 
@@ -313,8 +313,7 @@ class AgentNode(Node):
 
     def close(self, linger: float = 2.0, loop: CouplingLoop | None = None) -> None:
         """Flush the record, let reliable messages be acknowledged, write the run facts."""
-        if self.rt.watcher is not None:
-            self.rt.watcher.close()
+        self.rt.close()
         if self.record:
             self.record.close()
         try:

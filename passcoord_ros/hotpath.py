@@ -262,8 +262,8 @@ def serve_ready(executor) -> None:
         return
 
 
-def tick_due(agents, now: float, step_period: float, bus: LocalBus | None = None) -> None:
-    """Realtime: step every agent whose step is due, and catch up on late ones.
+def tick_due(agents, now: float, bus: LocalBus | None = None) -> None:
+    """Realtime: step every agent whose step is due (its ``tick_paced``), and catch up on late ones.
 
     The agents of a run share one grid (step k at start time + k period), so a late agent
     takes its missed steps back to back (at most :data:`MAX_BURST` per call, then the loop
@@ -277,8 +277,7 @@ def tick_due(agents, now: float, step_period: float, bus: LocalBus | None = None
         if not due:
             return
         for n in due:
-            n.tick()
-            n.next_tick += step_period
+            n.tick_paced()
         if bus is not None:
             bus.drain()
 
@@ -302,7 +301,6 @@ def spin(nodes, executor, loop: CouplingLoop | None, group=None) -> None:
     next_service = next_housekeeping = 0.0
     running = False
     paced = loop is not None and not nodes[0].lockstep
-    step_period = nodes[0].dt / nodes[0].opts.speed if paced else 0.0
     while rclpy.ok() and not all(n.done or n.failure for n in nodes):
         if loop is None:
             executor.spin_once(timeout_sec=0.05)
@@ -314,7 +312,7 @@ def spin(nodes, executor, loop: CouplingLoop | None, group=None) -> None:
                 group.advance()
             now = time.monotonic()
             if paced:
-                tick_due(nodes, now, step_period, loop.bus)
+                tick_due(nodes, now, loop.bus)
             if now >= next_service:
                 next_service = now + period
                 serve_ready(executor)

@@ -30,8 +30,6 @@ if TYPE_CHECKING:
 
 #: Nodes of the graph asked what they publish per diagnostics round (a sweep spans rounds).
 QUERIES_PER_ROUND = 32
-#: A runtime's set of foreign publishers is bounded, whatever joins the graph.
-MAX_FOREIGN = 64
 #: The start barrier is applied this often (seconds) until every agent of the process has started.
 BARRIER_PERIOD_S = 0.02
 #: The diagnostics round's period (seconds): every agent's /diagnostics status once per round.
@@ -114,8 +112,8 @@ class GraphScan:
                 continue
             for topic, _types in topics:
                 for j, rt in self._watch.get(topic, ()):
-                    if name != f"agent_{j}" and len(rt.foreign) < MAX_FOREIGN:
-                        rt.foreign.add(f"{ns.rstrip('/')}/{name}")
+                    if name != f"agent_{j}":
+                        rt.note_foreign(f"{ns.rstrip('/')}/{name}")
 
     def round(self) -> None:
         """One diagnostics round: a sweep starts every FOREIGN_CHECK_EVERY rounds; a bounded part of it runs."""

@@ -548,7 +548,7 @@ def test_a_slow_reload_never_holds_the_steps_and_is_taken_at_a_step_boundary(tmp
     net = realtime(t_final=10.0)
     rt = net.rts[1]
     load = BlockingLoad(Update(neighbours=((2, 1.0), (3, 1.0))))
-    rt.watcher = ScenarioWatcher(path, 1, load=load, poll_s=0.01)
+    rt.watch(ScenarioWatcher(path, 1, load=load, poll_s=0.01))
     path.write_text(path.read_text() + "\n# edited\n")
     deadline = 200
     while not load.calls and deadline:
@@ -568,7 +568,7 @@ def test_a_slow_reload_never_holds_the_steps_and_is_taken_at_a_step_boundary(tmp
         threading.Event().wait(0.01)
     assert rt.nbrs == [2, 3] and net.ports[1].followed == [3] and 3 in rt.nb.links
     assert ("info", "scenario updated: neighbours [2] -> [2, 3]") in net.ports[1].logs
-    rt.watcher.close()
+    rt.close()
 
 
 def test_a_refused_reload_keeps_the_running_scenario_and_says_why_in_one_line(tmp_path):

@@ -12,8 +12,9 @@ import sys
 import textwrap
 from types import SimpleNamespace
 
-from passcoord_ros.agent.constants import FOREIGN_CHECK_EVERY
-from passcoord_ros.housekeeping import MAX_FOREIGN, GraphScan, Housekeeper
+from passcoord_ros.agent import AgentRuntime
+from passcoord_ros.agent.constants import FOREIGN_CHECK_EVERY, MAX_FOREIGN
+from passcoord_ros.housekeeping import GraphScan, Housekeeper
 
 from rosutil import ROOT, fresh_domain, ros_env
 
@@ -40,8 +41,14 @@ class FakeGraph:
         return [(topic, ["std_msgs/msg/Float64MultiArray"]) for topic in self.nodes[(name, ns)]]
 
 
+class FakeRuntime(SimpleNamespace):
+    """What the scan and the housekeeper read of a runtime; foreign publishers noted by the runtime's own rule."""
+
+    note_foreign = AgentRuntime.note_foreign
+
+
 def rt(nbrs):
-    return SimpleNamespace(nbrs=list(nbrs), foreign=set(), done=False, failure=None, batched=frozenset())
+    return FakeRuntime(nbrs=list(nbrs), foreign=set(), done=False, failure=None, batched=frozenset())
 
 
 def own(i):

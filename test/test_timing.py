@@ -27,32 +27,33 @@ def test_the_period_histogram_agrees_with_numpy_to_its_bin_width():
 class _Agent:
     """What tick_due needs of an agent node; records the steps it is made to take."""
 
-    def __init__(self, next_tick: float) -> None:
+    def __init__(self, next_tick: float, period: float = 1e-3) -> None:
         self.started, self.done, self.failure = True, False, None
-        self.next_tick = next_tick
+        self.next_tick, self.period = next_tick, period
         self.k = 0
 
-    def tick(self) -> None:
+    def tick_paced(self) -> None:
         self.k += 1
+        self.next_tick += self.period
 
 
 def test_a_late_agent_catches_up_on_the_grid_in_bounded_bursts():
     period = 1e-3
     on_time, late = _Agent(0.001), _Agent(0.001)
     now = 0.001
-    tick_due([on_time, late], now, period)
+    tick_due([on_time, late], now)
     assert on_time.k == late.k == 1
     # the late one was away for 20 periods: it takes the missed steps, at most MAX_BURST per call
     now += 20 * period
-    tick_due([late], now, period)
+    tick_due([late], now)
     assert late.k == 1 + MAX_BURST
     while late.next_tick <= now:
-        tick_due([late], now, period)
+        tick_due([late], now)
     assert late.k == 21 and abs(late.next_tick - (now + period)) < 1e-9    # back on the grid, not behind it
     # a stopped or unstarted agent is never stepped
     gone = _Agent(0.0)
     gone.done = True
-    tick_due([gone], 1.0, period)
+    tick_due([gone], 1.0)
     assert gone.k == 0
 
 
@@ -63,8 +64,8 @@ class _Log(_Agent):
         super().__init__(next_tick)
         self.name, self.log = name, log
 
-    def tick(self) -> None:
-        super().tick()
+    def tick_paced(self) -> None:
+        super().tick_paced()
         self.log.append((self.name, self.k))
 
 
@@ -81,7 +82,7 @@ def test_late_agents_of_one_process_catch_up_a_step_each_in_turn_the_queue_deliv
     # one agent's 8 steps in a row left its process neighbours 7 steps behind it (ages of 7)
     period, log = 1e-3, []
     a, b = _Log("a", log, 0.001), _Log("b", log, 0.001)
-    tick_due([a, b], 0.001 + 2 * period, period, _Bus(log))
+    tick_due([a, b], 0.001 + 2 * period, _Bus(log))
     assert log == [("a", 1), ("b", 1), ("bus", 0), ("a", 2), ("b", 2), ("bus", 0), ("a", 3), ("b", 3), ("bus", 0)]
 
 

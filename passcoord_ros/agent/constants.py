@@ -18,6 +18,8 @@ RECORDED_DEPTH = 4096
 MAX_START_LEAD_S = 3600.0
 #: Foreign publishers are looked for on every this many diagnostics rounds (1 s each).
 FOREIGN_CHECK_EVERY = 5
+#: An agent's set of foreign publishers is bounded, whatever joins the graph.
+MAX_FOREIGN = 64
 #: Test-only delayed samples held at most (bounded, whatever arrives; beyond, they count as injected loss).
 MAX_DELAYED = 10_000
 #: A neighbour never heard from whose samples (this many at least) all fail the key check this long

@@ -20,8 +20,8 @@ from ..facts import AgentFacts
 from ..protocol import MAX_MAGNITUDE, Cause, Failure, LockstepInbox, RealtimeInbox, Rejected, Sample
 from ..timing import AgeHistogram, PeriodHistogram
 from .cadence import Publication, RecordCadence, TelemetryCadence
-from .constants import (FULL_CHECK_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S, UNVERIFIED_AFTER_S,
-                        UNVERIFIED_SAMPLES)
+from .constants import (FULL_CHECK_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, MAX_FOREIGN, PLANT, STALE_AFTER_S,
+                        UNVERIFIED_AFTER_S, UNVERIFIED_SAMPLES)
 from .diagnostics import Report, input_report
 from .options import AgentOptions
 from .plant import ExternalPlant
@@ -93,6 +93,33 @@ class AgentRuntime:
         This incarnation's start time, microseconds (default: now).
     where
         The run as warnings name it (``inventory in ROS domain 7``).
+
+    Attributes
+    ----------
+    model, dt, n_steps, opts, lockstep, local, batched, bundled, run_id, epoch
+        As given (``run_id`` and ``lockstep`` from ``opts``); read-only.
+    nbrs
+        The neighbours' ids (a reload may change them).
+    external
+        Whether the plant is external; then ``plant`` is its :class:`~.plant.ExternalPlant`, else None.
+    k, state
+        The step the agent is at and its state there (batched: as :meth:`take_state` last gave it).
+    started, done, left, failure, fault
+        Where it is: past its start barrier, finished (``left``: left the run early), failed
+        (``failure``: the headline, ``fault``: the :class:`~passcoord_ros.protocol.Failure`).
+    t_start, t_end
+        Monotonic times of its start and end (0 until then).
+    next_tick
+        Realtime, paced by the process's loop (:meth:`tick_paced`): when its next step is due.
+    step_period
+        Realtime: wall-clock seconds between two steps.
+    inbox
+        Its neighbours' samples (:class:`~passcoord_ros.protocol.LockstepInbox` or ``RealtimeInbox``);
+        a batch's stepper asks it whether step k's inputs are in.
+    publication, record_cadence, telemetry_cadence
+        What a step sends and when (:mod:`.cadence`), shared with the batch stepper.
+    foreign
+        Foreign publishers seen on its neighbours' topics (:meth:`note_foreign`).
     """
 
     def __init__(self, model: "AgentModel", state: np.ndarray, dt: float, n_steps: int, opts: AgentOptions,
@@ -103,6 +130,7 @@ class AgentRuntime:
         self.model, self.state, self.dt, self.n_steps = model, state, dt, n_steps
         self.opts, self.port, self.clock, self.where = opts, port, clock, where
         self.lockstep = opts.lockstep
+        self.step_period = dt / opts.speed
         self.k = 0
         self.nbrs = [j for j, _ in model.neighbours]
         self.local, self.batched, self.bundled = local, batched, bundled
@@ -129,7 +157,7 @@ class AgentRuntime:
         self.ages = AgeHistogram()           # realtime: the oldest neighbour value of each step, in steps
         self.next_tick = 0.0                 # realtime, paced by the process's loop: when the next step is due
         self._stepper = None                 # the GroupStepper that steps this agent (group.py), if any
-        self.watcher: ScenarioWatcher | None = None
+        self._watcher: ScenarioWatcher | None = None
         # realtime, started together (spawn on one host): step 0 once the whole run is at its barriers
         self.gate = gate if not self.lockstep else None     # a restart too: it joins the same grid
         self.start_time = opts.start_time        # step 0's wall time (0: this agent's own start)
@@ -192,7 +220,7 @@ class AgentRuntime:
     def start(self) -> None:
         """Take the first step's place and go: lockstep steps what it can, realtime sets its first tick."""
         opts = self.opts
-        period = self.dt / opts.speed
+        period = self.step_period
         latest = [c.step for c in self.inbox.latest.values()] if not self.lockstep else []
         wall, now = self.clock.wall(), self.clock.monotonic()    # read together: the grid in monotonic time
         point = start_point(self.lockstep, opts.join and self.gate is None, self.start_time, latest, self.n_steps,
@@ -320,6 +348,10 @@ class AgentRuntime:
             self._lost_warned.discard(j)
             self.port.log("info", f"neighbour {j} alive again")
 
+    def status_refused(self, r: Rejected) -> None:
+        """A neighbour's status message refused (counted as ``status_<reason>``)."""
+        self.nb.reject("status_" + r.reason)
+
     def on_status(self, j: int, text: str) -> None:
         """Neighbour j's status; a realtime ``leaving`` drops it."""
         link = self.nb.links.get(j)
@@ -399,6 +431,11 @@ class AgentRuntime:
                 if self.record_cadence.on:
                     self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, y))
             self.finish()
+
+    def tick_paced(self) -> None:
+        """Realtime, paced by the process's loop: the step due at :attr:`next_tick`; the next is one period on."""
+        self.tick()
+        self.next_tick += self.step_period
 
     def tick(self) -> None:
         """Realtime: one step with the latest neighbour values, whatever their age."""
@@ -498,8 +535,8 @@ class AgentRuntime:
         """Between steps: a reload to apply, lost neighbours, stalls, drops, a silent plant."""
         if self.done or self.failure or not self.started:
             return
-        if self.watcher is not None:
-            update = self.watcher.take()
+        if self._watcher is not None:
+            update = self._watcher.take()
             if update is not None:
                 self.apply_update(update)
         now = self.clock.monotonic()
@@ -556,6 +593,20 @@ class AgentRuntime:
                     and now - link.lost_since >= LOST_WARN_AFTER_S and not self.ended_cleanly(j)):
                 self._lost_warned.add(j)
                 self.port.log("warn", f"neighbour {j} lost (no liveliness within the lease)")
+
+    def watch(self, watcher: "ScenarioWatcher") -> None:
+        """Take the scenario reloads ``watcher`` reads, at step boundaries (:meth:`housekeeping`)."""
+        self._watcher = watcher
+
+    def close(self) -> None:
+        """Release what the agent holds besides its port (the scenario watcher's child)."""
+        if self._watcher is not None:
+            self._watcher.close()
+
+    def note_foreign(self, name: str) -> None:
+        """Node ``name`` publishes on a neighbour's topic (or bundle) and is not that neighbour: a foreign publisher."""
+        if len(self.foreign) < MAX_FOREIGN:
+            self.foreign.add(name)
 
     def apply_update(self, update) -> None:
         """A reload's outcome (:class:`~.reload.Update`): new neighbours, or the refusal said in one line."""
