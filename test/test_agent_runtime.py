@@ -499,7 +499,7 @@ def test_injected_loss_is_counted_and_a_lockstep_run_then_waits_and_stalls():
     net = Net(inventory(), drop_probability=1.0, stall_timeout=3.0)
     net.run()
     assert all(rt.k == 0 for rt in net.rts.values())        # every sample dropped: nobody can step
-    assert all(rt.lost_injected == len(rt.nbrs) for rt in net.rts.values())   # every step-0 sample, counted
+    assert all(rt.injected.lost == len(rt.nbrs) for rt in net.rts.values())   # every step-0 sample, counted
     net.clock.t += 3.1
     net.rts[1].housekeeping()
     assert net.rts[1].fault.cause is Cause.STALLED

@@ -5,6 +5,9 @@ decision; its side effects go through an :class:`~.port.AgentPort`. Every step g
 through :meth:`AgentModel.step` (or ``controller_step`` with an external plant), the
 function the centralized simulator calls, so a lockstep run equals the reference to
 the last bit. Time comes from a :class:`Clock`, so a test can drive stalls and losses.
+What a step sends and when is :mod:`.cadence`'s, the external plant :mod:`.plant`'s; a batch's
+stepper (:mod:`passcoord_ros.group`) drives its agents through :meth:`AgentRuntime.advance_to`,
+:meth:`~AgentRuntime.emit_batched` and :meth:`~AgentRuntime.take_state`, and is told of a failure.
 """
 from __future__ import annotations
 
@@ -20,9 +23,10 @@ from ..facts import AgentFacts
 from ..protocol import MAX_MAGNITUDE, Cause, Failure, LockstepInbox, RealtimeInbox, Rejected, Sample
 from ..timing import AgeHistogram, PeriodHistogram
 from .cadence import Publication, RecordCadence, TelemetryCadence
-from .constants import (FULL_CHECK_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, MAX_FOREIGN, PLANT, STALE_AFTER_S,
-                        UNVERIFIED_AFTER_S, UNVERIFIED_SAMPLES)
+from .constants import (FULL_CHECK_EVERY, LOST_WARN_AFTER_S, MAX_FOREIGN, PLANT, STALE_AFTER_S, UNVERIFIED_AFTER_S,
+                        UNVERIFIED_SAMPLES)
 from .diagnostics import Report, input_report
+from .inject import InjectedFaults
 from .options import AgentOptions
 from .plant import ExternalPlant
 from .port import AgentPort
@@ -120,6 +124,8 @@ class AgentRuntime:
         What a step sends and when (:mod:`.cadence`), shared with the batch stepper.
     foreign
         Foreign publishers seen on its neighbours' topics (:meth:`note_foreign`).
+    injected
+        The faults injected for testing into its incoming samples (:class:`~.inject.InjectedFaults`).
     """
 
     def __init__(self, model: "AgentModel", state: np.ndarray, dt: float, n_steps: int, opts: AgentOptions,
@@ -148,7 +154,7 @@ class AgentRuntime:
         self.publication = Publication(port, model.id, self.run_id, self.epoch, n_steps, bundled)
         self.record_cadence = RecordCadence(recording, opts.record_every, n_steps)
         self.telemetry_cadence = TelemetryCadence(opts.telemetry_every, tel_period, n_steps, clock)
-        self.lost_injected = self.max_age = self.middleware_lost = 0
+        self.max_age = self.middleware_lost = 0
         self.started = self.done = self.left = False
         self.failure: str | None = None
         self.fault: Failure | None = None
@@ -163,15 +169,13 @@ class AgentRuntime:
         self.start_time = opts.start_time        # step 0's wall time (0: this agent's own start)
         self._marked = False
         self.foreign: set[str] = set()
-        self._rng = np.random.default_rng(opts.seed + model.id)
-        self._delayed: list[tuple[float, int, object]] = []
+        self.injected = InjectedFaults(opts.drop_probability, opts.delay_s, opts.seed + model.id)
         self._warned_runs: set[int] = set()
         self._reported: set[str] = set()
         self._lost_warned: set[int] = set()
         self._impostors_warned: set[int] = set()
         self._unverified: dict[int, list] = {}   # neighbour -> [samples refused as auth, first at]
         self._nx = model.plant.n_states      # lambda and z are state[nx], state[nx + 1]
-        self._inject = bool(opts.drop_probability) or opts.delay_s > 0
         self._set_readers()
         port.send_status("waiting for neighbours")
 
@@ -251,7 +255,8 @@ class AgentRuntime:
         if j == PLANT:
             self.on_plant(data)
             return
-        if self._inject and not delayed and self._injected(j, data):
+        injected = self.injected
+        if injected.on and not delayed and injected.takes(j, data, self.clock):
             return
         try:
             sample = self.port.decode(data, j)
@@ -277,20 +282,6 @@ class AgentRuntime:
         self._rejected(j, r, topic)
         if self.lockstep and self.inbox.failure and not self.failure:
             self.fail(self.inbox.failure)
-
-    def _injected(self, j: int, data) -> bool:
-        """Testing faults: drop the message (counted) or hold it back; True when it is not taken now."""
-        opts = self.opts
-        if opts.drop_probability and self._rng.random() < opts.drop_probability:
-            self.lost_injected += 1
-            return True
-        if opts.delay_s > 0:
-            if len(self._delayed) < MAX_DELAYED:
-                self._delayed.append((self.clock.monotonic() + opts.delay_s, j, data))
-            else:
-                self.lost_injected += 1
-            return True
-        return False
 
     def _rejected(self, j: int, r: Rejected, topic: str = "") -> None:
         self.nb.reject(r.reason, r.run)
@@ -441,10 +432,8 @@ class AgentRuntime:
         """Realtime: one step with the latest neighbour values, whatever their age."""
         now = self.clock.monotonic()
         self.periods.tick(now)
-        if self._delayed:
-            due = [m for m in self._delayed if m[0] <= now]
-            self._delayed = [m for m in self._delayed if m[0] > now]
-            for _, j, data in due:
+        if self.injected.held:
+            for _, j, data in self.injected.due(now):
                 self.on_coupling(j, data, delayed=True)
         if self.opts.leave_at and self.k * self.dt >= self.opts.leave_at:
             self.left = True
@@ -683,7 +672,7 @@ class AgentRuntime:
             pid=pid, step_period_ms=self.periods.summary_ms() if self.periods.n else {},
             wakeups=wakeups, empty_wakeups=empty_wakeups, rejected=dict(self.nb.rejected),
             max_age_steps=self.max_age, age_counts=list(self.ages.counts) if self.periods.n else [],
-            left=self.left, lost_injected=self.lost_injected,
+            left=self.left, lost_injected=self.injected.lost,
             middleware_lost=self.middleware_lost,
             foreign=sorted(self.foreign), impostors=sorted(self.nb.impostors),
             other_runs=sorted(self.nb.other_runs), published=self.publication.published, bundles_sent=bundles_sent)
