@@ -408,7 +408,7 @@ def test_a_neighbour_that_ended_cleanly_is_never_called_lost():
             rt.on_liveliness(j, 0, -1)
     net.clock.t += 10 * LOST_GRACE_S
     for rt in net.rts.values():
-        rt._warn_lost(net.clock.t)
+        rt.notices.lost(net.clock.t, rt.ended_cleanly)
         assert all(rt.ended_cleanly(j) for j in rt.nbrs)
     assert not [t for p in net.ports.values() for _, t in p.logs if "lost" in t]
 

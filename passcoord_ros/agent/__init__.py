@@ -7,7 +7,9 @@ model (:class:`~passcoord_ros.core.agent.AgentModel`) and the protocol's inboxes
 report a failure); the ROS node (:mod:`passcoord_ros.agent_node`) is one such port, a
 test's in-memory fake is another. Its parts with a state of their own are small classes the
 batch stepper (:mod:`passcoord_ros.group`) uses too: what a step sends and when
-(:mod:`.cadence`), the external plant (:mod:`.plant`). Nothing here imports rclpy.
+(:mod:`.cadence`), the external plant (:mod:`.plant`); the runtime's others are the injected
+test faults (:mod:`.inject`) and what it says once about its inputs (:mod:`.notices`). Nothing
+here imports rclpy.
 """
 from .constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, PLANT, STALE_AFTER_S
 from .options import AgentOptions, options_from

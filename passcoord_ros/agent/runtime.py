@@ -23,10 +23,10 @@ from ..facts import AgentFacts
 from ..protocol import MAX_MAGNITUDE, Cause, Failure, LockstepInbox, RealtimeInbox, Rejected, Sample
 from ..timing import AgeHistogram, PeriodHistogram
 from .cadence import Publication, RecordCadence, TelemetryCadence
-from .constants import (FULL_CHECK_EVERY, LOST_WARN_AFTER_S, MAX_FOREIGN, PLANT, STALE_AFTER_S, UNVERIFIED_AFTER_S,
-                        UNVERIFIED_SAMPLES)
+from .constants import FULL_CHECK_EVERY, MAX_FOREIGN, PLANT, STALE_AFTER_S
 from .diagnostics import Report, input_report
 from .inject import InjectedFaults
+from .notices import InputNotices
 from .options import AgentOptions
 from .plant import ExternalPlant
 from .port import AgentPort
@@ -126,6 +126,8 @@ class AgentRuntime:
         Foreign publishers seen on its neighbours' topics (:meth:`note_foreign`).
     injected
         The faults injected for testing into its incoming samples (:class:`~.inject.InjectedFaults`).
+    notices
+        What it says once about its inputs (:class:`~.notices.InputNotices`).
     """
 
     def __init__(self, model: "AgentModel", state: np.ndarray, dt: float, n_steps: int, opts: AgentOptions,
@@ -170,11 +172,7 @@ class AgentRuntime:
         self._marked = False
         self.foreign: set[str] = set()
         self.injected = InjectedFaults(opts.drop_probability, opts.delay_s, opts.seed + model.id)
-        self._warned_runs: set[int] = set()
-        self._reported: set[str] = set()
-        self._lost_warned: set[int] = set()
-        self._impostors_warned: set[int] = set()
-        self._unverified: dict[int, list] = {}   # neighbour -> [samples refused as auth, first at]
+        self.notices = InputNotices(self.nb, port.log, where, opts.key is not None)
         self._nx = model.plant.n_states      # lambda and z are state[nx], state[nx + 1]
         self._set_readers()
         port.send_status("waiting for neighbours")
@@ -279,24 +277,9 @@ class AgentRuntime:
 
     def refused(self, j: int, r: Rejected, topic: str = "") -> None:
         """A sample of j (or a bundle with j's, on ``topic``) refused: counted, said once, a failure applied."""
-        self._rejected(j, r, topic)
+        self.notices.refused(j, r, self.clock.monotonic(), topic)
         if self.lockstep and self.inbox.failure and not self.failure:
             self.fail(self.inbox.failure)
-
-    def _rejected(self, j: int, r: Rejected, topic: str = "") -> None:
-        self.nb.reject(r.reason, r.run)
-        if r.reason == "auth" and self.nb.links.get(j) is not None and self.nb.links[j].heard is None:
-            seen = self._unverified.setdefault(j, [0, self.clock.monotonic()])
-            seen[0] += 1
-        if r.reason not in self._reported:      # each reason said once; all are counted
-            self._reported.add(r.reason)
-            where = topic or f"agent {j}'s topic"
-            self.port.log("info", f"refused a sample on {where}: {r} (counted as {r.reason}; "
-                                  f"further ones are counted without a word)")
-        if r.run is not None and r.run not in self._warned_runs:
-            self._warned_runs.add(r.run)
-            self.port.log("warn", f"another run (run id {r.run}) of {self.where} is active; "
-                                  f"its samples are refused (counted as run)")
 
     def on_lost_messages(self, j: int, count: int) -> None:
         """The middleware reports ``count`` samples on j's topic that never reached this reader.
@@ -322,7 +305,7 @@ class AgentRuntime:
             values = self.port.decode_plant(data)
             self.plant.offer(values, self.k, self.clock.monotonic())
         except Rejected as r:
-            self._rejected(PLANT, r)
+            self.notices.refused(PLANT, r, self.clock.monotonic())
             return
         if self.lockstep and self.started:
             self.advance()
@@ -334,10 +317,7 @@ class AgentRuntime:
     def on_liveliness(self, j: int, alive_count: int, alive_change: int) -> None:
         """A liveliness change on j's coupling topic (the warning, if any, comes from :meth:`housekeeping`)."""
         self.nb.liveliness(j, alive_count, alive_change, self.clock.monotonic())
-        link = self.nb.links.get(j)
-        if link is not None and link.lost_since is None and j in self._lost_warned:
-            self._lost_warned.discard(j)
-            self.port.log("info", f"neighbour {j} alive again")
+        self.notices.alive(j)
 
     def status_refused(self, r: Rejected) -> None:
         """A neighbour's status message refused (counted as ``status_<reason>``)."""
@@ -529,8 +509,8 @@ class AgentRuntime:
             if update is not None:
                 self.apply_update(update)
         now = self.clock.monotonic()
-        self._warn_lost(now)
-        self._warn_impostors()
+        self.notices.lost(now, self.ended_cleanly)
+        self.notices.impostors()
         if self._check_keys(now):
             return
         if self.external:
@@ -550,38 +530,11 @@ class AgentRuntime:
                                   f"liveliness or samples")
 
     def _check_keys(self, now: float) -> bool:
-        """Fail when a neighbour's samples never verify: its part of the run has another key.
-
-        Only a neighbour never heard from counts, and only after :data:`UNVERIFIED_AFTER_S` with
-        :data:`UNVERIFIED_SAMPLES` refusals: a forger cannot end a run whose neighbours speak.
-        """
-        for j, (count, since) in self._unverified.items():
-            link = self.nb.links.get(j)
-            if link is None or link.heard is not None:
-                continue
-            if count >= UNVERIFIED_SAMPLES and now - since >= UNVERIFIED_AFTER_S:
-                self.fail(Failure(Cause.UNVERIFIED, j, f"its samples did not verify with this run's key for "
-                                                       f"{now - since:.0f} s ({count} refused): every part of a run "
-                                                       "split across hosts needs the same --auth-key FILE"))
-                return True
-        return False
-
-    def _warn_impostors(self) -> None:
-        """Warn once per neighbour whose topic another writer speaks on (an impostor, caught by the protocol)."""
-        for j in sorted(self.nb.impostors - self._impostors_warned):
-            self._impostors_warned.add(j)
-            self.port.log("warn", f"neighbour {j}'s topic has a second writer (an impostor: a new epoch while "
-                                  "it lives, two samples of one step, or a second stream behind); "
-                                  + ("refused" if self.opts.key is not None else
-                                     "without a key the values used may be its: run with a key"))
-
-    def _warn_lost(self, now: float) -> None:
-        """Warn once per loss of a neighbour that did not end cleanly (after LOST_WARN_AFTER_S)."""
-        for j, link in self.nb.links.items():
-            if (link.lost_since is not None and j not in self._lost_warned
-                    and now - link.lost_since >= LOST_WARN_AFTER_S and not self.ended_cleanly(j)):
-                self._lost_warned.add(j)
-                self.port.log("warn", f"neighbour {j} lost (no liveliness within the lease)")
+        """Fail when a neighbour's samples never verify (:meth:`.notices.InputNotices.unverified`); True then."""
+        failure = self.notices.unverified(now)
+        if failure is not None:
+            self.fail(failure)
+        return failure is not None
 
     def watch(self, watcher: "ScenarioWatcher") -> None:
         """Take the scenario reloads ``watcher`` reads, at step boundaries (:meth:`housekeeping`)."""
