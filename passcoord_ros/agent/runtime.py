@@ -454,9 +454,9 @@ class AgentRuntime:
         ``turn`` staggers a batch's idle steps (:meth:`.cadence.Publication.send`);
         ``state_of(agent)`` is the agent's state in the batch, read when a row or telemetry needs it.
         """
-        publication, rec = self.publication, self.record_cadence
+        publication = self.publication
         publication.send(k, t, lam, z, turn)
-        record = rec.on and (k % rec.every == 0 or k >= rec.n_steps)
+        record = self.record_cadence.due(k)
         telemetry = self.telemetry_cadence.due(k)
         if record or telemetry:
             self.state = state_of(self.model.id)
@@ -476,8 +476,7 @@ class AgentRuntime:
         self.publication.send(k, t, lam, z)
         if self.external:
             return    # its row and telemetry of step k go out when y_k comes (_step_with, the end)
-        rec = self.record_cadence
-        if rec.on and (k % rec.every == 0 or k >= rec.n_steps):
+        if self.record_cadence.due(k):
             self.port.write_row(agent_row(self.model, k, t, self.state))
         if self.telemetry_cadence.due(k):
             self.telemetry(t)
