@@ -354,8 +354,9 @@ def test_a_large_batch_looks_only_at_the_agents_whose_rate_limited_telemetry_is_
     periods = {i: 0.05 * (1 + c % 7) for c, i in enumerate(scn.ids)}
     checks = {i: 0 for i in scn.ids}
     for i, rt in net.rts.items():
-        rt.tel_period = periods[i]
-        rt.telemetry_due = (lambda f, i: lambda k: (checks.__setitem__(i, checks[i] + 1), f(k))[1])(rt.telemetry_due, i)
+        cadence = rt.telemetry_cadence
+        cadence.period = periods[i]
+        cadence.due = (lambda f, i: lambda k: (checks.__setitem__(i, checks[i] + 1), f(k))[1])(cadence.due, i)
     net.run()
     assert all(rt.done and not rt.failure for rt in net.rts.values())
     last = scn.steps
@@ -454,7 +455,7 @@ def test_a_neighbour_that_ended_cleanly_is_never_called_lost():
             rt.on_liveliness(j, 0, -1)
     net.clock.t += 10 * LOST_GRACE_S
     for rt in net.rts.values():
-        rt._warn_lost(net.clock.t)
+        rt.notices.lost(net.clock.t, rt.ended_cleanly)
         assert all(rt.ended_cleanly(j) for j in rt.nbrs)
     assert not [t for p in net.ports.values() for _, t in p.logs if "lost" in t]
 
@@ -545,7 +546,7 @@ def test_injected_loss_is_counted_and_a_lockstep_run_then_waits_and_stalls():
     net = Net(inventory(), drop_probability=1.0, stall_timeout=3.0)
     net.run()
     assert all(rt.k == 0 for rt in net.rts.values())        # every sample dropped: nobody can step
-    assert all(rt.lost_injected == len(rt.nbrs) for rt in net.rts.values())   # every step-0 sample, counted
+    assert all(rt.injected.lost == len(rt.nbrs) for rt in net.rts.values())   # every step-0 sample, counted
     net.clock.t += 3.1
     net.rts[1].housekeeping()
     assert net.rts[1].fault.cause is Cause.STALLED
@@ -610,7 +611,7 @@ def test_a_slow_reload_never_holds_the_steps_and_is_taken_at_a_step_boundary(tmp
     net = realtime(t_final=10.0)
     rt = net.rts[1]
     load = BlockingLoad(Update(neighbours=((2, 1.0), (3, 1.0))))
-    rt.watcher = ScenarioWatcher(path, 1, load=load, poll_s=0.01)
+    rt.watch(ScenarioWatcher(path, 1, load=load, poll_s=0.01))
     path.write_text(path.read_text() + "\n# edited\n")
     deadline = 200
     while not load.calls and deadline:
@@ -630,7 +631,7 @@ def test_a_slow_reload_never_holds_the_steps_and_is_taken_at_a_step_boundary(tmp
         threading.Event().wait(0.01)
     assert rt.nbrs == [2, 3] and net.ports[1].followed == [3] and 3 in rt.nb.links
     assert ("info", "scenario updated: neighbours [2] -> [2, 3]") in net.ports[1].logs
-    rt.watcher.close()
+    rt.close()
 
 
 def test_a_refused_reload_keeps_the_running_scenario_and_says_why_in_one_line(tmp_path):

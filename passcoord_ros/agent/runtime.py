@@ -5,6 +5,9 @@ decision; its side effects go through an :class:`~.port.AgentPort`. Every step g
 through :meth:`AgentModel.step` (or ``controller_step`` with an external plant), the
 function the centralized simulator calls, so a lockstep run equals the reference to
 the last bit. Time comes from a :class:`Clock`, so a test can drive stalls and losses.
+What a step sends and when is :mod:`.cadence`'s, the external plant :mod:`.plant`'s; a batch's
+stepper (:mod:`passcoord_ros.group`) drives its agents through :meth:`AgentRuntime.advance_to`,
+:meth:`~AgentRuntime.emit_batched` and :meth:`~AgentRuntime.take_state`, and is told of a failure.
 """
 from __future__ import annotations
 
@@ -18,13 +21,15 @@ from ..codec import decode_coupling_raw, decode_plant, decode_status
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
 from ..facts import AgentFacts
-from ..protocol import (MAX_LEAD_S, MAX_MAGNITUDE, Cause, Failure, LockstepInbox, PlantLink, RealtimeInbox, Rejected,
-                        Sample, new_sample)
+from ..protocol import MAX_MAGNITUDE, Cause, Failure, LockstepInbox, RealtimeInbox, Rejected, Sample
 from ..timing import AgeHistogram, PeriodHistogram
-from .constants import (FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S, MAX_DELAYED, PLANT, STALE_AFTER_S,
-                        UNVERIFIED_AFTER_S, UNVERIFIED_SAMPLES)
+from .cadence import Publication, RecordCadence, TelemetryCadence
+from .constants import FULL_CHECK_EVERY, MAX_FOREIGN, PLANT, STALE_AFTER_S
 from .diagnostics import Report, input_report
+from .inject import InjectedFaults
+from .notices import InputNotices
 from .options import AgentOptions
+from .plant import ExternalPlant
 from .port import AgentPort
 from .start import START, WAIT, StartGate, start_point, start_verdict
 
@@ -93,6 +98,37 @@ class AgentRuntime:
         This incarnation's start time, microseconds (default: now).
     where
         The run as warnings name it (``inventory in ROS domain 7``).
+
+    Attributes
+    ----------
+    model, dt, n_steps, opts, lockstep, local, batched, bundled, run_id, epoch
+        As given (``run_id`` and ``lockstep`` from ``opts``); read-only.
+    nbrs
+        The neighbours' ids (a reload may change them).
+    external
+        Whether the plant is external; then ``plant`` is its :class:`~.plant.ExternalPlant`, else None.
+    k, state
+        The step the agent is at and its state there (batched: as :meth:`take_state` last gave it).
+    started, done, left, failure, fault
+        Where it is: past its start barrier, finished (``left``: left the run early), failed
+        (``failure``: the headline, ``fault``: the :class:`~passcoord_ros.protocol.Failure`).
+    t_start, t_end
+        Monotonic times of its start and end (0 until then).
+    next_tick
+        Realtime, paced by the process's loop (:meth:`tick_paced`): when its next step is due.
+    step_period
+        Realtime: wall-clock seconds between two steps.
+    inbox
+        Its neighbours' samples (:class:`~passcoord_ros.protocol.LockstepInbox` or ``RealtimeInbox``);
+        a batch's stepper asks it whether step k's inputs are in.
+    publication, record_cadence, telemetry_cadence
+        What a step sends and when (:mod:`.cadence`), shared with the batch stepper.
+    foreign
+        Foreign publishers seen on its neighbours' topics (:meth:`note_foreign`).
+    injected
+        The faults injected for testing into its incoming samples (:class:`~.inject.InjectedFaults`).
+    notices
+        What it says once about its inputs (:class:`~.notices.InputNotices`).
     """
 
     def __init__(self, model: "AgentModel", state: np.ndarray, dt: float, n_steps: int, opts: AgentOptions,
@@ -103,6 +139,7 @@ class AgentRuntime:
         self.model, self.state, self.dt, self.n_steps = model, state, dt, n_steps
         self.opts, self.port, self.clock, self.where = opts, port, clock, where
         self.lockstep = opts.lockstep
+        self.step_period = dt / opts.speed
         self.k = 0
         self.nbrs = [j for j, _ in model.neighbours]
         self.local, self.batched, self.bundled = local, batched, bundled
@@ -115,13 +152,12 @@ class AgentRuntime:
                       else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
         self.nb = self.inbox.nb
         self.external = bool(model.plant.external)
-        lead = 0 if self.lockstep else max(1, int(opts.speed / dt * MAX_LEAD_S))
-        self.plant_link = PlantLink(model.id, model.plant.timeout, now, lead) if self.external else None
-        self.y_meas: float | None = None
-        self.recording = recording
-        self.tel_period = tel_period
-        self.last_tel = 0.0
-        self.lost_injected = self.max_age = self.middleware_lost = self.published = 0
+        self.plant = (ExternalPlant(model.id, model.plant.timeout, now, self.lockstep, opts.speed / dt)
+                      if self.external else None)
+        self.publication = Publication(port, model.id, self.run_id, self.epoch, n_steps, bundled)
+        self.record_cadence = RecordCadence(recording, opts.record_every, n_steps)
+        self.telemetry_cadence = TelemetryCadence(opts.telemetry_every, tel_period, n_steps, clock)
+        self.max_age = self.middleware_lost = 0
         self.started = self.done = self.left = False
         self.failure: str | None = None
         self.fault: Failure | None = None
@@ -129,30 +165,21 @@ class AgentRuntime:
         self.periods = PeriodHistogram()     # realtime: wall time between steps
         self.ages = AgeHistogram()           # realtime: the oldest neighbour value of each step, in steps
         self.next_tick = 0.0                 # realtime, paced by the process's loop: when the next step is due
-        self.group = None                    # the GroupStepper that steps this agent (group.py), if any
-        self.watcher: ScenarioWatcher | None = None
+        self._stepper = None                 # the GroupStepper that steps this agent (group.py), if any
+        self._watcher: ScenarioWatcher | None = None
         # realtime, started together (spawn on one host): step 0 once the whole run is at its barriers
         self.gate = gate if not self.lockstep else None     # a restart too: it joins the same grid
         self.start_time = opts.start_time        # step 0's wall time (0: this agent's own start)
         self._marked = False
         self.foreign: set[str] = set()
-        self._rng = np.random.default_rng(opts.seed + model.id)
-        self._delayed: list[tuple[float, int, object]] = []
-        self._warned_runs: set[int] = set()
-        self._reported: set[str] = set()
-        self._lost_warned: set[int] = set()
-        self._impostors_warned: set[int] = set()
-        self._unverified: dict[int, list] = {}   # neighbour -> [samples refused as auth, first at]
-        self._echo = False                   # someone outside reads a topic no neighbour outside reads
+        self.injected = InjectedFaults(opts.drop_probability, opts.delay_s, opts.seed + model.id)
+        self.notices = InputNotices(self.nb, port.log, where, opts.key is not None)
         self._nx = model.plant.n_states      # lambda and z are state[nx], state[nx + 1]
-        self._inject = bool(opts.drop_probability) or opts.delay_s > 0
         self._set_readers()
         port.send_status("waiting for neighbours")
 
     def _set_readers(self) -> None:
-        self.readers_outside = (any(j not in self.local and j not in self.bundled for j in self.nbrs)
-                                or self.opts.extra_readers > 0)
-        self.via_bus = any(j in self.local and j not in self.batched for j in self.nbrs)
+        self.publication.set_readers(self.nbrs, self.local, self.batched, self.opts.extra_readers)
 
     # -- start ----------------------------------------------------------------
     def check_start(self) -> bool:
@@ -196,7 +223,7 @@ class AgentRuntime:
     def start(self) -> None:
         """Take the first step's place and go: lockstep steps what it can, realtime sets its first tick."""
         opts = self.opts
-        period = self.dt / opts.speed
+        period = self.step_period
         latest = [c.step for c in self.inbox.latest.values()] if not self.lockstep else []
         wall, now = self.clock.wall(), self.clock.monotonic()    # read together: the grid in monotonic time
         point = start_point(self.lockstep, opts.join and self.gate is None, self.start_time, latest, self.n_steps,
@@ -227,7 +254,8 @@ class AgentRuntime:
         if j == PLANT:
             self.on_plant(data)
             return
-        if self._inject and not delayed and self._injected(j, data):
+        injected = self.injected
+        if injected.on and not delayed and injected.takes(j, data, self.clock):
             return
         try:
             sample = decode_coupling_raw(data, j, self.run_id, self.opts.key)
@@ -250,38 +278,9 @@ class AgentRuntime:
 
     def refused(self, j: int, r: Rejected, topic: str = "") -> None:
         """A sample of j (or a bundle with j's, on ``topic``) refused: counted, said once, a failure applied."""
-        self._rejected(j, r, topic)
+        self.notices.refused(j, r, self.clock.monotonic(), topic)
         if self.lockstep and self.inbox.failure and not self.failure:
             self.fail(self.inbox.failure)
-
-    def _injected(self, j: int, data) -> bool:
-        """Testing faults: drop the message (counted) or hold it back; True when it is not taken now."""
-        opts = self.opts
-        if opts.drop_probability and self._rng.random() < opts.drop_probability:
-            self.lost_injected += 1
-            return True
-        if opts.delay_s > 0:
-            if len(self._delayed) < MAX_DELAYED:
-                self._delayed.append((self.clock.monotonic() + opts.delay_s, j, data))
-            else:
-                self.lost_injected += 1
-            return True
-        return False
-
-    def _rejected(self, j: int, r: Rejected, topic: str = "") -> None:
-        self.nb.reject(r.reason, r.run)
-        if r.reason == "auth" and self.nb.links.get(j) is not None and self.nb.links[j].heard is None:
-            seen = self._unverified.setdefault(j, [0, self.clock.monotonic()])
-            seen[0] += 1
-        if r.reason not in self._reported:      # each reason said once; all are counted
-            self._reported.add(r.reason)
-            where = topic or f"agent {j}'s topic"
-            self.port.log("info", f"refused a sample on {where}: {r} (counted as {r.reason}; "
-                                  f"further ones are counted without a word)")
-        if r.run is not None and r.run not in self._warned_runs:
-            self._warned_runs.add(r.run)
-            self.port.log("warn", f"another run (run id {r.run}) of {self.where} is active; "
-                                  f"its samples are refused (counted as run)")
 
     def on_lost_messages(self, j: int, count: int) -> None:
         """The middleware reports ``count`` samples on j's topic that never reached this reader.
@@ -305,24 +304,21 @@ class AgentRuntime:
         """One message on the external plant's output topic."""
         try:
             values, incarnation = decode_plant(data, self.model.id, self.run_id, self.opts.key)
-            self.plant_link.offer(values, self.k, self.clock.monotonic(), self.lockstep, incarnation)
+            self.plant.offer(values, self.k, self.clock.monotonic(), incarnation)
         except Rejected as r:
-            self._rejected(PLANT, r)
+            self.notices.refused(PLANT, r, self.clock.monotonic())
             return
         if self.lockstep and self.started:
             self.advance()
 
     def on_plant_liveliness(self, alive_count: int, alive_change: int) -> None:
         """A liveliness change of the plant's writer."""
-        self.plant_link.liveliness(alive_count, alive_change, self.clock.monotonic())
+        self.plant.liveliness(alive_count, alive_change, self.clock.monotonic())
 
     def on_liveliness(self, j: int, alive_count: int, alive_change: int) -> None:
         """A liveliness change on j's coupling topic (the warning, if any, comes from :meth:`housekeeping`)."""
         self.nb.liveliness(j, alive_count, alive_change, self.clock.monotonic())
-        link = self.nb.links.get(j)
-        if link is not None and link.lost_since is None and j in self._lost_warned:
-            self._lost_warned.discard(j)
-            self.port.log("info", f"neighbour {j} alive again")
+        self.notices.alive(j)
 
     def on_status_data(self, j: int, data: str) -> None:
         """Neighbour j's status message (its ``data``), taken only when j's, of this run (and signed)."""
@@ -358,13 +354,13 @@ class AgentRuntime:
         t = k * self.dt
         try:
             if self.external:
-                y = self.plant_link.take(k) if self.lockstep else self.plant_link.latest
-                self.y_meas = y
+                y = self.plant.take(k)
                 self.port.send_input(k, t, model.control(y, float(self.state[self._nx])))
                 # y_k is known only now: step k's row and telemetry go out with it, before the step
-                if self.recording and k % self.opts.record_every == 0:
+                rec = self.record_cadence
+                if rec.on and k % rec.every == 0:
                     self.port.write_row(agent_row(model, k, t, self.state, y))
-                if self.telemetry_due(k):
+                if self.telemetry_cadence.due(k):
                     self.telemetry(t)
                 self.state = state = model.controller_step(t, self.state, self.dt, c, y)
             else:
@@ -392,12 +388,12 @@ class AgentRuntime:
 
     def advance(self) -> None:
         """Lockstep: take every step whose neighbour data is complete; finish after the last."""
-        if self.group is not None:
-            self.group.advance()
+        if self._stepper is not None:
+            self._stepper.advance()
             return
         inbox = self.inbox
         while (values := inbox.ready()) is not None:
-            if self.external and self.plant_link.peek(self.k) is None:
+            if self.external and not self.plant.ready(self.k):
                 return      # y_k not in yet: its arrival calls this again
             if not self._step_with(values):
                 return
@@ -406,22 +402,24 @@ class AgentRuntime:
             self.fail(inbox.failure)
         if inbox.k >= self.n_steps and not self.done and not self.failure and inbox.finished():
             if self.external:
-                y = self.plant_link.peek(self.k)
+                y = self.plant.last(self.k)
                 if y is None:
                     return  # the plant's last output, for the last row
-                self.y_meas = y
-                if self.recording:
+                if self.record_cadence.on:
                     self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, y))
             self.finish()
+
+    def tick_paced(self) -> None:
+        """Realtime, paced by the process's loop: the step due at :attr:`next_tick`; the next is one period on."""
+        self.tick()
+        self.next_tick += self.step_period
 
     def tick(self) -> None:
         """Realtime: one step with the latest neighbour values, whatever their age."""
         now = self.clock.monotonic()
         self.periods.tick(now)
-        if self._delayed:
-            due = [m for m in self._delayed if m[0] <= now]
-            self._delayed = [m for m in self._delayed if m[0] > now]
-            for _, j, data in due:
+        if self.injected.held:
+            for _, j, data in self.injected.due(now):
                 self.on_coupling(j, data, delayed=True)
         if self.opts.leave_at and self.k * self.dt >= self.opts.leave_at:
             self.left = True
@@ -430,7 +428,7 @@ class AgentRuntime:
         if self.k >= self.n_steps:
             self.finish()
             return
-        if self.external and self.plant_link.latest is None:
+        if self.external and not self.plant.ready(self.k):
             return          # no output from the plant yet
         values, age = self.inbox.values(self.k)
         if age > self.max_age:
@@ -438,67 +436,64 @@ class AgentRuntime:
         self.ages.add(age)
         self._step_with(values)
 
-    def sample(self, k: int, t: float, lam: float, z: float) -> Sample:
-        """This agent's step-k coupling sample."""
-        return new_sample(Sample, (self.model.id, self.run_id, self.epoch, k, t, float(lam), float(z)))
+    # -- stepped in a batch (group.py) ------------------------------------------
+    def batched_by(self, stepper) -> None:
+        """From now on ``stepper`` (a :class:`~passcoord_ros.group.GroupStepper`) takes this agent's steps.
 
-    def publish_step(self, k: int, t: float, lam: float, z: float, turn: int = 0) -> None:
-        """Send the step-k sample where someone reads it; nobody outside: every IDLE_PUBLISH_EVERY steps.
-
-        ``turn`` staggers the idle steps of a batch's agents; a reader outside (``ros2 topic
-        echo``) is looked for on those steps.
+        :meth:`advance` is then the stepper's, and :meth:`fail` tells it
+        (``stepper.failed(runtime, failure)``): the failure of one agent of a batch stops the batch.
         """
-        if self.readers_outside:     # the common case: a neighbour in another process
-            self.port.publish(self.sample(k, t, lam, z), True)
-            self.published += 1
-            return
-        last = k >= self.n_steps
-        idle_turn = last or (k + turn) % IDLE_PUBLISH_EVERY == 0
-        network = (self._echo and not self.bundled) or idle_turn   # bundled: echoed on idle turns only
-        if idle_turn and not self.readers_outside:
-            self._echo = self.port.reader_count() > 0
-        if network or self.via_bus:
-            self.port.publish(self.sample(k, t, lam, z), network)
-            self.published += network
+        self._stepper = stepper
 
-    @property
-    def publishes_each_step(self) -> bool:
-        """Whether :meth:`publish_step` sends at every step, not only on idle turns and the last."""
-        return self.readers_outside or self.via_bus or (self._echo and not self.bundled)
+    def advance_to(self, k: int, now: float) -> None:
+        """Batched: the batch made this agent's step k - 1 at ``now``; it is at step k."""
+        self.k = k
+        self.inbox.stepped(now)
 
-    def record_due(self, k: int) -> bool:
-        """Whether step k goes to the record (every ``record_every`` steps, and the last)."""
-        return self.recording and (k % self.opts.record_every == 0 or k >= self.n_steps)
+    def take_state(self, state: np.ndarray) -> None:
+        """Batched: ``state`` (the batch's) is this agent's from now (its end, its failure)."""
+        self.state = state
 
-    def telemetry_due(self, k: int) -> bool:
-        """Whether step k sends telemetry (every ``telemetry_every`` steps, rate-limited; and the last)."""
-        return k >= self.n_steps or (k % self.opts.telemetry_every == 0
-                                     and self.clock.monotonic() - self.last_tel >= self.tel_period)
+    def emit_batched(self, k: int, t: float, lam: float, z: float, turn: int, state_of) -> bool:
+        """Batched: step k's sample, row and telemetry, as :meth:`emit` sends them; whether it now publishes each step.
 
-    def write_row(self, k: int, t: float) -> None:
-        """Write the current state as step k's record row."""
-        self.port.write_row(agent_row(self.model, k, t, self.state))
+        ``turn`` staggers a batch's idle steps (:meth:`.cadence.Publication.send`);
+        ``state_of(agent)`` is the agent's state in the batch, read when a row or telemetry needs it.
+        """
+        publication = self.publication
+        publication.send(k, t, lam, z, turn)
+        record = self.record_cadence.due(k)
+        telemetry = self.telemetry_cadence.due(k)
+        if record or telemetry:
+            self.state = state_of(self.model.id)
+            if record:
+                self.port.write_row(agent_row(self.model, k, t, self.state))
+            if telemetry:
+                self.telemetry(t)
+        return publication.every_step
 
+    # -- what a step sends -------------------------------------------------------
     def emit(self) -> None:
         """The current step's sample, record row and telemetry."""
         nx = self._nx
         self._emit(self.k, self.k * self.dt, self.state.item(nx), self.state.item(nx + 1))
 
     def _emit(self, k: int, t: float, lam: float, z: float) -> None:
-        self.publish_step(k, t, lam, z)
+        self.publication.send(k, t, lam, z)
         if self.external:
             return    # its row and telemetry of step k go out when y_k comes (_step_with, the end)
-        if self.record_due(k):
-            self.write_row(k, t)
-        if self.telemetry_due(k):
+        if self.record_cadence.due(k):
+            self.port.write_row(agent_row(self.model, k, t, self.state))
+        if self.telemetry_cadence.due(k):
             self.telemetry(t)
 
     def telemetry(self, t: float) -> float | None:
         """Send one telemetry sample of the current state and return its y (an external plant: once it has spoken)."""
-        if self.external and self.y_meas is None:
+        y = self.plant.y if self.external else None
+        if self.external and y is None:
             return None
-        self.last_tel = self.clock.monotonic()
-        tel = self.model.telemetry(t, self.state, self.y_meas if self.external else None)
+        self.telemetry_cadence.sent()
+        tel = self.model.telemetry(t, self.state, y)
         nx = self.model.plant.n_states
         dropped, lost = self.nb.dropped(), self.nb.lost()
         live = len([j for j in self.nbrs if j not in dropped and j not in lost])
@@ -514,22 +509,19 @@ class AgentRuntime:
         """Between steps: a reload to apply, lost neighbours, stalls, drops, a silent plant."""
         if self.done or self.failure or not self.started:
             return
-        if self.watcher is not None:
-            update = self.watcher.take()
+        if self._watcher is not None:
+            update = self._watcher.take()
             if update is not None:
                 self.apply_update(update)
         now = self.clock.monotonic()
-        self._warn_lost(now)
-        self._warn_impostors()
+        self.notices.lost(now, self.ended_cleanly)
+        self.notices.impostors()
         if self._check_keys(now):
             return
         if self.external:
-            failure = self.plant_link.tick(now, self.done, self.k, self.lockstep)
-            if (failure is None and self.lockstep and self.inbox.ready() is not None
-                    and self.plant_link.peek(self.k) is None
-                    and now - self.inbox.last_progress > self.opts.stall_timeout):
-                failure = Failure(Cause.STALLED, self.model.id, f"no output for step {self.k} for "
-                                  f"{self.opts.stall_timeout:g} s", part="plant")
+            waiting = self.lockstep and self.inbox.ready() is not None    # for the plant alone
+            failure = self.plant.failure(now, self.done, self.k, self.inbox.last_progress if waiting else None,
+                                         self.opts.stall_timeout)
             if failure:
                 self.fail(failure)
                 return
@@ -543,38 +535,25 @@ class AgentRuntime:
                                   f"liveliness or samples")
 
     def _check_keys(self, now: float) -> bool:
-        """Fail when a neighbour's samples never verify: its part of the run has another key.
+        """Fail when a neighbour's samples never verify (:meth:`.notices.InputNotices.unverified`); True then."""
+        failure = self.notices.unverified(now)
+        if failure is not None:
+            self.fail(failure)
+        return failure is not None
 
-        Only a neighbour never heard from counts, and only after :data:`UNVERIFIED_AFTER_S` with
-        :data:`UNVERIFIED_SAMPLES` refusals: a forger cannot end a run whose neighbours speak.
-        """
-        for j, (count, since) in self._unverified.items():
-            link = self.nb.links.get(j)
-            if link is None or link.heard is not None:
-                continue
-            if count >= UNVERIFIED_SAMPLES and now - since >= UNVERIFIED_AFTER_S:
-                self.fail(Failure(Cause.UNVERIFIED, j, f"its samples did not verify with this run's key for "
-                                                       f"{now - since:.0f} s ({count} refused): every part of a run "
-                                                       "split across hosts needs the same --auth-key FILE"))
-                return True
-        return False
+    def watch(self, watcher: "ScenarioWatcher") -> None:
+        """Take the scenario reloads ``watcher`` reads, at step boundaries (:meth:`housekeeping`)."""
+        self._watcher = watcher
 
-    def _warn_impostors(self) -> None:
-        """Warn once per neighbour whose topic another writer speaks on (an impostor, caught by the protocol)."""
-        for j in sorted(self.nb.impostors - self._impostors_warned):
-            self._impostors_warned.add(j)
-            self.port.log("warn", f"neighbour {j}'s topic has a second writer (an impostor: a new epoch while "
-                                  "it lives, two samples of one step, or a second stream behind); "
-                                  + ("refused" if self.opts.key is not None else
-                                     "without a key the values used may be its: run with a key"))
+    def close(self) -> None:
+        """Release what the agent holds besides its port (the scenario watcher's child)."""
+        if self._watcher is not None:
+            self._watcher.close()
 
-    def _warn_lost(self, now: float) -> None:
-        """Warn once per loss of a neighbour that did not end cleanly (after LOST_WARN_AFTER_S)."""
-        for j, link in self.nb.links.items():
-            if (link.lost_since is not None and j not in self._lost_warned
-                    and now - link.lost_since >= LOST_WARN_AFTER_S and not self.ended_cleanly(j)):
-                self._lost_warned.add(j)
-                self.port.log("warn", f"neighbour {j} lost (no liveliness within the lease)")
+    def note_foreign(self, name: str) -> None:
+        """Node ``name`` publishes on a neighbour's topic (or bundle) and is not that neighbour: a foreign publisher."""
+        if len(self.foreign) < MAX_FOREIGN:
+            self.foreign.add(name)
 
     def apply_update(self, update) -> None:
         """A reload's outcome (:class:`~.reload.Update`): new neighbours, or the refusal said in one line."""
@@ -609,20 +588,17 @@ class AgentRuntime:
 
     def report(self) -> Report:
         """The /diagnostics fields of this agent's inputs now."""
-        link = self.plant_link
         running = not self.done and not self.failure
-        silent = (self.clock.monotonic() - link.heard if not self.lockstep and link is not None and running
-                  and link.heard is not None else 0.0)
+        silent = self.plant.silent_s(self.clock.monotonic()) if self.external and running else 0.0
         return input_report(self.nb, self.k, self.max_age, self.stale() if running else [],
                             silent if silent > STALE_AFTER_S else None, self.foreign, self.middleware_lost)
 
     # -- end ------------------------------------------------------------------
     def finish(self, status: str = "done") -> None:
         """The agent is done (or leaves): last row and telemetry, status, diagnostics."""
-        if self.external and not self.lockstep and self.plant_link.latest is not None:
-            self.y_meas = self.plant_link.latest       # the row and the final telemetry: the same y
-            if self.recording:
-                self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, self.y_meas))
+        if self.external and not self.lockstep and self.plant.last(self.k) is not None:
+            if self.record_cadence.on:     # the row and the final telemetry: the same y
+                self.port.write_row(agent_row(self.model, self.k, self.k * self.dt, self.state, self.plant.y))
         self.done = True
         self.t_end = self.clock.monotonic()
         self.cpu_end = self.clock.cpu()
@@ -633,15 +609,15 @@ class AgentRuntime:
         self.port.ended()
 
     def fail(self, failure: Failure) -> None:
-        """The run cannot go on here: fail, once, and the batch with it."""
-        if self.group is not None and not self.group.stopped:
-            self.group.stop(self, failure)    # its process neighbours cannot step without it
+        """The run cannot go on here: fail, once; a batch's stepper is told (its others cannot step without it)."""
+        if self.failure is not None:
             return
-        if self.failure is None:
-            self.fault = failure
-            self.failure = failure.headline()
-            self.port.report_failure(failure)
-            self.port.send_status("failed: " + self.failure)
+        self.fault = failure
+        self.failure = failure.headline()
+        self.port.report_failure(failure)
+        self.port.send_status("failed: " + self.failure)
+        if self._stepper is not None:
+            self._stepper.failed(self, failure)
 
     def facts(self, pid: int = 0, wakeups: int = 0, empty_wakeups: int = 0, bundles_sent: int = 0) -> AgentFacts:
         """What this agent tells spawn when it ends (``agent_<id>.json``)."""
@@ -654,7 +630,7 @@ class AgentRuntime:
             pid=pid, step_period_ms=self.periods.summary_ms() if self.periods.n else {},
             wakeups=wakeups, empty_wakeups=empty_wakeups, rejected=dict(self.nb.rejected),
             max_age_steps=self.max_age, age_counts=list(self.ages.counts) if self.periods.n else [],
-            left=self.left, lost_injected=self.lost_injected,
+            left=self.left, lost_injected=self.injected.lost,
             middleware_lost=self.middleware_lost,
             foreign=sorted(self.foreign), impostors=sorted(self.nb.impostors),
-            other_runs=sorted(self.nb.other_runs), published=self.published, bundles_sent=bundles_sent)
+            other_runs=sorted(self.nb.other_runs), published=self.publication.published, bundles_sent=bundles_sent)
