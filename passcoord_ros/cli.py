@@ -12,9 +12,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .core.errors import ModelError, PasscoordError, ScenarioError, UsageError
-
-EXIT_OK, EXIT_NOT_CONVERGED, EXIT_INVALID, EXIT_FAILED = 0, 1, 2, 3
+from .core.errors import (EXIT_FAILED, EXIT_INVALID, EXIT_NOT_CONVERGED, EXIT_OK, ModelError, PasscoordError,
+                          ScenarioError, UsageError)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -89,6 +88,7 @@ def cmd_optimum(args) -> int:
 
 def _report(summary: dict, scn, as_json: bool, extra: str = "") -> int:
     from .core.simulate import strict
+    from .run_summary import verdict_line
     div = summary.get("divergence")
     if div:
         value = "non-finite" if div["value"] is None else f"{div['value']:g}"
@@ -102,8 +102,7 @@ def _report(summary: dict, scn, as_json: bool, extra: str = "") -> int:
         print(f"{scn.name}: t = {summary['t']:g} s, {summary['steps']} steps{extra}")
         for agent_id, y, ys in zip(summary["ids"], summary["y"], summary["y_star"]):
             print(f"  y_{agent_id} = {y:.8g}   y*_{agent_id} = {ys:.8g}   error {abs(y - ys):.3g}")
-        verdict = "converged" if summary["converged"] else "NOT converged"
-        print(f"max |y_i - y_i*| = {summary['max_abs_error']:.3g} (tolerance {scn.tolerance:g}): {verdict}")
+        print(verdict_line(summary["max_abs_error"], summary["converged"], scn.tolerance))
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
@@ -282,8 +281,8 @@ def cmd_spawn(args) -> int:
         if tmp:
             import shutil
             shutil.rmtree(tmp, ignore_errors=True)
-    extra = f", {summary['mode']} over ROS 2, {summary['wall_s']:.1f} s wall, {summary['steps_per_s']:.0f} steps/s"
-    return _report(summary, scn, args.json, extra)
+    extra = f", {summary.mode} over ROS 2, {summary.wall_s:.1f} s wall, {summary.steps_per_s:.0f} steps/s"
+    return _report(summary.to_dict(), scn, args.json, extra)
 
 
 def cmd_plant(args) -> int:

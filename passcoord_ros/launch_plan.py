@@ -33,11 +33,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
-from .cli import EXIT_FAILED, EXIT_NOT_CONVERGED, EXIT_OK, RECORD_ROW_BYTES
-from .core.errors import PasscoordError, UsageError
+from .cli import RECORD_ROW_BYTES
+from .core.errors import EXIT_FAILED, PasscoordError, UsageError
 from .core.scenario import load_scenario
 from .plan import FOXGLOVE_PORT, NetworkPlan, RunOptions, forget_key, network_plan
-from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, final_rows, how_it_ended, verdict_line
+from .run_summary import final_rows
+from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, how_it_ended, stop_reason
 
 #: The launch arguments, their defaults and meaning (``ros2 launch ... --show-args`` prints them).
 LAUNCH_ARGUMENTS = {
@@ -250,29 +251,20 @@ class LaunchEnd:
             elif not self.agents and was_agent:
                 actions.append(("shutdown_in", MONITOR_GRACE_S))
         elif child.role == "recorder":
-            self._recorder_closed(child, returncode)
+            self.supervisor.recorder_closed(child, returncode)
         return actions + self._end_if_gone()
 
     def _judge(self, child, returncode: int) -> list[tuple[str, object]]:
         """Spawn's rules for a process that ended before the run did."""
         sup = self.supervisor
-        if child.role == "recorder":       # whatever ended it: a bag with a hole is no record of the run
-            sup._side_child_ended(child, returncode)
+        if child.role == "recorder":
+            sup.recorder_ended(child, returncode)
         elif returncode != 0 and child.role in ("agents", "plant"):
-            sup.failure = sup._culprit(child, how_it_ended(returncode))
+            sup.failure = sup.culprit(child, how_it_ended(returncode))
         elif returncode != 0:              # the monitor, the bridge: they only watch
             return [("log", f"launch: the {child.label} died ({how_it_ended(returncode)}); the run goes on "
                      "without it (the verdict comes from the agents' records)")]
         return []
-
-    def _recorder_closed(self, child, returncode: int) -> None:
-        """The recorder, stopped at the end: a full disk left the bag incomplete, or it could not close it."""
-        from .core.bag import BAG_INCOMPLETE
-        sup = self.supervisor
-        if returncode == BAG_INCOMPLETE:
-            sup.bag_incomplete = "the disk filled: the bag is readable up to its last complete chunk"
-        elif returncode != 0 and not sup.failure and not self.interruption:
-            sup.failure = sup._recorder_failure(f"could not close it ({how_it_ended(returncode)})", child)
 
     def launched(self, label: str, will_start: bool) -> list[tuple[str, object]]:
         """A node's action ran: its process starts, or never will (the launch was already shutting down)."""
@@ -296,6 +288,8 @@ class LaunchEnd:
         """
         if not self.ended:
             self.ended, self.interruption = True, how
+            if not self.failure:       # what ends the run from here on is no failure of its own
+                self.supervisor.failure = stop_reason(how)
         return self._end_if_gone()
 
     def _end_if_gone(self) -> list[tuple[str, object]]:
@@ -314,10 +308,6 @@ class LaunchEnd:
     def _finish(self) -> tuple[str, int]:
         """Collect the run as spawn does, write the summary, and the last line with its exit status."""
         sup = self.supervisor
-        if self.interruption and not sup.failure:
-            how = self.interruption
-            sup.failure = "interrupted (Ctrl-C)" if how == "SIGINT" else \
-                f"stopped by {how}" if how.startswith("SIG") else f"stopped: {how}"
         wall = time.monotonic() - self.started
         try:
             outcome = sup.collect(wall, self.interruption)
@@ -327,12 +317,11 @@ class LaunchEnd:
             return self._written({"status": "failed", "reason": f"the run ended without a verdict: {exc}"},
                                  EXIT_FAILED, f"run ended without a verdict: {exc}; parts in {self.plan.run_dir}")
         summary = outcome.summary
-        code = EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
-        facts = dict(summary, status="converged" if code == EXIT_OK else "not converged",
+        facts = dict(summary.to_dict(), status=summary.status,
                      record=str(self.plan.record) if self.plan.record else None)
-        line = (f"{self.plan.scenario.name}: t = {summary['t']:g} s, {summary['steps']} steps: "
-                + verdict_line(summary, self.plan.scenario.tolerance))
-        out = self._written(facts, code, line)
+        line = (f"{self.plan.scenario.name}: t = {summary.t:g} s, {summary.steps} steps: "
+                + summary.verdict(self.plan.scenario.tolerance))
+        out = self._written(facts, summary.exit_code, line)
         self._clean_up()
         return out
 

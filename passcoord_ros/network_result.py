@@ -2,7 +2,8 @@
 
 ``spawn_network`` returns it, so a notebook reads a ROS 2 run as it reads ``simulate``'s:
 ``y``, ``lam``, ``z``, ``u``, ``d``, ``d0_hat`` over the recorded steps, ``plot()``,
-``to_dataframe()``, and the network's ``mode``, ``steps_per_s``, ``rejected`` and ``impostors``.
+``to_dataframe()``, and the network's summary (:class:`~.run_summary.RunSummary`: ``mode``,
+``steps_per_s``, ``rejected``, ``impostors``, ...).
 """
 from __future__ import annotations
 
@@ -13,59 +14,49 @@ import numpy as np
 
 from .core.record import read_record
 from .core.simulate import RunResult
+from .run_summary import RunSummary
+
+
+def _read(name: str, doc: str, kind=None) -> property:
+    """A read-only attribute of the result that is its summary's ``name``."""
+    def get(self):
+        value = getattr(self.run_summary, name)
+        return kind(value) if kind else value
+    return property(get, doc=doc)
 
 
 @dataclass
 class NetworkResult(RunResult):
-    """A network run's signals (at the recorded steps, every agent's) and its summary.
+    """A network run's signals (at the recorded steps, every agent's) and its :class:`RunSummary`.
 
-    Beyond :class:`RunResult`: ``mode``, ``steps_per_s``, ``wall_s``, ``rejected``,
-    ``rejected_by_reason``, ``impostors``, ``other_runs`` and the whole summary as
-    :meth:`summary` (``passcoord spawn --json``'s object). Indexing by name
-    (``result["steps_per_s"]``) reads the summary.
+    Beyond :class:`RunResult`: ``run_summary`` (the typed summary; :meth:`summary` is it as
+    ``passcoord spawn --json``'s object), and from it ``mode``, ``steps_per_s``, ``wall_s``,
+    ``rejected``, ``rejected_by_reason``, ``impostors``, ``other_runs``; ``record``, the merged
+    record read (None: the summary alone).
     """
 
-    mode: str = "lockstep"
-    steps_per_s: float = 0.0
-    wall_s: float = 0.0
-    rejected: int = 0
-    rejected_by_reason: dict[str, int] = field(default_factory=dict)
-    impostors: list[int] = field(default_factory=list)
-    other_runs: list[int] = field(default_factory=list)
+    run_summary: RunSummary | None = None
     record: Path | None = None
     recorded: dict[str, np.ndarray] = field(default_factory=dict, repr=False)   # u, d, d0_hat
-    facts: dict = field(default_factory=dict, repr=False)                       # the summary
 
     @property
     def _telemetry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.recorded["u"], self.recorded["d"], self.recorded["d0_hat"]
 
-    @property
-    def steps(self) -> int:
-        """The last step every agent reached."""
-        return int(self.facts.get("steps", len(self.t) - 1))
-
-    @property
-    def max_abs_error(self) -> float:
-        """max_i |y_i - y_i*| at each agent's last step."""
-        return float(self.facts["max_abs_error"])
-
-    @property
-    def converged(self) -> bool:
-        """Every agent ended within the scenario's tolerance of its optimum."""
-        return bool(self.facts["converged"])
+    steps = _read("steps", "The last step every agent reached.")
+    max_abs_error = _read("max_abs_error", "max_i |y_i - y_i*| at each agent's last step.")
+    converged = _read("converged", "Every agent ended within the scenario's tolerance of its optimum.")
+    mode = _read("mode", "``lockstep`` or ``realtime``.")
+    steps_per_s = _read("steps_per_s", "Steps per wall second of the agents' run.")
+    wall_s = _read("wall_s", "Wall-clock seconds of the whole run.")
+    rejected = _read("rejected", "Refused samples, all agents together.")
+    rejected_by_reason = _read("rejected_by_reason", "Refused samples by reason.")
+    impostors = _read("impostors", "Agents someone else wrote as (a list).", list)
+    other_runs = _read("other_runs", "Other runs seen in the domain (a list).", list)
 
     def summary(self) -> dict:
-        """The summary ``passcoord spawn --json`` prints."""
-        return dict(self.facts)
-
-    def __getitem__(self, name: str):
-        """A field of the summary, by name."""
-        return self.facts[name]
-
-    def get(self, name: str, default=None):
-        """A field of the summary, or ``default``."""
-        return self.facts.get(name, default)
+        """The summary ``passcoord spawn --json`` prints (:meth:`RunSummary.to_dict`)."""
+        return self.run_summary.to_dict()
 
     def to_dataframe(self):
         """One row per agent per recorded step: t, agent, y, y_star, lambda, z, u, d, d0_hat (pandas)."""
@@ -80,10 +71,10 @@ def _matrix(data: dict[str, np.ndarray], rows: np.ndarray, order: np.ndarray, co
     return data[column][rows][order].reshape(shape)
 
 
-def network_result(summary: dict, record: Path | None, tolerance: float) -> NetworkResult:
+def network_result(summary: RunSummary, record: Path | None, tolerance: float) -> NetworkResult:
     """The result of a run from its summary and merged record (``None``: the summary alone)."""
-    ids = tuple(summary["ids"])
-    y_star = np.asarray(summary["y_star"], dtype=float)
+    ids = summary.ids
+    y_star = np.asarray(summary.y_star, dtype=float)
     columns: dict[str, np.ndarray] = {}
     t = np.empty(0)
     if record is not None and Path(record).is_file():
@@ -102,9 +93,5 @@ def network_result(summary: dict, record: Path | None, tolerance: float) -> Netw
             columns[name] = _matrix(data, rows, order, name, shape)
     empty = np.empty((0, len(ids)))
     get = (lambda name: columns.get(name, empty))
-    return NetworkResult(ids, t, get("y"), get("lambda"), get("z"), y_star, tolerance,
-                         mode=summary["mode"], steps_per_s=summary["steps_per_s"], wall_s=summary["wall_s"],
-                         rejected=summary["rejected"], rejected_by_reason=summary["rejected_by_reason"],
-                         impostors=summary.get("impostors", []), other_runs=summary.get("other_runs", []),
-                         record=Path(record) if record else None,
-                         recorded={n: get(n) for n in ("u", "d", "d0_hat")}, facts=summary)
+    return NetworkResult(ids, t, get("y"), get("lambda"), get("z"), y_star, tolerance, run_summary=summary,
+                         record=Path(record) if record else None, recorded={n: get(n) for n in ("u", "d", "d0_hat")})

@@ -16,6 +16,7 @@ from .core.scenario import Scenario
 from .plan import (MAX_PROCESSES, PROCESSES_PER_CORE,  # noqa: F401
                    SUMMARY_ROWS_PER_AGENT, NetworkPlan, RunOptions, agent_groups, choose_domain, choose_groups,
                    domain_in_use, forget_key, network_plan)
+from .run_summary import RunSummary
 from .supervisor import (SHM_DIR, STOP_SIGNALS, TEARDOWN_GRACE_S, Interrupted, Outcome, Policy,  # noqa: F401
                          RunFailed, Supervisor, child_env, clean_shared_memory, shm_files)
 from .supervisor import Child as Group  # noqa: F401 - the name tests and the bench know
@@ -56,14 +57,14 @@ def _announce(plan: NetworkPlan, log) -> None:
         log(f"spawn: live view: open Foxglove and connect to ws://127.0.0.1:{plan.foxglove}")
 
 
-def _warn_intruders(plan: NetworkPlan, summary: dict) -> None:
+def _warn_intruders(plan: NetworkPlan, summary: RunSummary) -> None:
     name = plan.scenario.name
-    if summary.get("other_runs"):
+    if summary.other_runs:
         print(f"spawn: another run of {name} was active in domain {plan.domain} (run ids "
-              f"{', '.join(map(str, summary['other_runs']))}); its samples were refused, the runs kept apart",
+              f"{', '.join(map(str, summary.other_runs))}); its samples were refused, the runs kept apart",
               file=sys.stderr)
-    if summary.get("impostors"):
-        print(f"spawn: someone other than agents {summary['impostors']} wrote on their topics (an impostor: "
+    if summary.impostors:
+        print(f"spawn: someone other than agents {list(summary.impostors)} wrote on their topics (an impostor: "
               "a new epoch while they lived, two samples of one step, or a second stream behind; see "
               "rejected_by_reason)" + ("" if plan.key is not None else
                                        ": unsigned, the values used may be its; run with a key"), file=sys.stderr)
@@ -182,7 +183,7 @@ def options_from_args(scn: Scenario, args) -> RunOptions:
                       insecure=getattr(args, "insecure", False), bundles=not getattr(args, "no_bundles", False))
 
 
-def run_spawn(scn: Scenario, args) -> dict:
+def run_spawn(scn: Scenario, args) -> RunSummary:
     """``passcoord spawn``: plan the run from the command line (refusing bad values first), run it."""
     plan = network_plan(scn, options_from_args(scn, args))
-    return spawn_network(plan, signals=False).summary()
+    return spawn_network(plan, signals=False).run_summary

@@ -10,12 +10,10 @@ whatever ended it (an exit code, any signal, SIGKILL included):
 - the recorder (``--bag``): the run fails naming the bag (a bag with a hole is no record);
 - a plant node that fails: the run fails naming it.
 
-The summary is built from the agents' typed facts (:class:`~.facts.AgentFacts`) and the
-last row of each agent's part, read by column name.
+The run's summary (:class:`~.run_summary.RunSummary`) is written once, here, when the run ends.
 """
 from __future__ import annotations
 
-import csv
 import ctypes
 import os
 import shutil
@@ -30,10 +28,10 @@ from pathlib import Path
 
 from .core.bag import BAG_INCOMPLETE
 from .core.errors import PasscoordError
-from .core.record import AGENT_COLUMNS, last_complete_line, merge_records
+from .core.record import merge_records
 from .facts import AgentFacts
-from .timing import AGE_BINS, age_quantiles
 from .plan import NetworkPlan, NodePlan, prepare
+from .run_summary import BagState, RunSummary, final_rows, summarize
 
 
 @dataclass(frozen=True)
@@ -54,6 +52,8 @@ class Policy:
 #: An agent process still alive this long after writing its results is stuck in teardown.
 TEARDOWN_GRACE_S = Policy.teardown_grace_s
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+#: A full disk's account of an incomplete bag, where the recorder's log has none.
+BAG_FULL = "the disk filled: the bag is readable up to its last complete chunk"
 SHM_DIR = Path("/dev/shm")
 
 
@@ -113,6 +113,13 @@ def _die_with_parent() -> None:
 def how_it_ended(rc: int) -> str:
     """``killed by signal 9`` or ``exit code 3``."""
     return f"killed by signal {-rc}" if rc < 0 else f"exit code {rc}"
+
+
+def stop_reason(how: str) -> str:
+    """Why a run stopped from outside ended it: ``interrupted (Ctrl-C)``, ``stopped by SIGTERM``, ``stopped: HOW``."""
+    if how == "SIGINT":
+        return "interrupted (Ctrl-C)"
+    return f"stopped by {how}" if how.startswith("SIG") else f"stopped: {how}"
 
 
 class Child:
@@ -270,105 +277,7 @@ def clean_shared_memory(before: set[str] | None = None) -> int:
     return removed
 
 
-# -- the summary --------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class FinalRow:
-    """An agent's last recorded step: step, t and y, read by column name."""
-
-    step: int
-    t: float
-    y: float
-
-
-def final_rows(parts: list[Path]) -> dict[int, FinalRow]:
-    """The last complete row of each agent in its part files, by the parts' column names."""
-    out: dict[int, FinalRow] = {}
-    for part in parts:
-        line = last_complete_line(part)
-        if not line or line.startswith("step,"):
-            continue
-        row = dict(zip(AGENT_COLUMNS, next(csv.reader([line]))))
-        agent, step = int(row["agent"]), int(row["step"])
-        if agent not in out or step > out[agent].step:
-            out[agent] = FinalRow(step, float(row["t"]), float(row["y"]))
-    return out
-
-
-def _messages_sent(facts: list[AgentFacts]) -> int:
-    """The coupling messages the processes sent: on the agents' own topics, and their bundles (once per process)."""
-    def count(v) -> int:
-        return v if type(v) is int and v >= 0 else 0
-    return sum(count(f.published) for f in facts) + sum({f.pid: count(f.bundles_sent) for f in facts}.values())
-
-
-def _process_figures(facts: list[AgentFacts], steps: int, n_agents: int) -> dict:
-    """Wake-ups and CPU per step, one figure per process (agents grouped in one share it)."""
-    out: dict = {}
-    wakes = {f.pid: (f.wakeups, f.empty_wakeups) for f in facts}
-    if steps and any(w for w, _ in wakes.values()):
-        out["wakeups_per_step"] = sum(w for w, _ in wakes.values()) / (steps * len(wakes))
-        out["empty_wakeups_per_step"] = sum(e for _, e in wakes.values()) / (steps * len(wakes))
-    if steps and facts:
-        out["coupling_messages_per_step"] = _messages_sent(facts) / steps
-    if steps and n_agents and facts and all(f.pid for f in facts):
-        out["cpu_us_per_agent_step"] = 1e6 * sum({f.pid: f.cpu_s for f in facts}.values()) / (steps * n_agents)
-    return out
-
-
-def _age_counts_ok(counts) -> bool:
-    """A facts file's ``age_counts``: AGE_BINS counts, each an int >= 0 (anything else is left out)."""
-    return (isinstance(counts, list) and len(counts) == AGE_BINS
-            and all(type(c) is int and c >= 0 for c in counts))
-
-
-def _counters(facts: list[AgentFacts], steps: int, n_agents: int) -> dict:
-    """What the agents' facts add to the summary: rejections, lag, periods, wake-ups, CPU, intruders."""
-    out: dict = {"rejected": sum(sum(f.rejected.values()) for f in facts),
-                 "rejected_by_reason": dict(sum((Counter(f.rejected) for f in facts), Counter())),
-                 "max_age_steps": max((f.max_age_steps for f in facts), default=0)}
-    periods = [f.step_period_ms for f in facts if f.step_period_ms]
-    if periods:    # realtime: the worst agent's
-        out["step_period_ms"] = {q: max(p[q] for p in periods) for q in ("p50", "p99", "max")}
-    ages = [f.age_counts for f in facts if _age_counts_ok(f.age_counts)]
-    if ages:       # realtime: every agent's steps pooled
-        out["age_steps"] = age_quantiles([sum(c) for c in zip(*ages)])
-    out.update(_process_figures(facts, steps, n_agents))
-    for name in ("other_runs", "impostors"):
-        found = sorted({v for f in facts for v in getattr(f, name)})
-        if found:
-            out[name] = found
-    return out
-
-
-def summarize(plan: NetworkPlan, gone: set[int], rows: dict[int, FinalRow], facts: list[AgentFacts],
-              wall: float) -> dict:
-    """The run's summary, agents in scenario order (as ``simulate`` and ``optimum`` list them)."""
-    scn = plan.scenario
-    ids = [i for i in plan.ids if i not in gone]
-    missing = [i for i in ids if i not in rows]
-    if missing:
-        raise PasscoordError(f"agent {missing[0]} wrote no record row")
-    y_star_of, comps = scn.optimum_of(set(scn.ids) - gone)
-    y_star = [float(y_star_of[i]) for i in ids]
-    y = [rows[i].y for i in ids]
-    err = max(abs(a - b) for a, b in zip(y, y_star))
-    run_s = max((f.run_s for f in facts), default=wall) or wall
-    steps = min(rows[i].step for i in ids)
-    summary = {"ids": ids, "t": min(rows[i].t for i in ids), "steps": steps, "y": y, "y_star": y_star,
-               "max_abs_error": err, "converged": bool(err <= scn.tolerance), "mode": plan.mode, "wall_s": wall,
-               "steps_per_s": steps / run_s if run_s > 0 else 0.0}
-    summary.update(_counters(facts, steps, len(ids)))
-    if len(comps) > 1:
-        summary["components"] = comps
-    return summary
-
-
-def verdict_line(summary: dict, tolerance: float) -> str:
-    """The verdict as ``passcoord`` prints it: ``max |y_i - y_i*| = ... (tolerance ...): converged``."""
-    verdict = "converged" if summary["converged"] else "NOT converged"
-    return f"max |y_i - y_i*| = {summary['max_abs_error']:.3g} (tolerance {tolerance:g}): {verdict}"
-
+# -- the culprit ---------------------------------------------------------------------------------
 
 def _unique_sorted(values) -> list[int]:
     return sorted(set(values))
@@ -388,7 +297,7 @@ def reported_by(culprit: int, reporters) -> str:
 class Outcome:
     """What a finished run leaves: its summary, its merged record and where its parts were."""
 
-    summary: dict
+    summary: RunSummary
     record: Path | None
     run_dir: Path
     rows: int
@@ -438,9 +347,8 @@ class Supervisor:
     # watching
     def _side_child_ended(self, child: Child, rc: int) -> None:
         """The monitor, bridge or recorder ended: by the policy, restart, go on without it, or fail."""
-        if child.role == "recorder":    # whatever ended it: a bag with a hole is no record of the run
-            what = f"died ({how_it_ended(rc)})" if rc != 0 else "stopped before the run ended (exit code 0)"
-            self.failure = self._recorder_failure(what, child)
+        if child.role == "recorder":
+            self.recorder_ended(child, rc)
             return
         if rc == 0:   # the verdict said: the agents' facts follow within their linger
             child.ended_at = child.ended_at or time.monotonic()
@@ -475,7 +383,7 @@ class Supervisor:
             child.gone = True
             self.shout(f"spawn: {child.label} died ({how}); dropped, the others go on")
             return False
-        self.failure = self._culprit(child, how)
+        self.failure = self.culprit(child, how)
         return False
 
     def _check_agent(self, child: Child) -> bool:
@@ -498,7 +406,7 @@ class Supervisor:
         if rc == 0:
             child.ended = True
         else:
-            self.failure = self._culprit(child, how_it_ended(rc))
+            self.failure = self.culprit(child, how_it_ended(rc))
 
     def step(self) -> bool:
         """One look at every child; True while the run goes on (``failure`` says why not, if so)."""
@@ -545,15 +453,24 @@ class Supervisor:
         for rec in self._role("recorder"):
             ended_before = rec.poll() is not None
             stop_processes([rec.proc], self.policy.recorder_grace_s)
-            rc = rec.poll()
-            if rc == BAG_INCOMPLETE and not ended_before:    # a full disk ended the bag, not the run
-                self.bag_incomplete = _error_line(rec)
-                self.shout(f"spawn: bag: {self.plan.bag} is incomplete: {self.bag_incomplete} "
-                           f"({' '.join(rec.tail(1))})")
-            elif not ended_before and rc not in (0, None) and not self.failure:
-                self.failure = self._recorder_failure(f"could not close it ({how_it_ended(rc)})", rec)
-            elif rc == 0 and not ended_before:
-                self.log(f"spawn: bag: {self.plan.bag} ({' '.join(rec.tail(1))})")
+            if not ended_before:
+                self.recorder_closed(rec, rec.poll())
+
+    def recorder_ended(self, rec: Child, rc: int) -> None:
+        """The recorder ended before the run did: whatever ended it, a bag with a hole is no record of the run."""
+        what = f"died ({how_it_ended(rc)})" if rc != 0 else "stopped before the run ended (exit code 0)"
+        self.failure = self._recorder_failure(what, rec)
+
+    def recorder_closed(self, rec: Child, rc: int | None) -> None:
+        """The recorder, stopped at the run's end: the bag closed, a full disk left it incomplete, or it failed."""
+        if rc == BAG_INCOMPLETE:    # a full disk ended the bag, not the run
+            self.bag_incomplete = _error_line(rec) or BAG_FULL
+            self.shout(f"spawn: bag: {self.plan.bag} is incomplete: {self.bag_incomplete} "
+                       f"({' '.join(rec.tail(1))})")
+        elif rc not in (0, None) and not self.failure:
+            self.failure = self._recorder_failure(f"could not close it ({how_it_ended(rc)})", rec)
+        elif rc == 0:
+            self.log(f"spawn: bag: {self.plan.bag} ({' '.join(rec.tail(1))})")
 
     def _recorder_failure(self, what: str, rec: Child) -> str:
         last = _error_line(rec)
@@ -571,8 +488,8 @@ class Supervisor:
             time.sleep(0.1)
         return reports
 
-    def _culprit(self, first: Child, how: str) -> str:
-        """The failure headline: the agent at fault and why, not the one that noticed first.
+    def culprit(self, first: Child, how: str) -> str:
+        """The failure headline (spawn's and the launch's): the agent at fault and why, not the one that noticed first.
 
         An agent that failed names its culprit in its facts file; a process killed by a
         signal is its own culprit. Waits a moment for the others' facts to be written.
@@ -612,15 +529,13 @@ class Supervisor:
         gone = {i for c in self.agents if c.gone for i in c.ids}
         record, rows = self._merge(parts, gone)
         if interrupted and not self.failure:
-            self.failure = f"stopped by {interrupted}"
+            self.failure = stop_reason(interrupted)
         if self.failure:
             raise RunFailed(self.failure, self.run_dir, record if plan.record else None, rows,
                             interrupted=interrupted is not None)
         facts = [f for i in plan.ids if i not in gone and (f := AgentFacts.read(self.run_dir, i)) is not None]
-        summary = summarize(plan, gone, final_rows(parts), facts, wall)
-        if plan.bag:
-            summary["bag"] = {"path": str(plan.bag), "complete": self.bag_incomplete is None,
-                              **({"error": self.bag_incomplete} if self.bag_incomplete else {})}
+        bag = BagState(str(plan.bag), self.bag_incomplete) if plan.bag else None
+        summary = summarize(plan, gone, final_rows(parts), facts, wall, bag)
         return Outcome(summary, record if parts else None, self.run_dir, rows)
 
     def run(self) -> Outcome:
@@ -632,7 +547,7 @@ class Supervisor:
                 self.start()
                 self.watch()
             except Interrupted as exc:
-                self.failure = "interrupted (Ctrl-C)" if str(exc) == "SIGINT" else f"stopped by {exc}"
+                self.failure = stop_reason(str(exc))
             finally:
                 guard.disarm()
                 self.teardown()

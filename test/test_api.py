@@ -122,4 +122,4 @@ def test_the_network_runs_from_python_and_reads_as_simulate(network, tmp_path):
     assert run.steps_per_s > 0 and run.rejected == 0 and run.impostors == []
     assert list(run.to_dataframe().columns) == list(ref.to_dataframe().columns)
     assert run.plot().axes[0].lines
-    assert run.summary()["steps"] == run["steps"] == 100
+    assert run.summary() == run.run_summary.to_dict() and run.summary()["steps"] == run.run_summary.steps == 100

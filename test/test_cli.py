@@ -350,7 +350,7 @@ def test_a_failure_headline_names_each_reporter_once(tmp_path):
                    culprit=1).write(tmp_path)
     sup = Supervisor(plan, Policy(culprit_wait_s=0.5))
     assert [c.label for c in sup.children if 2 in c.ids] == ["plant of agent 2", "agent 2"]
-    headline = sup._culprit(sup.agents[1], "exit code 3").split(";")[0]
+    headline = sup.culprit(sup.agents[1], "exit code 3").split(";")[0]
     assert headline == "agent 1 lost: liveliness lease expired at step 81 (reported by agents 2, 3)"
 
 

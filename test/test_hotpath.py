@@ -152,9 +152,9 @@ def test_every_hot_path_variant_equals_the_reference(network, tmp_path, params):
     """The default (own wait set, in-process bus) is tested everywhere else; here the others."""
     scn = load_scenario(network / "chua_consensus.yaml").with_t_final(3.0)
     record = tmp_path / "v.csv"
-    summary = spawn_network(SpawnPlan(scn, per_process=2, domain_id=fresh_domain(), record=record, quiet=True,
-                                      extra_params=params, timeout=240.0))
-    assert summary["steps"] == scn.steps
+    run = spawn_network(SpawnPlan(scn, per_process=2, domain_id=fresh_domain(), record=record, quiet=True,
+                                  extra_params=params, timeout=240.0))
+    assert run.steps == scn.steps
     assert_equals_reference(record, network / "chua_consensus.yaml", 3.0)
 
 

@@ -80,7 +80,7 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
     summary = err = None
     with ProcSampler(marker) as sampler:
         try:
-            summary = spawn_network(plan)
+            summary = spawn_network(plan).run_summary
         except KeyboardInterrupt:  # outside spawn's own handler (its start, its summary)
             err = "interrupted"
         except RunFailed as exc:
@@ -97,14 +97,14 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
         res["procs"] = sampler.report(None, len(scn.ids))
         INTERRUPTS.check()  # after _failure, which removes what spawn kept
         return res
-    steps_per_s = summary["steps_per_s"]
-    run_s = summary["steps"] / steps_per_s if steps_per_s else None
-    res.update(steps=summary["steps"], steps_per_s=steps_per_s, run_s=run_s,
-               startup_and_teardown_s=summary["wall_s"] - (run_s or 0.0),
-               agent_steps_per_s=steps_per_s * len(scn.ids), converged=summary["converged"],
-               max_abs_error=summary["max_abs_error"], tolerance=scn.tolerance, rejected=summary["rejected"],
-               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"),
-               coupling_messages_per_step=summary.get("coupling_messages_per_step"), bundles=bundles)
+    steps_per_s = summary.steps_per_s
+    run_s = summary.steps / steps_per_s if steps_per_s else None
+    res.update(steps=summary.steps, steps_per_s=steps_per_s, run_s=run_s,
+               startup_and_teardown_s=summary.wall_s - (run_s or 0.0),
+               agent_steps_per_s=steps_per_s * len(scn.ids), converged=summary.converged,
+               max_abs_error=summary.max_abs_error, tolerance=scn.tolerance, rejected=summary.rejected,
+               cpu_us_per_agent_step=summary.cpu_us_per_agent_step,
+               coupling_messages_per_step=summary.coupling_messages_per_step, bundles=bundles)
     res["procs"] = sampler.report(run_s, len(scn.ids), steps_per_s)
     fill_cpu_from_agents(res["procs"], res["cpu_us_per_agent_step"], steps_per_s, len(scn.ids))
     return res
@@ -422,7 +422,7 @@ def run_large_network(scn, domains: Domains, timeout: float) -> dict:
     t0 = time.time()
     with ProcSampler(str(scn.path.parent)) as sampler:
         try:
-            summary = spawn_network(plan, signals=False)
+            summary = spawn_network(plan, signals=False).run_summary
         except RunFailed as exc:
             err = exc.reason
             INTERRUPTS.seen |= exc.interrupted
@@ -437,9 +437,9 @@ def run_large_network(scn, domains: Domains, timeout: float) -> dict:
         INTERRUPTS.check()
         return res
     shutil.rmtree(plan.run_dir, ignore_errors=True)
-    res.update(ok=True, exit_code=0, steps=summary["steps"], steps_per_s=summary["steps_per_s"],
-               y=list(summary["y"]), converged=summary["converged"], max_abs_error=summary["max_abs_error"],
-               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"), rejected=summary["rejected"])
+    res.update(ok=True, exit_code=0, steps=summary.steps, steps_per_s=summary.steps_per_s,
+               y=list(summary.y), converged=summary.converged, max_abs_error=summary.max_abs_error,
+               cpu_us_per_agent_step=summary.cpu_us_per_agent_step, rejected=summary.rejected)
     return res
 
 

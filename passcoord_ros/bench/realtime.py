@@ -60,12 +60,10 @@ def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
             row.update(paced_floors(scn, domains, path.parent, rate, seconds))
         with ProcSampler(str(path.parent)) as sampler:
             try:
-                s = spawn_network(plan)
-                row.update(ok=True, steps=s["steps"], steps_per_s=s["steps_per_s"], max_age_steps=s["max_age_steps"],
-                           age_steps=s.get("age_steps", {}),
-                           converged=s["converged"], max_abs_error=s["max_abs_error"],
-                           step_period_ms=s.get("step_period_ms", {}),
-                           cpu_us_per_agent_step=s.get("cpu_us_per_agent_step"))
+                s = spawn_network(plan).run_summary
+                row.update(ok=True, steps=s.steps, steps_per_s=s.steps_per_s, max_age_steps=s.max_age_steps,
+                           age_steps=s.age_steps or {}, converged=s.converged, max_abs_error=s.max_abs_error,
+                           step_period_ms=s.step_period_ms or {}, cpu_us_per_agent_step=s.cpu_us_per_agent_step)
             except RunFailed as exc:
                 row.update(ok=False, error=exc.reason)
         row["leftovers_killed"] = kill_leftovers(str(path.parent))

@@ -1,4 +1,4 @@
-"""Named exceptions of the numerical core.
+"""Named exceptions of the numerical core, and the exit status each ends ``passcoord`` with.
 
 A :class:`ModelError` carries the path of the offending field relative to the
 object that raised it (``"a"``, ``"terms[1].frequency"``); the scenario loader
@@ -8,6 +8,10 @@ prefixes the path of that object in the file and turns it into a
 from __future__ import annotations
 
 import time
+
+#: ``passcoord``'s exit status (and a launched run's): 0 done and converged, 1 done and not converged,
+#: 2 invalid input, 3 the run failed (or was interrupted).
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_INVALID, EXIT_FAILED = 0, 1, 2, 3
 
 
 class PasscoordError(Exception):
