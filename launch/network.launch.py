@@ -27,7 +27,8 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from passcoord_ros.launch_plan import (LAUNCH_ARGUMENTS, LAUNCH_STOP_SIGNALS, LaunchEnd, launch_plan, live_children,
-                                       node_specs, prepare, signal_name)
+                                       signal_name)
+from passcoord_ros.plan import prepare
 from passcoord_ros.spawn import insecure_line
 
 
@@ -167,7 +168,7 @@ def _network(context, stops):
         on_shutdown=lambda event, context: _actions(end, end.interrupted(stops.reason(event))) or None)))
     prefix = {"prefix": [shutil.which("setsid") + " ", LaunchConfiguration("launch-prefix", default="")]} \
         if isolated else {}
-    specs = node_specs(plan)
+    specs = plan.nodes
     stops.expect(spec.label for spec in specs)
     for spec in specs:
         node = Node(package="passcoord_ros", executable=spec.executable, exec_name=spec.executable,

@@ -1,7 +1,7 @@
 """What ``launch/network.launch.py`` starts and when it ends, computed without ``launch`` (not on PyPI).
 
 The launch file builds the same :class:`~.plan.NetworkPlan` as ``passcoord spawn`` (from its
-launch arguments instead of flags), turns each :class:`NodeSpec` into a ``launch_ros`` Node,
+launch arguments instead of flags), turns each :class:`~.plan.NodePlan` into a ``launch_ros`` Node,
 and asks a :class:`LaunchEnd` at every process exit whether the launch ends now. Its rules are
 spawn's (the :class:`~.supervisor.Supervisor`'s culprit, record and summary, imported):
 
@@ -29,14 +29,13 @@ import os
 import shutil
 import signal
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
 from .cli import RECORD_ROW_BYTES
 from .core.errors import EXIT_FAILED, PasscoordError, UsageError
 from .core.scenario import load_scenario
-from .plan import FOXGLOVE_PORT, NetworkPlan, RunOptions, forget_key, network_plan
+from .plan import FOXGLOVE_PORT, NetworkPlan, NodePlan, RunOptions, forget_key, network_plan
 from .run_summary import final_rows
 from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, how_it_ended, stop_reason
 
@@ -67,16 +66,6 @@ SUMMARY_NAME = "summary.json"
 #: The signals a launch takes as a stop of the run: spawn's (Ctrl-C, SIGTERM, SIGHUP).
 LAUNCH_STOP_SIGNALS = STOP_SIGNALS
 _TRUE, _FALSE = ("true", "1", "yes"), ("false", "0", "no")
-
-
-@dataclass(frozen=True)
-class NodeSpec:
-    """A ``launch_ros.actions.Node`` as plain data: executable, parameters, how messages name it."""
-
-    executable: str                      # agent_node, monitor_node, plant_node, bag_node, foxglove_node
-    parameters: dict = field(default_factory=dict)
-    label: str = ""
-    role: str = "agents"
 
 
 def _number(args: Mapping[str, str], name: str, kind):
@@ -163,17 +152,12 @@ def launch_plan(args: Mapping[str, str]) -> NetworkPlan:
     return network_plan(scn, opts, probe_domain=False, flags=LAUNCH_FLAGS)
 
 
-def node_specs(plan: NetworkPlan) -> list[NodeSpec]:
-    """The plan's processes as launch specs, in start order."""
-    return [NodeSpec(n.executable, n.parameters, n.label, n.role) for n in plan.nodes]
-
-
 def network_nodes(scenario: str, mode: str = "lockstep", t_final: float = 0.0, speed: float = 1.0,
-                  agents_per_process: int = 0, run_id: int = -1, monitor: bool = True) -> list[NodeSpec]:
+                  agents_per_process: int = 0, run_id: int = -1, monitor: bool = True) -> tuple[NodePlan, ...]:
     """The launch's processes for these arguments (see :func:`launch_plan`)."""
-    return node_specs(launch_plan({"scenario": scenario, "mode": mode, "t_final": str(t_final),
-                                   "speed": str(speed), "agents_per_process": str(agents_per_process),
-                                   "run_id": str(run_id), "monitor": str(monitor).lower()}))
+    return launch_plan({"scenario": scenario, "mode": mode, "t_final": str(t_final), "speed": str(speed),
+                        "agents_per_process": str(agents_per_process), "run_id": str(run_id),
+                        "monitor": str(monitor).lower()}).nodes
 
 
 #: After the agents have ended, the monitor's time to say its verdict before the launch ends anyway.
@@ -393,10 +377,3 @@ def live_children(pid: int | None = None) -> list[int] | None:
         if int(ppid) == parent and state != "Z":
             found.append(int(entry.name))
     return found
-
-
-def prepare(plan: NetworkPlan) -> Path:
-    """Make the run directory the agents write their parts and facts into, and the run's fresh key in it."""
-    from .plan import prepare as prepare_run
-    prepare_run(plan)
-    return plan.run_dir

@@ -25,7 +25,7 @@ import socket
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -49,8 +49,6 @@ PROCESSES_PER_CORE = 4
 DROP_AFTER_S = 2.0
 #: The default port of the Foxglove bridge (``spawn --foxglove``).
 FOXGLOVE_PORT = 8765
-#: Parameters drawn afresh for each run: present in every plan, equal in none.
-PER_RUN = ("run_id", "record_dir", "auth_key_file")
 #: ROS domain ids a participant may take (the RTPS port formula's range).
 DOMAIN_RANGE = (0, 232)
 ON_DEATH = ("stop", "restart", "drop")
@@ -563,13 +561,3 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
                        monitor, opts.timeout or default_timeout(scn, opts.mode, opts.speed), opts.on_death,
                        Path(opts.auth_key).resolve() if opts.auth_key else None, opts.record, opts.bag,
                        opts.only, opts.quiet, opts.keep_dir, opts.foxglove, opts.per_process, fresh_key)
-
-
-def comparable(node: NodePlan) -> tuple:
-    """A node without its per-run parameters (:data:`PER_RUN`): what two plans of one run share."""
-    return (node.role, node.executable, node.ids, tuple((k, v) for k, v in node.params if k not in PER_RUN))
-
-
-def option_names() -> tuple[str, ...]:
-    """The fields of :class:`RunOptions`."""
-    return tuple(f.name for f in fields(RunOptions))

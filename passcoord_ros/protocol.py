@@ -95,7 +95,6 @@ class Cause(str, Enum):
     STALLED = "stalled"        # no step (lockstep) or no output (a plant) for the stall timeout
     RESTARTED = "restarted"    # a neighbour came back in a new epoch (lockstep cannot absorb it)
     DIVERGED = "diverged"      # the state left the finite world
-    TIMEOUT = "timeout"        # the run's wall-clock limit
     MISSING = "missing"        # neighbours or a plant never appeared within the start timeout
     CRASHED = "crashed"        # the model (a user's plant) raised
     IMPOSTOR = "impostor"      # two different samples for one step on a neighbour's topic

@@ -32,8 +32,7 @@ from rclpy.parameter import Parameter
 
 from .compat import parameter_overrides
 from .core.errors import UsageError
-# answer_help, wants_help: the nodes' --help (and --ros-args --help), answered before rclpy starts
-from .node_params import NODES, RCLPY_OWN, Param, answer_help, validate, wants_help  # noqa: F401
+from .node_params import NODES, RCLPY_OWN, Param, answer_help, validate
 
 _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "integer": ParameterType.PARAMETER_INTEGER,
           "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING,
@@ -202,8 +201,3 @@ def process_parameters(reader_name: str, schema: tuple[Param, ...]):
     values = process_values(schema)
     scn = load_scenario(values["scenario"])
     return values, scn.with_t_final(values["t_final"] if values.get("t_final", 0) > 0 else None)
-
-
-def given_parameters(reader_name: str) -> dict[str, Any]:
-    """The values given to this process (``-p``, ``/**`` sections)."""
-    return dict(shared_overrides())

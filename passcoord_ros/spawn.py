@@ -13,23 +13,9 @@ from pathlib import Path
 
 from .core.errors import UsageError
 from .core.scenario import Scenario
-from .plan import (MAX_PROCESSES, PROCESSES_PER_CORE,  # noqa: F401
-                   SUMMARY_ROWS_PER_AGENT, NetworkPlan, RunOptions, agent_groups, choose_domain, choose_groups,
-                   domain_in_use, forget_key, network_plan)
+from .plan import MAX_PROCESSES, NetworkPlan, RunOptions, forget_key, network_plan
 from .run_summary import RunSummary
-from .supervisor import (SHM_DIR, STOP_SIGNALS, TEARDOWN_GRACE_S, Interrupted, Outcome, Policy,  # noqa: F401
-                         RunFailed, Supervisor, child_env, clean_shared_memory, shm_files)
-from .supervisor import Child as Group  # noqa: F401 - the name tests and the bench know
-from .supervisor import SignalGuard as _SignalGuard  # noqa: F401
-from .supervisor import stop_processes as _stop  # noqa: F401 - the bench stops its processes alike
-
-#: A monitor that dies is restarted this many times; after that the run goes on without it.
-MONITOR_RESTARTS = Policy.monitor_restarts
-
-
-def SpawnPlan(scn: Scenario, **options) -> NetworkPlan:  # noqa: N802 - the former class's name, kept
-    """Plan a run of ``scn`` with ``options`` (:class:`~.plan.RunOptions`' fields)."""
-    return network_plan(scn, RunOptions(**options))
+from .supervisor import Policy, RunFailed, Supervisor
 
 
 def insecure_line(plan: NetworkPlan, who: str = "spawn") -> str | None:

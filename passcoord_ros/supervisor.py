@@ -49,8 +49,6 @@ class Policy:
     poll_s: float = 0.05
 
 
-#: An agent process still alive this long after writing its results is stuck in teardown.
-TEARDOWN_GRACE_S = Policy.teardown_grace_s
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 #: A full disk's account of an incomplete bag, where the recorder's log has none.
 BAG_FULL = "the disk filled: the bag is readable up to its last complete chunk"
@@ -164,7 +162,7 @@ class Child:
         """The exit status, or None while it runs."""
         return self.proc.poll() if self.proc is not None else None
 
-    def finished_but_stuck(self, run_dir: Path, grace: float = TEARDOWN_GRACE_S) -> bool:
+    def finished_but_stuck(self, run_dir: Path, grace: float = Policy.teardown_grace_s) -> bool:
         """Every agent wrote its facts as done more than ``grace`` seconds ago, yet the process lives.
 
         Fast DDS 2.14 can livelock in ``destroy_participant`` when a remote endpoint goes
@@ -313,7 +311,6 @@ class Supervisor:
         self.run_dir = plan.run_dir
         self.env = child_env(plan.domain, self.run_dir)
         self.children = [Child.of(n, self.run_dir) for n in plan.nodes]
-        self.restarts_of: Counter = Counter()
         self.failure: str | None = None
         self.bag_incomplete: str | None = None    # the recorder's error when a full disk ended the bag
         self.t0 = 0.0

@@ -340,13 +340,14 @@ def test_a_failure_headline_names_each_reporter_once(tmp_path):
     """Agents 2 and 3 blame agent 1; agent 2's plant node shares its id: "(reported by agents 2, 3)"."""
     from passcoord_ros.facts import AgentFacts
     from passcoord_ros.plan import RunOptions, network_plan
+    from passcoord_ros.protocol import Cause
     from passcoord_ros.supervisor import Policy, Supervisor
     from test_plan import external
     from passcoord_ros.core.scenario import load_scenario
     plan = network_plan(load_scenario(external(tmp_path, agents=(2,))), RunOptions(domain_id=3),
                         run_dir=tmp_path)
     for i in (2, 3):
-        AgentFacts(agent=i, failure="agent 1 lost: liveliness lease expired at step 81", cause="lost",
+        AgentFacts(agent=i, failure="agent 1 lost: liveliness lease expired at step 81", cause=Cause.LOST,
                    culprit=1).write(tmp_path)
     sup = Supervisor(plan, Policy(culprit_wait_s=0.5))
     assert [c.label for c in sup.children if 2 in c.ids] == ["plant of agent 2", "agent 2"]

@@ -19,7 +19,8 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.hotpath import LocalBus
 from passcoord_ros.messages import (Rejected, decode_coupling, decode_coupling_raw, encode_coupling,
                                     encode_coupling_raw)
-from passcoord_ros.spawn import SpawnPlan, agent_groups, choose_groups, spawn_network
+from passcoord_ros.plan import agent_groups, choose_groups
+from passcoord_ros.spawn import spawn_network
 
 from rosutil import fresh_domain
 from test_network import assert_equals_reference
@@ -152,8 +153,8 @@ def test_every_hot_path_variant_equals_the_reference(network, tmp_path, params):
     """The default (own wait set, in-process bus) is tested everywhere else; here the others."""
     scn = load_scenario(network / "chua_consensus.yaml").with_t_final(3.0)
     record = tmp_path / "v.csv"
-    run = spawn_network(SpawnPlan(scn, per_process=2, domain_id=fresh_domain(), record=record, quiet=True,
-                                  extra_params=params, timeout=240.0))
+    run = spawn_network(scn, per_process=2, domain_id=fresh_domain(), record=record, quiet=True,
+                        extra_params=params, timeout=240.0)
     assert run.steps == scn.steps
     assert_equals_reference(record, network / "chua_consensus.yaml", 3.0)
 
@@ -164,10 +165,10 @@ def test_spawn_reaps_a_finished_agent_whose_teardown_hangs(tmp_path):
     import os
     import time
 
-    from passcoord_ros.spawn import TEARDOWN_GRACE_S, Group
-    g = Group([3, 4], ["true"], tmp_path / "log")
+    from passcoord_ros.supervisor import Child, Policy
+    g = Child([3, 4], ["true"], tmp_path / "log")
     assert not g.finished_but_stuck(tmp_path)                       # nothing written yet
-    old = time.time() - TEARDOWN_GRACE_S - 1
+    old = time.time() - Policy.teardown_grace_s - 1
     for i, done in ((3, True), (4, False)):
         (tmp_path / f"agent_{i}.json").write_text(json.dumps({"agent": i, "done": done}))
         os.utime(tmp_path / f"agent_{i}.json", (old, old))

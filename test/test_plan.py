@@ -27,9 +27,9 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.core.record import AGENT_COLUMNS
 from passcoord_ros.facts import AgentFacts
-from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, live_children, node_specs, prepare
-from passcoord_ros.plan import PER_RUN, NetworkPlan, RunOptions, network_plan
-from passcoord_ros.plan import prepare as prepare_run
+from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, live_children
+from passcoord_ros.plan import NetworkPlan, RunOptions, network_plan
+from passcoord_ros.plan import prepare
 from passcoord_ros.spawn import options_from_args
 from passcoord_ros.supervisor import Policy
 
@@ -55,9 +55,13 @@ def spawn_side(path: Path, *flags: str) -> list[tuple]:
     return out
 
 
+#: Parameters drawn afresh for each run: present in every plan, equal in none.
+PER_RUN = ("run_id", "record_dir", "auth_key_file")
+
+
 def launch_side(path: Path, **arguments: str) -> list[tuple]:
     """What the launch file starts: each Node's executable and its parameters."""
-    return [(s.executable, s.parameters) for s in node_specs(launch_plan({"scenario": str(path), **arguments}))]
+    return [(n.executable, n.parameters) for n in launch_plan({"scenario": str(path), **arguments}).nodes]
 
 
 def assert_same_network(spawned: list[tuple], launched: list[tuple]) -> None:
@@ -343,7 +347,7 @@ def test_a_launch_with_a_simulated_topic_plant_reaches_its_verdict(network, tmp_
     path = external(network, agents=(2,), t_final=2.0)
     monkeypatch.setenv("ROS_DOMAIN_ID", str(fresh_domain()))
     plan = launch_plan({"scenario": str(path)})
-    specs = node_specs(plan)
+    specs = plan.nodes
     assert [s.executable for s in specs].count("plant_node") == 1
     prepare(plan)      # as the launch file does: the run directory and its fresh key
     end = LaunchEnd(plan)
@@ -423,9 +427,9 @@ def test_a_key_already_in_the_run_directory_is_never_reused_and_a_failed_run_kee
     (tmp_path / "run").mkdir(mode=0o700)
     plan.key.write_text("planted" * 8)
     with pytest.raises(UsageError, match="a key is already there; a run's fresh key is never reused"):
-        prepare_run(plan)
+        prepare(plan)
     plan.key.unlink()
-    prepare_run(plan)
+    prepare(plan)
     assert plan.key.stat().st_mode & 0o777 == 0o600 and len(plan.key.read_text().strip()) == 64
     forget_key(plan)
     assert not plan.key.exists() and (tmp_path / "run").is_dir()

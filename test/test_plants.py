@@ -146,13 +146,13 @@ def _key_file(tmp_path: Path) -> Path:
 
 
 def test_a_plant_that_never_appears_is_named(network, tmp_path):
-    from passcoord_ros.spawn import RunFailed, SpawnPlan, spawn_network
+    from passcoord_ros.spawn import RunFailed, spawn_network
     path = external(network, agents=(3,), simulated=False)
     scn = load_scenario(path)
     # agent 3 alone (its neighbours are not started either): whichever agent of a whole run timed out
     # first was the reason, and under load a neighbour not yet discovered at 3 s could be
     with pytest.raises(RunFailed) as err:
-        spawn_network(SpawnPlan(scn, domain_id=fresh_domain(), quiet=True, extra_params={"start_timeout": 3.0},
-                                timeout=120.0, only=(3,), monitor=False, auth_key=_key_file(tmp_path),
-                                run_id=int.from_bytes(os.urandom(5), "big")))
+        spawn_network(scn, domain_id=fresh_domain(), quiet=True, extra_params={"start_timeout": 3.0},
+                      timeout=120.0, only=(3,), monitor=False, auth_key=_key_file(tmp_path),
+                      run_id=int.from_bytes(os.urandom(5), "big"))
     assert "plant of agent 3 missing: its topics did not appear within 3 s" in err.value.reason

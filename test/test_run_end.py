@@ -111,7 +111,7 @@ def test_spawn_says_at_start_where_the_runs_parts_live_and_which_domain(network,
 def test_a_free_domain_is_one_no_participant_on_this_host_holds():
     import rclpy
     from rclpy.node import Node
-    from passcoord_ros.spawn import choose_domain, domain_in_use
+    from passcoord_ros.plan import choose_domain, domain_in_use
     domain = fresh_domain()
     assert not domain_in_use(domain)
     ctx = rclpy.context.Context()
@@ -386,7 +386,7 @@ def test_a_key_file_readable_by_others_gets_a_warning(tmp_path):
 
 @pytest.mark.serial
 def test_shared_memory_files_of_killed_agents_are_removed(network):
-    from passcoord_ros.spawn import clean_shared_memory, shm_files
+    from passcoord_ros.supervisor import clean_shared_memory, shm_files
     clean_shared_memory()
     before = shm_files()
     scenario = network / "inventory.yaml"

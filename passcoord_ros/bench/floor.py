@@ -275,7 +275,7 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
     ``rows``: each agent's message holds that many samples (a bundle's, :class:`ProcessGraph`);
     ``groups``: with the ``model`` extra, each steps those agents as one batch every round.
     """
-    from ..spawn import _stop, child_env
+    from ..supervisor import child_env, stop_processes
     from .procs import popen
     domain = domains.take()
     env = child_env(domain, work)
@@ -303,7 +303,7 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
                     out, _ = p.communicate(timeout=5)
                 outs.append(out)
     finally:
-        _stop(procs)
+        stop_processes(procs)
     results = [json.loads(ln) for out in outs for ln in out.decode(errors="replace").splitlines()
                if ln.startswith("{")]
     codes = [p.returncode for p in procs]

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..spawn import _stop, child_env
+from ..supervisor import child_env, stop_processes
 from .procs import Domains, popen
 
 FOOTPRINT_CODE = r"""
@@ -60,7 +60,7 @@ def import_footprint(scenario: Path, domains: Domains, work: Path) -> list | Non
     try:
         out, _ = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired:
-        _stop([proc])
+        stop_processes([proc])
         return None
     try:
         return json.loads(out.decode().strip().splitlines()[-1])

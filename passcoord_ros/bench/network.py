@@ -2,7 +2,7 @@
 
 * the paper's 4-agent network with 1, 2 and 4 agents per process, each with
   the agent node's EventsExecutor (the shipped default) and, for comparison,
-  ``-p executor:=single`` (``SpawnPlan.extra_params``);
+  ``-p executor:=single`` (``RunOptions.extra_params``);
 * N agents on random graphs with spawn's own grouping and defaults, and with
   2 processes per core where spawn would start more (``--agents-per-process``);
 * the largest N through spawn up to a little past the time the reference needs
@@ -23,7 +23,9 @@ import time
 from pathlib import Path
 
 from ..core.record import last_complete_line
-from ..spawn import RunFailed, SpawnPlan, choose_groups, spawn_network
+from ..plan import RunOptions, choose_groups, network_plan
+from ..protocol import Cause
+from ..spawn import RunFailed, spawn_network
 from .procs import INTERRUPTS, Domains, ProcSampler, kill_leftovers, log
 from .scenarios import copy_scenario, reference_convergence, scale_scenario
 
@@ -69,9 +71,9 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
               timeout: float | None, monitor: bool = True, insecure: bool = False, bundles: bool = True) -> dict:
     domain = domains.take()
     marker = str(scn.path.parent)
-    plan = SpawnPlan(scn, mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
-                     timeout=timeout, extra_params={"executor": executor} if executor else {}, monitor=monitor,
-                     insecure=insecure, bundles=bundles)
+    plan = network_plan(scn, RunOptions(mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
+                                        timeout=timeout, extra_params={"executor": executor} if executor else {},
+                                        monitor=monitor, insecure=insecure, bundles=bundles))
     k = choose_groups(len(scn.ids), per_process)
     res = {"label": label, "agents": len(scn.ids), "agents_per_process": k, "executor": executor or "default",
            "processes": math.ceil(len(scn.ids) / k), "steps_asked": scn.steps, "domain": domain,
@@ -158,7 +160,7 @@ def _kept_last_steps(path: Path) -> dict[int, int]:
 def _failure_reasons(path: Path, facts: dict[int, dict], ids: tuple[int, ...], last: dict[int, int]) -> list[str]:
     """The agents' own failures (stalls after their cause), else a log's last error, else who did not finish."""
     failed = sorted((i for i, f in facts.items() if f.get("failure")),
-                    key=lambda i: (facts[i]["failure"].startswith("stalled"), i))
+                    key=lambda i: (facts[i].get("cause") == Cause.STALLED, i))
     reasons = [f"agent {i}: {facts[i]['failure']}" for i in failed]
     if not reasons:
         reasons = _log_error(path)
@@ -412,7 +414,6 @@ def _phases(t0: float, t1: float, tm: dict) -> dict:
 
 def run_large_network(scn, domains: Domains, timeout: float) -> dict:
     """The network of ``scn`` through spawn (its default grouping, signed): phases, memory, steps/s."""
-    from ..plan import RunOptions, network_plan
     domain = domains.take()
     plan = network_plan(scn, RunOptions(mode="lockstep", domain_id=domain, quiet=True, keep_dir=True,
                                         timeout=timeout))

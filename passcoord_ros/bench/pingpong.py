@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..spawn import _stop, child_env
+from ..supervisor import child_env, stop_processes
 from .procs import Domains, ProcSampler, log, popen
 
 ROUND_TRIPS = 3000
@@ -177,7 +177,7 @@ def run_pingpong(executor_kind: str, domains: Domains, work: Path, marker: str,
                     ping.kill()
                     out, _ = ping.communicate(timeout=5)
         finally:
-            _stop([ping, echo])
+            stop_processes([ping, echo])
     lines = [ln for ln in out.decode(errors="replace").splitlines() if ln.startswith("{")]
     if ping.returncode != 0 or not lines:
         tail = err_path.read_text(errors="replace").strip().splitlines()[-3:]

@@ -4,7 +4,7 @@ Every child the bench starts (its own or spawn's) carries the bench's work
 directory in its command line; that string is the marker by which the
 sampler finds them and by which leftovers are killed, by pid, at the end.
 Children die with the bench (spawn's ``_die_with_parent``); they are stopped
-with spawn's ``_stop`` and get spawn's ``child_env``.
+with the supervisor's ``stop_processes`` and get its ``child_env``.
 """
 from __future__ import annotations
 

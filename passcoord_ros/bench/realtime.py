@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..spawn import RunFailed, SpawnPlan, spawn_network
+from ..plan import RunOptions, network_plan
+from ..spawn import RunFailed, spawn_network
 from .procs import Domains, ProcSampler, kill_leftovers, log
 from .scenarios import scale_scenario
 
@@ -53,8 +54,9 @@ def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
                "priority": priority, "agents_per_process": per_process}
         log(f"realtime {rate:g} Hz for {seconds:g} s" + (f", SCHED_FIFO {priority}" if priority else "")
             + (f", {per_process} agents per process" if per_process > 1 else "") + " ...")
-        plan = SpawnPlan(scn, mode="realtime", per_process=per_process, domain_id=domains.take(), quiet=True,
-                         timeout=seconds + 120.0, extra_params={"priority": priority} if priority else {})
+        plan = network_plan(scn, RunOptions(mode="realtime", per_process=per_process, domain_id=domains.take(),
+                                            quiet=True, timeout=seconds + 120.0,
+                                            extra_params={"priority": priority} if priority else {}))
         row["signed"] = plan.key is not None    # spawn's default: a fresh key
         if rate == TARGET_RATE_HZ and not priority and per_process == 1:   # the raw pattern, beside it
             row.update(paced_floors(scn, domains, path.parent, rate, seconds))
