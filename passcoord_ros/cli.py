@@ -14,6 +14,8 @@ from typing import Sequence
 
 from .core.errors import (EXIT_FAILED, EXIT_INVALID, EXIT_NOT_CONVERGED, EXIT_OK, ModelError, PasscoordError,
                           ScenarioError, UsageError)
+from .node_params import ALL, DOMAIN_RANGE, FOXGLOVE_PORT, MODES, ON_DEATH, PORT_MAX
+from .protocol import RUN_ID_LIMIT
 
 
 class _Parser(argparse.ArgumentParser):
@@ -357,7 +359,6 @@ def _checked(convert, ok, rule: str):
 
 def _in_schema(name: str, convert, ok=None, rule: str = ""):
     """An argparse type checked against the node parameter ``name``'s range (one schema: node_params)."""
-    from .node_params import ALL
     param = ALL[name]
     base = _checked(convert, ok or (lambda v: True), rule)
 
@@ -373,7 +374,6 @@ def _in_schema(name: str, convert, ok=None, rule: str = ""):
 
 def _range(name: str) -> str:
     """`` (range [low, high])`` of a node parameter, for --help."""
-    from .node_params import ALL
     return f" (range {ALL[name].range_text})"
 
 
@@ -383,7 +383,10 @@ _probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
 _positive_int = _checked(int, lambda v: v > 0, "a positive integer")
 _nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
 _fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
-_domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in [0, 232]")
+_domain_id = _checked(int, lambda v: DOMAIN_RANGE[0] <= v <= DOMAIN_RANGE[1],
+                      f"a ROS domain id in [{DOMAIN_RANGE[0]}, {DOMAIN_RANGE[1]}]")
+_run_id = _checked(int, lambda v: 0 <= v < RUN_ID_LIMIT, f"an integer in [0, 2**{RUN_ID_LIMIT.bit_length() - 1})")
+_port = _checked(int, lambda v: 1 <= v <= PORT_MAX, f"a TCP port in [1, {PORT_MAX}]")
 
 
 def _id_list(text: str) -> tuple[int, ...]:
@@ -446,7 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")
     _run_arguments(n)
-    n.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    n.add_argument("--mode", choices=MODES, default="lockstep")
     n.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
                    help="nodes per process (default: 1 for up to 4 per core; beyond, lockstep puts all into one "
                         "process, realtime one process per core; raised past the discovery limit)")
@@ -465,7 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime: simulated seconds per wall second (default 1)" + _range("speed"))
     n.add_argument("--timeout", type=_positive_float, default=None, metavar="S",
                    help="wall-clock limit of the run (default: generous, from the horizon)")
-    n.add_argument("--on-death", choices=("stop", "restart", "drop"), default="stop",
+    n.add_argument("--on-death", choices=ON_DEATH, default="stop",
                    help="realtime: what to do when an agent dies (default stop)")
     n.add_argument("--auth-key", metavar="FILE",
                    help="the run's key file, signing every message (default: a fresh random key per run; "
@@ -478,14 +481,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "simulated second)" + _range("telemetry_every"))
     n.add_argument("--agents", type=_id_list, default=None, metavar="I,J,...",
                    help="start only these agents here; the others run on other hosts (same domain)")
-    n.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
-                   default=None, metavar="N",
+    n.add_argument("--run-id", type=_run_id, default=None, metavar="N",
                    help="the run's identity (default: a random one; with --agents and a key: required, one fresh N "
                         "given to every part; --insecure: derived from the scenario's name)")
     n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
-    n.add_argument("--foxglove", type=_checked(int, lambda v: 1 <= v <= 65535, "a TCP port in [1, 65535]"),
-                   nargs="?", const=8765, default=None, metavar="PORT",
-                   help="serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT (default 8765)")
+    n.add_argument("--foxglove", type=_port, nargs="?", const=FOXGLOVE_PORT, default=None, metavar="PORT",
+                   help="serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT "
+                        f"(default {FOXGLOVE_PORT})")
     n.add_argument("--bag", metavar="DIR", default=None,
                    help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
     n.add_argument("--delay-steps", type=_in_schema("neighbour_delay_steps", int), default=0, metavar="K",
@@ -505,13 +507,14 @@ def build_parser() -> argparse.ArgumentParser:
     pt = sub.add_parser("plant", help="run an agent's external plant (type: topic) as a stand-in node")
     pt.add_argument("scenario")
     pt.add_argument("--agent", type=_positive_int, required=True, metavar="I", help="whose plant")
-    pt.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime")
+    pt.add_argument("--mode", choices=MODES, default="realtime")
     pt.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
                     help="realtime: simulated s per wall s" + _range("speed"))
-    pt.add_argument("--domain-id", type=_domain_id, default=None, metavar="D", help="ROS domain (0-232)")
+    pt.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
+                    help=f"ROS domain ({DOMAIN_RANGE[0]}-{DOMAIN_RANGE[1]})")
     pt.add_argument("--auth-key", metavar="FILE", help="the run's key file (as the agents have it)")
-    pt.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
-                    default=None, metavar="N", help="the run's identity (as spawn printed it)")
+    pt.add_argument("--run-id", type=_run_id, default=None, metavar="N",
+                    help="the run's identity (as spawn printed it)")
     pt.set_defaults(func=cmd_plant)
     k = sub.add_parser("key", help="write a fresh random key file (mode 0600) for runs split across hosts")
     k.add_argument("file")

@@ -35,7 +35,8 @@ from typing import Mapping
 from .cli import RECORD_ROW_BYTES
 from .core.errors import EXIT_FAILED, PasscoordError, UsageError
 from .core.scenario import load_scenario
-from .plan import FOXGLOVE_PORT, NetworkPlan, NodePlan, RunOptions, forget_key, network_plan
+from .node_params import FOXGLOVE_PORT, PORT_MAX
+from .plan import NetworkPlan, NodePlan, RunOptions, forget_key, network_plan
 from .run_summary import final_rows
 from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, how_it_ended, stop_reason
 
@@ -96,8 +97,8 @@ def _foxglove(args: Mapping[str, str]) -> int | None:
     if text in _TRUE:
         return FOXGLOVE_PORT
     port = _number(args, "foxglove", int)
-    if not 1 <= port <= 65535:
-        raise UsageError(f"foxglove:={port}: must be a TCP port in [1, 65535], true or ''")
+    if not 1 <= port <= PORT_MAX:
+        raise UsageError(f"foxglove:={port}: must be a TCP port in [1, {PORT_MAX}], true or ''")
     return port
 
 

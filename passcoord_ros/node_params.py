@@ -19,9 +19,18 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from .core.errors import UsageError
+from .protocol import RUN_ID_LIMIT
 
 EXECUTORS = ("waitset", "events", "single")
+#: How a network runs: deterministic steps, or a wall-clock step grid.
 MODES = ("lockstep", "realtime")
+#: Realtime, an agent process that dies: the run stops, the process is restarted, or its agents are dropped.
+ON_DEATH = ("stop", "restart", "drop")
+#: ROS domain ids a participant may take (the RTPS port formula's range).
+DOMAIN_RANGE = (0, 232)
+#: The TCP ports; the Foxglove bridge's default one.
+PORT_MAX = 65535
+FOXGLOVE_PORT = 8765
 
 
 @dataclass(frozen=True)
@@ -103,7 +112,7 @@ SPEED = Param("speed", 1.0, "realtime: simulated seconds per wall second", 1e-3,
 AUTH_KEY_FILE = Param("auth_key_file", "", "key file signing every message of the run: coupling, plant, telemetry, "
                       "status ('': unauthenticated)", text_range="a key file (mode 0600), or ''")
 RUN_ID = Param("run_id", -1, "the run's identity, shared by its nodes (-1: derived from the scenario's name)",
-               -1, 2 ** 48 - 1)
+               -1, RUN_ID_LIMIT - 1)
 
 SHARED = (
     SCENARIO, T_FINAL,
@@ -182,13 +191,13 @@ BAG = (
 
 FOXGLOVE = (
     SCENARIO,
-    Param("port", 8765, "TCP port of the Foxglove WebSocket server on 127.0.0.1 (0: any free port)",
-          0, 65535, per_process=True),
+    Param("port", FOXGLOVE_PORT, "TCP port of the Foxglove WebSocket server on 127.0.0.1 (0: any free port)",
+          0, PORT_MAX, per_process=True),
     AUTH_KEY_FILE, RUN_ID,
 )
 
 #: Not a node parameter: the ROS domain (ROS_DOMAIN_ID, the CLI's --domain-id); checked by :func:`check_value`.
-DOMAIN_ID = Param("domain_id", 0, "the ROS domain (ROS_DOMAIN_ID)", 0, 232)
+DOMAIN_ID = Param("domain_id", 0, "the ROS domain (ROS_DOMAIN_ID)", *DOMAIN_RANGE)
 
 #: Every executable, its parameters and its command line.
 NODES = {
@@ -196,7 +205,7 @@ NODES = {
     "monitor_node": (MONITOR, "-p scenario:=FILE"),
     "plant_node": (PLANT, "-p scenario:=FILE -p agent_id:=N"),
     "bag_node": (BAG, "-p scenario:=FILE -p bag:=DIR"),
-    "foxglove_node": (FOXGLOVE, "-p scenario:=FILE [-p port:=8765]"),
+    "foxglove_node": (FOXGLOVE, f"-p scenario:=FILE [-p port:={FOXGLOVE_PORT}]"),
 }
 
 #: Parameters rclpy itself declares or reads; never refused as unknown.

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from . import node_params
+from .node_params import DOMAIN_RANGE, ON_DEATH, PORT_MAX
 from .agent.bundle import flat_layout
 from .core.errors import UsageError
 from .core.scenario import Scenario
@@ -47,11 +48,6 @@ SUMMARY_ROWS = 250_000
 PROCESSES_PER_CORE = 4
 #: Realtime ``on_death: drop``: a neighbour silent this long is dropped (agents and monitor).
 DROP_AFTER_S = 2.0
-#: The default port of the Foxglove bridge (``spawn --foxglove``).
-FOXGLOVE_PORT = 8765
-#: ROS domain ids a participant may take (the RTPS port formula's range).
-DOMAIN_RANGE = (0, 232)
-ON_DEATH = ("stop", "restart", "drop")
 
 #: The command-line flag of each node parameter spawn sets from one (for the one-line refusals).
 SPAWN_FLAGS = {"t_final": "--t-final", "speed": "--speed", "telemetry_every": "--telemetry-every",
@@ -314,7 +310,7 @@ def domain_in_use(domain: int) -> bool:
 
 
 def check_domain(value: int, where: str) -> int:
-    """``value`` if it is a ROS domain id (0-232); else one line naming ``where``."""
+    """``value`` if it is a ROS domain id (:data:`~.node_params.DOMAIN_RANGE`); else one line naming ``where``."""
     low, high = DOMAIN_RANGE
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise UsageError(f"{where}: must be an integer in [{low}, {high}] (got {value!r})")
@@ -330,8 +326,9 @@ def choose_domain(requested: int | None, environ=os.environ, probe: bool = True)
         return check_domain(requested, "--domain-id"), "--domain-id"
     text = environ.get("ROS_DOMAIN_ID", "").strip()
     if text:
-        if not text.isdigit() or not 0 <= int(text) <= 232:
-            raise UsageError(f"ROS_DOMAIN_ID: must be an integer in [0, 232] (got {text!r})")
+        low, high = DOMAIN_RANGE
+        if not text.isdigit() or not low <= int(text) <= high:
+            raise UsageError(f"ROS_DOMAIN_ID: must be an integer in [{low}, {high}] (got {text!r})")
         return int(text), "ROS_DOMAIN_ID"
     if not probe:
         return 0, "the default"
@@ -389,8 +386,8 @@ def _check_options(opts: RunOptions, scn: Scenario) -> None:
             raise UsageError(f"--agents: a run split across hosts needs one fresh --run-id N given to every part "
                              f"(e.g. --run-id {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse one with "
                              "the same key)")
-    if opts.foxglove is not None and not 1 <= opts.foxglove <= 65535:
-        raise UsageError(f"--foxglove: must be a TCP port in [1, 65535] (got {opts.foxglove})")
+    if opts.foxglove is not None and not 1 <= opts.foxglove <= PORT_MAX:
+        raise UsageError(f"--foxglove: must be a TCP port in [1, {PORT_MAX}] (got {opts.foxglove})")
 
 
 def _run_id(opts: RunOptions, scn: Scenario) -> int:
