@@ -114,25 +114,14 @@ def _plot(record: Path, png: str, title: str) -> None:
     print(f"plot: {png}", file=sys.stderr)
 
 
-#: A record row is about this many bytes (12 columns of round-trip floats).
-RECORD_ROW_BYTES = 170
-
-
 def _check_outputs(args, scn) -> None:
-    """--record and --plot are writable (and the record fits) before anything starts."""
-    from .core.bag import bag_budget
+    """--record, --bag and --plot are writable (and the record and bag fit) before anything starts."""
     from .core.files import check_output
-    if args.record:
-        check_output(args.record, "--record", RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
+    from .plan import check_outputs
+    check_outputs(scn, args.record or None, getattr(args, "bag", None) or None,
+                  {"record": "--record", "bag": "--bag"})
     if args.plot:
         check_output(args.plot, "--plot")
-    if getattr(args, "bag", None):
-        bag = Path(args.bag)
-        if bag.is_symlink() and not bag.exists():
-            raise UsageError(f"--bag: {bag}: is a dangling symbolic link (a bag is a new directory)")
-        if bag.exists() or bag.is_symlink():
-            raise UsageError(f"--bag: {bag}: exists (a bag is a new directory)")
-        check_output(bag, "--bag", bag_budget(scn))   # the most the recorder writes
 
 
 def cmd_simulate(args) -> int:

@@ -32,11 +32,10 @@ import time
 from pathlib import Path
 from typing import Mapping
 
-from .cli import RECORD_ROW_BYTES
 from .core.errors import EXIT_FAILED, PasscoordError, UsageError
 from .core.scenario import load_scenario
 from .node_params import FOXGLOVE_PORT, PORT_MAX
-from .plan import NetworkPlan, NodePlan, RunOptions, forget_key, network_plan
+from .plan import NetworkPlan, NodePlan, RunOptions, check_outputs, forget_key, network_plan
 from .run_summary import final_rows
 from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, how_it_ended, stop_reason
 
@@ -60,7 +59,8 @@ LAUNCH_ARGUMENTS = {
 #: The launch argument each node parameter comes from (for the one-line refusals).
 LAUNCH_FLAGS = {name: f"launch argument {arg}" for name, arg in (
     ("t_final", "t_final"), ("speed", "speed"), ("mode", "mode"), ("run_id", "run_id"),
-    ("telemetry_every", "telemetry_every"), ("auth_key_file", "auth_key"), ("bag", "bag"), ("port", "foxglove"))}
+    ("telemetry_every", "telemetry_every"), ("auth_key_file", "auth_key"), ("bag", "bag"), ("port", "foxglove"),
+    ("insecure", "insecure"), ("record", "record"))}
 
 #: The run's summary in its directory, named in the launch's last line.
 SUMMARY_NAME = "summary.json"
@@ -104,20 +104,8 @@ def _foxglove(args: Mapping[str, str]) -> int | None:
 
 def _check_outputs(opts: RunOptions, scn) -> None:
     """The record and the bag can be written, the bridge's port is free: as spawn checks, before anything starts."""
-    from .core.bag import bag_budget
-    from .core.files import check_output, read_key
     from .spawn import check_port
-    if opts.auth_key is not None:   # as spawn does: a bad key ends the start here, not in every agent
-        try:
-            read_key(opts.auth_key)
-        except UsageError as exc:
-            raise UsageError(f"launch argument auth_key: {exc}") from None
-    if opts.record is not None:
-        check_output(opts.record, "launch argument record", RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
-    if opts.bag is not None:
-        if opts.bag.exists() or opts.bag.is_symlink():
-            raise UsageError(f"bag:={opts.bag}: exists (a bag is a new directory)")
-        check_output(opts.bag, "launch argument bag", bag_budget(scn))
+    check_outputs(scn, opts.record, opts.bag, LAUNCH_FLAGS)
     if opts.foxglove is not None:
         check_port(opts.foxglove, "launch argument foxglove")
 
@@ -147,8 +135,6 @@ def launch_plan(args: Mapping[str, str]) -> NetworkPlan:
                       telemetry_every=every or None, auth_key=_text(args, "auth_key") or None,
                       bag=_text(args, "bag") or None, insecure=_flag(args, "insecure"),
                       record=Path(record).absolute() if record else None, foxglove=_foxglove(args))
-    if opts.insecure and opts.auth_key:
-        raise UsageError("insecure:=true: a run with auth_key:= is signed; give one or the other")
     _check_outputs(opts, scn)
     return network_plan(scn, opts, probe_domain=False, flags=LAUNCH_FLAGS)
 

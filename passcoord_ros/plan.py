@@ -49,8 +49,9 @@ PROCESSES_PER_CORE = 4
 #: Realtime ``on_death: drop``: a neighbour silent this long is dropped (agents and monitor).
 DROP_AFTER_S = 2.0
 
-#: The command-line flag of each node parameter spawn sets from one (for the one-line refusals).
-SPAWN_FLAGS = {"t_final": "--t-final", "speed": "--speed", "telemetry_every": "--telemetry-every",
+#: The command-line flag of each node parameter and run option spawn sets from one (for the one-line refusals).
+SPAWN_FLAGS = {"on_death": "--on-death", "only": "--agents", "insecure": "--insecure", "t_final": "--t-final",
+               "speed": "--speed", "telemetry_every": "--telemetry-every",
                "run_id": "--run-id", "priority": "--priority", "drop_probability": "--inject-loss",
                "delay_s": "--inject-delay", "nan_every": "--inject-plant-nan", "noise": "--inject-plant-noise",
                "auth_key_file": "--auth-key", "mode": "--mode", "port": "--foxglove", "bag": "--bag",
@@ -373,13 +374,53 @@ def check_node(node: NodePlan, flags: Mapping[str, str]) -> None:
         raise
 
 
-def _check_options(opts: RunOptions, scn: Scenario) -> None:
+#: A record row is about this many bytes (12 columns of round-trip floats).
+RECORD_ROW_BYTES = 170
+
+
+def check_outputs(scn: Scenario, record: Path | None, bag: Path | None, flags: Mapping[str, str]) -> None:
+    """The record and the bag can be written and fit (a bag is a new directory): before anything starts.
+
+    Each refusal names the flag (``flags["record"]``, ``flags["bag"]``) the path came from.
+    """
+    from .core.bag import bag_budget
+    from .core.files import check_output
+    if record is not None:
+        check_output(record, flags["record"], RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
+    if bag is not None:
+        bag = Path(bag)
+        if bag.is_symlink() and not bag.exists():
+            raise UsageError(f"{flags['bag']}: {bag}: is a dangling symbolic link (a bag is a new directory)")
+        if bag.exists() or bag.is_symlink():
+            raise UsageError(f"{flags['bag']}: {bag}: exists (a bag is a new directory)")
+        check_output(bag, flags["bag"], bag_budget(scn))   # the most the recorder writes
+
+
+def _check_key(opts: RunOptions, flags: Mapping[str, str]) -> None:
+    """A key or ``insecure``, never both; a given key file is one (checked here, not in every agent)."""
+    key_flag = flags.get("auth_key_file", "auth_key")
+    if opts.auth_key and opts.insecure:
+        raise UsageError(f"{flags.get('insecure', 'insecure')}: a run with {key_flag} is signed; "
+                         "give one or the other")
+    if opts.auth_key:
+        from .core.files import read_key
+        try:
+            read_key(opts.auth_key)
+        except UsageError as exc:
+            raise UsageError(f"{key_flag}: {exc}") from None
+
+
+def _check_options(opts: RunOptions, scn: Scenario, flags: Mapping[str, str]) -> None:
+    """The options' own rules, each refusal naming the flag (``flags``) the option came from."""
+    _check_key(opts, flags)
     if opts.on_death not in ON_DEATH:
-        raise UsageError(f"--on-death: must be one of {', '.join(ON_DEATH)} (got {opts.on_death!r})")
+        raise UsageError(f"{flags.get('on_death', 'on_death')}: must be one of {', '.join(ON_DEATH)} "
+                         f"(got {opts.on_death!r})")
     if opts.only:
         unknown = sorted(set(opts.only) - set(scn.ids))
         if unknown:
-            raise UsageError(f"--agents: {unknown} not in {scn.path.name} (agents: {list(scn.ids)})")
+            raise UsageError(f"{flags.get('only', 'only')}: {unknown} not in {scn.path.name} "
+                             f"(agents: {list(scn.ids)})")
         if opts.auth_key and opts.run_id is None:
             # an identity derived from the key alone would be the next run's too: its signed
             # messages, replayed, would count there
@@ -387,7 +428,8 @@ def _check_options(opts: RunOptions, scn: Scenario) -> None:
                              f"(e.g. --run-id {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse one with "
                              "the same key)")
     if opts.foxglove is not None and not 1 <= opts.foxglove <= PORT_MAX:
-        raise UsageError(f"--foxglove: must be a TCP port in [1, {PORT_MAX}] (got {opts.foxglove})")
+        raise UsageError(f"{flags.get('port', 'foxglove')}: must be a TCP port in [1, {PORT_MAX}] "
+                         f"(got {opts.foxglove})")
 
 
 def _run_id(opts: RunOptions, scn: Scenario) -> int:
@@ -536,7 +578,7 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     (((1,), (2,), (3,), (4,)), True)
     """
     opts = options or RunOptions()
-    _check_options(opts, scn)
+    _check_options(opts, scn, flags)
     ids = tuple(opts.only or scn.ids)
     k = choose_groups(len(ids), opts.per_process, opts.mode)
     groups = tuple(tuple(g) for g in agent_groups(scn, ids, k))

@@ -150,14 +150,6 @@ def options_from_args(scn: Scenario, args) -> RunOptions:
     extra = _extra_params(args)
     if getattr(args, "foxglove", None) is not None:
         check_port(args.foxglove)
-    if args.auth_key and getattr(args, "insecure", False):
-        raise UsageError("--insecure: a run with --auth-key is signed; give one or the other")
-    if args.auth_key:
-        from .core.files import read_key
-        try:
-            read_key(args.auth_key)
-        except UsageError as exc:
-            raise UsageError(f"--auth-key: {exc}") from None
     return RunOptions(mode=args.mode, per_process=args.agents_per_process, domain_id=args.domain_id,
                       record=Path(args.record) if args.record else None, speed=args.speed, timeout=args.timeout,
                       on_death=args.on_death, auth_key=Path(args.auth_key) if args.auth_key else None,
