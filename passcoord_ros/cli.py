@@ -9,8 +9,9 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 from .core.errors import (EXIT_FAILED, EXIT_INVALID, EXIT_NOT_CONVERGED, EXIT_OK, ModelError, PasscoordError,
                           ScenarioError, UsageError)
@@ -21,6 +22,62 @@ from .protocol import RUN_ID_LIMIT
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not argparse's usage block
         raise UsageError(f"{self.prog}: {message} (see {self.prog.split()[0]} --help)")
+
+
+def _checked(convert, ok, rule: str):
+    """An argparse type: ``convert`` the text, then require ``ok(value)``; the message says ``rule``."""
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {'an integer' if convert is int else 'a number'}: "
+                                             f"{text!r}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"must be {rule} (got {text})")
+        return value
+    return parse
+
+
+def _in_schema(name: str, convert, ok=None, rule: str = ""):
+    """An argparse type checked against the node parameter ``name``'s range (one schema: node_params)."""
+    param = ALL[name]
+    base = _checked(convert, ok or (lambda v: True), rule)
+
+    def parse(text: str):
+        value = base(text)
+        try:
+            param.check(float(value) if param.kind == "double" else value)
+        except UsageError as exc:
+            raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
+        return value
+    return parse
+
+
+def _range(name: str) -> str:
+    """`` (range [low, high])`` of a node parameter, for --help."""
+    return f" (range {ALL[name].range_text})"
+
+
+_positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive finite number")
+_nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
+_probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
+_positive_int = _checked(int, lambda v: v > 0, "a positive integer")
+_nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
+_fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
+_domain_id = _checked(int, lambda v: DOMAIN_RANGE[0] <= v <= DOMAIN_RANGE[1],
+                      f"a ROS domain id in [{DOMAIN_RANGE[0]}, {DOMAIN_RANGE[1]}]")
+_run_id = _checked(int, lambda v: 0 <= v < RUN_ID_LIMIT, f"an integer in [0, 2**{RUN_ID_LIMIT.bit_length() - 1})")
+_port = _checked(int, lambda v: 1 <= v <= PORT_MAX, f"a TCP port in [1, {PORT_MAX}]")
+
+
+def _id_list(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be agent ids separated by commas (got {text!r})") from None
+    if not ids or min(ids) <= 0 or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"must be distinct positive agent ids (got {text!r})")
+    return ids
 
 
 def _progress_printer(label: str):
@@ -53,6 +110,11 @@ def _warn(scn) -> None:
         print(f"warning: {scn.path.name}: {w}", file=sys.stderr)
 
 
+def check_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord check``'s arguments: the scenario."""
+    parser.add_argument("scenario")
+
+
 def cmd_check(args) -> int:
     """``passcoord check``: validate a scenario, print its checks."""
     from .core.scenario import describe_checks
@@ -71,6 +133,12 @@ def _margin_line(scn) -> str:
         return delay_margin(scn).describe()
     except PasscoordError as exc:       # the loop cannot be linearized, or the network is too large
         return f"delay margin: not computed: {exc}"
+
+
+def optimum_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord optimum``'s arguments: the scenario, ``--json``."""
+    parser.add_argument("scenario")
+    parser.add_argument("--json", action="store_true")
 
 
 def cmd_optimum(args) -> int:
@@ -122,6 +190,27 @@ def _check_outputs(args, scn) -> None:
                   {"record": "--record", "bag": "--bag"})
     if args.plot:
         check_output(args.plot, "--plot")
+
+
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags simulate and spawn share."""
+    parser.add_argument("scenario")
+    parser.add_argument("--t-final", type=_positive_float, metavar="T", help="horizon instead of the scenario's")
+    parser.add_argument("--record", metavar="CSV", help="one row per agent per step")
+    parser.add_argument("--plot", metavar="PNG", help="draw the run")
+    parser.add_argument("--json", action="store_true", help="one JSON summary on stdout")
+
+
+def simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord simulate``'s flags: the run's (``_run_arguments``), the scheme, the delay."""
+    _run_arguments(parser)
+    parser.add_argument("--scheme", choices=("sampled", "split", "batched", "exact"), default="sampled",
+                        help="sampled: the network's own scheme, agent by agent (default); split: the same with "
+                             "external plants held as a plant node holds them; batched: sampled, vectorized over "
+                             "the agents (the same numbers, faster for large networks); exact: the continuous loop")
+    parser.add_argument("--delay-steps", type=_nonnegative_int, default=0, metavar="K",
+                        help="the delayed reference: every agent steps at k with its neighbours' lambda, z of step "
+                             "k - K (their initial values before), as a realtime agent with stale values (default 0)")
 
 
 def cmd_simulate(args) -> int:
@@ -211,6 +300,19 @@ def _margin_json(scn, lin_margin, sim, agrees, why: str) -> dict:
                 simulated=sim.as_dict() if sim else {"margin_steps": None, "note": why, "runs": []})
 
 
+def margin_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord margin``'s flags."""
+    parser.add_argument("scenario")
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout (margin_steps, margin_s, ...)")
+    parser.add_argument("--plot", metavar="PNG", help="draw the error at t_final against the delay, the margin marked")
+    parser.add_argument("--no-simulate", action="store_true",
+                        help="only the linearization (no bisection on delayed simulate runs)")
+    parser.add_argument("--t-final", type=_positive_float, metavar="T",
+                        help="horizon of the simulate runs instead of the scenario's (undecided runs go on longer)")
+    parser.add_argument("--max-order", type=_positive_int, default=None, metavar="N",
+                        help="the largest augmented matrix the search forms (default 2048; its eig costs N^3)")
+
+
 def cmd_margin(args) -> int:
     """``passcoord margin``: the delay margin, from the linearization and from delayed simulate runs.
 
@@ -241,202 +343,9 @@ def cmd_margin(args) -> int:
     return EXIT_OK if lin_margin.status == "bounded" and confirmed else EXIT_NOT_CONVERGED
 
 
-def cmd_spawn(args) -> int:
-    """``passcoord spawn``: run the ROS 2 network on this host."""
-    try:
-        from .spawn import RunFailed, run_spawn
-    except ImportError as exc:
-        raise UsageError(f"spawn needs rclpy (pip install -r requirements.txt): {exc}") from None
-    scn = _load(args.scenario, args.t_final)
-    _check_outputs(args, scn)
-    if not args.json:
-        _warn(scn)
-    tmp = None
-    if args.plot and not args.record:
-        import tempfile
-        tmp = Path(tempfile.mkdtemp(prefix="passcoord-"))
-        args.record = str(tmp / "run.csv")
-    try:
-        try:
-            summary = run_spawn(scn, args)
-        except RunFailed as exc:
-            print(f"spawn: run failed: {exc.reason}", file=sys.stderr)
-            if exc.record is not None:
-                print(f"spawn: record of the steps every agent reached: {exc.record} ({exc.rows} rows)",
-                      file=sys.stderr)
-            print(f"spawn: logs kept in {exc.logs}", file=sys.stderr)
-            return EXIT_FAILED
-        if args.plot:
-            _plot(Path(args.record), args.plot, f"{scn.name} (ROS 2 network, {args.mode})")
-    finally:
-        if tmp:
-            import shutil
-            shutil.rmtree(tmp, ignore_errors=True)
-    extra = f", {summary.mode} over ROS 2, {summary.wall_s:.1f} s wall, {summary.steps_per_s:.0f} steps/s"
-    return _report(summary.to_dict(), scn, args.json, extra)
-
-
-def cmd_plant(args) -> int:
-    """``passcoord plant``: the plant node of one agent, in the foreground, until Ctrl-C."""
-    import os
-    scn = _load(args.scenario)
-    if args.agent not in scn.ids or not scn.agent(args.agent).plant.external:
-        raise UsageError(f"--agent: agent {args.agent}'s plant is not of type topic in {scn.path.name}")
-    if args.domain_id is not None:
-        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
-    from .plant_node import main as plant_main
-    extra = []
-    if args.auth_key:
-        from .core.files import read_key
-        read_key(args.auth_key)
-        extra += ["-p", f"auth_key_file:={Path(args.auth_key).resolve()}"]
-    if args.run_id is not None:
-        extra += ["-p", f"run_id:={args.run_id}"]
-    return plant_main(["--ros-args", "-p", f"scenario:={scn.path}", "-p", f"agent_id:={args.agent}",
-                       "-p", f"mode:={args.mode}", "-p", f"speed:={float(args.speed)}", *extra])
-
-
-def cmd_key(args) -> int:
-    """``passcoord key FILE``: a fresh random key (64 hex digits), mode 0600; an existing file is kept."""
-    import os
-    import secrets
-    path = Path(args.file)
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except FileExistsError:
-        raise UsageError(f"{path}: exists; a key file is never overwritten") from None
-    except OSError as exc:
-        raise UsageError(f"{path}: cannot write: {exc.strerror or exc}") from None
-    with os.fdopen(fd, "w") as f:
-        f.write(secrets.token_hex(32) + "\n")
-    print(f"key: {path} (mode 0600): give it to every part of the run with --auth-key", file=sys.stderr)
-    return EXIT_OK
-
-
-def cmd_plot(args) -> int:
-    """``passcoord plot``: draw a record or a bag."""
-    from .core.plot import plot_record
-    if not Path(args.csv).is_file() and not (Path(args.csv) / "metadata.yaml").is_file():
-        raise UsageError(f"{args.csv}: no such record file or bag directory")
-    try:
-        plot_record(args.csv, args.output)
-    except (ValueError, KeyError) as exc:
-        raise UsageError(f"{args.csv}: not a passcoord record ({exc})") from None
-    print(f"plot: {args.output}", file=sys.stderr)
-    return EXIT_OK
-
-
-def cmd_bench(args) -> int:
-    """``passcoord bench``: the benchmark (docs/BENCHMARK.md)."""
-    from .bench import run_bench
-    return run_bench(args)
-
-
-def _checked(convert, ok, rule: str):
-    """An argparse type: ``convert`` the text, then require ``ok(value)``; the message says ``rule``."""
-    def parse(text: str):
-        try:
-            value = convert(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not {'an integer' if convert is int else 'a number'}: "
-                                             f"{text!r}") from None
-        if not ok(value):
-            raise argparse.ArgumentTypeError(f"must be {rule} (got {text})")
-        return value
-    return parse
-
-
-def _in_schema(name: str, convert, ok=None, rule: str = ""):
-    """An argparse type checked against the node parameter ``name``'s range (one schema: node_params)."""
-    param = ALL[name]
-    base = _checked(convert, ok or (lambda v: True), rule)
-
-    def parse(text: str):
-        value = base(text)
-        try:
-            param.check(float(value) if param.kind == "double" else value)
-        except UsageError as exc:
-            raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
-        return value
-    return parse
-
-
-def _range(name: str) -> str:
-    """`` (range [low, high])`` of a node parameter, for --help."""
-    return f" (range {ALL[name].range_text})"
-
-
-_positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive finite number")
-_nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
-_probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
-_positive_int = _checked(int, lambda v: v > 0, "a positive integer")
-_nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
-_fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
-_domain_id = _checked(int, lambda v: DOMAIN_RANGE[0] <= v <= DOMAIN_RANGE[1],
-                      f"a ROS domain id in [{DOMAIN_RANGE[0]}, {DOMAIN_RANGE[1]}]")
-_run_id = _checked(int, lambda v: 0 <= v < RUN_ID_LIMIT, f"an integer in [0, 2**{RUN_ID_LIMIT.bit_length() - 1})")
-_port = _checked(int, lambda v: 1 <= v <= PORT_MAX, f"a TCP port in [1, {PORT_MAX}]")
-
-
-def _id_list(text: str) -> tuple[int, ...]:
-    try:
-        ids = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be agent ids separated by commas (got {text!r})") from None
-    if not ids or min(ids) <= 0 or len(set(ids)) != len(ids):
-        raise argparse.ArgumentTypeError(f"must be distinct positive agent ids (got {text!r})")
-    return ids
-
-
-def _run_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags simulate and spawn share."""
-    parser.add_argument("scenario")
-    parser.add_argument("--t-final", type=_positive_float, metavar="T", help="horizon instead of the scenario's")
-    parser.add_argument("--record", metavar="CSV", help="one row per agent per step")
-    parser.add_argument("--plot", metavar="PNG", help="draw the run")
-    parser.add_argument("--json", action="store_true", help="one JSON summary on stdout")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The command line of ``passcoord``: every subcommand and flag, with its range."""
-    p = _Parser(prog="passcoord", description="Distributed optimal coordination of passive agents "
-                "(Tang & Yi) on ROS 2.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    c = sub.add_parser("check", help="validate a scenario; print M_i, h_i, gain condition, observer "
-                       "eigenvalues, delay margin")
-    c.add_argument("scenario")
-    c.set_defaults(func=cmd_check)
-
-    o = sub.add_parser("optimum", help="the centralized optimum y*")
-    o.add_argument("scenario")
-    o.add_argument("--json", action="store_true")
-    o.set_defaults(func=cmd_optimum)
-
-    s = sub.add_parser("simulate", help="centralized reference run")
-    _run_arguments(s)
-    s.add_argument("--scheme", choices=("sampled", "split", "batched", "exact"), default="sampled",
-                   help="sampled: the network's own scheme, agent by agent (default); split: the same with "
-                        "external plants held as a plant node holds them; batched: sampled, vectorized over the "
-                        "agents (the same numbers, faster for large networks); exact: the continuous loop")
-    s.add_argument("--delay-steps", type=_nonnegative_int, default=0, metavar="K",
-                   help="the delayed reference: every agent steps at k with its neighbours' lambda, z of step "
-                        "k - K (their initial values before), as a realtime agent with stale values (default 0)")
-    s.set_defaults(func=cmd_simulate)
-
-    mg = sub.add_parser("margin", help="the delay margin: how many steps old the neighbours' values may be")
-    mg.add_argument("scenario")
-    mg.add_argument("--json", action="store_true", help="one JSON object on stdout (margin_steps, margin_s, ...)")
-    mg.add_argument("--plot", metavar="PNG", help="draw the error at t_final against the delay, the margin marked")
-    mg.add_argument("--no-simulate", action="store_true",
-                    help="only the linearization (no bisection on delayed simulate runs)")
-    mg.add_argument("--t-final", type=_positive_float, metavar="T",
-                    help="horizon of the simulate runs instead of the scenario's (undecided runs go on longer)")
-    mg.add_argument("--max-order", type=_positive_int, default=None, metavar="N",
-                    help="the largest augmented matrix the search forms (default 2048; its eig costs N^3)")
-    mg.set_defaults(func=cmd_margin)
-
-    n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")
+def spawn_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord spawn``'s flags: the run's (``_run_arguments``) and the network's."""
+    n = parser
     _run_arguments(n)
     n.add_argument("--mode", choices=MODES, default="lockstep")
     n.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
@@ -491,29 +400,121 @@ def build_parser() -> argparse.ArgumentParser:
                    help="testing: simulated external plants send NaN as every N-th output")
     n.add_argument("--inject-plant-noise", type=_in_schema("noise", float), default=0.0, metavar="S",
                    help="testing: Gaussian noise of standard deviation S on simulated plants' outputs")
-    n.set_defaults(func=cmd_spawn)
 
-    pt = sub.add_parser("plant", help="run an agent's external plant (type: topic) as a stand-in node")
-    pt.add_argument("scenario")
-    pt.add_argument("--agent", type=_positive_int, required=True, metavar="I", help="whose plant")
-    pt.add_argument("--mode", choices=MODES, default="realtime")
-    pt.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
-                    help="realtime: simulated s per wall s" + _range("speed"))
-    pt.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
-                    help=f"ROS domain ({DOMAIN_RANGE[0]}-{DOMAIN_RANGE[1]})")
-    pt.add_argument("--auth-key", metavar="FILE", help="the run's key file (as the agents have it)")
-    pt.add_argument("--run-id", type=_run_id, default=None, metavar="N",
-                    help="the run's identity (as spawn printed it)")
-    pt.set_defaults(func=cmd_plant)
-    k = sub.add_parser("key", help="write a fresh random key file (mode 0600) for runs split across hosts")
-    k.add_argument("file")
-    k.set_defaults(func=cmd_key)
-    pl = sub.add_parser("plot", help="draw a run record (CSV) or bag (spawn --bag)")
-    pl.add_argument("csv")
-    pl.add_argument("-o", "--output", required=True, metavar="PNG")
-    pl.set_defaults(func=cmd_plot)
 
-    b = sub.add_parser("bench", help="benchmark the network against raw rclpy (see docs/BENCHMARK.md)")
+def cmd_spawn(args) -> int:
+    """``passcoord spawn``: run the ROS 2 network on this host."""
+    try:
+        from .spawn import RunFailed, run_spawn
+    except ImportError as exc:
+        raise UsageError(f"spawn needs rclpy (pip install -r requirements.txt): {exc}") from None
+    scn = _load(args.scenario, args.t_final)
+    _check_outputs(args, scn)
+    if not args.json:
+        _warn(scn)
+    tmp = None
+    if args.plot and not args.record:
+        import tempfile
+        tmp = Path(tempfile.mkdtemp(prefix="passcoord-"))
+        args.record = str(tmp / "run.csv")
+    try:
+        try:
+            summary = run_spawn(scn, args)
+        except RunFailed as exc:
+            print(f"spawn: run failed: {exc.reason}", file=sys.stderr)
+            if exc.record is not None:
+                print(f"spawn: record of the steps every agent reached: {exc.record} ({exc.rows} rows)",
+                      file=sys.stderr)
+            print(f"spawn: logs kept in {exc.logs}", file=sys.stderr)
+            return EXIT_FAILED
+        if args.plot:
+            _plot(Path(args.record), args.plot, f"{scn.name} (ROS 2 network, {args.mode})")
+    finally:
+        if tmp:
+            import shutil
+            shutil.rmtree(tmp, ignore_errors=True)
+    extra = f", {summary.mode} over ROS 2, {summary.wall_s:.1f} s wall, {summary.steps_per_s:.0f} steps/s"
+    return _report(summary.to_dict(), scn, args.json, extra)
+
+
+def plant_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord plant``'s flags: whose plant, and the run's mode, speed, domain, key and id."""
+    parser.add_argument("scenario")
+    parser.add_argument("--agent", type=_positive_int, required=True, metavar="I", help="whose plant")
+    parser.add_argument("--mode", choices=MODES, default="realtime")
+    parser.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
+                        help="realtime: simulated s per wall s" + _range("speed"))
+    parser.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
+                        help=f"ROS domain ({DOMAIN_RANGE[0]}-{DOMAIN_RANGE[1]})")
+    parser.add_argument("--auth-key", metavar="FILE", help="the run's key file (as the agents have it)")
+    parser.add_argument("--run-id", type=_run_id, default=None, metavar="N",
+                        help="the run's identity (as spawn printed it)")
+
+
+def cmd_plant(args) -> int:
+    """``passcoord plant``: the plant node of one agent, in the foreground, until Ctrl-C."""
+    import os
+    scn = _load(args.scenario)
+    if args.agent not in scn.ids or not scn.agent(args.agent).plant.external:
+        raise UsageError(f"--agent: agent {args.agent}'s plant is not of type topic in {scn.path.name}")
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    from .plant_node import main as plant_main
+    extra = []
+    if args.auth_key:
+        from .core.files import read_key
+        read_key(args.auth_key)
+        extra += ["-p", f"auth_key_file:={Path(args.auth_key).resolve()}"]
+    if args.run_id is not None:
+        extra += ["-p", f"run_id:={args.run_id}"]
+    return plant_main(["--ros-args", "-p", f"scenario:={scn.path}", "-p", f"agent_id:={args.agent}",
+                       "-p", f"mode:={args.mode}", "-p", f"speed:={float(args.speed)}", *extra])
+
+
+def key_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord key``'s argument: the new key file."""
+    parser.add_argument("file")
+
+
+def cmd_key(args) -> int:
+    """``passcoord key FILE``: a fresh random key (64 hex digits), mode 0600; an existing file is kept."""
+    import os
+    import secrets
+    path = Path(args.file)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        raise UsageError(f"{path}: exists; a key file is never overwritten") from None
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "w") as f:
+        f.write(secrets.token_hex(32) + "\n")
+    print(f"key: {path} (mode 0600): give it to every part of the run with --auth-key", file=sys.stderr)
+    return EXIT_OK
+
+
+def plot_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord plot``'s arguments: the record or bag, ``-o PNG``."""
+    parser.add_argument("csv")
+    parser.add_argument("-o", "--output", required=True, metavar="PNG")
+
+
+def cmd_plot(args) -> int:
+    """``passcoord plot``: draw a record or a bag."""
+    from .core.plot import plot_record
+    if not Path(args.csv).is_file() and not (Path(args.csv) / "metadata.yaml").is_file():
+        raise UsageError(f"{args.csv}: no such record file or bag directory")
+    try:
+        plot_record(args.csv, args.output)
+    except (ValueError, KeyError) as exc:
+        raise UsageError(f"{args.csv}: not a passcoord record ({exc})") from None
+    print(f"plot: {args.output}", file=sys.stderr)
+    return EXIT_OK
+
+
+def bench_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord bench``'s flags (docs/BENCHMARK.md)."""
+    b = parser
     b.add_argument("--sizes", default="4,16,64,128", metavar="N,N,...",
                    help="agent counts of the scale runs (default 4,16,64,128)")
     b.add_argument("--steps", type=_positive_int, default=2000, metavar="N",
@@ -530,7 +531,47 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agents of the large run against simulate (default 1024, the scenario limit; 0 skips it)")
     b.add_argument("--large-steps", type=_positive_int, default=None, metavar="N",
                    help="steps of the large run (default: to t = 45 s, where it converges)")
-    b.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    """``passcoord bench``: the benchmark (docs/BENCHMARK.md)."""
+    from .bench import run_bench
+    return run_bench(args)
+
+
+@dataclass(frozen=True)
+class Verb:
+    """One ``passcoord`` command, as a ros2cli verb: its help line, its flags and what runs it."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+#: The commands, in ``--help`` order: each verb's flags sit beside its run function above.
+VERBS = {
+    "check": Verb("validate a scenario; print M_i, h_i, gain condition, observer eigenvalues, delay margin",
+                  check_arguments, cmd_check),
+    "optimum": Verb("the centralized optimum y*", optimum_arguments, cmd_optimum),
+    "simulate": Verb("centralized reference run", simulate_arguments, cmd_simulate),
+    "margin": Verb("the delay margin: how many steps old the neighbours' values may be", margin_arguments,
+                   cmd_margin),
+    "spawn": Verb("run the ROS 2 network on this machine", spawn_arguments, cmd_spawn),
+    "plant": Verb("run an agent's external plant (type: topic) as a stand-in node", plant_arguments, cmd_plant),
+    "key": Verb("write a fresh random key file (mode 0600) for runs split across hosts", key_arguments, cmd_key),
+    "plot": Verb("draw a run record (CSV) or bag (spawn --bag)", plot_arguments, cmd_plot),
+    "bench": Verb("benchmark the network against raw rclpy (see docs/BENCHMARK.md)", bench_arguments, cmd_bench),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``passcoord``: one subcommand per verb (:data:`VERBS`), each with its flags."""
+    p = _Parser(prog="passcoord", description="Distributed optimal coordination of passive agents "
+                "(Tang & Yi) on ROS 2.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, verb in VERBS.items():
+        verb.add_arguments(sub.add_parser(name, help=verb.help))
+        sub.choices[name].set_defaults(func=verb.run)
     return p
 
 
