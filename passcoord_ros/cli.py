@@ -185,9 +185,8 @@ def _plot(record: Path, png: str, title: str) -> None:
 def _check_outputs(args, scn) -> None:
     """--record, --bag and --plot are writable (and the record and bag fit) before anything starts."""
     from .core.files import check_output
-    from .plan import check_outputs
-    check_outputs(scn, args.record or None, getattr(args, "bag", None) or None,
-                  {"record": "--record", "bag": "--bag"})
+    from .plan import SPAWN_FLAGS, check_outputs
+    check_outputs(scn, args.record or None, getattr(args, "bag", None) or None, SPAWN_FLAGS)
     if args.plot:
         check_output(args.plot, "--plot")
 
@@ -344,62 +343,65 @@ def cmd_margin(args) -> int:
 
 
 def spawn_arguments(parser: argparse.ArgumentParser) -> None:
-    """``passcoord spawn``'s flags: the run's (``_run_arguments``) and the network's."""
-    n = parser
-    _run_arguments(n)
-    n.add_argument("--mode", choices=MODES, default="lockstep")
-    n.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
-                   help="nodes per process (default: 1 for up to 4 per core; beyond, lockstep puts all into one "
-                        "process, realtime one process per core; raised past the discovery limit)")
-    n.add_argument("--no-batch", action="store_true",
-                   help="lockstep: agents sharing a process step one by one (through an in-process queue) "
-                        "instead of as one vectorized batch; the same numbers, slower")
-    n.add_argument("--no-bundles", action="store_true",
-                   help="lockstep, several processes of grouped agents: a message per cut edge and step "
-                        "instead of one bundle per neighbouring process and step; the same numbers, slower")
-    n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
-                   help="ROS domain (default: a free one chosen for this run)")
-    n.add_argument("--priority", type=_fifo_priority, default=None, metavar="P",
-                   help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs "
-                        "CAP_SYS_NICE or ulimit -r)")
-    n.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
-                   help="realtime: simulated seconds per wall second (default 1)" + _range("speed"))
-    n.add_argument("--timeout", type=_positive_float, default=None, metavar="S",
-                   help="wall-clock limit of the run (default: generous, from the horizon)")
-    n.add_argument("--on-death", choices=ON_DEATH, default="stop",
-                   help="realtime: what to do when an agent dies (default stop)")
-    n.add_argument("--auth-key", metavar="FILE",
-                   help="the run's key file, signing every message (default: a fresh random key per run; "
-                        "the parts of a run split across hosts share one: passcoord key FILE)")
-    n.add_argument("--insecure", action="store_true",
-                   help="run without a key: nothing is signed, anyone in the domain can forge the run's "
-                        "messages (takeovers are flagged, not prevented)")
-    n.add_argument("--telemetry-every", type=_in_schema("telemetry_every", int, lambda v: v > 0, "positive"),
-                   default=None, metavar="N", help="publish telemetry every N steps (default: about 20 per "
-                   "simulated second)" + _range("telemetry_every"))
-    n.add_argument("--agents", type=_id_list, default=None, metavar="I,J,...",
-                   help="start only these agents here; the others run on other hosts (same domain)")
-    n.add_argument("--run-id", type=_run_id, default=None, metavar="N",
-                   help="the run's identity (default: a random one; with --agents and a key: required, one fresh N "
-                        "given to every part; --insecure: derived from the scenario's name)")
-    n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
-    n.add_argument("--foxglove", type=_port, nargs="?", const=FOXGLOVE_PORT, default=None, metavar="PORT",
-                   help="serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT "
-                        f"(default {FOXGLOVE_PORT})")
-    n.add_argument("--bag", metavar="DIR", default=None,
-                   help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
-    n.add_argument("--delay-steps", type=_in_schema("neighbour_delay_steps", int), default=0, metavar="K",
-                   help="lockstep: every agent steps k with its neighbours' values of step k - K, the delayed "
-                        "reference (equal to simulate --delay-steps K to the bit)" + _range("neighbour_delay_steps"))
-    n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
-                   help="testing: each agent discards this share of incoming coupling messages")
-    n.add_argument("--inject-delay", type=_in_schema("delay_s", float), default=0.0, metavar="S",
-                   help="testing (realtime): extra delay of incoming coupling messages, seconds" + _range("delay_s"))
-    n.add_argument("--inject-plant-nan", type=_in_schema("nan_every", int, lambda v: v > 0, "positive"),
-                   default=None, metavar="N",
-                   help="testing: simulated external plants send NaN as every N-th output")
-    n.add_argument("--inject-plant-noise", type=_in_schema("noise", float), default=0.0, metavar="S",
-                   help="testing: Gaussian noise of standard deviation S on simulated plants' outputs")
+    """``passcoord spawn``'s flags: the run's (``_run_arguments``) and the network's.
+
+    Each is declared by what it sets (its flag from :data:`~.plan.SPAWN_ARGUMENTS`, the one definition).
+    """
+    from .plan import SPAWN_FLAG
+    _run_arguments(parser)
+
+    def flag(name: str, **how) -> None:
+        parser.add_argument(SPAWN_FLAG[name].flag, **how)
+    flag("mode", choices=MODES, default="lockstep")
+    flag("per_process", type=_positive_int, default=None, metavar="K",
+         help="nodes per process (default: 1 for up to 4 per core; beyond, lockstep puts all into one process, "
+              "realtime one process per core; raised past the discovery limit)")
+    flag("batch", action="store_true",
+         help="lockstep: agents sharing a process step one by one (through an in-process queue) instead of as one "
+              "vectorized batch; the same numbers, slower")
+    flag("bundles", action="store_true",
+         help="lockstep, several processes of grouped agents: a message per cut edge and step instead of one "
+              "bundle per neighbouring process and step; the same numbers, slower")
+    flag("domain_id", type=_domain_id, default=None, metavar="D",
+         help="ROS domain (default: a free one chosen for this run)")
+    flag("priority", type=_fifo_priority, default=None, metavar="P",
+         help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs CAP_SYS_NICE or "
+              "ulimit -r)")
+    flag("speed", type=_in_schema("speed", float), default=1.0,
+         help="realtime: simulated seconds per wall second (default 1)" + _range("speed"))
+    flag("timeout", type=_positive_float, default=None, metavar="S",
+         help="wall-clock limit of the run (default: generous, from the horizon)")
+    flag("on_death", choices=ON_DEATH, default="stop", help="realtime: what to do when an agent dies (default stop)")
+    flag("auth_key", metavar="FILE",
+         help="the run's key file, signing every message (default: a fresh random key per run; the parts of a run "
+              "split across hosts share one: passcoord key FILE)")
+    flag("insecure", action="store_true",
+         help="run without a key: nothing is signed, anyone in the domain can forge the run's messages (takeovers "
+              "are flagged, not prevented)")
+    flag("telemetry_every", type=_in_schema("telemetry_every", int, lambda v: v > 0, "positive"), default=None,
+         metavar="N", help="publish telemetry every N steps (default: about 20 per simulated second)"
+         + _range("telemetry_every"))
+    flag("only", type=_id_list, default=None, metavar="I,J,...",
+         help="start only these agents here; the others run on other hosts (same domain)")
+    flag("run_id", type=_run_id, default=None, metavar="N",
+         help="the run's identity (default: a random one; with --agents and a key: required, one fresh N given to "
+              "every part; --insecure: derived from the scenario's name)")
+    flag("monitor", action="store_true", help="do not start the monitor on this host")
+    flag("foxglove", type=_port, nargs="?", const=FOXGLOVE_PORT, default=None, metavar="PORT",
+         help=f"serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT (default {FOXGLOVE_PORT})")
+    flag("bag", metavar="DIR", default=None,
+         help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
+    flag("neighbour_delay_steps", type=_in_schema("neighbour_delay_steps", int), default=0, metavar="K",
+         help="lockstep: every agent steps k with its neighbours' values of step k - K, the delayed reference "
+              "(equal to simulate --delay-steps K to the bit)" + _range("neighbour_delay_steps"))
+    flag("drop_probability", type=_probability, default=0.0, metavar="P",
+         help="testing: each agent discards this share of incoming coupling messages")
+    flag("delay_s", type=_in_schema("delay_s", float), default=0.0, metavar="S",
+         help="testing (realtime): extra delay of incoming coupling messages, seconds" + _range("delay_s"))
+    flag("nan_every", type=_in_schema("nan_every", int, lambda v: v > 0, "positive"), default=None, metavar="N",
+         help="testing: simulated external plants send NaN as every N-th output")
+    flag("noise", type=_in_schema("noise", float), default=0.0, metavar="S",
+         help="testing: Gaussian noise of standard deviation S on simulated plants' outputs")
 
 
 def cmd_spawn(args) -> int:

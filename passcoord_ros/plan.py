@@ -49,13 +49,74 @@ PROCESSES_PER_CORE = 4
 #: Realtime ``on_death: drop``: a neighbour silent this long is dropped (agents and monitor).
 DROP_AFTER_S = 2.0
 
-#: The command-line flag of each node parameter and run option spawn sets from one (for the one-line refusals).
-SPAWN_FLAGS = {"on_death": "--on-death", "only": "--agents", "insecure": "--insecure", "t_final": "--t-final",
-               "speed": "--speed", "telemetry_every": "--telemetry-every",
-               "run_id": "--run-id", "priority": "--priority", "drop_probability": "--inject-loss",
-               "delay_s": "--inject-delay", "nan_every": "--inject-plant-nan", "noise": "--inject-plant-noise",
-               "auth_key_file": "--auth-key", "mode": "--mode", "port": "--foxglove", "bag": "--bag",
-               "neighbour_delay_steps": "--delay-steps"}
+
+@dataclass(frozen=True)
+class SpawnFlag:
+    """One of ``passcoord spawn``'s flags and what it sets.
+
+    ``option`` is the :class:`RunOptions` field the flag fills; for ``extra_params`` and
+    ``plant_params``, the flag's value is an agent's or a simulated plant's node parameter
+    ``param``. ``param`` is also the node parameter a refusal names the flag by (``--speed``
+    for ``speed``). A ``--no-X`` flag, given, sets its option or parameter False.
+    """
+
+    flag: str
+    option: str | None = None
+    param: str | None = None
+
+    @property
+    def name(self) -> str:
+        """What the flag sets: its node parameter where it goes to a node's own, else its option."""
+        return self.param if self.option in (None, "extra_params", "plant_params") else self.option
+
+    @property
+    def dest(self) -> str:
+        """The attribute argparse gives the flag's value (``--inject-loss``: ``inject_loss``)."""
+        return self.flag[2:].replace("-", "_")
+
+    @property
+    def negated(self) -> bool:
+        """A ``--no-X`` flag: given, it sets its option or parameter False."""
+        return self.flag.startswith("--no-")
+
+
+#: ``passcoord spawn``'s flags, each with what it sets: the one definition. The CLI declares spawn's
+#: flags by these names (``cli.spawn_arguments``), spawn turns them into options by it
+#: (``spawn.options_from_args``), and every refusal names its flag by it (:data:`SPAWN_FLAGS`).
+SPAWN_ARGUMENTS = (
+    SpawnFlag("--t-final", param="t_final"),           # the scenario's horizon, set where it is read
+    SpawnFlag("--record", "record"),
+    SpawnFlag("--json", "quiet"),
+    SpawnFlag("--mode", "mode", "mode"),
+    SpawnFlag("--agents-per-process", "per_process"),
+    SpawnFlag("--no-bundles", "bundles"),
+    SpawnFlag("--domain-id", "domain_id"),
+    SpawnFlag("--speed", "speed", "speed"),
+    SpawnFlag("--timeout", "timeout"),
+    SpawnFlag("--on-death", "on_death"),
+    SpawnFlag("--auth-key", "auth_key", "auth_key_file"),
+    SpawnFlag("--insecure", "insecure"),
+    SpawnFlag("--telemetry-every", "telemetry_every", "telemetry_every"),
+    SpawnFlag("--agents", "only"),
+    SpawnFlag("--run-id", "run_id", "run_id"),
+    SpawnFlag("--no-monitor", "monitor"),
+    SpawnFlag("--foxglove", "foxglove", "port"),
+    SpawnFlag("--bag", "bag", "bag"),
+    # the agents' own parameters, in their command lines' order
+    SpawnFlag("--inject-loss", "extra_params", "drop_probability"),
+    SpawnFlag("--inject-delay", "extra_params", "delay_s"),
+    SpawnFlag("--no-batch", "extra_params", "batch"),
+    SpawnFlag("--delay-steps", "extra_params", "neighbour_delay_steps"),
+    SpawnFlag("--priority", "extra_params", "priority"),
+    # the simulated plants' own
+    SpawnFlag("--inject-plant-nan", "plant_params", "nan_every"),
+    SpawnFlag("--inject-plant-noise", "plant_params", "noise"),
+)
+#: Each of :data:`SPAWN_ARGUMENTS` by what it sets (``SPAWN_FLAG["drop_probability"].flag``: ``--inject-loss``).
+SPAWN_FLAG = {f.name: f for f in SPAWN_ARGUMENTS}
+#: The flag of each run option and node parameter spawn sets from one (for the one-line refusals).
+SPAWN_FLAGS = {name: f.flag for f in SPAWN_ARGUMENTS for name in (f.option, f.param)
+               if name and name not in ("extra_params", "plant_params")}
 
 
 def _frozen(value: Any) -> Any:
@@ -324,7 +385,8 @@ def choose_domain(requested: int | None, environ=os.environ, probe: bool = True)
     ``probe`` False (a launch file): without flag or variable, the middleware's default, 0.
     """
     if requested is not None:
-        return check_domain(requested, "--domain-id"), "--domain-id"
+        flag = SPAWN_FLAGS["domain_id"]
+        return check_domain(requested, flag), flag
     text = environ.get("ROS_DOMAIN_ID", "").strip()
     if text:
         low, high = DOMAIN_RANGE
@@ -338,7 +400,7 @@ def choose_domain(requested: int | None, environ=os.environ, probe: bool = True)
     for d in candidates:
         if not domain_in_use(d):
             return d, "free on this host"
-    raise UsageError("no free ROS domain in 1..101 on this host: give --domain-id or ROS_DOMAIN_ID")
+    raise UsageError(f"no free ROS domain in 1..101 on this host: give {SPAWN_FLAGS['domain_id']} or ROS_DOMAIN_ID")
 
 
 def default_timeout(scn: Scenario, mode: str, speed: float) -> float:
@@ -424,9 +486,10 @@ def _check_options(opts: RunOptions, scn: Scenario, flags: Mapping[str, str]) ->
         if opts.auth_key and opts.run_id is None:
             # an identity derived from the key alone would be the next run's too: its signed
             # messages, replayed, would count there
-            raise UsageError(f"--agents: a run split across hosts needs one fresh --run-id N given to every part "
-                             f"(e.g. --run-id {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse one with "
-                             "the same key)")
+            run_id = flags.get("run_id", "run_id")
+            raise UsageError(f"{flags.get('only', 'only')}: a run split across hosts needs one fresh {run_id} N given "
+                             f"to every part (e.g. {run_id} {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse "
+                             "one with the same key)")
     if opts.foxglove is not None and not 1 <= opts.foxglove <= PORT_MAX:
         raise UsageError(f"{flags.get('port', 'foxglove')}: must be a TCP port in [1, {PORT_MAX}] "
                          f"(got {opts.foxglove})")
@@ -440,13 +503,14 @@ def _run_id(opts: RunOptions, scn: Scenario) -> int:
     return secrets.randbelow(RUN_ID_LIMIT)
 
 
-def _keyed(opts: RunOptions, run_dir: Path) -> tuple[RunOptions, bool]:
+def _keyed(opts: RunOptions, run_dir: Path, flags: Mapping[str, str]) -> tuple[RunOptions, bool]:
     """The options with the run's key file: given, or a fresh one in the run's directory (insecure: none)."""
     if opts.auth_key or opts.insecure:
         return opts, False
     if opts.only:
-        raise UsageError("--agents: the parts of a run split across hosts need one key: give every part the "
-                         "same --auth-key FILE (passcoord key FILE writes one), or --insecure")
+        raise UsageError(f"{flags.get('only', 'only')}: the parts of a run split across hosts need one key: give "
+                         f"every part the same {flags.get('auth_key_file', 'auth_key')} FILE (passcoord key FILE "
+                         f"writes one), or {flags.get('insecure', 'insecure')}")
     return replace(opts, auth_key=Path(run_dir) / RUN_KEY_NAME), True
 
 
@@ -584,7 +648,7 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     groups = tuple(tuple(g) for g in agent_groups(scn, ids, k))
     run_dir = run_dir if run_dir is not None else new_run_dir(scn.name)
     now = time.time() if now is None else now
-    opts, fresh_key = _keyed(opts, run_dir)
+    opts, fresh_key = _keyed(opts, run_dir, flags)
     run_id = _run_id(opts, scn)
     drop = DROP_AFTER_S if opts.mode == "realtime" and opts.on_death == "drop" else 0.0
     monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor else None

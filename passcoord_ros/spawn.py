@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import shutil
 import sys
-from pathlib import Path
 
 from .core.errors import UsageError
 from .core.scenario import Scenario
-from .plan import MAX_PROCESSES, NetworkPlan, RunOptions, forget_key, network_plan
+from .plan import (MAX_PROCESSES, SPAWN_ARGUMENTS, SPAWN_FLAG, SPAWN_FLAGS, NetworkPlan, RunOptions, forget_key,
+                   network_plan)
 from .run_summary import RunSummary
 from .supervisor import Policy, RunFailed, Supervisor
 
@@ -109,29 +109,23 @@ def spawn_network(plan: NetworkPlan | Scenario, policy: Policy = Policy(), signa
     return result
 
 
-def _extra_params(args) -> dict[str, object]:
-    """The agents' parameters of the testing and tuning flags (realtime-only ones refused in lockstep)."""
-    extra: dict[str, object] = {k: v for k, v in (("drop_probability", args.inject_loss),
-                                                  ("delay_s", args.inject_delay)) if v}
-    if getattr(args, "no_batch", False):
-        extra["batch"] = False
-    if getattr(args, "delay_steps", 0):
-        if args.mode != "lockstep":
-            raise UsageError("--delay-steps: lockstep only (a realtime network's values are as old as they come; "
-                             "watch their age against the margin: passcoord margin)")
-        extra["neighbour_delay_steps"] = args.delay_steps
-        extra["batch"] = False     # the delayed inbox steps one agent at a time
-    if getattr(args, "priority", None):
-        if args.mode != "realtime":
-            raise UsageError("--priority: realtime only (lockstep waits for its neighbours, not for the clock)")
-        extra["priority"] = args.priority
-    if args.mode == "lockstep" and (args.inject_loss or args.inject_delay or args.inject_plant_nan):
-        raise UsageError("--inject-loss/--inject-delay/--inject-plant-nan: realtime mode only "
-                         "(lockstep needs every message)")
-    return extra
+def _check_modes(args) -> None:
+    """The flags of one mode only, refused in the other (each refusal naming its flag)."""
+    flag = {name: f.flag for name, f in SPAWN_FLAG.items()}
+
+    def given(name: str):
+        return getattr(args, SPAWN_FLAG[name].dest, None)
+    if given("neighbour_delay_steps") and args.mode != "lockstep":
+        raise UsageError(f"{flag['neighbour_delay_steps']}: lockstep only (a realtime network's values are as old "
+                         "as they come; watch their age against the margin: passcoord margin)")
+    if given("priority") and args.mode != "realtime":
+        raise UsageError(f"{flag['priority']}: realtime only (lockstep waits for its neighbours, not for the clock)")
+    lossy = ("drop_probability", "delay_s", "nan_every")
+    if args.mode == "lockstep" and any(given(name) for name in lossy):
+        raise UsageError(f"{'/'.join(flag[name] for name in lossy)}: realtime mode only (lockstep needs every message)")
 
 
-def check_port(port: int, flag: str = "--foxglove") -> None:
+def check_port(port: int, flag: str = SPAWN_FLAGS["port"]) -> None:
     """The Foxglove bridge's port is free on 127.0.0.1 (else one line naming ``flag``, before anything starts)."""
     import importlib.util
     import socket
@@ -146,19 +140,27 @@ def check_port(port: int, flag: str = "--foxglove") -> None:
 
 
 def options_from_args(scn: Scenario, args) -> RunOptions:
-    """``passcoord spawn``'s flags as :class:`RunOptions` (cross-flag rules checked here)."""
-    extra = _extra_params(args)
+    """``passcoord spawn``'s flags as :class:`RunOptions`, each where :data:`~.plan.SPAWN_ARGUMENTS` says.
+
+    The cross-flag rules are checked here: a flag of the other mode, a busy Foxglove port.
+    """
+    _check_modes(args)
     if getattr(args, "foxglove", None) is not None:
         check_port(args.foxglove)
-    return RunOptions(mode=args.mode, per_process=args.agents_per_process, domain_id=args.domain_id,
-                      record=Path(args.record) if args.record else None, speed=args.speed, timeout=args.timeout,
-                      on_death=args.on_death, auth_key=Path(args.auth_key) if args.auth_key else None,
-                      telemetry_every=args.telemetry_every, quiet=args.json, bag=Path(args.bag) if args.bag else None,
-                      plant_params={k: v for k, v in (("nan_every", args.inject_plant_nan),
-                                                      ("noise", args.inject_plant_noise)) if v},
-                      extra_params=extra, only=tuple(sorted(args.agents)) if args.agents else None,
-                      run_id=args.run_id, monitor=not args.no_monitor, foxglove=getattr(args, "foxglove", None),
-                      insecure=getattr(args, "insecure", False), bundles=not getattr(args, "no_bundles", False))
+    fields: dict[str, object] = {}
+    params: dict[str, dict[str, object]] = {"extra_params": {}, "plant_params": {}}
+    for f in SPAWN_ARGUMENTS:
+        value = getattr(args, f.dest, None)
+        if f.option in params:
+            if value:                     # given: a node parameter of its own
+                params[f.option][f.param] = False if f.negated else value
+        elif f.option is not None and value is not None:
+            fields[f.option] = (not value) if f.negated else (value or None if isinstance(value, str) else value)
+    if params["extra_params"].get("neighbour_delay_steps"):
+        params["extra_params"]["batch"] = False     # the delayed inbox steps one agent at a time
+    if fields.get("only"):
+        fields["only"] = tuple(sorted(fields["only"]))
+    return RunOptions(**fields, **params)
 
 
 def run_spawn(scn: Scenario, args) -> RunSummary:

@@ -87,6 +87,33 @@ def test_launch_and_spawn_plan_every_shipped_scenario_alike(path):
                                     agents_per_process="2"))
 
 
+def test_spawns_flags_are_defined_once_and_each_lands_where_its_definition_says(tmp_path):
+    """The CLI declares exactly plan.SPAWN_ARGUMENTS' flags (and --plot); each lands where it says."""
+    from passcoord_ros.plan import SPAWN_ARGUMENTS, SPAWN_FLAGS
+    parser = build_parser()
+    spawn = parser._subparsers._group_actions[0].choices["spawn"]
+    declared = {a.option_strings[-1] for a in spawn._actions if a.option_strings} - {"--help", "--plot"}
+    assert declared == {f.flag for f in SPAWN_ARGUMENTS}
+    key = tmp_path / "k.key"
+    key.write_text("ab" * 32)
+    key.chmod(0o600)
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    args = parser.parse_args(["spawn", str(scn.path), "--mode", "realtime", "--inject-loss", "0.25", "--inject-delay",
+                              "0.01", "--priority", "10", "--inject-plant-nan", "5", "--inject-plant-noise", "0.5",
+                              "--no-monitor", "--no-bundles", "--no-batch", "--json", "--agents", "3,1", "--run-id",
+                              "7", "--auth-key", str(key), "--on-death", "drop", "--timeout", "9", "--domain-id", "5"])
+    opts = options_from_args(scn, args)
+    assert dict(opts.extra_params) == {"drop_probability": 0.25, "delay_s": 0.01, "batch": False, "priority": 10}
+    assert dict(opts.plant_params) == {"nan_every": 5, "noise": 0.5}
+    assert (opts.monitor, opts.bundles, opts.quiet, opts.only, opts.run_id, opts.auth_key, opts.on_death,
+            opts.timeout, opts.domain_id, opts.mode) == (False, False, True, (1, 3), 7, key, "drop", 9.0, 5,
+                                                         "realtime")
+    assert options_from_args(scn, parser.parse_args(["spawn", str(scn.path)])) == RunOptions()
+    with pytest.raises(UsageError, match="^--inject-loss/--inject-delay/--inject-plant-nan: realtime mode only"):
+        options_from_args(scn, parser.parse_args(["spawn", str(scn.path), "--inject-loss", "0.1"]))
+    assert SPAWN_FLAGS["drop_probability"] == "--inject-loss" and SPAWN_FLAGS["port"] == "--foxglove"
+
+
 def test_the_groups_are_the_graphs_in_both(tmp_path):
     """Grouping by graph.groups (edges kept inside), not by consecutive ids."""
     path = CONFIG / "chua_consensus.yaml"
