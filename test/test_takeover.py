@@ -12,7 +12,7 @@ import math
 
 import pytest
 
-from passcoord_ros.protocol import LOST_GRACE_S, RACE_STREAK, LockstepInbox, RealtimeInbox, Rejected, Sample
+from passcoord_ros.protocol import LOST_GRACE_S, RACE_STREAK, Cause, LockstepInbox, RealtimeInbox, Rejected, Sample
 
 RUN, NOW_WALL = 987_654_321, 1.8e9
 EPOCH = int((NOW_WALL - 5) * 1e6)
@@ -150,7 +150,7 @@ def test_lockstep_race_is_an_impostor_on_the_topic_never_the_agent():
     assert offer(ib, genuine(1), 0.011) == "conflict"
     failure = ib.tick(0.02)
     assert failure is not None and failure.culprit is None
-    assert failure.cause == "impostor" and "agent 1's topic" in failure.detail
+    assert failure.cause is Cause.IMPOSTOR and "agent 1's topic" in failure.detail
     assert ib.nb.impostors == {1}
 
 
@@ -198,7 +198,7 @@ def test_a_signed_replay_of_an_earlier_start_gives_way_to_the_genuine_first_samp
     ib.stepped(0.02)
     # once a step is made, a newer epoch is a restart (lockstep cannot absorb it), named
     assert offer_signed(ib, genuine(1, EPOCH + 10**6), 0.03) == "restarted"
-    assert ib.failure.cause == "restarted" and ib.failure.culprit == 1
+    assert ib.failure.cause is Cause.RESTARTED and ib.failure.culprit == 1
 
 
 def offer_signed(ib, s, now):
