@@ -347,12 +347,12 @@ def spawn_arguments(parser: argparse.ArgumentParser) -> None:
 
     Each is declared by what it sets (its flag from :data:`~.plan.SPAWN_ARGUMENTS`, the one definition).
     """
-    from .plan import SPAWN_FLAG
+    from .plan import SPAWN_FLAG, RunOptions
     _run_arguments(parser)
 
     def flag(name: str, **how) -> None:
         parser.add_argument(SPAWN_FLAG[name].flag, **how)
-    flag("mode", choices=MODES, default="lockstep")
+    flag("mode", choices=MODES, default=RunOptions.mode)
     flag("per_process", type=_positive_int, default=None, metavar="K",
          help="nodes per process (default: 1 for up to 4 per core; beyond, lockstep puts all into one process, "
               "realtime one process per core; raised past the discovery limit)")
@@ -367,11 +367,12 @@ def spawn_arguments(parser: argparse.ArgumentParser) -> None:
     flag("priority", type=_fifo_priority, default=None, metavar="P",
          help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs CAP_SYS_NICE or "
               "ulimit -r)")
-    flag("speed", type=_in_schema("speed", float), default=1.0,
-         help="realtime: simulated seconds per wall second (default 1)" + _range("speed"))
+    flag("speed", type=_in_schema("speed", float), default=RunOptions.speed,
+         help=f"realtime: simulated seconds per wall second (default {RunOptions.speed:g})" + _range("speed"))
     flag("timeout", type=_positive_float, default=None, metavar="S",
          help="wall-clock limit of the run (default: generous, from the horizon)")
-    flag("on_death", choices=ON_DEATH, default="stop", help="realtime: what to do when an agent dies (default stop)")
+    flag("on_death", choices=ON_DEATH, default=RunOptions.on_death,
+         help=f"realtime: what to do when an agent dies (default {RunOptions.on_death})")
     flag("auth_key", metavar="FILE",
          help="the run's key file, signing every message (default: a fresh random key per run; the parts of a run "
               "split across hosts share one: passcoord key FILE)")

@@ -42,9 +42,9 @@ from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, how_it_ende
 #: The launch arguments, their defaults and meaning (``ros2 launch ... --show-args`` prints them).
 LAUNCH_ARGUMENTS = {
     "scenario": ("", "the scenario file (required)"),
-    "mode": ("lockstep", "lockstep or realtime"),
+    "mode": (RunOptions.mode, "lockstep or realtime"),
     "t_final": ("0.0", "horizon in simulated seconds (0: the scenario's)"),
-    "speed": ("1.0", "realtime: simulated seconds per wall second"),
+    "speed": (str(RunOptions.speed), "realtime: simulated seconds per wall second"),
     "agents_per_process": ("0", "agents that share one process (0: chosen as passcoord spawn does)"),
     "run_id": ("-1", "the run's identity (-1: a fresh random one)"),
     "monitor": ("true", "start the monitor"),
