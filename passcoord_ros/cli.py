@@ -9,17 +9,75 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
-from .core.errors import ModelError, PasscoordError, ScenarioError, UsageError
-
-EXIT_OK, EXIT_NOT_CONVERGED, EXIT_INVALID, EXIT_FAILED = 0, 1, 2, 3
+from .core.errors import (EXIT_FAILED, EXIT_INVALID, EXIT_NOT_CONVERGED, EXIT_OK, ModelError, PasscoordError,
+                          ScenarioError, UsageError)
+from .node_params import ALL, DOMAIN_RANGE, FOXGLOVE_PORT, MODES, ON_DEATH, PORT_MAX
+from .protocol import RUN_ID_LIMIT
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not argparse's usage block
         raise UsageError(f"{self.prog}: {message} (see {self.prog.split()[0]} --help)")
+
+
+def _checked(convert, ok, rule: str):
+    """An argparse type: ``convert`` the text, then require ``ok(value)``; the message says ``rule``."""
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {'an integer' if convert is int else 'a number'}: "
+                                             f"{text!r}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"must be {rule} (got {text})")
+        return value
+    return parse
+
+
+def _in_schema(name: str, convert, ok=None, rule: str = ""):
+    """An argparse type checked against the node parameter ``name``'s range (one schema: node_params)."""
+    param = ALL[name]
+    base = _checked(convert, ok or (lambda v: True), rule)
+
+    def parse(text: str):
+        value = base(text)
+        try:
+            param.check(float(value) if param.kind == "double" else value)
+        except UsageError as exc:
+            raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
+        return value
+    return parse
+
+
+def _range(name: str) -> str:
+    """`` (range [low, high])`` of a node parameter, for --help."""
+    return f" (range {ALL[name].range_text})"
+
+
+_positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive finite number")
+_nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
+_probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
+_positive_int = _checked(int, lambda v: v > 0, "a positive integer")
+_nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
+_fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
+_domain_id = _checked(int, lambda v: DOMAIN_RANGE[0] <= v <= DOMAIN_RANGE[1],
+                      f"a ROS domain id in [{DOMAIN_RANGE[0]}, {DOMAIN_RANGE[1]}]")
+_run_id = _checked(int, lambda v: 0 <= v < RUN_ID_LIMIT, f"an integer in [0, 2**{RUN_ID_LIMIT.bit_length() - 1})")
+_port = _checked(int, lambda v: 1 <= v <= PORT_MAX, f"a TCP port in [1, {PORT_MAX}]")
+
+
+def _id_list(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be agent ids separated by commas (got {text!r})") from None
+    if not ids or min(ids) <= 0 or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"must be distinct positive agent ids (got {text!r})")
+    return ids
 
 
 def _progress_printer(label: str):
@@ -52,6 +110,11 @@ def _warn(scn) -> None:
         print(f"warning: {scn.path.name}: {w}", file=sys.stderr)
 
 
+def check_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord check``'s arguments: the scenario."""
+    parser.add_argument("scenario")
+
+
 def cmd_check(args) -> int:
     """``passcoord check``: validate a scenario, print its checks."""
     from .core.scenario import describe_checks
@@ -72,6 +135,12 @@ def _margin_line(scn) -> str:
         return f"delay margin: not computed: {exc}"
 
 
+def optimum_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord optimum``'s arguments: the scenario, ``--json``."""
+    parser.add_argument("scenario")
+    parser.add_argument("--json", action="store_true")
+
+
 def cmd_optimum(args) -> int:
     """``passcoord optimum``: the centralized optimum y*."""
     scn = _load(args.scenario)
@@ -89,6 +158,7 @@ def cmd_optimum(args) -> int:
 
 def _report(summary: dict, scn, as_json: bool, extra: str = "") -> int:
     from .core.simulate import strict
+    from .run_summary import verdict_line
     div = summary.get("divergence")
     if div:
         value = "non-finite" if div["value"] is None else f"{div['value']:g}"
@@ -102,8 +172,7 @@ def _report(summary: dict, scn, as_json: bool, extra: str = "") -> int:
         print(f"{scn.name}: t = {summary['t']:g} s, {summary['steps']} steps{extra}")
         for agent_id, y, ys in zip(summary["ids"], summary["y"], summary["y_star"]):
             print(f"  y_{agent_id} = {y:.8g}   y*_{agent_id} = {ys:.8g}   error {abs(y - ys):.3g}")
-        verdict = "converged" if summary["converged"] else "NOT converged"
-        print(f"max |y_i - y_i*| = {summary['max_abs_error']:.3g} (tolerance {scn.tolerance:g}): {verdict}")
+        print(verdict_line(summary["max_abs_error"], summary["converged"], scn.tolerance))
     return EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
 
 
@@ -113,25 +182,34 @@ def _plot(record: Path, png: str, title: str) -> None:
     print(f"plot: {png}", file=sys.stderr)
 
 
-#: A record row is about this many bytes (12 columns of round-trip floats).
-RECORD_ROW_BYTES = 170
-
-
 def _check_outputs(args, scn) -> None:
-    """--record and --plot are writable (and the record fits) before anything starts."""
-    from .core.bag import bag_budget
+    """--record, --bag and --plot are writable (and the record and bag fit) before anything starts."""
     from .core.files import check_output
-    if args.record:
-        check_output(args.record, "--record", RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
+    from .plan import SPAWN_FLAGS, check_outputs
+    check_outputs(scn, args.record or None, getattr(args, "bag", None) or None, SPAWN_FLAGS)
     if args.plot:
         check_output(args.plot, "--plot")
-    if getattr(args, "bag", None):
-        bag = Path(args.bag)
-        if bag.is_symlink() and not bag.exists():
-            raise UsageError(f"--bag: {bag}: is a dangling symbolic link (a bag is a new directory)")
-        if bag.exists() or bag.is_symlink():
-            raise UsageError(f"--bag: {bag}: exists (a bag is a new directory)")
-        check_output(bag, "--bag", bag_budget(scn))   # the most the recorder writes
+
+
+def _run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags simulate and spawn share."""
+    parser.add_argument("scenario")
+    parser.add_argument("--t-final", type=_positive_float, metavar="T", help="horizon instead of the scenario's")
+    parser.add_argument("--record", metavar="CSV", help="one row per agent per step")
+    parser.add_argument("--plot", metavar="PNG", help="draw the run")
+    parser.add_argument("--json", action="store_true", help="one JSON summary on stdout")
+
+
+def simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord simulate``'s flags: the run's (``_run_arguments``), the scheme, the delay."""
+    _run_arguments(parser)
+    parser.add_argument("--scheme", choices=("sampled", "split", "batched", "exact"), default="sampled",
+                        help="sampled: the network's own scheme, agent by agent (default); split: the same with "
+                             "external plants held as a plant node holds them; batched: sampled, vectorized over "
+                             "the agents (the same numbers, faster for large networks); exact: the continuous loop")
+    parser.add_argument("--delay-steps", type=_nonnegative_int, default=0, metavar="K",
+                        help="the delayed reference: every agent steps at k with its neighbours' lambda, z of step "
+                             "k - K (their initial values before), as a realtime agent with stale values (default 0)")
 
 
 def cmd_simulate(args) -> int:
@@ -221,6 +299,19 @@ def _margin_json(scn, lin_margin, sim, agrees, why: str) -> dict:
                 simulated=sim.as_dict() if sim else {"margin_steps": None, "note": why, "runs": []})
 
 
+def margin_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord margin``'s flags."""
+    parser.add_argument("scenario")
+    parser.add_argument("--json", action="store_true", help="one JSON object on stdout (margin_steps, margin_s, ...)")
+    parser.add_argument("--plot", metavar="PNG", help="draw the error at t_final against the delay, the margin marked")
+    parser.add_argument("--no-simulate", action="store_true",
+                        help="only the linearization (no bisection on delayed simulate runs)")
+    parser.add_argument("--t-final", type=_positive_float, metavar="T",
+                        help="horizon of the simulate runs instead of the scenario's (undecided runs go on longer)")
+    parser.add_argument("--max-order", type=_positive_int, default=None, metavar="N",
+                        help="the largest augmented matrix the search forms (default 2048; its eig costs N^3)")
+
+
 def cmd_margin(args) -> int:
     """``passcoord margin``: the delay margin, from the linearization and from delayed simulate runs.
 
@@ -249,6 +340,69 @@ def cmd_margin(args) -> int:
         _margin_report(scn, lin_margin, sim, agrees, why)
     confirmed = agrees is True or (args.no_simulate and agrees is None)
     return EXIT_OK if lin_margin.status == "bounded" and confirmed else EXIT_NOT_CONVERGED
+
+
+def spawn_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord spawn``'s flags: the run's (``_run_arguments``) and the network's.
+
+    Each is declared by what it sets (its flag from :data:`~.plan.SPAWN_ARGUMENTS`, the one definition).
+    """
+    from .plan import SPAWN_FLAG, RunOptions
+    _run_arguments(parser)
+
+    def flag(name: str, **how) -> None:
+        parser.add_argument(SPAWN_FLAG[name].flag, **how)
+    flag("mode", choices=MODES, default=RunOptions.mode)
+    flag("per_process", type=_positive_int, default=None, metavar="K",
+         help="nodes per process (default: 1 for up to 4 per core; beyond, lockstep puts all into one process, "
+              "realtime one process per core; raised past the discovery limit)")
+    flag("batch", action="store_true",
+         help="lockstep: agents sharing a process step one by one (through an in-process queue) instead of as one "
+              "vectorized batch; the same numbers, slower")
+    flag("bundles", action="store_true",
+         help="lockstep, several processes of grouped agents: a message per cut edge and step instead of one "
+              "bundle per neighbouring process and step; the same numbers, slower")
+    flag("domain_id", type=_domain_id, default=None, metavar="D",
+         help="ROS domain (default: a free one chosen for this run)")
+    flag("priority", type=_fifo_priority, default=None, metavar="P",
+         help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs CAP_SYS_NICE or "
+              "ulimit -r)")
+    flag("speed", type=_in_schema("speed", float), default=RunOptions.speed,
+         help=f"realtime: simulated seconds per wall second (default {RunOptions.speed:g})" + _range("speed"))
+    flag("timeout", type=_positive_float, default=None, metavar="S",
+         help="wall-clock limit of the run (default: generous, from the horizon)")
+    flag("on_death", choices=ON_DEATH, default=RunOptions.on_death,
+         help=f"realtime: what to do when an agent dies (default {RunOptions.on_death})")
+    flag("auth_key", metavar="FILE",
+         help="the run's key file, signing every message (default: a fresh random key per run; the parts of a run "
+              "split across hosts share one: passcoord key FILE)")
+    flag("insecure", action="store_true",
+         help="run without a key: nothing is signed, anyone in the domain can forge the run's messages (takeovers "
+              "are flagged, not prevented)")
+    flag("telemetry_every", type=_in_schema("telemetry_every", int, lambda v: v > 0, "positive"), default=None,
+         metavar="N", help="publish telemetry every N steps (default: about 20 per simulated second)"
+         + _range("telemetry_every"))
+    flag("only", type=_id_list, default=None, metavar="I,J,...",
+         help="start only these agents here; the others run on other hosts (same domain)")
+    flag("run_id", type=_run_id, default=None, metavar="N",
+         help="the run's identity (default: a random one; with --agents and a key: required, one fresh N given to "
+              "every part; --insecure: derived from the scenario's name)")
+    flag("monitor", action="store_true", help="do not start the monitor on this host")
+    flag("foxglove", type=_port, nargs="?", const=FOXGLOVE_PORT, default=None, metavar="PORT",
+         help=f"serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT (default {FOXGLOVE_PORT})")
+    flag("bag", metavar="DIR", default=None,
+         help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
+    flag("neighbour_delay_steps", type=_in_schema("neighbour_delay_steps", int), default=0, metavar="K",
+         help="lockstep: every agent steps k with its neighbours' values of step k - K, the delayed reference "
+              "(equal to simulate --delay-steps K to the bit)" + _range("neighbour_delay_steps"))
+    flag("drop_probability", type=_probability, default=0.0, metavar="P",
+         help="testing: each agent discards this share of incoming coupling messages")
+    flag("delay_s", type=_in_schema("delay_s", float), default=0.0, metavar="S",
+         help="testing (realtime): extra delay of incoming coupling messages, seconds" + _range("delay_s"))
+    flag("nan_every", type=_in_schema("nan_every", int, lambda v: v > 0, "positive"), default=None, metavar="N",
+         help="testing: simulated external plants send NaN as every N-th output")
+    flag("noise", type=_in_schema("noise", float), default=0.0, metavar="S",
+         help="testing: Gaussian noise of standard deviation S on simulated plants' outputs")
 
 
 def cmd_spawn(args) -> int:
@@ -282,8 +436,22 @@ def cmd_spawn(args) -> int:
         if tmp:
             import shutil
             shutil.rmtree(tmp, ignore_errors=True)
-    extra = f", {summary['mode']} over ROS 2, {summary['wall_s']:.1f} s wall, {summary['steps_per_s']:.0f} steps/s"
-    return _report(summary, scn, args.json, extra)
+    extra = f", {summary.mode} over ROS 2, {summary.wall_s:.1f} s wall, {summary.steps_per_s:.0f} steps/s"
+    return _report(summary.to_dict(), scn, args.json, extra)
+
+
+def plant_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord plant``'s flags: whose plant, and the run's mode, speed, domain, key and id."""
+    parser.add_argument("scenario")
+    parser.add_argument("--agent", type=_positive_int, required=True, metavar="I", help="whose plant")
+    parser.add_argument("--mode", choices=MODES, default="realtime")
+    parser.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
+                        help="realtime: simulated s per wall s" + _range("speed"))
+    parser.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
+                        help=f"ROS domain ({DOMAIN_RANGE[0]}-{DOMAIN_RANGE[1]})")
+    parser.add_argument("--auth-key", metavar="FILE", help="the run's key file (as the agents have it)")
+    parser.add_argument("--run-id", type=_run_id, default=None, metavar="N",
+                        help="the run's identity (as spawn printed it)")
 
 
 def cmd_plant(args) -> int:
@@ -306,6 +474,11 @@ def cmd_plant(args) -> int:
                        "-p", f"mode:={args.mode}", "-p", f"speed:={float(args.speed)}", *extra])
 
 
+def key_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord key``'s argument: the new key file."""
+    parser.add_argument("file")
+
+
 def cmd_key(args) -> int:
     """``passcoord key FILE``: a fresh random key (64 hex digits), mode 0600; an existing file is kept."""
     import os
@@ -323,6 +496,12 @@ def cmd_key(args) -> int:
     return EXIT_OK
 
 
+def plot_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord plot``'s arguments: the record or bag, ``-o PNG``."""
+    parser.add_argument("csv")
+    parser.add_argument("-o", "--output", required=True, metavar="PNG")
+
+
 def cmd_plot(args) -> int:
     """``passcoord plot``: draw a record or a bag."""
     from .core.plot import plot_record
@@ -336,193 +515,9 @@ def cmd_plot(args) -> int:
     return EXIT_OK
 
 
-def cmd_bench(args) -> int:
-    """``passcoord bench``: the benchmark (docs/BENCHMARK.md)."""
-    from .bench import run_bench
-    return run_bench(args)
-
-
-def _checked(convert, ok, rule: str):
-    """An argparse type: ``convert`` the text, then require ``ok(value)``; the message says ``rule``."""
-    def parse(text: str):
-        try:
-            value = convert(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not {'an integer' if convert is int else 'a number'}: "
-                                             f"{text!r}") from None
-        if not ok(value):
-            raise argparse.ArgumentTypeError(f"must be {rule} (got {text})")
-        return value
-    return parse
-
-
-def _in_schema(name: str, convert, ok=None, rule: str = ""):
-    """An argparse type checked against the node parameter ``name``'s range (one schema: node_params)."""
-    from .node_params import ALL
-    param = ALL[name]
-    base = _checked(convert, ok or (lambda v: True), rule)
-
-    def parse(text: str):
-        value = base(text)
-        try:
-            param.check(float(value) if param.kind == "double" else value)
-        except UsageError as exc:
-            raise argparse.ArgumentTypeError(str(exc).split(": ", 1)[-1]) from None
-        return value
-    return parse
-
-
-def _range(name: str) -> str:
-    """`` (range [low, high])`` of a node parameter, for --help."""
-    from .node_params import ALL
-    return f" (range {ALL[name].range_text})"
-
-
-_positive_float = _checked(float, lambda v: 0 < v < float("inf"), "a positive finite number")
-_nonnegative_float = _checked(float, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
-_probability = _checked(float, lambda v: 0 <= v < 1, "a probability in [0, 1)")
-_positive_int = _checked(int, lambda v: v > 0, "a positive integer")
-_nonnegative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
-_fifo_priority = _checked(int, lambda v: 1 <= v <= 99, "an integer from 1 to 99")
-_domain_id = _checked(int, lambda v: 0 <= v <= 232, "a ROS domain id in [0, 232]")
-
-
-def _id_list(text: str) -> tuple[int, ...]:
-    try:
-        ids = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be agent ids separated by commas (got {text!r})") from None
-    if not ids or min(ids) <= 0 or len(set(ids)) != len(ids):
-        raise argparse.ArgumentTypeError(f"must be distinct positive agent ids (got {text!r})")
-    return ids
-
-
-def _run_arguments(parser: argparse.ArgumentParser) -> None:
-    """The flags simulate and spawn share."""
-    parser.add_argument("scenario")
-    parser.add_argument("--t-final", type=_positive_float, metavar="T", help="horizon instead of the scenario's")
-    parser.add_argument("--record", metavar="CSV", help="one row per agent per step")
-    parser.add_argument("--plot", metavar="PNG", help="draw the run")
-    parser.add_argument("--json", action="store_true", help="one JSON summary on stdout")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The command line of ``passcoord``: every subcommand and flag, with its range."""
-    p = _Parser(prog="passcoord", description="Distributed optimal coordination of passive agents "
-                "(Tang & Yi) on ROS 2.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    c = sub.add_parser("check", help="validate a scenario; print M_i, h_i, gain condition, observer "
-                       "eigenvalues, delay margin")
-    c.add_argument("scenario")
-    c.set_defaults(func=cmd_check)
-
-    o = sub.add_parser("optimum", help="the centralized optimum y*")
-    o.add_argument("scenario")
-    o.add_argument("--json", action="store_true")
-    o.set_defaults(func=cmd_optimum)
-
-    s = sub.add_parser("simulate", help="centralized reference run")
-    _run_arguments(s)
-    s.add_argument("--scheme", choices=("sampled", "split", "batched", "exact"), default="sampled",
-                   help="sampled: the network's own scheme, agent by agent (default); split: the same with "
-                        "external plants held as a plant node holds them; batched: sampled, vectorized over the "
-                        "agents (the same numbers, faster for large networks); exact: the continuous loop")
-    s.add_argument("--delay-steps", type=_nonnegative_int, default=0, metavar="K",
-                   help="the delayed reference: every agent steps at k with its neighbours' lambda, z of step "
-                        "k - K (their initial values before), as a realtime agent with stale values (default 0)")
-    s.set_defaults(func=cmd_simulate)
-
-    mg = sub.add_parser("margin", help="the delay margin: how many steps old the neighbours' values may be")
-    mg.add_argument("scenario")
-    mg.add_argument("--json", action="store_true", help="one JSON object on stdout (margin_steps, margin_s, ...)")
-    mg.add_argument("--plot", metavar="PNG", help="draw the error at t_final against the delay, the margin marked")
-    mg.add_argument("--no-simulate", action="store_true",
-                    help="only the linearization (no bisection on delayed simulate runs)")
-    mg.add_argument("--t-final", type=_positive_float, metavar="T",
-                    help="horizon of the simulate runs instead of the scenario's (undecided runs go on longer)")
-    mg.add_argument("--max-order", type=_positive_int, default=None, metavar="N",
-                    help="the largest augmented matrix the search forms (default 2048; its eig costs N^3)")
-    mg.set_defaults(func=cmd_margin)
-
-    n = sub.add_parser("spawn", help="run the ROS 2 network on this machine")
-    _run_arguments(n)
-    n.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
-    n.add_argument("--agents-per-process", type=_positive_int, default=None, metavar="K",
-                   help="nodes per process (default: 1 for up to 4 per core; beyond, lockstep puts all into one "
-                        "process, realtime one process per core; raised past the discovery limit)")
-    n.add_argument("--no-batch", action="store_true",
-                   help="lockstep: agents sharing a process step one by one (through an in-process queue) "
-                        "instead of as one vectorized batch; the same numbers, slower")
-    n.add_argument("--no-bundles", action="store_true",
-                   help="lockstep, several processes of grouped agents: a message per cut edge and step "
-                        "instead of one bundle per neighbouring process and step; the same numbers, slower")
-    n.add_argument("--domain-id", type=_domain_id, default=None, metavar="D",
-                   help="ROS domain (default: a free one chosen for this run)")
-    n.add_argument("--priority", type=_fifo_priority, default=None, metavar="P",
-                   help="realtime: run the agent processes under SCHED_FIFO at priority P (1-99; needs "
-                        "CAP_SYS_NICE or ulimit -r)")
-    n.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
-                   help="realtime: simulated seconds per wall second (default 1)" + _range("speed"))
-    n.add_argument("--timeout", type=_positive_float, default=None, metavar="S",
-                   help="wall-clock limit of the run (default: generous, from the horizon)")
-    n.add_argument("--on-death", choices=("stop", "restart", "drop"), default="stop",
-                   help="realtime: what to do when an agent dies (default stop)")
-    n.add_argument("--auth-key", metavar="FILE",
-                   help="the run's key file, signing every message (default: a fresh random key per run; "
-                        "the parts of a run split across hosts share one: passcoord key FILE)")
-    n.add_argument("--insecure", action="store_true",
-                   help="run without a key: nothing is signed, anyone in the domain can forge the run's "
-                        "messages (takeovers are flagged, not prevented)")
-    n.add_argument("--telemetry-every", type=_in_schema("telemetry_every", int, lambda v: v > 0, "positive"),
-                   default=None, metavar="N", help="publish telemetry every N steps (default: about 20 per "
-                   "simulated second)" + _range("telemetry_every"))
-    n.add_argument("--agents", type=_id_list, default=None, metavar="I,J,...",
-                   help="start only these agents here; the others run on other hosts (same domain)")
-    n.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
-                   default=None, metavar="N",
-                   help="the run's identity (default: a random one; with --agents and a key: required, one fresh N "
-                        "given to every part; --insecure: derived from the scenario's name)")
-    n.add_argument("--no-monitor", action="store_true", help="do not start the monitor on this host")
-    n.add_argument("--foxglove", type=_checked(int, lambda v: 1 <= v <= 65535, "a TCP port in [1, 65535]"),
-                   nargs="?", const=8765, default=None, metavar="PORT",
-                   help="serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT (default 8765)")
-    n.add_argument("--bag", metavar="DIR", default=None,
-                   help="record every topic of the run as a rosbag2 (MCAP storage) in DIR (a new directory)")
-    n.add_argument("--delay-steps", type=_in_schema("neighbour_delay_steps", int), default=0, metavar="K",
-                   help="lockstep: every agent steps k with its neighbours' values of step k - K, the delayed "
-                        "reference (equal to simulate --delay-steps K to the bit)" + _range("neighbour_delay_steps"))
-    n.add_argument("--inject-loss", type=_probability, default=0.0, metavar="P",
-                   help="testing: each agent discards this share of incoming coupling messages")
-    n.add_argument("--inject-delay", type=_in_schema("delay_s", float), default=0.0, metavar="S",
-                   help="testing (realtime): extra delay of incoming coupling messages, seconds" + _range("delay_s"))
-    n.add_argument("--inject-plant-nan", type=_in_schema("nan_every", int, lambda v: v > 0, "positive"),
-                   default=None, metavar="N",
-                   help="testing: simulated external plants send NaN as every N-th output")
-    n.add_argument("--inject-plant-noise", type=_in_schema("noise", float), default=0.0, metavar="S",
-                   help="testing: Gaussian noise of standard deviation S on simulated plants' outputs")
-    n.set_defaults(func=cmd_spawn)
-
-    pt = sub.add_parser("plant", help="run an agent's external plant (type: topic) as a stand-in node")
-    pt.add_argument("scenario")
-    pt.add_argument("--agent", type=_positive_int, required=True, metavar="I", help="whose plant")
-    pt.add_argument("--mode", choices=("lockstep", "realtime"), default="realtime")
-    pt.add_argument("--speed", type=_in_schema("speed", float), default=1.0,
-                    help="realtime: simulated s per wall s" + _range("speed"))
-    pt.add_argument("--domain-id", type=_domain_id, default=None, metavar="D", help="ROS domain (0-232)")
-    pt.add_argument("--auth-key", metavar="FILE", help="the run's key file (as the agents have it)")
-    pt.add_argument("--run-id", type=_checked(int, lambda v: 0 <= v < 2 ** 48, "an integer in [0, 2**48)"),
-                    default=None, metavar="N", help="the run's identity (as spawn printed it)")
-    pt.set_defaults(func=cmd_plant)
-    k = sub.add_parser("key", help="write a fresh random key file (mode 0600) for runs split across hosts")
-    k.add_argument("file")
-    k.set_defaults(func=cmd_key)
-    pl = sub.add_parser("plot", help="draw a run record (CSV) or bag (spawn --bag)")
-    pl.add_argument("csv")
-    pl.add_argument("-o", "--output", required=True, metavar="PNG")
-    pl.set_defaults(func=cmd_plot)
-
-    b = sub.add_parser("bench", help="benchmark the network against raw rclpy (see docs/BENCHMARK.md)")
+def bench_arguments(parser: argparse.ArgumentParser) -> None:
+    """``passcoord bench``'s flags (docs/BENCHMARK.md)."""
+    b = parser
     b.add_argument("--sizes", default="4,16,64,128", metavar="N,N,...",
                    help="agent counts of the scale runs (default 4,16,64,128)")
     b.add_argument("--steps", type=_positive_int, default=2000, metavar="N",
@@ -539,7 +534,47 @@ def build_parser() -> argparse.ArgumentParser:
                    help="agents of the large run against simulate (default 1024, the scenario limit; 0 skips it)")
     b.add_argument("--large-steps", type=_positive_int, default=None, metavar="N",
                    help="steps of the large run (default: to t = 45 s, where it converges)")
-    b.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    """``passcoord bench``: the benchmark (docs/BENCHMARK.md)."""
+    from .bench import run_bench
+    return run_bench(args)
+
+
+@dataclass(frozen=True)
+class Verb:
+    """One ``passcoord`` command, as a ros2cli verb: its help line, its flags and what runs it."""
+
+    help: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+#: The commands, in ``--help`` order: each verb's flags sit beside its run function above.
+VERBS = {
+    "check": Verb("validate a scenario; print M_i, h_i, gain condition, observer eigenvalues, delay margin",
+                  check_arguments, cmd_check),
+    "optimum": Verb("the centralized optimum y*", optimum_arguments, cmd_optimum),
+    "simulate": Verb("centralized reference run", simulate_arguments, cmd_simulate),
+    "margin": Verb("the delay margin: how many steps old the neighbours' values may be", margin_arguments,
+                   cmd_margin),
+    "spawn": Verb("run the ROS 2 network on this machine", spawn_arguments, cmd_spawn),
+    "plant": Verb("run an agent's external plant (type: topic) as a stand-in node", plant_arguments, cmd_plant),
+    "key": Verb("write a fresh random key file (mode 0600) for runs split across hosts", key_arguments, cmd_key),
+    "plot": Verb("draw a run record (CSV) or bag (spawn --bag)", plot_arguments, cmd_plot),
+    "bench": Verb("benchmark the network against raw rclpy (see docs/BENCHMARK.md)", bench_arguments, cmd_bench),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``passcoord``: one subcommand per verb (:data:`VERBS`), each with its flags."""
+    p = _Parser(prog="passcoord", description="Distributed optimal coordination of passive agents "
+                "(Tang & Yi) on ROS 2.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, verb in VERBS.items():
+        verb.add_arguments(sub.add_parser(name, help=verb.help))
+        sub.choices[name].set_defaults(func=verb.run)
     return p
 
 

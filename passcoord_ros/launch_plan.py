@@ -1,7 +1,7 @@
 """What ``launch/network.launch.py`` starts and when it ends, computed without ``launch`` (not on PyPI).
 
 The launch file builds the same :class:`~.plan.NetworkPlan` as ``passcoord spawn`` (from its
-launch arguments instead of flags), turns each :class:`NodeSpec` into a ``launch_ros`` Node,
+launch arguments instead of flags), turns each :class:`~.plan.NodePlan` into a ``launch_ros`` Node,
 and asks a :class:`LaunchEnd` at every process exit whether the launch ends now. Its rules are
 spawn's (the :class:`~.supervisor.Supervisor`'s culprit, record and summary, imported):
 
@@ -29,22 +29,22 @@ import os
 import shutil
 import signal
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
-from .cli import EXIT_FAILED, EXIT_NOT_CONVERGED, EXIT_OK, RECORD_ROW_BYTES
-from .core.errors import PasscoordError, UsageError
+from .core.errors import EXIT_FAILED, PasscoordError, UsageError
 from .core.scenario import load_scenario
-from .plan import FOXGLOVE_PORT, NetworkPlan, RunOptions, forget_key, network_plan
-from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, final_rows, how_it_ended, verdict_line
+from .node_params import FOXGLOVE_PORT, PORT_MAX
+from .plan import NetworkPlan, NodePlan, RunOptions, check_outputs, forget_key, network_plan
+from .run_summary import final_rows
+from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, how_it_ended, stop_reason
 
 #: The launch arguments, their defaults and meaning (``ros2 launch ... --show-args`` prints them).
 LAUNCH_ARGUMENTS = {
     "scenario": ("", "the scenario file (required)"),
-    "mode": ("lockstep", "lockstep or realtime"),
+    "mode": (RunOptions.mode, "lockstep or realtime"),
     "t_final": ("0.0", "horizon in simulated seconds (0: the scenario's)"),
-    "speed": ("1.0", "realtime: simulated seconds per wall second"),
+    "speed": (str(RunOptions.speed), "realtime: simulated seconds per wall second"),
     "agents_per_process": ("0", "agents that share one process (0: chosen as passcoord spawn does)"),
     "run_id": ("-1", "the run's identity (-1: a fresh random one)"),
     "monitor": ("true", "start the monitor"),
@@ -59,23 +59,14 @@ LAUNCH_ARGUMENTS = {
 #: The launch argument each node parameter comes from (for the one-line refusals).
 LAUNCH_FLAGS = {name: f"launch argument {arg}" for name, arg in (
     ("t_final", "t_final"), ("speed", "speed"), ("mode", "mode"), ("run_id", "run_id"),
-    ("telemetry_every", "telemetry_every"), ("auth_key_file", "auth_key"), ("bag", "bag"), ("port", "foxglove"))}
+    ("telemetry_every", "telemetry_every"), ("auth_key_file", "auth_key"), ("bag", "bag"), ("port", "foxglove"),
+    ("insecure", "insecure"), ("record", "record"))}
 
 #: The run's summary in its directory, named in the launch's last line.
 SUMMARY_NAME = "summary.json"
 #: The signals a launch takes as a stop of the run: spawn's (Ctrl-C, SIGTERM, SIGHUP).
 LAUNCH_STOP_SIGNALS = STOP_SIGNALS
 _TRUE, _FALSE = ("true", "1", "yes"), ("false", "0", "no")
-
-
-@dataclass(frozen=True)
-class NodeSpec:
-    """A ``launch_ros.actions.Node`` as plain data: executable, parameters, how messages name it."""
-
-    executable: str                      # agent_node, monitor_node, plant_node, bag_node, foxglove_node
-    parameters: dict = field(default_factory=dict)
-    label: str = ""
-    role: str = "agents"
 
 
 def _number(args: Mapping[str, str], name: str, kind):
@@ -106,27 +97,15 @@ def _foxglove(args: Mapping[str, str]) -> int | None:
     if text in _TRUE:
         return FOXGLOVE_PORT
     port = _number(args, "foxglove", int)
-    if not 1 <= port <= 65535:
-        raise UsageError(f"foxglove:={port}: must be a TCP port in [1, 65535], true or ''")
+    if not 1 <= port <= PORT_MAX:
+        raise UsageError(f"foxglove:={port}: must be a TCP port in [1, {PORT_MAX}], true or ''")
     return port
 
 
 def _check_outputs(opts: RunOptions, scn) -> None:
     """The record and the bag can be written, the bridge's port is free: as spawn checks, before anything starts."""
-    from .core.bag import bag_budget
-    from .core.files import check_output, read_key
     from .spawn import check_port
-    if opts.auth_key is not None:   # as spawn does: a bad key ends the start here, not in every agent
-        try:
-            read_key(opts.auth_key)
-        except UsageError as exc:
-            raise UsageError(f"launch argument auth_key: {exc}") from None
-    if opts.record is not None:
-        check_output(opts.record, "launch argument record", RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
-    if opts.bag is not None:
-        if opts.bag.exists() or opts.bag.is_symlink():
-            raise UsageError(f"bag:={opts.bag}: exists (a bag is a new directory)")
-        check_output(opts.bag, "launch argument bag", bag_budget(scn))
+    check_outputs(scn, opts.record, opts.bag, LAUNCH_FLAGS)
     if opts.foxglove is not None:
         check_port(opts.foxglove, "launch argument foxglove")
 
@@ -156,23 +135,16 @@ def launch_plan(args: Mapping[str, str]) -> NetworkPlan:
                       telemetry_every=every or None, auth_key=_text(args, "auth_key") or None,
                       bag=_text(args, "bag") or None, insecure=_flag(args, "insecure"),
                       record=Path(record).absolute() if record else None, foxglove=_foxglove(args))
-    if opts.insecure and opts.auth_key:
-        raise UsageError("insecure:=true: a run with auth_key:= is signed; give one or the other")
     _check_outputs(opts, scn)
     return network_plan(scn, opts, probe_domain=False, flags=LAUNCH_FLAGS)
 
 
-def node_specs(plan: NetworkPlan) -> list[NodeSpec]:
-    """The plan's processes as launch specs, in start order."""
-    return [NodeSpec(n.executable, n.parameters, n.label, n.role) for n in plan.nodes]
-
-
 def network_nodes(scenario: str, mode: str = "lockstep", t_final: float = 0.0, speed: float = 1.0,
-                  agents_per_process: int = 0, run_id: int = -1, monitor: bool = True) -> list[NodeSpec]:
+                  agents_per_process: int = 0, run_id: int = -1, monitor: bool = True) -> tuple[NodePlan, ...]:
     """The launch's processes for these arguments (see :func:`launch_plan`)."""
-    return node_specs(launch_plan({"scenario": scenario, "mode": mode, "t_final": str(t_final),
-                                   "speed": str(speed), "agents_per_process": str(agents_per_process),
-                                   "run_id": str(run_id), "monitor": str(monitor).lower()}))
+    return launch_plan({"scenario": scenario, "mode": mode, "t_final": str(t_final), "speed": str(speed),
+                        "agents_per_process": str(agents_per_process), "run_id": str(run_id),
+                        "monitor": str(monitor).lower()}).nodes
 
 
 #: After the agents have ended, the monitor's time to say its verdict before the launch ends anyway.
@@ -250,29 +222,20 @@ class LaunchEnd:
             elif not self.agents and was_agent:
                 actions.append(("shutdown_in", MONITOR_GRACE_S))
         elif child.role == "recorder":
-            self._recorder_closed(child, returncode)
+            self.supervisor.recorder_closed(child, returncode)
         return actions + self._end_if_gone()
 
     def _judge(self, child, returncode: int) -> list[tuple[str, object]]:
         """Spawn's rules for a process that ended before the run did."""
         sup = self.supervisor
-        if child.role == "recorder":       # whatever ended it: a bag with a hole is no record of the run
-            sup._side_child_ended(child, returncode)
+        if child.role == "recorder":
+            sup.recorder_ended(child, returncode)
         elif returncode != 0 and child.role in ("agents", "plant"):
-            sup.failure = sup._culprit(child, how_it_ended(returncode))
+            sup.failure = sup.culprit(child, how_it_ended(returncode))
         elif returncode != 0:              # the monitor, the bridge: they only watch
             return [("log", f"launch: the {child.label} died ({how_it_ended(returncode)}); the run goes on "
                      "without it (the verdict comes from the agents' records)")]
         return []
-
-    def _recorder_closed(self, child, returncode: int) -> None:
-        """The recorder, stopped at the end: a full disk left the bag incomplete, or it could not close it."""
-        from .core.bag import BAG_INCOMPLETE
-        sup = self.supervisor
-        if returncode == BAG_INCOMPLETE:
-            sup.bag_incomplete = "the disk filled: the bag is readable up to its last complete chunk"
-        elif returncode != 0 and not sup.failure and not self.interruption:
-            sup.failure = sup._recorder_failure(f"could not close it ({how_it_ended(returncode)})", child)
 
     def launched(self, label: str, will_start: bool) -> list[tuple[str, object]]:
         """A node's action ran: its process starts, or never will (the launch was already shutting down)."""
@@ -296,6 +259,8 @@ class LaunchEnd:
         """
         if not self.ended:
             self.ended, self.interruption = True, how
+            if not self.failure:       # what ends the run from here on is no failure of its own
+                self.supervisor.failure = stop_reason(how)
         return self._end_if_gone()
 
     def _end_if_gone(self) -> list[tuple[str, object]]:
@@ -314,10 +279,6 @@ class LaunchEnd:
     def _finish(self) -> tuple[str, int]:
         """Collect the run as spawn does, write the summary, and the last line with its exit status."""
         sup = self.supervisor
-        if self.interruption and not sup.failure:
-            how = self.interruption
-            sup.failure = "interrupted (Ctrl-C)" if how == "SIGINT" else \
-                f"stopped by {how}" if how.startswith("SIG") else f"stopped: {how}"
         wall = time.monotonic() - self.started
         try:
             outcome = sup.collect(wall, self.interruption)
@@ -327,12 +288,11 @@ class LaunchEnd:
             return self._written({"status": "failed", "reason": f"the run ended without a verdict: {exc}"},
                                  EXIT_FAILED, f"run ended without a verdict: {exc}; parts in {self.plan.run_dir}")
         summary = outcome.summary
-        code = EXIT_OK if summary["converged"] else EXIT_NOT_CONVERGED
-        facts = dict(summary, status="converged" if code == EXIT_OK else "not converged",
+        facts = dict(summary.to_dict(), status=summary.status,
                      record=str(self.plan.record) if self.plan.record else None)
-        line = (f"{self.plan.scenario.name}: t = {summary['t']:g} s, {summary['steps']} steps: "
-                + verdict_line(summary, self.plan.scenario.tolerance))
-        out = self._written(facts, code, line)
+        line = (f"{self.plan.scenario.name}: t = {summary.t:g} s, {summary.steps} steps: "
+                + summary.verdict(self.plan.scenario.tolerance))
+        out = self._written(facts, summary.exit_code, line)
         self._clean_up()
         return out
 
@@ -404,10 +364,3 @@ def live_children(pid: int | None = None) -> list[int] | None:
         if int(ppid) == parent and state != "Z":
             found.append(int(entry.name))
     return found
-
-
-def prepare(plan: NetworkPlan) -> Path:
-    """Make the run directory the agents write their parts and facts into, and the run's fresh key in it."""
-    from .plan import prepare as prepare_run
-    prepare_run(plan)
-    return plan.run_dir

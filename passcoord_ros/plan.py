@@ -25,11 +25,12 @@ import socket
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
 from . import node_params
+from .node_params import DOMAIN_RANGE, ON_DEATH, PORT_MAX
 from .agent.bundle import flat_layout
 from .core.errors import UsageError
 from .core.scenario import Scenario
@@ -47,20 +48,75 @@ SUMMARY_ROWS = 250_000
 PROCESSES_PER_CORE = 4
 #: Realtime ``on_death: drop``: a neighbour silent this long is dropped (agents and monitor).
 DROP_AFTER_S = 2.0
-#: The default port of the Foxglove bridge (``spawn --foxglove``).
-FOXGLOVE_PORT = 8765
-#: Parameters drawn afresh for each run: present in every plan, equal in none.
-PER_RUN = ("run_id", "record_dir", "auth_key_file")
-#: ROS domain ids a participant may take (the RTPS port formula's range).
-DOMAIN_RANGE = (0, 232)
-ON_DEATH = ("stop", "restart", "drop")
 
-#: The command-line flag of each node parameter spawn sets from one (for the one-line refusals).
-SPAWN_FLAGS = {"t_final": "--t-final", "speed": "--speed", "telemetry_every": "--telemetry-every",
-               "run_id": "--run-id", "priority": "--priority", "drop_probability": "--inject-loss",
-               "delay_s": "--inject-delay", "nan_every": "--inject-plant-nan", "noise": "--inject-plant-noise",
-               "auth_key_file": "--auth-key", "mode": "--mode", "port": "--foxglove", "bag": "--bag",
-               "neighbour_delay_steps": "--delay-steps"}
+
+@dataclass(frozen=True)
+class SpawnFlag:
+    """One of ``passcoord spawn``'s flags and what it sets.
+
+    ``option`` is the :class:`RunOptions` field the flag fills; for ``extra_params`` and
+    ``plant_params``, the flag's value is an agent's or a simulated plant's node parameter
+    ``param``. ``param`` is also the node parameter a refusal names the flag by (``--speed``
+    for ``speed``). A ``--no-X`` flag, given, sets its option or parameter False.
+    """
+
+    flag: str
+    option: str | None = None
+    param: str | None = None
+
+    @property
+    def name(self) -> str:
+        """What the flag sets: its node parameter where it goes to a node's own, else its option."""
+        return self.param if self.option in (None, "extra_params", "plant_params") else self.option
+
+    @property
+    def dest(self) -> str:
+        """The attribute argparse gives the flag's value (``--inject-loss``: ``inject_loss``)."""
+        return self.flag[2:].replace("-", "_")
+
+    @property
+    def negated(self) -> bool:
+        """A ``--no-X`` flag: given, it sets its option or parameter False."""
+        return self.flag.startswith("--no-")
+
+
+#: ``passcoord spawn``'s flags, each with what it sets: the one definition. The CLI declares spawn's
+#: flags by these names (``cli.spawn_arguments``), spawn turns them into options by it
+#: (``spawn.options_from_args``), and every refusal names its flag by it (:data:`SPAWN_FLAGS`).
+SPAWN_ARGUMENTS = (
+    SpawnFlag("--t-final", param="t_final"),           # the scenario's horizon, set where it is read
+    SpawnFlag("--record", "record"),
+    SpawnFlag("--json", "quiet"),
+    SpawnFlag("--mode", "mode", "mode"),
+    SpawnFlag("--agents-per-process", "per_process"),
+    SpawnFlag("--no-bundles", "bundles"),
+    SpawnFlag("--domain-id", "domain_id"),
+    SpawnFlag("--speed", "speed", "speed"),
+    SpawnFlag("--timeout", "timeout"),
+    SpawnFlag("--on-death", "on_death"),
+    SpawnFlag("--auth-key", "auth_key", "auth_key_file"),
+    SpawnFlag("--insecure", "insecure"),
+    SpawnFlag("--telemetry-every", "telemetry_every", "telemetry_every"),
+    SpawnFlag("--agents", "only"),
+    SpawnFlag("--run-id", "run_id", "run_id"),
+    SpawnFlag("--no-monitor", "monitor"),
+    SpawnFlag("--foxglove", "foxglove", "port"),
+    SpawnFlag("--bag", "bag", "bag"),
+    # the agents' own parameters, in their command lines' order
+    SpawnFlag("--inject-loss", "extra_params", "drop_probability"),
+    SpawnFlag("--inject-delay", "extra_params", "delay_s"),
+    SpawnFlag("--no-batch", "extra_params", "batch"),
+    SpawnFlag("--delay-steps", "extra_params", "neighbour_delay_steps"),
+    SpawnFlag("--priority", "extra_params", "priority"),
+    # the simulated plants' own
+    SpawnFlag("--inject-plant-nan", "plant_params", "nan_every"),
+    SpawnFlag("--inject-plant-noise", "plant_params", "noise"),
+)
+#: Each of :data:`SPAWN_ARGUMENTS` by what it sets (``SPAWN_FLAG["drop_probability"].flag``: ``--inject-loss``).
+SPAWN_FLAG = {f.name: f for f in SPAWN_ARGUMENTS}
+#: The flag of each run option and node parameter spawn sets from one (for the one-line refusals).
+SPAWN_FLAGS = {name: f.flag for f in SPAWN_ARGUMENTS for name in (f.option, f.param)
+               if name and name not in ("extra_params", "plant_params")}
 
 
 def _frozen(value: Any) -> Any:
@@ -316,7 +372,7 @@ def domain_in_use(domain: int) -> bool:
 
 
 def check_domain(value: int, where: str) -> int:
-    """``value`` if it is a ROS domain id (0-232); else one line naming ``where``."""
+    """``value`` if it is a ROS domain id (:data:`~.node_params.DOMAIN_RANGE`); else one line naming ``where``."""
     low, high = DOMAIN_RANGE
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise UsageError(f"{where}: must be an integer in [{low}, {high}] (got {value!r})")
@@ -329,11 +385,13 @@ def choose_domain(requested: int | None, environ=os.environ, probe: bool = True)
     ``probe`` False (a launch file): without flag or variable, the middleware's default, 0.
     """
     if requested is not None:
-        return check_domain(requested, "--domain-id"), "--domain-id"
+        flag = SPAWN_FLAGS["domain_id"]
+        return check_domain(requested, flag), flag
     text = environ.get("ROS_DOMAIN_ID", "").strip()
     if text:
-        if not text.isdigit() or not 0 <= int(text) <= 232:
-            raise UsageError(f"ROS_DOMAIN_ID: must be an integer in [0, 232] (got {text!r})")
+        low, high = DOMAIN_RANGE
+        if not text.isdigit() or not low <= int(text) <= high:
+            raise UsageError(f"ROS_DOMAIN_ID: must be an integer in [{low}, {high}] (got {text!r})")
         return int(text), "ROS_DOMAIN_ID"
     if not probe:
         return 0, "the default"
@@ -342,7 +400,7 @@ def choose_domain(requested: int | None, environ=os.environ, probe: bool = True)
     for d in candidates:
         if not domain_in_use(d):
             return d, "free on this host"
-    raise UsageError("no free ROS domain in 1..101 on this host: give --domain-id or ROS_DOMAIN_ID")
+    raise UsageError(f"no free ROS domain in 1..101 on this host: give {SPAWN_FLAGS['domain_id']} or ROS_DOMAIN_ID")
 
 
 def default_timeout(scn: Scenario, mode: str, speed: float) -> float:
@@ -378,21 +436,63 @@ def check_node(node: NodePlan, flags: Mapping[str, str]) -> None:
         raise
 
 
-def _check_options(opts: RunOptions, scn: Scenario) -> None:
+#: A record row is about this many bytes (12 columns of round-trip floats).
+RECORD_ROW_BYTES = 170
+
+
+def check_outputs(scn: Scenario, record: Path | None, bag: Path | None, flags: Mapping[str, str]) -> None:
+    """The record and the bag can be written and fit (a bag is a new directory): before anything starts.
+
+    Each refusal names the flag (``flags["record"]``, ``flags["bag"]``) the path came from.
+    """
+    from .core.bag import bag_budget
+    from .core.files import check_output
+    if record is not None:
+        check_output(record, flags["record"], RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
+    if bag is not None:
+        bag = Path(bag)
+        if bag.is_symlink() and not bag.exists():
+            raise UsageError(f"{flags['bag']}: {bag}: is a dangling symbolic link (a bag is a new directory)")
+        if bag.exists() or bag.is_symlink():
+            raise UsageError(f"{flags['bag']}: {bag}: exists (a bag is a new directory)")
+        check_output(bag, flags["bag"], bag_budget(scn))   # the most the recorder writes
+
+
+def _check_key(opts: RunOptions, flags: Mapping[str, str]) -> None:
+    """A key or ``insecure``, never both; a given key file is one (checked here, not in every agent)."""
+    key_flag = flags.get("auth_key_file", "auth_key")
+    if opts.auth_key and opts.insecure:
+        raise UsageError(f"{flags.get('insecure', 'insecure')}: a run with {key_flag} is signed; "
+                         "give one or the other")
+    if opts.auth_key:
+        from .core.files import read_key
+        try:
+            read_key(opts.auth_key)
+        except UsageError as exc:
+            raise UsageError(f"{key_flag}: {exc}") from None
+
+
+def _check_options(opts: RunOptions, scn: Scenario, flags: Mapping[str, str]) -> None:
+    """The options' own rules, each refusal naming the flag (``flags``) the option came from."""
+    _check_key(opts, flags)
     if opts.on_death not in ON_DEATH:
-        raise UsageError(f"--on-death: must be one of {', '.join(ON_DEATH)} (got {opts.on_death!r})")
+        raise UsageError(f"{flags.get('on_death', 'on_death')}: must be one of {', '.join(ON_DEATH)} "
+                         f"(got {opts.on_death!r})")
     if opts.only:
         unknown = sorted(set(opts.only) - set(scn.ids))
         if unknown:
-            raise UsageError(f"--agents: {unknown} not in {scn.path.name} (agents: {list(scn.ids)})")
+            raise UsageError(f"{flags.get('only', 'only')}: {unknown} not in {scn.path.name} "
+                             f"(agents: {list(scn.ids)})")
         if opts.auth_key and opts.run_id is None:
             # an identity derived from the key alone would be the next run's too: its signed
             # messages, replayed, would count there
-            raise UsageError(f"--agents: a run split across hosts needs one fresh --run-id N given to every part "
-                             f"(e.g. --run-id {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse one with "
-                             "the same key)")
-    if opts.foxglove is not None and not 1 <= opts.foxglove <= 65535:
-        raise UsageError(f"--foxglove: must be a TCP port in [1, 65535] (got {opts.foxglove})")
+            run_id = flags.get("run_id", "run_id")
+            raise UsageError(f"{flags.get('only', 'only')}: a run split across hosts needs one fresh {run_id} N given "
+                             f"to every part (e.g. {run_id} {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse "
+                             "one with the same key)")
+    if opts.foxglove is not None and not 1 <= opts.foxglove <= PORT_MAX:
+        raise UsageError(f"{flags.get('port', 'foxglove')}: must be a TCP port in [1, {PORT_MAX}] "
+                         f"(got {opts.foxglove})")
 
 
 def _run_id(opts: RunOptions, scn: Scenario) -> int:
@@ -403,13 +503,14 @@ def _run_id(opts: RunOptions, scn: Scenario) -> int:
     return secrets.randbelow(RUN_ID_LIMIT)
 
 
-def _keyed(opts: RunOptions, run_dir: Path) -> tuple[RunOptions, bool]:
+def _keyed(opts: RunOptions, run_dir: Path, flags: Mapping[str, str]) -> tuple[RunOptions, bool]:
     """The options with the run's key file: given, or a fresh one in the run's directory (insecure: none)."""
     if opts.auth_key or opts.insecure:
         return opts, False
     if opts.only:
-        raise UsageError("--agents: the parts of a run split across hosts need one key: give every part the "
-                         "same --auth-key FILE (passcoord key FILE writes one), or --insecure")
+        raise UsageError(f"{flags.get('only', 'only')}: the parts of a run split across hosts need one key: give "
+                         f"every part the same {flags.get('auth_key_file', 'auth_key')} FILE (passcoord key FILE "
+                         f"writes one), or {flags.get('insecure', 'insecure')}")
     return replace(opts, auth_key=Path(run_dir) / RUN_KEY_NAME), True
 
 
@@ -541,13 +642,13 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     (((1,), (2,), (3,), (4,)), True)
     """
     opts = options or RunOptions()
-    _check_options(opts, scn)
+    _check_options(opts, scn, flags)
     ids = tuple(opts.only or scn.ids)
     k = choose_groups(len(ids), opts.per_process, opts.mode)
     groups = tuple(tuple(g) for g in agent_groups(scn, ids, k))
     run_dir = run_dir if run_dir is not None else new_run_dir(scn.name)
     now = time.time() if now is None else now
-    opts, fresh_key = _keyed(opts, run_dir)
+    opts, fresh_key = _keyed(opts, run_dir, flags)
     run_id = _run_id(opts, scn)
     drop = DROP_AFTER_S if opts.mode == "realtime" and opts.on_death == "drop" else 0.0
     monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor else None
@@ -563,13 +664,3 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
                        monitor, opts.timeout or default_timeout(scn, opts.mode, opts.speed), opts.on_death,
                        Path(opts.auth_key).resolve() if opts.auth_key else None, opts.record, opts.bag,
                        opts.only, opts.quiet, opts.keep_dir, opts.foxglove, opts.per_process, fresh_key)
-
-
-def comparable(node: NodePlan) -> tuple:
-    """A node without its per-run parameters (:data:`PER_RUN`): what two plans of one run share."""
-    return (node.role, node.executable, node.ids, tuple((k, v) for k, v in node.params if k not in PER_RUN))
-
-
-def option_names() -> tuple[str, ...]:
-    """The fields of :class:`RunOptions`."""
-    return tuple(f.name for f in fields(RunOptions))

@@ -9,26 +9,13 @@ from __future__ import annotations
 
 import shutil
 import sys
-from pathlib import Path
 
 from .core.errors import UsageError
 from .core.scenario import Scenario
-from .plan import (MAX_PROCESSES, PROCESSES_PER_CORE,  # noqa: F401
-                   SUMMARY_ROWS_PER_AGENT, NetworkPlan, RunOptions, agent_groups, choose_domain, choose_groups,
-                   domain_in_use, forget_key, network_plan)
-from .supervisor import (SHM_DIR, STOP_SIGNALS, TEARDOWN_GRACE_S, Interrupted, Outcome, Policy,  # noqa: F401
-                         RunFailed, Supervisor, child_env, clean_shared_memory, shm_files)
-from .supervisor import Child as Group  # noqa: F401 - the name tests and the bench know
-from .supervisor import SignalGuard as _SignalGuard  # noqa: F401
-from .supervisor import stop_processes as _stop  # noqa: F401 - the bench stops its processes alike
-
-#: A monitor that dies is restarted this many times; after that the run goes on without it.
-MONITOR_RESTARTS = Policy.monitor_restarts
-
-
-def SpawnPlan(scn: Scenario, **options) -> NetworkPlan:  # noqa: N802 - the former class's name, kept
-    """Plan a run of ``scn`` with ``options`` (:class:`~.plan.RunOptions`' fields)."""
-    return network_plan(scn, RunOptions(**options))
+from .plan import (MAX_PROCESSES, SPAWN_ARGUMENTS, SPAWN_FLAG, SPAWN_FLAGS, NetworkPlan, RunOptions, forget_key,
+                   network_plan)
+from .run_summary import RunSummary
+from .supervisor import Policy, RunFailed, Supervisor
 
 
 def insecure_line(plan: NetworkPlan, who: str = "spawn") -> str | None:
@@ -56,14 +43,14 @@ def _announce(plan: NetworkPlan, log) -> None:
         log(f"spawn: live view: open Foxglove and connect to ws://127.0.0.1:{plan.foxglove}")
 
 
-def _warn_intruders(plan: NetworkPlan, summary: dict) -> None:
+def _warn_intruders(plan: NetworkPlan, summary: RunSummary) -> None:
     name = plan.scenario.name
-    if summary.get("other_runs"):
+    if summary.other_runs:
         print(f"spawn: another run of {name} was active in domain {plan.domain} (run ids "
-              f"{', '.join(map(str, summary['other_runs']))}); its samples were refused, the runs kept apart",
+              f"{', '.join(map(str, summary.other_runs))}); its samples were refused, the runs kept apart",
               file=sys.stderr)
-    if summary.get("impostors"):
-        print(f"spawn: someone other than agents {summary['impostors']} wrote on their topics (an impostor: "
+    if summary.impostors:
+        print(f"spawn: someone other than agents {list(summary.impostors)} wrote on their topics (an impostor: "
               "a new epoch while they lived, two samples of one step, or a second stream behind; see "
               "rejected_by_reason)" + ("" if plan.key is not None else
                                        ": unsigned, the values used may be its; run with a key"), file=sys.stderr)
@@ -122,29 +109,23 @@ def spawn_network(plan: NetworkPlan | Scenario, policy: Policy = Policy(), signa
     return result
 
 
-def _extra_params(args) -> dict[str, object]:
-    """The agents' parameters of the testing and tuning flags (realtime-only ones refused in lockstep)."""
-    extra: dict[str, object] = {k: v for k, v in (("drop_probability", args.inject_loss),
-                                                  ("delay_s", args.inject_delay)) if v}
-    if getattr(args, "no_batch", False):
-        extra["batch"] = False
-    if getattr(args, "delay_steps", 0):
-        if args.mode != "lockstep":
-            raise UsageError("--delay-steps: lockstep only (a realtime network's values are as old as they come; "
-                             "watch their age against the margin: passcoord margin)")
-        extra["neighbour_delay_steps"] = args.delay_steps
-        extra["batch"] = False     # the delayed inbox steps one agent at a time
-    if getattr(args, "priority", None):
-        if args.mode != "realtime":
-            raise UsageError("--priority: realtime only (lockstep waits for its neighbours, not for the clock)")
-        extra["priority"] = args.priority
-    if args.mode == "lockstep" and (args.inject_loss or args.inject_delay or args.inject_plant_nan):
-        raise UsageError("--inject-loss/--inject-delay/--inject-plant-nan: realtime mode only "
-                         "(lockstep needs every message)")
-    return extra
+def _check_modes(args) -> None:
+    """The flags of one mode only, refused in the other (each refusal naming its flag)."""
+    flag = {name: f.flag for name, f in SPAWN_FLAG.items()}
+
+    def given(name: str):
+        return getattr(args, SPAWN_FLAG[name].dest, None)
+    if given("neighbour_delay_steps") and args.mode != "lockstep":
+        raise UsageError(f"{flag['neighbour_delay_steps']}: lockstep only (a realtime network's values are as old "
+                         "as they come; watch their age against the margin: passcoord margin)")
+    if given("priority") and args.mode != "realtime":
+        raise UsageError(f"{flag['priority']}: realtime only (lockstep waits for its neighbours, not for the clock)")
+    lossy = ("drop_probability", "delay_s", "nan_every")
+    if args.mode == "lockstep" and any(given(name) for name in lossy):
+        raise UsageError(f"{'/'.join(flag[name] for name in lossy)}: realtime mode only (lockstep needs every message)")
 
 
-def check_port(port: int, flag: str = "--foxglove") -> None:
+def check_port(port: int, flag: str = SPAWN_FLAGS["port"]) -> None:
     """The Foxglove bridge's port is free on 127.0.0.1 (else one line naming ``flag``, before anything starts)."""
     import importlib.util
     import socket
@@ -159,30 +140,30 @@ def check_port(port: int, flag: str = "--foxglove") -> None:
 
 
 def options_from_args(scn: Scenario, args) -> RunOptions:
-    """``passcoord spawn``'s flags as :class:`RunOptions` (cross-flag rules checked here)."""
-    extra = _extra_params(args)
+    """``passcoord spawn``'s flags as :class:`RunOptions`, each where :data:`~.plan.SPAWN_ARGUMENTS` says.
+
+    The cross-flag rules are checked here: a flag of the other mode, a busy Foxglove port.
+    """
+    _check_modes(args)
     if getattr(args, "foxglove", None) is not None:
         check_port(args.foxglove)
-    if args.auth_key and getattr(args, "insecure", False):
-        raise UsageError("--insecure: a run with --auth-key is signed; give one or the other")
-    if args.auth_key:
-        from .core.files import read_key
-        try:
-            read_key(args.auth_key)
-        except UsageError as exc:
-            raise UsageError(f"--auth-key: {exc}") from None
-    return RunOptions(mode=args.mode, per_process=args.agents_per_process, domain_id=args.domain_id,
-                      record=Path(args.record) if args.record else None, speed=args.speed, timeout=args.timeout,
-                      on_death=args.on_death, auth_key=Path(args.auth_key) if args.auth_key else None,
-                      telemetry_every=args.telemetry_every, quiet=args.json, bag=Path(args.bag) if args.bag else None,
-                      plant_params={k: v for k, v in (("nan_every", args.inject_plant_nan),
-                                                      ("noise", args.inject_plant_noise)) if v},
-                      extra_params=extra, only=tuple(sorted(args.agents)) if args.agents else None,
-                      run_id=args.run_id, monitor=not args.no_monitor, foxglove=getattr(args, "foxglove", None),
-                      insecure=getattr(args, "insecure", False), bundles=not getattr(args, "no_bundles", False))
+    fields: dict[str, object] = {}
+    params: dict[str, dict[str, object]] = {"extra_params": {}, "plant_params": {}}
+    for f in SPAWN_ARGUMENTS:
+        value = getattr(args, f.dest, None)
+        if f.option in params:
+            if value:                     # given: a node parameter of its own
+                params[f.option][f.param] = False if f.negated else value
+        elif f.option is not None and value is not None:
+            fields[f.option] = (not value) if f.negated else (value or None if isinstance(value, str) else value)
+    if params["extra_params"].get("neighbour_delay_steps"):
+        params["extra_params"]["batch"] = False     # the delayed inbox steps one agent at a time
+    if fields.get("only"):
+        fields["only"] = tuple(sorted(fields["only"]))
+    return RunOptions(**fields, **params)
 
 
-def run_spawn(scn: Scenario, args) -> dict:
+def run_spawn(scn: Scenario, args) -> RunSummary:
     """``passcoord spawn``: plan the run from the command line (refusing bad values first), run it."""
     plan = network_plan(scn, options_from_args(scn, args))
-    return spawn_network(plan, signals=False).summary()
+    return spawn_network(plan, signals=False).run_summary

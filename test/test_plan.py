@@ -27,9 +27,9 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.core.record import AGENT_COLUMNS
 from passcoord_ros.facts import AgentFacts
-from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, live_children, node_specs, prepare
-from passcoord_ros.plan import PER_RUN, NetworkPlan, RunOptions, network_plan
-from passcoord_ros.plan import prepare as prepare_run
+from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, live_children
+from passcoord_ros.plan import NetworkPlan, RunOptions, network_plan
+from passcoord_ros.plan import prepare
 from passcoord_ros.spawn import options_from_args
 from passcoord_ros.supervisor import Policy
 
@@ -55,9 +55,13 @@ def spawn_side(path: Path, *flags: str) -> list[tuple]:
     return out
 
 
+#: Parameters drawn afresh for each run: present in every plan, equal in none.
+PER_RUN = ("run_id", "record_dir", "auth_key_file")
+
+
 def launch_side(path: Path, **arguments: str) -> list[tuple]:
     """What the launch file starts: each Node's executable and its parameters."""
-    return [(s.executable, s.parameters) for s in node_specs(launch_plan({"scenario": str(path), **arguments}))]
+    return [(n.executable, n.parameters) for n in launch_plan({"scenario": str(path), **arguments}).nodes]
 
 
 def assert_same_network(spawned: list[tuple], launched: list[tuple]) -> None:
@@ -81,6 +85,33 @@ def test_launch_and_spawn_plan_every_shipped_scenario_alike(path):
                                    "--telemetry-every", "7", "--agents-per-process", "2"),
                         launch_side(path, mode="realtime", speed="2.5", t_final="3", telemetry_every="7",
                                     agents_per_process="2"))
+
+
+def test_spawns_flags_are_defined_once_and_each_lands_where_its_definition_says(tmp_path):
+    """The CLI declares exactly plan.SPAWN_ARGUMENTS' flags (and --plot); each lands where it says."""
+    from passcoord_ros.plan import SPAWN_ARGUMENTS, SPAWN_FLAGS
+    parser = build_parser()
+    spawn = parser._subparsers._group_actions[0].choices["spawn"]
+    declared = {a.option_strings[-1] for a in spawn._actions if a.option_strings} - {"--help", "--plot"}
+    assert declared == {f.flag for f in SPAWN_ARGUMENTS}
+    key = tmp_path / "k.key"
+    key.write_text("ab" * 32)
+    key.chmod(0o600)
+    scn = load_scenario(CONFIG / "inventory.yaml")
+    args = parser.parse_args(["spawn", str(scn.path), "--mode", "realtime", "--inject-loss", "0.25", "--inject-delay",
+                              "0.01", "--priority", "10", "--inject-plant-nan", "5", "--inject-plant-noise", "0.5",
+                              "--no-monitor", "--no-bundles", "--no-batch", "--json", "--agents", "3,1", "--run-id",
+                              "7", "--auth-key", str(key), "--on-death", "drop", "--timeout", "9", "--domain-id", "5"])
+    opts = options_from_args(scn, args)
+    assert dict(opts.extra_params) == {"drop_probability": 0.25, "delay_s": 0.01, "batch": False, "priority": 10}
+    assert dict(opts.plant_params) == {"nan_every": 5, "noise": 0.5}
+    assert (opts.monitor, opts.bundles, opts.quiet, opts.only, opts.run_id, opts.auth_key, opts.on_death,
+            opts.timeout, opts.domain_id, opts.mode) == (False, False, True, (1, 3), 7, key, "drop", 9.0, 5,
+                                                         "realtime")
+    assert options_from_args(scn, parser.parse_args(["spawn", str(scn.path)])) == RunOptions()
+    with pytest.raises(UsageError, match="^--inject-loss/--inject-delay/--inject-plant-nan: realtime mode only"):
+        options_from_args(scn, parser.parse_args(["spawn", str(scn.path), "--inject-loss", "0.1"]))
+    assert SPAWN_FLAGS["drop_probability"] == "--inject-loss" and SPAWN_FLAGS["port"] == "--foxglove"
 
 
 def test_the_groups_are_the_graphs_in_both(tmp_path):
@@ -343,7 +374,7 @@ def test_a_launch_with_a_simulated_topic_plant_reaches_its_verdict(network, tmp_
     path = external(network, agents=(2,), t_final=2.0)
     monkeypatch.setenv("ROS_DOMAIN_ID", str(fresh_domain()))
     plan = launch_plan({"scenario": str(path)})
-    specs = node_specs(plan)
+    specs = plan.nodes
     assert [s.executable for s in specs].count("plant_node") == 1
     prepare(plan)      # as the launch file does: the run directory and its fresh key
     end = LaunchEnd(plan)
@@ -423,9 +454,9 @@ def test_a_key_already_in_the_run_directory_is_never_reused_and_a_failed_run_kee
     (tmp_path / "run").mkdir(mode=0o700)
     plan.key.write_text("planted" * 8)
     with pytest.raises(UsageError, match="a key is already there; a run's fresh key is never reused"):
-        prepare_run(plan)
+        prepare(plan)
     plan.key.unlink()
-    prepare_run(plan)
+    prepare(plan)
     assert plan.key.stat().st_mode & 0o777 == 0o600 and len(plan.key.read_text().strip()) == 64
     forget_key(plan)
     assert not plan.key.exists() and (tmp_path / "run").is_dir()

@@ -2,7 +2,7 @@
 
 * the paper's 4-agent network with 1, 2 and 4 agents per process, each with
   the agent node's EventsExecutor (the shipped default) and, for comparison,
-  ``-p executor:=single`` (``SpawnPlan.extra_params``);
+  ``-p executor:=single`` (``RunOptions.extra_params``);
 * N agents on random graphs with spawn's own grouping and defaults, and with
   2 processes per core where spawn would start more (``--agents-per-process``);
 * the largest N through spawn up to a little past the time the reference needs
@@ -23,7 +23,9 @@ import time
 from pathlib import Path
 
 from ..core.record import last_complete_line
-from ..spawn import RunFailed, SpawnPlan, choose_groups, spawn_network
+from ..plan import RunOptions, choose_groups, network_plan
+from ..protocol import Cause
+from ..spawn import RunFailed, spawn_network
 from .procs import INTERRUPTS, Domains, ProcSampler, kill_leftovers, log
 from .scenarios import copy_scenario, reference_convergence, scale_scenario
 
@@ -69,9 +71,9 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
               timeout: float | None, monitor: bool = True, insecure: bool = False, bundles: bool = True) -> dict:
     domain = domains.take()
     marker = str(scn.path.parent)
-    plan = SpawnPlan(scn, mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
-                     timeout=timeout, extra_params={"executor": executor} if executor else {}, monitor=monitor,
-                     insecure=insecure, bundles=bundles)
+    plan = network_plan(scn, RunOptions(mode="lockstep", per_process=per_process, domain_id=domain, quiet=True,
+                                        timeout=timeout, extra_params={"executor": executor} if executor else {},
+                                        monitor=monitor, insecure=insecure, bundles=bundles))
     k = choose_groups(len(scn.ids), per_process)
     res = {"label": label, "agents": len(scn.ids), "agents_per_process": k, "executor": executor or "default",
            "processes": math.ceil(len(scn.ids) / k), "steps_asked": scn.steps, "domain": domain,
@@ -80,7 +82,7 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
     summary = err = None
     with ProcSampler(marker) as sampler:
         try:
-            summary = spawn_network(plan)
+            summary = spawn_network(plan).run_summary
         except KeyboardInterrupt:  # outside spawn's own handler (its start, its summary)
             err = "interrupted"
         except RunFailed as exc:
@@ -97,14 +99,14 @@ def _run_once(scn, domains: Domains, label: str, per_process: int | None, execut
         res["procs"] = sampler.report(None, len(scn.ids))
         INTERRUPTS.check()  # after _failure, which removes what spawn kept
         return res
-    steps_per_s = summary["steps_per_s"]
-    run_s = summary["steps"] / steps_per_s if steps_per_s else None
-    res.update(steps=summary["steps"], steps_per_s=steps_per_s, run_s=run_s,
-               startup_and_teardown_s=summary["wall_s"] - (run_s or 0.0),
-               agent_steps_per_s=steps_per_s * len(scn.ids), converged=summary["converged"],
-               max_abs_error=summary["max_abs_error"], tolerance=scn.tolerance, rejected=summary["rejected"],
-               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"),
-               coupling_messages_per_step=summary.get("coupling_messages_per_step"), bundles=bundles)
+    steps_per_s = summary.steps_per_s
+    run_s = summary.steps / steps_per_s if steps_per_s else None
+    res.update(steps=summary.steps, steps_per_s=steps_per_s, run_s=run_s,
+               startup_and_teardown_s=summary.wall_s - (run_s or 0.0),
+               agent_steps_per_s=steps_per_s * len(scn.ids), converged=summary.converged,
+               max_abs_error=summary.max_abs_error, tolerance=scn.tolerance, rejected=summary.rejected,
+               cpu_us_per_agent_step=summary.cpu_us_per_agent_step,
+               coupling_messages_per_step=summary.coupling_messages_per_step, bundles=bundles)
     res["procs"] = sampler.report(run_s, len(scn.ids), steps_per_s)
     fill_cpu_from_agents(res["procs"], res["cpu_us_per_agent_step"], steps_per_s, len(scn.ids))
     return res
@@ -158,7 +160,7 @@ def _kept_last_steps(path: Path) -> dict[int, int]:
 def _failure_reasons(path: Path, facts: dict[int, dict], ids: tuple[int, ...], last: dict[int, int]) -> list[str]:
     """The agents' own failures (stalls after their cause), else a log's last error, else who did not finish."""
     failed = sorted((i for i, f in facts.items() if f.get("failure")),
-                    key=lambda i: (facts[i]["failure"].startswith("stalled"), i))
+                    key=lambda i: (facts[i].get("cause") == Cause.STALLED, i))
     reasons = [f"agent {i}: {facts[i]['failure']}" for i in failed]
     if not reasons:
         reasons = _log_error(path)
@@ -412,7 +414,6 @@ def _phases(t0: float, t1: float, tm: dict) -> dict:
 
 def run_large_network(scn, domains: Domains, timeout: float) -> dict:
     """The network of ``scn`` through spawn (its default grouping, signed): phases, memory, steps/s."""
-    from ..plan import RunOptions, network_plan
     domain = domains.take()
     plan = network_plan(scn, RunOptions(mode="lockstep", domain_id=domain, quiet=True, keep_dir=True,
                                         timeout=timeout))
@@ -422,7 +423,7 @@ def run_large_network(scn, domains: Domains, timeout: float) -> dict:
     t0 = time.time()
     with ProcSampler(str(scn.path.parent)) as sampler:
         try:
-            summary = spawn_network(plan, signals=False)
+            summary = spawn_network(plan, signals=False).run_summary
         except RunFailed as exc:
             err = exc.reason
             INTERRUPTS.seen |= exc.interrupted
@@ -437,9 +438,9 @@ def run_large_network(scn, domains: Domains, timeout: float) -> dict:
         INTERRUPTS.check()
         return res
     shutil.rmtree(plan.run_dir, ignore_errors=True)
-    res.update(ok=True, exit_code=0, steps=summary["steps"], steps_per_s=summary["steps_per_s"],
-               y=list(summary["y"]), converged=summary["converged"], max_abs_error=summary["max_abs_error"],
-               cpu_us_per_agent_step=summary.get("cpu_us_per_agent_step"), rejected=summary["rejected"])
+    res.update(ok=True, exit_code=0, steps=summary.steps, steps_per_s=summary.steps_per_s,
+               y=list(summary.y), converged=summary.converged, max_abs_error=summary.max_abs_error,
+               cpu_us_per_agent_step=summary.cpu_us_per_agent_step, rejected=summary.rejected)
     return res
 
 

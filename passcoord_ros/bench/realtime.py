@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..spawn import RunFailed, SpawnPlan, spawn_network
+from ..plan import RunOptions, network_plan
+from ..spawn import RunFailed, spawn_network
 from .procs import Domains, ProcSampler, kill_leftovers, log
 from .scenarios import scale_scenario
 
@@ -53,19 +54,18 @@ def run_rates(domains: Domains, work: Path, rates=RATES) -> list[dict]:
                "priority": priority, "agents_per_process": per_process}
         log(f"realtime {rate:g} Hz for {seconds:g} s" + (f", SCHED_FIFO {priority}" if priority else "")
             + (f", {per_process} agents per process" if per_process > 1 else "") + " ...")
-        plan = SpawnPlan(scn, mode="realtime", per_process=per_process, domain_id=domains.take(), quiet=True,
-                         timeout=seconds + 120.0, extra_params={"priority": priority} if priority else {})
+        plan = network_plan(scn, RunOptions(mode="realtime", per_process=per_process, domain_id=domains.take(),
+                                            quiet=True, timeout=seconds + 120.0,
+                                            extra_params={"priority": priority} if priority else {}))
         row["signed"] = plan.key is not None    # spawn's default: a fresh key
         if rate == TARGET_RATE_HZ and not priority and per_process == 1:   # the raw pattern, beside it
             row.update(paced_floors(scn, domains, path.parent, rate, seconds))
         with ProcSampler(str(path.parent)) as sampler:
             try:
-                s = spawn_network(plan)
-                row.update(ok=True, steps=s["steps"], steps_per_s=s["steps_per_s"], max_age_steps=s["max_age_steps"],
-                           age_steps=s.get("age_steps", {}),
-                           converged=s["converged"], max_abs_error=s["max_abs_error"],
-                           step_period_ms=s.get("step_period_ms", {}),
-                           cpu_us_per_agent_step=s.get("cpu_us_per_agent_step"))
+                s = spawn_network(plan).run_summary
+                row.update(ok=True, steps=s.steps, steps_per_s=s.steps_per_s, max_age_steps=s.max_age_steps,
+                           age_steps=s.age_steps or {}, converged=s.converged, max_abs_error=s.max_abs_error,
+                           step_period_ms=s.step_period_ms or {}, cpu_us_per_agent_step=s.cpu_us_per_agent_step)
             except RunFailed as exc:
                 row.update(ok=False, error=exc.reason)
         row["leftovers_killed"] = kill_leftovers(str(path.parent))
