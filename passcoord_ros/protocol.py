@@ -312,7 +312,7 @@ class LockstepInbox:
             self.nb.adopt(j, s.epoch)
             verdict = "same"
         if verdict == "new":
-            self._fail(Failure("restarted", j, f"at step {self.k}; lockstep cannot absorb a restart"))
+            self._fail(Failure(Cause.RESTARTED, j, f"at step {self.k}; lockstep cannot absorb a restart"))
             raise Rejected("restarted")
         step = s.step
         if step < self.needed():
@@ -326,7 +326,7 @@ class LockstepInbox:
             if slot[j] == (s.lam, s.z):
                 raise Rejected("duplicate")
             self.nb.impostors.add(j)     # two values for one step: someone else writes on j's topic
-            self._fail(Failure("impostor", None, f"two different step {step} samples on agent {j}'s topic: "
+            self._fail(Failure(Cause.IMPOSTOR, None, f"two different step {step} samples on agent {j}'s topic: "
                                                  f"a publisher other than agent {j} writes there (run with a key)"))
             raise Rejected("conflict")
         if verdict == "first":
@@ -370,11 +370,11 @@ class LockstepInbox:
             if now - link.lost_since < LOST_GRACE_S or link.heard is None:
                 continue   # one that never spoke is the start and stall timeouts' business
             if j not in self.slots.get(self.n_steps, {}):   # its last step never came
-                return self._fail(Failure("lost", j, f"liveliness lease expired at step {self.k}"))
+                return self._fail(Failure(Cause.LOST, j, f"liveliness lease expired at step {self.k}"))
         if now - self.last_progress > self.stall_timeout:
             waiting = self.waiting()
             culprit = waiting[0] if len(waiting) == 1 else None
-            return self._fail(Failure("stalled", culprit, f"no step {self.k} from {waiting} for "
+            return self._fail(Failure(Cause.STALLED, culprit, f"no step {self.k} from {waiting} for "
                                                           f"{self.stall_timeout:g} s" + self._heard_of(waiting)))
         return None
 
@@ -604,9 +604,9 @@ class PlantLink:
         if finished:
             return None
         if self.lost_since is not None and now - self.lost_since >= LOST_GRACE_S and self.heard is not None:
-            return Failure("lost", self.agent, f"liveliness lease expired at step {step}", part="plant")
+            return Failure(Cause.LOST, self.agent, f"liveliness lease expired at step {step}", part="plant")
         if lockstep:
             return None
         if self.heard is not None and now - self.heard > self.timeout:
-            return Failure("stalled", self.agent, f"no output for {self.timeout:g} s at step {step}", part="plant")
+            return Failure(Cause.STALLED, self.agent, f"no output for {self.timeout:g} s at step {step}", part="plant")
         return None
