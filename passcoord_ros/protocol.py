@@ -327,7 +327,7 @@ class LockstepInbox:
                 raise Rejected("duplicate")
             self.nb.impostors.add(j)     # two values for one step: someone else writes on j's topic
             self._fail(Failure(Cause.IMPOSTOR, None, f"two different step {step} samples on agent {j}'s topic: "
-                                                 f"a publisher other than agent {j} writes there (run with a key)"))
+                                                     f"a publisher other than agent {j} writes there (run with a key)"))
             raise Rejected("conflict")
         if verdict == "first":
             self.nb.adopt(j, s.epoch)
