@@ -375,7 +375,7 @@ class LockstepInbox:
             waiting = self.waiting()
             culprit = waiting[0] if len(waiting) == 1 else None
             return self._fail(Failure(Cause.STALLED, culprit, f"no step {self.k} from {waiting} for "
-                                                          f"{self.stall_timeout:g} s" + self._heard_of(waiting)))
+                                                              f"{self.stall_timeout:g} s" + self._heard_of(waiting)))
         return None
 
     def _heard_of(self, waiting: list[int]) -> str:
