@@ -377,11 +377,11 @@ def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(ne
     from passcoord_ros.core.simulate import simulate_sampled
     from passcoord_ros.qos import coupling_qos
     node, domain, ctx = ros_node
-    scenario = network / "inventory.yaml"
-    scn = load_scenario(scenario).with_t_final(20.0)
+    scenario = network / "quick_inventory.yaml"       # 500 lockstep steps: the flood runs from seconds before
+    scn = load_scenario(scenario)
     ref = simulate_sampled(scn)
     expected = 0 if np.max(np.abs(ref.y[-1] - scn.optimum.y_star)) <= scn.tolerance else 1
-    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_qos(4))
+    pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_1/coupling", coupling_qos(4))
     big = Float64MultiArray(data=[0.5] * 12_500)                         # 100 kB
     stop, sent = threading.Event(), [0]
 
@@ -400,7 +400,7 @@ def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(ne
         thread = threading.Thread(target=flood, daemon=True)
         thread.start()
         try:
-            code, out, err = finish(start_passcoord("spawn", str(scenario), "--t-final", "20", "--bag", str(bag),
+            code, out, err = finish(start_passcoord("spawn", str(scenario), "--bag", str(bag),
                                                     "--domain-id", str(domain)), 300)
         finally:
             stop.set()
@@ -417,7 +417,7 @@ def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(ne
             biggest = max(len(m.data) for _, _, m in reader.iter_messages())
     assert biggest < 20_000, biggest
     for i in scn.ids:
-        assert counts[f"/inventory/agent_{i}/coupling"] == scn.steps + 1, counts
+        assert counts[f"/quick_inventory/agent_{i}/coupling"] == scn.steps + 1, counts
 
 
 def test_telemetry_record_and_bag_agree_on_every_step_with_topic_plants(network, tmp_path):
