@@ -29,8 +29,11 @@ from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, int
 
 #: The bound the README promises for an agent process under a flood of 10 MB samples.
 FLOOD_RSS_BOUND_MB = 200.0
-#: How many 10 MB samples the flood sends at once: 200 MB, beyond that bound if they were kept.
-FLOOD_SAMPLES = 20
+#: How many 10 MB samples the flood sends at once: 100 MB, more than the agent may hold (FLOOD_HELD).
+FLOOD_SAMPLES = 10
+#: What the agent may hold of the flood at its peak, in samples: its reader's 4, one being reassembled,
+#: one taken as bytes (to be refused), one not yet given back to the system (4.4 seen, 2026-12-22).
+FLOOD_HELD = 7
 
 
 def coupling_log(node, agent: int, keep_raw: list | None = None, ns: str = "/inventory") -> list[list[float]]:
@@ -244,10 +247,11 @@ def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path
     assert assert_prefix_of_reference(records[0], first_scenario) > 20
 
 
-def peak_rss_mb(pid: int) -> float:
+def peak_rss_mb(pid: int, field: str = "VmHWM") -> float:
+    """The peak resident memory of process ``pid`` since it began (``VmRSS``: its present one), in MB."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024
     except OSError:
         pass
@@ -255,7 +259,11 @@ def peak_rss_mb(pid: int) -> float:
 
 
 def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, tmp_path, ros_node):
-    """Agent 2 is sent 20 samples of 10 MB at once on agent 1's topic; once it refused them all, Ctrl-C."""
+    """Agent 2 is sent 10 samples of 10 MB at once on agent 1's topic; once it refused them all, Ctrl-C.
+
+    Its peak stays under the README's bound, and above its memory before the flood by less than
+    FLOOD_HELD samples (its reader's 4 and those in transit): it kept none of the others.
+    """
     from rclpy.qos import HistoryPolicy
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.qos import coupling_reader_qos
@@ -275,7 +283,8 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[2]"), 60, "agent 2")[0]
         spin.until(lambda: pub.get_subscription_count() >= 1, 60, "agent 2's reader")
-        for _ in range(FLOOD_SAMPLES):    # at once: agent 2 holding them would pass the bound
+        before = peak_rss_mb(victim)      # agent 2 stepping, before the flood
+        for _ in range(FLOOD_SAMPLES):    # at once: agent 2 holding them all would pass the bound
             pub.publish(big)
             sent += 1
         # its lockstep reader keeps all (a flood cannot push a genuine sample out): each one taken is refused
@@ -285,8 +294,9 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     finally:
         code, out, err = interrupt(proc)
     assert_interrupted(code, err)
-    print(f"flood: {sent} samples of 10 MB, agent 2 peaked at {peak:.0f} MB")
+    print(f"flood: {sent} samples of 10 MB, agent 2 peaked at {peak:.0f} MB ({before:.0f} MB before)")
     assert 0 < peak < FLOOD_RSS_BOUND_MB, f"agent 2 peaked at {peak:.0f} MB under {sent} samples of 10 MB"
+    assert peak - before < FLOOD_HELD * 10, f"agent 2 grew from {before:.0f} to {peak:.0f} MB: it held the flood"
     assert_record_is_the_reference(record, scenario, None, whole=False)    # not one bit of its trajectory changed
 
 
