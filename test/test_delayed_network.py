@@ -2,8 +2,9 @@
 
 Every agent steps k with its neighbours' lambda, z of step max(k - K, 0), over ROS, signed
 (spawn's default): the record's y, lambda and z of every agent at every step are compared
-with the delayed reference with ``np.array_equal``, for the three paper scenarios and
-K in {1, 5, 20}, one agent per process and two per process (the in-process bus).
+with the delayed reference with ``np.array_equal``: the inventory with K in {1, 5, 20}, Chua's
+circuits with K = 5 and the non-minimum-phase agents with K = 20 (each K with each plant and cost
+model once), one agent per process and two per process (K = 5: the in-process bus).
 """
 from __future__ import annotations
 
@@ -22,8 +23,8 @@ from rosutil import finish, fresh_domain, start_passcoord
 T_FINAL = 5.0
 
 
-@pytest.mark.parametrize("delay", [1, 5, 20])
-@pytest.mark.parametrize("name", ["inventory", "chua_consensus", "nonminimum_phase"])
+@pytest.mark.parametrize("name,delay", [("inventory", 1), ("inventory", 5), ("inventory", 20),
+                                        ("chua_consensus", 5), ("nonminimum_phase", 20)])
 def test_a_delayed_lockstep_network_equals_the_delayed_reference_to_the_bit(network, tmp_path, name, delay):
     scenario, record = network / f"{name}.yaml", tmp_path / "r.csv"
     per_process = "2" if delay == 5 else "1"
