@@ -236,7 +236,8 @@ class AgentNode(Node):
         if bundled:
             publishers.update((j, self.link.publishers(j)) for j in bundled)
             readers += len(bundled) if self.link.read_by_all() else 0
-        return Matching(publishers, readers, self.u_pub.get_subscription_count() if self.rt.external else None)
+        return Matching(publishers, readers, self.u_pub.get_subscription_count() if self.rt.external else None,
+                        self.tel_pub.get_subscription_count())
 
     def reader_count(self) -> int:
         """Readers of the coupling topic now."""

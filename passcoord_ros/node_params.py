@@ -155,6 +155,8 @@ AGENT = SHARED[:1] + _process(T_FINAL) + SHARED[2:] + _process(
           "reference of simulate --delay-steps K; one agent stepped at a time, no batch)", 0, 100_000),
     Param("extra_readers", 0, "start only once this many readers beyond the neighbours read the coupling "
           "topic (spawn --bag: the recorder)", 0, 64),
+    Param("telemetry_readers", 0, "start only once this many readers read the telemetry topic (spawn: the "
+          "monitor, and the recorder with --bag), so that the verdict is given on every step", 0, 64),
     Param("leave_at", 0.0, "realtime: announce leaving and stop at this simulated time (0: never)", 0.0, BIG),
     Param("drop_probability", 0.0, "testing: discard this share of incoming coupling samples", 0.0, 1.0),
     Param("delay_s", 0.0, "testing (realtime): extra delay of incoming coupling samples, s", 0.0, 60.0),

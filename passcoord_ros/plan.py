@@ -559,6 +559,9 @@ def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path) -
         common.append(("start_together", True))
     if opts.bag:
         common.append(("extra_readers", 1))   # every agent waits for the recorder: the bag misses no step
+    watchers = int(opts.monitor) + int(bool(opts.bag))
+    if watchers:   # and for the monitor's (and the recorder's) reader of its telemetry: no verdict missed
+        common.append(("telemetry_readers", watchers))
     common += list(opts.extra_params)
     return common
 

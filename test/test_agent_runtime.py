@@ -502,6 +502,17 @@ def test_the_start_rule_waits_for_every_reader_and_names_the_plant():
     assert several.culprit is None and "neighbours [2, 3]" in several.detail
 
 
+def test_the_start_waits_for_the_monitors_and_the_recorders_reader_of_the_telemetry():
+    """A short run must not end before the verdict's reader hears it: two watchers, two readers."""
+    one = Matching({2: 1}, readers=1, telemetry_readers=1)
+    assert start_verdict(one, 0, True, 0.0, 1.0, 1, [2], telemetry_readers=2) == WAIT
+    assert start_verdict(one._replace(telemetry_readers=2), 0, True, 0.0, 1.0, 1, [2], telemetry_readers=2) == START
+    assert start_verdict(one._replace(telemetry_readers=None), 0, True, 0.0, 1.0, 1, [2], telemetry_readers=2) == START
+    late = start_verdict(one, 0, True, 2.0, 1.0, 1, [2], telemetry_readers=2)
+    assert late.cause is Cause.MISSING and late.culprit is None
+    assert late.headline() == "missing: the monitor or the recorder: agent 1's telemetry had 1 of 2 readers within 1 s"
+
+
 def test_realtime_neighbours_discovered_one_by_one_start_the_hub_after_the_first_has_ended():
     """A hub starts when each neighbour was matched or heard from, not all at one moment.
 

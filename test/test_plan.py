@@ -149,6 +149,10 @@ def test_topic_plants_the_key_and_the_recorder_are_in_both_plans(tmp_path):
     assert executables.count("plant_node") == 2 and executables.count("bag_node") == 1
     assert {p["agent_id"] for e, p in launched if e == "plant_node"} == {2, 4}
     assert all(p["auth_key_file"] == str(key) and p["extra_readers"] == 1 for e, p in launched if e == "agent_node")
+    # every agent waits for the monitor's and the recorder's telemetry reader; without them, for none
+    assert all(p["telemetry_readers"] == 2 for e, p in spawned + launched if e == "agent_node")
+    alone = spawn_side(path, "--no-monitor")
+    assert all("telemetry_readers" not in p for e, p in alone if e == "agent_node")
 
 
 def test_a_plan_is_immutable_and_equal_to_itself_rebuilt():

@@ -36,6 +36,7 @@ class AgentOptions:
     seed: int = 0
     run_id: int = 0                       # the run's identity, shared by all its agents
     extra_readers: int = 0                # readers beyond the neighbours the start waits for (a recorder)
+    telemetry_readers: int = 0            # readers of the telemetry the start waits for (the monitor, a recorder)
     self_served: bool = False             # the process's own loop takes the coupling (hotpath.CouplingLoop)
     intra_process: bool = True            # lockstep, self-served: co-located neighbours via LocalBus
     batch: bool = True                    # lockstep, self-served: the process's agents step as one batch
@@ -71,6 +72,7 @@ def options_from(p: dict, scn) -> AgentOptions:
         key=read_key(p["auth_key_file"]) if p["auth_key_file"] else None,
         drop_probability=p["drop_probability"], delay_s=p["delay_s"], leave_at=p["leave_at"],
         watch_scenario=p["watch_scenario"], seed=scn.seed, extra_readers=p["extra_readers"],
+        telemetry_readers=p["telemetry_readers"],
         run_id=p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name),
         bundle_layout=layout, delay_steps=p["neighbour_delay_steps"])
 

@@ -12,12 +12,14 @@ class Matching(NamedTuple):
     ``publishers``: matched publishers per input read through the middleware (neighbour
     ids, and :data:`~.constants.PLANT` for an external plant's output); ``readers``: the
     subscriptions matched on this agent's coupling topic; ``input_readers``: those on its
-    plant's input topic (None without an external plant).
+    plant's input topic (None without an external plant); ``telemetry_readers``: those on its
+    telemetry topic (None: not counted).
     """
 
     publishers: Mapping[int, int]
     readers: int
     input_readers: int | None = None
+    telemetry_readers: int | None = None
 
 
 class AgentPort(Protocol):

@@ -190,7 +190,7 @@ class AgentRuntime:
         heard = () if self.lockstep else self.inbox.latest.keys()
         joined = self.lockstep or not self.opts.join or self.gate is not None or all(j in heard for j in self.nbrs)
         verdict = start_verdict(self.port.matching(), self.opts.extra_readers, joined, now - self.t_created,
-                                self.opts.start_timeout, self.model.id, self.nbrs, heard)
+                                self.opts.start_timeout, self.model.id, self.nbrs, heard, self.opts.telemetry_readers)
         if verdict == WAIT:
             self._check_keys(now)
             return False

@@ -18,12 +18,15 @@ START = "start"
 
 
 def start_verdict(m: Matching, extra_readers: int, joined: bool, waited_s: float, timeout_s: float,
-                  agent: int, neighbours: Iterable[int], heard: Collection[int] = ()) -> str | Failure:
+                  agent: int, neighbours: Iterable[int], heard: Collection[int] = (),
+                  telemetry_readers: int = 0) -> str | Failure:
     """:data:`START`, :data:`WAIT` or the :class:`Failure` of a start that timed out.
 
     An agent starts once every input read through the middleware has a publisher, its own
     coupling topic has a reader per such neighbour plus ``extra_readers`` (a recorder), an
-    external plant reads its input, and (a realtime join) every neighbour's step is known.
+    external plant reads its input, its telemetry has ``telemetry_readers`` readers (the
+    monitor, a recorder: a short run must not end before the verdict's reader is there), and
+    (a realtime join) every neighbour's step is known.
     Past ``timeout_s`` the missing part is named: the plant, one neighbour, or the list.
 
     ``heard`` (realtime) are the neighbours whose samples already arrived: each is present
@@ -34,7 +37,8 @@ def start_verdict(m: Matching, extra_readers: int, joined: bool, waited_s: float
     matched = all(n > 0 or j in heard for j, n in m.publishers.items())
     # co-located neighbours read without the middleware; a heard neighbour now gone reads nothing
     remote = sum(1 for j, n in m.publishers.items() if j != PLANT and (n > 0 or j not in heard))
-    heard = m.readers >= remote + extra_readers and (m.input_readers is None or m.input_readers > 0)
+    heard = (m.readers >= remote + extra_readers and (m.input_readers is None or m.input_readers > 0)
+             and (m.telemetry_readers is None or m.telemetry_readers >= telemetry_readers))
     if matched and heard and joined:
         return START
     if waited_s <= timeout_s:
@@ -42,6 +46,9 @@ def start_verdict(m: Matching, extra_readers: int, joined: bool, waited_s: float
     missing = [j for j, n in m.publishers.items() if n == 0]
     if PLANT in missing or m.input_readers == 0:
         return Failure(Cause.MISSING, agent, f"its topics did not appear within {timeout_s:g} s", part="plant")
+    if not missing and m.telemetry_readers is not None and m.telemetry_readers < telemetry_readers:
+        return Failure(Cause.MISSING, None, f"the monitor or the recorder: agent {agent}'s telemetry had "
+                                            f"{m.telemetry_readers} of {telemetry_readers} readers within {timeout_s:g} s")
     culprit = missing[0] if len(missing) == 1 else None
     return Failure(Cause.MISSING, culprit, f"neighbours {missing or list(neighbours)} did not appear "
                                            f"within {timeout_s:g} s")
