@@ -91,23 +91,23 @@ def record_error(record: Path, scenario: Path) -> float:
 
 
 def with_tolerance(network: Path, tol: float) -> Path:
-    text = (network / "inventory.yaml").read_text()
-    path = network / f"inventory_tol{tol:g}.yaml"
+    text = (network / "quick_inventory.yaml").read_text()
+    path = network / f"quick_inventory_tol{tol:g}.yaml"
     path.write_text(re.sub(r"(?m)^  tolerance: .*$", f"  tolerance: {tol!r}", text))
     return path
 
 
-@pytest.mark.parametrize("tol,word,code", [(0.03, "converged", 0), (0.015, "NOT converged", 1)])
+@pytest.mark.parametrize("tol,word,code", [(0.06, "converged", 0), (0.03, "NOT converged", 1)])
 def test_the_lockstep_verdict_equals_spawns_summary_to_the_bit(network, tmp_path, tol, word, code):
-    """Inventory at t = 30: max error 0.0197, converged at 0.03, not at 0.015: monitor and spawn agree exactly."""
+    """Quick inventory at t = 8: max error 0.0473, converged at 0.06, not at 0.03: monitor and spawn agree exactly."""
     scenario, record = with_tolerance(network, tol), tmp_path / "r.csv"
-    res = passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "30", "--record", str(record),
+    res = passcoord("spawn", str(scenario), "--mode", "lockstep", "--t-final", "8", "--record", str(record),
                     "--domain-id", str(fresh_domain()))
     assert res.returncode == code, res.stderr[-3000:]
     said, figure = monitor_verdict(res.stderr)
     assert said == word
     exact = record_error(record, scenario)
-    assert 0.015 < exact < 0.03                         # the case is where the issue saw the flip
+    assert 0.03 < exact < 0.06                          # between the two tolerances: the verdict flips there
     assert figure == exact
     assert f"max |y_i - y_i*| = {exact:.3g} (tolerance {tol:g}): {word}" in res.stdout
 

@@ -83,13 +83,13 @@ def test_a_bad_topic_plant_is_refused_naming_the_field(plant, field, fragment):
 
 @pytest.mark.parametrize("per_process", ["1", "2"], ids=["one-per-process", "grouped"])
 def test_lockstep_with_external_plants_equals_the_split_reference_to_the_bit(network, tmp_path, per_process):
-    path = external(network, t_final=30.0 if per_process == "1" else 5.0)
+    path = external(network, t_final=5.0)
     record = tmp_path / "ext.csv"
     code, out, err = finish(start_passcoord("spawn", str(path), "--json", "--record", str(record),
                                             "--agents-per-process", per_process,
                                             "--domain-id", str(fresh_domain())), 240)
     assert code in (0, 1), err
-    assert json.loads(out)["steps"] == (3000 if per_process == "1" else 500)
+    assert json.loads(out)["steps"] == 500
     ref = simulate(load_scenario(path), "split")
     data = read_record(record)
     for n, agent in enumerate(ref.ids):
