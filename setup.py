@@ -8,7 +8,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
-    package_data={package_name: ["fastdds_profile.xml"]},
+    package_data={package_name: ["wire/fastdds_profile.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
@@ -27,11 +27,11 @@ setup(
     entry_points={
         "console_scripts": [
             "passcoord = passcoord_ros.cli:main",
-            "agent_node = passcoord_ros.entry:agent_node",
-            "monitor_node = passcoord_ros.entry:monitor_node",
-            "plant_node = passcoord_ros.entry:plant_node",
-            "bag_node = passcoord_ros.entry:bag_node",
-            "foxglove_node = passcoord_ros.entry:foxglove_node",
+            "agent_node = passcoord_ros.nodes.entry:agent_node",
+            "monitor_node = passcoord_ros.nodes.entry:monitor_node",
+            "plant_node = passcoord_ros.nodes.entry:plant_node",
+            "bag_node = passcoord_ros.nodes.entry:bag_node",
+            "foxglove_node = passcoord_ros.nodes.entry:foxglove_node",
         ],
     },
 )

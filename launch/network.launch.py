@@ -1,10 +1,10 @@
 """Start a scenario's network: ``ros2 launch passcoord_ros network.launch.py scenario:=FILE``.
 
 For full ROS 2 installs; without one, ``passcoord spawn`` runs the same plan
-(:func:`passcoord_ros.launch_plan.launch_plan`: agents, plant nodes of simulated
+(:func:`passcoord_ros.network.launch_plan.launch_plan`: agents, plant nodes of simulated
 ``type: topic`` plants, the recorder, the Foxglove bridge, the monitor with
 ``exit_when_done``). The launch ends by itself, by spawn's rules
-(:class:`passcoord_ros.launch_plan.LaunchEnd`): when the agents and the monitor have
+(:class:`passcoord_ros.network.launch_plan.LaunchEnd`): when the agents and the monitor have
 ended (last line: the verdict), or at once when a process fails (last line: the failure).
 
 SIGINT, SIGTERM and SIGHUP, to the launch or to its whole process group, at any moment,
@@ -26,10 +26,10 @@ from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from passcoord_ros.launch_plan import (LAUNCH_ARGUMENTS, LAUNCH_STOP_SIGNALS, LaunchEnd, launch_plan, live_children,
-                                       signal_name)
-from passcoord_ros.plan import prepare
-from passcoord_ros.spawn import insecure_line
+from passcoord_ros.network.launch_plan import (LAUNCH_ARGUMENTS, LAUNCH_STOP_SIGNALS, LaunchEnd, launch_plan,
+                                               live_children, signal_name)
+from passcoord_ros.network.plan import prepare
+from passcoord_ros.network.spawn import insecure_line
 
 
 def _leave(code):
@@ -101,7 +101,7 @@ class Stops:
     nodes in sessions of their own, so that SIGINT is the only one they get. Until every node
     has started, the launch's main thread (which starts them) blocks the stop signals: a node
     inherits them blocked, so one sent while its interpreter starts waits for its entry point
-    (:mod:`passcoord_ros.entry`), which unblocks and takes it quietly; the launch itself hears
+    (:mod:`passcoord_ros.nodes.entry`), which unblocks and takes it quietly; the launch itself hears
     them meanwhile through a thread of its own.
     """
 

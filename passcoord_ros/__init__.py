@@ -12,12 +12,13 @@ __all__ = ["ModelError", "NetworkPlan", "NetworkResult", "PasscoordError", "RunF
            "simulate", "spawn_network"]
 
 #: Every public name is imported on first use, so ``import passcoord_ros`` costs nothing: an executable
-#: (:mod:`.entry`) takes a stop signal quietly from its first line on, before numpy and rclpy load.
+#: (:mod:`.nodes.entry`) takes a stop signal quietly from its first line on, before numpy and rclpy load.
 _LAZY = {"ModelError": ".core.errors", "PasscoordError": ".core.errors", "ScenarioError": ".core.errors",
          "UsageError": ".core.errors", "Scenario": ".core.scenario", "load_scenario": ".core.scenario",
          "scenario_from_dict": ".core.scenario", "simulate": ".core.simulate", "RunResult": ".core.simulate",
-         "NetworkPlan": ".plan", "RunOptions": ".plan", "network_plan": ".plan", "spawn_network": ".spawn",
-         "RunFailed": ".supervisor", "NetworkResult": ".network_result"}
+         "NetworkPlan": ".network.plan", "RunOptions": ".network.plan", "network_plan": ".network.plan",
+         "spawn_network": ".network.spawn", "RunFailed": ".network.supervisor",
+         "NetworkResult": ".network.network_result"}
 
 
 def __getattr__(name: str):

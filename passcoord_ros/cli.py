@@ -158,7 +158,7 @@ def cmd_optimum(args) -> int:
 
 def _report(summary: dict, scn, as_json: bool, extra: str = "") -> int:
     from .core.simulate import strict
-    from .run_summary import verdict_line
+    from .network.run_summary import verdict_line
     div = summary.get("divergence")
     if div:
         value = "non-finite" if div["value"] is None else f"{div['value']:g}"
@@ -185,7 +185,7 @@ def _plot(record: Path, png: str, title: str) -> None:
 def _check_outputs(args, scn) -> None:
     """--record, --bag and --plot are writable (and the record and bag fit) before anything starts."""
     from .core.files import check_output
-    from .plan import SPAWN_FLAGS, check_outputs
+    from .network.plan import SPAWN_FLAGS, check_outputs
     check_outputs(scn, args.record or None, getattr(args, "bag", None) or None, SPAWN_FLAGS)
     if args.plot:
         check_output(args.plot, "--plot")
@@ -347,7 +347,7 @@ def spawn_arguments(parser: argparse.ArgumentParser) -> None:
 
     Each is declared by what it sets (its flag from :data:`~.plan.SPAWN_ARGUMENTS`, the one definition).
     """
-    from .plan import SPAWN_FLAG, RunOptions
+    from .network.plan import SPAWN_FLAG, RunOptions
     _run_arguments(parser)
 
     def flag(name: str, **how) -> None:
@@ -408,7 +408,7 @@ def spawn_arguments(parser: argparse.ArgumentParser) -> None:
 def cmd_spawn(args) -> int:
     """``passcoord spawn``: run the ROS 2 network on this host."""
     try:
-        from .spawn import RunFailed, run_spawn
+        from .network.spawn import RunFailed, run_spawn
     except ImportError as exc:
         raise UsageError(f"spawn needs rclpy (pip install -r requirements.txt): {exc}") from None
     scn = _load(args.scenario, args.t_final)
@@ -462,7 +462,7 @@ def cmd_plant(args) -> int:
         raise UsageError(f"--agent: agent {args.agent}'s plant is not of type topic in {scn.path.name}")
     if args.domain_id is not None:
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
-    from .plant_node import main as plant_main
+    from .nodes.plant_node import main as plant_main
     extra = []
     if args.auth_key:
         from .core.files import read_key

@@ -3,7 +3,7 @@
 One schema yields the ``declare_parameter`` calls with their descriptors (so
 ``ros2 param list/get/describe`` document every node), the validation of the
 values (a bad one names the parameter), each executable's ``--help`` and the
-README's table. ROS-free: the ROS side is :mod:`passcoord_ros.ros_params`.
+README's table. ROS-free: the ROS side is :mod:`passcoord_ros.nodes.ros_params`.
 
 Every parameter has a range: numbers an interval, strings a set of choices or
 what the text must be, booleans true/false. :func:`check_value` checks one value
@@ -293,7 +293,7 @@ def usage(executable: str) -> str:
     schema, line = NODES[executable]
     width = max(len(p.name) for p in schema)
     lines = [f"usage: ros2 run passcoord_ros {executable} --ros-args {line} [-p NAME:=VALUE ...]",
-             f"   or: python -m passcoord_ros.{executable} --ros-args {line} ...",
+             f"   or: python -m passcoord_ros.nodes.{executable} --ros-args {line} ...",
              "", "parameters (-p NAME:=VALUE, or a --params-file; all read once at start):"]
     for p in schema:
         where = " (per process: -p or /**)" if p.per_process else ""

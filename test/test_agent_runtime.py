@@ -24,11 +24,11 @@ from passcoord_ros.agent.constants import IDLE_PUBLISH_EVERY, LOST_WARN_AFTER_S
 from passcoord_ros.agent.process import Wiring, plan_process
 from passcoord_ros.agent.reload import ScenarioWatcher, Update, load_in_child
 from passcoord_ros.agent.start import START, START_MARGIN_S, WAIT, StartGate, start_verdict
-from passcoord_ros.codec import encode_coupling_raw, encode_status
+from passcoord_ros.wire.codec import encode_coupling_raw, encode_status
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
-from passcoord_ros.group import GroupStepper
+from passcoord_ros.agent.group import GroupStepper
 from passcoord_ros.protocol import LOST_GRACE_S, Cause, Sample
 
 ROOT = Path(__file__).resolve().parent.parent

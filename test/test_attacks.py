@@ -21,7 +21,7 @@ import pytest
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
-from passcoord_ros.messages import encode_coupling
+from passcoord_ros.wire.messages import encode_coupling
 
 from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, long_quick, pids_matching,
                      rclpy_duration, refusals, spin_until, split_run_flags, start_passcoord, wait_for,
@@ -36,7 +36,7 @@ FLOOD_SAMPLES = 20
 def coupling_log(node, agent: int, keep_raw: list | None = None, ns: str = "/inventory") -> list[list[float]]:
     """Agent ``agent``'s samples as the test sees them on its topic (its first run and epoch only)."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     seen: list[list[float]] = []
 
     def keep(msg) -> None:
@@ -74,7 +74,7 @@ def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float 
 @pytest.mark.serial
 def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(network, ros_node):
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     scenario = network / "quick_inventory.yaml"
     scn = load_scenario(scenario).with_t_final(60.0)
@@ -123,7 +123,7 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
     (its ``/diagnostics`` counts): the refusals are awaited, not raced against the run's end.
     """
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.wire.qos import coupling_qos
     node, domain, ctx = ros_node
     common = split_run_flags(tmp_path, domain)          # the key both runs are signed with; the second's run id
     key = common[common.index("--auth-key") + 1]
@@ -168,9 +168,9 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
 def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(network, tmp_path, ros_node):
     """An outsider's writer on a process's bundle topic: unsigned, signed with another key, a row too many."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.codec import encode_bundle
-    from passcoord_ros.plan import RunOptions, network_plan
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.wire.codec import encode_bundle
+    from passcoord_ros.network.plan import RunOptions, network_plan
+    from passcoord_ros.wire.qos import coupling_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "a.csv"
@@ -258,7 +258,7 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     """Agent 2 is sent 20 samples of 10 MB at once on agent 1's topic; once it refused them all, Ctrl-C."""
     from rclpy.qos import HistoryPolicy
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     scenario, record = long_quick(network), tmp_path / "flood.csv"     # a horizon no run reaches: the test ends it
     proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--domain-id", str(domain))
@@ -353,7 +353,7 @@ def test_a_frozen_agent_is_stale_in_realtime_and_the_culprit_in_lockstep(network
 def neighbour_failures(node) -> dict[int, str]:
     """The ``failed: ...`` statuses of agent 3's neighbours 2 and 4 (quick inventory), by agent, as they come."""
     from std_msgs.msg import String
-    from passcoord_ros.qos import latched_qos
+    from passcoord_ros.wire.qos import latched_qos
     failed: dict[int, str] = {}
     for i in (2, 4):
         node.create_subscription(String, f"/quick_inventory/agent_{i}/status",

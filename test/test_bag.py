@@ -195,8 +195,8 @@ def test_the_recorder_on_a_full_disk_ends_the_bag_not_itself_and_exits_4_when_st
     """Signed telemetry of the run fills a 256 kB disk: one error line, the recorder goes on; forgeries are counted."""
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.messages import check_telemetry, encode_telemetry
-    from passcoord_ros.qos import telemetry_qos
+    from passcoord_ros.wire.messages import check_telemetry, encode_telemetry
+    from passcoord_ros.wire.qos import telemetry_qos
     node, domain, ctx = ros_node
     scenario, key_file, run = ROOT / "config" / "inventory.yaml", tmp_path / "run.key", 4242
     key_file.write_bytes(os.urandom(32).hex().encode())
@@ -208,7 +208,7 @@ def test_the_recorder_on_a_full_disk_ends_the_bag_not_itself_and_exits_4_when_st
         bag = disk / "run.bag"
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                    PYTHONPATH=str(ROOT))
-        rec = subprocess.Popen([sys.executable, "-m", "passcoord_ros.bag_node", "--ros-args", "-p",
+        rec = subprocess.Popen([sys.executable, "-m", "passcoord_ros.nodes.bag_node", "--ros-args", "-p",
                                 f"scenario:={scenario}", "-p", f"bag:={bag}", "-p", f"run_id:={run}",
                                 "-p", f"auth_key_file:={key_file}"], env=env, stderr=subprocess.PIPE, text=True)
         lines = Lines(rec)
@@ -289,7 +289,7 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_mcap(network, tmp_path):
     proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--bag", str(bag),
                            "--domain-id", str(fresh_domain()))
     try:
-        rec = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.bag_node"), 60, "the recorder")[0]
+        rec = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.nodes.bag_node"), 60, "the recorder")[0]
         mcap = bag / "killed_bag.mcap"
         wait_for(lambda: mcap.exists() and coupling_on_disk(mcap), 90, "a closed chunk of coupling samples")
         os.kill(rec, signal.SIGKILL)                    # the fault, once there is something to keep
@@ -375,7 +375,7 @@ def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(ne
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.core.scenario import load_scenario
     from passcoord_ros.core.simulate import simulate_sampled
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.wire.qos import coupling_qos
     node, domain, ctx = ros_node
     scenario = network / "inventory.yaml"
     scn = load_scenario(scenario).with_t_final(20.0)

@@ -12,10 +12,10 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from passcoord_ros.agent.bundle import flat_layout, parse_layout, process_bundles
 from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
-from passcoord_ros.codec import bundle_max_bytes, decode_bundle, encode_bundle
+from passcoord_ros.wire.codec import bundle_max_bytes, decode_bundle, encode_bundle
 from passcoord_ros.core.wire import COUPLING_FIELDS
 from passcoord_ros.protocol import Rejected
-from passcoord_ros.signing import HMAC_PREFIX, Signer, kind_tag
+from passcoord_ros.wire.signing import HMAC_PREFIX, Signer, kind_tag
 
 CONFIG = Path(__file__).resolve().parent.parent / "config"
 KEY = b"k" * 32

@@ -338,10 +338,10 @@ def test_bag_refuses_a_dangling_symlink_and_an_existing_path(tmp_path, capfd):
 
 def test_a_failure_headline_names_each_reporter_once(tmp_path):
     """Agents 2 and 3 blame agent 1; agent 2's plant node shares its id: "(reported by agents 2, 3)"."""
-    from passcoord_ros.facts import AgentFacts
-    from passcoord_ros.plan import RunOptions, network_plan
+    from passcoord_ros.agent.facts import AgentFacts
+    from passcoord_ros.network.plan import RunOptions, network_plan
     from passcoord_ros.protocol import Cause
-    from passcoord_ros.supervisor import Policy, Supervisor
+    from passcoord_ros.network.supervisor import Policy, Supervisor
     from test_plan import external
     from passcoord_ros.core.scenario import load_scenario
     plan = network_plan(load_scenario(external(tmp_path, agents=(2,))), RunOptions(domain_id=3),
@@ -370,7 +370,7 @@ def test_insecure_and_a_shared_key_together_are_refused_before_anything_starts(t
     key = tmp_path / "run.key"
     assert main(["key", str(key)]) == 0
     capfd.readouterr()
-    monkeypatch.setattr("passcoord_ros.spawn.spawn_network", lambda *a, **k: pytest.fail("a network started"))
+    monkeypatch.setattr("passcoord_ros.network.spawn.spawn_network", lambda *a, **k: pytest.fail("a network started"))
     assert main(["spawn", str(CONFIG / "inventory.yaml"), "--insecure", "--auth-key", str(key)]) == 2
     assert capfd.readouterr().err.splitlines() == ["error: --insecure: a run with --auth-key is signed; "
                                                    "give one or the other"]

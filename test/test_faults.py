@@ -21,7 +21,7 @@ import yaml
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
-from passcoord_ros.messages import decode_coupling
+from passcoord_ros.wire.messages import decode_coupling
 from passcoord_ros.protocol import Rejected
 
 from rosutil import (LONG_T_FINAL, ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain,
@@ -86,7 +86,7 @@ def wait_until_agent_2_counted(spin, diag: dict, proc, sent: int, what: str) -> 
 
 def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
@@ -116,7 +116,7 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
 def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
     """Agent 1's genuine messages (the test's own injections on the topic are filtered out)."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     seen: list[list[float]] = []
 
     def keep(msg) -> None:
@@ -136,8 +136,8 @@ def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
 
 def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.messages import encode_coupling
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.messages import encode_coupling
+    from passcoord_ros.wire.qos import coupling_reader_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     key = tmp_path / "key"
@@ -176,7 +176,7 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
 
 
 def start_agent(scenario: Path, agent_id: int, domain: int, log: Path, **params) -> subprocess.Popen:
-    args = [sys.executable, "-m", "passcoord_ros.agent_node", "--ros-args", "-p", f"scenario:={scenario}",
+    args = [sys.executable, "-m", "passcoord_ros.nodes.agent_node", "--ros-args", "-p", f"scenario:={scenario}",
             "-p", f"agent_ids:=[{agent_id}]"]
     for k, v in params.items():
         v = ("true" if v else "false") if isinstance(v, bool) else v
@@ -262,7 +262,7 @@ def test_lockstep_neighbours_detect_a_killed_agent_within_the_lease(network, tmp
 def coupling_steps(node, agent: int) -> list[tuple[int, int]]:
     """(epoch, step) of each of ``agent``'s samples on its coupling topic, as the test's own reader takes them."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     seen: list[tuple[int, int]] = []
 
     def keep(msg) -> None:
@@ -553,7 +553,7 @@ def test_ctrl_c_whose_handler_runs_after_the_context_failed_a_call_is_still_a_st
     traceback, exit -2: seen on one agent of four stopped together).
     """
     import rclpy
-    from passcoord_ros import agent_node
+    from passcoord_ros.nodes import agent_node
 
     def run(proc):                  # the loop's publish on the context rclpy's handler has shut down
         raise RuntimeError("Failed to publish: publisher's context is invalid")

@@ -33,7 +33,7 @@ def start_node(module: str, domain: int, log: Path, *params: str) -> subprocess.
     env = ros_env()
     env["ROS_DOMAIN_ID"] = str(domain)
     env["ROS_LOG_DIR"] = str(log.parent / "ros_log")
-    args = [sys.executable, "-m", f"passcoord_ros.{module}", "--ros-args"]
+    args = [sys.executable, "-m", f"passcoord_ros.nodes.{module}", "--ros-args"]
     for p in params:
         args += ["-p", p]
     return subprocess.Popen(args, cwd=ROOT, env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT,
@@ -132,9 +132,9 @@ def test_the_live_view_serves_every_topic_of_the_run_as_ros2_cdr(network, tmp_pa
 
 
 def test_the_layout_file_plots_the_runs_topics():
-    from passcoord_ros.foxglove_layout import layout_text
+    from passcoord_ros.network.foxglove_layout import layout_text
     text = (ROOT / "config" / "foxglove" / "passcoord.json").read_text()
-    assert text == layout_text("inventory", [1, 2, 3, 4])    # python -m passcoord_ros.foxglove_layout writes it
+    assert text == layout_text("inventory", [1, 2, 3, 4])    # python -m passcoord_ros.network.foxglove_layout writes it
     config = json.loads(text)["configById"]
     paths = [p["value"] for panel in config.values() for p in panel.get("paths", [])]
     y = TELEMETRY_FIELDS.index("y")
@@ -151,7 +151,7 @@ def test_a_port_in_use_is_one_line(tmp_path):
         port = taken.getsockname()[1]
         env = ros_env()
         env["ROS_DOMAIN_ID"] = str(fresh_domain())
-        res = subprocess.run([sys.executable, "-m", "passcoord_ros.foxglove_node", "--ros-args", "-p",
+        res = subprocess.run([sys.executable, "-m", "passcoord_ros.nodes.foxglove_node", "--ros-args", "-p",
                               f"scenario:={ROOT / 'config' / 'inventory.yaml'}", "-p", f"port:={port}"],
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     lines = res.stderr.strip().splitlines()
@@ -166,7 +166,7 @@ def test_the_bridge_survives_undecodable_and_forged_samples_and_ends_on_the_sign
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
     from passcoord_ros.core.wire import MONITOR_SENDER
-    from passcoord_ros.codec import encode_status
+    from passcoord_ros.wire.codec import encode_status
     node, domain, ctx = ros_node
     key_file, run = tmp_path / "run.key", 4242
     key_file.write_bytes(os.urandom(32).hex().encode())

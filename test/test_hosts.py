@@ -111,7 +111,7 @@ def test_agents_on_two_hosts_equal_the_reference(two_hosts, network, tmp_path, d
                                  tmp_path / "server.log"))
             env["ROS_DISCOVERY_SERVER"] = f"{addrs[0]}:11811"
         for agent, host in ((1, hosts[0]), (2, hosts[0]), (3, hosts[1]), (4, hosts[1])):
-            procs.append(_run_on(host, [sys.executable, "-m", "passcoord_ros.agent_node", "--ros-args",
+            procs.append(_run_on(host, [sys.executable, "-m", "passcoord_ros.nodes.agent_node", "--ros-args",
                                         "-p", f"scenario:={scenario}", "-p", f"agent_ids:=[{agent}]",
                                         "-p", "t_final:=10.0", "-p", f"record_dir:={rec}",
                                         "-p", "start_timeout:=60.0"], env, tmp_path / f"a{agent}.log"))
@@ -175,7 +175,7 @@ def test_bundles_between_processes_on_two_hosts_equal_the_reference(two_hosts, n
     procs = []
     try:
         for ids, host in (("[1,2]", hosts[0]), ("[4,3]", hosts[1])):    # listed in any order
-            procs.append(_run_on(host, [sys.executable, "-m", "passcoord_ros.agent_node", "--ros-args",
+            procs.append(_run_on(host, [sys.executable, "-m", "passcoord_ros.nodes.agent_node", "--ros-args",
                                         "-p", f"scenario:={scenario}", "-p", f"agent_ids:={ids}",
                                         "-p", "bundle_layout:=[1,2,0,3,4]", "-p", f"auth_key_file:={key}",
                                         "-p", "t_final:=10.0", "-p", f"record_dir:={rec}",

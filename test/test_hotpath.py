@@ -16,12 +16,12 @@ from std_msgs.msg import Float64MultiArray
 
 from passcoord_ros.core.graph import Graph, random_connected_graph
 from passcoord_ros.core.scenario import load_scenario
-from passcoord_ros.hotpath import LocalBus
-from passcoord_ros.codec import decode_coupling_raw, encode_coupling_raw
-from passcoord_ros.messages import decode_coupling, encode_coupling
-from passcoord_ros.plan import agent_groups, choose_groups
+from passcoord_ros.nodes.hotpath import LocalBus
+from passcoord_ros.wire.codec import decode_coupling_raw, encode_coupling_raw
+from passcoord_ros.wire.messages import decode_coupling, encode_coupling
+from passcoord_ros.network.plan import agent_groups, choose_groups
 from passcoord_ros.protocol import Rejected
-from passcoord_ros.spawn import spawn_network
+from passcoord_ros.network.spawn import spawn_network
 
 from rosutil import fresh_domain
 from test_network import assert_equals_reference
@@ -166,7 +166,7 @@ def test_spawn_reaps_a_finished_agent_whose_teardown_hangs(tmp_path):
     import os
     import time
 
-    from passcoord_ros.supervisor import Child, Policy
+    from passcoord_ros.network.supervisor import Child, Policy
     g = Child([3, 4], ["true"], tmp_path / "log")
     assert not g.finished_but_stuck(tmp_path)                       # nothing written yet
     old = time.time() - Policy.teardown_grace_s - 1
@@ -199,7 +199,7 @@ def test_compat_refuses_an_rclpy_outside_the_checked_range_in_one_line():
     fake = ("import importlib.metadata as m\n"
             "real = m.version\n"
             "m.version = lambda name: '8.1.0' if 'rclpy' in name else real(name)\n"
-            "import passcoord_ros.hotpath\n")
+            "import passcoord_ros.nodes.hotpath\n")
     proc = subprocess.run([sys.executable, "-c", fake], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines()[-1].startswith(

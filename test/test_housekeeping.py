@@ -14,7 +14,7 @@ from types import SimpleNamespace
 
 from passcoord_ros.agent import AgentRuntime
 from passcoord_ros.agent.constants import FOREIGN_CHECK_EVERY, MAX_FOREIGN
-from passcoord_ros.housekeeping import GraphScan, Housekeeper
+from passcoord_ros.agent.housekeeping import GraphScan, Housekeeper
 
 from rosutil import ROOT, fresh_domain, ros_env
 
@@ -220,7 +220,7 @@ def test_an_agent_that_ends_alone_shows_its_last_status_at_once():
 
 OVERRUN = textwrap.dedent("""
     import sys, time
-    import passcoord_ros.agent_node as an
+    import passcoord_ros.nodes.agent_node as an
     an.TEARDOWN_LIMIT_S = 1.0
     def hang(self):
         time.sleep(600)         # a middleware teardown that never ends
@@ -264,7 +264,7 @@ def test_the_diagnostics_array_made_by_hand_is_the_message_rclpy_reads():
 
 
 def test_the_monitor_polls_less_often_when_a_poll_is_slow_so_polling_stays_a_tenth_of_a_core():
-    from passcoord_ros.monitor_node import poll_wait
+    from passcoord_ros.nodes.monitor_node import poll_wait
     assert poll_wait(0.001, 0.05) == 0.05                       # a small network: the usual 20 polls a second
     assert abs(poll_wait(0.045, 0.05) - 0.405) < 1e-12           # 45 ms a poll (1024 agents): 45 / 450 ms
     assert poll_wait(0.5, 0.05) == 1.0                           # never more than a second between polls

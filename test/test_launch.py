@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 from passcoord_ros.core.scenario import load_scenario, scenario_from_dict
-from passcoord_ros.launch_plan import LAUNCH_ARGUMENTS, network_nodes
+from passcoord_ros.network.launch_plan import LAUNCH_ARGUMENTS, network_nodes
 
 from conftest import CONFIG
 from rosutil import ROOT, fresh_domain, ros_env
@@ -178,7 +178,7 @@ def test_the_launch_file_declares_its_arguments_and_starts_the_plan(monkeypatch,
 
 
 def test_the_launch_file_runs_spawns_options_and_says_insecure_first(monkeypatch, tmp_path):
-    from passcoord_ros.spawn import insecure_line
+    from passcoord_ros.network.spawn import insecure_line
     mod, made = _load_launch_file(monkeypatch, tmp_path)
     port = _free_port()
     entities = _network(mod.generate_launch_description())(_Context(_arguments(
@@ -309,8 +309,8 @@ def test_the_real_launch_file_where_launch_ros_imports(monkeypatch, tmp_path):
 
 
 def test_the_package_does_not_import_launch_at_run_time():
-    code = ("import sys, passcoord_ros.agent_node, passcoord_ros.monitor_node, passcoord_ros.cli, "
-            "passcoord_ros.spawn, passcoord_ros.launch_plan, passcoord_ros.entry; "
+    code = ("import sys, passcoord_ros.nodes.agent_node, passcoord_ros.nodes.monitor_node, passcoord_ros.cli, "
+            "passcoord_ros.network.spawn, passcoord_ros.network.launch_plan, passcoord_ros.nodes.entry; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('launch', 'launch_ros')))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr

@@ -1,6 +1,6 @@
 """The monitor's verdict is the run's (issue 25): from every agent's final signed state, in step order.
 
-Its rules are ROS-free (``passcoord_ros.verdict``) and tested here on their own; then on real
+Its rules are ROS-free (``passcoord_ros.network.verdict``) and tested here on their own; then on real
 processes: in lockstep the monitor's figure equals spawn's summary (the agents' last record
 rows) to the bit, at two tolerances on either side of it, and a replay of the run's own
 genuine telemetry is refused as ``order`` and changes nothing.
@@ -17,7 +17,7 @@ import pytest
 from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.protocol import Rejected
-from passcoord_ros.verdict import TelemetryBook, decide
+from passcoord_ros.network.verdict import TelemetryBook, decide
 
 from rosutil import finish, fresh_domain, kill_group, passcoord, spin_until, start_passcoord
 
@@ -115,7 +115,7 @@ def test_the_lockstep_verdict_equals_spawns_summary_to_the_bit(network, tmp_path
 def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, ros_node):
     """Agent 2's first genuine telemetry samples, re-sent at 500 Hz for the whole run: refused as ``order``."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import telemetry_qos
+    from passcoord_ros.wire.qos import telemetry_qos
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "r.csv"
     captured: list = []
@@ -154,7 +154,7 @@ def test_a_replay_of_the_runs_own_telemetry_changes_nothing(network, tmp_path, r
 
 def test_the_verdict_line_of_a_large_network_stays_short_enough_to_be_signed():
     from passcoord_ros.core.wire import MONITOR_SENDER
-    from passcoord_ros.codec import MAX_STATUS_CHARS, check_status, encode_status
+    from passcoord_ros.wire.codec import MAX_STATUS_CHARS, check_status, encode_status
     ids = range(1, 1025)
     b = book(10)
     for i in ids:
@@ -172,7 +172,7 @@ def test_a_monitor_whose_agents_never_appear_says_whom_it_waits_for_and_labels_y
     import subprocess
     import sys
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import latched_qos
+    from passcoord_ros.wire.qos import latched_qos
     from rosutil import ROOT, ros_env
     node, domain, ctx = ros_node
     got = []
@@ -181,7 +181,7 @@ def test_a_monitor_whose_agents_never_appear_says_whom_it_waits_for_and_labels_y
     env["ROS_DOMAIN_ID"] = str(domain)
     log = tmp_path / "monitor.log"
     with open(log, "w") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.monitor_node", "--ros-args", "-p",
+        proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.nodes.monitor_node", "--ros-args", "-p",
                                  f"scenario:={ROOT / 'config' / 'inventory.yaml'}"], cwd=ROOT, env=env,
                                 stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
     try:
@@ -231,7 +231,7 @@ def test_a_realtime_run_with_injected_delay_past_half_the_margin_gets_the_monito
 
 def test_the_delay_watch_grades_the_windows_p99_and_says_each_grade_once():
     from types import SimpleNamespace
-    from passcoord_ros.delay_watch import DelayWatch
+    from passcoord_ros.network.delay_watch import DelayWatch
     w = DelayWatch(window=100)
     assert w.news() is None and w.grade() == "ok"                 # no margin yet: nothing to compare
     w.margin = SimpleNamespace(steps=100, seconds=1.0, status="bounded")
@@ -257,9 +257,9 @@ def test_an_earlier_runs_signed_statuses_and_telemetry_count_for_nothing_in_the_
     import sys
     from std_msgs.msg import Float64MultiArray, String
     from passcoord_ros.core.wire import TELEMETRY_FIELDS
-    from passcoord_ros.codec import encode_status
-    from passcoord_ros.messages import encode_telemetry
-    from passcoord_ros.qos import latched_qos, telemetry_qos
+    from passcoord_ros.wire.codec import encode_status
+    from passcoord_ros.wire.messages import encode_telemetry
+    from passcoord_ros.wire.qos import latched_qos, telemetry_qos
     from rosutil import ROOT, ros_env
     node, domain, ctx = ros_node
     key_file = tmp_path / "shared.key"
@@ -274,7 +274,7 @@ def test_an_earlier_runs_signed_statuses_and_telemetry_count_for_nothing_in_the_
     env["ROS_DOMAIN_ID"] = str(domain)
     log = tmp_path / "monitor.log"
     with open(log, "w") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.monitor_node", "--ros-args", "-p",
+        proc = subprocess.Popen([sys.executable, "-m", "passcoord_ros.nodes.monitor_node", "--ros-args", "-p",
                                  f"scenario:={ROOT / 'config' / 'inventory.yaml'}", "-p", f"run_id:={this}",
                                  "-p", f"auth_key_file:={key_file}", "-p", "exit_when_done:=true"],
                                 cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)

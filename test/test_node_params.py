@@ -41,7 +41,7 @@ INV = str(ROOT / "config" / "inventory.yaml")
     ("monitor_node", ["scenario:=nope.yaml"], "nope.yaml: no such file"),
 ], ids=lambda v: v if isinstance(v, str) and len(v) < 14 else None)
 def test_bad_node_parameter_is_one_line(node, params, fragment):
-    args = [sys.executable, "-m", f"passcoord_ros.{node}", "--ros-args"]
+    args = [sys.executable, "-m", f"passcoord_ros.nodes.{node}", "--ros-args"]
     for p in params:
         args += ["-p", p]
     env = ros_env()
@@ -63,7 +63,7 @@ def test_every_executable_answers_help_with_its_usage_and_parameters(exe, how):
     script = Path(sys.executable).parent / exe
     if how == "console_script" and not script.exists():
         pytest.skip(f"{exe} not installed as a console script (pip install -e . installs it)")
-    cmd = [str(script)] if how == "console_script" else [sys.executable, "-m", f"passcoord_ros.{exe}"]
+    cmd = [str(script)] if how == "console_script" else [sys.executable, "-m", f"passcoord_ros.nodes.{exe}"]
     env = ros_env()
     env["ROS_DOMAIN_ID"] = str(fresh_domain())
     res = subprocess.run([*cmd, "--help"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
@@ -115,7 +115,7 @@ def test_check_value_takes_values_in_range(name, value):
 def _console_scripts() -> dict[str, str]:
     """setup.py's console scripts of the nodes (what ``ros2 run`` and ``ros2 launch`` start): exe -> module:function."""
     import re
-    return dict(re.findall(r'"(\w+_node) = (passcoord_ros\.\w+:\w+)"', (ROOT / "setup.py").read_text()))
+    return dict(re.findall(r'"(\w+_node) = (passcoord_ros\.[\w.]+:\w+)"', (ROOT / "setup.py").read_text()))
 
 
 def _as_console_script(exe: str) -> list[str]:
@@ -144,7 +144,7 @@ def test_every_executable_as_ros2_run_starts_it_answers_ros_args_help(exe, flags
 @pytest.mark.parametrize("exe", ["agent_node", "monitor_node", "plant_node", "bag_node", "foxglove_node"])
 def test_every_node_module_answers_ros_args_help_too(exe):
     env = dict(ros_env(), ROS_DOMAIN_ID=str(fresh_domain()))
-    res = subprocess.run([sys.executable, "-m", f"passcoord_ros.{exe}", "--ros-args", "--help"], cwd=ROOT,
+    res = subprocess.run([sys.executable, "-m", f"passcoord_ros.nodes.{exe}", "--ros-args", "--help"], cwd=ROOT,
                          env=env, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stderr == "", res.stderr
     assert res.stdout.startswith(f"usage: ros2 run passcoord_ros {exe}")

@@ -32,14 +32,14 @@ def start(module: str, domain: int, log: Path, *ros_args: str) -> subprocess.Pop
     env = ros_env()
     env["ROS_DOMAIN_ID"] = str(domain)
     env["ROS_LOG_DIR"] = str(log.parent / "ros_log")
-    return subprocess.Popen([sys.executable, "-m", f"passcoord_ros.{module}", "--ros-args", *ros_args], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", f"passcoord_ros.nodes.{module}", "--ros-args", *ros_args], cwd=ROOT,
                             env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def run_once(module: str, *ros_args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     env = ros_env()
     env["ROS_DOMAIN_ID"] = str(fresh_domain())
-    return subprocess.run([sys.executable, "-m", f"passcoord_ros.{module}", "--ros-args", *ros_args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", f"passcoord_ros.nodes.{module}", "--ros-args", *ros_args], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=timeout)
 
 

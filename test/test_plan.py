@@ -26,12 +26,12 @@ from passcoord_ros.core.errors import UsageError
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 from passcoord_ros.core.record import AGENT_COLUMNS
-from passcoord_ros.facts import AgentFacts
-from passcoord_ros.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, live_children
-from passcoord_ros.plan import NetworkPlan, RunOptions, network_plan
-from passcoord_ros.plan import prepare
-from passcoord_ros.spawn import options_from_args
-from passcoord_ros.supervisor import Policy
+from passcoord_ros.agent.facts import AgentFacts
+from passcoord_ros.network.launch_plan import MONITOR_GRACE_S, LaunchEnd, launch_plan, live_children
+from passcoord_ros.network.plan import NetworkPlan, RunOptions, network_plan
+from passcoord_ros.network.plan import prepare
+from passcoord_ros.network.spawn import options_from_args
+from passcoord_ros.network.supervisor import Policy
 
 from conftest import CONFIG
 from rosutil import fresh_domain, ros_env
@@ -48,7 +48,7 @@ def spawn_side(path: Path, *flags: str) -> list[tuple]:
     out = []
     for node in plan.nodes:
         cmd = node.command("python")
-        assert cmd[:3] == ["python", "-m", f"passcoord_ros.{node.executable}"] and cmd[3] == "--ros-args"
+        assert cmd[:3] == ["python", "-m", f"passcoord_ros.nodes.{node.executable}"] and cmd[3] == "--ros-args"
         pairs = [cmd[k + 1].split(":=", 1) for k in range(4, len(cmd), 2)]
         assert all(cmd[k] == "-p" for k in range(4, len(cmd), 2))
         out.append((node.executable, {name: yaml.safe_load(text) for name, text in pairs}))
@@ -89,7 +89,7 @@ def test_launch_and_spawn_plan_every_shipped_scenario_alike(path):
 
 def test_spawns_flags_are_defined_once_and_each_lands_where_its_definition_says(tmp_path):
     """The CLI declares exactly plan.SPAWN_ARGUMENTS' flags (and --plot); each lands where it says."""
-    from passcoord_ros.plan import SPAWN_ARGUMENTS, SPAWN_FLAGS
+    from passcoord_ros.network.plan import SPAWN_ARGUMENTS, SPAWN_FLAGS
     parser = build_parser()
     spawn = parser._subparsers._group_actions[0].choices["spawn"]
     declared = {a.option_strings[-1] for a in spawn._actions if a.option_strings} - {"--help", "--plot"}
@@ -330,8 +330,8 @@ def test_a_stop_before_the_nodes_start_ends_the_launch_with_its_last_line(tmp_pa
 def test_the_launch_arguments_of_spawns_options(tmp_path):
     """foxglove, record, bag and insecure as spawn's --foxglove, --record, --bag, --insecure; bad ones in one line."""
     import socket
-    from passcoord_ros.launch_plan import _foxglove
-    from passcoord_ros.spawn import insecure_line
+    from passcoord_ros.network.launch_plan import _foxglove
+    from passcoord_ros.network.spawn import insecure_line
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -379,7 +379,7 @@ def test_a_launch_with_a_simulated_topic_plant_reaches_its_verdict(network, tmp_
     prepare(plan)      # as the launch file does: the run directory and its fresh key
     end = LaunchEnd(plan)
     env = dict(ros_env(), ROS_DOMAIN_ID=str(plan.domain))
-    procs = {s.label: subprocess.Popen([sys.executable, "-m", f"passcoord_ros.{s.executable}", "--ros-args",
+    procs = {s.label: subprocess.Popen([sys.executable, "-m", f"passcoord_ros.nodes.{s.executable}", "--ros-args",
                                         "--params-file", str(_params_file(tmp_path, n, s.parameters))],
                                        env=env, stdout=subprocess.DEVNULL, start_new_session=True,
                                        stderr=open(tmp_path / f"{s.executable}_{n}.log", "wb"))
@@ -448,7 +448,7 @@ def test_a_signed_run_split_across_hosts_needs_a_fresh_run_id_given_to_every_par
 
 
 def test_a_key_already_in_the_run_directory_is_never_reused_and_a_failed_run_keeps_no_key(tmp_path):
-    from passcoord_ros.plan import forget_key
+    from passcoord_ros.network.plan import forget_key
     scn = load_scenario(CONFIG / "inventory.yaml")
     plan = network_plan(scn, RunOptions(domain_id=5), run_dir=tmp_path / "run")
     (tmp_path / "run").mkdir(mode=0o700)

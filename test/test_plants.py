@@ -117,7 +117,7 @@ def test_realtime_with_external_plants_converges_and_nan_outputs_are_refused(net
 @pytest.mark.serial
 def test_a_killed_plant_node_is_the_culprit(network, ros_node):
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     path = external(network)
     steps: list[float] = []       # agent 2's coupling samples: it steps only with its plant's outputs
@@ -125,7 +125,7 @@ def test_a_killed_plant_node_is_the_culprit(network, ros_node):
                              coupling_reader_qos(False))
     proc = start_passcoord("spawn", str(path), "--json", "--domain-id", str(domain))
     try:
-        victim = wait_for(lambda: pids_matching(str(path), "passcoord_ros.plant_node", "agent_id:=2"), 60,
+        victim = wait_for(lambda: pids_matching(str(path), "passcoord_ros.nodes.plant_node", "agent_id:=2"), 60,
                           "agent 2's plant")[0]
         spin_until(node, ctx, lambda: len(steps) > 20 or proc.poll() is not None, 90, "agent 2 stepping")
         assert proc.poll() is None, "the run ended before the plant was killed"   # 12000 lockstep steps
@@ -146,7 +146,7 @@ def _key_file(tmp_path: Path) -> Path:
 
 
 def test_a_plant_that_never_appears_is_named(network, tmp_path):
-    from passcoord_ros.spawn import RunFailed, spawn_network
+    from passcoord_ros.network.spawn import RunFailed, spawn_network
     path = external(network, agents=(3,), simulated=False)
     scn = load_scenario(path)
     # agent 3 alone (its neighbours are not started either): whichever agent of a whole run timed out

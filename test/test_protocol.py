@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 
-from passcoord_ros.codec import decode_coupling_raw, encode_coupling_raw
-from passcoord_ros.messages import encode_coupling
+from passcoord_ros.wire.codec import decode_coupling_raw, encode_coupling_raw
+from passcoord_ros.wire.messages import encode_coupling
 from passcoord_ros.protocol import (CLOCK_SKEW_S, LOST_GRACE_S, LockstepInbox, RealtimeInbox, Rejected,
                                     Sample)
 

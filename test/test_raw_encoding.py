@@ -12,9 +12,9 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from passcoord_ros.codec import decode_coupling_raw, encode_coupling_raw, encode_telemetry_raw, read_multiarray
+from passcoord_ros.wire.codec import decode_coupling_raw, encode_coupling_raw, encode_telemetry_raw, read_multiarray
 from passcoord_ros.core.wire import TELEMETRY_FIELDS
-from passcoord_ros.messages import encode_coupling, encode_telemetry
+from passcoord_ros.wire.messages import encode_coupling, encode_telemetry
 from passcoord_ros.protocol import Rejected
 
 KEY = b"k" * 32

@@ -34,13 +34,13 @@ def test_every_agent_and_the_monitor_declare_their_parameters(network, tmp_path,
                       "/**:\n  ros__parameters:\n    telemetry_every: 3\n")
     procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="realtime", t_final=60.0)
              for i in (1, 3, 4)]
-    cmd = [sys.executable, "-m", "passcoord_ros.agent_node", "--ros-args", "-p", f"scenario:={scenario}",
+    cmd = [sys.executable, "-m", "passcoord_ros.nodes.agent_node", "--ros-args", "-p", f"scenario:={scenario}",
            "-p", "agent_id:=2", "-p", "mode:=realtime", "-p", "t_final:=60", "--params-file", str(params)]
     env = ros_env()
     env["ROS_DOMAIN_ID"] = str(domain)
     procs.append(subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=open(tmp_path / "a2.log", "w"),
                                   stderr=subprocess.STDOUT, start_new_session=True))
-    procs.append(subprocess.Popen([sys.executable, "-m", "passcoord_ros.monitor_node", "--ros-args", "-p",
+    procs.append(subprocess.Popen([sys.executable, "-m", "passcoord_ros.nodes.monitor_node", "--ros-args", "-p",
                                    f"scenario:={scenario}", "-p", "rate_hz:=2.0"], cwd=ROOT, env=env,
                                   stdout=open(tmp_path / "m.log", "w"), stderr=subprocess.STDOUT,
                                   start_new_session=True))
@@ -84,7 +84,7 @@ def test_unknown_and_bad_parameters_are_refused_by_name(network, module, args, e
         expected = f"error: unknown parameter '{name}'"
     base = ["-p", f"scenario:={scenario}"] + (["-p", "agent_id:=1"] if module == "agent_node" and
                                               name != "agent_id" else [])
-    proc = subprocess.run([sys.executable, "-m", f"passcoord_ros.{module}", "--ros-args", *base, *args], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", f"passcoord_ros.nodes.{module}", "--ros-args", *base, *args], cwd=ROOT,
                           env=ros_env(), capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
@@ -261,7 +261,7 @@ def test_sigterm_ends_the_monitor_and_a_plant_node_without_a_traceback(network, 
     env = ros_env()
     env["ROS_DOMAIN_ID"] = str(fresh_domain())
     args = ["-p", f"scenario:={scenario}"] + (["-p", "agent_id:=1"] if module == "plant_node" else [])
-    proc = subprocess.Popen([sys.executable, "-m", f"passcoord_ros.{module}", "--ros-args", *args], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", f"passcoord_ros.nodes.{module}", "--ros-args", *args], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
     try:

@@ -54,7 +54,7 @@ def assert_prefix_of_reference(record: Path, scenario: Path) -> int:
 
 
 def agents_started(marker: str) -> list[int]:
-    return pids_matching(marker, "passcoord_ros.agent_node")
+    return pids_matching(marker, "passcoord_ros.nodes.agent_node")
 
 
 def wait_until_stepping(marker: str, rows: int = 20, timeout: float = 90) -> None:
@@ -111,7 +111,7 @@ def test_spawn_says_at_start_where_the_runs_parts_live_and_which_domain(network,
 def test_a_free_domain_is_one_no_participant_on_this_host_holds():
     import rclpy
     from rclpy.node import Node
-    from passcoord_ros.plan import choose_domain, domain_in_use
+    from passcoord_ros.network.plan import choose_domain, domain_in_use
     domain = fresh_domain()
     assert not domain_in_use(domain)
     ctx = rclpy.context.Context()
@@ -386,7 +386,7 @@ def test_a_key_file_readable_by_others_gets_a_warning(tmp_path):
 
 @pytest.mark.serial
 def test_shared_memory_files_of_killed_agents_are_removed(network):
-    from passcoord_ros.supervisor import clean_shared_memory, shm_files
+    from passcoord_ros.network.supervisor import clean_shared_memory, shm_files
     clean_shared_memory()
     before = shm_files()
     scenario = network / "inventory.yaml"
@@ -478,7 +478,7 @@ def test_a_recorder_that_dies_ends_the_run_naming_the_bag(network, tmp_path, sig
     proc = start_passcoord("spawn", str(scenario), "--bag", str(bag), "--record", str(record),
                            "--domain-id", str(fresh_domain()))
     try:
-        recorder = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.bag_node"), 60, "the recorder")[0]
+        recorder = wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.nodes.bag_node"), 60, "the recorder")[0]
         wait_until_stepping(str(scenario))
         os.kill(recorder, sig)
     finally:
@@ -512,7 +512,7 @@ def test_spawn_restarts_a_monitor_killed_or_stopped_and_the_last_one_gives_the_v
     common = split_run_flags(tmp_path, fresh_domain())
 
     def monitors() -> list[int]:
-        return pids_matching(str(scenario), "passcoord_ros.monitor_node")
+        return pids_matching(str(scenario), "passcoord_ros.nodes.monitor_node")
     procs = [start_passcoord("spawn", str(scenario), "--agents", "1,2,3", "--record", str(rec / "a.csv"), *common)]
     seen: list[int] = []
     try:
@@ -560,7 +560,7 @@ def test_spawn_serves_the_run_live_to_foxglove_as_a_supervised_child(network, tm
     proc = start_passcoord("spawn", str(scenario), "--t-final", "20", "--foxglove", str(port),
                            "--domain-id", str(fresh_domain()))
     try:
-        wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.foxglove_node", f"port:={port}"), 60,
+        wait_for(lambda: pids_matching(str(scenario), "passcoord_ros.nodes.foxglove_node", f"port:={port}"), 60,
                  "the bridge")
         # a viewer that connects as soon as the bridge listens (the agents start meanwhile) subscribes to
         # each channel as it is offered, and the session ends with the run
@@ -572,5 +572,5 @@ def test_spawn_serves_the_run_live_to_foxglove_as_a_supervised_child(network, tm
     topics = {c["topic"] for c in channels.values()}
     assert {"/inventory/agent_1/telemetry", "/inventory/max_error"} <= topics, topics
     assert received, "no message arrived"
-    assert not pids_matching(str(scenario), "passcoord_ros.foxglove_node")
+    assert not pids_matching(str(scenario), "passcoord_ros.nodes.foxglove_node")
     assert f"connect to ws://127.0.0.1:{port}" in err and "Traceback" not in err

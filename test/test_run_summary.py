@@ -1,7 +1,7 @@
 """The run's typed summary: ``to_dict`` is ``passcoord spawn --json``'s object, key for key."""
 import json
 
-from passcoord_ros.run_summary import BagState, RunSummary, verdict_line
+from passcoord_ros.network.run_summary import BagState, RunSummary, verdict_line
 
 BASE = dict(ids=(1, 2), t=2.0, steps=200, y=(1.5, 1.5), y_star=(1.5, 1.5), max_abs_error=0.0, converged=True,
             mode="lockstep", wall_s=3.0, steps_per_s=100.0)

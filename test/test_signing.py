@@ -5,7 +5,7 @@ import struct
 
 import pytest
 
-from passcoord_ros.signing import RawLayout, Signer
+from passcoord_ros.wire.signing import RawLayout, Signer
 
 FIELDS = ("agent", "run", "epoch", "step", "t", "lambda", "z")
 KEY = bytes(range(32))
@@ -95,7 +95,7 @@ def test_raw_layout_refuses_other_shapes():
 
 
 def test_status_is_bound_to_its_run_sender_and_key():
-    from passcoord_ros.codec import decode_status, encode_status
+    from passcoord_ros.wire.codec import decode_status, encode_status
     from passcoord_ros.protocol import Rejected
 
     def reason(data, agent=2, run=77, key=KEY):
@@ -118,9 +118,9 @@ def test_status_is_bound_to_its_run_sender_and_key():
 def test_plant_samples_are_bound_to_run_agent_and_key():
     """The message objects' check and the agents' raw one (ROS-free, on rclpy's bytes) agree on each."""
     from rclpy.serialization import serialize_message
-    from passcoord_ros.codec import decode_plant
+    from passcoord_ros.wire.codec import decode_plant
     from passcoord_ros.core.wire import PLANT_FIELDS
-    from passcoord_ros.messages import check_stamped, encode_stamped
+    from passcoord_ros.wire.messages import check_stamped, encode_stamped
     from passcoord_ros.protocol import Rejected
 
     def checked(check):

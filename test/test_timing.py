@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from passcoord_ros.hotpath import MAX_BURST, tick_due
-from passcoord_ros.timing import BIN_S, PeriodHistogram
+from passcoord_ros.nodes.hotpath import MAX_BURST, tick_due
+from passcoord_ros.agent.timing import BIN_S, PeriodHistogram
 
 
 def test_the_period_histogram_agrees_with_numpy_to_its_bin_width():
@@ -87,7 +87,7 @@ def test_late_agents_of_one_process_catch_up_a_step_each_in_turn_the_queue_deliv
 
 
 def test_age_quantiles_of_pooled_counts_are_the_ranked_ages():
-    from passcoord_ros.timing import AGE_BINS, AgeHistogram, age_quantiles
+    from passcoord_ros.agent.timing import AGE_BINS, AgeHistogram, age_quantiles
     h = AgeHistogram()
     for age in [0] * 990 + [1] * 9 + [5]:
         h.add(age)

@@ -68,7 +68,7 @@ class Forger:
 def coupling_watch(node, agent: int, ns: str = "/inventory") -> list[list[float]]:
     """Every sample on agent ``agent``'s coupling topic in namespace ``ns``, as it comes."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.qos import coupling_reader_qos
+    from passcoord_ros.wire.qos import coupling_reader_qos
     seen: list[list[float]] = []
     node.create_subscription(Float64MultiArray, f"{ns}/agent_{agent}/coupling",
                              lambda m: seen.append([float(v) for v in m.data]), coupling_reader_qos(False))
@@ -79,8 +79,8 @@ def test_forged_plant_outputs_and_inputs_change_nothing_under_the_default_key(ne
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.core.wire import INPUT_FIELDS, PLANT_FIELDS
     from passcoord_ros.core.wire import plant_topics
-    from passcoord_ros.messages import encode_stamped
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.wire.messages import encode_stamped
+    from passcoord_ros.wire.qos import coupling_qos
     node, domain, ctx = ros_node
     path = external(network, t_final=10.0)
     scn = load_scenario(path)
@@ -117,8 +117,8 @@ def test_forged_plant_outputs_and_inputs_change_nothing_under_the_default_key(ne
 def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(network, tmp_path, ros_node, insecure):
     """A writer of the attacker's on agent 2's topic goes away, then 'agent 2' speaks with a fresh epoch."""
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.messages import encode_coupling
-    from passcoord_ros.qos import coupling_qos
+    from passcoord_ros.wire.messages import encode_coupling
+    from passcoord_ros.wire.qos import coupling_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario = network / "inventory.yaml"
@@ -172,9 +172,9 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
 def test_forged_status_and_telemetry_leave_the_verdict_unchanged(network, ros_node):
     from std_msgs.msg import Float64, Float64MultiArray, String
     from passcoord_ros.core.wire import TELEMETRY_FIELDS
-    from passcoord_ros.codec import encode_status
-    from passcoord_ros.messages import encode_telemetry
-    from passcoord_ros.qos import latched_qos, telemetry_qos
+    from passcoord_ros.wire.codec import encode_status
+    from passcoord_ros.wire.messages import encode_telemetry
+    from passcoord_ros.wire.qos import latched_qos, telemetry_qos
     node, domain, ctx = ros_node
     scenario = network / "quick_inventory.yaml"
     scn = load_scenario(scenario)
@@ -249,7 +249,7 @@ def test_the_agents_log_takes_every_level_in_any_order(capfd):
     """Log every level in any order: rclpy refuses a second severity from one logging line (agents crashed)."""
     from types import SimpleNamespace
     from rclpy.logging import LoggingSeverity, get_logger
-    from passcoord_ros.agent_node import AgentNode
+    from passcoord_ros.nodes.agent_node import AgentNode
     logger = get_logger("test_levels")
     logger.set_level(LoggingSeverity.DEBUG)
     port = SimpleNamespace(get_logger=lambda: logger)

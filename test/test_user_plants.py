@@ -194,8 +194,9 @@ def test_a_plant_node_whose_user_plant_raises_mid_run_fails_with_exit_3_in_one_l
     raw["agents"][0]["initial"] = {"x": [4.5]}     # alone (u = 0) it decays: it starts where dynamics() breaks
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     env = dict(ros_env(), ROS_DOMAIN_ID=str(fresh_domain()))
-    proc = subprocess.run([sys.executable, "-m", "passcoord_ros.plant_node", "--ros-args", "-p", f"scenario:={path}",
-                           "-p", "agent_id:=1", "-p", "mode:=realtime", "-p", "t_final:=5.0"],
+    proc = subprocess.run([sys.executable, "-m", "passcoord_ros.nodes.plant_node", "--ros-args",
+                           "-p", f"scenario:={path}", "-p", "agent_id:=1", "-p", "mode:=realtime",
+                           "-p", "t_final:=5.0"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=60, input="")
     assert proc.returncode == 3, proc.stderr
     assert proc.stderr.splitlines() == ["error: tricky.yaml: agent 1's plant at t = 0: dynamics() raised SystemExit: 0"]

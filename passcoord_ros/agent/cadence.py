@@ -1,7 +1,7 @@
 """How often an agent sends what it sends: its samples, its record rows, its telemetry (ROS-free).
 
 Each rule is one small class with its own state, used alike by the agent stepping alone
-(:class:`~.runtime.AgentRuntime`) and by the batch stepper (:mod:`passcoord_ros.group`):
+(:class:`~.runtime.AgentRuntime`) and by the batch stepper (:mod:`passcoord_ros.agent.group`):
 
 - :class:`Publication`: a step's coupling sample goes where someone reads it; where nobody
   outside does, every :data:`~.constants.IDLE_PUBLISH_EVERY` steps only (for a late reader

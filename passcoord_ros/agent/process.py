@@ -3,10 +3,10 @@
 An ``agent_node`` process runs one or several agents. :func:`plan_process` decides, once,
 from the scenario, the process's agent ids and their options:
 
-- whether they step as one batch (:mod:`passcoord_ros.group`): lockstep, self-served,
+- whether they step as one batch (:mod:`passcoord_ros.agent.group`): lockstep, self-served,
   several agents, ``batch`` on, no delay (a delay steps them one by one) and no external
   plant (realtime agents keep their clocks);
-- else whether they share an in-process bus (:class:`~passcoord_ros.hotpath.LocalBus`):
+- else whether they share an in-process bus (:class:`~passcoord_ros.nodes.hotpath.LocalBus`):
   several self-served agents with ``intra_process`` on;
 - what the process sends and reads as bundles (:mod:`.bundle`; batched processes only);
 - whether its agents share a :class:`~.start.StartGate` (realtime, started together).

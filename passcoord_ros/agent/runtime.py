@@ -6,7 +6,7 @@ through :meth:`AgentModel.step` (or ``controller_step`` with an external plant),
 function the centralized simulator calls, so a lockstep run equals the reference to
 the last bit. Time comes from a :class:`Clock`, so a test can drive stalls and losses.
 What a step sends and when is :mod:`.cadence`'s, the external plant :mod:`.plant`'s; a batch's
-stepper (:mod:`passcoord_ros.group`) drives its agents through :meth:`AgentRuntime.advance_to`,
+stepper (:mod:`passcoord_ros.agent.group`) drives its agents through :meth:`AgentRuntime.advance_to`,
 :meth:`~AgentRuntime.emit_batched` and :meth:`~AgentRuntime.take_state`, and is told of a failure.
 """
 from __future__ import annotations
@@ -17,12 +17,12 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ..codec import decode_coupling_raw, decode_plant, decode_status
+from ..wire.codec import decode_coupling_raw, decode_plant, decode_status
 from ..core.divergence import first_divergence
 from ..core.record import agent_row
-from ..facts import AgentFacts
+from .facts import AgentFacts
 from ..protocol import MAX_MAGNITUDE, Cause, Failure, LockstepInbox, RealtimeInbox, Rejected, Sample
-from ..timing import AgeHistogram, PeriodHistogram
+from .timing import AgeHistogram, PeriodHistogram
 from .cadence import Publication, RecordCadence, TelemetryCadence
 from .constants import FULL_CHECK_EVERY, MAX_FOREIGN, PLANT, STALE_AFTER_S
 from .diagnostics import Report, input_report
@@ -84,7 +84,7 @@ class AgentRuntime:
     local
         Neighbours in the same process (read without the middleware).
     batched
-        Those of them stepped in the same batch (:mod:`passcoord_ros.group`): not in the inbox.
+        Those of them stepped in the same batch (:mod:`passcoord_ros.agent.group`): not in the inbox.
     bundled
         Neighbours in other processes that read this agent's samples, and send theirs, in bundles
         (:mod:`.bundle`): its own topic is then published every IDLE_PUBLISH_EVERY steps only.
@@ -438,7 +438,7 @@ class AgentRuntime:
 
     # -- stepped in a batch (group.py) ------------------------------------------
     def batched_by(self, stepper) -> None:
-        """From now on ``stepper`` (a :class:`~passcoord_ros.group.GroupStepper`) takes this agent's steps.
+        """From now on ``stepper`` (a :class:`~passcoord_ros.agent.group.GroupStepper`) takes this agent's steps.
 
         :meth:`advance` is then the stepper's, and :meth:`fail` tells it
         (``stepper.failed(runtime, failure)``): the failure of one agent of a batch stops the batch.

@@ -83,8 +83,8 @@ class _Exchange:
         from std_msgs.msg import Float64MultiArray
 
         from ..compat import wait_set
-        from ..hotpath import LIVELINESS_CHANGED
-        from ..qos import coupling_qos, coupling_reader_qos
+        from ..nodes.hotpath import LIVELINESS_CHANGED
+        from ..wire.qos import coupling_qos, coupling_reader_qos
         self.msg_type = Float64MultiArray
         self.context = node.context
         self.head, self.pad = _head(rows), bytes(8 * 7 * (rows - 1))   # a round's first row, then zeros
@@ -159,7 +159,7 @@ def _paced(ex: _Exchange, agent: int, rounds: int, rate: float, start_wall: floa
     from rclpy.guard_condition import GuardCondition
 
     from ..compat import wait_set
-    from ..timing import AgeHistogram, PeriodHistogram
+    from ..agent.timing import AgeHistogram, PeriodHistogram
     period = 1.0 / rate
     ws = wait_set(0, 1, 0, ex.context)
     guard = GuardCondition(None, None, ex.context)
@@ -207,7 +207,7 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
     from rclpy.node import Node
 
     if "profile" in extras:
-        from ..middleware import bound_reader_memory
+        from ..wire.middleware import bound_reader_memory
         bound_reader_memory()
     # the floor plus the one thing a step must compute: the agent's own model step
     model = None
@@ -281,7 +281,7 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
     ``rows``: each agent's message holds that many samples (a bundle's, :class:`ProcessGraph`);
     ``groups``: with the ``model`` extra, each steps those agents as one batch every round.
     """
-    from ..supervisor import child_env, stop_processes
+    from ..network.supervisor import child_env, stop_processes
     from .procs import popen
     domain = domains.take()
     env = child_env(domain, work)
@@ -327,7 +327,7 @@ def run_floor(scn, domains, work: Path, marker: str, rounds: int = ROUNDS, timeo
 
 def paced_figures(results: list[dict], rate: float) -> dict:
     """A paced floor's figures from its agents' lines: the slowest rate, pooled ages, the worst periods."""
-    from ..timing import age_quantiles
+    from ..agent.timing import age_quantiles
     return {"rate_hz": rate, "rounds_per_s": min(r["rounds"] / r["run_s"] for r in results),
             "joined_at": max(r["joined_at"] for r in results),
             "age_steps": age_quantiles([sum(c) for c in zip(*(r["age_counts"] for r in results))]),

@@ -1,7 +1,7 @@
 """What one agent costs, without network traffic.
 
 * :func:`import_footprint`: RSS of a fresh process after each layer a real agent
-  process loads (numpy, rclpy, a node, ``passcoord_ros.agent_node``, the
+  process loads (numpy, rclpy, a node, ``passcoord_ros.nodes.agent_node``, the
   scenario, one :class:`AgentNode`, a second one), and whether scipy got loaded;
 * :func:`hot_path_costs`: microseconds per call of what the agent node does per step.
 """
@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..supervisor import child_env, stop_processes
+from ..network.supervisor import child_env, stop_processes
 from .procs import Domains, popen
 
 FOOTPRINT_CODE = r"""
@@ -35,8 +35,8 @@ rclpy.init()
 from rclpy.node import Node
 reader = Node('bench_footprint')
 out.append(('+ rclpy.init, 1 plain node', rss()))
-from passcoord_ros.agent_node import AgentNode, AgentOptions
-out.append(('+ import passcoord_ros.agent_node', rss()))
+from passcoord_ros.nodes.agent_node import AgentNode, AgentOptions
+out.append(('+ import passcoord_ros.nodes.agent_node', rss()))
 from passcoord_ros.core.scenario import load_scenario
 scn = load_scenario(sys.argv[1])
 out.append(('+ load_scenario(inventory.yaml)', rss()))
@@ -71,8 +71,8 @@ def import_footprint(scenario: Path, domains: Domains, work: Path) -> list | Non
 def hot_path_costs(scn, repeats: int = 3000) -> dict:
     """Microseconds per call of the agent node's per-step work (best of 5 batches each)."""
     from ..core.record import agent_row
-    from ..codec import decode_coupling_raw, encode_coupling_raw
-    from ..messages import decode_coupling, encode_coupling, encode_telemetry
+    from ..wire.codec import decode_coupling_raw, encode_coupling_raw
+    from ..wire.messages import decode_coupling, encode_coupling, encode_telemetry
     a = scn.agents[1] if len(scn.agents) > 1 else scn.agents[0]
     s = scn.initial[a.id].copy()
     values = {j: (0.5, 0.25) for j, _ in a.neighbours}

@@ -23,9 +23,9 @@ import time
 from pathlib import Path
 
 from ..core.record import last_complete_line
-from ..plan import RunOptions, choose_groups, network_plan
+from ..network.plan import RunOptions, choose_groups, network_plan
 from ..protocol import Cause
-from ..spawn import RunFailed, spawn_network
+from ..network.spawn import RunFailed, spawn_network
 from .procs import INTERRUPTS, Domains, ProcSampler, kill_leftovers, log
 from .scenarios import copy_scenario, reference_convergence, scale_scenario
 
@@ -250,7 +250,7 @@ def _groupings(n: int, cores: int) -> list[tuple[str, int | None]]:
 
 def _bundle_floor(scn, k: int, domains: Domains, work: Path, rounds: int) -> dict:
     """The raw floor of ``scn`` grouped by ``k``: one process each, one bundle-sized message per process and round."""
-    from ..plan import agent_groups
+    from ..network.plan import agent_groups
     from .floor import ProcessGraph, run_floor
     graph = ProcessGraph(scn, agent_groups(scn, tuple(scn.ids), k))
     log(f"scale: raw floor of the bundled exchange, {len(graph.ids)} processes, rows {sorted(graph.rows.values())} ...")
@@ -363,7 +363,7 @@ def run_simulate(scenario: Path, t_final: float, timeout: float, scheme: str = "
     import subprocess
     import sys
     from .procs import popen
-    from ..supervisor import child_env
+    from ..network.supervisor import child_env
     env = child_env(0, scenario.parent)
     proc = popen([sys.executable, "-c", _SIMULATE_CHILD, str(scenario), repr(t_final), scheme], env,
                  stdout=subprocess.PIPE)

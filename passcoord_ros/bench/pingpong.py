@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..supervisor import child_env, stop_processes
+from ..network.supervisor import child_env, stop_processes
 from .procs import Domains, ProcSampler, log, popen
 
 ROUND_TRIPS = 3000
@@ -35,9 +35,9 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
 
-    from ..hotpath import CouplingLoop, SelfServed
-    from ..codec import decode_coupling_raw, encode_coupling_raw
-    from ..qos import coupling_qos
+    from ..nodes.hotpath import CouplingLoop, SelfServed
+    from ..wire.codec import decode_coupling_raw, encode_coupling_raw
+    from ..wire.qos import coupling_qos
 
     rclpy.init()
     node = None
@@ -142,7 +142,7 @@ def _child(role: str, executor_kind: str, count: int, warmup: int, timeout: floa
 
 
 class _OneSubscription:
-    """One subscription as the agents' :class:`~passcoord_ros.hotpath.CouplingLoop` sees a node."""
+    """One subscription as the agents' :class:`~passcoord_ros.nodes.hotpath.CouplingLoop` sees a node."""
 
     started, done, failure, entities_version = True, False, None, 0
 

@@ -19,13 +19,13 @@ import threading
 import time
 from pathlib import Path
 
-from ..supervisor import _die_with_parent
+from ..network.supervisor import _die_with_parent
 
 #: Domains 1..101 are what spawn and the tests pick at random; stay clear of them.
 DOMAIN_RANGE = (160, 230)
 SAMPLE_PERIOD_S = 0.1
 #: Command-line markers of the processes the sampler accounts for, by kind.
-KINDS = (("passcoord_ros.agent_node", "agent"), ("passcoord_ros.monitor_node", "monitor"),
+KINDS = (("passcoord_ros.nodes.agent_node", "agent"), ("passcoord_ros.nodes.monitor_node", "monitor"),
          ("passcoord_ros.bench.pingpong", "pingpong"))
 
 _CLK_TCK = os.sysconf("SC_CLK_TCK")

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..plan import RunOptions, network_plan
-from ..spawn import RunFailed, spawn_network
+from ..network.plan import RunOptions, network_plan
+from ..network.spawn import RunFailed, spawn_network
 from .procs import Domains, ProcSampler, kill_leftovers, log
 from .scenarios import scale_scenario
 

@@ -1,7 +1,7 @@
 """The network's topic names (an external plant's too) and message layouts, known without ROS.
 
-The codec (:mod:`passcoord_ros.codec`, ROS-free) writes and reads these as the
-bytes of std_msgs types, and :mod:`passcoord_ros.messages` as their message
+The codec (:mod:`passcoord_ros.wire.codec`, ROS-free) writes and reads these as the
+bytes of std_msgs types, and :mod:`passcoord_ros.wire.messages` as their message
 objects; the bag reader (:mod:`.bag`) decodes them from a recording with
 ``rosbags`` alone. All take the names and field orders from here.
 """

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.record import read_record
-from .core.simulate import RunResult
+from ..core.record import read_record
+from ..core.simulate import RunResult
 from .run_summary import RunSummary
 
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 import shutil
 import sys
 
-from .core.errors import UsageError
-from .core.scenario import Scenario
+from ..core.errors import UsageError
+from ..core.scenario import Scenario
 from .plan import (MAX_PROCESSES, SPAWN_ARGUMENTS, SPAWN_FLAG, SPAWN_FLAGS, NetworkPlan, RunOptions, forget_key,
                    network_plan)
 from .run_summary import RunSummary
@@ -62,14 +62,14 @@ def spawn_network(plan: NetworkPlan | Scenario, policy: Policy = Policy(), signa
     Parameters
     ----------
     plan : NetworkPlan or Scenario
-        The run, planned by :func:`~passcoord_ros.plan.network_plan`; or a scenario, planned here
+        The run, planned by :func:`~passcoord_ros.network.plan.network_plan`; or a scenario, planned here
         with ``options``.
     policy : Policy
         Restart limits, timeouts and teardown of the supervisor.
     signals : bool
         Read the merged record into the result's arrays (False: the summary only).
     **options
-        :class:`~passcoord_ros.plan.RunOptions` fields, when ``plan`` is a scenario.
+        :class:`~passcoord_ros.network.plan.RunOptions` fields, when ``plan`` is a scenario.
 
     Returns
     -------
@@ -129,8 +129,8 @@ def check_port(port: int, flag: str = SPAWN_FLAGS["port"]) -> None:
     """The Foxglove bridge's port is free on 127.0.0.1 (else one line naming ``flag``, before anything starts)."""
     import importlib.util
     import socket
-    if importlib.util.find_spec("passcoord_ros.foxglove_node") is None:
-        raise UsageError(f"{flag}: this installation has no Foxglove bridge (passcoord_ros.foxglove_node)")
+    if importlib.util.find_spec("passcoord_ros.nodes.foxglove_node") is None:
+        raise UsageError(f"{flag}: this installation has no Foxglove bridge (passcoord_ros.nodes.foxglove_node)")
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:

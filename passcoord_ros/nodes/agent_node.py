@@ -2,8 +2,8 @@
 
 Run one or several agents per process::
 
-    python -m passcoord_ros.agent_node --ros-args -p scenario:=config/inventory.yaml -p agent_id:=1
-    python -m passcoord_ros.agent_node --ros-args -p scenario:=... -p agent_ids:=[1,2]
+    python -m passcoord_ros.nodes.agent_node --ros-args -p scenario:=config/inventory.yaml -p agent_id:=1
+    python -m passcoord_ros.nodes.agent_node --ros-args -p scenario:=... -p agent_ids:=[1,2]
 
 :class:`AgentNode` creates the agent's topics and turns their callbacks into calls on its
 :class:`~passcoord_ros.agent.AgentRuntime`, for which it is the port (publish, record,
@@ -37,31 +37,31 @@ from rclpy.parameter import Parameter
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray, String
 
-from .agent import PLANT, AgentOptions, Matching  # noqa: F401 - AgentOptions: API
-from .agent.constants import RECORDED_DEPTH, telemetry_period
-from .agent.diagnostics import encode_statuses
-from .agent.options import agent_options, process_options
-from .agent.reload import ScenarioWatcher
-from .agent.runtime import record_path
-from .agent.process import ProcessPlan, plan_process
-from .agent.process_timing import ProcessTiming
-from .core.errors import PasscoordError, Stopped, stop_by_signal
-from .core.record import AGENT_COLUMNS, RecordWriter
-from .compat import SlicedExecutor, parameter_overrides
-from .core.scenario import Scenario
-from .agent.bundle import ProcessBundles
+from ..agent import PLANT, AgentOptions, Matching  # noqa: F401 - AgentOptions: API
+from ..agent.constants import RECORDED_DEPTH, telemetry_period
+from ..agent.diagnostics import encode_statuses
+from ..agent.options import agent_options, process_options
+from ..agent.reload import ScenarioWatcher
+from ..agent.runtime import record_path
+from ..agent.process import ProcessPlan, plan_process
+from ..agent.process_timing import ProcessTiming
+from ..core.errors import PasscoordError, Stopped, stop_by_signal
+from ..core.record import AGENT_COLUMNS, RecordWriter
+from ..compat import SlicedExecutor, parameter_overrides
+from ..core.scenario import Scenario
+from ..agent.bundle import ProcessBundles
 from .bundle_link import BundleLink
-from .group import GroupStepper
+from ..agent.group import GroupStepper
 from .hotpath import CouplingLoop, LocalBus, SelfServed, spin
-from .housekeeping import Housekeeper
-from .codec import encode_coupling_raw, encode_status, encode_telemetry_raw
-from .core.wire import INPUT_FIELDS, coupling_topic, plant_topics, status_topic, telemetry_topic
-from .messages import encode_stamped
-from .middleware import bound_reader_memory
-from .node_params import AGENT, RCLPY_OWN
-from .qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
+from ..agent.housekeeping import Housekeeper
+from ..wire.codec import encode_coupling_raw, encode_status, encode_telemetry_raw
+from ..core.wire import INPUT_FIELDS, coupling_topic, plant_topics, status_topic, telemetry_topic
+from ..wire.messages import encode_stamped
+from ..wire.middleware import bound_reader_memory
+from ..node_params import AGENT, RCLPY_OWN
+from ..wire.qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
 from .ros_params import answer_help, declare_all, descriptor, process_parameters
-from .sched import use_fifo
+from ..agent.sched import use_fifo
 
 #: A teardown (participant destruction) longer than this is a middleware hang: the stacks are dumped
 #: and the process exits with the run's own code (0 for a finished run: its results are on disk).

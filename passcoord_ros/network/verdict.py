@@ -17,7 +17,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from .protocol import CLOCK_SKEW_S, Rejected
+from ..protocol import CLOCK_SKEW_S, Rejected
 
 #: After every agent said it ended, how long the monitor waits for a final telemetry sample
 #: still on its way before it says which agents' final state it never got.

@@ -25,7 +25,7 @@ or on SIGTERM / Ctrl-C, its last line what it refused; a port in use is one ``er
 exit 2. How spawn starts it (the same domain as the run, next to the monitor; it needs no other
 part)::
 
-    python -m passcoord_ros.foxglove_node --ros-args -p scenario:=FILE -p port:=8765
+    python -m passcoord_ros.nodes.foxglove_node --ros-args -p scenario:=FILE -p port:=8765
 """
 from __future__ import annotations
 
@@ -40,12 +40,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from .admission import RunAdmission
-from .core.errors import PasscoordError, UsageError
-from .core.files import read_key
-from .core.scenario import load_scenario
-from .core.wire import TYPES, run_topics
-from .node_params import FOXGLOVE
-from .protocol import scenario_run_id
+from ..core.errors import PasscoordError, UsageError
+from ..core.files import read_key
+from ..core.scenario import load_scenario
+from ..core.wire import TYPES, run_topics
+from ..node_params import FOXGLOVE
+from ..protocol import scenario_run_id
 from .ros_params import answer_help, declare_all, process_values
 
 HOST = "127.0.0.1"

@@ -21,8 +21,8 @@ What is written stays readable if the recorder dies: see :class:`.core.bag.BagWr
 bag, not the run: the recorder says it in one line naming the bag and the error, goes on
 reading (and counting) until it is stopped, and then exits 4 (:data:`BAG_INCOMPLETE`).
 
-    python -m passcoord_ros.bag_node --ros-args -p scenario:=FILE -p bag:=DIR
-    python -m passcoord_ros.bag_node --help       # its parameters (node_params.BAG)
+    python -m passcoord_ros.nodes.bag_node --ros-args -p scenario:=FILE -p bag:=DIR
+    python -m passcoord_ros.nodes.bag_node --help       # its parameters (node_params.BAG)
 """
 from __future__ import annotations
 
@@ -39,14 +39,14 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from .admission import RunAdmission
-from .core.bag import BAG_INCOMPLETE, BagFailed, BagWriter, bag_budget
-from .core.errors import PasscoordError, UsageError
-from .core.files import read_key
-from .core.scenario import load_scenario
-from .core.wire import LATCHED_SUFFIXES, TYPES, run_topics
-from .protocol import scenario_run_id
+from ..core.bag import BAG_INCOMPLETE, BagFailed, BagWriter, bag_budget
+from ..core.errors import PasscoordError, UsageError
+from ..core.files import read_key
+from ..core.scenario import load_scenario
+from ..core.wire import LATCHED_SUFFIXES, TYPES, run_topics
+from ..protocol import scenario_run_id
 from .hotpath import CouplingLoop, SelfServed, serve_ready
-from .node_params import BAG
+from ..node_params import BAG
 from .ros_params import answer_help, declare_all, process_values
 
 

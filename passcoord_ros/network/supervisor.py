@@ -26,10 +26,10 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from .core.bag import BAG_INCOMPLETE
-from .core.errors import PasscoordError
-from .core.record import merge_records
-from .facts import AgentFacts
+from ..core.bag import BAG_INCOMPLETE
+from ..core.errors import PasscoordError
+from ..core.record import merge_records
+from ..agent.facts import AgentFacts
 from .plan import NetworkPlan, NodePlan, prepare
 from .run_summary import BagState, RunSummary, final_rows, summarize
 
@@ -214,7 +214,7 @@ def child_env(domain_id: int, run_dir: Path) -> dict[str, str]:
     env["PYTHONUNBUFFERED"] = "1"
     # large buffers (a flood's samples) always come from mmap and go back to the system when freed
     env.setdefault("MALLOC_MMAP_THRESHOLD_", str(256 * 1024))
-    here = str(Path(__file__).resolve().parent.parent)   # children import this very package
+    here = str(Path(__file__).resolve().parents[2])   # children import this very package
     env["PYTHONPATH"] = here + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
 

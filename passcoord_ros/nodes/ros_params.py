@@ -30,9 +30,9 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from .compat import parameter_overrides
-from .core.errors import UsageError
-from .node_params import NODES, RCLPY_OWN, Param, answer_help, validate
+from ..compat import parameter_overrides
+from ..core.errors import UsageError
+from ..node_params import NODES, RCLPY_OWN, Param, answer_help, validate
 
 _TYPES = {"bool": ParameterType.PARAMETER_BOOL, "integer": ParameterType.PARAMETER_INTEGER,
           "double": ParameterType.PARAMETER_DOUBLE, "string": ParameterType.PARAMETER_STRING,
@@ -197,7 +197,7 @@ def process_parameters(reader_name: str, schema: tuple[Param, ...]):
     before those nodes exist. (``reader_name`` is kept for callers; the values are read
     once per process.)
     """
-    from .core.scenario import load_scenario
+    from ..core.scenario import load_scenario
     values = process_values(schema)
     scn = load_scenario(values["scenario"])
     return values, scn.with_t_final(values["t_final"] if values.get("t_final", 0) > 0 else None)

@@ -24,15 +24,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .agent.cadence import TelemetryQueue
-from .agent.constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY
-from .agent.runtime import divergence_failure, model_failure
-from .core.batch import AgentRaised, Batch
-from .protocol import MAX_MAGNITUDE, Cause, Failure
+from .cadence import TelemetryQueue
+from .constants import FULL_CHECK_EVERY, IDLE_PUBLISH_EVERY
+from .runtime import divergence_failure, model_failure
+from ..core.batch import AgentRaised, Batch
+from ..protocol import MAX_MAGNITUDE, Cause, Failure
 
 if TYPE_CHECKING:
-    from .agent.runtime import AgentRuntime
-    from .bundle_link import BundleLink
+    from .runtime import AgentRuntime
+    from ..nodes.bundle_link import BundleLink
 
 #: One call steps at most this long, so the process still serves its executor (parameters,
 #: status, Ctrl-C) when nothing outside holds it back (all agents in one process).

@@ -5,7 +5,7 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from .protocol import Cause
+from ..protocol import Cause
 
 
 @dataclass

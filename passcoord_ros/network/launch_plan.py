@@ -32,9 +32,9 @@ import time
 from pathlib import Path
 from typing import Mapping
 
-from .core.errors import EXIT_FAILED, PasscoordError, UsageError
-from .core.scenario import load_scenario
-from .node_params import FOXGLOVE_PORT, PORT_MAX
+from ..core.errors import EXIT_FAILED, PasscoordError, UsageError
+from ..core.scenario import load_scenario
+from ..node_params import FOXGLOVE_PORT, PORT_MAX
 from .plan import NetworkPlan, NodePlan, RunOptions, check_outputs, forget_key, network_plan
 from .run_summary import final_rows
 from .supervisor import STOP_SIGNALS, Policy, RunFailed, Supervisor, how_it_ended, stop_reason
@@ -317,7 +317,7 @@ class LaunchEnd:
 
     def _written(self, facts: dict, code: int, line: str) -> tuple[str, int]:
         """Write ``summary.json`` (strict JSON, whole or not at all) and name it in the line."""
-        from .core.simulate import strict
+        from ..core.simulate import strict
         plan = self.plan
         self.code = code
         body = {"status": facts["status"], "exit_code": code, "scenario": plan.scenario.name, "ids": list(plan.ids),

@@ -1,7 +1,7 @@
 """A stand-in for hardware: runs an agent's external plant (``type: topic``) as its own node.
 
-    python -m passcoord_ros.plant_node --ros-args -p scenario:=FILE -p agent_id:=2 [-p mode:=realtime]
-    python -m passcoord_ros.plant_node --help      # its parameters (node_params.PLANT), with ranges
+    python -m passcoord_ros.nodes.plant_node --ros-args -p scenario:=FILE -p agent_id:=2 [-p mode:=realtime]
+    python -m passcoord_ros.nodes.plant_node --help      # its parameters (node_params.PLANT), with ranges
 
 It publishes y_i on the plant's output topic (``[step, t, y, run, agent, incarnation]``,
 ``std_msgs/Float64MultiArray``; the incarnation is this node's start time, µs) and takes u_i
@@ -25,17 +25,17 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from .core.errors import PasscoordError, UsageError
-from .core.files import read_key
-from .core.scenario import Scenario, load_scenario
-from .core.usercode import UserCodeError
-from .core.wire import INPUT_FIELDS, PLANT_FIELDS, plant_topics
-from .messages import check_stamped, encode_stamped
-from .protocol import Rejected, scenario_run_id
-from .middleware import bound_reader_memory
-from .node_params import PLANT, validate
+from ..core.errors import PasscoordError, UsageError
+from ..core.files import read_key
+from ..core.scenario import Scenario, load_scenario
+from ..core.usercode import UserCodeError
+from ..core.wire import INPUT_FIELDS, PLANT_FIELDS, plant_topics
+from ..wire.messages import check_stamped, encode_stamped
+from ..protocol import Rejected, scenario_run_id
+from ..wire.middleware import bound_reader_memory
+from ..node_params import PLANT, validate
 from .ros_params import answer_help, declare_all, process_values
-from .qos import coupling_qos, coupling_reader_qos
+from ..wire.qos import coupling_qos, coupling_reader_qos
 
 
 class PlantNode(Node):

@@ -4,10 +4,10 @@ Publishes ``/diagnostics`` (one status per agent: y, y*, error; OK / WARN /
 STALE), ``<ns>/max_error`` and ``<ns>/residual`` (sum y - sum d0) as
 ``std_msgs/Float64``, ``<ns>/y_star`` (latched ``Float64MultiArray``) and, once,
 ``<ns>/verdict`` (latched ``std_msgs/String``, signed as a status of sender 0);
-prints a compact progress line on stderr. The verdict rules: :mod:`passcoord_ros.verdict`.
+prints a compact progress line on stderr. The verdict rules: :mod:`passcoord_ros.network.verdict`.
 
-    python -m passcoord_ros.monitor_node --ros-args -p scenario:=config/inventory.yaml
-    python -m passcoord_ros.monitor_node --help    # its parameters (node_params.MONITOR), with ranges
+    python -m passcoord_ros.nodes.monitor_node --ros-args -p scenario:=config/inventory.yaml
+    python -m passcoord_ros.nodes.monitor_node --help    # its parameters (node_params.MONITOR), with ranges
 
 It ends on SIGTERM or Ctrl-C without a traceback (exit 0), and by itself after the verdict
 with ``-p exit_when_done:=true``.
@@ -29,20 +29,20 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
-from .core.errors import PasscoordError
-from .delay_watch import DelayWatch, margin_figures
-from .core.files import read_key
-from .core.scenario import Scenario, load_scenario
+from ..core.errors import PasscoordError
+from ..network.delay_watch import DelayWatch, margin_figures
+from ..core.files import read_key
+from ..core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
-from .middleware import bound_reader_memory
-from .node_params import MONITOR, validate
+from ..wire.middleware import bound_reader_memory
+from ..node_params import MONITOR, validate
 from .ros_params import answer_help, declare_all, process_values
-from .core.wire import MONITOR_SENDER, TELEMETRY_FIELDS, status_topic, telemetry_topic
-from .codec import check_status, encode_status
-from .messages import check_telemetry
-from .protocol import Rejected, scenario_run_id
-from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide, few
-from .qos import latched_qos, overridable, telemetry_reader_qos
+from ..core.wire import MONITOR_SENDER, TELEMETRY_FIELDS, status_topic, telemetry_topic
+from ..wire.codec import check_status, encode_status
+from ..wire.messages import check_telemetry
+from ..protocol import Rejected, scenario_run_id
+from ..network.verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide, few
+from ..wire.qos import latched_qos, overridable, telemetry_reader_qos
 
 STALE_AFTER_S = 2.0
 #: The monitor looks at its inputs this often (see main).

@@ -3,8 +3,8 @@
 :mod:`.agent.bundle` plans the bundles and routes their rows (ROS-free); this module is their
 rclpy entities.
 
-:class:`BundleLink` is a :class:`~passcoord_ros.hotpath.CouplingReceiver`: the process's
-:class:`~passcoord_ros.hotpath.CouplingLoop` takes the bundles' serialized bytes with the
+:class:`BundleLink` is a :class:`~passcoord_ros.nodes.hotpath.CouplingReceiver`: the process's
+:class:`~passcoord_ros.nodes.hotpath.CouplingLoop` takes the bundles' serialized bytes with the
 agents' own samples; the link decodes and checks each bundle (:func:`~.codec.decode_bundle`)
 and its :class:`~.agent.bundle.BundleRouter` hands the rows to the agents. A bundle refused
 whole (its MAC, its shape, a row of an agent of another process) is counted by each agent
@@ -19,16 +19,16 @@ import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
 from std_msgs.msg import Float64MultiArray
 
-from .agent.bundle import BundleRouter, ProcessBundles
-from .codec import decode_bundle, encode_bundle
-from .core.wire import bundle_topic
-from .protocol import Rejected
-from .qos import coupling_qos, coupling_reader_qos
+from ..agent.bundle import BundleRouter, ProcessBundles
+from ..wire.codec import decode_bundle, encode_bundle
+from ..core.wire import bundle_topic
+from ..protocol import Rejected
+from ..wire.qos import coupling_qos, coupling_reader_qos
 
 if TYPE_CHECKING:
     from rclpy.node import Node
 
-    from .agent.runtime import AgentRuntime
+    from ..agent.runtime import AgentRuntime
 
 
 class BundleLink:

@@ -15,7 +15,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from .core.margin import AGE_OK, AGE_PAST_HALF, AGE_PAST_MARGIN, age_watch
+from ..core.margin import AGE_OK, AGE_PAST_HALF, AGE_PAST_MARGIN, age_watch
 
 #: The telemetry ages the quantiles are taken over (the newest, all agents together).
 WINDOW = 512

@@ -21,12 +21,12 @@ from __future__ import annotations
 from collections import Counter, deque
 from typing import TYPE_CHECKING, Callable, Iterable, Protocol
 
-from .agent.constants import FOREIGN_CHECK_EVERY
-from .core.wire import bundle_topic, coupling_topic
+from .constants import FOREIGN_CHECK_EVERY
+from ..core.wire import bundle_topic, coupling_topic
 
 if TYPE_CHECKING:
-    from .agent.bundle import ProcessBundles
-    from .agent.runtime import AgentRuntime
+    from .bundle import ProcessBundles
+    from .runtime import AgentRuntime
 
 #: Nodes of the graph asked what they publish per diagnostics round (a sweep spans rounds).
 QUERIES_PER_ROUND = 32

@@ -22,8 +22,8 @@ import math
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .codec import BOUND_FIELDS, check_coupling, check_stamped_values, signer
-from .core.wire import COUPLING_FIELDS, TELEMETRY_FIELDS
-from .protocol import Rejected, Sample
+from ..core.wire import COUPLING_FIELDS, TELEMETRY_FIELDS
+from ..protocol import Rejected, Sample
 from .signing import HMAC_PREFIX
 
 

@@ -5,14 +5,14 @@ The message paths follow the topics' layouts (:data:`core.wire.TELEMETRY_FIELDS`
 ``config/foxglove/passcoord.json`` is this layout for ``config/inventory.yaml``; for another
 scenario::
 
-    python -m passcoord_ros.foxglove_layout SCENARIO > my_layout.json
+    python -m passcoord_ros.network.foxglove_layout SCENARIO > my_layout.json
 """
 from __future__ import annotations
 
 import json
 import sys
 
-from .core.wire import TELEMETRY_FIELDS
+from ..core.wire import TELEMETRY_FIELDS
 
 
 def _plot(title: str, paths: list[tuple[str, str]]) -> dict:
@@ -49,11 +49,11 @@ def layout_text(name: str, ids: list[int]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Print the layout of the scenario given on the command line."""
-    from .core.errors import PasscoordError
-    from .core.scenario import load_scenario
+    from ..core.errors import PasscoordError
+    from ..core.scenario import load_scenario
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1 or argv[0] in ("-h", "--help"):
-        print("usage: python -m passcoord_ros.foxglove_layout SCENARIO > layout.json", file=sys.stderr)
+        print("usage: python -m passcoord_ros.network.foxglove_layout SCENARIO > layout.json", file=sys.stderr)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     try:
         scn = load_scenario(argv[0])

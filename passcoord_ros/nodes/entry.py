@@ -38,7 +38,7 @@ def run(executable: str, argv: list[str] | None = None) -> int:
     previous = {s: signal.signal(s, lambda signum, frame: asked.append(signum)) for s in START_STOPS}
     _take_blocked()
     try:
-        from .node_params import answer_help
+        from ..node_params import answer_help
         answer_help(executable, argv)                # usage, exit 0; nothing of ROS loaded
         main = None if asked else importlib.import_module(f"{__package__}.{executable}").main
     finally:
@@ -59,25 +59,25 @@ def run(executable: str, argv: list[str] | None = None) -> int:
 
 
 def agent_node() -> int:
-    """``agent_node``: one process of agents (:func:`passcoord_ros.agent_node.main`)."""
+    """``agent_node``: one process of agents (:func:`passcoord_ros.nodes.agent_node.main`)."""
     return run("agent_node")
 
 
 def monitor_node() -> int:
-    """``monitor_node``: the run's monitor (:func:`passcoord_ros.monitor_node.main`)."""
+    """``monitor_node``: the run's monitor (:func:`passcoord_ros.nodes.monitor_node.main`)."""
     return run("monitor_node")
 
 
 def plant_node() -> int:
-    """``plant_node``: a simulated ``type: topic`` plant (:func:`passcoord_ros.plant_node.main`)."""
+    """``plant_node``: a simulated ``type: topic`` plant (:func:`passcoord_ros.nodes.plant_node.main`)."""
     return run("plant_node")
 
 
 def bag_node() -> int:
-    """``bag_node``: the recorder (:func:`passcoord_ros.bag_node.main`)."""
+    """``bag_node``: the recorder (:func:`passcoord_ros.nodes.bag_node.main`)."""
     return run("bag_node")
 
 
 def foxglove_node() -> int:
-    """``foxglove_node``: the Foxglove bridge (:func:`passcoord_ros.foxglove_node.main`)."""
+    """``foxglove_node``: the Foxglove bridge (:func:`passcoord_ros.nodes.foxglove_node.main`)."""
     return run("foxglove_node")

@@ -14,11 +14,11 @@ from __future__ import annotations
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64, Float64MultiArray, String
 
-from .codec import (MAX_COUPLING_BYTES, MAX_STATUS_CHARS, bundle_max_bytes, check_status, decode_bundle,
-                    decode_coupling_raw)
-from .core.wire import INPUT_FIELDS, MONITOR_SENDER, PLANT_FIELDS, plant_topics
-from .messages import check_stamped, check_telemetry
-from .protocol import Rejected
+from ..wire.codec import (MAX_COUPLING_BYTES, MAX_STATUS_CHARS, bundle_max_bytes, check_status, decode_bundle,
+                          decode_coupling_raw)
+from ..core.wire import INPUT_FIELDS, MONITOR_SENDER, PLANT_FIELDS, plant_topics
+from ..wire.messages import check_stamped, check_telemetry
+from ..protocol import Rejected
 
 #: The largest /rosout line kept (a failure's headline with its cause is well under it).
 MAX_LOG_BYTES = 8192

@@ -29,12 +29,12 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from . import node_params
-from .node_params import DOMAIN_RANGE, ON_DEATH, PORT_MAX
-from .agent.bundle import flat_layout
-from .core.errors import UsageError
-from .core.scenario import Scenario
-from .protocol import RUN_ID_LIMIT, scenario_run_id
+from .. import node_params
+from ..node_params import DOMAIN_RANGE, ON_DEATH, PORT_MAX
+from ..agent.bundle import flat_layout
+from ..core.errors import UsageError
+from ..core.scenario import Scenario
+from ..protocol import RUN_ID_LIMIT, scenario_run_id
 
 #: LOCALHOST discovery finds about 32 processes per host; keep below, monitor included.
 MAX_PROCESSES = 30
@@ -188,7 +188,7 @@ class NodePlan:
 
     def command(self, python: str = sys.executable) -> list[str]:
         """The command line that starts this process."""
-        return [python, "-m", f"passcoord_ros.{self.executable}"] + self.ros_args()
+        return [python, "-m", f"passcoord_ros.nodes.{self.executable}"] + self.ros_args()
 
 
 @dataclass(frozen=True)
@@ -445,8 +445,8 @@ def check_outputs(scn: Scenario, record: Path | None, bag: Path | None, flags: M
 
     Each refusal names the flag (``flags["record"]``, ``flags["bag"]``) the path came from.
     """
-    from .core.bag import bag_budget
-    from .core.files import check_output
+    from ..core.bag import bag_budget
+    from ..core.files import check_output
     if record is not None:
         check_output(record, flags["record"], RECORD_ROW_BYTES * (scn.steps + 1) * len(scn.ids))
     if bag is not None:
@@ -465,7 +465,7 @@ def _check_key(opts: RunOptions, flags: Mapping[str, str]) -> None:
         raise UsageError(f"{flags.get('insecure', 'insecure')}: a run with {key_flag} is signed; "
                          "give one or the other")
     if opts.auth_key:
-        from .core.files import read_key
+        from ..core.files import read_key
         try:
             read_key(opts.auth_key)
         except UsageError as exc:

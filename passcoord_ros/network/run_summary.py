@@ -14,10 +14,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from .core.errors import EXIT_NOT_CONVERGED, EXIT_OK, PasscoordError
-from .core.record import AGENT_COLUMNS, last_complete_line
-from .facts import AgentFacts
-from .timing import AGE_BINS, age_quantiles
+from ..core.errors import EXIT_NOT_CONVERGED, EXIT_OK, PasscoordError
+from ..core.record import AGENT_COLUMNS, last_complete_line
+from ..agent.facts import AgentFacts
+from ..agent.timing import AGE_BINS, age_quantiles
 
 
 @dataclass(frozen=True)

@@ -20,8 +20,8 @@ import struct
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from .core.wire import COUPLING_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS
-from .protocol import Rejected, Sample, check_values
+from ..core.wire import COUPLING_FIELDS, PLANT_FIELDS, TELEMETRY_FIELDS
+from ..protocol import Rejected, Sample, check_values
 from .signing import CDR_LE, DIGEST_HEX, HMAC_PREFIX, RawLayout, Signer, cdr_dim, kind_tag
 
 #: A coupling message is a few hundred bytes; anything much larger is refused unread.

@@ -29,7 +29,7 @@ from rclpy.signals import SignalHandlerGuardCondition
 from rclpy.subscription import Subscription
 from std_msgs.msg import Float64MultiArray
 
-from .compat import event_handle, ready_callbacks, wait_set
+from ..compat import event_handle, ready_callbacks, wait_set
 
 #: The subscription events the loop takes in its own wait set (with the samples they concern).
 LIVELINESS_CHANGED = QoSSubscriptionEventType.RCL_SUBSCRIPTION_LIVELINESS_CHANGED
@@ -295,7 +295,7 @@ def _wait_for(nodes, group, paced: bool, period: float) -> float:
 def spin(nodes, executor, loop: CouplingLoop | None, group=None) -> None:
     """Run the agents ``nodes`` (runtimes) until every one is done or failed; housekeeping between rounds.
 
-    ``group`` (a :class:`~passcoord_ros.group.GroupStepper`) steps in slices: while it has
+    ``group`` (a :class:`~passcoord_ros.agent.group.GroupStepper`) steps in slices: while it has
     more to do without waiting for anyone, the loop only polls.
     """
     next_service = next_housekeeping = 0.0
