@@ -386,7 +386,7 @@ def test_a_key_file_readable_by_others_gets_a_warning(tmp_path):
 
 @pytest.mark.serial
 def test_shared_memory_files_of_killed_agents_are_removed(network):
-    from passcoord_ros.network.supervisor import clean_shared_memory, shm_files
+    from passcoord_ros.network.shared_memory import clean_shared_memory, shm_files
     clean_shared_memory()
     before = shm_files()
     scenario = network / "inventory.yaml"

@@ -10,13 +10,13 @@ whatever ended it (an exit code, any signal, SIGKILL included):
 - the recorder (``--bag``): the run fails naming the bag (a bag with a hole is no record);
 - a plant node that fails: the run fails naming it.
 
-The run's summary (:class:`~.run_summary.RunSummary`) is written once, here, when the run ends.
+The run's summary (:class:`~.run_summary.RunSummary`) is written once, here, when the run ends;
+the Fast DDS files its processes leave in /dev/shm are removed by :mod:`.shared_memory`.
 """
 from __future__ import annotations
 
 import ctypes
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -32,6 +32,7 @@ from ..core.record import merge_records
 from ..agent.facts import AgentFacts
 from .plan import NetworkPlan, NodePlan, prepare
 from .run_summary import BagState, RunSummary, final_rows, summarize
+from .shared_memory import clean_shared_memory, shm_files
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,6 @@ class Policy:
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 #: A full disk's account of an incomplete bag, where the recorder's log has none.
 BAG_FULL = "the disk filled: the bag is readable up to its last complete chunk"
-SHM_DIR = Path("/dev/shm")
 
 
 class RunFailed(PasscoordError):
@@ -217,62 +217,6 @@ def child_env(domain_id: int, run_dir: Path) -> dict[str, str]:
     here = str(Path(__file__).resolve().parents[2])   # children import this very package
     env["PYTHONPATH"] = here + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
-
-
-# -- shared memory ------------------------------------------------------------------------------
-
-def shm_files() -> set[str]:
-    """Fast DDS's shared-memory files (segments, ports, their locks and semaphores)."""
-    try:
-        return {p.name for p in SHM_DIR.iterdir() if "fastrtps_" in p.name}
-    except OSError:
-        return set()
-
-
-def _mapped_shm() -> set[str]:
-    """Names under /dev/shm that some live process has mapped or open."""
-    used: set[str] = set()
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            for line in (proc / "maps").read_text(errors="replace").splitlines():
-                if "/dev/shm/" in line:
-                    used.add(line.rsplit("/dev/shm/", 1)[1].split()[0])
-            for fd in (proc / "fd").iterdir():
-                target = os.readlink(fd)
-                if target.startswith("/dev/shm/"):
-                    used.add(target[len("/dev/shm/"):])
-        except OSError:
-            continue
-    return used
-
-
-def clean_shared_memory(before: set[str] | None = None) -> int:
-    """Remove the Fast DDS shared-memory files that dead processes left in /dev/shm.
-
-    ``fastdds shm clean`` (it ships in the wheels) removes the zombies it can prove dead by
-    their lock files; a killed process also leaves port files without locks, and of those
-    this removes the ones made since ``before`` that no live process maps or holds open.
-    """
-    tool = shutil.which("fastdds") or str(Path(sys.executable).with_name("fastdds"))
-    if Path(tool).exists():
-        try:
-            subprocess.run([tool, "shm", "clean"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                           stdin=subprocess.DEVNULL, timeout=20, check=False)
-        except (OSError, subprocess.TimeoutExpired):
-            pass
-    if before is None:
-        return 0
-    left = shm_files() - before
-    removed = 0
-    for name in (left - _mapped_shm()) if left else ():
-        try:
-            (SHM_DIR / name).unlink()
-            removed += 1
-        except OSError:
-            pass
-    return removed
 
 
 # -- the culprit ---------------------------------------------------------------------------------

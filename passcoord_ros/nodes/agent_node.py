@@ -506,7 +506,7 @@ class AgentProcess:
         """Exit with ``code`` now, the nodes' DDS entities ending with the process.
 
         Peers drop the participant when its lease runs out (they are done, as its agents are);
-        spawn removes the shared-memory files it leaves (``supervisor.clean_shared_memory``).
+        spawn removes the shared-memory files it leaves (``shared_memory.clean_shared_memory``).
         """
         self.timing.write("torn_down")
         for stream in (sys.stdout, sys.stderr):
