@@ -4,13 +4,14 @@ from __future__ import annotations
 import pytest
 
 from passcoord_ros.bench import floor as bench_floor
+from passcoord_ros.bench import pairs as bench_pairs
 from passcoord_ros.bench import report
 
 
 def _pair(floor: float, network: float, insecure: float | None = None) -> dict:
     unsigned = {"ok": False, "error": "spawn failed"} if insecure is None else \
         {"ok": True, "steps_per_s": insecure, "cpu_us_per_agent_step": 150.0, "signed": False}
-    return bench_floor.pair_figures({"ok": True, "rounds_per_s": floor, "cpu_us_per_round": 600.0},
+    return bench_pairs.pair_figures({"ok": True, "rounds_per_s": floor, "cpu_us_per_round": 600.0},
                                     {"ok": True, "rounds_per_s": 0.9 * floor},
                                     {"ok": True, "steps_per_s": network, "cpu_us_per_agent_step": 160.0,
                                      "signed": True}, unsigned)
@@ -23,7 +24,7 @@ def _out(ratios: list[float], rt_age: int, rt_p99: float, converge_wall: float,
     return {"machine": {"nproc": 2, "cpu_model": "test", "mem_total_mb": 1, "python": "3", "rclpy": "x", "rmw": "y",
                         "loadavg_at_start": [0, 0, 0], "loadavg_at_end": [0, 0, 0]},
             "args": {"steps": 2000},
-            "floor": {"pairs": pairs, "rounds": 5000, **bench_floor.pair_medians(pairs)},
+            "floor": {"pairs": pairs, "rounds": 5000, **bench_pairs.pair_medians(pairs)},
             "converge": {"ok": True, "converged": True, "wall_s": converge_wall, "agents": 128, "t_final": 577.0,
                          "label": "converge N=128", "grouping": "spawn", "processes": 1, "agents_per_process": 128,
                          "horizon_steps": 57700, "outcome": "converged", "steps_per_s": 1500.0, "max_abs_error": 9e-4},

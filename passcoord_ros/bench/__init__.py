@@ -3,7 +3,7 @@
 1. the floor: the raw rclpy exchange of a lockstep run (4 processes, Fig. 1 graph,
    7 doubles per round, coupling QoS, own wait set, unsigned) against the network through
    spawn (signed, its default), and the same network ``--insecure``, in interleaved pairs:
-   network / floor and signed / insecure per pair and their medians (:mod:`.floor`);
+   network / floor and signed / insecure per pair and their medians (:mod:`.floor`, :mod:`.pairs`);
 2. (secondary) raw rclpy ping-pong between two processes (:mod:`.pingpong`);
 3. the paper's 4-agent network in lockstep, 1, 2 and 4 agents per process, with
    the agent node's default (``-p executor:=waitset``) and ``events``, ``single``;
@@ -33,6 +33,8 @@ import time
 from pathlib import Path
 
 from ..core.errors import UsageError
+
+__all__ = ["DEFAULT_JSON", "DEFAULT_PAIRS", "DEFAULT_SIZES", "DEFAULT_STEPS", "run_bench"]
 
 DEFAULT_SIZES = "4,16,64,128"
 DEFAULT_STEPS = 2000
@@ -67,7 +69,8 @@ def run_bench(args) -> int:
     except ImportError as exc:
         raise UsageError(f"bench needs rclpy (pip install -r requirements.txt): {exc}") from None
     from ..core.scenario import load_scenario
-    from . import floor, footprint, network, pingpong
+    from . import footprint, network, pingpong
+    from . import pairs as floor_pairs
     from . import realtime as rt
     from .procs import INTERRUPTS, Domains, kill_leftovers, log, machine_info, use_this_checkout
     from .scenarios import copy_scenario, find_inventory
@@ -87,8 +90,8 @@ def run_bench(args) -> int:
     with INTERRUPTS:
         try:
             inventory = find_inventory()
-            out["floor"] = floor.run_pairs(inventory, domains, work, pairs)
-            out["factors"] = floor.run_factors(inventory, domains, work)
+            out["floor"] = floor_pairs.run_pairs(inventory, domains, work, pairs)
+            out["factors"] = floor_pairs.run_factors(inventory, domains, work)
             out["pingpong"] = pingpong.run_all(domains, work, str(work))
             out["lockstep"] = network.run_lockstep(inventory, steps, domains, work)
             own = copy_scenario(inventory, work / "footprint")
