@@ -34,20 +34,21 @@ from functools import partial
 from pathlib import Path
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from .admission import RunAdmission
 from ..core.bag import BAG_INCOMPLETE, BagFailed, BagWriter, bag_budget
-from ..core.errors import PasscoordError, UsageError
+from ..core.errors import UsageError
 from ..core.files import read_key
 from ..core.scenario import load_scenario
 from ..core.wire import LATCHED_SUFFIXES, TYPES, run_topics
 from ..protocol import scenario_run_id
 from .hotpath import CouplingLoop, SelfServed, serve_ready
 from ..node_params import BAG
-from .ros_params import answer_help, declare_all, process_values
+from .main import node_main
+from .ros_params import declare_all, process_values
 
 
 #: How often the topics other than coupling are served; each round takes one message per topic.
@@ -242,23 +243,22 @@ def _message_class(msgtype: str):
 
 def main(args: list[str] | None = None) -> int:
     """Record until SIGINT/SIGTERM, drain, close; exit 0, 2 (bad parameters), 3 (the bag failed) or 4 (incomplete)."""
-    answer_help("bag_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
     # no bounded reader profile here: the recorder must hold what it has not written yet;
     # no rclpy signal handler: a stop must not shut the context before the drain below
     from rclpy.signals import SignalHandlerOptions
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *a: stop.append(True))
     node = None
-    code = 0
-    try:
+
+    def run() -> int:
+        nonlocal node
+        stop = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *a: stop.append(True))
         p = process_values(BAG, required=("scenario", "bag"))   # --help: usage, exit 0
         scn = load_scenario(p["scenario"])
         scn = scn.with_t_final(p["t_final"] if p["t_final"] > 0 else None)
-        run = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
+        run_id = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
         key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
-        admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run, key)
+        admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run_id, key)
         budget = p["max_bytes"] if p["max_bytes"] > 0 else bag_budget(scn)
         node = BagRecorder(scn.name, admission, Path(p["bag"]), budget, p["expect_monitor"])
         declare_all(node, BAG)   # ros2 param list/get/describe; its values are the process's (per_process)
@@ -281,20 +281,13 @@ def main(args: list[str] | None = None) -> int:
         while idle < 3 and time.monotonic() < deadline:
             idle = idle + 1 if loop.run_once(0.1) == 0 else 0
             serve_ready(executor)
-    except BagFailed as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        code = 3
-    except PasscoordError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
-    finally:
+        return 0
+
+    def close(code: int) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        if node is not None:
-            code = _finish(node, code)
-        rclpy.try_shutdown()
-    return code
+        return _finish(node, code) if node is not None else code
+    return node_main("bag_node", args, run, close, failures=(BagFailed,), bound_memory=False,
+                     signal_handler_options=SignalHandlerOptions.NO)
 
 
 def _finish(node: BagRecorder, code: int) -> int:

@@ -35,18 +35,19 @@ import time
 from collections import Counter
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from .admission import RunAdmission
-from ..core.errors import PasscoordError, UsageError
+from ..core.errors import UsageError
 from ..core.files import read_key
 from ..core.scenario import load_scenario
 from ..core.wire import TYPES, run_topics
 from ..node_params import FOXGLOVE
 from ..protocol import scenario_run_id
-from .ros_params import answer_help, declare_all, process_values
+from .main import node_main
+from .ros_params import declare_all, process_values
 
 HOST = "127.0.0.1"
 #: How often the graph is looked at for new topics, and how long the view stays after the verdict.
@@ -176,16 +177,15 @@ def start_server(port: int, name: str, listener: Subscriptions | None = None, co
 
 def main(args: list[str] | None = None) -> int:
     """Serve the run live until its verdict or a signal (``--help``: its parameters)."""
-    answer_help("foxglove_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
-    rclpy.init(args=args)
     node = server = None
-    code = 0
-    try:
+
+    def run() -> int:
+        nonlocal node, server
         p = process_values(FOXGLOVE)
         scn = load_scenario(p["scenario"])
-        run = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
+        run_id = p["run_id"] if p["run_id"] >= 0 else scenario_run_id(scn.name)
         key = read_key(p["auth_key_file"]) if p["auth_key_file"] else None
-        admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run, key)
+        admission = RunAdmission(scn.name, {i: scn.agent(i).plant for i in scn.ids}, run_id, key)
         listener = Subscriptions()
         import foxglove
         # every channel before the server: foxglove-sdk 0.30.3 took a viewer's subscription to a channel
@@ -202,23 +202,17 @@ def main(args: list[str] | None = None) -> int:
             node.resend(listener.take())
             if node.verdict_at is not None and time.monotonic() - node.verdict_at > LINGER_S:
                 break
-    except PasscoordError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # noqa: BLE001 - SIGTERM/SIGINT shut the context under a call: a stop, not a crash
-        if rclpy.ok():
-            raise
-    finally:
+        return 0
+
+    def close(code: int) -> int:
         if server is not None:
             server.stop()
         if node is not None:
             if server is not None:      # a port in use is one line
                 print(node.last_line(), file=sys.stderr)
             node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+        return code
+    return node_main("foxglove_node", args, run, close, bound_memory=False)
 
 
 if __name__ == "__main__":

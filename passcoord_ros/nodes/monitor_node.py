@@ -25,7 +25,7 @@ from functools import partial
 import rclpy
 import rclpy.duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
@@ -34,9 +34,9 @@ from ..network.delay_watch import DelayWatch, margin_figures
 from ..core.files import read_key
 from ..core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
-from ..wire.middleware import bound_reader_memory
 from ..node_params import MONITOR, validate
-from .ros_params import answer_help, declare_all, process_values
+from .main import node_main
+from .ros_params import declare_all, process_values
 from ..core.wire import MONITOR_SENDER, TELEMETRY_FIELDS, status_topic, telemetry_topic
 from ..wire.codec import check_status, encode_status
 from ..wire.messages import check_telemetry
@@ -401,12 +401,10 @@ class MonitorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the monitor (``--help``: its parameters); exit 0, or 2 on a bad parameter."""
-    answer_help("monitor_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
-    bound_reader_memory()
-    rclpy.init(args=args)
     node = None
-    code = 0
-    try:
+
+    def run() -> int:
+        nonlocal node
         scn = load_scenario(process_values(MONITOR)["scenario"])
         node = MonitorNode(scn)
         exit_when_done = node.params["exit_when_done"]
@@ -427,22 +425,16 @@ def main(args: list[str] | None = None) -> int:
                 if exit_when_done:
                     node.wait_for_readers()
                     break
-    except PasscoordError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # noqa: BLE001 - SIGTERM/SIGINT shut the context under a call: a stop, not a crash
-        if rclpy.ok():
-            raise
-    finally:
+        return 0
+
+    def close(code: int) -> int:
         if sys.stderr.isatty() and node is not None and node._last_print:
             sys.stderr.write("\n")
         if node is not None:
             node.stop_margin_child()
             node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+        return code
+    return node_main("monitor_node", args, run, close)
 
 
 if __name__ == "__main__":

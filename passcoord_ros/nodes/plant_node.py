@@ -21,7 +21,7 @@ from collections import deque
 
 import numpy as np
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
@@ -32,9 +32,9 @@ from ..core.usercode import UserCodeError
 from ..core.wire import INPUT_FIELDS, PLANT_FIELDS, plant_topics
 from ..wire.messages import check_stamped, encode_stamped
 from ..protocol import Rejected, scenario_run_id
-from ..wire.middleware import bound_reader_memory
 from ..node_params import PLANT, validate
-from .ros_params import answer_help, declare_all, process_values
+from .main import node_main
+from .ros_params import declare_all, process_values
 from ..wire.qos import coupling_qos, coupling_reader_qos
 
 
@@ -151,12 +151,10 @@ class PlantNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run one plant (``--help``: its parameters); exit 0, 2 on a bad parameter, 3 when its model fails."""
-    answer_help("plant_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
-    bound_reader_memory()
-    rclpy.init(args=args)
     node = None
-    code = 0
-    try:
+
+    def run() -> int:
+        nonlocal node
         p = process_values(PLANT, required=("scenario", "agent_id"))
         scn = load_scenario(p["scenario"])
         if p["agent_id"] not in scn.ids:
@@ -171,20 +169,14 @@ def main(args: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.1)
         if node.failure:
             print(f"error: {node.failure}", file=sys.stderr)
-            code = 3
-    except (PasscoordError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
-    except Exception:  # noqa: BLE001 - SIGTERM/SIGINT shut the context under a call: a stop, not a crash
-        if rclpy.ok():
-            raise
-    finally:
+            return 3
+        return 0
+
+    def close(code: int) -> int:
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+        return code
+    return node_main("plant_node", args, run, close, usage_errors=(PasscoordError, ValueError))
 
 
 if __name__ == "__main__":
