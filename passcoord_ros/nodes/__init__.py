@@ -9,7 +9,7 @@ parameters' declaration (:mod:`.ros_params`).
 
 May import: everything of the package (:mod:`passcoord_ros.core`, :mod:`~passcoord_ros.wire`,
 :mod:`~passcoord_ros.agent`, :mod:`~passcoord_ros.network`, the root) and ROS; nothing outside
-this folder imports it, but for the CLI's lazy ``plant`` verb. Nothing is imported here:
+this folder imports it but the benchmark and the CLI's lazy ``plant`` verb. Nothing is imported here:
 :mod:`.entry` answers a stop signal before numpy and rclpy load.
 """
 __all__ = ["admission", "agent_node", "bag_node", "bundle_link", "entry", "foxglove_node", "hotpath", "main",
