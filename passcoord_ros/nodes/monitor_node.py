@@ -4,10 +4,10 @@ Publishes ``/diagnostics`` (one status per agent: y, y*, error; OK / WARN /
 STALE), ``<ns>/max_error`` and ``<ns>/residual`` (sum y - sum d0) as
 ``std_msgs/Float64``, ``<ns>/y_star`` (latched ``Float64MultiArray``) and, once,
 ``<ns>/verdict`` (latched ``std_msgs/String``, signed as a status of sender 0);
-prints a compact progress line on stderr. The verdict rules: :mod:`passcoord_ros.verdict`.
+prints a compact progress line on stderr. The verdict rules: :mod:`passcoord_ros.network.verdict`.
 
-    python -m passcoord_ros.monitor_node --ros-args -p scenario:=config/inventory.yaml
-    python -m passcoord_ros.monitor_node --help    # its parameters (node_params.MONITOR), with ranges
+    python -m passcoord_ros.nodes.monitor_node --ros-args -p scenario:=config/inventory.yaml
+    python -m passcoord_ros.nodes.monitor_node --help    # its parameters (node_params.MONITOR), with ranges
 
 It ends on SIGTERM or Ctrl-C without a traceback (exit 0), and by itself after the verdict
 with ``-p exit_when_done:=true``.
@@ -25,24 +25,24 @@ from functools import partial
 import rclpy
 import rclpy.duration
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
-from .core.errors import PasscoordError
-from .delay_watch import DelayWatch, margin_figures
-from .core.files import read_key
-from .core.scenario import Scenario, load_scenario
+from ..core.errors import PasscoordError
+from ..network.delay_watch import DelayWatch, margin_figures
+from ..core.files import read_key
+from ..core.scenario import Scenario, load_scenario
 from .hotpath import serve_ready
-from .middleware import bound_reader_memory
-from .node_params import MONITOR, validate
-from .ros_params import answer_help, declare_all, process_values
-from .core.wire import MONITOR_SENDER, TELEMETRY_FIELDS, status_topic, telemetry_topic
-from .codec import check_status, encode_status
-from .messages import check_telemetry
-from .protocol import Rejected, scenario_run_id
-from .verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide, few
-from .qos import latched_qos, overridable, telemetry_reader_qos
+from ..node_params import MONITOR, validate
+from .main import node_main
+from .ros_params import declare_all, process_values
+from ..core.wire import MONITOR_SENDER, TELEMETRY_FIELDS, status_topic, telemetry_topic
+from ..wire.codec import check_status, encode_status
+from ..wire.messages import check_telemetry
+from ..protocol import Rejected, scenario_run_id
+from ..network.verdict import FINAL_GRACE_S, TelemetryBook, Verdict, decide, few
+from ..wire.qos import latched_qos, overridable, telemetry_reader_qos
 
 STALE_AFTER_S = 2.0
 #: The monitor looks at its inputs this often (see main).
@@ -401,12 +401,10 @@ class MonitorNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the monitor (``--help``: its parameters); exit 0, or 2 on a bad parameter."""
-    answer_help("monitor_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
-    bound_reader_memory()
-    rclpy.init(args=args)
     node = None
-    code = 0
-    try:
+
+    def run() -> int:
+        nonlocal node
         scn = load_scenario(process_values(MONITOR)["scenario"])
         node = MonitorNode(scn)
         exit_when_done = node.params["exit_when_done"]
@@ -427,22 +425,16 @@ def main(args: list[str] | None = None) -> int:
                 if exit_when_done:
                     node.wait_for_readers()
                     break
-    except PasscoordError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # noqa: BLE001 - SIGTERM/SIGINT shut the context under a call: a stop, not a crash
-        if rclpy.ok():
-            raise
-    finally:
+        return 0
+
+    def close(code: int) -> int:
         if sys.stderr.isatty() and node is not None and node._last_print:
             sys.stderr.write("\n")
         if node is not None:
             node.stop_margin_child()
             node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+        return code
+    return node_main("monitor_node", args, run, close)
 
 
 if __name__ == "__main__":
