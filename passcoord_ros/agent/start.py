@@ -34,21 +34,33 @@ def start_verdict(m: Matching, extra_readers: int, joined: bool, waited_s: float
     start and end on their own clocks, so they need not all be matched at one moment: one
     that ran and ended before the last was discovered does not keep this agent waiting.
     """
-    matched = all(n > 0 or j in heard for j, n in m.publishers.items())
-    # co-located neighbours read without the middleware; a heard neighbour now gone reads nothing
-    remote = sum(1 for j, n in m.publishers.items() if j != PLANT and (n > 0 or j not in heard))
-    heard = (m.readers >= remote + extra_readers and (m.input_readers is None or m.input_readers > 0)
-             and (m.telemetry_readers is None or m.telemetry_readers >= telemetry_readers))
-    if matched and heard and joined:
+    if _ready(m, extra_readers, telemetry_readers, heard) and joined:
         return START
     if waited_s <= timeout_s:
         return WAIT
+    return _timed_out(m, telemetry_readers, timeout_s, agent, neighbours)
+
+
+def _ready(m: Matching, extra_readers: int, telemetry_readers: int, heard: Collection[int]) -> bool:
+    """Every input has a publisher (or was heard from) and every reader the start waits for is there."""
+    matched = all(n > 0 or j in heard for j, n in m.publishers.items())
+    # co-located neighbours read without the middleware; a heard neighbour now gone reads nothing
+    remote = sum(1 for j, n in m.publishers.items() if j != PLANT and (n > 0 or j not in heard))
+    read = m.readers >= remote + extra_readers and (m.input_readers is None or m.input_readers > 0)
+    watched = m.telemetry_readers is None or m.telemetry_readers >= telemetry_readers
+    return matched and read and watched
+
+
+def _timed_out(m: Matching, telemetry_readers: int, timeout_s: float, agent: int,
+               neighbours: Iterable[int]) -> Failure:
+    """What was missing when the start timed out: the plant, the watchers, one neighbour or the list."""
     missing = [j for j, n in m.publishers.items() if n == 0]
     if PLANT in missing or m.input_readers == 0:
         return Failure(Cause.MISSING, agent, f"its topics did not appear within {timeout_s:g} s", part="plant")
     if not missing and m.telemetry_readers is not None and m.telemetry_readers < telemetry_readers:
         return Failure(Cause.MISSING, None, f"the monitor or the recorder: agent {agent}'s telemetry had "
-                                            f"{m.telemetry_readers} of {telemetry_readers} readers within {timeout_s:g} s")
+                                            f"{m.telemetry_readers} of {telemetry_readers} readers "
+                                            f"within {timeout_s:g} s")
     culprit = missing[0] if len(missing) == 1 else None
     return Failure(Cause.MISSING, culprit, f"neighbours {missing or list(neighbours)} did not appear "
                                            f"within {timeout_s:g} s")
