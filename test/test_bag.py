@@ -62,7 +62,12 @@ def doubles(data: bytes, n: int) -> tuple[float, ...]:
 
 
 def stream_messages(path: Path) -> tuple[dict[int, str], list[Message], bool]:
-    """Every record of an MCAP file up to where it ends or is cut off: channels, messages, whether cut."""
+    """Every record of an MCAP file up to where it ends or is cut off: channels, messages, whether cut.
+
+    ``mcap``'s reader raises ``EndOfFile`` when a cut falls between records and ``struct.error``
+    when it falls inside one (a short read of a fixed field); either is a cut only if the reader
+    stopped at the end of the file, not inside it (that would be a corrupt record, and raises).
+    """
     channels: dict[int, str] = {}
     messages: list[Message] = []
     with open(path, "rb") as f:
@@ -72,7 +77,9 @@ def stream_messages(path: Path) -> tuple[dict[int, str], list[Message], bool]:
                     channels[rec.id] = rec.topic
                 elif isinstance(rec, Message):
                     messages.append(rec)
-        except EndOfFile:
+        except (EndOfFile, struct.error):
+            if f.tell() != path.stat().st_size:
+                raise
             return channels, messages, True
     return channels, messages, False
 
