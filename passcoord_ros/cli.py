@@ -1,4 +1,4 @@
-"""``passcoord``: check, optimum, simulate, margin, spawn, plot, bench (see SCENARIO.md / README).
+"""``passcoord``: check, optimum, simulate, margin, spawn, plant, key, plot, bench (docs/SCENARIO.md, README).
 
 Exit status: 0 done and converged; 1 done, not converged; 2 invalid input;
 3 the run failed. Bad input is one ``error: ...`` line on stderr, never a traceback.
@@ -407,10 +407,7 @@ def spawn_arguments(parser: argparse.ArgumentParser) -> None:
 
 def cmd_spawn(args) -> int:
     """``passcoord spawn``: run the ROS 2 network on this host."""
-    try:
-        from .network.spawn import RunFailed, run_spawn
-    except ImportError as exc:
-        raise UsageError(f"spawn needs rclpy (pip install -r requirements.txt): {exc}") from None
+    from .network.spawn import RunFailed, run_spawn
     scn = _load(args.scenario, args.t_final)
     _check_outputs(args, scn)
     if not args.json:

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Lockstep steps/s of two checkouts, in interleaved pairs: did a change make the network slower?
+"""Lockstep steps/s of two checkouts, in interleaved pairs: whether a change made the network slower.
 
     scripts/compare_checkouts.py BEFORE_DIR AFTER_DIR [--pairs 5] [--steps 3000] [--per-process 1,4]
 
@@ -32,20 +32,22 @@ from passcoord_ros.bench.network import run_network
 from passcoord_ros.bench.procs import Domains
 from passcoord_ros.bench.scenarios import copy_scenario
 from passcoord_ros.core.scenario import load_scenario
-tree, steps, k, work = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
+tree, steps, k, work, monitor = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4]), sys.argv[5] == "1"
 assert Path(passcoord_ros.__file__).resolve().is_relative_to(Path(tree).resolve()), passcoord_ros.__file__
 scn = load_scenario(copy_scenario(Path(tree) / "config" / "inventory.yaml", work))
 scn = scn.with_t_final(round(steps * scn.dt, 9))
-r = run_network(scn, Domains(), f"K={k}", k, None, timeout=120.0 + 0.05 * steps)
+r = run_network(scn, Domains(), f"K={k}", k, None, timeout=120.0 + 0.05 * steps, monitor=monitor)
 print(json.dumps({"ok": r["ok"], "steps_per_s": r.get("steps_per_s"), "error": r.get("error")}))
 """
 
 
-def one_run(tree: Path, steps: int, k: int, work: Path) -> float | None:
+def one_run(tree: Path, steps: int, k: int, work: Path, monitor: bool = True) -> float | None:
     """Steps/s of one lockstep run of ``tree``'s code (None: the run failed, said on stderr)."""
     env = dict(os.environ, PYTHONPATH=f"{tree}{os.pathsep}{os.environ.get('PYTHONPATH', '')}".rstrip(os.pathsep))
-    out = subprocess.run([sys.executable, "-c", CHILD, str(tree), str(steps), str(k), str(work)], env=env,
-                         capture_output=True, text=True, check=False)
+    # cwd: the checkout too (``python -c`` and ``-m`` put the working directory first on sys.path)
+    argv = [sys.executable, "-c", CHILD, str(tree), str(steps), str(k), str(work), str(int(monitor))]
+    out = subprocess.run(argv, env=env,
+                         cwd=tree, capture_output=True, text=True, check=False)
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
     if out.returncode != 0 or not lines:
         print(f"  {tree}: K={k}: the run did not report (exit {out.returncode}): {out.stderr.strip()[-300:]}",
@@ -66,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=5)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--per-process", default="1,4", help="agents per process of each grouping (default 1,4)")
+    ap.add_argument("--no-monitor", action="store_true", help="the runs without the monitor")
     args = ap.parse_args(argv)
     trees = {"before": args.before.resolve(), "after": args.after.resolve()}
     for name, tree in trees.items():
@@ -79,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             order = ("before", "after") if p % 2 == 0 else ("after", "before")
             for k in groupings:
                 for name in order:
-                    r = one_run(trees[name], args.steps, k, Path(tmp) / f"{name}_k{k}_{p}")
+                    r = one_run(trees[name], args.steps, k, Path(tmp) / f"{name}_k{k}_{p}", not args.no_monitor)
                     rates.setdefault((name, k), []).append(r)
                     print(f"pair {p + 1}/{args.pairs} K={k} {name:6s}: "
                           + (f"{r:.0f} steps/s" if r else "failed"), flush=True)

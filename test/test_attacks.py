@@ -211,39 +211,69 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
     assert assert_prefix_of_reference(record, scenario) > stepped   # every step, beyond the last refusal
 
 
+def waiting_refusers(node) -> set[int]:
+    """The agents whose ``/diagnostics`` ever said, before their step 10, that they refused another run.
+
+    A split run's first part goes at most a step or two without the rest (the neighbours' neighbours
+    wait); the first run's agents, past step 20 by then, publish statuses of the same names.
+    """
+    from diagnostic_msgs.msg import DiagnosticArray
+    agents: set[int] = set()
+
+    def keep(msg) -> None:
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if status.name.endswith("/inputs") and int(values.get("step", "10")) < 10 and refusals(values).get("run"):
+                agents.add(int(status.name.rsplit("/", 2)[1].removeprefix("agent_")))
+    node.create_subscription(DiagnosticArray, "/diagnostics", keep, 50)
+    return agents
+
+
 @pytest.mark.serial    # start-up within a few seconds: wall-clock bound under load
 def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path, ros_node):
     """A second run starts while the first steps, and ends before it: each refuses the other's samples.
 
-    The first run's horizon is never reached: it is ended (Ctrl-C) once the second is over, so the two
-    overlap by construction; its record is the reference through every step it made, the second's all of it.
+    Unsigned both, apart by run id alone. The second run is split (agents 1, 2, 3 with the monitor,
+    then agent 4 alone, as across hosts): its first part takes no step until agent 4 starts, which the
+    test does once each of its agents has refused the first run's samples (its ``/diagnostics``
+    counts), an event, not a race against a horizon. The first run's horizon is never reached: it is
+    ended (Ctrl-C) once the second is over, so the two overlap by construction; its record is the
+    reference through every step it made, the second's all of it.
     """
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     first_scenario, scenario = long_quick(network), network / "quick_inventory.yaml"
-    records = [tmp_path / "a.csv", tmp_path / "b.csv"]
+    records = [tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "c.csv"]
     seen = coupling_log(node, 1, ns="/quick_inventory")
     first = start_passcoord("spawn", str(first_scenario), "--json", "--record", str(records[0]),
-                            "--domain-id", str(domain), "--insecure")   # apart by run id alone
+                            "--domain-id", str(domain), "--insecure")
+    common = ("--domain-id", str(domain), "--insecure", "--run-id", str(int.from_bytes(os.urandom(5), "big")))
+    waiting = waiting_refusers(node)
     spin = Spinner(node, ctx)
+    second = []
     try:
         wait_while_running(spin, first, lambda: len(seen) > 20, 60, "the first run stepping")
-        # 1000 lockstep steps: its agents meet the first run's writers (and refuse their latched samples) when
-        # discovery matches them, which 200 steps (10 s) outran once in CI; a horizon, not an event (noted)
-        second = start_passcoord("spawn", str(scenario), "--json", "--t-final", "50", "--record", str(records[1]),
-                                 "--domain-id", str(domain), "--insecure")
-        code, out, err = finish(second, 120)
+        second.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "1,2,3", "--record",
+                                      str(records[1]), *common))
+        spin.until(lambda: {1, 2, 3} <= waiting or second[0].poll() is not None, 120,
+                   "agents 1, 2 and 3 of the second run refusing the first run's samples")
+        second.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "4", "--no-monitor",
+                                      "--record", str(records[2]), *common))
+        spin.until(lambda: all(p.poll() is not None for p in second), 120, "the second run's end")
         assert first.poll() is None, "the first run ended before the second"
     finally:
         spin.close()
+        ended = [finish(p, 30) for p in second]
         first_code, _, first_err = interrupt(first)
     assert_interrupted(first_code, first_err)
-    assert code in (0, 1), err
+    (code, out, err), (code4, out4, err4) = ended
+    assert code in (0, 1) and code4 in (0, 1), (err[-2000:], err4[-2000:])
     summary = json.loads(out)
-    assert summary["steps"] == 1000, summary
+    assert summary["steps"] == json.loads(out4)["steps"] == load_scenario(scenario).steps, summary
     assert summary.get("other_runs"), summary          # it saw the first, and refused it
     assert "another run of quick_inventory was active in domain" in err
-    assert_record_is_the_reference(records[1], scenario, 50.0)
+    assert_record_is_the_reference(records[1], scenario, None, agents=(1, 2, 3))
+    assert_record_is_the_reference(records[2], scenario, None, agents=(4,))
     assert assert_prefix_of_reference(records[0], first_scenario) > 20
 
 

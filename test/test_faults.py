@@ -485,27 +485,27 @@ def big_inventory(path: Path, n: int = 1024) -> dict:
 
 
 @pytest.mark.serial
-def test_a_large_scenario_reload_mid_run_is_taken_and_every_agent_steps_to_the_end(network, tmp_path):
+def test_a_large_scenario_reload_mid_run_is_taken_and_every_agent_steps_on_through_it(network, tmp_path):
     """Agent 4's neighbours 2 and 3 watch the file, agent 4 does not: both take the 1024-agent file mid-run.
 
     How long a step may wait meanwhile is a speed figure, not asserted here. (A bad file's refusal,
-    by the same child process, is tested in test_agent_runtime.py.) The reload is checked to be taken
-    while every agent still steps (else the test fails, saying so), and the run then goes to its end.
+    by the same child process, is tested in test_agent_runtime.py.) The reload must be taken while
+    every agent still steps (the horizon, 200 s at 8x, is a cap, not a wait), then every agent's
+    record must grow by 100 more steps before all are stopped, as Ctrl-C would: exit 0.
     """
     scenario, domain = network / "quick_inventory.yaml", fresh_domain()
     rec = tmp_path / "rec"
     rec.mkdir()
-    # 25 s of wall clock; the reload is taken a few seconds after the start (its child runs at nice 19: later
-    # on a loaded host, hence the margin; it is checked to be taken before the end)
-    speed, t_final = 8.0, 200.0
-    dt = load_scenario(scenario).dt
-    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="realtime", speed=speed,
-                         t_final=t_final, record_dir=str(rec), start_together=True, watch_scenario=i in (2, 3))
+    procs = [start_agent(scenario, i, domain, tmp_path / f"a{i}.log", mode="realtime", speed=8.0,
+                         t_final=200.0, record_dir=str(rec), start_together=True, watch_scenario=i in (2, 3))
              for i in (1, 2, 3, 4)]
     logs = [tmp_path / f"a{i}.log" for i in (2, 3)]
 
     def all_say(text: str) -> bool:
         return all(text in log.read_text() for log in logs)
+
+    def rows(i: int) -> int:
+        return (rec / f"agent_{i}.csv").read_bytes().count(b"\n") - 1
     try:
         wait_for(lambda: records_under_way(rec, (1, 2, 3, 4)), 60, "the run to be under way")
         big = tmp_path / "big.yaml"
@@ -514,16 +514,17 @@ def test_a_large_scenario_reload_mid_run_is_taken_and_every_agent_steps_to_the_e
         wait_for(lambda: all_say("scenario reloaded (1024 agents): neighbours unchanged")
                  or any(p.poll() is not None for p in procs), 150, "the large reload")
         assert all(p.poll() is None for p in procs), "an agent ended before the large reload was taken"
-        assert all_say("scenario reloaded (1024 agents): neighbours unchanged")
+        taken = {i: rows(i) for i in (1, 2, 3, 4)}
+        wait_for(lambda: all(rows(i) >= taken[i] + 100 for i in taken) or any(p.poll() is not None for p in procs),
+                 120, "every agent to step on after the reload")
+        assert all(p.poll() is None for p in procs), "an agent ended after the large reload"
         for p in procs:
-            p.wait(120)
+            p.send_signal(signal.SIGINT)
+        codes = [p.wait(30) for p in procs]
     finally:
         stop_all(procs)
-    assert [p.returncode for p in procs] == [0, 0, 0, 0]
-    steps = round(t_final / dt)
-    for i in (1, 2, 3, 4):
-        facts = json.loads((rec / f"agent_{i}.json").read_text())
-        assert facts["done"] and facts["steps"] == steps
+    assert codes == [0, 0, 0, 0], [log.read_text()[-2000:] for log in logs]
+    assert all(rows(i) >= taken[i] + 100 for i in taken)
 
 
 @pytest.mark.serial

@@ -93,8 +93,8 @@ def _package_files() -> dict[str, object]:
             for f in (ROOT / "passcoord_ros").rglob("*.py")}
 
 
-def _imports(name: str, path) -> list[tuple[str, int, bool]]:
-    """Every import of a module, at any depth (module body, functions, classes; not ``if TYPE_CHECKING``).
+def _imports(name: str, path, typing: bool = False) -> list[tuple[str, int, bool]]:
+    """Every import of a module, at any depth (module body, functions, classes; ``if TYPE_CHECKING``: with ``typing``).
 
     Each as (the dotted name imported, its line, whether it sits inside a function or class).
     A ``from X import y`` gives X and X.y (y may be a module).
@@ -105,7 +105,7 @@ def _imports(name: str, path) -> list[tuple[str, int, bool]]:
     skip: set[int] = set()
     lazy: set[int] = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test) and not typing:
             skip |= {id(s) for b in node.body for s in ast.walk(b)}
         elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef, ast.Lambda)):
             lazy |= {id(s) for s in ast.walk(node) if s is not node}
@@ -123,13 +123,16 @@ def _imports(name: str, path) -> list[tuple[str, int, bool]]:
     return out
 
 
-def _module_imports(lazy: bool = True) -> dict[str, set[str]]:
+def _module_imports(lazy: bool = True, typing: bool = False) -> dict[str, set[str]]:
     """Each package module and the package modules it imports (with ``lazy``, inside functions too).
+
+    With ``typing``, the imports for type annotations only too: no circle at run time, but a
+    dependency all the same.
 
     The package's root (``passcoord_ros``) is no edge: it is imported before any of its modules.
     """
     files = _package_files()
-    return {name: {t for t, _, inside in _imports(name, path)
+    return {name: {t for t, _, inside in _imports(name, path, typing)
                    if t in files and t not in (name, "passcoord_ros") and (lazy or not inside)}
             for name, path in files.items()}
 
@@ -165,7 +168,7 @@ def test_core_imports_only_core():
 
 def test_each_layer_imports_only_the_layers_below_it():
     wrong = []
-    for name, deps in _module_imports().items():
+    for name, deps in _module_imports(typing=True).items():
         allowed = LAYERS.get(_layer(name))
         if allowed is None:          # the package's __init__: its names load lazily, by importlib
             continue

@@ -31,8 +31,8 @@ from ..core.batch import AgentRaised, Batch
 from ..protocol import MAX_MAGNITUDE, Cause, Failure
 
 if TYPE_CHECKING:
+    from .port import BundleOut
     from .runtime import AgentRuntime
-    from ..nodes.bundle_link import BundleLink
 
 #: One call steps at most this long, so the process still serves its executor (parameters,
 #: status, Ctrl-C) when nothing outside holds it back (all agents in one process).
@@ -42,7 +42,7 @@ BUDGET_S = 0.05
 class GroupStepper:
     """Steps ``agents`` (all lockstep, all of one process) together."""
 
-    def __init__(self, agents: list["AgentRuntime"], bundle: "BundleLink | None" = None) -> None:
+    def __init__(self, agents: list["AgentRuntime"], bundle: "BundleOut | None" = None) -> None:
         self.agents = agents
         self.bundle = bundle       # the samples neighbours in other processes read, as one message per step
         if bundle is not None:

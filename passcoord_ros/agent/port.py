@@ -1,9 +1,12 @@
 """What an agent runtime needs of the world: the port the ROS node (or a test) implements."""
 from __future__ import annotations
 
-from typing import Mapping, NamedTuple, Protocol
+from typing import TYPE_CHECKING, Mapping, NamedTuple, Protocol
 
 from ..protocol import Failure, Sample
+
+if TYPE_CHECKING:
+    from .bundle import BundleRouter
 
 
 class Matching(NamedTuple):
@@ -63,3 +66,12 @@ class AgentPort(Protocol):
 
     def ended(self) -> None:
         """The agent is done (or left): show its last state (diagnostics), stop its timers."""
+
+
+class BundleOut(Protocol):
+    """A process's outgoing bundle as the batch stepper sees it (``nodes/bundle_link.py`` implements it)."""
+
+    router: "BundleRouter"
+
+    def send(self, k: int, t: float, lam, z) -> None:
+        """Publish step ``k``'s rows of the process's agents that neighbours in other processes read."""

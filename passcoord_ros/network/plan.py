@@ -12,7 +12,7 @@ Examples
 >>> from passcoord_ros import load_scenario
 >>> plan = network_plan(load_scenario("config/inventory.yaml"), RunOptions(domain_id=7))
 >>> [n.label for n in plan.nodes]
-['agent 1', 'agent 2', 'agent 3', 'agent 4', 'monitor']
+['monitor', 'agent 1', 'agent 2', 'agent 3', 'agent 4']
 """
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ reaches the node's ``main`` before or after its own handling is exit 0 too, neve
 as "finished cleanly" only if it exits 0.
 
 Only the standard library is imported here, and ``import passcoord_ros`` is lazy, so
-the stop signals are taken from the first line on. ``python -m passcoord_ros.NODE``
+the stop signals are taken from the first line on. ``python -m passcoord_ros.nodes.NODE``
 runs the node module itself, without this.
 """
 from __future__ import annotations
@@ -33,7 +33,7 @@ def _take_blocked() -> None:
 
 
 def run(executable: str, argv: list[str] | None = None) -> int:
-    """Start ``passcoord_ros.<executable>``'s ``main``: its help, a quiet stop while it starts, its exit code."""
+    """Start ``passcoord_ros.nodes.<executable>``'s ``main``: its help, a quiet stop while it starts, its exit code."""
     asked: list[int] = []
     previous = {s: signal.signal(s, lambda signum, frame: asked.append(signum)) for s in START_STOPS}
     _take_blocked()

@@ -19,7 +19,7 @@ On a ``Float64MultiArray`` the MAC is the label ``blake2b-256:<hex>`` of
 
 :class:`RawLayout` writes and reads the CDR serialization of such a
 ``Float64MultiArray`` directly (little endian, our own layout), so the signed hot
-path builds no message object; anything else goes through rclpy's deserializer.
+path builds no message object; :func:`~.codec.read_multiarray` reads any other layout without ROS.
 """
 from __future__ import annotations
 
