@@ -26,16 +26,16 @@ from rosutil import fresh_domain, kill_group, start_passcoord
 
 @pytest.mark.serial
 def test_a_stock_client_reads_every_topic_and_sees_the_optimum(network):
-    # the quick inventory from initial states 5 times as far: centrally, the error is above 0.1 until
-    # t = 9.1 s (4.5 s of wall clock at 2x: the client's first sample sees it), within 1e-5 from t = 26.3 s
+    # the quick inventory from initial states 500 times as far: centrally, the error is above 0.1 until
+    # t = 18.5 s (4.6 s of wall clock at 4x: the client's first sample sees it), within 1e-5 from t = 36.2 s
     raw = yaml.safe_load((network / "quick_inventory.yaml").read_text())
-    raw["initial"]["range"] = [0.0, 30.0]
-    raw["time"]["t_final"] = 32.0
+    raw["initial"]["range"] = [0.0, 3000.0]
+    raw["time"]["t_final"] = 42.0
     scenario = network / "quick_inventory_far.yaml"
     scenario.write_text(yaml.safe_dump(raw, sort_keys=False))
     scn = load_scenario(scenario)
     domain = fresh_domain()
-    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "2", "--domain-id", str(domain))
+    proc = start_passcoord("spawn", str(scenario), "--mode", "realtime", "--speed", "4", "--domain-id", str(domain))
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx, domain_id=domain)
     node = Node("stock_client", context=ctx)
