@@ -289,17 +289,22 @@ def peak_rss_mb(pid: int, field: str = "VmHWM") -> float:
 
 
 def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, tmp_path, ros_node):
-    """Agent 2 is sent 10 samples of 10 MB at once on agent 1's topic; once it refused them all, Ctrl-C.
+    """Agent 2 is sent 10 samples of 10 MB at once on agent 1's topic; once it refused them all, the run goes on.
 
     Its peak stays under the README's bound, and above its memory before the flood by less than
-    FLOOD_HELD samples (its reader's 4 and those in transit): it kept none of the others.
+    FLOOD_HELD samples (its reader's 4 and those in transit): it kept none of the others. The run is
+    split (agents 1, 2, 3 with the monitor, then agent 4, as across hosts): agents 1-3 wait for agent 4,
+    taking and refusing what comes, until the test starts it once the flood is refused; the whole run
+    then equals the reference to the bit.
     """
     from rclpy.qos import HistoryPolicy
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.wire.qos import coupling_reader_qos
     node, domain, ctx = ros_node
-    scenario, record = long_quick(network), tmp_path / "flood.csv"     # a horizon no run reaches: the test ends it
-    proc = start_passcoord("spawn", str(scenario), "--json", "--record", str(record), "--domain-id", str(domain))
+    scenario, records = network / "quick_inventory.yaml", (tmp_path / "a.csv", tmp_path / "b.csv")
+    common = split_run_flags(tmp_path, domain)
+    procs = [start_passcoord("spawn", str(scenario), "--json", "--agents", "1,2,3", "--record", str(records[0]),
+                             *common)]
     diag = diagnostics_watch(node)
     qos = coupling_reader_qos(True)
     qos.history = HistoryPolicy.KEEP_ALL      # the writer keeps every sample until it is acknowledged
@@ -313,21 +318,26 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     try:
         victim = wait_for(lambda: pids_matching(str(scenario), "agent_ids:=[2]"), 60, "agent 2")[0]
         spin.until(lambda: pub.get_subscription_count() >= 1, 60, "agent 2's reader")
-        before = peak_rss_mb(victim)      # agent 2 stepping, before the flood
+        before = peak_rss_mb(victim)      # agent 2 waiting for its neighbours, before the flood
         for _ in range(FLOOD_SAMPLES):    # at once: agent 2 holding them all would pass the bound
             pub.publish(big)
             sent += 1
         # its lockstep reader keeps all (a flood cannot push a genuine sample out): each one taken is refused
-        wait_while_running(spin, proc, lambda: oversized() >= sent, 120, f"agent 2 refusing all {sent} samples")
+        wait_while_running(spin, procs[0], lambda: oversized() >= sent, 120, f"agent 2 refusing all {sent} samples")
         assert oversized() == sent
         peak = peak_rss_mb(victim)        # VmHWM: the peak since the process began
+        procs.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "4", "--no-monitor",
+                                     "--record", str(records[1]), *common))
+        spin.until(lambda: all(p.poll() is not None for p in procs), 120, "the run's end")
     finally:
-        code, out, err = interrupt(proc)
-    assert_interrupted(code, err)
+        spin.close()
+        ended = [finish(p, 30) for p in procs]
+    assert [code for code, _, _ in ended] == [0, 0], [err[-2000:] for _, _, err in ended]
     print(f"flood: {sent} samples of 10 MB, agent 2 peaked at {peak:.0f} MB ({before:.0f} MB before)")
     assert 0 < peak < FLOOD_RSS_BOUND_MB, f"agent 2 peaked at {peak:.0f} MB under {sent} samples of 10 MB"
     assert peak - before < FLOOD_HELD * 10, f"agent 2 grew from {before:.0f} to {peak:.0f} MB: it held the flood"
-    assert_record_is_the_reference(record, scenario, None, whole=False)    # not one bit of its trajectory changed
+    assert_record_is_the_reference(records[0], scenario, None, agents=(1, 2, 3))   # not one bit of it changed
+    assert_record_is_the_reference(records[1], scenario, None, agents=(4,))
 
 
 @pytest.mark.serial
