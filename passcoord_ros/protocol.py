@@ -298,8 +298,12 @@ class LockstepInbox:
         self.last_progress = now
         self.failure: Failure | None = None
 
-    def offer(self, j: int, s: Sample, now: float, wall_s: float, authenticated: bool = False) -> None:
-        """Admit one decoded sample of neighbour j or raise :class:`Rejected`."""
+    def offer(self, j: int, s: Sample, now: float, wall_s: float, authenticated: bool = False) -> bool:
+        """Admit one decoded sample of neighbour j or raise :class:`Rejected`.
+
+        False: in lockstep a neighbour's restart is never taken (it fails the run), unlike
+        :meth:`RealtimeInbox.offer`'s True.
+        """
         link = self.nb.links.get(j)
         if link is None:
             raise Rejected("sender", f"agent {j} is no neighbour")
@@ -335,6 +339,7 @@ class LockstepInbox:
         link.heard = now
         if link.lost_since is not None or link.dropped:
             self.nb.heard_from(j, now)
+        return False
 
     def needed(self) -> int:
         """The step whose samples step k is made from: k, or max(k - K, 0) with a delay K."""

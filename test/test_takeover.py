@@ -132,13 +132,13 @@ def test_a_realtime_plant_output_far_ahead_is_refused_and_the_plant_stays_heard(
 def test_lockstep_lapse_takeover_neither_fails_nor_blames_the_genuine_agent():
     ib = LockstepInbox([1], n_steps=100, stall_timeout=30.0, now=0.0)
     for k in range(20):
-        assert offer(ib, genuine(k), k * 0.01) is None
+        assert offer(ib, genuine(k), k * 0.01) is False
         assert ib.ready() == {1: (genuine(k).lam, genuine(k).z)}
         ib.stepped(k * 0.01)
     lapse(ib, 0.2)
     assert isinstance(offer(ib, forged(20, EPOCH + 10**6), 0.2), str)
     assert ib.failure is None and ib.nb.impostors == {1}
-    assert offer(ib, genuine(20), 0.21) is None
+    assert offer(ib, genuine(20), 0.21) is False
     assert ib.ready() == {1: (genuine(20).lam, genuine(20).z)}
 
 
@@ -146,7 +146,7 @@ def test_lockstep_race_is_an_impostor_on_the_topic_never_the_agent():
     ib = LockstepInbox([1], n_steps=100, stall_timeout=30.0, now=0.0)
     offer(ib, genuine(0), 0.0)
     ib.stepped(0.0)
-    assert offer(ib, forged(1, EPOCH), 0.01) is None                # the forger wins the race
+    assert offer(ib, forged(1, EPOCH), 0.01) is False                # the forger wins the race
     assert offer(ib, genuine(1), 0.011) == "conflict"
     failure = ib.tick(0.02)
     assert failure is not None and failure.culprit is None
@@ -191,8 +191,8 @@ def test_a_signed_replay_of_an_earlier_start_gives_way_to_the_genuine_first_samp
     ib = LockstepInbox([1], n_steps=100, stall_timeout=30.0, now=0.0)
     earlier = EPOCH - 600 * 10**6
     old = Sample(1, RUN, earlier, 0, 0.0, 9.0, 9.0)
-    assert ib.offer(1, old, 0.0, NOW_WALL, authenticated=True) is None
-    assert ib.offer(1, genuine(0), 0.01, NOW_WALL, authenticated=True) is None
+    assert ib.offer(1, old, 0.0, NOW_WALL, authenticated=True) is False
+    assert ib.offer(1, genuine(0), 0.01, NOW_WALL, authenticated=True) is False
     assert ib.failure is None
     assert ib.ready() == {1: (genuine(0).lam, genuine(0).z)}
     ib.stepped(0.02)

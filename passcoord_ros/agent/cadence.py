@@ -83,8 +83,8 @@ class Publication:
 class RecordCadence:
     """Which steps go to the record: every ``every`` steps and the last (``n_steps``), when ``on``.
 
-    The check is two attributes and a modulo, written inline where a step is taken
-    (``on and (k % every == 0 or k >= n_steps)``, as :meth:`due` says it).
+    Asked at every step by the runtime (:meth:`AgentRuntime._emit`, :meth:`AgentRuntime.emit_batched`);
+    the batch stepper visits an agent for its record only on the steps ``every`` divides.
     """
 
     def __init__(self, on: bool, every: int, n_steps: int) -> None:

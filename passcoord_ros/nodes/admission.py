@@ -16,7 +16,8 @@ from std_msgs.msg import Float64, Float64MultiArray, String
 
 from ..wire.codec import (MAX_COUPLING_BYTES, MAX_STATUS_CHARS, bundle_max_bytes, check_status, decode_bundle,
                           decode_coupling_raw)
-from ..core.wire import INPUT_FIELDS, MONITOR_SENDER, PLANT_FIELDS, plant_topics
+from ..core.wire import (INPUT_FIELDS, MONITOR_SENDER, PLANT_FIELDS, bundle_topic, coupling_topic, plant_topics,
+                         status_topic, telemetry_topic)
 from ..wire.messages import check_stamped, check_telemetry
 from ..protocol import Rejected
 
@@ -49,10 +50,10 @@ class RunAdmission:
         self.n_agents = len(agents)
         self._rules: dict[str, tuple] = {}
         for i, plant in agents.items():
-            self._rules[f"{ns}/agent_{i}/coupling"] = (self._coupling, i)
-            self._rules[f"{ns}/agent_{i}/telemetry"] = (self._telemetry, i)
-            self._rules[f"{ns}/agent_{i}/status"] = (self._status, i)
-            self._rules[f"{ns}/bundle_{i}"] = (self._bundle, None)
+            self._rules[f"{ns}/{coupling_topic(i)}"] = (self._coupling, i)
+            self._rules[f"{ns}/{telemetry_topic(i)}"] = (self._telemetry, i)
+            self._rules[f"{ns}/{status_topic(i)}"] = (self._status, i)
+            self._rules[f"{ns}/{bundle_topic(i)}"] = (self._bundle, None)
             if getattr(plant, "external", False):
                 out, inp = plant_topics(i, plant)
                 self._rules[_absolute(ns, out)] = (self._plant, (i, PLANT_FIELDS))
