@@ -10,7 +10,7 @@ want="$(cat "$ROOT/requirements.txt" "$ROOT/requirements-dev.txt" "$ROOT/setup.p
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "bootstrap: creating $VENV with $("$PY" --version)" >&2
   "$PY" -m venv "$VENV"
-  "$VENV/bin/python" -m pip install -q --no-compile --disable-pip-version-check -r "$ROOT/requirements-dev.txt"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -r "$ROOT/requirements-dev.txt"
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-deps -e "$ROOT"
   echo "$want" > "$stamp"
 fi
