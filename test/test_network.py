@@ -154,7 +154,7 @@ def test_ctrl_c_leaves_a_complete_well_formed_record(network, tmp_path):
     assert len(steps) % 4 == 0 and set(np.bincount(steps)) == {4}   # every step has all four agents
     ref = simulate_sampled(load_scenario(scenario).with_t_final(steps.max() * 0.01))
     for n, agent in enumerate((1, 2, 3, 4)):
-        assert np.max(np.abs(data["y"][data["agent"] == agent] - ref.y[:, n])) <= 1e-9
+        assert np.array_equal(data["y"][data["agent"] == agent], ref.y[:, n]), agent   # bit for bit, as README says
     wait_for(lambda: not pids_matching(str(scenario)), 10, "every process to stop")
 
 
