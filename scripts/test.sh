@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up .venv if needed, then run the whole test suite (unit + launch-free ROS 2 integration).
 # With arguments: plain pytest "$@". Without:
-#   1. the tests not marked `serial` run two at a time (pytest-xdist, -n ${PASSCOORD_TEST_WORKERS:-2},
+#   1. the tests not marked `serial` run three at a time (pytest-xdist, -n ${PASSCOORD_TEST_WORKERS:-3},
 #      each test in ROS domains of its own);
 #   2. the `serial` ones (realtime runs, liveliness leases, silences) one at a time;
 #   3. a test that failed runs once more, in the conditions it failed in (below); the suite passes only
@@ -13,7 +13,7 @@
 #
 # What a rerun may prove, and what it may not:
 # - A test that failed in phase 1 failed with the cores saturated. Passing alone would show only that
-#   it can pass on a quiet machine, which a test that always fails two at a time also does. So it
+#   it can pass on a quiet machine, which a test that always fails beside others also does. So it
 #   runs again in phase 1's conditions: on every worker at once (`-n WORKERS --dist each`: as many
 #   copies side by side, the cores as busy as they were), and it must pass on every one. It is never
 #   tried alone.
@@ -33,7 +33,9 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 if [ "$#" -gt 0 ]; then
   exec python -m pytest "$@"
 fi
-workers=${PASSCOORD_TEST_WORKERS:-2}
+# three workers on two cores: a third of a test's time is waiting (discovery, a child's start-up,
+# an event), which a third worker fills (2026-12-22: the phase took 351 s with 3 workers, 409-516 s with 2)
+workers=${PASSCOORD_TEST_WORKERS:-3}
 results=test-results
 rm -rf "$results"
 mkdir -p "$results"
@@ -96,7 +98,7 @@ if [ "${#failed[@]}" -gt "${MAX_AGAIN:-5}" ]; then
   errors+=("${#failed[@]} tests failed, more than MAX_AGAIN=${MAX_AGAIN:-5}: none is rerun")
 elif [ "${#errors[@]}" -eq 0 ] && [ "${#failed[@]}" -gt 0 ]; then
   if [ "${#again_parallel[@]}" -gt 0 ]; then
-    echo "test.sh: ${#again_parallel[@]} test(s) failed two at a time; once more, on each of the $workers workers" \
+    echo "test.sh: ${#again_parallel[@]} test(s) failed in the parallel phase; once more, on each of the $workers workers" \
          "at once: ${again_parallel[*]}"
     run rerun-parallel -n "$workers" --dist each "${again_parallel[@]}"
   fi
