@@ -508,6 +508,10 @@ def test_the_start_waits_for_the_monitors_and_the_recorders_reader_of_the_teleme
     assert start_verdict(one, 0, True, 0.0, 1.0, 1, [2], telemetry_readers=2) == WAIT
     assert start_verdict(one._replace(telemetry_readers=2), 0, True, 0.0, 1.0, 1, [2], telemetry_readers=2) == START
     assert start_verdict(one._replace(telemetry_readers=None), 0, True, 0.0, 1.0, 1, [2], telemetry_readers=2) == START
+    unread = start_verdict(Matching({2: 1, 3: 1}, readers=2, telemetry_readers=2), 1, True, 2.0, 1.0, 1, [2, 3],
+                           telemetry_readers=2)   # a neighbour or the recorder never subscribed: said, not "[2, 3]"
+    assert unread.headline() == ("missing: agent 1's coupling topic had 2 of 3 readers (its neighbours, a recorder) "
+                                 "within 1 s")
     late = start_verdict(one, 0, True, 2.0, 1.0, 1, [2], telemetry_readers=2)
     assert late.cause is Cause.MISSING and late.culprit is None
     assert late.headline() == "missing: the monitor or the recorder: agent 1's telemetry had 1 of 2 readers within 1 s"

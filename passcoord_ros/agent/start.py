@@ -38,25 +38,32 @@ def start_verdict(m: Matching, extra_readers: int, joined: bool, waited_s: float
         return START
     if waited_s <= timeout_s:
         return WAIT
-    return _timed_out(m, telemetry_readers, timeout_s, agent, neighbours)
+    return _timed_out(m, _readers_needed(m, extra_readers, heard), telemetry_readers, timeout_s, agent, neighbours)
+
+
+def _readers_needed(m: Matching, extra_readers: int, heard: Collection[int]) -> int:
+    """The readers the coupling topic needs: one per neighbour read through the middleware, and ``extra_readers``."""
+    # co-located neighbours read without the middleware; a heard neighbour now gone reads nothing
+    return sum(1 for j, n in m.publishers.items() if j != PLANT and (n > 0 or j not in heard)) + extra_readers
 
 
 def _ready(m: Matching, extra_readers: int, telemetry_readers: int, heard: Collection[int]) -> bool:
     """Every input has a publisher (or was heard from) and every reader the start waits for is there."""
     matched = all(n > 0 or j in heard for j, n in m.publishers.items())
-    # co-located neighbours read without the middleware; a heard neighbour now gone reads nothing
-    remote = sum(1 for j, n in m.publishers.items() if j != PLANT and (n > 0 or j not in heard))
-    read = m.readers >= remote + extra_readers and (m.input_readers is None or m.input_readers > 0)
+    read = m.readers >= _readers_needed(m, extra_readers, heard) and (m.input_readers is None or m.input_readers > 0)
     watched = m.telemetry_readers is None or m.telemetry_readers >= telemetry_readers
     return matched and read and watched
 
 
-def _timed_out(m: Matching, telemetry_readers: int, timeout_s: float, agent: int,
+def _timed_out(m: Matching, readers: int, telemetry_readers: int, timeout_s: float, agent: int,
                neighbours: Iterable[int]) -> Failure:
-    """What was missing when the start timed out: the plant, the watchers, one neighbour or the list."""
+    """What was missing when the start timed out: the plant, the readers, the watchers, one neighbour or the list."""
     missing = [j for j, n in m.publishers.items() if n == 0]
     if PLANT in missing or m.input_readers == 0:
         return Failure(Cause.MISSING, agent, f"its topics did not appear within {timeout_s:g} s", part="plant")
+    if not missing and m.readers < readers:
+        return Failure(Cause.MISSING, None, f"agent {agent}'s coupling topic had {m.readers} of {readers} readers "
+                                            f"(its neighbours, a recorder) within {timeout_s:g} s")
     if not missing and m.telemetry_readers is not None and m.telemetry_readers < telemetry_readers:
         return Failure(Cause.MISSING, None, f"the monitor or the recorder: agent {agent}'s telemetry had "
                                             f"{m.telemetry_readers} of {telemetry_readers} readers "
