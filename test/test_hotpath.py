@@ -23,7 +23,7 @@ from passcoord_ros.network.plan import agent_groups, choose_groups
 from passcoord_ros.protocol import Rejected
 from passcoord_ros.network.spawn import spawn_network
 
-from rosutil import fresh_domain
+from rosutil import ROOT, fresh_domain
 from test_network import assert_equals_reference
 
 
@@ -178,6 +178,45 @@ def test_spawn_reaps_a_finished_agent_whose_teardown_hangs(tmp_path):
     assert not g.finished_but_stuck(tmp_path)                       # just written: give it time
     os.utime(tmp_path / "agent_4.json", (old, old))
     assert g.finished_but_stuck(tmp_path)
+
+
+def test_spawn_starts_again_an_agent_process_that_hung_while_starting(tmp_path):
+    """A process not built by the limit (Fast DDS can hang creating a participant) is killed and started once more.
+
+    Agent 3's process never writes its timing file; agent 4's says it is built. Only 3 is started again,
+    once: a second hang is left to the neighbours' start timeout, which names it missing.
+    """
+    import json
+    import sys
+    import time
+
+    from passcoord_ros.core.scenario import load_scenario
+    from passcoord_ros.network.plan import RunOptions, network_plan
+    from passcoord_ros.network.supervisor import Policy, Supervisor
+    plan = network_plan(load_scenario(ROOT / "config" / "inventory.yaml"), RunOptions(domain_id=3), run_dir=tmp_path)
+    said: list[str] = []
+    sup = Supervisor(plan, Policy(start_hang_s=0.3, start_hang_per_agent_s=0.0), shout=said.append)
+    hung, up = (next(c for c in sup.agents if c.ids == [i]) for i in (3, 4))
+    for c in (hung, up):
+        c.cmd = [sys.executable, "-c", "import time; time.sleep(60)"]
+        sup._start(c)
+    try:
+        (tmp_path / "timing_4.json").write_text(json.dumps({"process_start": 0.0, "built": 1.0}))
+        assert sup._check_agent(hung) and sup._check_agent(up) and not said      # within the limit: nothing
+        first = hung.proc
+        time.sleep(0.4)
+        assert sup._check_agent(hung) and sup._check_agent(up)
+        assert first.poll() is not None and hung.proc is not first and hung.proc.poll() is None   # killed, again
+        assert up.up and hung.start_retries == 1 and said == [
+            "spawn: agent 3 was not up 0.3 s after it started (its middleware hung while starting?); "
+            "killed, and started again"]
+        second = hung.proc
+        time.sleep(0.4)
+        assert sup._check_agent(hung) and hung.proc is second and len(said) == 1    # once only
+    finally:
+        for c in (hung, up):
+            c.proc.kill()
+            c.proc.wait(5)
 
 
 def test_compat_refuses_an_rclpy_outside_the_checked_range_in_one_line():

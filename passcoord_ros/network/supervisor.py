@@ -16,6 +16,7 @@ the Fast DDS files its processes leave in /dev/shm are removed by :mod:`.shared_
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import signal
 import subprocess
@@ -47,6 +48,8 @@ class Policy:
     monitor_wait_s: float = 3.0      # after the agents: the monitor's time to say the verdict
     culprit_wait_s: float = 2.0      # for the failed agents' facts to name the culprit
     facts_wait_s: float = 5.0        # a monitor that exited 0: for the agents' facts to say done
+    start_hang_s: float = 12.0       # an agent process not built this long after it started (plus the next
+    start_hang_per_agent_s: float = 0.05   # per agent) hung while starting: killed and started again, once
     poll_s: float = 0.05
 
 
@@ -132,6 +135,9 @@ class Child:
         self.reaped = False     # finished, killed when its teardown hung
         self.ended = False      # ended as it should (nothing more to watch)
         self.ended_at: float | None = None
+        self.started_at = 0.0   # time.monotonic() of its (last) start
+        self.up = False         # an agent process whose timing file says it is built
+        self.start_retries = 0  # starts again after hanging while starting
 
     @classmethod
     def of(cls, node: NodePlan, run_dir: Path, python: str = sys.executable) -> "Child":
@@ -152,6 +158,7 @@ class Child:
 
     def start(self, env: dict[str, str], extra: list[str] | None = None, stderr_to_log: bool = True) -> None:
         """Start (or restart) the process, appending to its log."""
+        self.started_at = time.monotonic()
         with open(self.log, "ab") as out:
             self.proc = subprocess.Popen(self.cmd + (extra or []), env=env, stdout=out,
                                          stderr=subprocess.STDOUT if stderr_to_log else None,
@@ -161,6 +168,17 @@ class Child:
     def poll(self) -> int | None:
         """The exit status, or None while it runs."""
         return self.proc.poll() if self.proc is not None else None
+
+    def built(self, run_dir: Path) -> bool:
+        """Whether this agent process says it is built: ``built`` in its ``timing_<first id>.json``.
+
+        Written once its participant, nodes, publishers and readers exist
+        (:class:`~passcoord_ros.agent.process_timing.ProcessTiming`), before its first step.
+        """
+        try:
+            return "built" in json.loads((run_dir / f"timing_{min(self.ids)}.json").read_text())
+        except (OSError, ValueError, TypeError):
+            return False
 
     def finished_but_stuck(self, run_dir: Path, grace: float = Policy.teardown_grace_s) -> bool:
         """Every agent wrote its facts as done more than ``grace`` seconds ago, yet the process lives.
@@ -327,9 +345,35 @@ class Supervisor:
         self.failure = self.culprit(child, how)
         return False
 
+    def _hung_starting(self, child: Child) -> bool:
+        """An agent process that is not built long after it started: killed and started again, once.
+
+        Fast DDS can hang inside a participant's creation under load (its shared-memory port lock,
+        eProsima/Fast-DDS#6117): the process lives, announces nothing, and takes no signal, and
+        its neighbours' start would time out naming it missing. Nothing of the run is lost by
+        starting it again: it never took part. True: it was started again.
+        """
+        limit = self.policy.start_hang_s + self.policy.start_hang_per_agent_s * len(child.ids)
+        if time.monotonic() - child.started_at < limit:
+            return False
+        if child.built(self.run_dir):
+            child.up = True
+            return False
+        if child.start_retries >= 1:
+            return False
+        child.start_retries += 1
+        self.shout(f"spawn: {child.label} was not up {limit:g} s after it started (its middleware hung while "
+                   f"starting?); killed, and started again")
+        child.proc.kill()
+        child.proc.wait(5)
+        self._start(child)
+        return True
+
     def _check_agent(self, child: Child) -> bool:
         """Watch one agent process; True while it runs."""
         rc = child.poll()
+        if rc is None and not child.up and self._hung_starting(child):
+            return True
         if rc is None and child.finished_but_stuck(self.run_dir, self.policy.teardown_grace_s):
             self.shout(f"spawn: {child.label} finished but its middleware teardown hangs; killed it")
             child.proc.kill()

@@ -426,6 +426,7 @@ class AgentProcess:
             executor.add_node(n)
         self.loop = (CouplingLoop(nodes + ([link] if link else []), executor.context, bus)
                      if opts.self_served else None)
+        self.timing.write("built")   # on disk now: spawn tells a process that hung while starting by its absence
 
     def _link(self, bundles: ProcessBundles | None, key: bytes | None) -> BundleLink | None:
         """The process's bundle publisher and readers, known to every node; None without bundles.
@@ -446,7 +447,6 @@ class AgentProcess:
         nodes = self.nodes
         runtimes = [n.rt for n in nodes]
         gc.freeze()   # what start-up built is never garbage: full collections skip it (no long pauses)
-        self.timing.built()
         spin(runtimes, self.executor, self.loop, self.group)
         self.timing.stepped(runtimes)
         if not all(rt.done or rt.failure for rt in runtimes):
