@@ -1,7 +1,8 @@
 """Start a scenario's network: ``ros2 launch passcoord_ros network.launch.py scenario:=FILE``.
 
 For full ROS 2 installs; without one, ``passcoord spawn`` runs the same plan
-(:func:`passcoord_ros.network.launch_plan.launch_plan`: agents, plant nodes of simulated
+(:func:`passcoord_ros.network.plan.network_plan`, which
+:func:`passcoord_ros.network.launch_plan.launch_plan` turns into launch_ros actions: agents, plant nodes of simulated
 ``type: topic`` plants, the recorder, the Foxglove bridge, the monitor with
 ``exit_when_done``). The launch ends by itself, by spawn's rules
 (:class:`passcoord_ros.network.launch_plan.LaunchEnd`): when the agents and the monitor have

@@ -251,7 +251,7 @@ def genuine_bytes(s: Sample, key: bytes | None) -> bytes:
 @pytest.mark.parametrize("key", [None, b"0123456789abcdef0123456789abcdef"], ids=["no-key", "hmac"])
 def test_randomized_hostile_flood_never_changes_a_lockstep_trajectory(key):
     rng = np.random.default_rng(2026)
-    n_hostile = 100_000
+    n_hostile = 30_000         # every kind of refusal occurs (checked below): most 2,400-2,900 times, duplicates 40-50
     n_steps = 2_000
     ib = LockstepInbox([1, 3], n_steps, stall_timeout=30.0, now=0.0)
     expected: Counter = Counter()

@@ -1,4 +1,4 @@
-"""A network run's summary: one typed value, written once by the supervisor when the run ends.
+"""A network run's summary: one typed value, built once by the supervisor when the run ends.
 
 :func:`summarize` builds a :class:`RunSummary` from the agents' typed facts
 (:class:`~.facts.AgentFacts`) and the last row of each agent's part (read by column name);

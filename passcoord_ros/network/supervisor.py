@@ -10,7 +10,7 @@ whatever ended it (an exit code, any signal, SIGKILL included):
 - the recorder (``--bag``): the run fails naming the bag (a bag with a hole is no record);
 - a plant node that fails: the run fails naming it.
 
-The run's summary (:class:`~.run_summary.RunSummary`) is written once, here, when the run ends;
+The run's summary (:class:`~.run_summary.RunSummary`) is built once, here, when the run ends;
 the Fast DDS files its processes leave in /dev/shm are removed by :mod:`.shared_memory`.
 """
 from __future__ import annotations
