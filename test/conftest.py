@@ -14,21 +14,6 @@ def config_dir() -> Path:
     return CONFIG
 
 
-@pytest.fixture(autouse=True)
-def _no_shared_memory_left_behind():
-    """The Fast DDS shared-memory files a test's killed processes left are removed after it, as spawn does.
-
-    Tests start and kill agents without spawn (kill -9, SIGSTOP); their port files piled up in
-    /dev/shm (151 after a day of runs), and domains are reused across the suite: the likeliest
-    cause of the two agents that hung while starting in fresh-clone runs (an empty log, their
-    neighbours "missing" at 30 s), one started by spawn, one by a test.
-    """
-    from passcoord_ros.network.shared_memory import clean_shared_memory, shm_files
-    before = shm_files()
-    yield
-    clean_shared_memory(before, tool=False)
-
-
 @pytest.fixture(scope="session", autouse=True)
 def _run_dirs_in_the_tests_tmp(tmp_path_factory):
     """The run directories a failed run keeps (spawn's, under $TMPDIR) land in pytest's temp tree, not /tmp."""
