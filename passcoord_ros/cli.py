@@ -388,6 +388,9 @@ def spawn_arguments(parser: argparse.ArgumentParser) -> None:
          help="the run's identity (default: a random one; with --agents and a key: required, one fresh N given to "
               "every part; --insecure: derived from the scenario's name)")
     flag("monitor", action="store_true", help="do not start the monitor on this host")
+    flag("monitor_elsewhere", action="store_true",
+         help="with --agents: the run's monitor runs with another part (another host); none here, and these agents "
+              "start once it reads their telemetry, so its verdict has their final samples")
     flag("foxglove", type=_port, nargs="?", const=FOXGLOVE_PORT, default=None, metavar="PORT",
          help=f"serve every topic of the run live to Foxglove on ws://127.0.0.1:PORT (default {FOXGLOVE_PORT})")
     flag("bag", metavar="DIR", default=None,

@@ -197,7 +197,7 @@ def assert_interrupted(code: int, err: str) -> None:
 def split_run_flags(tmp_path: Path, domain: int) -> tuple[str, ...]:
     """The flags every part of one run split in two spawns shares (as across hosts): domain, key, run id.
 
-    A lockstep run split so (``--agents 1,2,3`` with the monitor, then ``--agents 4 --no-monitor``)
+    A lockstep run split so (``--agents 1,2,3`` with the monitor, then ``--agents 4 --monitor-elsewhere``)
     takes no step until the test starts the second part: what must happen before the run's end
     (a reader discovering the monitor, a monitor's restart) is then awaited as an event, never
     raced against the run's horizon.

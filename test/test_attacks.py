@@ -152,7 +152,7 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
         wait_while_running(spin, procs[0], lambda: all(
             refusals(diag.get(f"quick_inventory/agent_{i}/inputs")).get("run", 0) > 0 for i in (1, 3, 4)),
             120, "agents 1, 3 and 4 refusing the replay")
-        procs.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "2", "--no-monitor",
+        procs.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "2", "--monitor-elsewhere",
                                      "--record", str(records[1]), *common))
         spin.until(lambda: all(p.poll() is not None for p in procs), 120, "the second run's end")
     finally:
@@ -203,6 +203,10 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
                            f"agents {readers} refused the {forged} forged bundles")
         by_agent = refused()
         stepped = max(int(diag[f"inventory/agent_{i}/inputs"]["step"]) for i in readers)
+        # the claim is about the steps after the refusals: wait until every agent said it made one
+        wait_while_running(spin, proc, lambda: all(
+            int(diag.get(f"inventory/agent_{i}/inputs", {}).get("step", -1)) > stepped for i in plan.ids), 120,
+            f"every agent past step {stepped}, the last refusal's")
     finally:
         spin.close()
         code, out, err = interrupt(proc)
@@ -257,7 +261,7 @@ def test_two_runs_of_one_scenario_in_one_domain_are_kept_apart(network, tmp_path
                                       str(records[1]), *common))
         spin.until(lambda: {1, 2, 3} <= waiting or second[0].poll() is not None, 120,
                    "agents 1, 2 and 3 of the second run refusing the first run's samples")
-        second.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "4", "--no-monitor",
+        second.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "4", "--monitor-elsewhere",
                                       "--record", str(records[2]), *common))
         spin.until(lambda: all(p.poll() is not None for p in second), 120, "the second run's end")
         assert first.poll() is None, "the first run ended before the second"
@@ -326,7 +330,7 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
         wait_while_running(spin, procs[0], lambda: oversized() >= sent, 120, f"agent 2 refusing all {sent} samples")
         assert oversized() == sent
         peak = peak_rss_mb(victim)        # VmHWM: the peak since the process began
-        procs.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "4", "--no-monitor",
+        procs.append(start_passcoord("spawn", str(scenario), "--json", "--agents", "4", "--monitor-elsewhere",
                                      "--record", str(records[1]), *common))
         spin.until(lambda: all(p.poll() is not None for p in procs), 120, "the run's end")
     finally:

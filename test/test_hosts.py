@@ -131,7 +131,7 @@ def test_agents_on_two_hosts_equal_the_reference(two_hosts, network, tmp_path, d
 
 
 def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
-    """`passcoord spawn --agents 1,2` on one host, `--agents 3,4 --no-monitor` on the other."""
+    """`passcoord spawn --agents 1,2` on one host, `--agents 3,4 --monitor-elsewhere` on the other."""
     hosts, _ = two_hosts
     scenario = network / "inventory.yaml"
     domain = str(fresh_domain())
@@ -145,7 +145,7 @@ def test_spawn_splits_a_run_across_two_hosts(two_hosts, network, tmp_path):
     runs = [subprocess.Popen([IP, "netns", "exec", hosts[0], *cmd, "--agents", "1,2",
                               "--record", str(tmp_path / "a.csv")], cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True),
-            subprocess.Popen([IP, "netns", "exec", hosts[1], *cmd, "--agents", "3,4", "--no-monitor",
+            subprocess.Popen([IP, "netns", "exec", hosts[1], *cmd, "--agents", "3,4", "--monitor-elsewhere",
                               "--record", str(tmp_path / "b.csv")], cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
     outs = summaries_of(runs, (0, 1))

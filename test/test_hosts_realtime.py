@@ -28,7 +28,7 @@ def _key(tmp_path):
 
 
 def test_a_realtime_run_split_across_two_hosts_converges_to_its_tolerance(two_hosts, network, tmp_path):  # noqa: F811
-    """`spawn --mode realtime --agents 1,2` on one host, `--agents 3,4 --no-monitor` on the other, over UDP."""
+    """`spawn --mode realtime --agents 1,2` on one host, `--agents 3,4 --monitor-elsewhere` on the other, over UDP."""
     hosts, _ = two_hosts
     scenario = network / "quick_inventory.yaml"
     scn = load_scenario(scenario)
@@ -42,7 +42,7 @@ def test_a_realtime_run_split_across_two_hosts_converges_to_its_tolerance(two_ho
            "--run-id", str(int.from_bytes(os.urandom(5), "big"))]
     runs = [subprocess.Popen([IP, "netns", "exec", host, *cmd, *part], cwd=ROOT, env=env,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            for host, part in ((hosts[0], ["--agents", "1,2"]), (hosts[1], ["--agents", "3,4", "--no-monitor"]))]
+            for host, part in ((hosts[0], ["--agents", "1,2"]), (hosts[1], ["--agents", "3,4", "--monitor-elsewhere"]))]
     outs = summaries_of(runs, (0,))
     assert [o["ids"] for o in outs] == [[1, 2], [3, 4]] and all(o["mode"] == "realtime" for o in outs)
     for out in outs:

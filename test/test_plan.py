@@ -153,6 +153,12 @@ def test_topic_plants_the_key_and_the_recorder_are_in_both_plans(tmp_path):
     assert all(p["telemetry_readers"] == 2 for e, p in spawned + launched if e == "agent_node")
     alone = spawn_side(path, "--no-monitor")
     assert all("telemetry_readers" not in p for e, p in alone if e == "agent_node")
+    # a part of a split run whose monitor runs with another part: no monitor here, its reader awaited
+    part = spawn_side(path, "--agents", "3,4", "--insecure", "--monitor-elsewhere")
+    assert "monitor_node" not in [e for e, _ in part]
+    assert [p["telemetry_readers"] for e, p in part if e == "agent_node"] == [1, 1]
+    with pytest.raises(UsageError, match="^--monitor-elsewhere: only for a part of a run split across hosts"):
+        spawn_side(path, "--monitor-elsewhere")
 
 
 def test_a_plan_is_immutable_and_equal_to_itself_rebuilt():

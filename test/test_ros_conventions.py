@@ -107,7 +107,7 @@ def test_rosout_carries_the_monitors_verdict_and_an_agents_failure(network, ros_
     try:
         spin_until(node, ctx, lambda: any(n == "quick_inventory.monitor" for n, _ in seen) or first.poll() is not None,
                    60, "the monitor's first line on /rosout")
-        procs.append(start_passcoord("spawn", str(scenario), "--agents", "4", "--no-monitor", *common))
+        procs.append(start_passcoord("spawn", str(scenario), "--agents", "4", "--monitor-elsewhere", *common))
         spin_until(node, ctx, lambda: all(p.poll() is not None for p in procs), 120, "the run")
         spin_until(node, ctx, lambda: any("verdict" in m for _, m in seen), 10, "the verdict on /rosout")
     finally:

@@ -521,7 +521,7 @@ def test_spawn_restarts_a_monitor_killed_or_stopped_and_the_last_one_gives_the_v
             seen.append(monitor)
             os.kill(monitor, sig)
         wait_for(lambda: [p for p in monitors() if p not in seen], 60, "the third monitor")
-        procs.append(start_passcoord("spawn", str(scenario), "--agents", "4", "--no-monitor",
+        procs.append(start_passcoord("spawn", str(scenario), "--agents", "4", "--monitor-elsewhere",
                                      "--record", str(rec / "b.csv"), *common))
     finally:
         ended = [finish(p, 120) for p in procs]

@@ -100,6 +100,7 @@ SPAWN_ARGUMENTS = (
     SpawnFlag("--agents", "only"),
     SpawnFlag("--run-id", "run_id", "run_id"),
     SpawnFlag("--no-monitor", "monitor"),
+    SpawnFlag("--monitor-elsewhere", "monitor_elsewhere"),
     SpawnFlag("--foxglove", "foxglove", "port"),
     SpawnFlag("--bag", "bag", "bag"),
     # the agents' own parameters, in their command lines' order
@@ -235,6 +236,12 @@ class RunOptions:
         More agent parameters, test-only plant parameters.
     only : tuple of int, optional
         Run just these agents here (the rest on other hosts).
+    monitor : bool
+        Start the run's monitor here.
+    monitor_elsewhere : bool
+        A part of a split run (``only``) whose monitor runs in another part: no monitor here, and
+        the agents start once that monitor reads their telemetry, so its verdict has their final
+        samples (without it, a short run can end before the monitor discovers them).
     foxglove : int, optional
         Serve the run's topics on this localhost port (Foxglove WebSocket).
     bundles : bool
@@ -256,6 +263,7 @@ class RunOptions:
     quiet: bool = False
     only: tuple[int, ...] | None = None
     monitor: bool = True
+    monitor_elsewhere: bool = False
     bag: Path | None = None
     plant_params: tuple[tuple[str, Any], ...] = ()
     run_id: int | None = None
@@ -490,6 +498,9 @@ def _check_options(opts: RunOptions, scn: Scenario, flags: Mapping[str, str]) ->
             raise UsageError(f"{flags.get('only', 'only')}: a run split across hosts needs one fresh {run_id} N given "
                              f"to every part (e.g. {run_id} {secrets.randbelow(RUN_ID_LIMIT)}, drawn now; never reuse "
                              "one with the same key)")
+    if opts.monitor_elsewhere and not opts.only:
+        raise UsageError(f"{flags.get('monitor_elsewhere', 'monitor_elsewhere')}: only for a part of a run split "
+                         f"across hosts ({flags.get('only', 'only')} I,J,...); the monitor runs with another part")
     if opts.foxglove is not None and not 1 <= opts.foxglove <= PORT_MAX:
         raise UsageError(f"{flags.get('port', 'foxglove')}: must be a TCP port in [1, {PORT_MAX}] "
                          f"(got {opts.foxglove})")
@@ -559,7 +570,7 @@ def _agent_common(scn: Scenario, opts: RunOptions, run_id: int, run_dir: Path) -
         common.append(("start_together", True))
     if opts.bag:
         common.append(("extra_readers", 1))   # every agent waits for the recorder: the bag misses no step
-    watchers = int(opts.monitor) + int(bool(opts.bag))
+    watchers = int(opts.monitor or opts.monitor_elsewhere) + int(bool(opts.bag))
     if watchers:   # and for the monitor's (and the recorder's) reader of its telemetry: no verdict missed
         common.append(("telemetry_readers", watchers))
     common += list(opts.extra_params)
@@ -654,7 +665,7 @@ def network_plan(scn: Scenario, options: RunOptions | None = None, *, run_dir: P
     opts, fresh_key = _keyed(opts, run_dir, flags)
     run_id = _run_id(opts, scn)
     drop = DROP_AFTER_S if opts.mode == "realtime" and opts.on_death == "drop" else 0.0
-    monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor else None
+    monitor = MonitorSettings(True, not opts.quiet, drop) if opts.monitor and not opts.monitor_elsewhere else None
     domain, source = choose_domain(opts.domain_id, probe=probe_domain)
     common = tuple(_agent_common(scn, opts, run_id, run_dir)) + _bundle_layout(scn, opts, groups)
     plants, side = _side_nodes(scn, opts, ids, run_id, monitor)
