@@ -273,22 +273,24 @@ def coupling_steps(node, agent: int) -> list[tuple[int, int]]:
     return seen
 
 
-#: Simulated seconds the quick inventory takes from its initial state to within its tolerance (1e-4 by
-#: t = 19.6 s centrally), with a margin: what a restarted agent is given to reconverge.
-SETTLE_S = 30.0
-
-
 @pytest.mark.serial
 def test_realtime_kill9_and_restart_reconverges(network, tmp_path, ros_node):
-    """Agent 3 killed (-9) and restarted from its initial state: all four are within the tolerance 30 s after.
+    """Agent 3 killed (-9) and restarted from its initial state: all four get back within the tolerance.
 
-    The horizon only bounds the run: it is ended (Ctrl-C) once every agent has stepped 30 s past the
-    restart, however long the new agent 3 took to start and be discovered.
+    The events are awaited, not a settling time: the monitor's ``max_error`` rising far above the
+    tolerance once the new agent 3 (a new epoch, from its initial state) is heard, then falling
+    within it. How long that takes in realtime depends on how long the restart took (the others
+    step on with agent 3's last values meanwhile); the horizon only bounds the wait, and the run
+    is ended (Ctrl-C) once the monitor saw it. The record, not the monitor, is then checked: at
+    its last step every agent is within the tolerance of y*.
     """
+    from std_msgs.msg import Float64
     node, domain, ctx = ros_node
     scenario, record = network / "quick_inventory.yaml", tmp_path / "rec.csv"
     scn = load_scenario(scenario)
     seen = {i: coupling_steps(node, i) for i in scn.ids}
+    errors: list[float] = []
+    node.create_subscription(Float64, "/quick_inventory/max_error", lambda m: errors.append(m.data), 50)
     proc = start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "8",
                            "--t-final", str(LONG_T_FINAL), "--record", str(record), "--on-death", "restart",
                            "--domain-id", str(domain))
@@ -300,17 +302,29 @@ def test_realtime_kill9_and_restart_reconverges(network, tmp_path, ros_node):
         os.kill(victim[0], signal.SIGKILL)
         # its successor speaks with a new epoch, from its initial state, at the network's current step
         wait_while_running(spin, proc, lambda: any(e != three[0][0] for e, _ in three), 60, "agent 3 restarted")
-        until = next(k for e, k in three if e != three[0][0]) + round(SETTLE_S / scn.dt)
-        wait_while_running(spin, proc, lambda: all(seen[i][-1][1] >= until for i in scn.ids), 90,
-                           f"every agent at step {until}")
+        mark = len(errors)
+        wait_while_running(spin, proc, lambda: any(e > 100 * scn.tolerance for e in errors[mark:]), 60,
+                           "the monitor seeing the restarted agent 3 far from y*")
+        mark = next(k for k in range(mark, len(errors)) if errors[k] > 100 * scn.tolerance)
+        # five figures in a row within it: settled, not an oscillation passing through
+        wait_while_running(spin, proc, lambda: len(errors) - mark >= 5 and max(errors[-5:]) <= scn.tolerance, 240,
+                           f"the monitor's max |y - y*| back within {scn.tolerance:g}")
+        restart = next(k for e, k in three if e != three[0][0])
+        # one more second of steps, so that the record's last step every agent wrote is past that
+        beyond = max(s[-1][1] for s in seen.values()) + round(1.0 / scn.dt)
+        wait_while_running(spin, proc, lambda: all(seen[i][-1][1] >= beyond for i in scn.ids), 60,
+                           f"every agent at step {beyond}")
     finally:
         spin.close()
         code, out, err = interrupt(proc)
     assert "agent 3 died (killed by signal 9); restarting it" in err
     assert_interrupted(code, err)
     data = read_record(record)
-    y = [float(data["y"][(data["agent"] == i) & (data["step"] == until)][0]) for i in scn.ids]
-    assert np.allclose(y, scn.optimum.y_star, rtol=0, atol=scn.tolerance), (until, y)
+    last = min(int(data["step"][data["agent"] == i].max()) for i in scn.ids)
+    assert last >= beyond, (last, beyond)
+    y = [float(data["y"][(data["agent"] == i) & (data["step"] == last)][0]) for i in scn.ids]
+    assert np.allclose(y, scn.optimum.y_star, rtol=0, atol=scn.tolerance), (restart, last, y)
+    print(f"restarted at step {restart}; within {scn.tolerance:g} by step {last} (the record's last)")
 
 
 @pytest.mark.serial
@@ -568,7 +582,7 @@ def test_ctrl_c_whose_handler_runs_after_the_context_failed_a_call_is_still_a_st
     monkeypatch.setattr(agent_node.AgentProcess, "close", lambda *a: None)
     monkeypatch.setattr(rclpy, "init", lambda **_: None)
     monkeypatch.setattr(rclpy, "ok", ok)
-    monkeypatch.setattr(agent_node, "bound_reader_memory", lambda: None)   # the test's environment stays
+    monkeypatch.setattr(agent_node, "configure", lambda: None)   # the test's environment stays
     monkeypatch.setattr(signal, "signal", lambda *a: None)       # the test's own process keeps its handlers
     try:
         code = agent_node.main([])
@@ -576,3 +590,67 @@ def test_ctrl_c_whose_handler_runs_after_the_context_failed_a_call_is_still_a_st
         pytest.fail("the Ctrl-C came out of the agent's main as a KeyboardInterrupt (exit -2, a traceback)")
     assert code == 0
     assert "stopped by SIGINT" in capsys.readouterr().err
+
+
+def test_no_process_of_a_run_maps_fast_dds_shared_memory_so_a_killed_one_leaves_none_behind(network, ros_node):
+    """Every agent and the monitor talk over UDP: none maps a Fast DDS shared-memory port or segment.
+
+    Shared memory outlives a killed process in /dev/shm, and a port whose reader did not wake
+    within a second on a loaded host is replaced under it (wire/middleware.py): matched,
+    nothing delivered. The run is started without the test's own choice of transport, so
+    what is checked is the product's default.
+    """
+    from std_msgs.msg import Float64MultiArray
+    node, domain, ctx = ros_node
+    from rosutil import long_quick
+    scenario = long_quick(network)
+    seen: list = []
+    node.create_subscription(Float64MultiArray, "/quick_inventory/agent_1/coupling", seen.append, 10)
+    env = ros_env()
+    env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
+    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain), env=env)
+    spin = Spinner(node, ctx)
+    try:
+        wait_while_running(spin, proc, lambda: len(seen) > 20, 90, "the run stepping")
+        pids = pids_matching(str(scenario), "passcoord_ros.nodes.")
+        maps = {}
+        for pid in pids:
+            try:
+                maps[pid] = [line.split()[-1] for line in Path(f"/proc/{pid}/maps").read_text().splitlines()
+                             if "/dev/shm/fastrtps" in line]
+            except OSError:
+                continue
+    finally:
+        spin.close()
+        code, _, err = interrupt(proc)
+    assert_interrupted(code, err)
+    assert len(maps) == 5, (pids, maps)           # four agents and the monitor, each read
+    assert all(not files for files in maps.values()), maps
+
+
+def test_the_profile_a_process_takes_is_localhost_over_udp_with_or_without_bounded_readers():
+    """What configure() sets for each kind of node, and that a user's own profile changes nothing."""
+    import xml.etree.ElementTree as ET
+    from passcoord_ros.wire import middleware as mw
+    for bound, want in ((True, mw.PROFILE_LOCALHOST), (False, mw.LOCALHOST_PROFILE)):
+        env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+        assert mw.configure(bound, env) == want
+        assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(want)
+        assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SYSTEM_DEFAULT"
+        assert ("RMW_FASTRTPS_USE_QOS_FROM_XML" in env) == bound
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}      # across hosts: discovery as the user asked
+    assert mw.configure(True, env) == mw.PROFILE and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+    assert mw.configure(False, {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}) is None
+    mine = {"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/mine.xml", "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    assert mw.configure(True, dict(mine)) is None
+    env = dict(mine)
+    mw.configure(True, env)
+    assert env == mine
+
+    def children(path):
+        profiles = ET.parse(path).getroot().find("{http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles}profiles")
+        for e in profiles.iter():
+            e.tail = (e.tail or "").strip()
+        return sorted(ET.tostring(e) for e in profiles)
+    # the combined file is the two others, element for element
+    assert children(mw.PROFILE_LOCALHOST) == sorted(children(mw.PROFILE) + children(mw.LOCALHOST_PROFILE))

@@ -205,9 +205,9 @@ def _child(agent: int, neighbours: list[int], rounds: int, timeout: float, names
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
 
-    if "profile" in extras:
-        from ..wire.middleware import bound_reader_memory
-        bound_reader_memory()
+    from ..wire.middleware import configure
+    # the network's wire (localhost over UDP): the floor is the same pattern on it; readers bounded with "profile"
+    configure(bound_readers="profile" in extras)
     # the floor plus the one thing a step must compute: the agent's own model step
     model = None
     if "model" in extras:    # a process of a grouped run: its agents' batch step

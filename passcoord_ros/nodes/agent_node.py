@@ -57,7 +57,7 @@ from ..agent.housekeeping import Housekeeper
 from ..wire.codec import encode_coupling_raw, encode_status, encode_telemetry_raw
 from ..core.wire import INPUT_FIELDS, coupling_topic, plant_topics, status_topic, telemetry_topic
 from ..wire.messages import encode_stamped
-from ..wire.middleware import bound_reader_memory
+from ..wire.middleware import configure
 from ..node_params import AGENT, RCLPY_OWN
 from ..wire.qos import coupling_qos, coupling_reader_qos, latched_qos, overridable, telemetry_qos
 from .ros_params import answer_help, declare_all, descriptor, process_parameters
@@ -523,7 +523,7 @@ def main(args: list[str] | None = None) -> int:
     answer_help("agent_node", args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
     signal.signal(signal.SIGTERM, _stop_on_sigterm)   # rclpy chains to it after shutting its context down
     signal.signal(signal.SIGINT, _stop_on_sigint)
-    bound_reader_memory()
+    configure()
     proc = AgentProcess()
     code = 0
     try:

@@ -1,10 +1,11 @@
 """The one ``main`` of the monitor, plant, recorder and Foxglove nodes: help, init, run, exit code, stop.
 
 Each of those executables answers ``--help`` before rclpy starts (rcl refuses the flag),
-bounds its readers' memory (:func:`~passcoord_ros.wire.middleware.bound_reader_memory`)
-unless it must hold what it has not written yet, initialises rclpy, runs its loop, and
-maps what ended it onto its exit code: 0 when done or stopped (Ctrl-C, SIGTERM, the
-context shut down under a call: a stop, not a crash), 2 for a bad parameter or scenario
+sets up Fast DDS (:func:`~passcoord_ros.wire.middleware.configure`: localhost over UDP
+alone; its readers' memory bounded unless it must hold what it has not written yet),
+initialises rclpy, runs its loop, and maps what ended it onto its exit code: 0 when done
+or stopped (Ctrl-C, SIGTERM, the context shut down under a call: a stop, not a crash), 2
+for a bad parameter or scenario
 (one ``error:`` line), 3 for a failure of its own (one ``error:`` line), and whatever its
 loop returns otherwise. Its ``close`` runs whatever ended the run, before rclpy shuts
 down, and may change the code (the recorder's incomplete bag).
@@ -21,7 +22,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 
 from ..core.errors import EXIT_FAILED, EXIT_INVALID, EXIT_OK, PasscoordError
-from ..wire.middleware import bound_reader_memory
+from ..wire.middleware import configure
 from .ros_params import answer_help
 
 
@@ -58,8 +59,7 @@ def node_main(executable: str, args: list[str] | None, run: Callable[[], int],
         The exit code.
     """
     answer_help(executable, args)   # --help, -h, --ros-args --help: before rclpy, which refuses them
-    if bound_memory:
-        bound_reader_memory()
+    configure(bound_readers=bound_memory)
     rclpy.init(args=args, **init_options)
     code = EXIT_OK
     try:
