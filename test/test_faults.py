@@ -23,10 +23,16 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.wire.messages import decode_coupling
 from passcoord_ros.protocol import Rejected
+from passcoord_ros.nodes.agent_node import TEARDOWN_BACKSTOP_S
 
 from rosutil import (LONG_T_FINAL, ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain,
                      interrupt, kill_group, pids_matching, refusals, ros_env, start_passcoord, wait_for,
                      wait_while_running)
+
+
+#: How long a stopped agent may take to exit: its teardown's own bound (a middleware hang past it is
+#: ended by the agent, its stacks dumped into its log, its exit code kept), and a margin.
+STOP_BOUND_S = TEARDOWN_BACKSTOP_S + 10.0
 
 
 def malformed(rng: np.random.Generator, history: list[list[float]]):
@@ -534,7 +540,7 @@ def test_a_large_scenario_reload_mid_run_is_taken_and_every_agent_steps_on_throu
         assert all(p.poll() is None for p in procs), "an agent ended after the large reload"
         for p in procs:
             p.send_signal(signal.SIGINT)
-        codes = [p.wait(30) for p in procs]
+        codes = [p.wait(STOP_BOUND_S) for p in procs]
     finally:
         stop_all(procs)
     assert codes == [0, 0, 0, 0], [log.read_text()[-2000:] for log in logs]
@@ -552,7 +558,7 @@ def test_ctrl_c_stops_agents_as_asked_exit_0_without_a_traceback(network, tmp_pa
                              > 2000 for i in (1, 2, 3, 4)), 90, "the agents stepping")
         for p in procs:
             p.send_signal(signal.SIGINT)
-        codes = [p.wait(30) for p in procs]
+        codes = [p.wait(STOP_BOUND_S) for p in procs]
     finally:
         stop_all(procs)
     logs = [(tmp_path / f"a{i}.log").read_text() for i in (1, 2, 3, 4)]
@@ -593,12 +599,12 @@ def test_ctrl_c_whose_handler_runs_after_the_context_failed_a_call_is_still_a_st
 
 
 def test_no_process_of_a_run_maps_fast_dds_shared_memory_so_a_killed_one_leaves_none_behind(network, ros_node):
-    """Every agent and the monitor talk over UDP: none maps a Fast DDS shared-memory port or segment.
+    """With LOCALHOST discovery every agent and the monitor talk over UDP: none maps Fast DDS shared memory.
 
     Shared memory outlives a killed process in /dev/shm, and a port whose reader did not wake
     within a second on a loaded host is replaced under it (wire/middleware.py): matched,
-    nothing delivered. The run is started without the test's own choice of transport, so
-    what is checked is the product's default.
+    nothing delivered. rmw_fastrtps adds it for LOCALHOST (the test's environment, as
+    spawn's default) whatever FASTDDS_BUILTIN_TRANSPORTS says; the processes must take it away.
     """
     from std_msgs.msg import Float64MultiArray
     node, domain, ctx = ros_node
@@ -606,9 +612,7 @@ def test_no_process_of_a_run_maps_fast_dds_shared_memory_so_a_killed_one_leaves_
     scenario = long_quick(network)
     seen: list = []
     node.create_subscription(Float64MultiArray, "/quick_inventory/agent_1/coupling", seen.append, 10)
-    env = ros_env()
-    env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
-    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain), env=env)
+    proc = start_passcoord("spawn", str(scenario), "--json", "--domain-id", str(domain))
     spin = Spinner(node, ctx)
     try:
         wait_while_running(spin, proc, lambda: len(seen) > 20, 90, "the run stepping")

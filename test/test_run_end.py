@@ -26,7 +26,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 
 from conftest import CONFIG
-from rosutil import ROOT, finish, fresh_domain, pids_matching, split_run_flags, start_passcoord, wait_for
+from rosutil import ROOT, finish, fresh_domain, pids_matching, ros_env, split_run_flags, start_passcoord, wait_for
 
 
 def strict_json(text: str) -> dict:
@@ -386,11 +386,18 @@ def test_a_key_file_readable_by_others_gets_a_warning(tmp_path):
 
 @pytest.mark.serial
 def test_shared_memory_files_of_killed_agents_are_removed(network):
+    """With a Fast DDS profile of the user's own, LOCALHOST is rmw's (shared memory): killed agents' files go.
+
+    The profile given is the package's readers-only one: it names no transport, so rmw's LOCALHOST
+    adds shared memory, as it would for any user profile that does not choose transports.
+    """
     from passcoord_ros.network.shared_memory import clean_shared_memory, shm_files
+    from passcoord_ros.wire.middleware import PROFILE
     clean_shared_memory()
     before = shm_files()
     scenario = network / "inventory.yaml"
-    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()))
+    env = dict(ros_env(), FASTRTPS_DEFAULT_PROFILES_FILE=str(PROFILE))
+    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()), env=env)
     try:
         victims = wait_for(lambda: (p := agents_started(str(scenario))) and len(p) == 4 and p, 60, "the agents")
         wait_for(lambda: len(shm_files() - before) >= 8, 60, "the run's shared-memory files")   # not a fixed wait
