@@ -3,7 +3,9 @@
 # With arguments: plain pytest "$@". Without:
 #   1. the tests not marked `serial` run three at a time (pytest-xdist, -n ${PASSCOORD_TEST_WORKERS:-3},
 #      each test in ROS domains of its own);
-#   2. the `serial` ones (realtime runs, liveliness leases, silences) one at a time;
+#   2. the `serial` ones (realtime runs, liveliness leases, silences) two at a time
+#      (-n ${PASSCOORD_SERIAL_WORKERS:-2}): each needs about one core, so two share the machine without
+#      a third saturating it, as phase 1 does on purpose;
 #   3. a test that failed runs once more, in the conditions it failed in (below); the suite passes only
 #      if each such test passes then, and each is printed at the end as `FLAKY: <test id>` and listed in
 #      test-results/flaky.txt.
@@ -17,7 +19,8 @@
 #   runs again in phase 1's conditions: on every worker at once (`-n WORKERS --dist each`: as many
 #   copies side by side, the cores as busy as they were), and it must pass on every one. It is never
 #   tried alone.
-# - A test that failed in phase 2 already ran alone: its rerun is a plain second try, alone.
+# - A test that failed in phase 2 ran beside one other: it runs again the same way, on each of the
+#   phase's workers at once (two copies side by side), and must pass on both.
 # - A rerun that passes is not a pass: the test is FLAKY (a race in the product or the test that
 #   needs a fix; the aim is that nothing is ever rerun), and it says so in the log, in the results
 #   and on the last line. A rerun that fails fails the suite; the first failure stays in the log.
@@ -36,6 +39,8 @@ fi
 # three workers on two cores: a third of a test's time is waiting (discovery, a child's start-up,
 # an event), which a third worker fills (2026-12-22: the phase took 351 s with 3 workers, 409-516 s with 2)
 workers=${PASSCOORD_TEST_WORKERS:-3}
+# two for the serial tests: they use about 1.1 cores (2026-12-22: 330 s one at a time, 201 s two at a time)
+serial_workers=${PASSCOORD_SERIAL_WORKERS:-2}
 results=test-results
 rm -rf "$results"
 mkdir -p "$results"
@@ -82,7 +87,7 @@ outcome() {
 }
 
 run parallel -n "$workers" -m "not serial"
-run serial -m serial
+run serial -n "$serial_workers" -m serial
 
 again_parallel=()
 again_serial=()
@@ -103,8 +108,9 @@ elif [ "${#errors[@]}" -eq 0 ] && [ "${#failed[@]}" -gt 0 ]; then
     run rerun-parallel -n "$workers" --dist each "${again_parallel[@]}"
   fi
   if [ "${#again_serial[@]}" -gt 0 ]; then
-    echo "test.sh: ${#again_serial[@]} serial test(s) failed; once more, alone: ${again_serial[*]}"
-    run rerun-serial "${again_serial[@]}"
+    echo "test.sh: ${#again_serial[@]} serial test(s) failed; once more, on each of the $serial_workers serial" \
+         "workers at once: ${again_serial[*]}"
+    run rerun-serial -n "$serial_workers" --dist each "${again_serial[@]}"
   fi
   failed=()
   for phase in parallel serial; do

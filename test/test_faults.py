@@ -656,5 +656,9 @@ def test_the_profile_a_process_takes_is_localhost_over_udp_with_or_without_bound
         for e in profiles.iter():
             e.tail = (e.tail or "").strip()
         return sorted(ET.tostring(e) for e in profiles)
+    # spawn cleans /dev/shm after a run only where its processes may have used shared memory
+    assert not mw.may_use_shared_memory({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"})
+    assert mw.may_use_shared_memory({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"})
+    assert mw.may_use_shared_memory(mine)
     # the combined file is the two others, element for element
     assert children(mw.PROFILE_LOCALHOST) == sorted(children(mw.PROFILE) + children(mw.LOCALHOST_PROFILE))

@@ -408,7 +408,10 @@ def test_shared_memory_files_of_killed_agents_are_removed(network):
         code, _, err = finish(proc, 120)
     assert code == 3
     assert len(during - before) >= 8          # the run had made its own
-    left = shm_files() - before
+    # what is left is held by live processes only (the serial phase runs two tests at a time): no
+    # file of the killed agents, which no live process holds, may stay
+    from passcoord_ros.network.shared_memory import _mapped_shm
+    left = shm_files() - before - _mapped_shm()
     assert not left, f"{len(left)} shared-memory files left: {sorted(left)[:6]}"
 
 

@@ -132,6 +132,9 @@ def test_a_test_that_fails_once_then_passes_is_reported_flaky_and_kept_in_the_re
     flaky = ["test/test_once.py::test_fails_once_then_passes", "test/test_once.py::test_serial_fails_once_then_passes"]
     assert [line for line in lines if line.startswith("FLAKY: ")] == [f"FLAKY: {t}" for t in flaky], lines
     assert (root / "test-results" / "flaky.txt").read_text().splitlines() == flaky
+    # the serial phase runs two at a time: its failure is rerun the same way, never alone
+    rerun = [line for line in lines if line.startswith("test.sh: ") and "serial test(s) failed" in line]
+    assert len(rerun) == 1 and "on each of the 2 serial workers at once" in rerun[0], lines
     assert {p.name for p in (root / "test-results").glob("*.xml")} == {"parallel.xml", "serial.xml",
                                                                        "rerun-parallel.xml", "rerun-serial.xml"}
     assert lines[-1].startswith("test.sh: suite passed: 4 passed, 2 flaky (failed, then passed on the rerun), "

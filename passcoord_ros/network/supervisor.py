@@ -31,6 +31,7 @@ from ..core.bag import BAG_INCOMPLETE
 from ..core.errors import PasscoordError
 from ..core.record import merge_records
 from ..agent.facts import AgentFacts
+from ..wire.middleware import may_use_shared_memory
 from .plan import NetworkPlan, NodePlan, prepare
 from .run_summary import BagState, RunSummary, final_rows, summarize
 from .shared_memory import clean_shared_memory, shm_files
@@ -527,7 +528,8 @@ class Supervisor:
         """Run the plan to its end; raises :class:`RunFailed` (reason, logs, record) if it cannot."""
         prepare(self.plan)      # the private run directory, and the run's fresh key in it
         with SignalGuard() as guard:
-            shm_before = shm_files()
+            # the files a killed child may leave, if its middleware uses shared memory at all
+            shm_before = shm_files() if may_use_shared_memory(self.env) else None
             try:
                 self.start()
                 self.watch()
@@ -537,7 +539,8 @@ class Supervisor:
                 guard.disarm()
                 self.teardown()
             wall = time.monotonic() - self.t0
-            clean_shared_memory(shm_before)
+            if shm_before is not None:
+                clean_shared_memory(shm_before)
             return self.collect(wall, guard.first)
 
 

@@ -71,3 +71,13 @@ def configure(bound_readers: bool = True, environ=os.environ) -> Path | None:
     if profile is not None:
         environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
     return profile
+
+
+def may_use_shared_memory(environ=os.environ) -> bool:
+    """Whether processes started with ``environ`` may use Fast DDS's shared memory (and leave files in /dev/shm).
+
+    They do not when :func:`configure` will give them the localhost profile: LOCALHOST discovery
+    and no profile of the user's own. A run's supervisor cleans /dev/shm after a run only when they may:
+    otherwise the files made meanwhile are other programs', which it must not touch.
+    """
+    return bool(environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")) or environ.get(RANGE_VARIABLE) != LOCALHOST
