@@ -389,29 +389,35 @@ def test_shared_memory_files_of_killed_agents_are_removed(network):
     """With a Fast DDS profile of the user's own, LOCALHOST is rmw's (shared memory): killed agents' files go.
 
     The profile given is the package's readers-only one: it names no transport, so rmw's LOCALHOST
-    adds shared memory, as it would for any user profile that does not choose transports.
+    adds shared memory, as it would for any user profile that does not choose transports. Another
+    test runs beside this one (the serial phase runs two at a time): only the files of this run's
+    domain count (a port's file is named by its port, which the domain sets), and segments that no
+    live process maps.
     """
-    from passcoord_ros.network.shared_memory import clean_shared_memory, shm_files
+    import re
+    from passcoord_ros.network.shared_memory import _mapped_shm, shm_files
     from passcoord_ros.wire.middleware import PROFILE
-    clean_shared_memory()
+    domain = fresh_domain()
+
+    def ours(names: set[str]) -> set[str]:
+        """The files of this run's domain, and the segments (named by a uuid, not by a port)."""
+        ports = {n: re.search(r"port(\d+)", n) for n in names}
+        return {n for n, m in ports.items() if m is None or (int(m.group(1)) - 7400) // 250 == domain}
     before = shm_files()
     scenario = network / "inventory.yaml"
     env = dict(ros_env(), FASTRTPS_DEFAULT_PROFILES_FILE=str(PROFILE))
-    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(fresh_domain()), env=env)
+    proc = start_passcoord("spawn", str(scenario), "--domain-id", str(domain), env=env)
     try:
         victims = wait_for(lambda: (p := agents_started(str(scenario))) and len(p) == 4 and p, 60, "the agents")
-        wait_for(lambda: len(shm_files() - before) >= 8, 60, "the run's shared-memory files")   # not a fixed wait
-        during = shm_files()
+        wait_for(lambda: len(ours(shm_files() - before)) >= 8, 60, "the run's shared-memory files")   # not a fixed wait
+        during = ours(shm_files() - before)
         for pid in victims[:2]:
             os.kill(pid, signal.SIGKILL)
     finally:
         code, _, err = finish(proc, 120)
     assert code == 3
-    assert len(during - before) >= 8          # the run had made its own
-    # what is left is held by live processes only (the serial phase runs two tests at a time): no
-    # file of the killed agents, which no live process holds, may stay
-    from passcoord_ros.network.shared_memory import _mapped_shm
-    left = shm_files() - before - _mapped_shm()
+    assert len(during) >= 8          # the run had made its own
+    left = ours(shm_files() - before) - _mapped_shm()
     assert not left, f"{len(left)} shared-memory files left: {sorted(left)[:6]}"
 
 
