@@ -219,3 +219,14 @@ def long_quick(network: Path) -> Path:
     path = network / "quick_inventory_long.yaml"
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     return path
+
+
+def wait_until_all_past(spin: Spinner, proc: subprocess.Popen, diag: dict, names: list[str], step: int,
+                        timeout: float = 120) -> None:
+    """Spin until every status in ``names`` (``inventory/agent_1/inputs``) reports a step past ``step``.
+
+    A test whose claim is about the steps after an event (the last refusal) ends the run only then:
+    the record keeps the steps every agent reached, and an agent a step behind would make it equal.
+    """
+    wait_while_running(spin, proc, lambda: all(int(diag.get(n, {}).get("step", -1)) > step for n in names),
+                       timeout, f"every agent past step {step}")

@@ -25,7 +25,7 @@ from passcoord_ros.wire.messages import encode_coupling
 
 from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, long_quick, pids_matching,
                      rclpy_duration, refusals, spin_until, split_run_flags, start_passcoord, wait_for,
-                     wait_while_running)
+                     wait_until_all_past, wait_while_running)
 
 #: The bound the README promises for an agent process under a flood of 10 MB samples.
 FLOOD_RSS_BOUND_MB = 200.0
@@ -204,9 +204,7 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
         by_agent = refused()
         stepped = max(int(diag[f"inventory/agent_{i}/inputs"]["step"]) for i in readers)
         # the claim is about the steps after the refusals: wait until every agent said it made one
-        wait_while_running(spin, proc, lambda: all(
-            int(diag.get(f"inventory/agent_{i}/inputs", {}).get("step", -1)) > stepped for i in plan.ids), 120,
-            f"every agent past step {stepped}, the last refusal's")
+        wait_until_all_past(spin, proc, diag, [f"inventory/agent_{i}/inputs" for i in plan.ids], stepped)
     finally:
         spin.close()
         code, out, err = interrupt(proc)

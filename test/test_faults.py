@@ -27,7 +27,7 @@ from passcoord_ros.nodes.agent_node import TEARDOWN_BACKSTOP_S
 
 from rosutil import (LONG_T_FINAL, ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain,
                      interrupt, kill_group, pids_matching, refusals, ros_env, start_passcoord, wait_for,
-                     wait_while_running)
+                     wait_until_all_past, wait_while_running)
 
 
 #: How long a stopped agent may take to exit: its teardown's own bound (a middleware hang past it is
@@ -171,6 +171,8 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
         sent = inject_paced(spin, seen, 300, forge)
         inputs = wait_until_agent_2_counted(spin, diag, proc, sent, "forgeries")
         others = {i: refusals(diag.get(f"inventory/agent_{i}/inputs")) for i in (1, 3, 4)}
+        wait_until_all_past(spin, proc, diag, [f"inventory/agent_{i}/inputs" for i in (1, 2, 3, 4)],
+                            int(inputs["step"]))
     finally:
         spin.close()
         code, out, err = interrupt(proc)

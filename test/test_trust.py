@@ -21,7 +21,7 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 
 from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, refusals, spin_until,
-                     start_passcoord, wait_while_running)
+                     start_passcoord, wait_until_all_past, wait_while_running)
 from test_plants import external
 
 
@@ -158,6 +158,7 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
         forger.run(0.02, forge)
         wait_while_running(spin, proc, refused_by_every_reader, 120, "agents 1, 3 and 4 refused the new epoch")
         stepped = max(int(diag[f"inventory/agent_{i}/inputs"]["step"]) for i in (1, 3, 4))
+        wait_until_all_past(spin, proc, diag, [f"inventory/agent_{i}/inputs" for i in (1, 2, 3, 4)], stepped)
     finally:
         forger.join()
         spin.close()
