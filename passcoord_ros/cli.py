@@ -400,6 +400,10 @@ def spawn_arguments(parser: argparse.ArgumentParser) -> None:
               "(equal to simulate --delay-steps K to the bit)" + _range("neighbour_delay_steps"))
     flag("drop_probability", type=_probability, default=0.0, metavar="P",
          help="testing: each agent discards this share of incoming coupling messages")
+    flag("start_timeout", type=_in_schema("start_timeout", float), default=None, metavar="S",
+         help="seconds each agent waits for its neighbours (and the recorder and monitor spawn plans) to appear "
+              "before it fails (default 30; the parts of a run split across hosts must start within it)"
+         + _range("start_timeout"))
     flag("delay_s", type=_in_schema("delay_s", float), default=0.0, metavar="S",
          help="testing (realtime): extra delay of incoming coupling messages, seconds" + _range("delay_s"))
     flag("nan_every", type=_in_schema("nan_every", int, lambda v: v > 0, "positive"), default=None, metavar="N",

@@ -107,6 +107,7 @@ SPAWN_ARGUMENTS = (
     SpawnFlag("--inject-loss", "extra_params", "drop_probability"),
     SpawnFlag("--inject-delay", "extra_params", "delay_s"),
     SpawnFlag("--no-batch", "extra_params", "batch"),
+    SpawnFlag("--start-timeout", "extra_params", "start_timeout"),
     SpawnFlag("--delay-steps", "extra_params", "neighbour_delay_steps"),
     SpawnFlag("--priority", "extra_params", "priority"),
     # the simulated plants' own
