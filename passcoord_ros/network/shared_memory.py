@@ -43,18 +43,18 @@ def _mapped_shm() -> set[str]:
     return used
 
 
-def clean_shared_memory(before: set[str] | None = None, tool: bool = True) -> int:
+def clean_shared_memory(before: set[str] | None = None) -> int:
     """Remove the Fast DDS shared-memory files that dead processes left in /dev/shm.
 
-    With ``tool``, ``fastdds shm clean`` (it ships in the wheels) removes the zombies it can
-    prove dead by their lock files; a killed process also leaves port files without locks,
-    and of those this removes the ones made since ``before`` that no live process maps or
-    holds open. The number of files removed so.
+    ``fastdds shm clean`` (it ships in the wheels) removes the zombies it can prove dead by
+    their lock files; a killed process also leaves port files without locks, and of those
+    this removes the ones made since ``before`` that no live process maps or holds open.
+    The number of files removed so.
     """
-    exe = shutil.which("fastdds") or str(Path(sys.executable).with_name("fastdds"))
-    if tool and Path(exe).exists():
+    tool = shutil.which("fastdds") or str(Path(sys.executable).with_name("fastdds"))
+    if Path(tool).exists():
         try:
-            subprocess.run([exe, "shm", "clean"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            subprocess.run([tool, "shm", "clean"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                            stdin=subprocess.DEVNULL, timeout=20, check=False)
         except (OSError, subprocess.TimeoutExpired):
             pass
