@@ -222,15 +222,19 @@ OVERRUN = textwrap.dedent("""
     import sys, time
     import passcoord_ros.nodes.agent_node as an
     an.TEARDOWN_LIMIT_S = 1.0
-    def hang(self):
-        time.sleep(600)         # a middleware teardown that never ends
-    an.AgentNode.destroy_node = hang
+    from rclpy.publisher import Publisher
+    def hang(self, timeout):
+        time.sleep(600)         # acknowledgments that never come: a middleware hang in the teardown
+    Publisher.wait_for_all_acked = hang
     sys.exit(an.main(sys.argv[1:]))
 """)
 
 
 def test_a_teardown_that_overruns_after_every_step_keeps_exit_0_and_the_record(tmp_path):
-    """All four agents in one process (no neighbour outside): done, then destroy_node hangs."""
+    """All four agents in one process (no neighbour outside): done, then the wait for acknowledgments hangs.
+
+    Every agent's record and facts are on disk before the process waits on the middleware at all.
+    """
     env = ros_env()
     env["ROS_DOMAIN_ID"] = str(fresh_domain())    # 1..99: its ports stay below the ephemeral range
     scenario = ROOT / "config" / "inventory.yaml"

@@ -26,6 +26,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from functools import partial
 
 import rclpy
@@ -281,19 +282,22 @@ class AgentNode(Node):
             self._ticker.cancel()
         self.keeper.ended(self)
 
-    def close(self, linger: float = 2.0, loop: CouplingLoop | None = None) -> None:
-        """Flush the record, let reliable messages be acknowledged, write the run facts."""
+    def save(self, loop: CouplingLoop | None = None) -> None:
+        """Flush and close the record, write the run facts: this agent's results on disk."""
         self.rt.close()
         if self.record:
             self.record.close()
-        try:
-            for pub in (self.pub, self.status_pub, self.tel_pub):   # the final telemetry is the verdict's
-                pub.wait_for_all_acked(rclpy.duration.Duration(seconds=linger))
-        except Exception:  # noqa: BLE001 - the context may already be shut down
-            pass
         if self.opts.record_dir is not None:
             self.rt.facts(os.getpid(), loop.wakeups if loop else 0, loop.empty_wakeups if loop else 0,
                           self.link.sent if self.link else 0).write(self.opts.record_dir)
+
+    def linger(self, seconds: float) -> None:
+        """This agent's reliable samples acknowledged, at most ``seconds`` (its last telemetry is the verdict's)."""
+        try:
+            for pub in (self.pub, self.status_pub, self.tel_pub):
+                pub.wait_for_all_acked(rclpy.duration.Duration(seconds=seconds))
+        except Exception:  # noqa: BLE001 - the context may already be shut down
+            pass
 
 
 def writer_depth(opts: AgentOptions) -> int:
@@ -464,18 +468,23 @@ class AgentProcess:
         return 3 if failed else 0
 
     def close(self, code: int, limit: float = TEARDOWN_LIMIT_S) -> None:
-        """End the process's agents: every result on disk first, then the middleware, bounded.
+        """End the process's agents: every result on disk, their last samples acknowledged, then exit ``code``.
 
-        Each agent's record is closed and its facts written (reliable samples get
-        :data:`LINGER_S` in all to be acknowledged) before any node is destroyed; then the
-        context is shut down and the nodes go. A teardown longer than ``limit`` is a middleware
-        hang (Fast DDS can livelock in ``destroy_participant``): the stacks are dumped and the
-        process exits with ``code``, so a finished run stays finished. A hang that holds the GIL
-        is ended by faulthandler at :data:`TEARDOWN_BACKSTOP_S` (exit 1).
+        Each agent's record is closed and its facts written before anything waits on the
+        middleware; then reliable samples get :data:`LINGER_S` in all to be acknowledged, and the
+        process exits (:meth:`_leave`) without destroying its DDS entities. A wait longer than
+        ``limit`` is a middleware hang: the stacks are dumped and the process exits with ``code``,
+        so a finished run stays finished. A hang that holds the GIL is ended by faulthandler at
+        :data:`TEARDOWN_BACKSTOP_S` (exit 1).
 
-        A process of more than :data:`SERVICES_MAX_AGENTS` agents destroys no node: each entity
-        destroyed republishes the participant's whole graph (minutes for 1024 agents, measured),
-        so once the results are on disk it exits at once (:meth:`_leave`).
+        Why no middleware teardown: Fast DDS 2.14 can deadlock while entities go (a receive thread
+        removing a peer's writer waits for the event thread's timer pass, and the event thread
+        waits for the discovery mutex that receive thread holds; eProsima/Fast-DDS#6502 is the same
+        class), with the GIL held, in this process or in a peer that is told of the removal. An
+        exit announces nothing: peers drop this process's writers when their 1 s liveliness lease
+        runs out (as for a killed agent, which they are built to see) and its participant at its
+        discovery lease. And each entity destroyed republishes the participant's whole graph
+        (minutes for 1024 agents in one process, measured).
         """
         if self.loop is not None:
             self.loop.close()
@@ -485,29 +494,23 @@ class AgentProcess:
         watchdog.start()
         if self.keeper is not None:
             self.keeper.close()
+        for n in self.nodes:
+            n.save(self.loop)
+        self.timing.write("results_on_disk")
         deadline = time.monotonic() + LINGER_S
         if self.link is not None and all(n.done for n in self.nodes):
             self.link.close(linger=LINGER_S)     # the last bundles acknowledged, as each agent's samples are
         for n in self.nodes:
-            n.close(linger=max(0.0, deadline - time.monotonic()) if n.done else 0.0, loop=self.loop)
-        self.timing.write("results_on_disk")
-        if self.host is not None:
-            self._leave(code)
-        rclpy.try_shutdown()    # the participant goes with the context: no graph update per entity destroyed
-        for n in self.nodes + ([self.host] if self.host is not None else []):
-            try:
-                n.destroy_node()
-            except Exception:  # noqa: BLE001 - the context is shut down: what is left goes with the process
-                pass
-        watchdog.cancel()
-        self.timing.write("torn_down")
-        faulthandler.cancel_dump_traceback_later()
+            if n.done:
+                n.linger(max(0.0, deadline - time.monotonic()))
+        self._leave(code)
 
     def _leave(self, code: int) -> None:
         """Exit with ``code`` now, the nodes' DDS entities ending with the process.
 
         Peers drop the participant when its lease runs out (they are done, as its agents are);
-        spawn removes the shared-memory files it leaves (``shared_memory.clean_shared_memory``).
+        spawn removes the shared-memory files it leaves when its children may use shared memory
+        (``shared_memory.clean_shared_memory``).
         """
         self.timing.write("torn_down")
         for stream in (sys.stdout, sys.stderr):
@@ -548,7 +551,10 @@ def main(args: list[str] | None = None) -> int:
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)  # a second signal must not abort the teardown
-        proc.close(1 if sys.exc_info()[0] is not None else code, TEARDOWN_LIMIT_S)
+        if sys.exc_info()[0] is not None:
+            traceback.print_exc()       # a crash: its traceback before the process leaves (exit 1)
+            code = 1
+        proc.close(code, TEARDOWN_LIMIT_S)   # exits the process
     return code
 
 
