@@ -127,6 +127,23 @@ def rclpy_duration(seconds: float):
     return Duration(seconds=seconds)
 
 
+def forger_qos(depth: int = 8, keep_all: bool = False):
+    """The coupling topics' QoS for a writer of the test's own, liveliness asserted by its writes.
+
+    It matches the agents' readers as an agent's writer does (offered MANUAL_BY_TOPIC is stronger than
+    the AUTOMATIC they ask for, same 1 s lease). An AUTOMATIC writer with a finite lease would give the
+    test's participant Fast DDS's liveliness timer, whose pass can deadlock with a receive thread that
+    removes a peer's writer (at every run's end), the GIL held: a hung pytest worker (seen once).
+    """
+    from rclpy.qos import HistoryPolicy, LivelinessPolicy
+    from passcoord_ros.wire.qos import coupling_qos
+    qos = coupling_qos(depth)
+    qos.liveliness = LivelinessPolicy.MANUAL_BY_TOPIC
+    if keep_all:
+        qos.history = HistoryPolicy.KEEP_ALL
+    return qos
+
+
 class Spinner:
     """One executor for the test's node, for many short waits in a row (:func:`spin_until` makes one per wait)."""
 

@@ -23,8 +23,8 @@ from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate_sampled
 from passcoord_ros.wire.messages import encode_coupling
 
-from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, long_quick, pids_matching,
-                     rclpy_duration, refusals, spin_until, split_run_flags, start_passcoord, wait_for,
+from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, forger_qos, interrupt, long_quick,
+                     pids_matching, rclpy_duration, refusals, spin_until, split_run_flags, start_passcoord, wait_for,
                      wait_until_all_past, wait_while_running)
 
 #: The bound the README promises for an agent process under a flood of 10 MB samples.
@@ -77,7 +77,6 @@ def assert_record_is_the_reference(record: Path, scenario: Path, t_final: float 
 @pytest.mark.serial
 def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(network, ros_node):
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.wire.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     scenario = network / "quick_inventory.yaml"
     scn = load_scenario(scenario).with_t_final(60.0)
@@ -86,7 +85,7 @@ def test_forged_future_epochs_in_realtime_are_refused_and_the_run_converges(netw
                            "--domain-id", str(domain), "--insecure")     # the epoch rules without a key
     seen = coupling_log(node, 2, ns="/quick_inventory")
     diag = diagnostics_watch(node)
-    pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_2/coupling", coupling_reader_qos(True))
+    pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_2/coupling", forger_qos(keep_all=True))
     spin = Spinner(node, ctx)
     sent = 0
 
@@ -126,7 +125,6 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
     (its ``/diagnostics`` counts): the refusals are awaited, not raced against the run's end.
     """
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.wire.qos import coupling_qos
     node, domain, ctx = ros_node
     common = split_run_flags(tmp_path, domain)          # the key both runs are signed with; the second's run id
     key = common[common.index("--auth-key") + 1]
@@ -140,7 +138,7 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
         finish(first, 30)
     # The attacker's writer holds eight signed samples of the first run and hands them to every
     # reader that matches it: the new run's agents get them before agent 2's first genuine sample.
-    replay = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_2/coupling", coupling_qos(8))
+    replay = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_2/coupling", forger_qos(8))
     for msg in captured[:8]:
         replay.publish(msg)
     diag = diagnostics_watch(node)                      # the second run's statuses only: the first one is over
@@ -173,7 +171,6 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.wire.codec import encode_bundle
     from passcoord_ros.network.plan import RunOptions, network_plan
-    from passcoord_ros.wire.qos import coupling_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "a.csv"
@@ -181,7 +178,7 @@ def test_forged_bundles_of_a_grouped_signed_run_are_refused_and_change_nothing(n
     first = min(plan.groups[0])
     members = plan.groups[0]
     readers = [i for g in plan.groups[1:] for i in g if any(j in members for j, _ in plan.scenario.agent(i).neighbours)]
-    forger = node.create_publisher(Float64MultiArray, f"/inventory/bundle_{first}", coupling_qos(8))
+    forger = node.create_publisher(Float64MultiArray, f"/inventory/bundle_{first}", forger_qos(8))
     run = plan.run_id      # a forger that guessed the run id (it does not know the key spawn draws)
     for k in range(6):     # the writer hands these to the run's readers as soon as they match
         rows = [(i, run, 1, k, k * 0.01, 50.0, -50.0) for i in members]
@@ -299,9 +296,7 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     taking and refusing what comes, until the test starts it once the flood is refused; the whole run
     then equals the reference to the bit.
     """
-    from rclpy.qos import HistoryPolicy
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.wire.qos import coupling_reader_qos
     node, domain, ctx = ros_node
     scenario, records = network / "quick_inventory.yaml", (tmp_path / "a.csv", tmp_path / "b.csv")
     common = split_run_flags(tmp_path, domain)
@@ -310,8 +305,7 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     procs = [start_passcoord("spawn", str(scenario), "--json", "--agents", "1,2,3", "--record", str(records[0]),
                              "--start-timeout", "180", *common)]
     diag = diagnostics_watch(node)
-    qos = coupling_reader_qos(True)
-    qos.history = HistoryPolicy.KEEP_ALL      # the writer keeps every sample until it is acknowledged
+    qos = forger_qos(keep_all=True)     # the writer keeps every sample until it is acknowledged
     pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_1/coupling", qos)
     big = Float64MultiArray(data=array.array("d", bytes(10_000_000)))
     spin = Spinner(node, ctx)

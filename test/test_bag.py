@@ -26,7 +26,7 @@ from mcap.records import Channel, Message
 
 from passcoord_ros.core.wire import TELEMETRY_FIELDS
 
-from rosutil import ROOT, finish, fresh_domain, pids_matching, start_passcoord, wait_for
+from rosutil import ROOT, finish, forger_qos, fresh_domain, pids_matching, start_passcoord, wait_for
 
 #: A child that writes telemetry messages (every TELEMETRY_FIELDS value) through BagWriter as fast as it can, printing
 #: "complete count" each time a chunk is closed (flushed).
@@ -382,13 +382,12 @@ def test_a_flood_of_100_kB_samples_neither_fills_the_disk_nor_reaches_the_bag(ne
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.core.scenario import load_scenario
     from passcoord_ros.core.simulate import simulate_sampled
-    from passcoord_ros.wire.qos import coupling_qos
     node, domain, ctx = ros_node
     scenario = network / "quick_inventory.yaml"       # 500 lockstep steps: the flood runs from seconds before
     scn = load_scenario(scenario)
     ref = simulate_sampled(scn)
     expected = 0 if np.max(np.abs(ref.y[-1] - scn.optimum.y_star)) <= scn.tolerance else 1
-    pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_1/coupling", coupling_qos(4))
+    pub = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_1/coupling", forger_qos(4))
     big = Float64MultiArray(data=[0.5] * 12_500)                         # 100 kB
     stop, sent = threading.Event(), [0]
 

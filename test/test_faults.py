@@ -25,8 +25,8 @@ from passcoord_ros.wire.messages import decode_coupling
 from passcoord_ros.protocol import Rejected
 from passcoord_ros.nodes.agent_node import TEARDOWN_BACKSTOP_S
 
-from rosutil import (LONG_T_FINAL, ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, fresh_domain,
-                     interrupt, kill_group, pids_matching, refusals, ros_env, start_passcoord, wait_for,
+from rosutil import (LONG_T_FINAL, ROOT, Spinner, assert_interrupted, diagnostics_watch, finish, forger_qos,
+                     fresh_domain, interrupt, kill_group, pids_matching, refusals, ros_env, start_passcoord, wait_for,
                      wait_until_all_past, wait_while_running)
 
 
@@ -92,7 +92,6 @@ def wait_until_agent_2_counted(spin, diag: dict, proc, sent: int, what: str) -> 
 
 def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
-    from passcoord_ros.wire.qos import coupling_reader_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario, record = network / "inventory.yaml", tmp_path / "fuzz.csv"
@@ -101,7 +100,7 @@ def test_fuzz_1000_malformed_messages_change_nothing_and_are_all_counted(network
     seen = real_coupling_log(node)
     diag = diagnostics_watch(node)
     # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
-    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_reader_qos(True))
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", forger_qos(keep_all=True))
     spin = Spinner(node, ctx)
     try:
         spin.until(lambda: len(seen) > 50 and pub.get_subscription_count() >= 2, 60, "the start")
@@ -143,7 +142,6 @@ def real_coupling_log(node, key: bytes | None = None) -> list[list[float]]:
 def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros_node):
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.wire.messages import encode_coupling
-    from passcoord_ros.wire.qos import coupling_reader_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     key = tmp_path / "key"
@@ -155,7 +153,7 @@ def test_forged_messages_are_rejected_with_authentication(network, tmp_path, ros
     seen = real_coupling_log(node, key.read_bytes().strip())
     diag = diagnostics_watch(node)
     # keep-all: a keep-last writer would overwrite unacknowledged injections, and they would never arrive
-    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", coupling_reader_qos(True))
+    pub = node.create_publisher(Float64MultiArray, "/inventory/agent_1/coupling", forger_qos(keep_all=True))
     wrong_key = b"not-the-key-but-long-enough-0123456789"
     forged = {"n": 0}
 

@@ -20,8 +20,8 @@ from passcoord_ros.core.record import read_record
 from passcoord_ros.core.scenario import load_scenario
 from passcoord_ros.core.simulate import simulate
 
-from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, interrupt, refusals, spin_until,
-                     start_passcoord, wait_until_all_past, wait_while_running)
+from rosutil import (Spinner, assert_interrupted, diagnostics_watch, finish, forger_qos, interrupt, refusals,
+                     spin_until, start_passcoord, wait_until_all_past, wait_while_running)
 from test_plants import external
 
 
@@ -80,13 +80,12 @@ def test_forged_plant_outputs_and_inputs_change_nothing_under_the_default_key(ne
     from passcoord_ros.core.wire import INPUT_FIELDS, PLANT_FIELDS
     from passcoord_ros.core.wire import plant_topics
     from passcoord_ros.wire.messages import encode_stamped
-    from passcoord_ros.wire.qos import coupling_qos
     node, domain, ctx = ros_node
     path = external(network, t_final=10.0)
     scn = load_scenario(path)
     y_topic, u_topic = (f"/{scn.name}/{t}" for t in plant_topics(2, scn.agent(2).plant))
-    y_pub = node.create_publisher(Float64MultiArray, y_topic, coupling_qos(8))
-    u_pub = node.create_publisher(Float64MultiArray, u_topic, coupling_qos(8))
+    y_pub = node.create_publisher(Float64MultiArray, y_topic, forger_qos(8))
+    u_pub = node.create_publisher(Float64MultiArray, u_topic, forger_qos(8))
     forged = {"n": 0}
 
     def forge():   # the issue's forgeries: y = 50 and 10, a step 2^40 ahead, u = 1e8 (bare and bound)
@@ -118,7 +117,6 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
     """A writer of the attacker's on agent 2's topic goes away, then 'agent 2' speaks with a fresh epoch."""
     from std_msgs.msg import Float64MultiArray
     from passcoord_ros.wire.messages import encode_coupling
-    from passcoord_ros.wire.qos import coupling_qos
     from test_run_end import assert_prefix_of_reference
     node, domain, ctx = ros_node
     scenario = network / "inventory.yaml"
@@ -143,13 +141,13 @@ def test_the_lapse_takeover_is_refused_and_never_blames_the_genuine_agent(networ
     try:
         spin.until(lambda: len(seen) > 20, 90, "agent 2's samples")
         agent, run, epoch, step = seen[-1][:4]
-        decoy = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_qos(8))
+        decoy = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", forger_qos(8))
         decoy.publish(encode_coupling(2, int(run), int(epoch), int(step), 0.0, 0.0, 0.0))
         spin.until(lambda: decoy.get_subscription_count() >= 3, 30, "the decoy's readers")
         # its liveliness goes, as a crashed agent 2's would: the readers see the decoy leave before
         # they match the forger's new writer, whose discovery comes after the decoy's on the same channel
         node.destroy_publisher(decoy)
-        pub = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", coupling_qos(8))
+        pub = node.create_publisher(Float64MultiArray, "/inventory/agent_2/coupling", forger_qos(8))
         fresh = int(epoch) + 10 ** 6
 
         def forge():
