@@ -288,10 +288,13 @@ class LockstepInbox:
     """
 
     def __init__(self, neighbours: list[int], n_steps: int, stall_timeout: float, now: float,
-                 delay: int = 0) -> None:
+                 delay: int = 0, start_timeout: float = 0.0) -> None:
         self.nb = Neighbours(list(neighbours))
         self.n_steps = n_steps
         self.stall_timeout = stall_timeout
+        #: a neighbour never heard from may still be at its start barrier, which may take this long
+        #: (waiting for a part of the run that starts later): its step 0 is awaited at least as long
+        self.start_timeout = start_timeout
         self.delay = delay
         self.k = 0
         self.slots: dict[int, dict[int, tuple[float, float]]] = {}
@@ -376,12 +379,19 @@ class LockstepInbox:
                 continue   # one that never spoke is the start and stall timeouts' business
             if j not in self.slots.get(self.n_steps, {}):   # its last step never came
                 return self._fail(Failure(Cause.LOST, j, f"liveliness lease expired at step {self.k}"))
-        if now - self.last_progress > self.stall_timeout:
+        bound = self.stall_bound()
+        if now - self.last_progress > bound:
             waiting = self.waiting()
             culprit = waiting[0] if len(waiting) == 1 else None
             return self._fail(Failure(Cause.STALLED, culprit, f"no step {self.k} from {waiting} for "
-                                                              f"{self.stall_timeout:g} s" + self._heard_of(waiting)))
+                                                              f"{bound:g} s" + self._heard_of(waiting)))
         return None
+
+    def stall_bound(self) -> float:
+        """How long the awaited step may take: the stall timeout, or the start timeout while one awaited never spoke."""
+        if any(self.nb.links[j].heard is None for j in self.waiting()):
+            return max(self.stall_timeout, self.start_timeout)
+        return self.stall_timeout
 
     def _heard_of(self, waiting: list[int]) -> str:
         """What a stall's line adds: the awaited neighbours never heard at all, and what was refused."""

@@ -195,7 +195,9 @@ def wait_while_running(spin: Spinner, proc: subprocess.Popen, predicate, timeout
     once it has what it needs; a run that ended first fails the test, naming ``what``.
     """
     spin.until(lambda: predicate() or proc.poll() is not None, timeout, what)
-    assert proc.poll() is None and predicate(), f"the run ended before {what}"
+    if proc.poll() is not None and not predicate():
+        code, _, err = finish(proc, 10)
+        raise AssertionError(f"the run ended (exit {code}) before {what}:\n{err[-3000:]}")
 
 
 def interrupt(proc: subprocess.Popen, timeout: float = 120) -> tuple[int, str, str]:

@@ -558,7 +558,8 @@ def test_the_start_rule_counts_a_heard_realtime_neighbour_as_present():
 
 
 def test_injected_loss_is_counted_and_a_lockstep_run_then_waits_and_stalls():
-    net = Net(inventory(), drop_probability=1.0, stall_timeout=3.0)
+    # (never heard from: a neighbour may be at its start barrier as long as the start timeout, here as short)
+    net = Net(inventory(), drop_probability=1.0, stall_timeout=3.0, start_timeout=3.0)
     net.run()
     assert all(rt.k == 0 for rt in net.rts.values())        # every sample dropped: nobody can step
     assert all(rt.injected.lost == len(rt.nbrs) for rt in net.rts.values())   # every step-0 sample, counted

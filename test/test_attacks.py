@@ -301,7 +301,8 @@ def test_a_flood_of_10_mb_messages_keeps_the_neighbours_memory_bounded(network, 
     scenario, records = network / "quick_inventory.yaml", (tmp_path / "a.csv", tmp_path / "b.csv")
     common = split_run_flags(tmp_path, domain)
     # the flood's 100 MB take up to 30 s to cross UDP loopback (the test's writer repairs lost fragments
-    # at Fast DDS's default 3 s heartbeat): the first part waits for agent 4 longer than that
+    # at Fast DDS's default 3 s heartbeat): the first part waits longer than that for agent 4, and agent 1
+    # (whose only neighbour, agent 2, waits for agent 4 at its start) for agent 2's step 0
     procs = [start_passcoord("spawn", str(scenario), "--json", "--agents", "1,2,3", "--record", str(records[0]),
                              "--start-timeout", "180", *common)]
     diag = diagnostics_watch(node)

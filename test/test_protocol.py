@@ -121,6 +121,25 @@ def test_lockstep_stall_names_the_one_neighbour_it_waits_for():
     assert f.detail.endswith("no step 0 from [3] for 30 s; never heard from [3]"), f.detail    # the stall's facts
 
 
+def test_a_neighbour_never_heard_may_take_the_start_timeout_and_a_heard_one_the_stall_timeout():
+    # a split run: agent 3 waits at its start barrier for a part that starts later (spawn --start-timeout 180);
+    # until it has spoken, its step 0 may take that long; once it has, a missing step is a stall after 30 s
+    ib = LockstepInbox([1, 3], 100, stall_timeout=30.0, now=0.0, start_timeout=180.0)
+    ib.offer(1, genuine(1, 0), 0.0, NOW_WALL)
+    assert ib.tick(150.0) is None
+    f = ib.tick(180.5)
+    assert (f.cause, f.culprit) == ("stalled", 3)
+    assert f.detail.endswith("no step 0 from [3] for 180 s; never heard from [3]"), f.detail
+    ib = LockstepInbox([1, 3], 100, stall_timeout=30.0, now=0.0, start_timeout=180.0)
+    for j in (1, 3):
+        ib.offer(j, genuine(j, 0), 0.0, NOW_WALL)
+    ib.stepped(1.0)
+    ib.offer(1, genuine(1, 1), 1.0, NOW_WALL)
+    assert ib.tick(30.5) is None
+    f = ib.tick(31.5)
+    assert f.detail == "no step 1 from [3] for 30 s", f.detail
+
+
 def test_a_stall_says_what_was_refused_meanwhile():
     ib = lockstep()
     ib.offer(1, genuine(1, 0), 0.0, NOW_WALL)

@@ -148,8 +148,8 @@ class AgentRuntime:
         now = clock.monotonic()
         self.t_created = now
         remote = [j for j in self.nbrs if j not in batched]
-        self.inbox = (LockstepInbox(remote, n_steps, opts.stall_timeout, now, opts.delay_steps) if self.lockstep
-                      else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
+        self.inbox = (LockstepInbox(remote, n_steps, opts.stall_timeout, now, opts.delay_steps, opts.start_timeout)
+                      if self.lockstep else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
         self.nb = self.inbox.nb
         self.external = bool(model.plant.external)
         self.plant = (ExternalPlant(model.id, model.plant.timeout, now, self.lockstep, opts.speed / dt)
