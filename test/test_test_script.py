@@ -18,7 +18,7 @@ from rosutil import ROOT
 
 PYTEST_INI = """[pytest]
 testpaths = test
-addopts = -q -p no:cacheprovider
+addopts = -q -p no:cacheprovider -p xdist.plugin
 markers =
     serial: one at a time
 """
@@ -102,6 +102,9 @@ def run_suite(root: Path) -> tuple[int, list[str]]:
     """Run the project's ``scripts/test.sh`` as CI does; its exit status and its stdout's lines."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}   # not this run's xdist worker
     env["PASSCOORD_TEST_WORKERS"] = "2"
+    # the plugins the venv's ROS wheels register are found through every distribution's metadata at each
+    # start (0.8 s of CPU per pytest process, and a suite run here starts up to ten): xdist alone is loaded
+    env["PYTEST_DISABLE_PLUGIN_AUTOLOAD"] = "1"
     env.pop("MAX_AGAIN", None)
     done = subprocess.run(["bash", "scripts/test.sh"], cwd=root, env=env, capture_output=True, text=True,
                           timeout=300)
