@@ -115,6 +115,20 @@ def test_loading_a_scenario_leaves_scipy_signal_unimported():
     assert out.stdout.strip() == "False"
 
 
+def test_spawn_and_the_sampled_reference_leave_scipy_integrate_unimported():
+    """Only the exact scheme integrates with solve_ivp: spawn (its summary) and a sampled run skip the import.
+
+    scipy.integrate costs 0.9 s of CPU to import (2026-12-22), a tenth of a 4-agent run's whole CPU.
+    """
+    code = ("import sys; import passcoord_ros.network.spawn, passcoord_ros.network.network_result; "
+            "from passcoord_ros.core.scenario import load_scenario; from passcoord_ros.core.simulate import simulate; "
+            "simulate(load_scenario(sys.argv[1]).with_t_final(0.05)); print('scipy.integrate' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(CONFIG / "inventory.yaml")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
 def test_papers_gains_are_hurwitz_and_its_agent4_gain_is_not():
     for w, gain in ((3.0, (5.00, 6.72, 2.19)), (2.0, (5.00, 6.51, 2.75)), (1.0, (5.00, 6.07, 3.69))):
         assert np.max(check_gain((w,), np.array(gain)).real) < 0

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from .divergence import DIVERGENCE_BOUND, Divergence, first_divergence, strict  # noqa: F401 - re-exported
 from .errors import PasscoordError, UsageError
@@ -330,6 +329,7 @@ def _breakpoints(scn: Scenario) -> list[float]:
 def simulate_exact(scn: Scenario, record: Path | None = None, progress: Progress | None = None,
                    rtol: float = 1e-10, atol: float = 1e-12) -> RunResult:
     """solve_ivp (DOP853) on the continuous closed loop, sampled on the same grid."""
+    from scipy.integrate import solve_ivp     # here: its import is 0.9 s of CPU that no other scheme needs
     agents = scn.agents
     sizes = [a.n_state for a in agents]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
