@@ -33,6 +33,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/bootstrap.sh
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# the package's bytecode, once: the suite starts hundreds of Python processes, and where
+# PYTHONDONTWRITEBYTECODE is set each would compile every module it imports from source again (85 ms
+# of CPU for an agent's start, measured 2026-12-22); a stale file is never used (Python checks the
+# source's time); a module that does not compile is the tests' to report
+if [ -d passcoord_ros ]; then
+  python -m compileall -q -j 0 passcoord_ros > /dev/null || true
+fi
 if [ "$#" -gt 0 ]; then
   exec python -m pytest "$@"
 fi
