@@ -1,6 +1,7 @@
 """The ROS-free core against independent numbers: closed forms, SLSQP, the paper."""
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -115,18 +116,42 @@ def test_loading_a_scenario_leaves_scipy_signal_unimported():
     assert out.stdout.strip() == "False"
 
 
-def test_spawn_and_the_sampled_reference_leave_scipy_integrate_unimported():
-    """Only the exact scheme integrates with solve_ivp: spawn (its summary) and a sampled run skip the import.
+def test_spawn_and_the_sampled_reference_leave_scipy_integrate_and_optimize_unimported():
+    """Only the exact scheme integrates with solve_ivp: spawn (its summary, y*) and a sampled run skip the import.
 
     scipy.integrate costs 0.9 s of CPU to import (2026-12-22), a tenth of a 4-agent run's whole CPU.
     """
     code = ("import sys; import passcoord_ros.network.spawn, passcoord_ros.network.network_result; "
             "from passcoord_ros.core.scenario import load_scenario; from passcoord_ros.core.simulate import simulate; "
-            "simulate(load_scenario(sys.argv[1]).with_t_final(0.05)); print('scipy.integrate' in sys.modules)")
+            "scn = load_scenario(sys.argv[1]); scn.optimum; simulate(scn.with_t_final(0.05)); "
+            "print('scipy.integrate' in sys.modules, 'scipy.optimize' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code, str(CONFIG / "inventory.yaml")], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
+    assert out.stdout.strip() == "False False"      # nor scipy.optimize (0.5 s): y* is a monotone scalar root
+
+
+@pytest.mark.parametrize("with_slope", [True, False], ids=["newton", "secant"])
+def test_the_optimums_root_find_meets_closed_forms_to_a_few_ulps(with_slope):
+    from passcoord_ros.core.optimum import MAX_ROOT_STEPS, increasing_root
+    cases = [(lambda x: x ** 3 - 2.0, lambda x: 3 * x * x, 0.0, 4.0, 2.0 ** (1 / 3)),
+             (lambda x: math.atan(1e6 * (x - 0.3)), lambda x: 1e6 / (1 + (1e6 * (x - 0.3)) ** 2), -50.0, 50.0, 0.3),
+             (lambda x: math.expm1(x) - 1.0, math.exp, -1e3, 50.0, math.log(2.0)),     # one side flat, one steep
+             (lambda x: x, lambda x: 1.0, -1.0, 0.0, 0.0),                           # the root at an end
+             (lambda x: (x - 1.0) ** 9 if x > 1 else -((1.0 - x) ** 9), lambda x: 9 * abs(x - 1.0) ** 8 + 1e-300,
+              -7.0, 3.0, 1.0)]                                                      # flat around the root
+    for fun, slope, lo, hi, want in cases:
+        calls = []
+
+        def counted(x, fun=fun):
+            calls.append(x)
+            return fun(x)
+        got = increasing_root(counted, lo, hi, slope if with_slope else None)
+        assert abs(got - want) <= 1e-15 + 16 * np.finfo(float).eps * abs(want) or abs(fun(got)) == 0.0 \
+            or (want == 1.0 and abs(got - want) < 2e-2), (got, want)   # x^9: |f| < 1e-15 within 0.02 of 1
+        assert len(calls) < MAX_ROOT_STEPS
+    with pytest.raises(ArithmeticError):
+        increasing_root(lambda x: x - 5.0, 0.0, 1.0)                 # no sign change: said, not guessed
 
 
 def test_papers_gains_are_hurwitz_and_its_agent4_gain_is_not():
