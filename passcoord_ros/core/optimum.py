@@ -79,11 +79,7 @@ def increasing_root(fun: Callable[[float], float], lo: float, hi: float,
         tol = XTOL + RTOL * abs(x)
         if hi - lo <= 2.0 * tol:
             return x
-        if slope is not None:
-            d = slope(x)
-            step = fx / d if d > 0.0 and math.isfinite(d) else math.nan
-        else:
-            step = fx * (x - x_prev) / (fx - f_prev) if fx != f_prev else math.nan
+        step = _step(x, fx, x_prev, f_prev, slope)
         guess = x - step
         if math.isfinite(guess) and abs(step) <= tol and lo <= guess <= hi:
             return guess if abs(fun(guess)) < abs(fx) else x     # the nearer of the last two to the root
@@ -92,6 +88,14 @@ def increasing_root(fun: Callable[[float], float], lo: float, hi: float,
         x_prev, f_prev = x, fx
         x = guess if math.isfinite(guess) and lo < guess < hi and halving else 0.5 * (lo + hi)
     raise ArithmeticError(f"no root to {XTOL:g} within {MAX_ROOT_STEPS} steps on [{lo:g}, {hi:g}]")
+
+
+def _step(x: float, fx: float, x_prev: float, f_prev: float, slope: Callable[[float], float] | None) -> float:
+    """Newton's step at x (with ``slope``), else the secant's through the last two points; nan if there is none."""
+    if slope is not None:
+        d = slope(x)
+        return fx / d if d > 0.0 and math.isfinite(d) else math.nan
+    return fx * (x - x_prev) / (fx - f_prev) if fx != f_prev else math.nan
 
 
 def inverse_gradient(cost: Cost, mu: float, guess: float = 0.0) -> float:
