@@ -152,6 +152,9 @@ def test_the_optimums_root_find_meets_closed_forms_to_a_few_ulps(with_slope):
         assert len(calls) < MAX_ROOT_STEPS
     with pytest.raises(ArithmeticError):
         increasing_root(lambda x: x - 5.0, 0.0, 1.0)                 # no sign change: said, not guessed
+    with pytest.raises(ArithmeticError, match="not a number"):      # a NaN inside the bracket: said, not a root
+        increasing_root(lambda x: math.nan if 1.0 < x < 2.9 else math.atan(x - 3.3), -10.0, 10.0,
+                        (lambda x: 1.0) if with_slope else None)
 
 
 def test_papers_gains_are_hurwitz_and_its_agent4_gain_is_not():

@@ -57,7 +57,7 @@ def increasing_root(fun: Callable[[float], float], lo: float, hi: float,
     solves the optimum 0.5 s of CPU, and this is a few lines on a monotone scalar function.)
     """
     f_lo, f_hi = fun(lo), fun(hi)
-    if not f_lo <= 0.0 <= f_hi:
+    if not f_lo <= 0.0 <= f_hi:     # a NaN at an end too
         raise ArithmeticError(f"no sign change on [{lo:g}, {hi:g}]")
     if f_lo == 0.0:
         return lo
@@ -72,6 +72,8 @@ def increasing_root(fun: Callable[[float], float], lo: float, hi: float,
         fx = fun(x)
         if fx == 0.0:
             return x
+        if math.isnan(fx):
+            raise ArithmeticError(f"the function is not a number at {x!r}")
         if fx < 0.0:
             lo = x
         else:
@@ -82,7 +84,7 @@ def increasing_root(fun: Callable[[float], float], lo: float, hi: float,
         step = _step(x, fx, x_prev, f_prev, slope)
         guess = x - step
         if math.isfinite(guess) and abs(step) <= tol and lo <= guess <= hi:
-            return guess if abs(fun(guess)) < abs(fx) else x     # the nearer of the last two to the root
+            return guess if abs(fun(guess)) < abs(fx) else x     # the nearer of the last two (a NaN: x)
         halving = hi - lo <= 0.5 * widths[1]       # over the last two steps
         widths = [hi - lo, widths[0]]
         x_prev, f_prev = x, fx
