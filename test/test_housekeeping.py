@@ -250,6 +250,36 @@ def test_a_teardown_that_overruns_after_every_step_keeps_exit_0_and_the_record(t
         assert rows[-1].startswith("50,"), rows[-1]
 
 
+FULL_DISK = textwrap.dedent("""
+    import errno, sys
+    import passcoord_ros.nodes.agent_node as an
+    from passcoord_ros.agent.facts import AgentFacts
+    write = AgentFacts.write
+    def full(self, directory):
+        if self.agent == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write(self, directory)
+    AgentFacts.write = full
+    sys.exit(an.main(sys.argv[1:]))
+""")
+
+
+def test_a_result_that_cannot_be_written_at_the_end_is_one_line_and_exit_3_and_the_rest_is_written(tmp_path):
+    """Agent 2's facts meet a full disk: one error line naming it, exit 3 (not 0), the other agents' facts kept."""
+    env = ros_env()
+    env["ROS_DOMAIN_ID"] = str(fresh_domain())
+    scenario = ROOT / "config" / "inventory.yaml"
+    cmd = [sys.executable, "-c", FULL_DISK, "--ros-args", "-p", f"scenario:={scenario}", "-p", "agent_ids:=[1,2,3,4]",
+           "-p", "t_final:=0.5", "-p", f"record_dir:={tmp_path}", "-p", "mode:=lockstep"]
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 3, done.stderr[-3000:]
+    assert "error: agent 2's record or facts could not be written: [Errno 28] No space left on device" in done.stderr
+    assert "Traceback" not in done.stderr, done.stderr[-3000:]
+    assert not (tmp_path / "agent_2.json").exists()
+    for i in (1, 3, 4):
+        assert json.loads((tmp_path / f"agent_{i}.json").read_text())["steps"] == 50
+
+
 def test_the_diagnostics_array_made_by_hand_is_the_message_rclpy_reads():
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.serialization import deserialize_message

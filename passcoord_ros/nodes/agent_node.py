@@ -28,6 +28,7 @@ import threading
 import time
 import traceback
 from functools import partial
+from typing import Callable
 
 import rclpy
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -64,8 +65,8 @@ from ..wire.qos import coupling_qos, coupling_reader_qos, latched_qos, overridab
 from .ros_params import answer_help, declare_all, descriptor, process_parameters
 from ..agent.sched import use_fifo
 
-#: A teardown (participant destruction) longer than this is a middleware hang: the stacks are dumped
-#: and the process exits with the run's own code (0 for a finished run: its results are on disk).
+#: A process end (results written, last samples acknowledged) longer than this is a middleware hang:
+#: the stacks are dumped and the process exits with the run's own code (0 for a finished run).
 TEARDOWN_LIMIT_S = 30.0
 #: A middleware hang that holds the GIL past this is ended by faulthandler (exit 1, stacks).
 TEARDOWN_BACKSTOP_S = TEARDOWN_LIMIT_S + 15.0
@@ -398,6 +399,7 @@ class AgentProcess:
     def __init__(self) -> None:
         self.nodes: list[AgentNode] = []
         self.host: ProcessNode | None = None
+        self._code = 0                           # the exit status close() leaves with
         self.keeper: Housekeeper | None = None
         self.link: BundleLink | None = None
         self.loop: CouplingLoop | None = None
@@ -489,13 +491,14 @@ class AgentProcess:
         if self.loop is not None:
             self.loop.close()
         faulthandler.dump_traceback_later(TEARDOWN_BACKSTOP_S - TEARDOWN_LIMIT_S + limit, exit=True)
-        watchdog = threading.Timer(limit, _overrun, args=(code, limit))
+        self._code = code
+        watchdog = threading.Timer(limit, lambda: _overrun(self._code, limit))
         watchdog.daemon = True
         watchdog.start()
         if self.keeper is not None:
-            self.keeper.close()
+            self._unless_failing(self.keeper.close, "the last status")
         for n in self.nodes:
-            n.save(self.loop)
+            self._unless_failing(partial(n.save, self.loop), f"agent {n.model.id}'s record or facts")
         self.timing.write("results_on_disk")
         deadline = time.monotonic() + LINGER_S
         if self.link is not None and all(n.done for n in self.nodes):
@@ -503,12 +506,20 @@ class AgentProcess:
         for n in self.nodes:
             if n.done:
                 n.linger(max(0.0, deadline - time.monotonic()))
-        self._leave(code)
+        self._leave(self._code)
+
+    def _unless_failing(self, step: Callable[[], None], what: str) -> None:
+        """Run one step of the end; one that fails (a full disk) is said in one line and makes the exit 3."""
+        try:
+            step()
+        except (OSError, ValueError) as exc:
+            print(f"error: {what} could not be written: {exc}", file=sys.stderr)
+            self._code = 3
 
     def _leave(self, code: int) -> None:
         """Exit with ``code`` now, the nodes' DDS entities ending with the process.
 
-        Peers drop the participant when its lease runs out (they are done, as its agents are);
+        Peers drop its writers at their liveliness lease and the participant at its discovery lease;
         spawn removes the shared-memory files it leaves when its children may use shared memory
         (``shared_memory.clean_shared_memory``).
         """
@@ -552,8 +563,11 @@ def main(args: list[str] | None = None) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)  # a second signal must not abort the teardown
         if sys.exc_info()[0] is not None:
-            traceback.print_exc()       # a crash: its traceback before the process leaves (exit 1)
-            code = 1
+            code = 1                    # a crash: its traceback before the process leaves
+            try:
+                traceback.print_exc()
+            except (OSError, ValueError):
+                pass
         proc.close(code, TEARDOWN_LIMIT_S)   # exits the process
     return code
 
@@ -567,9 +581,9 @@ def _scheduler(opts: AgentOptions) -> None:
 
 
 def _overrun(code: int, limit: float) -> None:
-    """The teardown outlived ``limit``: the stacks on stderr, then exit ``code`` (results are on disk)."""
-    print(f"warning: the middleware teardown took longer than {limit:g} s; the results are on disk, "
-          f"exiting ({code}) without it", file=sys.stderr, flush=True)
+    """The end outlived ``limit`` (a middleware hang): the stacks on stderr, then exit ``code``."""
+    print(f"warning: the teardown took longer than {limit:g} s; exiting ({code}) without the rest of it "
+          f"(what it wrote is on disk)", file=sys.stderr, flush=True)
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     os._exit(code)
 
