@@ -141,7 +141,8 @@ AGENT = SHARED[:1] + _process(T_FINAL) + SHARED[2:] + _process(
 ) + (
     Param("start_timeout", 30.0, "seconds for the neighbours to appear", 0.1, BIG),
     Param("stall_timeout", 30.0,
-          "lockstep: the longest wait for a step, seconds (start_timeout if longer, for a neighbour never heard)",
+          "lockstep: the longest wait for a step, seconds (start_timeout if longer: the first N steps, a neighbour "
+          "never heard)",
           0.1, BIG),
     AUTH_KEY_FILE, RUN_ID,
     Param("join", False, "realtime: take the step from the neighbours (a restart or a join)"),

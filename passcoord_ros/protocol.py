@@ -288,13 +288,17 @@ class LockstepInbox:
     """
 
     def __init__(self, neighbours: list[int], n_steps: int, stall_timeout: float, now: float,
-                 delay: int = 0, start_timeout: float = 0.0) -> None:
+                 delay: int = 0, start_timeout: float = 0.0, start_steps: int = 1) -> None:
         self.nb = Neighbours(list(neighbours))
         self.n_steps = n_steps
         self.stall_timeout = stall_timeout
-        #: a neighbour never heard from may still be at its start barrier, which may take this long
-        #: (waiting for a part of the run that starts later): its step 0 is awaited at least as long
+        #: an agent may wait at its start barrier this long (for a part of the run that starts later);
+        #: its step 0 then comes that late, and each agent h hops away from it makes step h - 1 and
+        #: waits for its step h as long: steps below ``start_steps`` (the run's agent count, more than
+        #: any path's hops) are awaited at least ``start_timeout``, and so is any step from a neighbour
+        #: never heard from
         self.start_timeout = start_timeout
+        self.start_steps = start_steps
         self.delay = delay
         self.k = 0
         self.slots: dict[int, dict[int, tuple[float, float]]] = {}
@@ -388,8 +392,8 @@ class LockstepInbox:
         return None
 
     def stall_bound(self) -> float:
-        """How long the awaited step may take: the stall timeout, or the start timeout while one awaited never spoke."""
-        if any(self.nb.links[j].heard is None for j in self.waiting()):
+        """How long the awaited step may take: the stall timeout, or the start timeout while a start may hold it."""
+        if self.k < self.start_steps or any(self.nb.links[j].heard is None for j in self.waiting()):
             return max(self.stall_timeout, self.start_timeout)
         return self.stall_timeout
 

@@ -130,14 +130,21 @@ def test_a_neighbour_never_heard_may_take_the_start_timeout_and_a_heard_one_the_
     f = ib.tick(180.5)
     assert (f.cause, f.culprit) == ("stalled", 3)
     assert f.detail.endswith("no step 0 from [3] for 180 s; never heard from [3]"), f.detail
-    ib = LockstepInbox([1, 3], 100, stall_timeout=30.0, now=0.0, start_timeout=180.0)
-    for j in (1, 3):
-        ib.offer(j, genuine(j, 0), 0.0, NOW_WALL)
-    ib.stepped(1.0)
-    ib.offer(1, genuine(1, 1), 1.0, NOW_WALL)
-    assert ib.tick(30.5) is None
-    f = ib.tick(31.5)
-    assert f.detail == "no step 1 from [3] for 30 s", f.detail
+    # a chain 1 - 2 - 3 with 3 at its barrier: 2 made step 0 (it has 1's), so 1 has heard 2; 2's step 1 waits
+    # for 3, and comes as late: steps below the run's agent count are awaited as long as a start, later ones not
+    ib = LockstepInbox([1, 3], 100, stall_timeout=30.0, now=0.0, start_timeout=180.0, start_steps=3)
+    t = 0.0
+    for k in range(3):
+        for j in (1, 3):
+            ib.offer(j, genuine(j, k), t, NOW_WALL)
+        ib.stepped(t)
+        if k == 0:
+            assert ib.tick(t + 150.0) is None       # step 1 late, both heard: a start may still hold it
+            t += 150.0
+    ib.offer(1, genuine(1, 3), t, NOW_WALL)
+    assert ib.k == 3 and ib.tick(t + 29.5) is None
+    f = ib.tick(t + 30.5)
+    assert f.detail == "no step 3 from [3] for 30 s", f.detail
 
 
 def test_a_stall_says_what_was_refused_meanwhile():

@@ -71,7 +71,8 @@ class ProcessPlan:
         model = scn.agent(agent)
         wiring = self.wiring(agent, (j for j, _ in model.neighbours))
         return AgentRuntime(model, scn.initial[agent].copy(), scn.dt, scn.steps, opts, port, local=wiring.local,
-                            batched=wiring.batched, bundled=wiring.bundled, gate=self.gate, **kwargs)
+                            batched=wiring.batched, bundled=wiring.bundled, gate=self.gate, agents=len(scn.ids),
+                            **kwargs)
 
 
 def plan_process(scn, ids: Sequence[int], opts: AgentOptions, executor: str = "waitset") -> ProcessPlan:

@@ -135,7 +135,8 @@ class AgentRuntime:
                  port: AgentPort, *, local: frozenset[int] = frozenset(), batched: frozenset[int] = frozenset(),
                  bundled: frozenset[int] = frozenset(),
                  tel_period: float = 0.0, recording: bool = False, clock: Clock = Clock(),
-                 epoch: int | None = None, where: str = "this run", gate: StartGate | None = None) -> None:
+                 epoch: int | None = None, where: str = "this run", gate: StartGate | None = None,
+                 agents: int = 1) -> None:
         self.model, self.state, self.dt, self.n_steps = model, state, dt, n_steps
         self.opts, self.port, self.clock, self.where = opts, port, clock, where
         self.lockstep = opts.lockstep
@@ -148,8 +149,10 @@ class AgentRuntime:
         now = clock.monotonic()
         self.t_created = now
         remote = [j for j in self.nbrs if j not in batched]
-        self.inbox = (LockstepInbox(remote, n_steps, opts.stall_timeout, now, opts.delay_steps, opts.start_timeout)
-                      if self.lockstep else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
+        # agents: the run's agent count, beyond any path's hops (a late start delays step h at h hops)
+        self.inbox = (LockstepInbox(remote, n_steps, opts.stall_timeout, now, opts.delay_steps, opts.start_timeout,
+                                    agents) if self.lockstep
+                      else RealtimeInbox(self.nbrs, opts.drop_after, opts.speed / dt))
         self.nb = self.inbox.nb
         self.external = bool(model.plant.external)
         self.plant = (ExternalPlant(model.id, model.plant.timeout, now, self.lockstep, opts.speed / dt)
