@@ -10,6 +10,7 @@ import json
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 from types import SimpleNamespace
 
 from passcoord_ros.agent import AgentRuntime
@@ -230,17 +231,22 @@ OVERRUN = textwrap.dedent("""
 """)
 
 
+def four_agents_in_one_process(script: str, record_dir: Path) -> subprocess.CompletedProcess:
+    """The paper's inventory, 50 lockstep steps, its four agents in one agent process run by ``script``."""
+    env = ros_env()
+    env["ROS_DOMAIN_ID"] = str(fresh_domain())    # 1..99: its ports stay below the ephemeral range
+    scenario = ROOT / "config" / "inventory.yaml"
+    cmd = [sys.executable, "-c", script, "--ros-args", "-p", f"scenario:={scenario}", "-p", "agent_ids:=[1,2,3,4]",
+           "-p", "t_final:=0.5", "-p", f"record_dir:={record_dir}", "-p", "mode:=lockstep"]
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+
+
 def test_a_teardown_that_overruns_after_every_step_keeps_exit_0_and_the_record(tmp_path):
     """All four agents in one process (no neighbour outside): done, then the wait for acknowledgments hangs.
 
     Every agent's record and facts are on disk before the process waits on the middleware at all.
     """
-    env = ros_env()
-    env["ROS_DOMAIN_ID"] = str(fresh_domain())    # 1..99: its ports stay below the ephemeral range
-    scenario = ROOT / "config" / "inventory.yaml"
-    cmd = [sys.executable, "-c", OVERRUN, "--ros-args", "-p", f"scenario:={scenario}", "-p", "agent_ids:=[1,2,3,4]",
-           "-p", "t_final:=0.5", "-p", f"record_dir:={tmp_path}", "-p", "mode:=lockstep"]
-    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    done = four_agents_in_one_process(OVERRUN, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "teardown took longer than 1 s" in done.stderr
     for i in (1, 2, 3, 4):
@@ -266,12 +272,7 @@ FULL_DISK = textwrap.dedent("""
 
 def test_a_result_that_cannot_be_written_at_the_end_is_one_line_and_exit_3_and_the_rest_is_written(tmp_path):
     """Agent 2's facts meet a full disk: one error line naming it, exit 3 (not 0), the other agents' facts kept."""
-    env = ros_env()
-    env["ROS_DOMAIN_ID"] = str(fresh_domain())
-    scenario = ROOT / "config" / "inventory.yaml"
-    cmd = [sys.executable, "-c", FULL_DISK, "--ros-args", "-p", f"scenario:={scenario}", "-p", "agent_ids:=[1,2,3,4]",
-           "-p", "t_final:=0.5", "-p", f"record_dir:={tmp_path}", "-p", "mode:=lockstep"]
-    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    done = four_agents_in_one_process(FULL_DISK, tmp_path)
     assert done.returncode == 3, done.stderr[-3000:]
     assert "error: agent 2's record or facts could not be written: [Errno 28] No space left on device" in done.stderr
     assert "Traceback" not in done.stderr, done.stderr[-3000:]
