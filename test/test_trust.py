@@ -239,8 +239,9 @@ def test_two_realtime_runs_with_one_run_id_in_one_domain_have_separate_verdicts(
         assert summary["steps"] == scn.steps, summary
         # each run's agents refused the other's samples (signed under another key)
         assert summary["rejected_by_reason"].get("auth", 0) > 0, summary
-        # and each reaches y* of its own, within the scenario's tolerance
-        assert code == 0 and summary["converged"], summary
+        # and each reaches y* of its own, within the scenario's tolerance (the whole summary if not: its ages,
+        # step periods and refusals are what says why; pytest would cut the dict short)
+        assert code == 0 and summary["converged"], json.dumps(summary) + "\n" + err[-2000:]
         assert np.allclose(summary["y"], scn.optimum.y_star, rtol=0, atol=scn.tolerance), summary
 
 
