@@ -230,8 +230,9 @@ def test_two_realtime_runs_with_one_run_id_in_one_domain_have_separate_verdicts(
     from rosutil import fresh_domain
     scenario, domain = network / "quick_inventory.yaml", fresh_domain()
     scn = load_scenario(scenario).with_t_final(40.0)
-    # started together, 5 s of wall clock each: they overlap for far longer than a start-up's skew
-    procs = [start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "8", "--t-final", "40",
+    # started together, 10 s of wall clock each: they overlap for far longer than a start-up's skew; at --speed 8
+    # (160 steps/s) two runs beside other tests fell behind on 2 cores (ages of 63 steps, 1e-3 from y* at t = 40)
+    procs = [start_passcoord("spawn", str(scenario), "--json", "--mode", "realtime", "--speed", "4", "--t-final", "40",
                              "--run-id", "4242", "--domain-id", str(domain)) for _ in range(2)]
     results = [finish(p, 120) for p in procs]
     for code, out, err in results:
