@@ -131,11 +131,16 @@ def test_signed_samples_of_an_earlier_run_replayed_first_change_nothing(network,
     scenario = network / "quick_inventory.yaml"         # 500 lockstep steps a run
     captured: list = []
     coupling_log(node, 2, captured, ns="/quick_inventory")
-    first = start_passcoord("spawn", str(scenario), "--json", "--auth-key", key, "--domain-id", str(domain))
+    # the first run steps until the test has its eight samples (a run of 500 steps could end, and its
+    # agent 2 with it, before this reader matched: the test then waited for samples that never came)
+    first = start_passcoord("spawn", str(long_quick(network)), "--json", "--auth-key", key, "--domain-id",
+                            str(domain))
     try:
-        spin_until(node, ctx, lambda: first.poll() is not None and len(captured) >= 8, 120, "the first run")
+        spin_until(node, ctx, lambda: first.poll() is not None or len(captured) >= 8, 120,
+                   "eight samples of the first run's agent 2")
     finally:
-        finish(first, 30)
+        interrupt(first)
+    assert len(captured) >= 8, f"the first run ended after {len(captured)} samples of agent 2"
     # The attacker's writer holds eight signed samples of the first run and hands them to every
     # reader that matches it: the new run's agents get them before agent 2's first genuine sample.
     replay = node.create_publisher(Float64MultiArray, "/quick_inventory/agent_2/coupling", forger_qos(8))
